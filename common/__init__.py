@@ -1,0 +1,1 @@
+"""Shared foundation of the hybrid-power robot stack: messages, keys, bus, clock, config, runner, CLI."""

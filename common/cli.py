@@ -1,0 +1,176 @@
+"""The ``hpr`` command line.
+
+Built in: ``hpr run <service>``, ``hpr config check FILE``, ``hpr --version``. Everything else
+plugs in: a service package ``services/<name>/`` with a ``service.py`` defining ``SERVICE``
+(a :class:`common.runner.ServiceDef`) is runnable as ``hpr run <name>``; a package with a
+``cli.py`` defining ``register(registry)`` adds its own subcommands and experiments. No central
+list to edit. ``cli.py`` modules must stay light (import heavy things inside their handlers).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from collections.abc import Callable
+from importlib import metadata
+from pathlib import Path
+
+import services
+from common import config as cfgmod
+from common.runner import ServiceDef, ServiceError, fail
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def version() -> str:
+    try:
+        return metadata.version("hybrid-power-robot")
+    except metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+def service_names() -> list[str]:
+    """Service packages that define a ``service.py`` (found on disk, not imported)."""
+    names = []
+    for mod in pkgutil.iter_modules(services.__path__):
+        if mod.ispkg and (Path(services.__path__[0]) / mod.name / "service.py").is_file():
+            names.append(mod.name)
+    return sorted(names)
+
+
+def load_service(name: str) -> ServiceDef:
+    if name not in service_names():
+        raise ServiceError(f"unknown service {name!r} (available: {', '.join(service_names()) or 'none'})")
+    module = importlib.import_module(f"services.{name}.service")
+    return module.SERVICE
+
+
+class Registry:
+    """What a package's ``cli.register`` receives."""
+
+    def __init__(self, subparsers: argparse._SubParsersAction) -> None:
+        self._sub = subparsers
+        self._groups: dict[str, argparse._SubParsersAction] = {}
+        self._experiments = self.group("experiment", "deterministic experiments (tables, CSV, plots)")
+
+    def command(self, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
+        """A leaf command ``hpr <name> …``."""
+        p = self._sub.add_parser(name, help=help, description=help)
+        p.set_defaults(func=handler)
+        return p
+
+    def group(self, name: str, help: str) -> argparse._SubParsersAction:
+        """A command group ``hpr <name> <sub> …``; shared between packages if asked twice."""
+        if name not in self._groups:
+            p = self._sub.add_parser(name, help=help, description=help)
+            sub = p.add_subparsers(dest=f"{name}_command", metavar="COMMAND")
+            p.set_defaults(func=lambda _a, p=p: (p.print_help(), 2)[1])
+            self._groups[name] = sub
+        return self._groups[name]
+
+    def subcommand(self, group: str, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
+        p = self.group(group, group)._name_parser_map.get(name)
+        if p is not None:
+            raise ValueError(f"hpr {group} {name} registered twice")
+        p = self.group(group, group).add_parser(name, help=help, description=help)
+        p.set_defaults(func=handler)
+        return p
+
+    def experiment(self, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
+        return self.subcommand("experiment", name, help, handler)
+
+
+def add_common_run_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", "-c", help="robot TOML (default: $HPR_CONFIG or built-in defaults)")
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (default: $ZENOH_CONFIG or loopback peer)")
+    p.add_argument("--robot", help="robot id (overrides [robot] id)")
+    p.add_argument("--rendezvous", help="rendezvous endpoint (overrides [bus] rendezvous)")
+    p.add_argument("--clock", choices=["wall", "sim"], help="service clock (overrides [bus] clock)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override one config value (repeatable)")
+
+
+def robot_config_from_args(args: argparse.Namespace) -> cfgmod.RobotConfig:
+    overrides = list(getattr(args, "set", []) or [])
+    if getattr(args, "robot", None):
+        overrides.append(f"robot.id={args.robot!r}".replace("'", '"'))
+    if getattr(args, "rendezvous", None):
+        overrides.append(f'bus.rendezvous="{args.rendezvous}"')
+    if getattr(args, "clock", None):
+        overrides.append(f'bus.clock="{args.clock}"')
+    return cfgmod.load(getattr(args, "config", None), overrides)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from common import runner
+
+    try:
+        defn = load_service(args.service)
+        p = argparse.ArgumentParser(prog=f"hpr run {defn.name}", description=defn.description)
+        add_common_run_arguments(p)
+        if defn.add_arguments:
+            defn.add_arguments(p)
+        sargs = p.parse_args(args.rest)
+        robot_config = robot_config_from_args(sargs)
+        section = robot_config.section(defn.name, defn.config_model) if defn.config_model else None
+        if defn.apply_arguments and section is not None:
+            section = defn.apply_arguments(section, sargs)
+        return runner.run(defn, robot_config, section, sargs.zenoh_config)
+    except (cfgmod.ConfigError, ServiceError) as exc:
+        return fail(f"hpr run {args.service}", exc)
+    except KeyboardInterrupt:
+        return 130
+
+
+def cmd_config_check(args: argparse.Namespace) -> int:
+    try:
+        cfg = cfgmod.load(args.file)
+        checked = []
+        for name in service_names():
+            defn = load_service(name)
+            if defn.config_model is not None:
+                cfg.section(name, defn.config_model)
+                checked.append(name)
+        unknown = sorted(set(cfg.model_extra or {}) - set(service_names()))
+        if unknown:
+            raise cfgmod.ConfigError(f"{args.file}: unknown section(s) {', '.join(unknown)}"
+                                     f" (allowed: robot, bus, {', '.join(service_names())})")
+    except (cfgmod.ConfigError, ServiceError) as exc:
+        return fail("hpr config check", exc)
+    print(f"{args.file}: ok (robot {cfg.robot.id}; sections: {', '.join(['robot', 'bus', *checked])})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hpr", description="Hybrid-power ground robot stack")
+    parser.add_argument("--version", action="version", version=f"hpr {version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    registry = Registry(sub)
+    run = registry.command("run", "run one service in the foreground", cmd_run)
+    run.add_argument("service", help="one of: " + ", ".join(service_names()))
+    run.add_argument("rest", nargs=argparse.REMAINDER, help="the service's own options (see hpr run NAME --help)")
+    registry.subcommand("config", "check", "validate a robot TOML file", cmd_config_check).add_argument("file")
+    for mod in pkgutil.iter_modules(services.__path__):
+        if mod.ispkg and (Path(services.__path__[0]) / mod.name / "cli.py").is_file():
+            importlib.import_module(f"services.{mod.name}.cli").register(registry)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (cfgmod.ConfigError, ServiceError) as exc:
+        return fail(f"hpr {args.command}", exc)
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""gps service package."""

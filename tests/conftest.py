@@ -1,0 +1,76 @@
+"""Shared fixtures: a free loopback rendezvous port per test and plain Zenoh client sessions."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common import bus
+
+ROOT = Path(__file__).resolve().parents[1]
+REFERENCE = ROOT.parent / "shared" / "reference"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def rendezvous() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def session(rendezvous: str) -> Iterator[zenoh.Session]:
+    """A session configured like a service (it may bind the rendezvous itself)."""
+    s = bus.open_session(None, rendezvous)
+    yield s
+    s.close()
+
+
+def plain_client(rendezvous: str) -> zenoh.Session:
+    """A plain zenoh-python client that only connects to the rendezvous (as a user's tool would)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{rendezvous}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def spawn(args: list[str], **kw) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.update(kw.pop("env", {}))
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, **kw)
+
+
+def wait_until(pred, timeout: float = 10.0, period: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(period)
+    return pred()
+
+
+def stop(proc: subprocess.Popen, timeout: float = 5.0) -> float:
+    """SIGTERM and wait; returns seconds to exit (kills and fails on a hang)."""
+    t0 = time.monotonic()
+    proc.terminate()
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise AssertionError(f"process {proc.args} did not exit within {timeout} s of SIGTERM") from None
+    return time.monotonic() - t0
