@@ -35,7 +35,7 @@ class BodyParams(StrictModel):
     wheel_radius_m: float = Field(default=0.09, gt=0.0, description="Table 1 / models.md")
     wheel_separation_m: float = Field(default=0.59, gt=0.0, description="Table 1 / models.md")
     mass_kg: float = Field(default=22.0, gt=0.0, description="chassis 10 kg (Table 1) + 2 packs, FC, SC, laptop, GPS")
-    rolling_coeff: float = Field(default=0.0082, ge=0.0, description="calibrated (calibration.py), see module doc")
+    rolling_coeff: float = Field(default=0.0072, ge=0.0, description="calibrated (calibration.py), see module doc")
     turn_torque_nm: float = Field(default=0.05, ge=0.0, description="scrub torque while turning, calibrated")
     smooth_rad_s: float = Field(default=0.2, gt=0.0, description="tanh smoothing of Coulomb terms at standstill")
 

@@ -84,7 +84,7 @@ class PlantConfig(StrictModel):
     seed: int = Field(default=1, ge=0)
 
 
-@dataclass
+@dataclass(slots=True)
 class GpsOutput:
     lat_deg: float
     lon_deg: float
@@ -100,7 +100,7 @@ class GpsOutput:
     gps_time_ms: int
 
 
-@dataclass
+@dataclass(slots=True)
 class PlantOutputs:
     """True and sensed values after one step (a fresh object each step)."""
 
@@ -439,20 +439,18 @@ class Plant:
     def _sense(self, wl: float, wr: float, v: float, load: float, volts: tuple, amps: tuple,
                clamp: float) -> PlantOutputs:
         dt = self.dt
-        adc = self.adc
         cl = self.encoders[0].step(wl, dt)
         cr = self.encoders[1].step(wr, dt)
         k_enc = 2.0 * math.pi / 4096.0 / dt  # counts → rad/s (4096 counts/rev, Table 1)
         ml, mr = self.motors
         powered = v > 0.0
         if powered:
-            sv = (adc.voltage("battery1_v", volts[0]), adc.voltage("battery2_v", volts[1]),
-                  adc.voltage("supercap_v", volts[2]), adc.voltage("fuel_cell_v", volts[3]))
-            si = (adc.current("battery1_i", amps[0]), adc.current("battery2_i", amps[1]),
-                  adc.current("supercap_i", amps[2]), adc.current("fuel_cell_i", amps[3]))
-            sbus = adc.voltage("bus_v", v)
-            sm = (adc.motor_current("motor_left_i", ml.mean_current),
-                  adc.motor_current("motor_right_i", mr.mean_current))
+            r = self.adc.read((volts[0], volts[1], volts[2], volts[3], amps[0], amps[1], amps[2], amps[3], v,
+                               abs(ml.mean_current), abs(mr.mean_current)))
+            sv = (r[0], r[1], r[2], r[3])
+            si = (r[4], r[5], r[6], r[7])
+            sbus = r[8]
+            sm = (r[9], r[10])
         else:
             sv = si = (0.0, 0.0, 0.0, 0.0)
             sbus = 0.0

@@ -58,6 +58,15 @@ class NoiseBank:
         self._buf: list[float] = []
         self._k = 0
 
+    def take(self, n: int) -> list[float]:
+        """``n`` consecutive samples (same stream as ``normal``)."""
+        k = self._k
+        if k + n > len(self._buf):
+            self._buf = self._buf[k:] + self._rng.standard_normal(self._block).tolist()
+            k = 0
+        self._k = k + n
+        return self._buf[k:k + n]
+
     def normal(self) -> float:
         k = self._k
         if k >= len(self._buf):
@@ -109,49 +118,61 @@ CHANNELS = (
 )
 
 
+# Channels read every step, in this order, by Adc.read (sensors.CHANNELS names).
+ADC_CHANNELS = (
+    "battery1_v", "battery2_v", "supercap_v", "fuel_cell_v",
+    "battery1_i", "battery2_i", "supercap_i", "fuel_cell_i",
+    "bus_v", "motor_left_i", "motor_right_i",
+)
+
+
 class Adc:
-    """Converts true volts/amps to what the Arduino sketch reports (quantised, noisy, faulted)."""
+    """Converts true volts/amps to what the Arduino sketch reports (quantised, noisy, faulted).
+
+    Pin voltage per channel: voltage sensors V/ratio; current sensors 2.5 V + 0.625 V·I/I_PN (+ offset);
+    MegaMoto sense 0.0745 V/A·|I|. Then noise (σ at the pin), per-channel fault bias/σ/dropout, the
+    10-bit quantiser, and the io_bridge's nominal inverse transfer function (centre of the LSB).
+    """
 
     def __init__(self, params: SensorParams, noise: NoiseBank) -> None:
         self.p = params
         self.noise = noise
         self.faults: dict[str, ChannelFaults] = {name: ChannelFaults() for name in CHANNELS}
-        self._i_scale = params.current_gain_v / params.current_ipn_a  # V per A
-        self._lsb = ADC_VREF / ADC_COUNTS
+        i_gain = params.current_gain_v / params.current_ipn_a  # V per A at the pin
+        v_gain = 1.0 / params.divider_ratio
+        m_gain = params.motor_sense_v_per_a
+        lsb = ADC_VREF / ADC_COUNTS
+        spec = {  # (pin gain, pin offset actual, pin offset nominal, σ, half-LSB)
+            "v": (v_gain, 0.0, 0.0, params.voltage_noise_v, 0.5),
+            "i": (i_gain, 2.5 + params.current_offset_v, 2.5, params.current_noise_v, 0.5),
+            "m": (m_gain, 0.0, 0.0, params.current_noise_v, 0.0),
+        }
+        self._chan = []
+        for name in ADC_CHANNELS:
+            kind = "m" if name.startswith("motor") else name[-1]
+            gain, off, off_nom, sigma, half = spec[kind]
+            # back conversion x = (c + half)·lsb/gain − off_nom/gain
+            self._chan.append((gain, off, sigma, self.faults[name], lsb / gain, half, off_nom / gain))
 
-    def _pin(self, channel: str, volts: float, sigma: float) -> int:
-        f = self.faults[channel]
-        if f.dropout:
-            return 0
-        v = volts + f.bias + (sigma + f.sigma) * self.noise.normal() if (sigma or f.sigma) else volts + f.bias
-        return adc_quantise(v)
+    def read(self, values: list[float] | tuple[float, ...]) -> list[float]:
+        """Sensed engineering values for the true ``values`` in ADC_CHANNELS order (motor currents ≥ 0)."""
+        normals = self.noise.take(len(ADC_CHANNELS))
+        out = []
+        scale = ADC_COUNTS / ADC_VREF
+        top = ADC_COUNTS - 1
+        for (gain, off, sigma, cf, back, half, back_off), x, z in zip(self._chan, values, normals, strict=True):
+            if cf.dropout:
+                c = 0
+            else:
+                c = int((off + gain * x + cf.bias + (sigma + cf.sigma) * z) * scale)
+                c = 0 if c < 0 else top if c > top else c
+            out.append((c + half) * back - back_off)
+        return out
 
-    # counts ---------------------------------------------------------------------------------
-    def current_counts(self, channel: str, amps: float) -> int:
-        p = self.p
-        return self._pin(channel, 2.5 + p.current_offset_v + amps * self._i_scale, p.current_noise_v)
-
-    def voltage_counts(self, channel: str, volts: float) -> int:
-        return self._pin(channel, volts / self.p.divider_ratio, self.p.voltage_noise_v)
-
-    def motor_counts(self, channel: str, amps: float) -> int:
-        return self._pin(channel, abs(amps) * self.p.motor_sense_v_per_a, self.p.current_noise_v)
-
-    # the io_bridge conversion back to engineering units (nominal transfer functions, centre of the LSB)
-    def counts_to_amps(self, counts: int) -> float:
-        return ((counts + 0.5) * self._lsb - 2.5) / self._i_scale
-
-    def counts_to_volts(self, counts: int) -> float:
-        return (counts + 0.5) * self._lsb * self.p.divider_ratio
-
-    def counts_to_motor_amps(self, counts: int) -> float:
-        return counts * self._lsb / self.p.motor_sense_v_per_a
-
-    def current(self, channel: str, amps: float) -> float:
-        return self.counts_to_amps(self.current_counts(channel, amps))
-
-    def voltage(self, channel: str, volts: float) -> float:
-        return self.counts_to_volts(self.voltage_counts(channel, volts))
-
-    def motor_current(self, channel: str, amps: float) -> float:
-        return self.counts_to_motor_amps(self.motor_counts(channel, amps))
+    def read_counts(self, values: list[float] | tuple[float, ...]) -> list[int]:
+        """Raw 10-bit counts for ``values`` in ADC_CHANNELS order (for the emulated Arduino)."""
+        normals = self.noise.take(len(ADC_CHANNELS))
+        out = []
+        for (gain, off, sigma, cf, _b, _h, _o), x, z in zip(self._chan, values, normals, strict=True):
+            out.append(0 if cf.dropout else adc_quantise(off + gain * x + cf.bias + (sigma + cf.sigma) * z))
+        return out
