@@ -1,0 +1,110 @@
+"""[sim] section of the robot TOML (deploy/robot.toml) and the `hpr run sim` flags that override it."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from common.config import ConfigError, StrictModel
+from services.sim.faults import FaultError, parse_fault
+from services.sim.plant import PlantConfig
+
+
+class SimConfig(StrictModel):
+    speed: float | Literal["max"] = Field(
+        default="max", description="'max' = lockstep as fast as possible; a float = real-time factor")
+    answer_timeout_s: float = Field(default=0.05, gt=0.0, le=10.0,
+                                    description="lockstep: wall wait for the motor command answering a step")
+    wait_for_motion: bool = Field(default=True, description="lockstep: wait for hpr/<robot>/health/motion first")
+    motion_timeout_s: float = Field(default=10.0, ge=0.0, le=3600.0,
+                                    description="how long to wait for motion's liveliness before free-running")
+    duration_s: float | None = Field(default=None, gt=0.0, description="stop after this much simulated time")
+    relay_period_s: float = Field(default=0.1, gt=0.0, description="io/relays also at 10 Hz (common.md)")
+    faults: list[str] = Field(default_factory=list, description="fault specs, see services/sim/faults.py")
+    devices: Literal["bus", "emulated"] = Field(
+        default="bus", description="bus: publish io/* and gps/*; emulated: drive the serial-device emulators")
+    plant: PlantConfig = PlantConfig()
+
+    @field_validator("speed")
+    @classmethod
+    def _speed(cls, v: float | str) -> float | str:
+        if isinstance(v, float) and not (0.0 < v <= 1000.0 and math.isfinite(v)):
+            raise ValueError("speed must be 'max' or a real-time factor in (0, 1000]")
+        return v
+
+    @field_validator("faults")
+    @classmethod
+    def _faults(cls, v: list[str]) -> list[str]:
+        for spec in v:
+            parse_fault(spec)  # raises FaultError (a ValueError) with the offending spec
+        return v
+
+    @property
+    def lockstep(self) -> bool:
+        return self.speed == "max"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--speed", help="'max' (lockstep, as fast as possible) or a real-time factor, e.g. 1.0")
+    p.add_argument("--sources", choices=["battery", "battery+sc", "battery+fc", "battery+sc+fc"],
+                   help="initial relay configuration (thesis Table 10)")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND:start=S[,duration=D][,k=v]",
+                   help="inject a fault (repeatable), e.g. gps_outage:start=30,duration=10")
+    p.add_argument("--seed", type=int, help="noise seed (a lockstep run is bit-for-bit repeatable)")
+    p.add_argument("--initial-soc", action="append", default=[], metavar="PACK=SOC",
+                   help="initial state of charge, e.g. battery1=0.15 (repeatable)")
+    p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
+    p.add_argument("--no-wait-motion", action="store_true", help="do not wait for the motion service")
+    p.add_argument("--answer-timeout", type=float, help="lockstep wall wait per step for motion's answer [s]")
+    p.add_argument("--devices", choices=["bus", "emulated"], help="emulated: serve the Arduino/MIDG II emulators")
+
+
+def apply_arguments(cfg: SimConfig, args: argparse.Namespace) -> SimConfig:
+    data = cfg.model_dump()
+    plant = data["plant"]
+    if args.speed is not None:
+        if args.speed == "max":
+            data["speed"] = "max"
+        else:
+            try:
+                data["speed"] = float(args.speed)
+            except ValueError:
+                raise ConfigError(f"--speed {args.speed!r}: expected 'max' or a number") from None
+    if args.sources:
+        plant["sources"] = args.sources
+    if args.seed is not None:
+        plant["seed"] = args.seed
+    for item in args.initial_soc:
+        name, eq, value = item.partition("=")
+        if not eq or name not in ("battery1", "battery2"):
+            raise ConfigError(f"--initial-soc {item!r}: expected battery1=SOC or battery2=SOC")
+        try:
+            plant[f"soc_{name}"] = float(value)
+        except ValueError:
+            raise ConfigError(f"--initial-soc {item!r}: {value!r} is not a number") from None
+    if args.duration is not None:
+        data["duration_s"] = args.duration
+    if args.no_wait_motion:
+        data["wait_for_motion"] = False
+    if args.answer_timeout is not None:
+        data["answer_timeout_s"] = args.answer_timeout
+    if args.devices:
+        data["devices"] = args.devices
+    data["faults"] = list(data["faults"]) + list(args.fault)
+    try:
+        for spec in args.fault:
+            parse_fault(spec)
+        return SimConfig.model_validate(data)
+    except FaultError as exc:
+        raise ConfigError(str(exc)) from None
+    except ValueError as exc:  # pydantic ValidationError
+        from pydantic import ValidationError
+
+        from common.config import format_error
+
+        if isinstance(exc, ValidationError):
+            raise ConfigError(format_error("hpr run sim", "sim", exc)) from None
+        raise ConfigError(str(exc)) from None

@@ -1,0 +1,183 @@
+"""`hpr run sim`: the simulated robot hardware on the bus (issue 3; lockstep protocol in common.md).
+
+Reads:   hpr/<robot>/motion/cmd        MotorCommand  (armature volts per wheel, answers a wheel step)
+         hpr/<robot>/power/relay_cmd   RelayCommand  (S1–S4)
+         liveliness hpr/<robot>/health/motion (lockstep start)
+Writes, each 10 ms step k, in this order:
+         hpr/<robot>/sim/clock         Clock         (step k, stamp k·Δ)
+         hpr/<robot>/gps/fix, gps/enu, gps/heading   (at the GPS rate, 10 Hz default)
+         hpr/<robot>/io/power          PowerSample   (100 Hz)
+         hpr/<robot>/io/relays         RelayState    (on change and at 10 Hz)
+         hpr/<robot>/io/wheels         WheelSpeeds   (step k, LAST)
+
+Lockstep (``speed = "max"``): after publishing step k the sim waits at most ``answer_timeout_s``
+of wall time for the MotorCommand answering step k, applies it for step k → k+1, or holds the last
+command and counts a miss. Real time (``speed`` = factor): steps are paced at Δ/factor of wall time
+and the latest command is used. Every message is stamped with simulated time.
+With ``devices = "emulated"`` nothing is published on io/* or gps/*: the plant feeds the serial
+emulators of services/sim/emulated_devices.py instead (see ``services/sim/devices_bridge.py``).
+"""
+
+from __future__ import annotations
+
+import time
+
+from common import keys
+from common.bus import wait_for_liveliness
+from common.runner import ServiceContext, ServiceDef, ServiceError
+from services.sim.bus_io import CommandLatch, MessageFactory, RelayLatch
+from services.sim.config import SimConfig, add_arguments, apply_arguments
+from services.sim.faults import parse_fault
+from services.sim.plant import Plant
+
+
+class SimLoop:
+    """Steps the plant and moves data between it and the bus (one instance per service run)."""
+
+    def __init__(self, ctx: ServiceContext, cfg: SimConfig) -> None:
+        self.ctx = ctx
+        self.cfg = cfg
+        self.plant = Plant(cfg.plant, faults=[parse_fault(s) for s in cfg.faults])
+        pc = cfg.plant
+        self.factory = MessageFactory(pc.dt_s, (pc.origin_lat_deg, pc.origin_lon_deg, pc.origin_alt_m), cfg.lockstep)
+        self.commands = CommandLatch()
+        self.relay_cmds = RelayLatch()
+        self.devices = None
+        self._relay_every = max(1, round(cfg.relay_period_s / pc.dt_s))
+        self._last_wheel_seq = -1
+        self._last_faults = 0
+        self.started = False
+
+    # --- wiring ----------------------------------------------------------------------------------
+    def wire(self) -> None:
+        ctx = self.ctx
+        ctx.subscribe(keys.MOTOR_CMD, lambda msg, _k: self.commands.put(msg), inline=True)
+        ctx.subscribe(keys.RELAY_CMD, lambda msg, _k: self.relay_cmds.put(msg), inline=True)
+        if self.cfg.devices == "emulated":
+            from services.sim.devices_bridge import DevicesBridge
+
+            self.devices = DevicesBridge(self.plant, self.cfg)
+            ctx.on_close(self.devices.close)
+            ctx.message = f"arduino {self.devices.arduino_path}, midg {self.devices.midg_path}"
+            ctx.log.info("emulated devices: Arduino on %s, MIDG II on %s",
+                         self.devices.arduino_path, self.devices.midg_path)
+        else:
+            self.pub_clock = ctx.publisher(keys.SIM_CLOCK)
+            self.pub_fix = ctx.publisher(keys.GPS_FIX)
+            self.pub_enu = ctx.publisher(keys.GPS_ENU)
+            self.pub_heading = ctx.publisher(keys.GPS_HEADING)
+            self.pub_power = ctx.publisher(keys.POWER)
+            self.pub_relays = ctx.publisher(keys.RELAYS)
+            self.pub_wheels = ctx.publisher(keys.WHEELS)
+        if self.devices is not None:
+            self.pub_clock = ctx.publisher(keys.SIM_CLOCK)
+        ctx.call_soon(self.start)
+
+    def start(self) -> None:
+        cfg, ctx = self.cfg, self.ctx
+        if cfg.lockstep and cfg.wait_for_motion and self.devices is None:
+            ctx.state = "starting"
+            ctx.message = "waiting for motion"
+            if not wait_for_liveliness(ctx.session, keys.health_token(ctx.robot, "motion"), cfg.motion_timeout_s):
+                ctx.event("no_motion", f"motion not alive after {cfg.motion_timeout_s:g} s: free-running",
+                          level="warning")
+        ctx.state = "ok"
+        ctx.message = ""
+        self.started = True
+        if cfg.lockstep:
+            ctx.call_soon(self.tick_lockstep)
+        else:
+            ctx.every(cfg.plant.dt_s / float(cfg.speed), self.tick_realtime, sim_time=False)
+
+    # --- stepping --------------------------------------------------------------------------------
+    def _apply_relay_command(self) -> None:
+        cmd = self.relay_cmds.take()
+        if cmd is None:
+            return
+        before = tuple(self.plant.relays)
+        self.plant.set_relays(cmd.battery1, cmd.battery2, cmd.supercap, cmd.fuel_cell)
+        self.ctx.counters["relay_cmds"] += 1
+        after = tuple(self.plant.relays)
+        if after != before:
+            self.ctx.event("relays", f"S1–S4 {before} → {after}" + (f" ({cmd.reason})" if cmd.reason else ""),
+                           battery1=after[0], battery2=after[1], supercap=after[2], fuel_cell=after[3])
+        wanted = (cmd.battery1, cmd.battery2, cmd.supercap, cmd.fuel_cell)
+        if after != wanted:
+            self.ctx.counters["relay_stuck"] += 1
+
+    def _step(self) -> int:
+        """One plant step with the latest command; publishes it; returns the wheel message seq."""
+        if self.devices is not None:
+            self.devices.poll_commands(self.commands, self.relay_cmds)
+        self._apply_relay_command()
+        left_v, right_v = self.commands.volts()
+        out = self.plant.step(left_v, right_v)
+        ctx = self.ctx
+        ctx.counters["steps"] += 1
+        if out.faults != self._last_faults:
+            ctx.event("faults", f"fault bits 0x{self._last_faults:02x} → 0x{out.faults:02x}", bits=out.faults)
+            self._last_faults = out.faults
+        f = self.factory
+        self.pub_clock.put(f.clock(out))
+        if self.devices is not None:
+            self.devices.feed(out)
+            seq = out.step
+        else:
+            g = f.gps(out)
+            if g is not None:
+                self.pub_fix.put(g[0])
+                self.pub_enu.put(g[1])
+                self.pub_heading.put(g[2])
+            self.pub_power.put(f.power(out))
+            rel = f.relays(out, force=out.step % self._relay_every == 0)
+            if rel is not None:
+                self.pub_relays.put(rel)
+            seq = self.pub_wheels.put(f.wheels(out)).seq
+        dur = self.cfg.duration_s
+        if dur is not None and out.t_s >= dur - 1e-9:
+            ctx.event("done", f"simulated {out.t_s:.2f} s", steps=out.step)
+            ctx.stop(0)
+        return seq
+
+    def tick_lockstep(self) -> None:
+        if self.ctx.stopping:
+            return
+        k = self.plant.k + 1
+        seq = self._step()
+        if self.devices is None and not self.commands.wait_for(k, seq, self.cfg.answer_timeout_s):
+            self.ctx.counters["misses"] += 1
+        self.ctx.call_soon(self.tick_lockstep)
+
+    def tick_realtime(self) -> None:
+        if self.ctx.stopping:
+            return
+        k_prev = self.plant.k
+        if k_prev > 0 and self.devices is None and not self.commands.answered(k_prev, self._last_wheel_seq):
+            self.ctx.counters["misses"] += 1
+        self._last_wheel_seq = self._step()
+
+
+def main(ctx: ServiceContext) -> None:
+    cfg: SimConfig = ctx.config
+    if ctx.robot_config.bus.clock == "sim":
+        ctx.log.info("[bus] clock = sim: the simulator is the clock source")
+    try:
+        loop = SimLoop(ctx, cfg)
+    except ValueError as exc:
+        raise ServiceError(f"sim: {exc}") from None
+    loop.wire()
+    ctx.state = "starting"
+    ctx.message = f"{cfg.plant.sources}, speed {cfg.speed}, seed {cfg.plant.seed}"
+    ctx.counters.update(steps=0, misses=0)
+    t0 = time.monotonic()
+    ctx.on_close(lambda: ctx.log.info("stopped after %d steps, %d misses (%.1f s wall)",
+                                      ctx.counters["steps"], ctx.counters["misses"], time.monotonic() - t0))
+
+SERVICE = ServiceDef(
+    name="sim",
+    main=main,
+    config_model=SimConfig,
+    description="simulated hybrid-power robot: sources, bus, motors, body, sensors, faults (lockstep or real time)",
+    add_arguments=add_arguments,
+    apply_arguments=apply_arguments,
+)
