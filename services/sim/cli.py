@@ -1,0 +1,53 @@
+"""`hpr sim …` subcommands (import-light: models are imported inside the handlers)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def cmd_discharge(args: argparse.Namespace) -> int:
+    from services.sim.discharge import discharge, write_trace
+    from services.sim.loads import LoadError, parse_load
+
+    try:
+        profile = parse_load(args.load)
+        if not (0.0 <= args.soc <= 1.0):
+            raise LoadError(f"--soc {args.soc}: must be in [0, 1]")
+        if not (0.0 < args.dt <= 1.0):
+            raise LoadError(f"--dt {args.dt}: must be in (0, 1] s")
+    except LoadError as exc:
+        print(f"hpr sim discharge: error: {exc}", file=sys.stderr)
+        return 2
+    period = args.csv_period if args.csv else None
+    res = discharge(profile, args.sources, dt=args.dt, soc0=args.soc, max_hours=args.max_hours,
+                    trace_period_s=period)
+    if args.csv:
+        try:
+            write_trace(args.csv, res.trace)
+        except OSError as exc:
+            print(f"hpr sim discharge: error: {args.csv}: {exc.strerror}", file=sys.stderr)
+            return 2
+    if args.json:
+        print(json.dumps(res.summary()))
+    else:
+        h = res.runtime_s / 3600.0
+        print(f"load {args.load} from {args.sources}: runtime {res.runtime_s:.1f} s ({h:.3f} h), "
+              f"energy {res.energy_wh:.2f} Wh, end voltage {res.end_voltage_v:.3f} V, "
+              f"pack {res.pack_ah:.3f} Ah" + ("" if res.reached_cutoff else " (cutoff not reached)"))
+    return 0
+
+
+def register(registry) -> None:
+    p = registry.subcommand("sim", "discharge", "discharge a pack (or the configured sources) to cutoff",
+                            cmd_discharge)
+    p.add_argument("--load", required=True,
+                   help="constant:A | square:A,F | sine:A,F | triangle:A,F (mean A, F Hz, optional swing) | csv:FILE")
+    p.add_argument("--sources", default="battery", choices=["battery", "battery+sc", "battery+fc", "battery+sc+fc"])
+    p.add_argument("--soc", type=float, default=1.0, help="initial SOC (default 1)")
+    p.add_argument("--dt", type=float, default=0.01, help="step Δ [s] (default 0.01)")
+    p.add_argument("--max-hours", type=float, default=200.0, help="give up after this long")
+    p.add_argument("--json", action="store_true", help="print one JSON object: runtime_s, energy_wh, end_voltage_v")
+    p.add_argument("--csv", metavar="OUT", help="write the trace t_s,voltage_v,current_a,soc")
+    p.add_argument("--csv-period", type=float, default=1.0, help="trace sample period [s] (default 1)")

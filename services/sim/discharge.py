@@ -1,0 +1,110 @@
+"""Discharge a pack (or a source configuration) under a load profile to cutoff, without the robot.
+
+``battery``: the load current is drawn from battery 1 alone (Chen & Rincón-Mora pack,
+services/sim/battery.py) until its terminal voltage falls below the pack cutoff (or SOC reaches 0).
+Other configurations (``battery+sc``, ``battery+fc``, ``battery+sc+fc``) connect the same sources as
+the robot's bus (services/sim/power.py) and draw the load from the bus; the run ends when the
+pack's terminal voltage reaches its cutoff (the fuel cell and supercapacitor only delay it).
+
+Result: runtime, energy delivered to the load, the pack's end voltage, and optionally the trace
+(t, voltage, current, soc) — voltage and current are the pack's.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from services.sim.battery import LiIonPack, PackParams
+from services.sim.loads import LoadProfile
+from services.sim.power import FuelCell, FuelCellParams, Supercap, SupercapParams, solve_bus
+
+BLOCK = 4096
+
+
+@dataclass
+class DischargeResult:
+    runtime_s: float
+    energy_wh: float
+    end_voltage_v: float
+    reached_cutoff: bool
+    pack_energy_wh: float
+    pack_ah: float
+    trace: list[tuple[float, float, float, float]] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        return {"runtime_s": round(self.runtime_s, 4), "energy_wh": round(self.energy_wh, 6),
+                "end_voltage_v": round(self.end_voltage_v, 6)}
+
+
+def discharge(profile: LoadProfile, sources: str = "battery", dt: float = 0.01, soc0: float = 1.0,
+              params: PackParams | None = None, max_hours: float = 200.0, trace_period_s: float | None = None,
+              ) -> DischargeResult:
+    """Run to cutoff; ``trace_period_s`` records (t, V, I, SOC) every that many seconds (None: no trace)."""
+    pp = params or PackParams()
+    pack = LiIonPack(pp, soc0)
+    cutoff = pp.cutoff_v
+    trace: list[tuple[float, float, float, float]] = []
+    every = None if trace_period_s is None else max(1, round(trace_period_s / dt))
+    max_steps = int(max_hours * 3600.0 / dt)
+    use_sc = "sc" in sources.split("+")
+    use_fc = "fc" in sources.split("+")
+    sc = Supercap(SupercapParams(), pack.emf(), dt) if use_sc else None
+    fc = FuelCell(FuelCellParams(), dt) if use_fc else None
+    if fc is not None:
+        fc.i_avail = fc.p.max_a  # a warm stack
+    bus_v = pack.emf()
+    energy_j = 0.0
+    pack_j = 0.0
+    pack_c = 0.0
+    k = 0
+    v = pack.terminal_voltage(0.0)
+    i_pack = 0.0
+    done = False
+    if every is not None:
+        trace.append((0.0, v, 0.0, pack.soc))
+    while not done and k < max_steps:
+        block = profile.samples(min(BLOCK, max_steps - k), dt, k).tolist()
+        for i_load in block:
+            if sc is None and fc is None:
+                i_pack = i_load
+                v_term = pack.terminal_voltage(i_load)  # eq. 4 over the step (RC held), = the load's voltage
+                energy_j += v_term * i_load * dt
+                v = pack.step(i_load, dt)
+            else:
+                sol = solve_bus([pack.emf()], [pack.internal_resistance()], [True],
+                                sc.v_c if sc else 0.0, sc.p.esr_ohm if sc else 1.0, sc is not None,
+                                fc, fc is not None, max(i_load, 0.0), 0.0, bus_v)
+                if sol.brownout:
+                    done = True
+                    break
+                bus_v = sol.v
+                i_pack = sol.pack_i[0]
+                v_term = pack.terminal_voltage(i_pack)
+                energy_j += bus_v * sol.load_i * dt
+                v = pack.step(i_pack, dt)
+                if sc is not None:
+                    sc.step(sol.sc_i, dt)
+                if fc is not None:
+                    fc.step(sol.fc_i, bus_v, True, dt)
+            pack_j += v_term * i_pack * dt
+            pack_c += i_pack * dt
+            k += 1
+            if every is not None and k % every == 0:
+                trace.append((k * dt, v, i_pack, pack.soc))
+            if v < cutoff or pack.soc_raw <= 0.0 or not math.isfinite(v):
+                done = True
+                break
+    if every is not None and (not trace or trace[-1][0] != k * dt):
+        trace.append((k * dt, v, i_pack, pack.soc))
+    return DischargeResult(k * dt, energy_j / 3600.0, v, done, pack_j / 3600.0, pack_c / 3600.0, trace)
+
+
+def write_trace(path: str | Path, trace: list[tuple[float, float, float, float]]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "voltage_v", "current_a", "soc"])
+        for t, v, i, s in trace:
+            w.writerow([f"{t:.2f}", f"{v:.6f}", f"{i:.6f}", f"{s:.6f}"])
