@@ -75,7 +75,7 @@ def discharge(profile: LoadProfile, sources: str = "battery", dt: float = 0.01, 
                 v = pack.step(i_load, dt)
             else:
                 sol = solve_bus([pack.emf()], [pack.internal_resistance()], [True],
-                                sc.v_c if sc else 0.0, sc.p.esr_ohm if sc else 1.0, sc is not None,
+                                sc.v_c if sc else 0.0, sc.r_eff(dt) if sc else 1.0, sc is not None,
                                 fc, fc is not None, max(i_load, 0.0), 0.0, bus_v)
                 if sol.brownout:
                     done = True

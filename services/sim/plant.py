@@ -183,6 +183,7 @@ class Plant:
         self.motors = [PMDCMotor(mp, dt), PMDCMotor(mp, dt)]
         self.body = DiffDriveBody(cfg.body, cfg.start_x_m, cfg.start_y_m, cfg.start_theta_rad)
         self.supercap = Supercap(cfg.supercap, 0.0, dt)
+        self._sc_r = self.supercap.r_eff(dt)
         self.fuel_cell = FuelCell(cfg.fuel_cell, dt)
         self.noise = NoiseBank(cfg.seed)
         self.adc = Adc(cfg.sensors, self.noise)
@@ -388,7 +389,7 @@ class Plant:
         sc = self.supercap
         e1, e2 = p1.emf(), p2.emf()
         sol = solve_bus([e1, e2], [p1.internal_resistance(), p2.internal_resistance()],
-                        [relays[0], relays[1]], sc.v_c, sc.p.esr_ohm, relays[2], fc, relays[3],
+                        [relays[0], relays[1]], sc.v_c, self._sc_r, relays[2], fc, relays[3],
                         self.cfg.electronics_a, p_motor, v_prev)
         if sol.brownout:
             # nothing can hold the bus up: bridges and electronics are off this step
@@ -406,7 +407,7 @@ class Plant:
         # pack terminal voltages (source side of the diodes): what the pack voltage sensors read
         v1 = e1 - i1 * p1.internal_resistance()
         v2 = e2 - i2 * p2.internal_resistance()
-        sc_v = sc.v_c - i_sc * sc.p.esr_ohm
+        sc_v = sc.v_c - i_sc * self._sc_r
         # 5. sources advance
         p1.step(i1, dt)
         p2.step(i2, dt)

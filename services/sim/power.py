@@ -63,6 +63,15 @@ class Supercap:
         self._gain = params.leakage_ohm * (1.0 - self._decay)  # ∫ response to a held current, per A
         self.leak_energy_j = 0.0
 
+    def r_eff(self, dt: float) -> float:
+        """Resistance the bus solver sees: ESR + Δ/(2C).
+
+        With the current held over the step, v_C falls by i·Δ/C; its mean over the step is
+        v_C − i·Δ/(2C). Using that mean as the source voltage makes terminal energy + ESR loss equal the
+        stored-energy change exactly (midpoint rule), so the bus ledger conserves energy.
+        """
+        return self.p.esr_ohm + dt / (2.0 * self.p.capacitance_f)
+
     @property
     def stored_energy_j(self) -> float:
         return 0.5 * self.p.capacitance_f * self.v_c * self.v_c
@@ -107,7 +116,7 @@ class FuelCellParams(StrictModel):
         """(j_n, R) such that V(0) = no_load_v and V(rated_a) = rated_v."""
         jn = self.jn
         if jn is None:
-            jn = math.exp(-(self.no_load_v / self.cells - self.v0) / self.b) if self.b > 0 else 1e-3
+            jn = math.exp((self.v0 - self.m - self.no_load_v / self.cells) / self.b) if self.b > 0 else 1e-3
         r = self.r_ohm_cm2
         if r is None:
             j = self.rated_a / self.area_cm2

@@ -1,0 +1,203 @@
+"""The whole plant (services/sim/plant.py): energy balance, diodes, regeneration, calibration, sensors, faults."""
+
+from __future__ import annotations
+
+import math
+
+import pymap3d
+import pytest
+
+from services.sim.calibration import TARGET_A, drive, rounded_rectangle
+from services.sim.faults import FaultError, parse_fault
+from services.sim.plant import FAULT_BIT_DRIVER, FAULT_BIT_FC_OFF, FAULT_BIT_STUCK, Plant, PlantConfig
+from services.sim.sensors import COUNTS_PER_REV
+
+
+def mission_commands(n: int):
+    """A deterministic drive with accelerations, turns, hard braking and reversing."""
+    for k in range(n):
+        t = k * 0.01
+        base = 14.0 * math.sin(2 * math.pi * t / 8.0) + 4.0 * (1 if (k // 250) % 2 else -1)
+        turn = 3.0 * math.sin(2 * math.pi * t / 3.0)
+        yield base - turn, base + turn
+
+
+@pytest.mark.parametrize("sources", ["battery", "battery+sc", "battery+sc+fc"])
+def test_energy_balance_over_a_mission(sources):
+    plant = Plant(PlantConfig(sources=sources))
+    sc0 = plant.supercap.stored_energy_j
+    soc0 = plant.packs[0].soc
+    esr_loss = 0.0
+    for left, right in mission_commands(4000):
+        out = plant.step(left, right)
+        esr_loss += out.sc_i ** 2 * plant.supercap.p.esr_ohm * plant.dt
+        assert out.pack_i[0] >= 0.0 and out.pack_i[1] >= 0.0  # D1, D2
+    led = plant.ledger
+    # sources deliver exactly what the electronics, bridges and clamp take
+    assert led.sources_j == pytest.approx(led.loads_j, rel=0.01)
+    assert led.loads_j > 1000.0
+    # the pack's charge agrees with its SOC (Coulomb counting, eq. 1)
+    assert led.pack_ah[0] * 3600.0 == pytest.approx((soc0 - plant.packs[0].soc) * plant.packs[0].capacity_as,
+                                                    rel=1e-6)
+    if "sc" in sources:
+        stored_drop = sc0 - plant.supercap.stored_energy_j
+        # ΔE_stored = terminal energy + ESR (with the midpoint term) + leakage
+        assert stored_drop == pytest.approx(led.supercap_j + esr_loss + plant.supercap.leak_energy_j,
+                                            rel=0.01, abs=0.5)
+
+
+def test_supercap_absorbs_regeneration_and_packs_never_charge():
+    plant = Plant(PlantConfig(sources="battery+sc"))
+    for _ in range(300):
+        plant.step(20.0, 20.0)  # accelerate to ≈ 16 rad/s
+    emf = plant.packs[0].emf()
+    regen = []
+    for _ in range(100):
+        out = plant.step(8.0, 8.0)  # below the back-EMF K_b·ω ≈ 16 V: the motors generate
+        regen.append(out)
+    braking = [o for o in regen if o.load_a < 0]  # the bridges return more than the electronics draw
+    assert len(braking) >= 5
+    for o in braking:
+        assert o.pack_i[0] >= 0.0 and o.pack_i[1] == 0.0  # D1, D2: never charged
+        # the supercapacitor takes all the regenerated current (plus what the pack tops it up with)
+        assert o.sc_i == pytest.approx(o.load_a - o.pack_i[0], abs=1e-9)
+        assert o.sc_i <= o.load_a < 0.0
+    assert plant.supercap.v_c > min(o.sc_v for o in regen)
+    assert emf > 0
+
+
+def test_regeneration_without_supercap_is_not_pushed_into_the_pack():
+    plant = Plant(PlantConfig(sources="battery"))
+    for _ in range(300):
+        plant.step(20.0, 20.0)
+    outs = [plant.step(8.0, 8.0) for _ in range(60)]  # regenerating ≈ 2 × 50 W > electronics
+    assert all(o.pack_i[0] >= 0.0 for o in outs)
+    assert any(o.pack_i[0] == 0.0 for o in outs)  # the diode blocked while regenerating
+
+
+def test_battery_only_mission_draws_the_table10_current():
+    # Table 10: 3.069 h from 6.6 Ah → 2.15 A; the issue allows 3.07 h ± 15 %
+    plant = Plant(PlantConfig(sources="battery"))
+    res = drive(plant, rounded_rectangle(), laps=1.0)
+    assert res.distance_m == pytest.approx(112.7, rel=0.05)  # one lap of the 40 m × 20 m loop
+    assert res.seconds == pytest.approx(res.distance_m / 0.6, rel=0.05)
+    assert res.mean_pack_a == pytest.approx(TARGET_A, rel=0.15)
+    assert res.lifetime_h == pytest.approx(3.069, rel=0.15)
+
+
+def test_encoder_counts_and_speed_quantisation():
+    plant = Plant(PlantConfig())
+    total = 0
+    for _ in range(500):
+        out = plant.step(12.0, 6.0)
+        total += out.left_counts
+        assert out.left_rad_s == pytest.approx(out.left_counts * 2 * math.pi / COUNTS_PER_REV / 0.01)
+    angle = plant.encoders[0].angle
+    assert total == math.floor(angle * COUNTS_PER_REV / (2 * math.pi))
+    assert abs(out.left_rad_s - out.omega_left) < 2 * 2 * math.pi / COUNTS_PER_REV / 0.01
+
+
+def test_adc_readings_follow_the_sensor_transfer_functions():
+    plant = Plant(PlantConfig(sources="battery+sc"))
+    for _ in range(200):
+        out = plant.step(10.0, 10.0)
+    lsb_v = 5.0 / 1024 * 8.0  # 8:1 divider
+    lsb_i = 5.0 / 1024 / 0.0625  # LEM 0.625 V at I_PN = 10 A
+    assert abs(out.sensed_bus_v - out.bus_v) < 2 * lsb_v
+    assert abs(out.sensed_v[0] - out.pack_v[0]) < 2 * lsb_v
+    assert abs(out.sensed_i[0] - out.pack_i[0]) < 2 * lsb_i
+    assert abs(out.sensed_motor_a[0] - abs(out.motor_left_a)) < 2 * 5.0 / 1024 / 0.0745
+
+
+def test_gps_rate_noise_and_lla_against_pymap3d():
+    plant = Plant(PlantConfig(seed=7))
+    fixes = []
+    for _ in range(3000):
+        out = plant.step(8.0, 8.5)
+        if out.gps is not None:
+            fixes.append((out.gps, out.x_m, out.y_m))
+    assert len(fixes) == 300  # 10 Hz
+    errs = [g.e_m - x for g, x, _ in fixes] + [g.n_m - y for g, _, y in fixes]
+    sigma = math.sqrt(sum(e * e for e in errs) / len(errs))
+    assert sigma == pytest.approx(0.3, rel=0.15)
+    o = plant.frame
+    for g, _, _ in fixes[::50]:
+        e, n, u = pymap3d.geodetic2enu(g.lat_deg, g.lon_deg, g.alt_m, o.lat0_deg, o.lon0_deg, o.alt0_m)
+        assert (e, n, u) == pytest.approx((g.e_m, g.n_m, g.u_m), abs=1e-3)
+        assert g.valid and g.fix_type == 3
+
+
+def test_pose_follows_eq52_54_for_a_constant_turn():
+    plant = Plant(PlantConfig())
+    for _ in range(1000):
+        out = plant.step(10.0, 12.0)
+    # radius of the arc: R = (L/2)(ω_R + ω_L)/(ω_R − ω_L) at the steady wheel speeds
+    wl, wr = out.omega_left, out.omega_right
+    rad = 0.59 / 2 * (wr + wl) / (wr - wl)
+    th = plant.body.theta
+    # arc through the pose: the centre is R to the left of the heading and the pose is R from it
+    cx, cy = out.x_m - rad * math.sin(th), out.y_m + rad * math.cos(th)
+    prev = [plant.step(10.0, 12.0) for _ in range(300)]
+    for o in prev[::50]:
+        assert math.hypot(o.x_m - cx, o.y_m - cy) == pytest.approx(rad, rel=1e-3)
+
+
+def test_same_seed_is_reproducible_and_seed_changes_noise():
+    def run(seed):
+        plant = Plant(PlantConfig(seed=seed, sources="battery+sc+fc"))
+        return [plant.step(v, v + 1).as_dict() for v, _ in zip(range(300), range(300), strict=True)]
+
+    a, b, c = run(3), run(3), run(4)
+    assert a == b
+    assert [o["sensed_bus_v"] for o in a] != [o["sensed_bus_v"] for o in c]
+
+
+def test_faults_act_at_their_start_and_end():
+    faults = [parse_fault(s) for s in (
+        "gps_outage:start=1,duration=1", "stuck_relay:start=0.5,relay=supercap,state=closed",
+        "encoder_failure:start=2,duration=0.5,wheel=right", "motor_driver:start=3,wheel=left",
+        "fc_h2_out:start=3.5", "pack_resistance:start=0.2,duration=1,pack=battery1,factor=2",
+        "sensor_bias:start=0,channel=bus_v,value=0.5", "pack_fade:start=0.1,pack=battery2,factor=0.5",
+    )]
+    plant = Plant(PlantConfig(sources="battery+sc+fc"), faults=faults)
+    cap2 = plant.packs[1].capacity_as
+    r1 = plant.packs[0].internal_resistance()
+    seen = {}
+    for k in range(1, 451):
+        if k == 60:
+            plant.set_relays(True, False, False, True)  # try to open the stuck supercap relay
+        out = plant.step(12.0, 12.0)
+        t = out.t_s
+        if out.gps is not None and abs(t - 1.0) > 0.02 and abs(t - 2.0) > 0.02:
+            assert out.gps.valid == (not 1.0 < t < 2.0)
+            assert out.gps.fix_type == (0 if 1.0 < t < 2.0 else 3)
+        if k == 50:
+            assert plant.packs[0].internal_resistance() == pytest.approx(2 * r1, rel=0.05)
+            assert plant.packs[1].capacity_as == pytest.approx(0.5 * cap2)
+            assert out.sensed_bus_v - out.bus_v == pytest.approx(0.5 * 8.0, abs=0.2)  # 0.5 V at the pin × 8
+        if k == 70:
+            assert out.relays[2] and out.faults & FAULT_BIT_STUCK["supercap"]
+        if 205 <= k < 250:
+            assert out.right_counts == 0 and out.left_counts > 0
+        if k == 260:
+            assert out.right_counts > 0
+        if k == 400:
+            seen["driver"] = (out.motor_left_a, out.v_left, out.faults)
+            assert out.fc_i == 0.0 and out.faults & FAULT_BIT_FC_OFF
+    assert seen["driver"][0] == 0.0 and seen["driver"][1] == 0.0 and seen["driver"][2] & FAULT_BIT_DRIVER["left"]
+    assert plant.packs[0].internal_resistance() < 1.5 * r1  # resistance fault ended
+
+
+@pytest.mark.parametrize("spec,msg", [
+    ("nope:start=1", "unknown kind"),
+    ("gps_outage:start=x", "not a number"),
+    ("stuck_relay:start=1", "relay is required"),
+    ("stuck_relay:start=1,relay=s9", "relay='s9'"),
+    ("pack_fade:start=1,factor=2", "≤ 1"),
+    ("sensor_bias:start=1,channel=bus_v", "value is required"),
+    ("gps_outage:start=1,color=red", "unknown parameter"),
+])
+def test_bad_fault_specs_are_one_line_errors(spec, msg):
+    with pytest.raises(FaultError, match=msg) as info:
+        parse_fault(spec)
+    assert "\n" not in str(info.value) and spec in str(info.value)

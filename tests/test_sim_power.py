@@ -1,0 +1,126 @@
+"""Fuel cell, supercapacitor and bus solver (services/sim/power.py) against datasheet points and physics."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from services.sim.power import (
+    FARADAY,
+    TVS_CLAMP_V,
+    FuelCell,
+    FuelCellParams,
+    Supercap,
+    SupercapParams,
+    solve_bus,
+)
+
+
+@pytest.fixture(scope="module")
+def fc() -> FuelCell:
+    return FuelCell(FuelCellParams(), 0.01)
+
+
+def test_fuel_cell_curve_passes_through_datasheet_points(fc):
+    # Table 5 / models.md: about 32 V at no load, 21 V at the rated 10 A
+    assert fc.voltage(0.0) == pytest.approx(32.0, abs=1e-6)
+    assert fc.voltage(10.0) == pytest.approx(21.0, abs=1e-6)
+    # calibration moved R from the published 0.24 to what the datasheet needs, keeping the other terms
+    jn, r = FuelCellParams().calibrated()
+    assert 0.3 < r < 0.5
+    # monotone decreasing over the usable range, and the table inverse matches the forward curve
+    vs = [fc.voltage(i / 10) for i in range(0, 140)]
+    assert all(a > b for a, b in zip(vs, vs[1:], strict=False))
+    for i in (0.5, 2.15, 5.0, 9.0, 12.0):
+        assert fc.current_at(fc.voltage(i))[0] == pytest.approx(i, abs=2e-3)
+
+
+def test_published_fit_would_give_24_v_at_10_a():
+    # models.md: "This fit gives ≈ 24 V at 10 A where the datasheet says 21 V"
+    raw = FuelCell(FuelCellParams(r_ohm_cm2=0.24), 0.01)
+    assert raw.voltage(10.0) == pytest.approx(24.0, abs=0.3)
+
+
+def test_fuel_cell_hydrogen_follows_faraday_and_tank_runs_out():
+    cell = FuelCell(FuelCellParams(h2_initial_g=0.01), 0.01)
+    cell.i_avail = 5.0
+    for _ in range(100):
+        cell.step(5.0, 25.0, True, 0.01)  # 5 A for 1 s
+    expected = 35 * 5.0 * 1.0 / (2 * FARADAY) * 2.01588  # cells · I·t / 2F · M_H2
+    assert cell.hydrogen_used_g == pytest.approx(expected, rel=1e-9)
+    while cell.running:
+        cell.step(5.0, 25.0, True, 0.01)
+    assert cell.shutdown_reason == "hydrogen" and cell.h2_g == 0.0
+
+
+def test_fuel_cell_low_voltage_shutdown_and_lag():
+    cell = FuelCell(FuelCellParams(), 0.01)
+    cell.i_avail = 0.0
+    for _ in range(300):  # 3 s = one time constant toward i_pol(25 V)
+        cell.step(0.0, 25.0, True, 0.01)
+    target = cell.current_at(25.0)[0]
+    assert cell.i_avail == pytest.approx(target * (1 - math.exp(-1.0)), rel=1e-3)
+    cell.step(1.0, 19.5, True, 0.01)
+    assert not cell.running and cell.shutdown_reason == "low_voltage"
+    cell.restart()
+    assert cell.running
+
+
+def test_supercap_energy_balance_and_leakage():
+    p = SupercapParams()
+    sc = Supercap(p, 24.0, 0.01)
+    e0 = sc.stored_energy_j
+    delivered = 0.0
+    esr = 0.0
+    for k in range(2000):
+        i = 10.0 if k < 1000 else -6.0
+        v_term = sc.v_c - i * sc.r_eff(0.01)
+        delivered += v_term * i * 0.01
+        esr += i * i * p.esr_ohm * 0.01
+        sc.step(i, 0.01)
+    # stored energy change = terminal energy + ESR loss + leakage (midpoint source voltage: exact)
+    lhs = e0 - sc.stored_energy_j
+    rhs = delivered + esr + sc.leak_energy_j
+    assert lhs == pytest.approx(rhs, rel=1e-5)
+    # charge: ΔV·C = net charge out (leakage ≪)
+    assert (24.0 - sc.v_c) * p.capacitance_f == pytest.approx(10.0 * 10 - 6.0 * 10, rel=1e-3)
+
+
+def test_bus_currents_sum_to_load_and_diodes_block():
+    # two packs at different EMFs: the weaker pack must not be charged (D1/D2)
+    sol = solve_bus([24.0, 22.0], [0.1, 0.1], [True, True], 0.0, 1.0, False, None, False,
+                    0.5, 10.0 * 23.0, 23.0)
+    assert sol.pack_i[1] == 0.0 and sol.pack_i[0] > 0
+    assert sum(sol.pack_i) == pytest.approx(sol.load_i, abs=1e-9)
+    assert sol.load_i == pytest.approx(0.5 + 230.0 / sol.v, rel=1e-12)
+    # the root is where pack 1 carries the load: E − i·R = V
+    assert 24.0 - sol.pack_i[0] * 0.1 == pytest.approx(sol.v, abs=1e-9)
+
+
+def test_regeneration_goes_into_the_supercap_not_the_pack():
+    sol = solve_bus([23.0], [0.1], [True], 23.0, 0.05, True, None, False, 0.45, -200.0, 23.0)
+    assert sol.pack_i == [0.0]
+    assert sol.sc_i < 0.0  # charging
+    assert sol.sc_i == pytest.approx(sol.load_i, abs=1e-9)
+    assert sol.v > 23.0
+
+
+def test_regeneration_without_absorber_is_clamped():
+    sol = solve_bus([23.0], [0.1], [True], 0.0, 1.0, False, None, False, 0.45, -200.0, 23.0)
+    assert sol.pack_i == [0.0] and sol.clamp_i > 0.0
+    assert TVS_CLAMP_V < sol.v < TVS_CLAMP_V + 20 * 0.05 + 1.0
+
+
+def test_fuel_cell_in_parallel_carries_light_load_and_battery_covers_the_step(fc):
+    fc.i_avail = 3.0
+    light = solve_bus([24.5], [0.1], [True], 0.0, 1.0, False, fc, True, 2.0, 0.0, 24.5)
+    assert light.pack_i == [0.0] and light.fc_i == pytest.approx(2.0, abs=1e-6)
+    assert light.v == pytest.approx(fc.voltage(2.0), abs=0.01)
+    heavy = solve_bus([24.5], [0.1], [True], 0.0, 1.0, False, fc, True, 12.0, 0.0, 24.5)
+    assert heavy.fc_i == pytest.approx(3.0) and heavy.pack_i[0] == pytest.approx(9.0, abs=1e-6)
+
+
+def test_nothing_connected_is_a_brownout():
+    sol = solve_bus([24.0], [0.1], [False], 0.0, 1.0, False, None, False, 0.45, 0.0, 24.0)
+    assert sol.brownout and sol.v == 0.0
