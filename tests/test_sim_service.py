@@ -1,0 +1,153 @@
+"""`hpr run sim` over a real Zenoh session on loopback: lockstep protocol, repeatability, misses, relays."""
+
+from __future__ import annotations
+
+import json
+import re
+import threading
+from collections import defaultdict
+
+import zenoh
+
+from common import bus, keys
+from common.messages import MotorCommand, RelayCommand, WheelSpeeds
+from tests.conftest import spawn, stop, wait_until
+
+ROBOT = "simt"
+
+
+def sim_args(rendezvous: str, *extra: str) -> list[str]:
+    return ["-m", "common.cli", "run", "sim", "--rendezvous", rendezvous, "--robot", ROBOT, *extra]
+
+
+class Recorder:
+    """Every payload per key under hpr/<robot>/ (diagnostics/events excluded: they carry wall time)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.by_key: dict[str, list[bytes]] = defaultdict(list)
+        self.order: list[str] = []
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber(keys.everything(ROBOT), self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key.endswith("/diagnostics") or key.endswith("/events"):
+            return
+        with self.lock:
+            self.by_key[key].append(sample.payload.to_bytes())
+            self.order.append(key)
+
+
+class Motion:
+    """A deterministic stand-in for the motion service: answers every wheel sample (proportional speed loop)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.pub = bus.Publisher(session, keys.MOTOR_CMD.key(ROBOT), MotorCommand, lambda: 1)
+        self.token = session.liveliness().declare_token(keys.health_token(ROBOT, "motion"))
+        self.sub = session.declare_subscriber(keys.WHEELS.key(ROBOT), self._on)
+        self.answered = 0
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        w = WheelSpeeds.model_validate_json(sample.payload.to_bytes())
+        ref_l, ref_r = 6.0, 7.0 if w.step < 150 else 5.0
+        self.pub.put(MotorCommand(stamp=w.stamp, seq=0, left_v=8.0 + 2.0 * (ref_l - w.left_rad_s),
+                                  right_v=8.0 + 2.0 * (ref_r - w.right_rad_s), answers_seq=w.seq,
+                                  answers_step=w.step))
+        self.answered += 1
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.token.undeclare()
+        self.pub.undeclare()
+
+
+def run_lockstep(rendezvous: str, seed: int) -> tuple[dict[str, list[bytes]], list[str], str]:
+    s = bus.open_session(None, rendezvous)
+    try:
+        rec = Recorder(s)
+        motion = Motion(s)
+        proc = spawn(sim_args(rendezvous, "--speed", "max", "--duration", "3", "--seed", str(seed),
+                              "--sources", "battery+sc", "--answer-timeout", "2.0"))
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 0, out
+        wait_until(lambda: len(rec.by_key[keys.WHEELS.key(ROBOT)]) >= 300, timeout=5)
+        motion.close()
+        rec.sub.undeclare()
+        return dict(rec.by_key), list(rec.order), out
+    finally:
+        s.close()
+
+
+def test_lockstep_protocol_order_answers_and_bit_for_bit_repeat(rendezvous):
+    a, order, log = run_lockstep(rendezvous, seed=11)
+    wheels = [json.loads(p) for p in a[keys.WHEELS.key(ROBOT)]]
+    clocks = [json.loads(p) for p in a[keys.SIM_CLOCK.key(ROBOT)]]
+    assert len(wheels) == 300 and [w["step"] for w in wheels] == list(range(1, 301))
+    assert [c["stamp"] for c in clocks] == [k * 10_000_000 for k in range(1, 301)]
+    assert all(c["lockstep"] for c in clocks)
+    assert len(a[keys.GPS_FIX.key(ROBOT)]) == 30 and len(a[keys.POWER.key(ROBOT)]) == 300
+    assert 30 <= len(a[keys.RELAYS.key(ROBOT)]) <= 31
+    # order within a step: clock first, wheels last
+    steps = []
+    cur: list[str] = []
+    for key in order:
+        if key.endswith("/motion/cmd"):
+            continue
+        cur.append(key)
+        if key.endswith("/io/wheels"):
+            steps.append(cur)
+            cur = []
+    assert all(s[0].endswith("/sim/clock") for s in steps)
+    assert all(s[-1].endswith("/io/wheels") for s in steps)
+    # every step was answered in time: no misses, and the robot moves under the stand-in controller
+    m = re.search(r"stopped after (\d+) steps, (\d+) misses", log)
+    assert m and m.group(1) == "300" and m.group(2) == "0", log
+    assert wheels[-1]["left_rad_s"] > 3.0
+    # the same seed gives the same bytes on every key
+    b, _, _ = run_lockstep(rendezvous, seed=11)
+    assert a == b
+
+
+def test_lone_sim_free_runs_and_counts_misses(rendezvous, session):
+    got: list[WheelSpeeds] = []
+    sub = bus.Subscription(session, keys.WHEELS.key(ROBOT), WheelSpeeds, lambda m, _k: got.append(m),
+                           bus.RejectCounter())
+    proc = spawn(sim_args(rendezvous, "--no-wait-motion", "--answer-timeout", "0.002", "--duration", "0.5"))
+    out, _ = proc.communicate(timeout=60)
+    sub.undeclare()
+    assert proc.returncode == 0, out
+    assert "stopped after 50 steps, 50 misses" in out
+    assert wait_until(lambda: len(got) == 50, timeout=3)
+    assert got[-1].left_counts == 0  # no command: the robot stays put
+
+
+def test_realtime_relays_and_malformed_commands(rendezvous, session):
+    relays: list[dict] = []
+    diags: list[dict] = []
+    subs = [
+        session.declare_subscriber(keys.RELAYS.key(ROBOT), lambda s: relays.append(json.loads(s.payload.to_bytes()))),
+        session.declare_subscriber(keys.DIAGNOSTICS.key(ROBOT, service="sim"),
+                                   lambda s: diags.append(json.loads(s.payload.to_bytes()))),
+    ]
+    relay_pub = bus.Publisher(session, keys.RELAY_CMD.key(ROBOT), RelayCommand, lambda: 1)
+    raw_cmd = session.declare_publisher(keys.MOTOR_CMD.key(ROBOT))
+    proc = spawn(sim_args(rendezvous, "--speed", "1.0", "--sources", "battery+sc+fc",
+                          "--fault", "stuck_relay:start=0,relay=fuel_cell,state=closed"))
+    try:
+        assert wait_until(lambda: len(relays) >= 3, timeout=20), proc
+        assert relays[-1]["battery1"] and not relays[-1]["battery2"] and relays[-1]["fuel_cell"]
+        relay_pub.put(RelayCommand(stamp=0, seq=0, battery1=False, battery2=True, supercap=True, fuel_cell=False,
+                                   reason="test switch-over"))
+        assert wait_until(lambda: relays and relays[-1]["battery2"] and not relays[-1]["battery1"], timeout=5)
+        assert relays[-1]["fuel_cell"] and relays[-1]["faults"] & 0x08  # stuck closed, flagged
+        raw_cmd.put(b'{"stamp": 1, "seq": 1, "left_v": NaN, "right_v": 0}')
+        raw_cmd.put(b"not json")
+        assert wait_until(lambda: any(d["counters"].get("rejected", 0) >= 2 for d in diags), timeout=5)
+        assert proc.poll() is None  # still running
+    finally:
+        elapsed = stop(proc, timeout=10)
+        for s in subs:
+            s.undeclare()
+        relay_pub.undeclare()
+        raw_cmd.undeclare()
+    assert elapsed < 10
