@@ -171,3 +171,54 @@ def thesis_grid() -> list[LoadProfile]:
                 spec = f"constant:{amps}" if shape == "constant" else f"{shape}:{amps},{f:g}"
                 out.append(parse_load(spec))
     return out
+
+
+class GridSampler:
+    """Step-average currents [P, n] of many profiles at once (the same values as ``LoadProfile.samples``).
+
+    A periodic profile whose period is a whole number of steps (every thesis-grid frequency at
+    Δ = 0.01 s: 10000, 1000, 100, 10, 1 and 0.1 steps) repeats its step averages exactly, so one
+    period is computed once and tiled by index; other profiles are evaluated directly.
+    """
+
+    def __init__(self, profiles: list[LoadProfile], dt: float) -> None:
+        self.profiles = profiles
+        self.dt = dt
+        self.groups: dict[int, tuple[list[int], np.ndarray]] = {}
+        self.direct: list[int] = []
+        by_period: dict[int, list[int]] = {}
+        for j, p in enumerate(profiles):
+            period = _period_steps(p, dt)
+            if period is None:
+                self.direct.append(j)
+            else:
+                by_period.setdefault(period, []).append(j)
+        for period, rows in by_period.items():
+            table = np.stack([profiles[j].samples(period, dt) for j in rows])
+            self.groups[period] = (rows, table)
+
+    def __call__(self, start: int, n: int) -> np.ndarray:
+        out = np.empty((len(self.profiles), n))
+        for period, (rows, table) in self.groups.items():
+            idx = np.arange(start, start + n) % period
+            out[rows] = table[:, idx]
+        for j in self.direct:
+            out[j] = self.profiles[j].samples(n, self.dt, start)
+        return out
+
+
+def _period_steps(p: LoadProfile, dt: float) -> int | None:
+    if p.shape == "constant":
+        return 1
+    if p.shape == "csv" or p.freq_hz <= 0:
+        return None
+    steps = 1.0 / (p.freq_hz * dt)
+    if steps < 1.0:  # several whole periods per step: the step average is the mean when f·Δ is whole
+        cycles = p.freq_hz * dt
+        return 1 if abs(cycles - round(cycles)) < 1e-9 else None
+    return int(round(steps)) if abs(steps - round(steps)) < 1e-9 and steps <= 1e6 else None
+
+
+def grid_samples(profiles: list[LoadProfile], start: int, n: int, dt: float) -> np.ndarray:
+    """One-shot :class:`GridSampler` call (build the sampler once for repeated chunks)."""
+    return GridSampler(profiles, dt)(start, n)

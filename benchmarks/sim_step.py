@@ -1,0 +1,73 @@
+"""µs per 10 ms step of the full plant (all four sources on the bus, H-bridges, motors, body, sensors).
+
+Configuration battery+sc+fc with the backup pack stepping too (relay open), a driving command that
+changes every step (so no branch is idle), GPS at 10 Hz, all ADC channels with noise. Best of
+``REPEATS`` runs of ``STEPS`` steps in process CPU time (the machine is shared by several jobs: CPU time
+and the best run are the least disturbed by the others' load).
+Prints one JSON object (last line): us_per_step, real_time_factor (= Δ / time per step), plus
+the per-component split measured the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from services.sim.plant import Plant, PlantConfig  # noqa: E402
+from services.sim.power import solve_bus  # noqa: E402
+
+STEPS = 20_000
+REPEATS = 5
+
+
+def best(fn, n: int) -> float:
+    times = []
+    for _ in range(REPEATS):
+        t0 = time.process_time()
+        fn(n)
+        times.append(time.process_time() - t0)
+    return min(times) / n * 1e6
+
+
+def main() -> None:
+    plant = Plant(PlantConfig(sources="battery+sc+fc"))
+    cmds = [(12.0 + 4.0 * math.sin(k / 50.0), 12.0 + 4.0 * math.cos(k / 70.0)) for k in range(STEPS)]
+
+    def run(n: int) -> None:
+        step = plant.step
+        for left, right in cmds[:n]:
+            step(left, right)
+
+    us = best(run, STEPS)
+    p1, p2 = plant.packs
+    sc, fc = plant.supercap, plant.fuel_cell
+
+    def bus(n: int) -> None:
+        for _ in range(n):
+            solve_bus([p1.emf(), p2.emf()], [p1.internal_resistance(), p2.internal_resistance()], [True, False],
+                      sc.v_c, 0.05, True, fc, True, 0.45, 60.0, plant.bus_v)
+
+    def packs(n: int) -> None:
+        for _ in range(n):
+            p1.step(2.0, 0.01)
+            p2.step(0.0, 0.01)
+
+    def motors(n: int) -> None:
+        m1, m2 = plant.motors
+        for _ in range(n):
+            m1.step(12.0, 0.1)
+            m2.step(12.0, 0.1)
+
+    split = {"bus_solve_us": best(bus, 5000), "packs_us": best(packs, 5000), "motors_us": best(motors, 5000)}
+    print(f"# full plant step {us:.1f} µs; " + ", ".join(f"{k} {v:.2f}" for k, v in split.items()), file=sys.stderr)
+    print(json.dumps({"us_per_step": round(us, 2), "real_time_factor": round(0.01 / (us * 1e-6), 1),
+                      **{k: round(v, 2) for k, v in split.items()}}))
+
+
+if __name__ == "__main__":
+    main()
