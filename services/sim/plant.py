@@ -388,7 +388,8 @@ class Plant:
         fc = self.fuel_cell
         sc = self.supercap
         e1, e2 = p1.emf(), p2.emf()
-        sol = solve_bus([e1, e2], [p1.internal_resistance(), p2.internal_resistance()],
+        r1, r2 = p1.internal_resistance(), p2.internal_resistance()
+        sol = solve_bus([e1, e2], [r1, r2],
                         [relays[0], relays[1]], sc.v_c, self._sc_r, relays[2], fc, relays[3],
                         self.cfg.electronics_a, p_motor, v_prev)
         if sol.brownout:
@@ -405,12 +406,15 @@ class Plant:
             i_sc, i_fc, clamp, load = sol.sc_i, sol.fc_i, sol.clamp_i, sol.load_i
         self.bus_v = v
         # pack terminal voltages (source side of the diodes): what the pack voltage sensors read
-        v1 = e1 - i1 * p1.internal_resistance()
-        v2 = e2 - i2 * p2.internal_resistance()
+        v1 = e1 - i1 * r1
+        v2 = e2 - i2 * r2
         sc_v = sc.v_c - i_sc * self._sc_r
         # 5. sources advance
-        p1.step(i1, dt)
-        p2.step(i2, dt)
+        # a pack at rest with relaxed RC branches stays exactly where it is (eq. 1–3 with i = 0, x = 0)
+        if i1 != 0.0 or p1.x2 != 0.0 or p1.x3 != 0.0:
+            p1.step(i1, dt)
+        if i2 != 0.0 or p2.x2 != 0.0 or p2.x3 != 0.0:
+            p2.step(i2, dt)
         sc.step(i_sc, dt)
         fc.step(i_fc, v, relays[3], dt)
         fc_v = v if i_fc > 0.0 else (fc.ocv if fc.running else 0.0)

@@ -225,7 +225,7 @@ TVS_R_OHM = 0.05
 BROWNOUT_V = 5.0  # MegaMoto minimum 5 V (Table 3): below it the electronics and bridges are off
 
 
-@dataclass
+@dataclass(slots=True)
 class BusSolution:
     v: float
     pack_i: list[float]
@@ -239,30 +239,62 @@ class BusSolution:
 
 def solve_bus(
     pack_e: list[float], pack_r: list[float], pack_on: list[bool],
-    sc_vc: float, sc_esr: float, sc_on: bool,
+    sc_vc: float, sc_r: float, sc_on: bool,
     fc: FuelCell | None, fc_on: bool,
     load_a: float, motor_power_w: float, v_guess: float,
 ) -> BusSolution:
-    """Bus voltage where the source currents sum to the load (see the module docstring)."""
-    packs = [(pack_e[j], pack_r[j]) for j in range(len(pack_e)) if pack_on[j]]
+    """Bus voltage where the source currents sum to the load (see the module docstring).
+
+    ``sc_r`` is the supercapacitor's series resistance as the solver sees it (``Supercap.r_eff``).
+    Safeguarded Newton on f(V) = Σ i_k(V) − i_e − P_m/V inside a shrinking bracket [lo, hi] with
+    lo = the brown-out voltage; if the bracket collapses onto lo, the sources cannot hold the bus.
+    """
+    n = len(pack_e)
+    act = [j for j in range(n) if pack_on[j]]
     fc_use = fc is not None and fc_on and fc.running
     fc_cap = fc.i_avail if fc_use else 0.0
-    v_hi = max([e for e, _ in packs] + ([sc_vc] if sc_on else []) + ([fc.ocv] if fc_use else []) + [0.0])
+    v_hi = 0.0
+    for j in act:
+        if pack_e[j] > v_hi:
+            v_hi = pack_e[j]
+    if sc_on and sc_vc > v_hi:
+        v_hi = sc_vc
+    if fc_use and fc.ocv > v_hi:
+        v_hi = fc.ocv
     if v_hi <= BROWNOUT_V:
-        return BusSolution(0.0, [0.0] * len(pack_e), 0.0, 0.0, 0.0, 0.0, 0, True)
-
-    def f(v: float) -> tuple[float, float]:
-        total = -load_a - motor_power_w / v
-        slope = motor_power_w / (v * v)
-        for e, r in packs:
+        return BusSolution(0.0, [0.0] * n, 0.0, 0.0, 0.0, 0.0, 0, True)
+    pm = motor_power_w
+    lo = BROWNOUT_V
+    hi = (v_hi if v_hi > TVS_CLAMP_V else TVS_CLAMP_V) + 50.0
+    v = v_guess if lo < v_guess < hi else v_hi
+    if fc_use:
+        table, v_lo_fc, dv, ntab, max_a = fc._table, fc._v_lo, fc.GRID_DV, len(fc._table) - 1, fc.p.max_a
+    it = 0
+    while it < 60:
+        it += 1
+        total = -load_a - pm / v
+        slope = pm / (v * v)
+        for j in act:
+            e = pack_e[j]
             if e > v:
+                r = pack_r[j]
                 total += (e - v) / r
                 slope -= 1.0 / r
         if sc_on:
-            total += (sc_vc - v) / sc_esr
-            slope -= 1.0 / sc_esr
+            total += (sc_vc - v) / sc_r
+            slope -= 1.0 / sc_r
         if fc_use:
-            ipol, dipol = fc.current_at(v)
+            x = (v - v_lo_fc) / dv
+            if x <= 0.0:
+                ipol, dipol = max_a, 0.0
+            else:
+                k = int(x)
+                if k >= ntab:
+                    ipol, dipol = 0.0, 0.0
+                else:
+                    i0 = table[k]
+                    d = table[k + 1] - i0
+                    ipol, dipol = i0 + (x - k) * d, d / dv
             if ipol < fc_cap:
                 total += ipol
                 slope += dipol
@@ -271,39 +303,30 @@ def solve_bus(
         if v > TVS_CLAMP_V:
             total -= (v - TVS_CLAMP_V) / TVS_R_OHM
             slope -= 1.0 / TVS_R_OHM
-        return total, slope
-
-    lo, hi = BROWNOUT_V, max(v_hi, TVS_CLAMP_V) + 50.0
-    f_lo, _ = f(lo)
-    if f_lo < 0.0:  # even at the brown-out voltage the sources cannot carry the load
-        return BusSolution(0.0, [0.0] * len(pack_e), 0.0, 0.0, 0.0, 0.0, 0, True)
-    v = v_guess if lo < v_guess < hi else min(v_hi, hi)
-    it = 0
-    for it in range(1, 60):  # noqa: B007 - the count is reported
-        fv, dfv = f(v)
-        if fv > 0.0:
+        if total > 0.0:
             lo = v
         else:
             hi = v
-        if abs(fv) < 1e-9:
+        if -1e-9 < total < 1e-9:
             break
-        v_new = v - fv / dfv if dfv < 0.0 else 0.5 * (lo + hi)
+        v_new = v - total / slope if slope < 0.0 else 0.5 * (lo + hi)
         if not (lo < v_new < hi):
             v_new = 0.5 * (lo + hi)
-        if abs(v_new - v) < 1e-10:
+        if -1e-10 < v_new - v < 1e-10:
             v = v_new
             break
         v = v_new
-    pack_i = []
-    k = 0
-    for j in range(len(pack_e)):
-        if pack_on[j]:
-            e, r = packs[k]
-            k += 1
-            pack_i.append((e - v) / r if e > v else 0.0)
-        else:
-            pack_i.append(0.0)
-    sc_i = (sc_vc - v) / sc_esr if sc_on else 0.0
-    fc_i = min(fc.current_at(v)[0], fc_cap) if fc_use else 0.0
+    if hi - BROWNOUT_V < 1e-6:  # f < 0 down to the brown-out voltage: the bus collapses
+        return BusSolution(0.0, [0.0] * n, 0.0, 0.0, 0.0, 0.0, it, True)
+    pack_i = [0.0] * n
+    for j in act:
+        if pack_e[j] > v:
+            pack_i[j] = (pack_e[j] - v) / pack_r[j]
+    sc_i = (sc_vc - v) / sc_r if sc_on else 0.0
+    fc_i = 0.0
+    if fc_use:
+        fc_i = fc.current_at(v)[0]
+        if fc_i > fc_cap:
+            fc_i = fc_cap
     clamp_i = (v - TVS_CLAMP_V) / TVS_R_OHM if v > TVS_CLAMP_V else 0.0
-    return BusSolution(v, pack_i, sc_i, fc_i, clamp_i, load_a + motor_power_w / v, it, False)
+    return BusSolution(v, pack_i, sc_i, fc_i, clamp_i, load_a + pm / v, it, False)
