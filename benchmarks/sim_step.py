@@ -36,7 +36,7 @@ def best(fn, n: int) -> float:
 
 def main() -> None:
     plant = Plant(PlantConfig(sources="battery+sc+fc"))
-    cmds = [(12.0 + 4.0 * math.sin(k / 50.0), 12.0 + 4.0 * math.cos(k / 70.0)) for k in range(STEPS)]
+    cmds = [(16.0 + 6.0 * math.sin(k / 50.0), 16.0 + 6.0 * math.cos(k / 70.0)) for k in range(STEPS)]
 
     def run(n: int) -> None:
         step = plant.step
@@ -44,6 +44,7 @@ def main() -> None:
             step(left, right)
 
     us = best(run, STEPS)
+    pack_delivering = plant.packs[0].x2 != 0.0  # the pack shared the load at some point (it is stepped)
     p1, p2 = plant.packs
     sc, fc = plant.supercap, plant.fuel_cell
 
@@ -66,6 +67,7 @@ def main() -> None:
     split = {"bus_solve_us": best(bus, 5000), "packs_us": best(packs, 5000), "motors_us": best(motors, 5000)}
     print(f"# full plant step {us:.1f} µs; " + ", ".join(f"{k} {v:.2f}" for k, v in split.items()), file=sys.stderr)
     print(json.dumps({"us_per_step": round(us, 2), "real_time_factor": round(0.01 / (us * 1e-6), 1),
+                      "pack_stepped": pack_delivering,
                       **{k: round(v, 2) for k, v in split.items()}}))
 
 

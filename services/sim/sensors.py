@@ -153,10 +153,21 @@ class Adc:
             gain, off, off_nom, sigma, half = spec[kind]
             # back conversion x = (c + half)·lsb/gain − off_nom/gain
             self._chan.append((gain, off, sigma, self.faults[name], lsb / gain, half, off_nom / gain))
+        self._chan_faults = [c[3] for c in self._chan]
+        self._fast = [(off, gain, sigma, back, half * back - back_off)
+                      for gain, off, sigma, _f, back, half, back_off in self._chan]
+        assert ADC_COUNTS / ADC_VREF == 204.8
 
     def read(self, values: list[float] | tuple[float, ...]) -> list[float]:
         """Sensed engineering values for the true ``values`` in ADC_CHANNELS order (motor currents ≥ 0)."""
         normals = self.noise.take(len(ADC_CHANNELS))
+        if not any(f.dropout or f.bias or f.sigma for f in self._chan_faults):
+            # fast path (no channel fault): pin = off + gain·x + σ·z; reading = (c + half)·back − back_off
+            out = []
+            for (off, gain, sigma, scale_back, shift), x, z in zip(self._fast, values, normals, strict=True):
+                c = int((off + gain * x + sigma * z) * 204.8)  # 1024 counts / 5 V
+                out.append((0 if c < 0 else 1023 if c > 1023 else c) * scale_back + shift)
+            return out
         out = []
         scale = ADC_COUNTS / ADC_VREF
         top = ADC_COUNTS - 1
