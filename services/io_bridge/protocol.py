@@ -1,0 +1,380 @@
+"""Laptop ↔ Arduino Mega link protocol (documented in PROTOCOL.md; C twin in firmware/hpr_proto.c).
+
+Wire format: each frame is COBS-encoded and terminated by one 0x00 byte. The decoded frame is
+
+    TYPE (U1) | SEQ (U1) | PAYLOAD (fixed length per TYPE) | CRC16 (U2, little-endian)
+
+CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor) over TYPE, SEQ and the
+payload — every byte of the frame before the CRC. Multi-byte fields are little-endian (the AVR's
+and the laptop's native order). SEQ counts frames per direction (mod 256) so either side sees
+gaps. No I/O here: :class:`FrameReader` is fed the bytes a port returned.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+
+PROTOCOL_VERSION = 1
+N_ADC = 12                 # A0…A11: 4 sources × (V, I), bus V, load I, 2 × MegaMoto sense (PROTOCOL.md)
+MAX_FRAME = 64             # longest decoded frame either side accepts (sensor frame is 46 bytes)
+
+# Device → host.
+T_HELLO = 0x01
+T_SENSORS = 0x02
+T_HEARTBEAT_ACK = 0x03
+# Host → device.
+T_HELLO_REQ = 0x81
+T_MOTOR = 0x82
+T_RELAYS = 0x83
+T_HEARTBEAT = 0x84
+
+# Fault flags (SENSORS.faults, RelayState.faults).
+F_WATCHDOG = 0x0001        # motor watchdog tripped: motors forced to zero
+F_OVERCURRENT_L = 0x0002   # left MegaMoto sense above the firmware limit: left motor cut
+F_OVERCURRENT_R = 0x0004
+F_RX_ERROR = 0x0008        # a corrupted host frame was dropped since the last sensor frame
+F_LOOP_OVERRUN = 0x0010    # the 10 ms sensor period was missed
+F_BOOT = 0x0020            # first sensor frame after reset/handshake
+F_HOST_WATCHDOG = 0x0100   # set by the host (never on the wire): the host zeroed the motors
+FAULT_NAMES = {F_WATCHDOG: "watchdog", F_OVERCURRENT_L: "overcurrent_left", F_OVERCURRENT_R: "overcurrent_right",
+               F_RX_ERROR: "rx_error", F_LOOP_OVERRUN: "loop_overrun", F_BOOT: "boot",
+               F_HOST_WATCHDOG: "host_watchdog"}
+
+# Relay mask bits: S1 battery1, S2 battery2, S3 supercap, S4 fuel_cell (thesis §4.4, Fig. 43).
+RELAY_BITS = {"battery1": 0x01, "battery2": 0x02, "supercap": 0x04, "fuel_cell": 0x08}
+
+DUTY_FULL = 10000          # duty on the wire: 0…10000 = 0…100.00 %
+DIR_LEFT_REVERSE = 0x01
+DIR_RIGHT_REVERSE = 0x02
+
+
+# --- CRC and COBS ----------------------------------------------------------------------------
+
+def _crc_table() -> list[int]:
+    table = []
+    for i in range(256):
+        c = i << 8
+        for _ in range(8):
+            c = ((c << 1) ^ 0x1021) if c & 0x8000 else (c << 1)
+        table.append(c & 0xFFFF)
+    return table
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc16(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
+    """CRC-16/CCITT-FALSE; crc16(b"123456789") == 0x29B1 (the catalogue check value)."""
+    t = _CRC_TABLE
+    for b in data:
+        crc = ((crc << 8) & 0xFFFF) ^ t[(crc >> 8) ^ b]
+    return crc
+
+
+def cobs_encode(data: bytes | bytearray) -> bytes:
+    """Consistent Overhead Byte Stuffing (Cheshire & Baker 1999); the output holds no 0x00 byte.
+
+    Same algorithm, byte for byte, as ``hpr_cobs_encode`` in firmware/hpr_proto.c.
+    """
+    out = bytearray(b"\x00")
+    code_idx = 0
+    code = 1
+    for b in data:
+        if b == 0:
+            out[code_idx] = code
+            code_idx = len(out)
+            out.append(0)
+            code = 1
+        else:
+            out.append(b)
+            code += 1
+            if code == 0xFF:
+                out[code_idx] = code
+                code_idx = len(out)
+                out.append(0)
+                code = 1
+    out[code_idx] = code
+    return bytes(out)
+
+
+def cobs_decode(data: bytes | bytearray | memoryview) -> bytes:
+    """Inverse of :func:`cobs_encode`; ValueError on a malformed block."""
+    out = bytearray()
+    i = 0
+    n = len(data)
+    while i < n:
+        code = data[i]
+        if code == 0:
+            raise ValueError("COBS: zero byte inside a frame")
+        end = i + code
+        if end > n:
+            raise ValueError("COBS: block runs past the end of the frame")
+        out += data[i + 1:end]
+        i = end
+        if code != 0xFF and i < n:
+            out.append(0)
+    return bytes(out)
+
+
+# --- frames ----------------------------------------------------------------------------------
+
+class FrameError(ValueError):
+    """A frame that failed COBS, CRC, type or length checks."""
+
+
+_SENSORS = struct.Struct(f"<Iii{N_ADC}HBHBH")
+_HEARTBEAT = struct.Struct("<HI")
+_HELLO_REQ = struct.Struct("<BHHB")
+_MOTOR = struct.Struct("<HHB")
+_RELAYS = struct.Struct("<B")
+_HB = struct.Struct("<H")
+
+
+@dataclass(frozen=True)
+class Hello:
+    """HELLO (device → host): the firmware's identity and the settings it will run with."""
+
+    protocol: int
+    fw_major: int
+    fw_minor: int
+    fw_patch: int
+    n_adc: int
+    watchdog_ms: int
+    link_timeout_ms: int
+    sensor_period_ms: int
+
+    @property
+    def firmware(self) -> str:
+        return f"{self.fw_major}.{self.fw_minor}.{self.fw_patch}"
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """SENSORS (device → host, every sensor period)."""
+
+    t_ms: int                  # device millis() at sampling (wraps at 2^32)
+    enc_left: int              # cumulative quadrature counts (I4, wraps)
+    enc_right: int
+    adc: tuple[int, ...]       # N_ADC raw 10-bit counts
+    relays: int                # relay output mask (RELAY_BITS)
+    faults: int                # fault flags
+    cmd_seq: int               # SEQ of the last motor command applied
+    rx_bad: int                # host frames dropped (COBS/CRC/length) since reset, saturating U2
+
+
+@dataclass(frozen=True)
+class HeartbeatAck:
+    nonce: int
+    t_ms: int
+
+
+@dataclass(frozen=True)
+class HelloReq:
+    """HELLO_REQ (host → device): start (or restart) a session with these settings."""
+
+    protocol: int
+    watchdog_ms: int
+    link_timeout_ms: int
+    sensor_period_ms: int
+
+
+@dataclass(frozen=True)
+class Motor:
+    """MOTOR (host → device): duty 0…DUTY_FULL per side and direction bits."""
+
+    duty_left: int
+    duty_right: int
+    direction: int
+
+    @property
+    def left_reverse(self) -> bool:
+        return bool(self.direction & DIR_LEFT_REVERSE)
+
+    @property
+    def right_reverse(self) -> bool:
+        return bool(self.direction & DIR_RIGHT_REVERSE)
+
+
+@dataclass(frozen=True)
+class Relays:
+    mask: int
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    nonce: int
+
+
+Payload = Hello | Sensors | HeartbeatAck | HelloReq | Motor | Relays | Heartbeat
+
+_HELLO = struct.Struct("<BBBBBHHB")
+_LAYOUT: dict[int, tuple[struct.Struct, type]] = {
+    T_HELLO: (_HELLO, Hello),
+    T_SENSORS: (_SENSORS, Sensors),
+    T_HEARTBEAT_ACK: (_HEARTBEAT, HeartbeatAck),
+    T_HELLO_REQ: (_HELLO_REQ, HelloReq),
+    T_MOTOR: (_MOTOR, Motor),
+    T_RELAYS: (_RELAYS, Relays),
+    T_HEARTBEAT: (_HB, Heartbeat),
+}
+TYPE_OF = {cls: t for t, (_s, cls) in _LAYOUT.items()}
+PAYLOAD_SIZE = {t: s.size for t, (s, _c) in _LAYOUT.items()}
+assert PAYLOAD_SIZE[T_SENSORS] == 42 and PAYLOAD_SIZE[T_HELLO] == 10
+
+
+def pack_payload(msg: Payload) -> tuple[int, bytes]:
+    t = TYPE_OF[type(msg)]
+    s = _LAYOUT[t][0]
+    if isinstance(msg, Sensors):
+        if len(msg.adc) != N_ADC:
+            raise ValueError(f"SENSORS: {len(msg.adc)} ADC channels, expected {N_ADC}")
+        return t, s.pack(msg.t_ms & 0xFFFFFFFF, _wrap_i32(msg.enc_left), _wrap_i32(msg.enc_right), *msg.adc,
+                         msg.relays & 0xFF, msg.faults & 0xFFFF, msg.cmd_seq & 0xFF, min(msg.rx_bad, 0xFFFF))
+    return t, s.pack(*(getattr(msg, f) for f in msg.__dataclass_fields__))
+
+
+def unpack_payload(t: int, payload: bytes | memoryview) -> Payload:
+    layout = _LAYOUT.get(t)
+    if layout is None:
+        raise FrameError(f"unknown frame type 0x{t:02x}")
+    s, cls = layout
+    if len(payload) != s.size:
+        raise FrameError(f"frame type 0x{t:02x}: payload {len(payload)} bytes, expected {s.size}")
+    v = s.unpack(payload)
+    if cls is Sensors:
+        return Sensors(v[0], v[1], v[2], tuple(v[3:3 + N_ADC]), *v[3 + N_ADC:])
+    return cls(*v)
+
+
+def _wrap_i32(v: int) -> int:
+    return ((v + 2**31) % 2**32) - 2**31
+
+
+def encode_raw(t: int, seq: int, payload: bytes) -> bytes:
+    """TYPE|SEQ|PAYLOAD|CRC (not yet COBS-encoded)."""
+    body = bytes((t & 0xFF, seq & 0xFF)) + payload
+    return body + struct.pack("<H", crc16(body))
+
+
+def encode(msg: Payload, seq: int) -> bytes:
+    """A complete wire frame: COBS(TYPE|SEQ|PAYLOAD|CRC) + 0x00."""
+    t, payload = pack_payload(msg)
+    return cobs_encode(encode_raw(t, seq, payload)) + b"\x00"
+
+
+def decode_raw(raw: bytes) -> tuple[int, int, bytes]:
+    """Check the CRC of a COBS-decoded frame; returns (type, seq, payload)."""
+    if len(raw) < 4:
+        raise FrameError(f"frame of {len(raw)} bytes is shorter than the 4-byte minimum")
+    if crc16(raw[:-2]) != raw[-2] | (raw[-1] << 8):
+        raise FrameError("CRC mismatch")
+    return raw[0], raw[1], raw[2:-2]
+
+
+def decode_frame(encoded: bytes | bytearray | memoryview) -> tuple[int, Payload]:
+    """One COBS-encoded frame without its 0x00 delimiter → (seq, message)."""
+    try:
+        raw = cobs_decode(encoded)
+    except ValueError as exc:
+        raise FrameError(str(exc)) from None
+    t, seq, payload = decode_raw(raw)
+    return seq, unpack_payload(t, payload)
+
+
+@dataclass
+class ReaderStats:
+    frames: int = 0
+    rejected: int = 0          # delimited frames that failed COBS/CRC/type/length
+    oversize: int = 0          # frames longer than MAX_FRAME (dropped without decoding)
+    bytes_in: int = 0
+
+
+@dataclass
+class FrameReader:
+    """Streaming splitter/decoder: ``feed(data)`` → list of (seq, message) for every intact frame.
+
+    A 0x00 byte always ends a frame, so after any garbage the very next delimiter resynchronises
+    the stream; corrupt frames are counted in ``stats.rejected``. Bytes before the first delimiter
+    after a (re)open are a partial frame and are counted as rejected when that delimiter arrives.
+    """
+
+    accept: frozenset[int] | None = None   # frame types this side accepts (None: all)
+    stats: ReaderStats = field(default_factory=ReaderStats)
+    _buf: bytearray = field(default_factory=bytearray)
+    _overflow: bool = False
+
+    def feed(self, data: bytes | bytearray | memoryview) -> list[tuple[int, Payload]]:
+        self.stats.bytes_in += len(data)
+        out: list[tuple[int, Payload]] = []
+        start = 0
+        data = bytes(data)
+        while True:
+            z = data.find(0, start)
+            if z < 0:
+                chunk = data[start:]
+                if not self._overflow:
+                    self._buf += chunk
+                    if len(self._buf) > MAX_FRAME + 2:   # COBS adds at most 1 byte per 254 + 1
+                        self._overflow = True
+                        self._buf.clear()
+                break
+            chunk = data[start:z]
+            start = z + 1
+            if self._overflow:
+                self._overflow = False
+                self.stats.oversize += 1
+                self._buf.clear()
+                continue
+            if self._buf:
+                self._buf += chunk
+                frame = bytes(self._buf)
+                self._buf.clear()
+            else:
+                frame = chunk
+            if not frame:
+                continue  # back-to-back delimiters (a sender flushing the line): not an error
+            if len(frame) > MAX_FRAME + 2:
+                self.stats.oversize += 1
+                continue
+            try:
+                seq, msg = decode_frame(frame)
+                if self.accept is not None and TYPE_OF[type(msg)] not in self.accept:
+                    raise FrameError(f"frame type 0x{TYPE_OF[type(msg)]:02x} not accepted on this side")
+            except FrameError:
+                self.stats.rejected += 1
+                continue
+            self.stats.frames += 1
+            out.append((seq, msg))
+        return out
+
+    def reset(self) -> None:
+        self._buf.clear()
+        self._overflow = False
+
+
+DEVICE_TYPES = frozenset({T_HELLO, T_SENSORS, T_HEARTBEAT_ACK})
+HOST_TYPES = frozenset({T_HELLO_REQ, T_MOTOR, T_RELAYS, T_HEARTBEAT})
+
+
+def host_reader() -> FrameReader:
+    """Reader for the host side (accepts device → host frames)."""
+    return FrameReader(accept=DEVICE_TYPES)
+
+
+def device_reader() -> FrameReader:
+    """Reader for the device side (accepts host → device frames)."""
+    return FrameReader(accept=HOST_TYPES)
+
+
+def mask_from_relays(battery1: bool, battery2: bool, supercap: bool, fuel_cell: bool) -> int:
+    return ((RELAY_BITS["battery1"] if battery1 else 0) | (RELAY_BITS["battery2"] if battery2 else 0)
+            | (RELAY_BITS["supercap"] if supercap else 0) | (RELAY_BITS["fuel_cell"] if fuel_cell else 0))
+
+
+def relays_from_mask(mask: int) -> dict[str, bool]:
+    return {name: bool(mask & bit) for name, bit in RELAY_BITS.items()}
+
+
+def fault_names(faults: int) -> list[str]:
+    return [name for bit, name in FAULT_NAMES.items() if faults & bit]
