@@ -1,0 +1,279 @@
+"""Host side of the Arduino link (pure logic: no I/O, no Zenoh; time is passed in).
+
+:class:`Bridge` is the session state machine and the unit conversions:
+
+- link: ``disconnected`` → (port open) ``handshaking`` (HELLO_REQ every ``handshake_retry_s``) →
+  (HELLO with our protocol version) ``ready`` → (no SENSORS for ``sensor_timeout_s``: the board
+  reset or the link timed out) ``handshaking`` again. On every new session the last requested
+  relay pattern is re-sent (the board boots with its power-on default) and the motors start at 0.
+- sensors: each SENSORS frame → WheelSpeeds (encoder count deltas over the device-time delta;
+  4096 counts/rev, thesis Table 1), PowerSample (calibrated ADC channels), RelayState.
+- commands: MotorCommand volts → duty = |v| / V_bus clamped to ``max_duty`` (V_bus measured, or the
+  nominal 24 V while the bus reading is below the MegaMoto's 5 V minimum, thesis Table 3),
+  direction from the sign; RelayCommand → relay mask (S1…S4, thesis §4.4).
+- host watchdog: no fresh MotorCommand for ``watchdog_ms`` while a motor is driven ⇒ zero both
+  sides (the firmware runs the same watchdog on its own).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from pydantic import Field, ValidationError
+
+from common.config import StrictModel
+from common.messages import MotorCommand, PowerSample, RelayCommand, RelayState, SourceReading, WheelSpeeds
+from services.io_bridge import calibration as cal
+from services.io_bridge import protocol as proto
+
+
+class IoBridgeConfig(StrictModel):
+    port: str = Field(default="/dev/hpr-arduino", description="device path (udev symlink) or pyserial URL")
+    baudrate: int = Field(default=115200, description="hpr_config.h HPR_BAUD")
+    reset_wait_s: float = Field(default=2.0, ge=0.0, le=10.0,
+                                description="opening the port resets the Mega; its bootloader waits ≈1–2 s")
+    handshake_retry_s: float = Field(default=0.25, gt=0.0, le=5.0)
+    watchdog_ms: int = Field(default=200, ge=20, le=10_000, description="no fresh motor command ⇒ motors to zero")
+    link_timeout_ms: int = Field(default=1000, ge=100, le=60_000, description="firmware: host silent ⇒ stop, zero")
+    sensor_period_ms: int = Field(default=10, ge=5, le=100, description="100 Hz sensor frames (models.md Δ = 0.01 s)")
+    heartbeat_period_s: float = Field(default=0.2, gt=0.0, le=10.0)
+    sensor_timeout_s: float = Field(default=0.5, gt=0.0, le=10.0, description="no SENSORS this long ⇒ re-handshake")
+    reopen_period_s: float = Field(default=1.0, gt=0.0)
+    relay_period_s: float = Field(default=0.1, gt=0.0, description="io/relays at 10 Hz and on change (like the sim)")
+    nominal_bus_v: float = Field(default=24.0, gt=0.0, le=60.0, description="PMDC rated 24 V (thesis Table 1)")
+    min_bus_v: float = Field(default=5.0, ge=0.0, description="MegaMoto minimum supply 5 V (thesis Table 3)")
+    max_duty: float = Field(default=1.0, gt=0.0, le=1.0)
+    motor_invert_left: bool = Field(default=False, description="swap the left motor's direction (wiring)")
+    motor_invert_right: bool = Field(default=False, description="swap the right motor's direction (wiring)")
+    sim_steps: bool = Field(default=False, description="WheelSpeeds.step = device t_ms / sensor period "
+                                                       "(emulated board on the simulator's step clock)")
+    calibration: cal.Calibration = cal.Calibration()
+
+
+@dataclass
+class BridgeCounters:
+    sessions: int = 0
+    hello_rejected: int = 0
+    sensor_frames: int = 0
+    lost_frames: int = 0
+    implausible: int = 0
+    host_watchdog: int = 0
+    firmware_watchdog: int = 0
+    heartbeat_acks: int = 0
+    sensor_timeouts: int = 0
+    motor_cmds: int = 0
+    relay_cmds: int = 0
+
+
+@dataclass
+class SensorOutput:
+    wheels: WheelSpeeds | None
+    power: PowerSample | None
+    relays: RelayState | None
+    relays_changed: bool
+
+
+@dataclass
+class Bridge:
+    cfg: IoBridgeConfig
+    state: str = "disconnected"
+    hello: proto.Hello | None = None
+    counters: BridgeCounters = field(default_factory=BridgeCounters)
+    last_error: str = ""
+    rtt_ms: float = 0.0
+    _tx_seq: int = 0
+    _last_hello_req_s: float = -1e9
+    _last_sensor_s: float = 0.0
+    _last_heartbeat_s: float = -1e9
+    _hb_nonce: int = 0
+    _hb_sent: dict[int, float] = field(default_factory=dict)
+    _prev: proto.Sensors | None = None
+    _prev_seq: int = -1
+    _bus_v: float = 0.0
+    _last_motor_s: float = -1e9
+    _driving: bool = False
+    _host_faults: int = 0
+    _relay_mask: int | None = None
+    _relays_published: tuple[int, int] | None = None
+    _last_relay_pub_s: float = -1e9
+
+    # --- framing -------------------------------------------------------------------------
+    def _frame(self, msg: proto.Payload) -> bytes:
+        f = proto.encode(msg, self._tx_seq)
+        self._tx_seq = (self._tx_seq + 1) & 0xFF
+        return f
+
+    # --- link state ----------------------------------------------------------------------
+    def on_open(self, now_s: float) -> list[bytes]:
+        self.state = "handshaking"
+        self.hello = None
+        self._prev = None
+        self._last_hello_req_s = now_s
+        return [self._hello_req()]
+
+    def on_close(self) -> None:
+        self.state = "disconnected"
+        self.hello = None
+        self._prev = None
+        self._driving = False
+
+    def _hello_req(self) -> bytes:
+        return self._frame(proto.HelloReq(proto.PROTOCOL_VERSION, self.cfg.watchdog_ms, self.cfg.link_timeout_ms,
+                                          self.cfg.sensor_period_ms))
+
+    def tick(self, now_s: float) -> list[bytes]:
+        """Periodic duties (call every ~20 ms): handshake retries, heartbeat, watchdog, timeouts."""
+        out: list[bytes] = []
+        if self.state == "handshaking":
+            if now_s - self._last_hello_req_s >= self.cfg.handshake_retry_s:
+                self._last_hello_req_s = now_s
+                out.append(self._hello_req())
+            return out
+        if self.state != "ready":
+            return out
+        if now_s - self._last_sensor_s > self.cfg.sensor_timeout_s:
+            self.counters.sensor_timeouts += 1
+            self.last_error = f"no sensor frame for {self.cfg.sensor_timeout_s:.2f} s: re-handshaking"
+            self.state = "handshaking"
+            self._prev = None
+            self._driving = False
+            self._last_hello_req_s = now_s
+            out.append(self._hello_req())
+            return out
+        out.extend(self.watchdog(now_s))
+        if now_s - self._last_heartbeat_s >= self.cfg.heartbeat_period_s:
+            self._last_heartbeat_s = now_s
+            self._hb_nonce = (self._hb_nonce + 1) & 0xFFFF
+            self._hb_sent = {k: v for k, v in self._hb_sent.items() if now_s - v < 5.0}
+            self._hb_sent[self._hb_nonce] = now_s
+            out.append(self._frame(proto.Heartbeat(self._hb_nonce)))
+        return out
+
+    def watchdog(self, now_s: float) -> list[bytes]:
+        if self._driving and now_s - self._last_motor_s > self.cfg.watchdog_ms / 1000.0:
+            self._driving = False
+            self._host_faults |= proto.F_HOST_WATCHDOG
+            self.counters.host_watchdog += 1
+            return [self._frame(proto.Motor(0, 0, 0))]
+        return []
+
+    # --- device → host -------------------------------------------------------------------
+    def on_frame(self, seq: int, msg: proto.Payload, now_s: float, stamp_ns: int) -> tuple[list[bytes],
+                                                                                             SensorOutput | None]:
+        if isinstance(msg, proto.Hello):
+            return self._on_hello(msg, now_s), None
+        if isinstance(msg, proto.HeartbeatAck):
+            sent = self._hb_sent.pop(msg.nonce, None)
+            if sent is not None:
+                self.counters.heartbeat_acks += 1
+                self.rtt_ms = (now_s - sent) * 1000.0
+            return [], None
+        if isinstance(msg, proto.Sensors) and self.state == "ready":
+            out = self._on_sensors(seq, msg, now_s, stamp_ns)
+            return self.watchdog(now_s), out
+        return [], None
+
+    def _on_hello(self, msg: proto.Hello, now_s: float) -> list[bytes]:
+        if msg.protocol != proto.PROTOCOL_VERSION or msg.n_adc != proto.N_ADC:
+            self.counters.hello_rejected += 1
+            self.last_error = (f"firmware {msg.firmware} speaks protocol {msg.protocol} with {msg.n_adc} ADC channels;"
+                               f" this host needs protocol {proto.PROTOCOL_VERSION} with {proto.N_ADC}")
+            self.state = "incompatible"
+            return []
+        if self.state not in ("handshaking", "ready"):
+            return []
+        self.hello = msg
+        self.state = "ready"
+        self.counters.sessions += 1
+        self.last_error = ""
+        self._last_sensor_s = now_s
+        self._last_heartbeat_s = now_s
+        self._prev = None
+        self._prev_seq = -1
+        self._driving = False
+        out = [self._frame(proto.Motor(0, 0, 0))]
+        if self._relay_mask is not None:
+            out.append(self._frame(proto.Relays(self._relay_mask)))
+        return out
+
+    def _on_sensors(self, seq: int, s: proto.Sensors, now_s: float, stamp_ns: int) -> SensorOutput:
+        self.counters.sensor_frames += 1
+        self._last_sensor_s = now_s
+        if self._prev_seq >= 0:
+            self.counters.lost_frames += (seq - self._prev_seq - 1) & 0xFF
+        self._prev_seq = seq
+        if s.faults & proto.F_WATCHDOG and self._prev is not None and not self._prev.faults & proto.F_WATCHDOG:
+            self.counters.firmware_watchdog += 1
+        c = self.cfg.calibration
+        phys = cal.physical_from_adc(c, s.adc)
+        self._bus_v = phys["bus_v"]
+        power = None
+        try:
+            power = PowerSample(
+                stamp=stamp_ns, seq=0, bus_v=phys["bus_v"], load_a=phys["load_i"],
+                **{n: SourceReading(voltage=phys[f"{n}_v"], current=phys[f"{n}_i"])
+                   for n in ("battery1", "battery2", "supercap", "fuel_cell")},
+                motor_left_a=phys["motor_left_i"], motor_right_a=phys["motor_right_i"])
+        except ValidationError:
+            self.counters.implausible += 1
+        wheels = None
+        prev, self._prev = self._prev, s
+        if prev is not None:
+            dt_ms = (s.t_ms - prev.t_ms) & 0xFFFFFFFF
+            dl = cal.counts_delta(s.enc_left, prev.enc_left)
+            dr = cal.counts_delta(s.enc_right, prev.enc_right)
+            if 0 < dt_ms <= 10_000:
+                dt = dt_ms / 1000.0
+                wl, wr = cal.wheel_speeds(c.encoders, dl, dr, dt)
+                sl = -dl if c.encoders.invert_left else dl
+                sr = -dr if c.encoders.invert_right else dr
+                step = s.t_ms // self.cfg.sensor_period_ms if self.cfg.sim_steps else -1
+                try:
+                    wheels = WheelSpeeds(stamp=stamp_ns, seq=0, left_rad_s=wl, right_rad_s=wr, left_counts=sl,
+                                         right_counts=sr, dt_s=dt, step=step)
+                except ValidationError:
+                    self.counters.implausible += 1
+            else:
+                self.counters.implausible += 1
+        faults = s.faults | self._host_faults
+        self._host_faults = 0
+        key = (s.relays & 0x0F, faults)
+        changed = key != self._relays_published
+        relays = None
+        if changed or now_s - self._last_relay_pub_s >= self.cfg.relay_period_s:
+            self._relays_published = key
+            self._last_relay_pub_s = now_s
+            r = proto.relays_from_mask(s.relays)
+            relays = RelayState(stamp=stamp_ns, seq=0, faults=faults & 0xFFFF, **r)
+        return SensorOutput(wheels, power, relays, changed)
+
+    # --- host → device -------------------------------------------------------------------
+    def duty(self, volts: float) -> tuple[int, bool]:
+        """Volts → (wire duty 0…10000, reverse?) with duty = |v| / V_bus clamped."""
+        v_bus = self._bus_v if self._bus_v >= self.cfg.min_bus_v else self.cfg.nominal_bus_v
+        d = min(abs(volts) / v_bus, self.cfg.max_duty)
+        return round(d * proto.DUTY_FULL), volts < 0
+
+    def motor_command(self, cmd: MotorCommand, now_s: float) -> list[bytes]:
+        self.counters.motor_cmds += 1
+        if self.state != "ready":
+            return []
+        if cmd.enable:
+            dl, rl = self.duty(cmd.left_v)
+            dr, rr = self.duty(cmd.right_v)
+        else:
+            dl = dr = 0
+            rl = rr = False
+        rl ^= self.cfg.motor_invert_left
+        rr ^= self.cfg.motor_invert_right
+        self._last_motor_s = now_s
+        self._driving = dl > 0 or dr > 0
+        direction = (proto.DIR_LEFT_REVERSE if rl else 0) | (proto.DIR_RIGHT_REVERSE if rr else 0)
+        return [self._frame(proto.Motor(dl, dr, direction))]
+
+    def relay_command(self, cmd: RelayCommand) -> list[bytes]:
+        self.counters.relay_cmds += 1
+        self._relay_mask = proto.mask_from_relays(cmd.battery1, cmd.battery2, cmd.supercap, cmd.fuel_cell)
+        if self.state != "ready":
+            return []   # sent once the session is up
+        return [self._frame(proto.Relays(self._relay_mask))]

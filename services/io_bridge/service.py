@@ -1,0 +1,140 @@
+"""io_bridge: the Arduino Mega link (sensors, encoders, relays, H-bridges).
+
+Reads:   ``motion/cmd``      MotorCommand  → MOTOR frame (duty = |v| / V_bus, direction)
+         ``power/relay_cmd`` RelayCommand  → RELAYS frame (S1 battery1 … S4 fuel_cell)
+Writes:  ``io/wheels``  WheelSpeeds  one per SENSORS frame (100 Hz)
+         ``io/power``   PowerSample  one per SENSORS frame (100 Hz)
+         ``io/relays``  RelayState   on change and at 10 Hz
+
+Serial I/O runs in a reader thread (services/io_bridge/serial_port.py); every decoded frame is
+handled in the service loop by the pure state machine in services/io_bridge/bridge.py. A 20 ms
+wall-clock timer drives handshake retries, heartbeats, the sensor timeout and the host watchdog.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from common import keys
+from common.config import validate_section
+from common.messages import MotorCommand, RelayCommand
+from common.runner import ServiceContext, ServiceDef
+from services.io_bridge import protocol as proto
+from services.io_bridge.bridge import Bridge, IoBridgeConfig
+from services.io_bridge.serial_port import SerialPort
+
+TICK_S = 0.02
+
+
+def main(ctx: ServiceContext) -> None:
+    cfg: IoBridgeConfig = ctx.config or IoBridgeConfig()
+    wheels_pub = ctx.publisher(keys.WHEELS)
+    power_pub = ctx.publisher(keys.POWER)
+    relays_pub = ctx.publisher(keys.RELAYS)
+    bridge = Bridge(cfg)
+    reader = proto.host_reader()
+    port: SerialPort
+
+    def send(frames: list[bytes]) -> None:
+        for f in frames:
+            port.write(f)
+
+    def on_bytes(data: bytes) -> None:
+        now = time.monotonic()
+        for seq, msg in reader.feed(data):
+            was = bridge.state
+            writes, out = bridge.on_frame(seq, msg, now, ctx.clock.now_ns())
+            send(writes)
+            if bridge.state != was:
+                ctx.event("link", f"{was} → {bridge.state}" + (f": firmware {bridge.hello.firmware}"
+                                                               if bridge.state == "ready" and bridge.hello else
+                                                               f": {bridge.last_error}"),
+                          level="error" if bridge.state == "incompatible" else "info")
+            if out is None:
+                continue
+            if out.power is not None:
+                power_pub.put(out.power)
+            if out.relays is not None:
+                relays_pub.put(out.relays)
+            if out.wheels is not None:
+                wheels_pub.put(out.wheels)   # last: motion answers it (sim's order: power, relays, wheels)
+
+    def on_open() -> None:
+        ctx.call_soon(lambda: (reader.reset(), send(bridge.on_open(time.monotonic())),
+                               ctx.event("port", f"opened {cfg.port}: handshaking")))
+
+    def on_close(reason: str) -> None:
+        ctx.call_soon(lambda: (bridge.on_close(), ctx.event("port", f"lost {cfg.port}: {reason}", level="warning")))
+
+    def on_motor(msg: MotorCommand, _key: str) -> None:
+        send(bridge.motor_command(msg, time.monotonic()))
+
+    def on_relay(msg: RelayCommand, _key: str) -> None:
+        send(bridge.relay_command(msg))
+        mask = proto.mask_from_relays(msg.battery1, msg.battery2, msg.supercap, msg.fuel_cell)
+        ctx.event("relays", f"relay command S4..S1 {mask:04b} ({msg.reason})", mask=mask)
+
+    def tick() -> None:
+        was = bridge.state
+        send(bridge.tick(time.monotonic()))
+        if bridge.state != was:
+            ctx.event("link", f"{was} → {bridge.state}: {bridge.last_error}", level="warning")
+
+    def health() -> None:
+        c = bridge.counters
+        for name in ("sessions", "sensor_frames", "lost_frames", "implausible", "host_watchdog", "firmware_watchdog",
+                     "sensor_timeouts", "hello_rejected"):
+            ctx.counters[name] = getattr(c, name)
+        ctx.counters["frames_rejected"] = reader.stats.rejected + reader.stats.oversize
+        ctx.counters["port_opens"] = port.opens
+        ctx.counters["port_losses"] = port.losses
+        ctx.counters["write_errors"] = port.write_errors
+        if bridge.state == "ready":
+            ctx.state = "ok"
+            ctx.message = f"firmware {bridge.hello.firmware if bridge.hello else '?'}; rtt {bridge.rtt_ms:.1f} ms"
+        elif bridge.state == "incompatible":
+            ctx.state, ctx.message = "error", bridge.last_error
+        else:
+            ctx.state = "stale"
+            ctx.message = f"{bridge.state}: {bridge.last_error or port.last_error}"
+
+    ctx.subscribe(keys.MOTOR_CMD, on_motor)
+    ctx.subscribe(keys.RELAY_CMD, on_relay)
+    port = SerialPort(cfg.port, cfg.baudrate, on_data=lambda d: ctx.call_soon(lambda: on_bytes(d)),
+                      on_open=on_open, on_close=on_close, reset_wait_s=cfg.reset_wait_s,
+                      reopen_period_s=cfg.reopen_period_s, name="io_bridge")
+    ctx.every(TICK_S, tick, sim_time=False)
+    ctx.every(1.0, health, sim_time=False)
+
+    def close() -> None:
+        if bridge.state == "ready":
+            port.write(proto.encode(proto.Motor(0, 0, 0), 0))   # leave the robot standing
+        port.close()
+
+    ctx.on_close(close)
+    port.start()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--port", help="Arduino device path or pyserial URL (overrides [io_bridge] port)")
+    p.add_argument("--baudrate", type=int, help="serial speed (overrides [io_bridge] baudrate)")
+    p.add_argument("--reset-wait", type=float, metavar="S", help="wait after opening the port (Mega reset)")
+    p.add_argument("--watchdog-ms", type=int, help="motor command timeout (overrides [io_bridge] watchdog_ms)")
+
+
+def apply_arguments(cfg: IoBridgeConfig, args: argparse.Namespace) -> IoBridgeConfig:
+    updates: dict = {}
+    for arg, name in (("port", "port"), ("baudrate", "baudrate"), ("reset_wait", "reset_wait_s"),
+                      ("watchdog_ms", "watchdog_ms")):
+        value = getattr(args, arg, None)
+        if value is not None:
+            updates[name] = value
+    if not updates:
+        return cfg
+    return validate_section({**cfg.model_dump(), **updates}, IoBridgeConfig, "command line", "io_bridge")
+
+
+SERVICE = ServiceDef(name="io_bridge", main=main, config_model=IoBridgeConfig, add_arguments=add_arguments,
+                     apply_arguments=apply_arguments,
+                     description="Arduino Mega link: io/wheels, io/power, io/relays; motion/cmd, power/relay_cmd")
