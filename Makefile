@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 # the package's torch range is then already satisfied and pulls nothing more.
 TORCH  := torch==2.13.0
 
-.PHONY: run test install install-dev lint bench clean
+.PHONY: run test install install-dev lint bench clean firmware firmware-toolchain
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,3 +38,24 @@ bench: install-dev
 
 clean:
 	rm -rf $(VENV) build *.egg-info
+
+# Arduino Mega 2560 firmware (services/io_bridge/firmware): installs Debian's toolchain if missing,
+# builds with arduino-mk and checks the image fits (flash <= 253952 B: 256 KiB minus the 8 KiB
+# bootloader section; RAM <= 8 KiB).
+FIRMWARE_DIR := services/io_bridge/firmware
+FIRMWARE_ELF := $(FIRMWARE_DIR)/build-mega-atmega2560/hpr_io.elf
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+FIRMWARE_PKGS := arduino-mk arduino-core-avr gcc-avr avr-libc
+
+firmware-toolchain:
+	@if ! command -v avr-gcc >/dev/null || [ ! -f /usr/share/arduino/Arduino.mk ] || \
+	    [ ! -d /usr/share/arduino/hardware/arduino/avr/cores ]; then \
+	  command -v apt-get >/dev/null || { echo "firmware: apt-get not available: install $(FIRMWARE_PKGS) by hand" >&2; exit 1; }; \
+	  $(SUDO) apt-get update && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y $(FIRMWARE_PKGS); \
+	fi
+
+firmware: firmware-toolchain
+	$(MAKE) -s -C $(FIRMWARE_DIR) -j2
+	@avr-size -A $(FIRMWARE_ELF) | awk '/^\.text|^\.data/{flash+=$$2} /^\.data|^\.bss|^\.noinit/{ram+=$$2} \
+	  END {printf "firmware: flash %d / 253952 B, RAM %d / 8192 B\n", flash, ram; \
+	       if (flash > 253952 || ram > 8192) {print "firmware: does not fit the ATmega2560" > "/dev/stderr"; exit 1}}'

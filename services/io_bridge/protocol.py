@@ -75,26 +75,27 @@ def crc16(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
 def cobs_encode(data: bytes | bytearray) -> bytes:
     """Consistent Overhead Byte Stuffing (Cheshire & Baker 1999); the output holds no 0x00 byte.
 
-    Same algorithm, byte for byte, as ``hpr_cobs_encode`` in firmware/hpr_proto.c.
+    Minimal form (a 254-byte run that ends the data gets no empty trailing block), byte for byte the
+    same as ``hpr_cobs_encode`` in firmware/hpr_proto.c.
     """
     out = bytearray(b"\x00")
     code_idx = 0
     code = 1
-    for b in data:
-        if b == 0:
-            out[code_idx] = code
-            code_idx = len(out)
-            out.append(0)
-            code = 1
-        else:
+    last = len(data) - 1
+    for i, b in enumerate(data):
+        if b:
             out.append(b)
             code += 1
-            if code == 0xFF:
-                out[code_idx] = code
+        if not b or code == 0xFF:
+            out[code_idx] = code
+            code = 1
+            if not b or i < last:
                 code_idx = len(out)
                 out.append(0)
-                code = 1
-    out[code_idx] = code
+            else:
+                code_idx = -1
+    if code_idx >= 0:
+        out[code_idx] = code
     return bytes(out)
 
 
@@ -290,13 +291,20 @@ class ReaderStats:
     bytes_in: int = 0
 
 
+# Encoded lengths a valid frame can have (COBS adds exactly one byte below 254 bytes).
+_ENCODED_LENGTHS = frozenset(n + 4 + 1 for n in PAYLOAD_SIZE.values())
+_MAX_ENCODED = MAX_FRAME + 2
+
+
 @dataclass
 class FrameReader:
     """Streaming splitter/decoder: ``feed(data)`` → list of (seq, message) for every intact frame.
 
-    A 0x00 byte always ends a frame, so after any garbage the very next delimiter resynchronises
-    the stream; corrupt frames are counted in ``stats.rejected``. Bytes before the first delimiter
-    after a (re)open are a partial frame and are counted as rejected when that delimiter arrives.
+    A 0x00 byte ends every frame, so the next delimiter always resynchronises. When the bytes
+    before a delimiter fail to decode (garbage glued in front of a frame, e.g. after a reopen or
+    line noise), the reader also tries the suffixes that have a valid frame length, so the intact
+    frame at the end is still recovered; the garbage is counted in ``stats.rejected`` (or
+    ``stats.oversize`` when it ran longer than any frame — only the last frame's worth is kept).
     """
 
     accept: frozenset[int] | None = None   # frame types this side accepts (None: all)
@@ -304,48 +312,66 @@ class FrameReader:
     _buf: bytearray = field(default_factory=bytearray)
     _overflow: bool = False
 
+    def _try(self, chunk: bytes) -> tuple[int, Payload] | None:
+        try:
+            seq, msg = decode_frame(chunk)
+        except FrameError:
+            return None
+        if self.accept is not None and TYPE_OF[type(msg)] not in self.accept:
+            return None
+        return seq, msg
+
+    def _frame(self, chunk: bytes, overflowed: bool) -> tuple[int, Payload] | None:
+        if not overflowed:
+            got = self._try(chunk)
+            if got is not None:
+                self.stats.frames += 1
+                return got
+        n = len(chunk)
+        for j in range(1, n):
+            if n - j in _ENCODED_LENGTHS:
+                got = self._try(chunk[j:])
+                if got is not None:
+                    break
+        else:
+            got = None
+        if overflowed:
+            self.stats.oversize += 1
+        else:
+            self.stats.rejected += 1
+        if got is not None:
+            self.stats.frames += 1
+        return got
+
     def feed(self, data: bytes | bytearray | memoryview) -> list[tuple[int, Payload]]:
         self.stats.bytes_in += len(data)
         out: list[tuple[int, Payload]] = []
-        start = 0
         data = bytes(data)
+        start = 0
         while True:
             z = data.find(0, start)
             if z < 0:
-                chunk = data[start:]
-                if not self._overflow:
-                    self._buf += chunk
-                    if len(self._buf) > MAX_FRAME + 2:   # COBS adds at most 1 byte per 254 + 1
-                        self._overflow = True
-                        self._buf.clear()
+                self._buf += data[start:]
+                if len(self._buf) > _MAX_ENCODED:
+                    self._overflow = True
+                    del self._buf[:-_MAX_ENCODED]
                 break
-            chunk = data[start:z]
-            start = z + 1
-            if self._overflow:
-                self._overflow = False
-                self.stats.oversize += 1
-                self._buf.clear()
-                continue
             if self._buf:
-                self._buf += chunk
-                frame = bytes(self._buf)
+                self._buf += data[start:z]
+                chunk = bytes(self._buf)
                 self._buf.clear()
             else:
-                frame = chunk
-            if not frame:
+                chunk = data[start:z]
+            start = z + 1
+            overflowed = self._overflow or len(chunk) > _MAX_ENCODED
+            self._overflow = False
+            if overflowed:
+                chunk = chunk[-_MAX_ENCODED:]
+            if not chunk:
                 continue  # back-to-back delimiters (a sender flushing the line): not an error
-            if len(frame) > MAX_FRAME + 2:
-                self.stats.oversize += 1
-                continue
-            try:
-                seq, msg = decode_frame(frame)
-                if self.accept is not None and TYPE_OF[type(msg)] not in self.accept:
-                    raise FrameError(f"frame type 0x{TYPE_OF[type(msg)]:02x} not accepted on this side")
-            except FrameError:
-                self.stats.rejected += 1
-                continue
-            self.stats.frames += 1
-            out.append((seq, msg))
+            got = self._frame(chunk, overflowed)
+            if got is not None:
+                out.append(got)
         return out
 
     def reset(self) -> None:
