@@ -168,8 +168,8 @@ class Position:
     @staticmethod
     def from_wire(fmt: str, x: int, y: int, z: int) -> Position:
         if fmt == FMT_LLA:
-            return Position(fmt, x * 1e-7, y * 1e-7, z * 0.01)
-        return Position(fmt, x * 0.01, y * 0.01, z * 0.01)
+            return Position(fmt, x / 1e7, y / 1e7, z / 100)
+        return Position(fmt, x / 100, y / 100, z / 100)
 
     def to_wire(self) -> tuple[int, int, int]:
         if self.fmt == FMT_LLA:

@@ -105,7 +105,7 @@ class Encoders(StrictModel):
     counts_per_rev: int = Field(default=4096, gt=0, description="1024 P/R × 4 (thesis Table 1, models.md)")
     gear_ratio: float = Field(default=1.0, gt=0.0, description="encoder revolutions per wheel revolution")
     invert_left: bool = Field(default=False, description="left encoder counts down when the wheel drives forward")
-    invert_right: bool = Field(default=True, description="right side is mirrored on the chassis")
+    invert_right: bool = Field(default=False, description="right encoder counts down when the wheel drives forward")
 
 
 class Calibration(StrictModel):
