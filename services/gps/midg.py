@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 SYNC0 = 0x81
 SYNC1 = 0xA1
+SYNC_PAIR = bytes((SYNC0, SYNC1))
 HEADER_LEN = 4          # sync0, sync1, id, count
 OVERHEAD = 6            # header + 2 checksum bytes ("Total length N + 6")
 
@@ -93,8 +94,11 @@ class MidgReader:
     """Streaming mBin parser. ``feed(data)`` returns the frames completed by ``data``.
 
     Resynchronisation: a frame start is ``0x81 0xA1``; on a checksum failure the reader drops only
-    the first sync byte and rescans, so a corrupted or truncated frame never hides the intact frame
-    that follows it. The buffer never holds more than one maximal frame (261 bytes).
+    the first sync byte and rescans, so a corrupted frame never hides the intact frame that follows
+    it. A header whose COUNT does not match its (known) ID is rejected at once; a pending frame is
+    abandoned as soon as a complete, checksum-valid frame of a known ID starts inside it (a
+    truncated frame or a fake header never stalls the stream). The buffer never holds more than
+    one maximal frame (261 bytes) plus what arrived in the last read.
     """
 
     stats: ReaderStats = field(default_factory=ReaderStats)
@@ -123,10 +127,24 @@ class MidgReader:
                 continue
             if n - i < HEADER_LEN:
                 break
-            count = buf[i + 3]
+            msg_id, count = buf[i + 2], buf[i + 3]
+            want = PAYLOAD_LEN.get(msg_id)
+            if want is not None and count != want:   # a known ID with the wrong COUNT: not a frame
+                self.stats.rejected += 1
+                self.stats.bytes_skipped += 1
+                i += 1
+                continue
             end = i + OVERHEAD + count
             if end > n:
-                break  # wait for the rest
+                k = self._complete_frame_inside(buf, i, n)
+                if k < 0:
+                    break  # wait for the rest
+                # A complete, valid frame starts inside the pending one: the pending header was a
+                # truncated frame (or garbage), so drop it now instead of stalling the stream.
+                self.stats.rejected += 1
+                self.stats.bytes_skipped += k - i
+                i = k
+                continue
             ck0, ck1 = fletcher(memoryview(buf)[i + 2:end - 2])
             if ck0 == buf[end - 2] and ck1 == buf[end - 1]:
                 out.append(Frame(buf[i + 2], bytes(buf[i + 4:end - 2])))
@@ -138,6 +156,20 @@ class MidgReader:
                 i += 1  # rescan from the byte after the failed 0x81
         del buf[:i]
         return out
+
+    @staticmethod
+    def _complete_frame_inside(buf: bytearray, i: int, n: int) -> int:
+        """Start of a complete frame of a known ID and length with a good checksum after ``i``, or −1."""
+        k = buf.find(SYNC_PAIR, i + 1)
+        while 0 <= k and k + HEADER_LEN <= n:
+            want = PAYLOAD_LEN.get(buf[k + 2])
+            end = k + OVERHEAD + buf[k + 3]
+            if want is not None and buf[k + 3] == want and end <= n:
+                ck0, ck1 = fletcher(memoryview(buf)[k + 2:end - 2])
+                if ck0 == buf[end - 2] and ck1 == buf[end - 1]:
+                    return k
+            k = buf.find(SYNC_PAIR, k + 1)
+        return -1
 
 
 # --- payloads --------------------------------------------------------------------------------
