@@ -101,12 +101,28 @@ def test_adc_readings_follow_the_sensor_transfer_functions():
     plant = Plant(PlantConfig(sources="battery+sc"))
     for _ in range(200):
         out = plant.step(10.0, 10.0)
-    lsb_v = 5.0 / 1024 * 8.0  # 8:1 divider
-    lsb_i = 5.0 / 1024 / 0.0625  # LEM 0.625 V at I_PN = 10 A
+    lsb_v = 5.0 / 1024 * 6.6  # 56 kΩ / 10 kΩ divider (io_bridge calibration)
+    lsb_i = 5.0 / 1024 / (0.625 / 20)  # LEM 0.625 V at I_PN = 20 A
     assert abs(out.sensed_bus_v - out.bus_v) < 2 * lsb_v
     assert abs(out.sensed_v[0] - out.pack_v[0]) < 2 * lsb_v
     assert abs(out.sensed_i[0] - out.pack_i[0]) < 2 * lsb_i
     assert abs(out.sensed_motor_a[0] - abs(out.motor_left_a)) < 2 * 5.0 / 1024 / 0.0745
+    assert abs(out.sensed_load_a - out.load_a) < 2 * lsb_i
+
+
+def test_adc_agrees_with_the_io_bridge_calibration():
+    # the io_bridge's own inverse (counts → physical) applied to the sim's counts gives the sim's reading
+    from services.io_bridge.calibration import Calibration, adc_from_physical, physical_from_adc
+    from services.sim.sensors import ADC_CHANNELS, Adc, NoiseBank, SensorParams
+
+    cal = Calibration()
+    adc = Adc(SensorParams(current_noise_v=0.0, voltage_noise_v=0.0), NoiseBank(1), cal)
+    values = (24.3, 22.1, 23.9, 28.7, 3.2, 0.0, -4.1, 1.7, 24.0, 6.5, 2.2, 3.3)
+    sensed = adc.read(values)
+    counts = adc_from_physical(cal, dict(zip(ADC_CHANNELS, values, strict=True)))
+    theirs = physical_from_adc(cal, counts)
+    for name, mine in zip(ADC_CHANNELS, sensed, strict=True):
+        assert mine == pytest.approx(theirs[name], abs=1e-9), name
 
 
 def test_gps_rate_noise_and_lla_against_pymap3d():
@@ -157,7 +173,7 @@ def test_faults_act_at_their_start_and_end():
         "gps_outage:start=1,duration=1", "stuck_relay:start=0.5,relay=supercap,state=closed",
         "encoder_failure:start=2,duration=0.5,wheel=right", "motor_driver:start=3,wheel=left",
         "fc_h2_out:start=3.5", "pack_resistance:start=0.2,duration=1,pack=battery1,factor=2",
-        "sensor_bias:start=0,channel=bus_v,value=0.5", "pack_fade:start=0.1,pack=battery2,factor=0.5",
+        "sensor_bias:start=0,channel=bus_v,value=0.2", "pack_fade:start=0.1,pack=battery2,factor=0.5",
     )]
     plant = Plant(PlantConfig(sources="battery+sc+fc"), faults=faults)
     cap2 = plant.packs[1].capacity_as
@@ -174,7 +190,7 @@ def test_faults_act_at_their_start_and_end():
         if k == 50:
             assert plant.packs[0].internal_resistance() == pytest.approx(2 * r1, rel=0.05)
             assert plant.packs[1].capacity_as == pytest.approx(0.5 * cap2)
-            assert out.sensed_bus_v - out.bus_v == pytest.approx(0.5 * 8.0, abs=0.2)  # 0.5 V at the pin × 8
+            assert out.sensed_bus_v - out.bus_v == pytest.approx(0.2 * 6.6, abs=0.1)  # 0.2 V at the pin × 6.6
         if k == 70:
             assert out.relays[2] and out.faults & FAULT_BIT_STUCK["supercap"]
         if 205 <= k < 250:

@@ -52,7 +52,7 @@ class MessageFactory:
         st = self.stamp(out)
         lat0, lon0, alt0 = self.origin
         fix = GpsFix(stamp=st, seq=0, lat_deg=g.lat_deg, lon_deg=g.lon_deg, alt_m=g.alt_m, fix_type=g.fix_type,
-                     satellites=g.satellites, pdop=g.pdop, valid=g.valid, source="GPS_PV",
+                     satellites=g.satellites, pdop=g.pdop, valid=g.valid, source="NAV_PV",
                      gps_time_ms=g.gps_time_ms, accuracy_m=g.accuracy_m)
         enu = EnuPosition(stamp=st, seq=0, e_m=g.e_m, n_m=g.n_m, u_m=g.u_m, valid=g.valid,
                           origin_lat_deg=lat0, origin_lon_deg=lon0, origin_alt_m=alt0)
@@ -62,7 +62,7 @@ class MessageFactory:
     def power(self, out: PlantOutputs) -> PowerSample:
         v, i = out.sensed_v, out.sensed_i
         return PowerSample(
-            stamp=self.stamp(out), seq=0, bus_v=_clip(out.sensed_bus_v), load_a=_clip(i[0] + i[1] + i[2] + i[3], 499.0),
+            stamp=self.stamp(out), seq=0, bus_v=_clip(out.sensed_bus_v), load_a=_clip(out.sensed_load_a, 499.0),
             battery1=SourceReading(voltage=_clip(v[0]), current=_clip(i[0], 499.0)),
             battery2=SourceReading(voltage=_clip(v[1]), current=_clip(i[1], 499.0)),
             supercap=SourceReading(voltage=_clip(v[2]), current=_clip(i[2], 499.0)),

@@ -135,6 +135,7 @@ class PlantOutputs:
     left_rad_s: float
     right_rad_s: float
     sensed_bus_v: float
+    sensed_load_a: float
     sensed_v: tuple[float, float, float, float]  # battery1, battery2, supercap, fuel_cell
     sensed_i: tuple[float, float, float, float]
     sensed_motor_a: tuple[float, float]
@@ -171,7 +172,8 @@ class Plant:
     """The simulated robot. ``step(left_v, right_v)`` advances Δ and returns :class:`PlantOutputs`."""
 
     def __init__(self, config: PlantConfig | None = None, faults: list[Fault] | tuple[Fault, ...] = (),
-                 pack_params: PackParams | None = None) -> None:
+                 pack_params: PackParams | None = None, calibration=None) -> None:
+        """``calibration``: the io_bridge Calibration whose sensor models the ADC uses (default: its defaults)."""
         self.cfg = cfg = config or PlantConfig()
         self.dt = dt = cfg.dt_s
         self.k = 0
@@ -186,7 +188,7 @@ class Plant:
         self._sc_r = self.supercap.r_eff(dt)
         self.fuel_cell = FuelCell(cfg.fuel_cell, dt)
         self.noise = NoiseBank(cfg.seed)
-        self.adc = Adc(cfg.sensors, self.noise)
+        self.adc = Adc(cfg.sensors, self.noise, calibration)
         self.encoders = [Encoder(), Encoder()]
         self.frame = EnuFrame(cfg.origin_lat_deg, cfg.origin_lon_deg, cfg.origin_alt_m)
         self.ledger = EnergyLedger()
@@ -451,14 +453,15 @@ class Plant:
         powered = v > 0.0
         if powered:
             r = self.adc.read((volts[0], volts[1], volts[2], volts[3], amps[0], amps[1], amps[2], amps[3], v,
-                               abs(ml.mean_current), abs(mr.mean_current)))
+                               load, abs(ml.mean_current), abs(mr.mean_current)))
             sv = (r[0], r[1], r[2], r[3])
             si = (r[4], r[5], r[6], r[7])
             sbus = r[8]
-            sm = (r[9], r[10])
+            sload = r[9]
+            sm = (r[10], r[11])
         else:
             sv = si = (0.0, 0.0, 0.0, 0.0)
-            sbus = 0.0
+            sbus = sload = 0.0
             sm = (0.0, 0.0)
         body = self.body
         sig_yaw = self._sensor_sigma[2] + self.yaw_sigma_extra
@@ -475,7 +478,7 @@ class Plant:
             clamp_a=clamp, relays=(self.relays[0], self.relays[1], self.relays[2], self.relays[3]),
             faults=self.fault_bits, brownout=self.brownout,
             left_counts=cl, right_counts=cr, left_rad_s=cl * k_enc, right_rad_s=cr * k_enc,
-            sensed_bus_v=sbus, sensed_v=sv, sensed_i=si, sensed_motor_a=sm,
+            sensed_bus_v=sbus, sensed_load_a=sload, sensed_v=sv, sensed_i=si, sensed_motor_a=sm,
             yaw_rad=yaw, yaw_valid=not self.yaw_dropout and powered, gps=gps,
         )
 

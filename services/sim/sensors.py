@@ -5,10 +5,11 @@ true plant state, with the same quantisation the hardware has (models.md "Sensor
 
 - Encoders: 1024 P/R incremental, ×4 decoding → 4096 counts/rev (Table 1), counts per 10 ms;
   the speed is counts·2π/4096/Δ (0.153 rad/s per count at Δ = 0.01 s).
-- Current (sources): LEM LA-25 NP / HXS 20-NP, Vout = 2.5 V + 0.625 V·I/I_PN (I_PN = 10 A wiring:
-  ±40 A over 0…5 V), ±12.5 mV offset; Arduino Mega 10-bit ADC, 5 V reference.
-- Current (motors): the MegaMoto current-sense output, 0.0745 V/A (Table 3), magnitude only.
-- Voltage: resistive divider 8:1 into the ADC (0…40 V full scale: covers the 32 V fuel cell).
+- ADC channels: exactly the io_bridge's calibration (services/io_bridge/calibration.py, the
+  [io_bridge.calibration] section): LEM LA-25 NP / HXS 20-NP Vout = 2.5 V + 0.625 V·I/I_PN
+  (I_PN 20 A wiring), MegaMoto sense 0.0745 V/A (|I| only, Table 3), 56 k/10 k dividers (33 V full
+  scale), Arduino Mega 10-bit ADC at 5 V rounding to the nearest count — so the io/power values
+  the sim publishes are the ones io_bridge would compute from the same physical quantities.
 - GPS: MIDG II LLA (up to 50 Hz, 10 Hz default), white position noise σ (configurable), fix type
   3 (3D) with satellites and PDOP, invalid with fix type 0 during an outage; yaw (NAV_SENSOR) with
   white noise.
@@ -32,12 +33,11 @@ ADC_VREF = 5.0
 
 
 class SensorParams(StrictModel):
-    current_ipn_a: float = Field(default=10.0, gt=0.0, description="LEM I_PN wiring (models.md: 5, 10 or 20 A)")
-    current_gain_v: float = Field(default=0.625, gt=0.0, description="LEM: 0.625 V at I_PN (models.md)")
-    current_offset_v: float = Field(default=0.0, description="sensor offset, within ±0.0125 V (models.md)")
+    """Noise and the sensors' true offset; the transfer functions are the io_bridge calibration's."""
+
+    current_offset_v: float = Field(default=0.0, ge=-0.0125, le=0.0125,
+                                    description="true sensor offset at the pin, within ±12.5 mV (models.md)")
     current_noise_v: float = Field(default=0.003, ge=0.0, description="σ at the ADC input (≈ 0.6 LSB)")
-    motor_sense_v_per_a: float = Field(default=0.0745, gt=0.0, description="MegaMoto, Table 3")
-    divider_ratio: float = Field(default=8.0, gt=1.0, description="voltage divider: 40 V → 5 V")
     voltage_noise_v: float = Field(default=0.003, ge=0.0, description="σ at the ADC input")
     gps_rate_hz: float = Field(default=10.0, gt=0.0, le=50.0, description="MIDG II up to 50 Hz")
     gps_sigma_m: float = Field(default=0.3, ge=0.0, description="horizontal σ per axis")
@@ -76,10 +76,10 @@ class NoiseBank:
         return self._buf[k]
 
 
-def adc_quantise(volts: float) -> int:
-    """10-bit ADC at 5 V reference: counts 0…1023."""
-    c = int(volts * (ADC_COUNTS / ADC_VREF))
-    return 0 if c < 0 else ADC_COUNTS - 1 if c >= ADC_COUNTS else c
+def adc_quantise(volts: float, vref: float = ADC_VREF) -> int:
+    """10-bit ADC: nearest count of V·1024/V_ref, 0…1023 (as io_bridge.calibration.volts_to_adc)."""
+    c = int(volts * (ADC_COUNTS / vref) + 0.5) if volts > 0.0 else 0
+    return ADC_COUNTS - 1 if c >= ADC_COUNTS else c
 
 
 class Encoder:
@@ -118,72 +118,74 @@ CHANNELS = (
 )
 
 
-# Channels read every step, in this order, by Adc.read (sensors.CHANNELS names).
+# Channels read every step, in this order, by Adc.read (names of sensors.CHANNELS and of the io_bridge
+# calibration's channels).
 ADC_CHANNELS = (
     "battery1_v", "battery2_v", "supercap_v", "fuel_cell_v",
     "battery1_i", "battery2_i", "supercap_i", "fuel_cell_i",
-    "bus_v", "motor_left_i", "motor_right_i",
+    "bus_v", "load_i", "motor_left_i", "motor_right_i",
 )
 
 
 class Adc:
-    """Converts true volts/amps to what the Arduino sketch reports (quantised, noisy, faulted).
+    """Converts true volts/amps to what io_bridge reports (quantised, noisy, faulted).
 
-    Pin voltage per channel: voltage sensors V/ratio; current sensors 2.5 V + 0.625 V·I/I_PN (+ offset);
-    MegaMoto sense 0.0745 V/A·|I|. Then noise (σ at the pin), per-channel fault bias/σ/dropout, the
-    10-bit quantiser, and the io_bridge's nominal inverse transfer function (centre of the LSB).
+    Pin voltage per channel from the io_bridge calibration's sensor model (linear: offset + gain·x;
+    MegaMoto channels are given |I|), plus noise (σ at the pin), per-channel fault bias/σ/dropout,
+    the 10-bit quantiser, and the calibration's nominal inverse (what io_bridge computes).
     """
 
-    def __init__(self, params: SensorParams, noise: NoiseBank) -> None:
+    def __init__(self, params: SensorParams, noise: NoiseBank, calibration=None) -> None:
+        from services.io_bridge.calibration import Calibration, Divider, HallCurrent
+
+        cal = calibration or Calibration()
         self.p = params
         self.noise = noise
+        self.calibration = cal
+        self.vref = cal.adc_vref
         self.faults: dict[str, ChannelFaults] = {name: ChannelFaults() for name in CHANNELS}
-        i_gain = params.current_gain_v / params.current_ipn_a  # V per A at the pin
-        v_gain = 1.0 / params.divider_ratio
-        m_gain = params.motor_sense_v_per_a
-        lsb = ADC_VREF / ADC_COUNTS
-        spec = {  # (pin gain, pin offset actual, pin offset nominal, σ, half-LSB)
-            "v": (v_gain, 0.0, 0.0, params.voltage_noise_v, 0.5),
-            "i": (i_gain, 2.5 + params.current_offset_v, 2.5, params.current_noise_v, 0.5),
-            "m": (m_gain, 0.0, 0.0, params.current_noise_v, 0.0),
-        }
+        self.faults.setdefault("load_i", ChannelFaults())
         self._chan = []
         for name in ADC_CHANNELS:
-            kind = "m" if name.startswith("motor") else name[-1]
-            gain, off, off_nom, sigma, half = spec[kind]
-            # back conversion x = (c + half)·lsb/gain − off_nom/gain
-            self._chan.append((gain, off, sigma, self.faults[name], lsb / gain, half, off_nom / gain))
+            ch = getattr(cal.channels, name)
+            if isinstance(ch, Divider):
+                gain, off_nom, sigma = ch.to_volts(1.0), 0.0, params.voltage_noise_v
+                off = 0.0
+            elif isinstance(ch, HallCurrent):
+                off_nom = ch.to_volts(0.0)
+                gain, sigma = ch.to_volts(1.0) - off_nom, params.current_noise_v
+                off = off_nom + params.current_offset_v
+            else:  # MegaMoto sense (magnitude)
+                gain, off_nom, off, sigma = ch.to_volts(1.0), 0.0, 0.0, params.current_noise_v
+            back = self.vref / ADC_COUNTS / gain  # x = c·V_ref/1024/gain − off_nom/gain
+            self._chan.append((gain, off, sigma, self.faults[name], back, off_nom / gain))
         self._chan_faults = [c[3] for c in self._chan]
-        self._fast = [(off, gain, sigma, back, half * back - back_off)
-                      for gain, off, sigma, _f, back, half, back_off in self._chan]
-        assert ADC_COUNTS / ADC_VREF == 204.8
+        self._fast = [(off, gain, sigma, back, -back_off) for gain, off, sigma, _f, back, back_off in self._chan]
+        self._scale = ADC_COUNTS / self.vref
 
     def read(self, values: list[float] | tuple[float, ...]) -> list[float]:
         """Sensed engineering values for the true ``values`` in ADC_CHANNELS order (motor currents ≥ 0)."""
         normals = self.noise.take(len(ADC_CHANNELS))
-        if not any(f.dropout or f.bias or f.sigma for f in self._chan_faults):
-            # fast path (no channel fault): pin = off + gain·x + σ·z; reading = (c + half)·back − back_off
-            out = []
-            for (off, gain, sigma, scale_back, shift), x, z in zip(self._fast, values, normals, strict=True):
-                c = int((off + gain * x + sigma * z) * 204.8)  # 1024 counts / 5 V
-                out.append((0 if c < 0 else 1023 if c > 1023 else c) * scale_back + shift)
-            return out
+        scale = self._scale
         out = []
-        scale = ADC_COUNTS / ADC_VREF
-        top = ADC_COUNTS - 1
-        for (gain, off, sigma, cf, back, half, back_off), x, z in zip(self._chan, values, normals, strict=True):
-            if cf.dropout:
-                c = 0
-            else:
-                c = int((off + gain * x + cf.bias + (sigma + cf.sigma) * z) * scale)
-                c = 0 if c < 0 else top if c > top else c
-            out.append((c + half) * back - back_off)
+        if not any(f.dropout or f.bias or f.sigma for f in self._chan_faults):
+            # fast path (no channel fault): pin = off + gain·x + σ·z; reading = c·back + shift
+            for (off, gain, sigma, back, shift), x, z in zip(self._fast, values, normals, strict=True):
+                pin = (off + gain * x + sigma * z) * scale + 0.5
+                c = int(pin) if pin > 0.0 else 0
+                out.append((1023 if c > 1023 else c) * back + shift)
+            return out
+        for counts, (_g, _o, _s, _f, back, back_off) in zip(self._counts(values, normals), self._chan, strict=True):
+            out.append(counts * back - back_off)
         return out
 
-    def read_counts(self, values: list[float] | tuple[float, ...]) -> list[int]:
-        """Raw 10-bit counts for ``values`` in ADC_CHANNELS order (for the emulated Arduino)."""
-        normals = self.noise.take(len(ADC_CHANNELS))
+    def _counts(self, values, normals) -> list[int]:
         out = []
-        for (gain, off, sigma, cf, _b, _h, _o), x, z in zip(self._chan, values, normals, strict=True):
-            out.append(0 if cf.dropout else adc_quantise(off + gain * x + cf.bias + (sigma + cf.sigma) * z))
+        for (gain, off, sigma, cf, _b, _o), x, z in zip(self._chan, values, normals, strict=True):
+            out.append(0 if cf.dropout else adc_quantise(off + gain * x + cf.bias + (sigma + cf.sigma) * z, self.vref))
         return out
+
+    def read_counts(self, values: list[float] | tuple[float, ...]) -> dict[str, int]:
+        """Raw 10-bit counts per channel name for ``values`` in ADC_CHANNELS order (emulated Arduino)."""
+        counts = self._counts(values, self.noise.take(len(ADC_CHANNELS)))
+        return dict(zip(ADC_CHANNELS, counts, strict=True))
