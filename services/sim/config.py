@@ -26,6 +26,8 @@ class SimConfig(StrictModel):
     faults: list[str] = Field(default_factory=list, description="fault specs, see services/sim/faults.py")
     devices: Literal["bus", "emulated"] = Field(
         default="bus", description="bus: publish io/* and gps/*; emulated: drive the serial-device emulators")
+    arduino_link: str = Field(default="/tmp/hpr-arduino", description="emulated Arduino pty symlink")
+    midg_link: str = Field(default="/tmp/hpr-midg", description="emulated MIDG II pty symlink")
     plant: PlantConfig = PlantConfig()
 
     @field_validator("speed")

@@ -14,8 +14,10 @@ Lockstep (``speed = "max"``): after publishing step k the sim waits at most ``an
 of wall time for the MotorCommand answering step k, applies it for step k → k+1, or holds the last
 command and counts a miss. Real time (``speed`` = factor): steps are paced at Δ/factor of wall time
 and the latest command is used. Every message is stamped with simulated time.
-With ``devices = "emulated"`` nothing is published on io/* or gps/*: the plant feeds the serial
-emulators of services/sim/emulated_devices.py instead (see ``services/sim/devices_bridge.py``).
+With ``devices = "emulated"`` only sim/clock is published and motion/cmd, power/relay_cmd are not
+read: the plant feeds the serial emulators of services/sim/emulated_devices.py (an Arduino and a
+MIDG II on pseudo-terminals, see services/sim/devices_bridge.py) and takes the motor and relay
+commands the emulated Arduino receives; io_bridge and gps run against the ptys unchanged.
 """
 
 from __future__ import annotations
@@ -31,13 +33,23 @@ from services.sim.faults import parse_fault
 from services.sim.plant import Plant
 
 
+def io_bridge_calibration(ctx: ServiceContext):
+    """The [io_bridge.calibration] of the robot file: the sim's ADC uses the same sensor models."""
+    from common.config import validate_section
+    from services.io_bridge.calibration import Calibration
+
+    raw = ctx.robot_config.raw_section("io_bridge").get("calibration", {})
+    return validate_section(raw, Calibration, ctx.robot_config.source, "io_bridge.calibration")
+
+
 class SimLoop:
     """Steps the plant and moves data between it and the bus (one instance per service run)."""
 
     def __init__(self, ctx: ServiceContext, cfg: SimConfig) -> None:
         self.ctx = ctx
         self.cfg = cfg
-        self.plant = Plant(cfg.plant, faults=[parse_fault(s) for s in cfg.faults])
+        self.calibration = io_bridge_calibration(ctx)
+        self.plant = Plant(cfg.plant, faults=[parse_fault(s) for s in cfg.faults], calibration=self.calibration)
         pc = cfg.plant
         self.factory = MessageFactory(pc.dt_s, (pc.origin_lat_deg, pc.origin_lon_deg, pc.origin_alt_m), cfg.lockstep)
         self.commands = CommandLatch()
@@ -51,17 +63,17 @@ class SimLoop:
     # --- wiring ----------------------------------------------------------------------------------
     def wire(self) -> None:
         ctx = self.ctx
-        ctx.subscribe(keys.MOTOR_CMD, lambda msg, _k: self.commands.put(msg), inline=True)
-        ctx.subscribe(keys.RELAY_CMD, lambda msg, _k: self.relay_cmds.put(msg), inline=True)
         if self.cfg.devices == "emulated":
             from services.sim.devices_bridge import DevicesBridge
 
-            self.devices = DevicesBridge(self.plant, self.cfg)
+            self.devices = DevicesBridge(self.plant, self.cfg, self.calibration)
             ctx.on_close(self.devices.close)
             ctx.message = f"arduino {self.devices.arduino_path}, midg {self.devices.midg_path}"
             ctx.log.info("emulated devices: Arduino on %s, MIDG II on %s",
                          self.devices.arduino_path, self.devices.midg_path)
         else:
+            ctx.subscribe(keys.MOTOR_CMD, lambda msg, _k: self.commands.put(msg), inline=True)
+            ctx.subscribe(keys.RELAY_CMD, lambda msg, _k: self.relay_cmds.put(msg), inline=True)
             self.pub_clock = ctx.publisher(keys.SIM_CLOCK)
             self.pub_fix = ctx.publisher(keys.GPS_FIX)
             self.pub_enu = ctx.publisher(keys.GPS_ENU)
@@ -75,7 +87,7 @@ class SimLoop:
 
     def start(self) -> None:
         cfg, ctx = self.cfg, self.ctx
-        if cfg.lockstep and cfg.wait_for_motion and self.devices is None:
+        if cfg.lockstep and cfg.wait_for_motion:
             ctx.state = "starting"
             ctx.message = "waiting for motion"
             if not wait_for_liveliness(ctx.session, keys.health_token(ctx.robot, "motion"), cfg.motion_timeout_s):
@@ -108,9 +120,14 @@ class SimLoop:
     def _step(self) -> int:
         """One plant step with the latest command; publishes it; returns the wheel message seq."""
         if self.devices is not None:
-            self.devices.poll_commands(self.commands, self.relay_cmds)
-        self._apply_relay_command()
-        left_v, right_v = self.commands.volts()
+            relays = self.devices.take_relays()
+            if relays is not None:
+                self.plant.set_relays(*relays)
+                self.ctx.counters["relay_cmds"] += 1
+            left_v, right_v = self.devices.volts()
+        else:
+            self._apply_relay_command()
+            left_v, right_v = self.commands.volts()
         out = self.plant.step(left_v, right_v)
         ctx = self.ctx
         ctx.counters["steps"] += 1
@@ -143,16 +160,28 @@ class SimLoop:
         if self.ctx.stopping:
             return
         k = self.plant.k + 1
-        seq = self._step()
-        if self.devices is None and not self.commands.wait_for(k, seq, self.cfg.answer_timeout_s):
-            self.ctx.counters["misses"] += 1
+        if self.devices is not None:
+            before = self.devices.motor_frames()
+            self._step()
+            if not self.devices.wait_motor(before, self.cfg.answer_timeout_s):
+                self.ctx.counters["misses"] += 1
+        else:
+            seq = self._step()
+            if not self.commands.wait_for(k, seq, self.cfg.answer_timeout_s):
+                self.ctx.counters["misses"] += 1
         self.ctx.call_soon(self.tick_lockstep)
 
     def tick_realtime(self) -> None:
         if self.ctx.stopping:
             return
         k_prev = self.plant.k
-        if k_prev > 0 and self.devices is None and not self.commands.answered(k_prev, self._last_wheel_seq):
+        if self.devices is not None:
+            if k_prev > 0 and self.devices.motor_frames() == self._last_wheel_seq:
+                self.ctx.counters["misses"] += 1
+            self._last_wheel_seq = self.devices.motor_frames()
+            self._step()
+            return
+        if k_prev > 0 and not self.commands.answered(k_prev, self._last_wheel_seq):
             self.ctx.counters["misses"] += 1
         self._last_wheel_seq = self._step()
 
