@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import threading
+import time
 from collections import defaultdict
 
 import zenoh
@@ -151,3 +152,41 @@ def test_realtime_relays_and_malformed_commands(rendezvous, session):
         relay_pub.undeclare()
         raw_cmd.undeclare()
     assert elapsed < 10
+
+
+def test_emulated_devices_drive_io_bridge_and_gps(rendezvous, session, tmp_path):
+    """--devices emulated: io_bridge and gps run unchanged on the ptys; commands reach the plant."""
+    ard, mdg = tmp_path / "arduino", tmp_path / "midg"
+    got: dict[str, list[dict]] = defaultdict(list)
+
+    def on(sample: zenoh.Sample) -> None:
+        got[str(sample.key_expr).split("/", 2)[-1]].append(json.loads(sample.payload.to_bytes()))
+
+    sub = session.declare_subscriber(keys.everything(ROBOT), on)
+    pub = bus.Publisher(session, keys.MOTOR_CMD.key(ROBOT), MotorCommand, lambda: 1)
+    sim = spawn(sim_args(rendezvous, "--speed", "1.0", "--devices", "emulated", "--duration", "20",
+                         "--set", f'sim.arduino_link="{ard}"', "--set", f'sim.midg_link="{mdg}"'))
+    procs = [sim]
+    try:
+        assert wait_until(lambda: ard.exists() and mdg.exists(), timeout=20), "emulator ptys not created"
+        common = ["--rendezvous", rendezvous, "--robot", ROBOT]
+        procs.append(spawn(["-m", "common.cli", "run", "io_bridge", *common, "--set", f'io_bridge.port="{ard}"',
+                            "--set", "io_bridge.reset_wait_s=0"]))
+        procs.append(spawn(["-m", "common.cli", "run", "gps", *common, "--set", f'gps.port="{mdg}"']))
+        assert wait_until(lambda: len(got["io/wheels"]) > 10 and len(got["gps/fix"]) > 2, timeout=20)
+        # drive: io_bridge turns volts into MegaMoto duty, the emulated Arduino hands it to the plant
+        for _ in range(150):
+            pub.put(MotorCommand(stamp=0, seq=0, left_v=12.0, right_v=12.0))
+            time.sleep(0.01)
+        w = got["io/wheels"][-1]
+        assert w["left_rad_s"] > 5.0 and w["right_rad_s"] > 5.0  # ≈ 0.8 rad/s/V × 12 V
+        p = got["io/power"][-1]
+        assert 20.0 < p["bus_v"] < 25.0 and p["battery1"]["current"] > 1.0
+        assert got["gps/fix"][-1]["valid"] and abs(got["gps/fix"][-1]["lat_deg"] - 25.31) < 0.01
+        assert got["sim/clock"], "sim/clock is still published"
+    finally:
+        for proc in reversed(procs):
+            if proc.poll() is None:
+                stop(proc, timeout=10)
+        sub.undeclare()
+        pub.undeclare()
