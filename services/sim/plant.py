@@ -341,6 +341,7 @@ class Plant:
                 cf.sigma += sign * float(f.params["sigma"])
             else:
                 cf.dropout = on
+            self.adc.update_faults()
 
     @property
     def fault_bits(self) -> int:
@@ -465,8 +466,8 @@ class Plant:
             sm = (0.0, 0.0)
         body = self.body
         sig_yaw = self._sensor_sigma[2] + self.yaw_sigma_extra
-        yaw = body.yaw + self.yaw_bias + (sig_yaw * self.noise.normal() if sig_yaw else 0.0)
-        yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        yaw = math.remainder(body.theta + self.yaw_bias + (sig_yaw * self.noise.normal() if sig_yaw else 0.0),
+                             2.0 * math.pi)  # wrapped to [−π, π]
         gps = self._gps() if self.k % self._gps_every == 0 else None
         return PlantOutputs(
             step=self.k, t_s=self.t,

@@ -162,13 +162,18 @@ class Adc:
         self._chan_faults = [c[3] for c in self._chan]
         self._fast = [(off, gain, sigma, back, -back_off) for gain, off, sigma, _f, back, back_off in self._chan]
         self._scale = ADC_COUNTS / self.vref
+        self._any_fault = False
+
+    def update_faults(self) -> None:
+        """Call after changing ``faults`` (selects the fast path when no channel is faulted)."""
+        self._any_fault = any(f.dropout or f.bias or f.sigma for f in self._chan_faults)
 
     def read(self, values: list[float] | tuple[float, ...]) -> list[float]:
         """Sensed engineering values for the true ``values`` in ADC_CHANNELS order (motor currents ≥ 0)."""
         normals = self.noise.take(len(ADC_CHANNELS))
         scale = self._scale
         out = []
-        if not any(f.dropout or f.bias or f.sigma for f in self._chan_faults):
+        if not self._any_fault:
             # fast path (no channel fault): pin = off + gain·x + σ·z; reading = c·back + shift
             for (off, gain, sigma, back, shift), x, z in zip(self._fast, values, normals, strict=True):
                 pin = (off + gain * x + sigma * z) * scale + 0.5
