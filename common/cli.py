@@ -23,6 +23,13 @@ from common.runner import ServiceDef, ServiceError, fail
 
 Handler = Callable[[argparse.Namespace], int]
 
+# Help lines of the command groups several packages share.
+GROUP_HELP = {
+    "config": "configuration files",
+    "deploy": "deployment on the robot (systemd units)",
+    "experiment": "deterministic experiments (tables, CSV, plots)",
+}
+
 
 def version() -> str:
     try:
@@ -53,7 +60,7 @@ class Registry:
     def __init__(self, subparsers: argparse._SubParsersAction) -> None:
         self._sub = subparsers
         self._groups: dict[str, argparse._SubParsersAction] = {}
-        self._experiments = self.group("experiment", "deterministic experiments (tables, CSV, plots)")
+        self._experiments = self.group("experiment")
 
     def command(self, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
         """A leaf command ``hpr <name> …``."""
@@ -61,9 +68,10 @@ class Registry:
         p.set_defaults(func=handler)
         return p
 
-    def group(self, name: str, help: str) -> argparse._SubParsersAction:
+    def group(self, name: str, help: str | None = None) -> argparse._SubParsersAction:
         """A command group ``hpr <name> <sub> …``; shared between packages if asked twice."""
         if name not in self._groups:
+            help = help or GROUP_HELP.get(name, f"{name} commands")
             p = self._sub.add_parser(name, help=help, description=help)
             sub = p.add_subparsers(dest=f"{name}_command", metavar="COMMAND")
             p.set_defaults(func=lambda _a, p=p: (p.print_help(), 2)[1])
@@ -71,10 +79,10 @@ class Registry:
         return self._groups[name]
 
     def subcommand(self, group: str, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
-        p = self.group(group, group)._name_parser_map.get(name)
-        if p is not None:
+        sub = self.group(group)
+        if name in sub._name_parser_map:
             raise ValueError(f"hpr {group} {name} registered twice")
-        p = self.group(group, group).add_parser(name, help=help, description=help)
+        p = sub.add_parser(name, help=help, description=help)
         p.set_defaults(func=handler)
         return p
 

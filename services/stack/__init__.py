@@ -1,0 +1,1 @@
+"""The whole stack: `hpr up` (supervised processes), deployment (systemd), whole-stack experiments."""

@@ -1,0 +1,71 @@
+"""`hpr up`, `hpr deploy install` and the whole-stack experiments."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+CONFIGURATIONS = ["battery", "battery+sc", "battery+fc", "battery+sc+fc"]
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from services.stack.up import UpOptions, print_summary, up
+
+    if not args.sim and args.devices:
+        print("hpr up: error: --devices only applies with --sim (the robot has real devices)", file=sys.stderr)
+        return 2
+    o = UpOptions(sim=args.sim, sources=args.sources, mission=args.mission, controller=args.controller,
+                  duration_s=args.duration, speed=args.speed, devices=args.devices, record=args.record,
+                  faults=args.fault, initial_soc=args.initial_soc, config=args.config, robot=args.robot,
+                  rendezvous=args.rendezvous, seed=args.seed, json=args.json, wall_timeout_s=args.wall_timeout,
+                  run_dir=Path(args.run_dir) if args.run_dir else None, progress=not args.quiet)
+    result = up(o)
+    print_summary(result, args.json)
+    return 0 if result["goal_reached"] or args.duration is not None else 1
+
+
+def cmd_deploy_install(args: argparse.Namespace) -> int:
+    from services.stack.deploy import ROBOT_SERVICES, Install, install
+
+    inst = Install(venv=Path(args.venv).resolve(), config=Path(args.config),
+                   zenoh_config=Path(args.zenoh_config) if args.zenoh_config else None, user=args.user,
+                   group=args.group)
+    if not inst.hpr.exists():
+        print(f"hpr deploy install: error: {inst.hpr}: no hpr entry point in that venv", file=sys.stderr)
+        return 2
+    services = tuple(args.services) if args.services else ROBOT_SERVICES
+    for path in install(Path(args.prefix), inst, services):
+        print(path)
+    return 0
+
+
+def register(registry) -> None:
+    p = registry.command("up", "run the whole stack (sim or robot), a mission, and print the summary", cmd_up)
+    p.add_argument("--sim", action="store_true", help="run against the simulator on this host")
+    p.add_argument("--sources", choices=CONFIGURATIONS, default="battery+sc+fc")
+    p.add_argument("--mission", help="mission file (JSON: ENU waypoints or lat/lon points; default: the loop)")
+    p.add_argument("--controller", choices=["gpc", "pi-cc", "pid-zn"], default="gpc")
+    p.add_argument("--duration", type=float, help="stop after this much mission time [s]")
+    p.add_argument("--speed", default="max", help="simulation pace: a real-time factor (1.0) or 'max' (lockstep)")
+    p.add_argument("--devices", choices=["emulated"], help="run gps and io_bridge against emulated serial devices")
+    p.add_argument("--record", metavar="FILE.mcap", help="record every bus message")
+    p.add_argument("--fault", action="append", default=[], help="inject a fault in the simulator (repeatable)")
+    p.add_argument("--initial-soc", action="append", default=[], metavar="PACK=SOC")
+    p.add_argument("--config", help="robot TOML")
+    p.add_argument("--robot", default="r1")
+    p.add_argument("--rendezvous", default="tcp/127.0.0.1:7447")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--wall-timeout", type=float, help="give up after this many wall seconds")
+    p.add_argument("--run-dir", help="where logs and state go (default: a new temp dir)")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+    d = registry.subcommand("deploy", "install", "render the systemd units for an install", cmd_deploy_install)
+    d.add_argument("--prefix", required=True, help="directory to write the units into (e.g. /etc/systemd/system)")
+    d.add_argument("--venv", required=True, help="virtualenv holding the hpr entry point")
+    d.add_argument("--config", default="/etc/hpr/robot.toml")
+    d.add_argument("--zenoh-config")
+    d.add_argument("--user", default="hpr")
+    d.add_argument("--group", default="hpr")
+    d.add_argument("--services", nargs="*", help="subset of services (default: the robot's)")

@@ -1,0 +1,200 @@
+"""`hpr up`: the whole stack on one host (with the simulator) or on the robot.
+
+Every service runs as its own process (``hpr run <service>``) over the loopback Zenoh network,
+supervised (a crashed service is restarted with back-off). This process joins the same network
+as a monitor: it shows a progress line, ends the run when the mission is done or the duration
+has passed, stops every child and prints the summary.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common import bus as busmod
+from common import keys
+from common import messages as m
+from common.clock import seconds
+from services.stack.summary import MissionSummary, format_text
+from services.stack.supervisor import ChildSpec, Supervisor
+
+SIM_SERVICES = ("power_manager", "collapse_detector", "motion", "sim")
+DEVICE_SERVICES = ("gps", "io_bridge")
+ROBOT_SERVICES = ("gps", "io_bridge", "power_manager", "collapse_detector", "motion")
+
+
+@dataclass
+class UpOptions:
+    sim: bool = True
+    sources: str = "battery+sc+fc"
+    mission: str | None = None
+    controller: str = "gpc"
+    duration_s: float | None = None
+    speed: str = "max"
+    devices: str | None = None
+    record: str | None = None
+    faults: list[str] = field(default_factory=list)
+    initial_soc: list[str] = field(default_factory=list)
+    config: str | None = None
+    robot: str = "r1"
+    rendezvous: str = busmod.DEFAULT_RENDEZVOUS
+    seed: int = 1
+    json: bool = False
+    wall_timeout_s: float | None = None
+    run_dir: Path | None = None
+    progress: bool = True
+    extra: dict[str, list[str]] = field(default_factory=dict)  # service → extra CLI args
+
+
+def hpr_argv(service: str) -> list[str]:
+    return [sys.executable, "-m", "common.cli", "run", service]
+
+
+def child_specs(o: UpOptions, run_dir: Path) -> list[ChildSpec]:
+    common_args = ["--robot", o.robot, "--rendezvous", o.rendezvous]
+    if o.config:
+        common_args += ["--config", o.config]
+    clock = ["--clock", "sim"] if o.sim else []
+    specs: list[ChildSpec] = []
+    names = list(SIM_SERVICES if o.sim else ROBOT_SERVICES)
+    if o.sim and o.devices == "emulated":
+        names = ["gps", "io_bridge", *names]
+    if o.record:
+        names.insert(0, "recorder")
+    for name in names:
+        args = hpr_argv(name) + common_args
+        if name != "sim":
+            args += clock
+        if name == "sim":
+            args += ["--speed", o.speed, "--sources", o.sources, "--seed", str(o.seed)]
+            for f in o.faults:
+                args += ["--fault", f]
+            for s in o.initial_soc:
+                args += ["--initial-soc", s]
+            if o.devices == "emulated":
+                args += ["--devices", "emulated", "--device-dir", str(run_dir / "dev")]
+        elif name == "motion":
+            args += ["--controller", o.controller]
+            if o.mission:
+                args += ["--mission", o.mission]
+        elif name == "power_manager":
+            args += ["--sources", o.sources, "--state-dir", str(run_dir / "state")]
+            for s in o.initial_soc:
+                args += ["--initial-soc", s]
+        elif name == "recorder":
+            args += ["--out", o.record]
+        elif name in DEVICE_SERVICES and o.devices == "emulated":
+            args += ["--port", str(run_dir / "dev" / ("midg" if name == "gps" else "arduino"))]
+        args += o.extra.get(name, [])
+        specs.append(ChildSpec(name=name, argv=args))
+    return specs
+
+
+class Monitor:
+    """Listens to the stack's outputs and folds them into a :class:`MissionSummary`."""
+
+    def __init__(self, session, robot: str) -> None:
+        self.summary = MissionSummary()
+        self.lock = threading.Lock()
+        self.sim_ns = 0
+        self.first_clock_wall: float | None = None
+        self.first_clock_ns = 0
+        self.done = threading.Event()
+        self.bus = busmod.Bus(session, robot)
+
+        def guarded(fn):
+            def call(msg, _key):
+                with self.lock:
+                    fn(msg)
+            return call
+
+        s = self.summary
+        self.bus.subscribe(keys.MOTION_STATE, guarded(self._on_motion))
+        self.bus.subscribe(keys.POWER, guarded(s.on_power))
+        self.bus.subscribe(keys.POWER_STATE, guarded(s.on_power_state))
+        self.bus.subscribe(keys.COLLAPSE, guarded(s.on_collapse))
+        self.bus.subscribe(keys.POWER_EVENTS, guarded(s.on_event))
+        self.bus.subscribe(keys.SIM_CLOCK, guarded(self._on_clock))
+
+    def _on_motion(self, st: m.MotionState) -> None:
+        self.summary.on_motion(st)
+        if st.goal_reached:
+            self.done.set()
+
+    def _on_clock(self, c: m.Clock) -> None:
+        if self.first_clock_wall is None:
+            self.first_clock_wall = time.monotonic()
+            self.first_clock_ns = c.stamp
+        self.sim_ns = c.stamp
+
+    def sim_time_s(self) -> float:
+        return seconds(self.sim_ns - self.first_clock_ns) if self.first_clock_wall is not None else 0.0
+
+    def real_time_factor(self) -> float:
+        if self.first_clock_wall is None:
+            return 0.0
+        wall = time.monotonic() - self.first_clock_wall
+        return self.sim_time_s() / wall if wall > 0 else 0.0
+
+    def progress_line(self) -> str:
+        with self.lock:
+            soc = " ".join(f"{k} {v * 100:5.1f}%" for k, v in self.summary.soc.items() if v is not None)
+            return (f"t {self.sim_time_s():8.1f} s | SOC {soc or '–'} | distance {self.summary.distance_m:7.1f} m"
+                    f" | x{self.real_time_factor():5.1f}")
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def up(o: UpOptions) -> dict:
+    """Run the stack until the mission ends; returns the summary dict."""
+    run_dir = o.run_dir or Path(tempfile.mkdtemp(prefix="hpr-up-"))
+    specs = child_specs(o, run_dir)
+    session = busmod.open_session(None, o.rendezvous)
+    monitor = Monitor(session, o.robot)
+    sup = Supervisor(specs, run_dir / "logs")
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    wall_start = time.monotonic()
+    last_progress = 0.0
+    try:
+        sup.start_all()
+        while not stop.is_set() and not monitor.done.is_set():
+            sup.poll()
+            if o.duration_s is not None and monitor.sim_time_s() >= o.duration_s:
+                break
+            if o.wall_timeout_s is not None and time.monotonic() - wall_start > o.wall_timeout_s:
+                print(f"hpr up: wall-clock timeout after {o.wall_timeout_s:.0f} s", file=sys.stderr)
+                break
+            now = time.monotonic()
+            if o.progress and now - last_progress >= 1.0:
+                last_progress = now
+                end = "\r" if sys.stderr.isatty() else "\n"
+                print(monitor.progress_line(), end=end, file=sys.stderr, flush=True)
+            stop.wait(0.1)
+        rtf = monitor.real_time_factor()
+    finally:
+        sup.stop_all(order=[s.name for s in reversed(specs)])
+        for s, h in previous.items():
+            signal.signal(s, h)
+        if o.progress and sys.stderr.isatty():
+            print(file=sys.stderr)
+        monitor.close()
+        session.close()
+    with monitor.lock:
+        result = monitor.summary.as_dict(real_time_factor=rtf, restarts=dict(sup.restarts))
+    result["run_dir"] = str(run_dir)
+    return result
+
+
+def print_summary(result: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(result))
+    else:
+        print(format_text(result))
