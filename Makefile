@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 # the package's torch range is then already satisfied and pulls nothing more.
 TORCH  := torch==2.13.0
 
-.PHONY: run test install install-dev lint bench clean
+.PHONY: run test install install-dev system-deps lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -27,7 +27,18 @@ install-dev: $(VENV)/.installed-dev
 run: install
 	$(BIN)/hpr up --sim --sources battery+sc+fc --speed max
 
-test: install-dev
+# Debian packages the tests need (systemd-analyze for the units); installed once, as root or via sudo.
+SYSTEM_TOOLS := systemd-analyze:systemd
+system-deps:
+	@missing=""; for pair in $(SYSTEM_TOOLS); do tool=$${pair%%:*}; pkg=$${pair##*:}; \
+	  command -v $$tool >/dev/null 2>&1 || missing="$$missing $$pkg"; done; \
+	if [ -n "$$missing" ]; then \
+	  sudo=""; [ "$$(id -u)" -eq 0 ] || sudo="sudo"; \
+	  echo "installing Debian packages:$$missing"; \
+	  $$sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$sudo apt-get install -y -qq $$missing; \
+	fi
+
+test: install-dev system-deps
 	$(BIN)/python -m pytest -q -p no:cacheprovider; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
 lint: install-dev

@@ -65,3 +65,10 @@ def test_keys_layout():
     assert keys.topic_for_key("hpr/r9/nope/x") is None
     with pytest.raises(ValueError):
         keys.WHEELS.key("r 1")
+
+
+def test_bus_docs_up_to_date():
+    from common.docs import render
+    from tests.conftest import ROOT
+
+    assert (ROOT / "docs" / "bus.md").read_text() == render(), "regenerate: python -m common.docs > docs/bus.md"
