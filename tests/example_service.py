@@ -11,10 +11,12 @@ import sys
 from common import config as cfgmod
 from common import keys
 from common.messages import MotorCommand, WheelSpeeds
-from common.runner import ServiceContext, ServiceDef, run
+from common.runner import ServiceContext, ServiceDef, ServiceError, fail, run
 
 
 def main(ctx: ServiceContext) -> None:
+    if ctx.config is not None and ctx.config.device:
+        raise ServiceError(f"device {ctx.config.device}: no such device")
     cmd = ctx.publisher(keys.MOTOR_CMD)
 
     def on_wheels(msg: WheelSpeeds, _key: str) -> None:
@@ -25,13 +27,22 @@ def main(ctx: ServiceContext) -> None:
     ctx.subscribe(keys.WHEELS, on_wheels)
 
 
-SERVICE = ServiceDef(name="example", main=main, description="echo wheel speeds as motor commands")
+class ExampleConfig(cfgmod.StrictModel):
+    device: str = ""
+
+
+SERVICE = ServiceDef(name="example", main=main, config_model=ExampleConfig,
+                     description="echo wheel speeds as motor commands")
 
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser()
     p.add_argument("--rendezvous", required=True)
     p.add_argument("--robot", default="t1")
+    p.add_argument("--config")
     a = p.parse_args()
-    cfg = cfgmod.load(None, [f'bus.rendezvous="{a.rendezvous}"', f'robot.id="{a.robot}"'])
-    sys.exit(run(SERVICE, cfg))
+    try:
+        cfg = cfgmod.load(a.config, [f'bus.rendezvous="{a.rendezvous}"', f'robot.id="{a.robot}"'])
+        sys.exit(run(SERVICE, cfg))
+    except (cfgmod.ConfigError, ServiceError) as exc:
+        sys.exit(fail("example", exc))

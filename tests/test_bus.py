@@ -137,3 +137,16 @@ def test_liveliness_and_prompt_sigterm(session, rendezvous):
     assert took < 5.0, f"SIGTERM took {took:.2f} s"
     assert wait_until(lambda: any("DELETE" in k for _, k in seen), 5), seen
     print(f"SIGTERM to exit: {took * 1000:.0f} ms")
+
+
+def test_fatal_error_is_one_line_and_nonzero(rendezvous, tmp_path):
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text('[example]\ndevice = "/dev/ttyNOPE"\n')
+    p = spawn(["-m", "tests.example_service", "--rendezvous", rendezvous, "--config", str(cfg)])
+    out, _ = p.communicate(timeout=20)
+    assert p.returncode == 2
+    assert out.strip().splitlines()[-1] == "example: error: device /dev/ttyNOPE: no such device"
+    cfg.write_text('[example]\ndevise = "typo"\n')
+    p = spawn(["-m", "tests.example_service", "--rendezvous", rendezvous, "--config", str(cfg)])
+    out, _ = p.communicate(timeout=20)
+    assert p.returncode == 2 and f"{cfg}: example.devise: Extra inputs are not permitted" in out
