@@ -1,0 +1,195 @@
+"""Generalized Predictive Control, CARIMA model with T(z) = 1 (thesis §2.4, eq. 20–44).
+
+Model (eq. 20, 25–27)::
+
+    a(z)·y_k = b(z)·u_k + v_k/Δ          a(z) = 1 + a_1 z⁻¹ + … + a_n z⁻ⁿ          (eq. 20, 22)
+    A(z)·y_k = b(z)·Δu_k                 A(z) = a(z)·(1 − z⁻¹)                     (eq. 26, 27)
+                                         b(z) = b_1 z⁻¹ + … + b_m z⁻ᵐ               (eq. 23)
+
+Stacking eq. 28–31 over the prediction horizon n_y gives eq. 32–33,
+``C_A·y→ + H_A·y← = C_b·Δu→ + H_b·Δu←``, hence (eq. 34–35)::
+
+    y→ = H·Δu→ + P·Δu← + Q·y←,   H = C_A⁻¹C_b,  P = C_A⁻¹H_b,  Q = −C_A⁻¹H_A
+
+(the thesis writes Q = C_A⁻¹H_A and leaves the minus sign implicit; here the sign sits in Q so
+that eq. 35 reads literally). Minimising J = ‖r→ − y→‖² + λ‖Δu→‖² (eq. 36–40) and keeping
+the first move (eq. 41–44)::
+
+    Δu_k = P_r·r→ − D·Δu← − N·y←,   P_r = Eᵀ(HᵀH + λI)⁻¹Hᵀ,  D = P_r·P,  N = P_r·Q   (eq. 42–44)
+
+A control horizon n_u ≤ n_y keeps only the first n_u
+columns of H (future increments beyond n_u are zero). All gains are computed once; the per-step
+law is three short dot products (the reference is held constant over the horizon, so P_r·r→ is
+``sum(P_r)·r``).
+
+Plant transfer function: the motor's ω_m/v_a of eq. 79 (typo corrected) discretised by Tustin at
+Δ = 0.01 s (``MotorParams.tustin_tf``; eq. 80 as printed cannot be reproduced — models.md). The
+Tustin numerator [n_0, n_1, n_2] has a direct term; the controller computes u_k from y_k, so the
+command can only act from the next sample: b(z) = z⁻¹·(n_0 + n_1 z⁻¹ + n_2 z⁻²), i.e.
+b_1 = n_0, b_2 = n_1, b_3 = n_2 — the thesis's own indexing of eq. 80 (b_1 + b_2 z⁻¹ + b_3 z⁻²)
+under the convention of eq. 23.
+
+Constraints (not in the thesis): |u| ≤ u_max = min(V_bus, driver limit). The command is clipped
+and the past-increment memory stores the increment actually applied (u_applied − u_prev), so the
+controller never winds up against the limit.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class GpcGains:
+    """Precomputed GPC law: Δu_k = pr_sum·r − D·Δu← − N·y← (eq. 44)."""
+
+    pr: np.ndarray  # P_r, shape (n_y,)
+    D: np.ndarray  # shape (m−1,), multiplies [Δu_{k−1}, …, Δu_{k−m+1}]
+    N: np.ndarray  # shape (n+1,), multiplies [y_k, y_{k−1}, …, y_{k−n}]
+    pr_sum: float
+    H: np.ndarray
+    P: np.ndarray
+    Q: np.ndarray
+
+
+def carima_A(a: Sequence[float]) -> np.ndarray:
+    """A(z) = a(z)·(1 − z⁻¹) (eq. 27) as coefficients [1, A_1, …, A_{n+1}]."""
+    a = np.asarray(a, dtype=float)
+    if a.ndim != 1 or a.size < 1 or a[0] != 1.0:
+        raise ValueError(f"a(z) must start with 1 (monic), got {list(a)}")
+    return np.convolve(a, [1.0, -1.0])
+
+
+def prediction_matrices(a: Sequence[float], b: Sequence[float], n_y: int,
+                        n_u: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(H, P, Q) of eq. 35 for a(z) = [1, a_1, …, a_n], b(z) = [b_1, …, b_m] (coefficients of z⁻¹…z⁻ᵐ).
+
+    Rows are y_{k+1} … y_{k+n_y}; H has n_u columns (Δu_k … Δu_{k+n_u−1}), P has m−1 columns
+    (Δu_{k−1} … Δu_{k−m+1}) and Q has n+1 columns (y_k … y_{k−n}).
+    """
+    if n_y < 1:
+        raise ValueError(f"n_y must be ≥ 1, got {n_y}")
+    n_u = n_y if n_u is None else n_u
+    if not 1 <= n_u <= n_y:
+        raise ValueError(f"n_u must be in 1..n_y={n_y}, got {n_u}")
+    A = carima_A(a)  # [1, A_1, …, A_{na}]
+    na = A.size - 1
+    bb = np.asarray(b, dtype=float)
+    m = bb.size
+    if m < 1:
+        raise ValueError("b(z) needs at least one coefficient")
+    # C_A: lower-triangular Toeplitz, first column [1, A_1, A_2, …] (eq. 32).
+    C_A = np.zeros((n_y, n_y))
+    C_b = np.zeros((n_y, n_y))
+    for i in range(n_y):
+        for j in range(i + 1):
+            d = i - j
+            if d <= na:
+                C_A[i, j] = A[d]
+            if d < m:
+                C_b[i, j] = bb[d]
+    # H_A[i, j] = A_{i+j+1} multiplies y_{k−j};  H_b[i, j] = b_{i+j+2} multiplies Δu_{k−1−j} (eq. 32).
+    H_A = np.zeros((n_y, na))
+    for i in range(n_y):
+        for j in range(na):
+            if i + j + 1 <= na:
+                H_A[i, j] = A[i + j + 1]
+    H_b = np.zeros((n_y, max(m - 1, 0)))
+    for i in range(n_y):
+        for j in range(m - 1):
+            if i + j + 1 < m:
+                H_b[i, j] = bb[i + j + 1]
+    C_A_inv = np.linalg.inv(C_A)
+    H = (C_A_inv @ C_b)[:, :n_u]  # eq. 35
+    P = C_A_inv @ H_b
+    Q = -C_A_inv @ H_A
+    return H, P, Q
+
+
+def design(a: Sequence[float], b: Sequence[float], n_y: int, lam: float, n_u: int | None = None) -> GpcGains:
+    """Control-law gains P_r, D, N (eq. 41–44)."""
+    if not (math.isfinite(lam) and lam >= 0.0):
+        raise ValueError(f"λ must be a finite number ≥ 0, got {lam}")
+    H, P, Q = prediction_matrices(a, b, n_y, n_u)
+    nu = H.shape[1]
+    K = np.linalg.solve(H.T @ H + lam * np.eye(nu), H.T)  # (HᵀH + λI)⁻¹Hᵀ (eq. 41)
+    pr = K[0]  # Eᵀ·… (eq. 42)
+    return GpcGains(pr=pr, D=pr @ P, N=pr @ Q, pr_sum=float(pr.sum()), H=H, P=P, Q=Q)
+
+
+def plant_from_tustin(num: Sequence[float], den: Sequence[float]) -> tuple[list[float], list[float]]:
+    """(a, b) for the CARIMA model from a Tustin (num, den) in z⁻¹: b(z) = z⁻¹·num(z) (see module doc)."""
+    den = [float(x) for x in den]
+    if den[0] == 0.0:
+        raise ValueError("den[0] must be non-zero")
+    a = [x / den[0] for x in den]
+    b = [float(x) / den[0] for x in num]
+    return a, b
+
+
+def closed_loop_poles(a: Sequence[float], b: Sequence[float], gains: GpcGains) -> np.ndarray:
+    """Poles of plant a(z)y = b(z)u under the unconstrained law (eq. 44).
+
+    Law: (1 + D(z))·Δu = pr_sum·r − N(z)·y with D(z) = Σ D_j z⁻ʲ⁻¹, N(z) = Σ N_j z⁻ʲ. The
+    characteristic polynomial (in z⁻¹) is (1 + D(z))·(1 − z⁻¹)·a(z) + N(z)·b(z).
+    """
+    dpoly = np.concatenate([[1.0], gains.D])
+    left = np.convolve(np.convolve(dpoly, [1.0, -1.0]), np.asarray(a, float))
+    right = np.convolve(gains.N, np.concatenate([[0.0], np.asarray(b, float)]))
+    size = max(left.size, right.size)
+    char = np.zeros(size)
+    char[:left.size] += left
+    char[:right.size] += right
+    char = np.trim_zeros(char, "b")
+    return np.roots(char)  # roots of z^deg·char(z⁻¹): coefficients in descending powers of z
+
+
+class Gpc:
+    """One wheel's GPC with input limits and anti-wind-up (the memory holds the applied Δu)."""
+
+    __slots__ = ("gains", "_pr_sum", "_D", "_N", "_du", "_y", "u", "u_max", "saturated")
+
+    def __init__(self, gains: GpcGains, u_max: float = math.inf) -> None:
+        self.gains = gains
+        self._pr_sum = gains.pr_sum
+        self._D = [float(x) for x in gains.D]
+        self._N = [float(x) for x in gains.N]
+        self._du = [0.0] * len(self._D)  # Δu_{k−1} … Δu_{k−m+1}
+        self._y = [0.0] * len(self._N)  # y_k … y_{k−n}
+        self.u = 0.0
+        self.u_max = u_max
+        self.saturated = False
+
+    def reset(self, y: float = 0.0, u: float = 0.0) -> None:
+        """Start from rest at output y and input u (no past increments)."""
+        self._du = [0.0] * len(self._D)
+        self._y = [float(y)] * len(self._N)
+        self.u = float(u)
+        self.saturated = False
+
+    def step(self, r: float, y: float, u_max: float | None = None) -> float:
+        """New measurement y_k and reference r → applied u_k (eq. 44 + clipping)."""
+        ys = self._y
+        ys.pop()
+        ys.insert(0, y)
+        du = self._pr_sum * r
+        for g, v in zip(self._N, ys, strict=True):
+            du -= g * v
+        for g, v in zip(self._D, self._du, strict=True):
+            du -= g * v
+        limit = self.u_max if u_max is None else min(u_max, self.u_max)
+        u = self.u + du
+        if u > limit:
+            u = limit
+        elif u < -limit:
+            u = -limit
+        self.saturated = u != self.u + du
+        if self._du:
+            self._du.pop()
+            self._du.insert(0, u - self.u)  # anti-wind-up: remember what was applied
+        self.u = u
+        return u
