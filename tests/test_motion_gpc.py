@@ -129,8 +129,7 @@ def test_thesis_stability_cases_on_bench_motor():
 def test_constraint_without_windup():
     a, b = bench_model()
     g = gpc.design(a, b, 10, 1.0)
-    ref = lambda k: 400.0 if k < 200 else 100.0  # 400 rad/s needs 40 V > 24 V
-    ys, us = closed_loop(g, 500, ref, u_max=24.0)
+    ys, us = closed_loop(g, 500, lambda k: 400.0 if k < 200 else 100.0, u_max=24.0)  # 400 rad/s needs 40 V
     assert us.max() <= 24.0 and us.min() >= -24.0
     assert us[199] == 24.0
     assert us[200] < 24.0  # leaves the limit at once: nothing wound up

@@ -218,7 +218,8 @@ class PathTracker:
             if self.s_ref - self.s_robot < self.max_lead:
                 self.s_ref = min(self.s_ref + self.mission.speed_m_s * dt, self.length)
                 moving = self.s_ref < self.length
-        if self.s_ref >= self.length and math.hypot(x - self.goal[0], y - self.goal[1]) <= self.mission.goal_tolerance_m:
+        at_goal = math.hypot(x - self.goal[0], y - self.goal[1]) <= self.mission.goal_tolerance_m
+        if self.s_ref >= self.length and at_goal:
             self.done = True
         px, py, tx, ty = self.point(self.s_ref)
         v = self.mission.speed_m_s if moving else 0.0
