@@ -119,6 +119,10 @@ class Pid:
         self.u = float(u)
         self.saturated = False
 
+    def hold(self, y: float, u: float = 0.0) -> None:
+        """A sample where the output was forced to u: restart bumplessly from there."""
+        self.reset(y, u)
+
     def step(self, r: float, y: float, u_max: float | None = None) -> float:
         g, dt = self.g, self.dt
         e = r - y

@@ -171,6 +171,16 @@ class Gpc:
         self.u = float(u)
         self.saturated = False
 
+    def hold(self, y: float, u: float = 0.0) -> None:
+        """A sample where the output was forced to u (stale inputs, mission done): keep the memory true."""
+        self._y.pop()
+        self._y.insert(0, float(y))
+        if self._du:
+            self._du.pop()
+            self._du.insert(0, float(u) - self.u)
+        self.u = float(u)
+        self.saturated = False
+
     def step(self, r: float, y: float, u_max: float | None = None) -> float:
         """New measurement y_k and reference r → applied u_k (eq. 44 + clipping)."""
         ys = self._y

@@ -1,0 +1,55 @@
+"""The ``[motion]`` section of the robot TOML (every default names its source)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+
+from common.config import StrictModel
+
+
+class GpcSection(StrictModel):
+    # Thesis §4.3.3: the bench tests used n_y = 10, λ = 1 (models.md "Control").
+    n_y: int = Field(default=10, ge=1, le=500, description="prediction horizon, samples")
+    n_u: int | None = Field(default=None, ge=1, le=500, description="control horizon (default n_y, as the thesis)")
+    lam: float = Field(default=1.0, ge=0.0, le=1e9, description="λ, weight on Δu (eq. 36)")
+
+
+class KalmanSection(StrictModel):
+    enabled: bool = True  # the thesis's final design: GPC on the filtered speed (eq. 81)
+    q: tuple[float, float] = (0.03, 0.03)  # thesis §5.1
+    r: float = Field(default=0.1, gt=0.0)  # thesis §5.1
+    discretisation: Literal["zoh", "euler"] = "zoh"  # euler = thesis eq. 14 (see kalman.py)
+    adaptive: bool = False  # online Q/R estimation (innovation-based), the thesis's suggestion
+    adaptive_window: int = Field(default=100, ge=10, le=100_000)
+
+
+class IosflSection(StrictModel):
+    b: float = Field(default=0.2, gt=0.0, le=5.0, description="point B ahead of the axle, m (eq. 60)")
+    k_x: float = Field(default=1.0, gt=0.0, le=100.0)  # eq. 68
+    k_y: float = Field(default=1.0, gt=0.0, le=100.0)  # eq. 69
+    feedforward: bool = True  # add the reference velocity to eq. 68-69 (False: the thesis as printed)
+    heading: Literal["odometry", "midg"] = "odometry"  # θ from eq. 54 (thesis §4.4) or MIDG II yaw
+    max_wheel_rad_s: float = Field(default=20.0, gt=0.0, le=200.0)  # thesis Table 1
+    wheel_radius_m: float = Field(default=0.09, gt=0.0, le=2.0)  # thesis Table 1
+    wheel_separation_m: float = Field(default=0.59, gt=0.0, le=5.0)  # thesis Table 1
+
+
+class MotionSection(StrictModel):
+    controller: Literal["gpc", "pi-cc", "pid-zn"] = "gpc"
+    motor: Literal["robot", "bench"] = "robot"  # robot: Table 13; bench: Table 9 modified (models.md)
+    dt_s: float = Field(default=0.01, gt=0.0, le=1.0)  # controller period Δ (models.md "Robot")
+    mission: Path | None = Field(default=None, description="mission JSON (default: the package's default.json)")
+    max_lead_m: float = Field(default=2.0, gt=0.0, le=100.0, description="reference waits this far ahead")
+    driver_limit_v: float = Field(default=28.0, gt=0.0, le=100.0)  # MegaMoto 5-28 V (thesis Table 3)
+    nominal_bus_v: float = Field(default=22.4, gt=0.0, le=100.0)  # pack nominal (Table 4) until measured
+    wheel_timeout_s: float = Field(default=0.05, gt=0.0, le=10.0)  # no wheel sample for 50 ms → stale
+    gps_timeout_s: float = Field(default=1.0, gt=0.0, le=60.0)  # no gps/enu for 1 s → stale
+    power_state_timeout_s: float = Field(default=1.0, gt=0.0, le=60.0)  # then fall back to io/power bus_v
+    state_period_s: float = Field(default=0.05, gt=0.0, le=10.0)  # motion/state at 20 Hz
+    mission_period_s: float = Field(default=5.0, gt=0.0, le=3600.0)  # re-announce motion/mission
+    gpc: GpcSection = GpcSection()
+    kalman: KalmanSection = KalmanSection()
+    iosfl: IosflSection = IosflSection()

@@ -1,0 +1,184 @@
+"""motion service: GPC + KF wheel control under IOSFL path following (thesis Fig. 44).
+
+Reads   io/wheels (WheelSpeeds)      → one motion/cmd per sample, first thing in the handler
+        gps/enu (EnuPosition)        → position for IOSFL (stale after gps_timeout_s)
+        gps/heading (Heading)        → MIDG yaw, used when [motion.iosfl] heading = "midg"
+        power/state (PowerState)     → bus voltage, the command limit ±min(V_bus, driver limit)
+        io/power (PowerSample)       → bus voltage when power/state is absent
+        motion/mission (MissionPath) → replaces the active mission
+Writes  motion/cmd (MotorCommand)    answers_seq/answers_step = the wheel sample's seq/step
+        motion/state (MotionState)   every state_period_s of service-clock time
+        motion/mission (MissionPath) the active mission, at start and every mission_period_s
+Stale: no wheel sample for wheel_timeout_s or no GPS for gps_timeout_s (service clock) → zero volts,
+mode "stale", reason in diagnostics and motion/state; control resumes when the inputs return.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from common import keys
+from common.messages import (
+    EnuPosition,
+    Heading,
+    MissionPath,
+    MotionState,
+    MotorCommand,
+    PowerSample,
+    PowerState,
+    WheelSpeeds,
+)
+from common.runner import ServiceContext, ServiceDef, ServiceError
+from services.motion import mission as missionmod
+from services.motion.config import MotionSection
+from services.motion.controller import MotionController, wrap_angle
+
+NS = 1_000_000_000
+
+
+def main(ctx: ServiceContext) -> None:
+    cfg: MotionSection = ctx.config
+    try:
+        active = missionmod.load(cfg.mission)
+    except missionmod.MissionError as exc:
+        raise ServiceError(str(exc)) from None
+    ctrl = MotionController(cfg, active)
+    cmd_pub = ctx.publisher(keys.MOTOR_CMD)
+    state_pub = ctx.publisher(keys.MOTION_STATE)
+    mission_pub = ctx.publisher(keys.MISSION)
+    st = {"gps_ns": None, "wheel_ns": None, "power_state_ns": None, "bus_v": cfg.nominal_bus_v,
+          "state_ns": None, "mode": "idle", "reason": "waiting for io/wheels and gps/enu", "last_wheels": None}
+    wheel_timeout = int(cfg.wheel_timeout_s * NS)
+    gps_timeout = int(cfg.gps_timeout_s * NS)
+
+    def set_mode(mode: str, reason: str) -> None:
+        if (mode, reason) != (st["mode"], st["reason"]):
+            if mode == "stale":
+                ctx.counters["stale_events"] += 1
+                ctx.event("stale", reason, level="warning")
+            elif st["mode"] == "stale":
+                ctx.event("resumed", f"inputs back ({mode})")
+            if mode == "done":
+                ctx.event("goal_reached", f"mission {ctrl.mission.name!r} done")
+        st["mode"], st["reason"] = mode, reason
+        ctx.state = "stale" if mode == "stale" else "ok"
+        ctx.message = reason if mode in ("stale", "idle") else f"{mode}: mission {ctrl.mission.name}"
+
+    def gps_problem(now: int) -> str:
+        if st["gps_ns"] is None:
+            return "waiting for gps/enu"
+        age = now - st["gps_ns"]
+        return f"no gps/enu for {age / 1e9:.2f} s" if age > gps_timeout else ""
+
+    def on_wheels(msg: WheelSpeeds, _key: str) -> None:
+        now = ctx.clock.now_ns()
+        st["wheel_ns"] = now
+        ctx.counters["wheels"] += 1
+        problem = gps_problem(now)
+        if ctrl.done:
+            res, mode = ctrl.hold(msg.left_rad_s, msg.right_rad_s, msg.dt_s), "done"
+        elif problem:
+            res, mode = ctrl.hold(msg.left_rad_s, msg.right_rad_s, msg.dt_s), ("idle" if st["gps_ns"] is None
+                                                                                else "stale")
+        else:
+            res = ctrl.step(msg.left_rad_s, msg.right_rad_s, msg.dt_s, st["bus_v"])
+            mode = "done" if ctrl.done else "driving"
+        cmd_pub.put(MotorCommand(stamp=0, seq=0, left_v=res.left_v, right_v=res.right_v, answers_seq=msg.seq,
+                                 answers_step=msg.step, enable=mode == "driving"))
+        set_mode(mode, problem if mode in ("stale", "idle") else "")
+        st["last_wheels"] = msg
+        if st["state_ns"] is None or now - st["state_ns"] >= int(cfg.state_period_s * NS):
+            st["state_ns"] = now
+            publish_state(msg)
+
+    def publish_state(w: WheelSpeeds) -> None:
+        r = ctrl.last
+        odo, tr = ctrl.odo, ctrl.tracker
+        state_pub.put(MotionState(
+            stamp=0, seq=0, controller=cfg.controller, mode=st["mode"], left_ref=r.left_ref, right_ref=r.right_ref,
+            left_meas=w.left_rad_s, right_meas=w.right_rad_s, left_est=r.left_est, right_est=r.right_est,
+            left_v=r.left_v, right_v=r.right_v, x_m=odo.x, y_m=odo.y, theta_rad=wrap_angle(odo.theta),
+            ref_x_m=ctrl.ref_xy[0], ref_y_m=ctrl.ref_xy[1], cross_track_m=tr.cross_track,
+            distance_m=odo.distance, progress=tr.progress, goal_reached=tr.done,
+            stale_reason=st["reason"][:200] if st["mode"] in ("stale", "idle") else ""))
+
+    def check_wheels() -> None:
+        """No wheel sample for wheel_timeout_s: command zero (the io_bridge watchdog does too)."""
+        if st["wheel_ns"] is None or st["mode"] == "stale" and st["reason"].startswith("no io/wheels"):
+            return
+        age = ctx.clock.now_ns() - st["wheel_ns"]
+        if age > wheel_timeout:
+            cmd_pub.put(MotorCommand(stamp=0, seq=0, left_v=0.0, right_v=0.0, enable=False))
+            last = st["last_wheels"]
+            ctrl.hold(ctrl.last.left_est, ctrl.last.right_est, estimated=True)  # zero applied from now on
+            set_mode("stale", f"no io/wheels for {age / 1e6:.0f} ms")
+            if last is not None:
+                publish_state(last)
+
+    def on_enu(msg: EnuPosition, _key: str) -> None:
+        if not msg.valid:
+            ctx.counters["gps_invalid"] += 1
+            return
+        st["gps_ns"] = ctx.clock.now_ns()
+        ctrl.on_position(msg.e_m, msg.n_m)
+
+    def on_heading(msg: Heading, _key: str) -> None:
+        if msg.valid:
+            ctrl.on_heading(msg.yaw_rad)
+
+    def on_power_state(msg: PowerState, _key: str) -> None:
+        st["power_state_ns"] = ctx.clock.now_ns()
+        st["bus_v"] = msg.bus_v
+
+    def on_power(msg: PowerSample, _key: str) -> None:
+        ps = st["power_state_ns"]
+        if ps is None or ctx.clock.now_ns() - ps > int(cfg.power_state_timeout_s * NS):
+            st["bus_v"] = msg.bus_v
+
+    def on_mission(msg: MissionPath, _key: str) -> None:
+        new = missionmod.Mission.from_message(msg)
+        if _same(new, ctrl.mission):
+            return  # our own announcement
+        ctrl.set_mission(new)
+        ctx.counters["missions"] += 1
+        ctx.event("mission", f"new mission {new.name!r}: {len(new.waypoints)} points, {new.speed_m_s} m/s")
+
+    ctx.subscribe(keys.WHEELS, on_wheels)
+    ctx.subscribe(keys.GPS_ENU, on_enu)
+    ctx.subscribe(keys.GPS_HEADING, on_heading)
+    ctx.subscribe(keys.POWER_STATE, on_power_state)
+    ctx.subscribe(keys.POWER, on_power)
+    ctx.subscribe(keys.MISSION, on_mission)
+    ctx.every(cfg.wheel_timeout_s / 2.0, check_wheels)
+    ctx.every(cfg.mission_period_s, lambda: mission_pub.put(ctrl.mission.to_message()), sim_time=False)
+    mission_pub.put(ctrl.mission.to_message())
+    set_mode("idle", st["reason"])
+    ctx.log.info("controller %s on the %s motor, mission %r (%d points, %.2f m/s, %.1f m)", cfg.controller,
+                 cfg.motor, active.name, len(active.waypoints), active.speed_m_s, ctrl.tracker.length)
+
+
+def _same(a: missionmod.Mission, b: missionmod.Mission) -> bool:
+    return (a.name, a.speed_m_s, a.goal_tolerance_m, a.laps) == (b.name, b.speed_m_s, b.goal_tolerance_m, b.laps) \
+        and a.waypoints.shape == b.waypoints.shape and bool((abs(a.waypoints - b.waypoints) < 1e-9).all())
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--controller", choices=["gpc", "pi-cc", "pid-zn"], help="wheel speed controller")
+    p.add_argument("--mission", metavar="FILE", help="mission JSON (ENU or lat/lon waypoints)")
+    p.add_argument("--no-kf", action="store_true", help="control on the raw encoder speed (no Kalman filter)")
+
+
+def apply_arguments(section: MotionSection, args: argparse.Namespace) -> MotionSection:
+    data = section.model_dump()
+    if args.controller:
+        data["controller"] = args.controller
+    if args.mission:
+        data["mission"] = args.mission
+    if args.no_kf:
+        data["kalman"]["enabled"] = False
+    return MotionSection.model_validate(data)
+
+
+SERVICE = ServiceDef(name="motion", main=main, config_model=MotionSection, add_arguments=add_arguments,
+                     apply_arguments=apply_arguments,
+                     description="GPC + Kalman filter wheel control under IOSFL path following")
