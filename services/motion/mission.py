@@ -18,6 +18,7 @@ has reached the end and the robot is within the goal tolerance of the last point
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 from dataclasses import dataclass
@@ -176,6 +177,11 @@ class PathTracker:
         self._d = seg[keep]
         self._len = seg_len[keep]
         self._s0 = np.concatenate([[0.0], np.cumsum(self._len)[:-1]])
+        # plain lists for the per-step search (numpy call overhead dominates on a few segments)
+        self._s0l = [float(v) for v in self._s0]
+        self._p0l = [(float(a), float(b)) for a, b in self._p0]
+        self._dl = [(float(a), float(b)) for a, b in self._d]
+        self._lenl = [float(v) for v in self._len]
         self.length = float(self._len.sum())
         self.goal = pts[-1].astype(float)
         self.max_lead = max_lead_m
@@ -188,24 +194,28 @@ class PathTracker:
     def point(self, s: float) -> tuple[float, float, float, float]:
         """(x, y, unit tangent x, unit tangent y) at arc length s."""
         s = min(max(s, 0.0), self.length)
-        i = int(np.searchsorted(self._s0, s, side="right")) - 1
-        i = min(max(i, 0), len(self._len) - 1)
-        f = (s - self._s0[i]) / self._len[i]
-        p = self._p0[i] + f * self._d[i]
-        t = self._d[i] / self._len[i]
-        return float(p[0]), float(p[1]), float(t[0]), float(t[1])
+        i = min(max(bisect.bisect_right(self._s0l, s) - 1, 0), len(self._lenl) - 1)
+        ln = self._lenl[i]
+        (x0, y0), (dx, dy) = self._p0l[i], self._dl[i]
+        f = (s - self._s0l[i]) / ln
+        return x0 + f * dx, y0 + f * dy, dx / ln, dy / ln
 
     def project(self, x: float, y: float) -> tuple[float, float]:
         """(s, distance) of the closest path point within the search window around the last projection."""
-        lo = int(np.searchsorted(self._s0, self.s_robot - self.search, side="right")) - 1
-        hi = int(np.searchsorted(self._s0, self.s_robot + self.max_lead + self.search, side="right"))
-        lo = max(lo, 0)
-        p0, d, ln = self._p0[lo:hi], self._d[lo:hi], self._len[lo:hi]
-        rel = np.array([x, y]) - p0
-        f = np.clip((rel[:, 0] * d[:, 0] + rel[:, 1] * d[:, 1]) / (ln * ln), 0.0, 1.0)
-        dist = np.hypot(rel[:, 0] - f * d[:, 0], rel[:, 1] - f * d[:, 1])
-        j = int(np.argmin(dist))
-        return float(self._s0[lo + j] + f[j] * ln[j]), float(dist[j])
+        s0, p0l, dl, lenl = self._s0l, self._p0l, self._dl, self._lenl
+        lo = max(bisect.bisect_right(s0, self.s_robot - self.search) - 1, 0)
+        hi = bisect.bisect_right(s0, self.s_robot + self.max_lead + self.search)
+        best_d2, best_s = math.inf, 0.0
+        for j in range(lo, hi):
+            (x0, y0), (dx, dy), ln = p0l[j], dl[j], lenl[j]
+            rx, ry = x - x0, y - y0
+            f = (rx * dx + ry * dy) / (ln * ln)
+            f = 0.0 if f < 0.0 else 1.0 if f > 1.0 else f
+            ex, ey = rx - f * dx, ry - f * dy
+            d2 = ex * ex + ey * ey
+            if d2 < best_d2:
+                best_d2, best_s = d2, s0[j] + f * ln
+        return best_s, math.sqrt(best_d2)
 
     def update(self, x: float, y: float, dt: float, advance: bool = True) -> tuple[float, float, float, float]:
         """Advance the reference by dt (unless ``advance`` is False) and locate the robot at (x, y).

@@ -16,6 +16,7 @@ mode "stale", reason in diagnostics and motion/state; control resumes when the i
 from __future__ import annotations
 
 import argparse
+import gc
 
 from common import keys
 from common.messages import (
@@ -153,6 +154,8 @@ def main(ctx: ServiceContext) -> None:
     ctx.every(cfg.mission_period_s, lambda: mission_pub.put(ctrl.mission.to_message()), sim_time=False)
     mission_pub.put(ctrl.mission.to_message())
     set_mode("idle", st["reason"])
+    gc.collect()
+    gc.freeze()  # start-up objects (gains, mission, numpy) need no more GC passes: shorter pauses at 100 Hz
     ctx.log.info("controller %s on the %s motor, mission %r (%d points, %.2f m/s, %.1f m)", cfg.controller,
                  cfg.motor, active.name, len(active.waypoints), active.speed_m_s, ctrl.tracker.length)
 

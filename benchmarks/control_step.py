@@ -1,0 +1,74 @@
+"""One full motion step as the service runs it at 100 Hz: KF ×2 + odometry + mission reference +
+IOSFL + GPC ×2 (``MotionController.step``) + the MotorCommand encode that goes on the bus.
+
+Prints one JSON object (last stdout line): p50_us, p99_us of the step, plus the split and the
+filterpy reference KF for comparison. Target p99 ≤ 100 µs (the 10 ms period is the budget).
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from common.bus import encode  # noqa: E402
+from common.messages import MotorCommand  # noqa: E402
+from services.motion import kalman, mission  # noqa: E402
+from services.motion.config import MotionSection  # noqa: E402
+from services.motion.controller import MotionController  # noqa: E402
+from services.sim.motor import MotorParams  # noqa: E402
+
+
+def percentiles(samples_ns: list[int]) -> tuple[float, float]:
+    a = np.array(samples_ns) / 1e3
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def main() -> int:
+    n = 20000
+    ctrl = MotionController(MotionSection(), mission.load())
+    ctrl.on_position(0.0, 0.0)
+    rng = np.random.default_rng(0)
+    noise = rng.normal(0.0, 1.0, size=(n, 2))
+    total, enc = [], []
+    w = 0.0
+    gc.collect()
+    gc.freeze()  # as the service does after start-up: long-lived objects leave the GC's young generations
+    for k in range(n):
+        if k % 10 == 0:
+            ctrl.on_position(ctrl.odo.x, ctrl.odo.y)
+        t0 = time.perf_counter_ns()
+        res = ctrl.step(w + noise[k, 0], w + noise[k, 1], 0.01, 24.0)
+        t1 = time.perf_counter_ns()
+        encode(MotorCommand(stamp=k + 1, seq=k, left_v=res.left_v, right_v=res.right_v, answers_seq=k,
+                            answers_step=k))
+        t2 = time.perf_counter_ns()
+        total.append(t2 - t0)
+        enc.append(t2 - t1)
+        w = 0.9 * w + 0.1 * res.left_ref
+    A, B = kalman.model_matrices(MotorParams.robot(), 0.01)
+    ref = kalman.FilterpyWheelKF(A, B)
+    fp = []
+    for k in range(5000):
+        t0 = time.perf_counter_ns()
+        ref.step(1.0, math.sin(k / 50.0))
+        fp.append(time.perf_counter_ns() - t0)
+    p50, p99 = percentiles(total)
+    e50, e99 = percentiles(enc)
+    f50, f99 = percentiles(fp)
+    print(json.dumps({"p50_us": round(p50, 2), "p99_us": round(p99, 2), "steps": n,
+                      "encode_p50_us": round(e50, 2), "encode_p99_us": round(e99, 2),
+                      "filterpy_kf_p50_us": round(f50, 2), "filterpy_kf_p99_us": round(f99, 2),
+                      "target_p99_us": 100.0}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
