@@ -181,12 +181,22 @@ class Gpc:
         self.u = float(u)
         self.saturated = False
 
-    def step(self, r: float, y: float, u_max: float | None = None) -> float:
-        """New measurement y_k and reference r → applied u_k (eq. 44 + clipping)."""
+    def step(self, r: float, y: float, u_max: float | None = None, r_future: Sequence[float] | None = None) -> float:
+        """New measurement y_k and reference r → applied u_k (eq. 44 + clipping).
+
+        ``r_future`` (optional) is the reference known in advance for y_{k+1} … y_{k+n_y} (the r→ of
+        eq. 42; padded with its last value when shorter); without it r is held over the horizon.
+        """
         ys = self._y
         ys.pop()
         ys.insert(0, y)
-        du = self._pr_sum * r
+        if r_future is None:
+            du = self._pr_sum * r
+        else:
+            pr = self.gains.pr
+            rf = np.full(pr.size, float(r_future[-1]) if len(r_future) else r)
+            rf[:min(len(r_future), pr.size)] = r_future[:pr.size]
+            du = float(pr @ rf)
         for g, v in zip(self._N, ys, strict=True):
             du -= g * v
         for g, v in zip(self._D, self._du, strict=True):

@@ -1,0 +1,454 @@
+"""Deterministic experiments: ``hpr experiment controllers`` and ``hpr experiment kf``.
+
+controllers (thesis §4.3, Fig. 23–42):
+- step 0 → 100 rad/s on the bench motor (Table 9, modified R_a = 9 Ω; Fig. 28–30) with a load-torque
+  step at 2 s (disturbance rejection), and a wheel-speed step 0 → 10 rad/s on the robot motor
+  (Table 13), for gpc (n_y = 10, λ = 1, the bench tuning of §4.3.3), pi_cc and pid_zn (tuned from
+  the FOPDT fit of the simulated reaction curve), all limited to ±24 V with anti-wind-up;
+- the NEDC (models.md "NEDC") scaled so that 120 km/h is 80 % of the bench motor's speed at 24 V;
+- the n_y/λ stability cases of Fig. 23–26 (closed-loop poles and responses);
+- constrained GPC vs unconstrained GPC vs clipping without anti-wind-up.
+Criteria: IAE = ∫|e|dt, ISE = ∫e²dt, ITAE = ∫t|e|dt (models.md), 2 % settling time, overshoot,
+peak armature current, electrical energy drawn ∫max(v·i, 0)dt.
+
+kf (thesis §5.1, Fig. 47–50): the default mission with and without the wheel KF (and with the
+adaptive-noise KF) under encoder noise: RMS and max cross-track error, energy.
+
+Each writes ``results.md``, CSV files and PNG plots into the output folder and returns the JSON.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from services.motion import baselines, gpc, mission, simulate
+from services.motion.config import MotionSection
+from services.motion.controller import baseline_gains, gpc_gains
+from services.sim.motor import MotorParams, PMDCMotor
+
+DT = 0.01  # controller period Δ (models.md "Robot")
+V_BUS = 24.0  # nominal bus for the comparisons (MegaMoto supply; packs ≈ 22–25 V, models.md)
+CONTROLLERS = ("gpc", "pi_cc", "pid_zn")
+
+# models.md "NEDC": (time s, speed km/h); ECE-15 run 4 times then EUDC.
+ECE15 = [(0, 0), (11, 0), (15, 15), (23, 15), (25, 10), (28, 0), (49, 0), (54, 15), (56, 15), (61, 32), (85, 32),
+         (93, 10), (96, 0), (117, 0), (122, 15), (124, 15), (133, 35), (135, 35), (143, 50), (155, 50), (163, 35),
+         (176, 35), (178, 35), (185, 10), (188, 0), (195, 0)]
+EUDC = [(0, 0), (20, 0), (25, 15), (27, 15), (36, 35), (38, 35), (46, 50), (48, 50), (61, 70), (111, 70), (119, 50),
+        (188, 50), (201, 70), (251, 70), (286, 100), (316, 100), (336, 120), (346, 120), (362, 80), (370, 50),
+        (380, 0), (400, 0)]
+
+
+def nedc_points() -> tuple[np.ndarray, np.ndarray]:
+    """The NEDC as breakpoints (t [s], v [km/h]), 1180 s."""
+    ts: list[float] = []
+    vs: list[float] = []
+    for rep in range(4):
+        for t, v in ECE15[(1 if rep else 0):]:
+            ts.append(rep * 195 + t)
+            vs.append(v)
+    for t, v in EUDC[1:]:
+        ts.append(4 * 195 + t)
+        vs.append(v)
+    return np.array(ts, float), np.array(vs, float)
+
+
+def nedc_speed(t: np.ndarray) -> np.ndarray:
+    ts, vs = nedc_points()
+    return np.interp(t, ts, vs)
+
+
+# ------------------------------------------------------------------------------------------- loops
+def make_controller(name: str, params: MotorParams, u_max: float, n_y: int = 10, lam: float = 1.0):
+    if name == "gpc":
+        return gpc.Gpc(gpc_gains(params, DT, n_y, lam), u_max)
+    return baselines.Pid(baseline_gains(params, DT, "pi-cc" if name == "pi_cc" else "pid-zn"), DT, u_max)
+
+
+class ClipOnlyGpc(gpc.Gpc):
+    """GPC clipped at the output but remembering the *computed* increments (wind-up), for comparison."""
+
+    __slots__ = ("_u_internal", "_clip")
+
+    def __init__(self, gains: gpc.GpcGains, u_max: float) -> None:
+        super().__init__(gains, math.inf)
+        self._u_internal = 0.0
+        self._clip = u_max
+
+    def step(self, r: float, y: float, u_max: float | None = None) -> float:
+        self.u = self._u_internal
+        u = super().step(r, y)  # unconstrained law, memory = computed Δu
+        self._u_internal = u
+        return min(max(u, -self._clip), self._clip)
+
+
+def run_loop(params: MotorParams, ctrl, ref: np.ndarray, load: np.ndarray | None = None,
+             preview: bool = False, encoder: bool = True) -> dict[str, np.ndarray]:
+    """Speed loop at Δ: u_k from y_k, held over [k, k+1] on the exact ZOH motor. ``preview``: the GPC
+    sees the reference n_y samples ahead (r→ of eq. 42), as it can for a known drive cycle.
+    ``encoder``: the controller sees the speed as an encoder gives it — counts over Δ at 4096
+    counts/rev (models.md "Robot"), a 0.15 rad/s resolution — instead of the exact speed."""
+    motor = PMDCMotor(params, DT)
+    n = ref.size
+    y = np.zeros(n)
+    meas = np.zeros(n)
+    u = np.zeros(n)
+    cur = np.zeros(n)
+    p_mean = np.zeros(n)
+    w = 0.0
+    q = 2.0 * math.pi / simulate.COUNTS_PER_REV
+    angle, counts = 0.0, 0
+    for k in range(n):
+        y[k] = w
+        z = w
+        if encoder:
+            c = math.floor(angle / q)
+            z = (c - counts) * q / DT if k else 0.0
+            counts = c
+        meas[k] = z
+        uk = ctrl.step(float(ref[k]), z, r_future=ref[k + 1:k + 1 + ctrl.gains.pr.size]) if preview \
+            else ctrl.step(float(ref[k]), z)
+        u[k] = uk
+        w_prev = w
+        w, i = motor.step(uk, 0.0 if load is None else float(load[k]))
+        angle += 0.5 * (w_prev + w) * DT
+        cur[k] = i
+        p_mean[k] = uk * motor.mean_current
+    return {"t": np.arange(n) * DT, "r": ref, "y": y, "z": meas, "u": u, "i": cur, "p": p_mean}
+
+
+def criteria(run: dict[str, np.ndarray], window: slice | None = None, step: bool = True) -> dict[str, float]:
+    t, r, y = run["t"], run["r"], run["y"]
+    e = r - y
+    out = {"iae": float(np.sum(np.abs(e)) * DT), "ise": float(np.sum(e * e) * DT),
+           "itae": float(np.sum(t * np.abs(e)) * DT),
+           "peak_current_a": float(np.max(np.abs(run["i"]))),
+           "energy_j": float(np.sum(np.clip(run["p"], 0.0, None)) * DT),
+           "peak_voltage_v": float(np.max(np.abs(run["u"]))),
+           "effort_tv_v": float(np.sum(np.abs(np.diff(run["u"]))))}  # total variation Σ|Δu|
+    if step:
+        w = window or slice(0, t.size)
+        tw, yw, rf = t[w], y[w], float(r[w][-1])
+        outside = np.nonzero(np.abs(yw - rf) > 0.02 * abs(rf))[0]
+        out["settling_s"] = float(tw[outside[-1] + 1] - tw[0]) if outside.size and outside[-1] + 1 < tw.size \
+            else (0.0 if not outside.size else math.inf)
+        out["overshoot_pct"] = float(max(0.0, (np.max(yw) - rf) / abs(rf) * 100.0))
+    return out
+
+
+# ----------------------------------------------------------------------------------------- output
+def _write_csv(path: Path, header: list[str], cols: list[np.ndarray]) -> None:
+    with path.open("w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(header)
+        for row in zip(*cols, strict=True):
+            wr.writerow([f"{v:.6g}" for v in row])
+
+
+def _md_table(rows: dict[str, dict[str, float]], keys: list[str]) -> str:
+    lines = ["| controller | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    for name, m in rows.items():
+        lines.append(f"| {name} | " + " | ".join(_fmt(m.get(k, float('nan'))) for k in keys) + " |")
+    return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return str(v)
+    if math.isinf(v):
+        return "∞"
+    return f"{v:.4g}"
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _metrics_csv(path: Path, groups: dict[str, dict[str, dict[str, float]]]) -> None:
+    keys = sorted({k for g in groups.values() for m in g.values() for k in m})
+    with path.open("w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(["experiment", "controller", *keys])
+        for gname, g in groups.items():
+            for cname, m in g.items():
+                wr.writerow([gname, cname, *[m.get(k, "") for k in keys]])
+
+
+# ------------------------------------------------------------------------------------ controllers
+def controllers(out_dir: str | Path) -> dict:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    plt = _plt()
+    bench, robot = MotorParams.bench(), MotorParams.robot()
+    res: dict = {}
+
+    # 1. Bench step 0 → 100 rad/s, load-torque step at 2 s (Fig. 28-30).
+    n = 400
+    ref = np.full(n, 100.0)
+    load = np.where(np.arange(n) * DT >= 2.0, 0.01, 0.0)  # 0.01 N·m ≈ 14 rad/s open-loop droop
+    runs = {c: run_loop(bench, make_controller(c, bench, V_BUS), ref, load) for c in CONTROLLERS}
+    res["step"] = {c: criteria(r, slice(0, 200)) for c, r in runs.items()}
+    for c, r in runs.items():
+        res["step"][c]["disturbance_iae"] = float(np.sum(np.abs(r["r"][200:] - r["y"][200:])) * DT)
+    _write_csv(out / "step_bench.csv", ["t_s", "ref"] + [f"{c}_{k}" for c in CONTROLLERS for k in ("w", "v", "i")],
+               [runs["gpc"]["t"], ref] + [runs[c][k] for c in CONTROLLERS for k in ("y", "u", "i")])
+    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    ax[0].plot(runs["gpc"]["t"], ref, "k--", label="reference")
+    for c, r in runs.items():
+        ax[0].plot(r["t"], r["y"], label=c)
+        ax[1].plot(r["t"], r["u"], label=c)
+        ax[2].plot(r["t"], r["i"], label=c)
+    ax[0].set_ylabel("ω [rad/s]")
+    ax[1].set_ylabel("v_a [V]")
+    ax[2].set_ylabel("i_a [A]")
+    ax[2].set_xlabel("t [s]")
+    ax[0].legend()
+    ax[0].set_title("Bench motor step 0→100 rad/s, ±24 V, 0.01 N·m load step at 2 s (cf. thesis Fig. 28–30)")
+    fig.tight_layout()
+    fig.savefig(out / "step_bench.png", dpi=110)
+    plt.close(fig)
+
+    # 2. Robot wheel step 0 → 10 rad/s.
+    n = 200
+    ref_r = np.full(n, 10.0)
+    runs_r = {c: run_loop(robot, make_controller(c, robot, V_BUS), ref_r) for c in CONTROLLERS}
+    res["step_robot"] = {c: criteria(r) for c, r in runs_r.items()}
+    _write_csv(out / "step_robot.csv", ["t_s", "ref"] + [f"{c}_{k}" for c in CONTROLLERS for k in ("w", "v", "i")],
+               [runs_r["gpc"]["t"], ref_r] + [runs_r[c][k] for c in CONTROLLERS for k in ("y", "u", "i")])
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    ax[0].plot(runs_r["gpc"]["t"], ref_r, "k--", label="reference")
+    for c, r in runs_r.items():
+        ax[0].plot(r["t"], r["y"], label=c)
+        ax[1].plot(r["t"], r["u"], label=c)
+    ax[0].set_ylabel("wheel ω [rad/s]")
+    ax[1].set_ylabel("v_a [V]")
+    ax[1].set_xlabel("t [s]")
+    ax[0].legend()
+    ax[0].set_title("Robot motor (Table 13) wheel-speed step 0→10 rad/s")
+    fig.tight_layout()
+    fig.savefig(out / "step_robot.png", dpi=110)
+    plt.close(fig)
+
+    # 3. NEDC scaled to the bench motor (Fig. 36-42).
+    w_max = 0.8 * V_BUS * bench.dc_gain()
+    t = np.arange(int(1180 / DT)) * DT
+    ref_n = nedc_speed(t) / 120.0 * w_max
+    runs_n = {c: run_loop(bench, make_controller(c, bench, V_BUS), ref_n, preview=c == "gpc") for c in CONTROLLERS}
+    runs_n["gpc_no_preview"] = run_loop(bench, make_controller("gpc", bench, V_BUS), ref_n)
+    res["nedc"] = {c: criteria(r, step=False) for c, r in runs_n.items()}
+    res["nedc_scale_rad_s_at_120_kmh"] = w_max
+    dec = slice(None, None, 10)
+    _write_csv(out / "nedc.csv", ["t_s", "ref"] + [f"{c}_{k}" for c in runs_n for k in ("w", "v", "i")],
+               [t[dec], ref_n[dec]] + [runs_n[c][k][dec] for c in runs_n for k in ("y", "u", "i")])
+    fig, ax = plt.subplots(3, 1, figsize=(10, 9))
+    ax[0].plot(t, ref_n, "k--", lw=1, label="NEDC reference")
+    zoom = slice(int(140 / DT), int(170 / DT))
+    for c in CONTROLLERS:
+        r = runs_n[c]
+        ax[0].plot(r["t"], r["y"], lw=0.8, label=c)
+        e = np.abs(r["r"] - r["y"])
+        ax[1].plot(r["t"], np.cumsum(e) * DT, label=f"{c} IAE")
+    for c in reversed(CONTROLLERS):  # gpc drawn last, on top
+        ax[2].plot(runs_n[c]["t"][zoom], runs_n[c]["i"][zoom], lw=0.7, label=c, color=f"C{CONTROLLERS.index(c)}")
+    ax[2].legend()
+    ax[0].set_ylabel("ω [rad/s]")
+    ax[0].legend()
+    ax[0].set_title(f"NEDC scaled to the bench motor (120 km/h → {w_max:.0f} rad/s), cf. thesis Fig. 36–42")
+    ax[1].set_ylabel("∫|e|dt [rad]")
+    ax[1].legend()
+    ax[2].set_ylabel("i_a [A] (140–170 s)")
+    ax[2].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(out / "nedc.png", dpi=110)
+    plt.close(fig)
+
+    # 4. Stability cases of Fig. 23-26 on the bench motor (unconstrained, as the thesis).
+    a, b = gpc.plant_from_tustin(*bench.tustin_tf(DT))
+    n = 300
+    ref_s = np.full(n, 100.0)
+    stab = {}
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for ny, lam in [(50, 1000.0), (10, 1000.0), (50, 1.0), (10, 1.0)]:
+        g = gpc.design(a, b, ny, lam)
+        rho = float(np.max(np.abs(gpc.closed_loop_poles(a, b, g))))
+        r = run_loop(bench, gpc.Gpc(g), ref_s)
+        m = criteria(r)
+        name = f"n_y={ny}, λ={lam:g}"
+        stab[name] = {"n_y": ny, "lambda": lam, "spectral_radius": rho, "stable": rho < 1.0,
+                      "final_rad_s": float(r["y"][-1]), "settling_s": m["settling_s"], "iae": m["iae"],
+                      "peak_voltage_v": m["peak_voltage_v"]}
+        ax.plot(r["t"], r["y"], label=f"{name} (ρ={rho:.4f})")
+    ax.plot(np.arange(n) * DT, ref_s, "k--", lw=1)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("ω [rad/s]")
+    ax.set_title("GPC n_y / λ cases of thesis Fig. 23–26 (bench motor, unconstrained)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "stability.png", dpi=110)
+    plt.close(fig)
+    res["stability"] = stab
+
+    # 5. Constrained vs unconstrained vs clipping with wind-up (a 0→200→100 rad/s profile).
+    n = 400
+    ref_c = np.where(np.arange(n) * DT < 2.0, 200.0, 100.0)
+    g = gpc_gains(bench, DT, 10, 1.0)
+    cases = {"constrained (anti-wind-up)": gpc.Gpc(g, V_BUS), "unconstrained": gpc.Gpc(g),
+             "clipped, memory winds up": ClipOnlyGpc(g, V_BUS)}
+    runs_c = {k: run_loop(bench, c, ref_c) for k, c in cases.items()}
+    res["constraint"] = {k: {**criteria(r, step=False), "settling_after_drop_s": criteria(
+        {kk: vv[200:] for kk, vv in r.items()} | {"t": r["t"][200:]}, step=True)["settling_s"]}
+        for k, r in runs_c.items()}
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    ax[0].plot(np.arange(n) * DT, ref_c, "k--", lw=1, label="reference")
+    for k, r in runs_c.items():
+        ax[0].plot(r["t"], r["y"], label=k)
+        ax[1].plot(r["t"], r["u"], label=k)
+    ax[1].axhline(V_BUS, color="grey", lw=0.8)
+    ax[1].axhline(-V_BUS, color="grey", lw=0.8)
+    ax[0].set_ylabel("ω [rad/s]")
+    ax[1].set_ylabel("v_a [V]")
+    ax[1].set_xlabel("t [s]")
+    ax[0].legend()
+    ax[0].set_title("GPC (n_y=10, λ=1) with the ±24 V bus limit, bench motor")
+    fig.tight_layout()
+    fig.savefig(out / "constraint.png", dpi=110)
+    plt.close(fig)
+
+    res["tuning"] = {"pi_cc": baseline_gains(bench, DT, "pi-cc").as_dict(),
+                     "pid_zn": baseline_gains(bench, DT, "pid-zn").as_dict(),
+                     "gpc": {"n_y": 10, "lambda": 1.0, "tustin_num": list(bench.tustin_tf(DT)[0]),
+                             "tustin_den": list(bench.tustin_tf(DT)[1])}}
+    best = {k: min(CONTROLLERS, key=lambda c, k=k: res["step"][c][k]) for k in ("iae", "ise", "itae")}
+    best_nedc = {k: min(CONTROLLERS, key=lambda c, k=k: res["nedc"][c][k]) for k in ("iae", "ise", "itae")}
+    res["best"] = {"step": best, "nedc": best_nedc}
+    _metrics_csv(out / "metrics.csv", {"step_bench": res["step"], "step_robot": res["step_robot"],
+                                       "nedc": res["nedc"], "constraint": res["constraint"]})
+    keys = ["iae", "ise", "itae", "settling_s", "overshoot_pct", "peak_current_a", "energy_j", "peak_voltage_v",
+            "effort_tv_v"]
+    md = ["# Controller comparison (thesis §4.3)", "",
+          "Bench motor: thesis Table 9 with modified R_a = 9 Ω; robot motor: Table 13. Δ = 0.01 s, ±24 V limit.",
+          "GPC n_y = 10, λ = 1 (thesis §4.3.3) on the Tustin model; PI Cohen–Coon and PID Ziegler–Nichols from",
+          "the FOPDT fit of the simulated reaction curve (+Δ/2 hold delay). Settling/overshoot over the first 2 s.",
+          "Controllers see an encoder speed (4096 counts/rev over Δ); errors are on the true speed;",
+          "effort_tv_v = Σ|Δu| (the voltage activity the thesis's Fig. 42 shows as current ripple).",
+          "", "## Step 0 → 100 rad/s, bench motor (load step 0.01 N·m at 2 s)", "",
+          _md_table(res["step"], keys + ["disturbance_iae"]), "",
+          "## Step 0 → 10 rad/s, robot motor", "", _md_table(res["step_robot"], keys), "",
+          f"## NEDC (120 km/h → {w_max:.0f} rad/s), bench motor", "",
+          "gpc sees the known cycle n_y samples ahead (r→ of eq. 42); gpc_no_preview holds r over the horizon.", "",
+          _md_table(res["nedc"], ["iae", "ise", "itae", "peak_current_a", "energy_j", "peak_voltage_v",
+                                  "effort_tv_v"]), "",
+          f"Lowest error — step: {best}; NEDC: {best_nedc}. The thesis found GPC best on all three.", "",
+          "## GPC stability cases (thesis Fig. 23–26), unconstrained", "",
+          _md_table(stab, ["spectral_radius", "stable", "final_rad_s", "settling_s", "iae", "peak_voltage_v"]), "",
+          "## Constrained vs unconstrained GPC (0 → 200 → 100 rad/s)", "",
+          _md_table(res["constraint"], ["iae", "ise", "peak_voltage_v", "peak_current_a", "energy_j",
+                                        "settling_after_drop_s"]), ""]
+    (out / "results.md").write_text("\n".join(md))
+    return json_safe(res)
+
+
+def json_safe(x):
+    """inf/nan → None (strict JSON), numpy scalars → Python."""
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+# -------------------------------------------------------------------------------------------- kf
+def kf(out_dir: str | Path, noise_rad_s: float = 1.0, seed: int = 1, mission_file: str | None = None) -> dict:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    plt = _plt()
+    m = mission.load(mission_file)
+    variants: dict[str, Callable[[], MotionSection]] = {
+        "without_kf": lambda: MotionSection.model_validate({"kalman": {"enabled": False}}),
+        "with_kf": lambda: MotionSection(),
+        "adaptive_kf": lambda: MotionSection.model_validate({"kalman": {"adaptive": True}}),
+    }
+    traces = {k: simulate.run_mission(f(), m, noise_rad_s=noise_rad_s, seed=seed) for k, f in variants.items()}
+    res: dict = {"noise_rad_s": noise_rad_s, "seed": seed, "mission": m.name}
+    for k, tr in traces.items():
+        ct = np.array(tr.cross_track)
+        res[k] = {"rms_cross_track_m": float(np.sqrt(np.mean(ct ** 2))), "max_cross_track_m": float(ct.max()),
+                  "energy_j": tr.energy_j, "energy_wh": tr.energy_j / 3600.0, "regen_j": tr.regen_j,
+                  "peak_current_a": tr.peak_current_a, "duration_s": tr.duration_s, "goal_reached": tr.done,
+                  "speed_rms_error_rad_s": float(np.sqrt(np.mean((np.array(tr.right_est) -
+                                                                  np.array(tr.right_true)) ** 2)))}
+        tt = np.array(tr.t)
+        _write_csv(out / f"{k}.csv", ["t_s", "x_m", "y_m", "ref_x_m", "ref_y_m", "cross_track_m", "right_ref",
+                                      "right_meas", "right_est", "right_true", "left_v", "right_v"],
+                   [tt] + [np.array(getattr(tr, f)) for f in ("x", "y", "ref_x", "ref_y", "cross_track", "right_ref",
+                                                               "right_meas", "right_est", "right_true", "left_v",
+                                                               "right_v")])
+    fig, ax = plt.subplots(1, 2, figsize=(13, 4.5))
+    for a_, k in zip(ax, ("without_kf", "with_kf"), strict=True):
+        tr = traces[k]
+        a_.plot(m.waypoints[:, 0], m.waypoints[:, 1], "k--", lw=1, label="reference path")
+        a_.plot(tr.x, tr.y, lw=1, label="robot")
+        a_.set_aspect("equal")
+        a_.set_xlabel("E [m]")
+        a_.set_ylabel("N [m]")
+        a_.set_title(f"{k.replace('_', ' ')}: RMS {res[k]['rms_cross_track_m']:.3f} m, max "
+                     f"{res[k]['max_cross_track_m']:.3f} m")
+        a_.legend(loc="center")
+    fig.suptitle(f"Default mission, encoder noise σ = {noise_rad_s} rad/s (cf. thesis Fig. 49–50)")
+    fig.tight_layout()
+    fig.savefig(out / "paths.png", dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    for a_, k in zip(ax, ("without_kf", "with_kf"), strict=True):
+        tr = traces[k]
+        sl = slice(0, min(len(tr.t), 300))
+        a_.plot(tr.t[sl], tr.right_meas[sl], lw=0.6, label="measured")
+        if k == "with_kf":
+            a_.plot(tr.t[sl], tr.right_est[sl], lw=1, label="KF estimate")
+        a_.plot(tr.t[sl], tr.right_ref[sl], "k--", lw=1, label="reference")
+        a_.set_ylabel("right wheel ω [rad/s]")
+        a_.set_title(k.replace("_", " "))
+        a_.legend()
+    ax[1].set_xlabel("t [s]")
+    fig.suptitle("Right wheel speed, first 30 s (cf. thesis Fig. 47–48)")
+    fig.tight_layout()
+    fig.savefig(out / "wheel_speed.png", dpi=110)
+    plt.close(fig)
+    keys = ["rms_cross_track_m", "max_cross_track_m", "energy_wh", "regen_j", "peak_current_a", "duration_s",
+            "goal_reached", "speed_rms_error_rad_s"]
+    rows = {k: res[k] for k in variants}
+    md = ["# KF effect on GPC path following (thesis §5.1)", "",
+          f"Mission {m.name!r} ({m.speed_m_s} m/s), robot motors (Table 13), encoder 4096 counts/rev plus Gaussian",
+          f"speed noise σ = {noise_rad_s} rad/s, GPS position at 10 Hz, GPC n_y = 10, λ = 1, seed {seed}.", "",
+          _md_table(rows, keys), ""]
+    (out / "results.md").write_text("\n".join(md))
+    _metrics_csv(out / "metrics.csv", {"kf": rows})
+    return json_safe(res)
+
+
+def summary_text(res: dict) -> str:
+    lines = []
+    for k, v in res.items():
+        if isinstance(v, dict) and all(isinstance(x, dict) for x in v.values()):
+            for c, m in v.items():
+                lines.append(f"{k:12s} {c:28s} " + " ".join(f"{kk}={_fmt(vv)}" for kk, vv in m.items()
+                                                              if not isinstance(vv, (list, dict))))
+        else:
+            lines.append(f"{k:12s} {v}")
+    return "\n".join(lines)
