@@ -177,6 +177,8 @@ class SourceState(BaseModel):
     soc: Unit | None = None
     charge_ah: float = Field(ge=-1e4, le=1e4, default=0.0, description="charge delivered since reset")
     energy_wh: float = Field(ge=-1e6, le=1e6, default=0.0, description="energy delivered since reset")
+    energy_in_wh: float = Field(ge=0.0, le=1e6, default=0.0,
+                                description="energy absorbed from the bus since reset (supercap recharge, regen)")
     health: Literal["ok", "degraded", "collapse", "fault", "absent"] = "ok"
 
 
