@@ -135,6 +135,8 @@ class Sequencer:
     # --- inputs -------------------------------------------------------------------------
     def request(self, target: Pattern, kind: str, reason: str, now_ns: int, confirm: str | None = None) -> list[Action]:
         """Start a make-before-break transition to ``target``; raises :class:`Refused`."""
+        if self.transition is not None and self.reported is None and self.transition.phase is Phase.MAKE:
+            self.transition = None  # never confirmed (no relay feedback yet): the new request supersedes it
         if self.transition is not None:
             raise Refused(f"busy: {self.transition.kind} to {self.transition.target.describe()} "
                           f"in phase {self.transition.phase.value}")

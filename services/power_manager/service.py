@@ -1,0 +1,204 @@
+"""power_manager service: source configurations, SOC per pack, lifetime, make-before-break switch-over.
+
+Reads:   io/power (PowerSample, 100 Hz), io/relays (RelayState), collapse/<pack> (CollapseAlarm)
+Writes:  power/state (PowerState, 10 Hz on the service clock), power/relay_cmd (RelayCommand on
+         change and re-sent every ``relay_resend_s``), power/events (Event: every relay command and
+         change with its reason, alarms, rollbacks, restores)
+Serves:  hpr/<robot>/power_manager/cmd (queryable, JSON): {"op": "status"},
+         {"op": "set-sources", "configuration": "battery+fc"}, {"op": "reset-soc", "pack": "battery1", "soc": 1.0}
+State:   <state_dir>/power_manager.json (atomic; restored on start; a corrupt file is set aside)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Any
+from urllib.parse import parse_qsl
+
+import zenoh
+
+from common import keys
+from common.messages import CollapseAlarm, Event, PowerSample, RelayCommand, RelayState
+from common.runner import ServiceContext, ServiceDef, ServiceError
+from services.power_manager.manager import CommandError, PowerManager
+from services.power_manager.settings import PowerManagerConfig
+from services.power_manager.state_store import StateStore, default_state_dir
+from services.power_manager.switchover import Action, Command, Note
+
+NAME = "power_manager"
+
+
+def main(ctx: ServiceContext) -> None:
+    cfg: PowerManagerConfig = ctx.config
+    store = StateStore(cfg.state_dir or default_state_dir())
+    try:
+        store.ensure_dir()
+    except OSError as exc:
+        raise ServiceError(str(exc)) from None
+    loaded = store.load()
+
+    state_pub = ctx.publisher(keys.POWER_STATE)
+    relay_pub = ctx.publisher(keys.RELAY_CMD)
+    events_pub = ctx.publisher(keys.POWER_EVENTS)
+    mgr = PowerManager(cfg, loaded.state, ctx.counters)
+    saved = {"wall": 0.0, "socs": mgr.socs()}
+
+    def now(stamp: int = 0) -> int:
+        return ctx.clock.now_ns() or stamp
+
+    def publish_event(kind: str, text: str, level: str = "info", data: dict[str, Any] | None = None) -> None:
+        getattr(ctx.log, {"warning": "warning", "error": "error"}.get(level, "info"))("%s: %s", kind, text)
+        events_pub.put(Event(stamp=0, seq=0, service=NAME, level=level, kind=kind, text=text[:1000],
+                             data={k: v for k, v in (data or {}).items() if isinstance(v, float | int | bool | str)}))
+
+    def emit(actions: list[Action]) -> None:
+        for a in [*mgr.take_notes(), *actions]:
+            if isinstance(a, Command):
+                relay_pub.put(RelayCommand(stamp=0, seq=0, **a.pattern.as_dict(), reason=a.reason[:200]))
+                ctx.counters["relay_commands"] += 1
+                publish_event("relay_command", f"command {a.pattern.describe()}: {a.reason}", "info",
+                              {**a.pattern.as_dict(), "reason": a.reason[:200]})
+            elif isinstance(a, Note):
+                if a.level in ("warning", "error"):
+                    ctx.message = f"{a.kind}: {a.text}"[:500]
+                publish_event(a.kind, a.text, a.level, a.data)
+        if mgr.save_now:
+            save()
+
+    def save() -> None:
+        state = mgr.stored(time.time_ns(), ctx.clock.now_ns())
+        mgr.save_now = False
+        if state is None:
+            return
+        try:
+            store.save(state)
+        except OSError as exc:
+            ctx.counters["save_errors"] += 1
+            ctx.state = "degraded"
+            ctx.message = f"cannot save state to {store.path}: {exc}"[:500]
+            return
+        saved["wall"], saved["socs"] = time.monotonic(), mgr.socs()
+
+    def maybe_save() -> None:
+        socs = mgr.socs()
+        moved = max((abs((socs[p] or 0.0) - (saved["socs"].get(p) or 0.0)) for p in socs), default=0.0)
+        changed = socs != saved["socs"]
+        if mgr.save_now or moved >= cfg.save_soc_delta or (
+                changed and time.monotonic() - saved["wall"] >= cfg.save_period_s):
+            save()
+
+    # --- inputs ---------------------------------------------------------------------------
+    def on_power(msg: PowerSample, _key: str) -> None:
+        emit(mgr.on_power(msg, now(msg.stamp)))
+
+    def on_relays(msg: RelayState, _key: str) -> None:
+        emit(mgr.on_relays(msg, now(msg.stamp)))
+
+    def on_alarm(msg: CollapseAlarm, key: str) -> None:
+        if key != keys.COLLAPSE.key(ctx.robot, pack=msg.pack):
+            ctx.counters["alarm_key_mismatch"] += 1  # a collapse/battery2 key carrying pack battery1
+            return
+        emit(mgr.on_alarm(msg, now(msg.stamp)))
+
+    ctx.subscribe(keys.POWER, on_power)
+    ctx.subscribe(keys.RELAYS, on_relays)
+    ctx.subscribe(keys.COLLAPSE, on_alarm)
+
+    # --- outputs --------------------------------------------------------------------------
+    def publish_state() -> None:
+        state_pub.put(mgr.state(ctx.clock.now_ns()))
+
+    def resend_relays() -> None:
+        if mgr.seq.commanded is not None:
+            relay_pub.put(RelayCommand(stamp=0, seq=0, **mgr.seq.commanded.as_dict(), reason="periodic re-send"))
+
+    ctx.every(cfg.state_period_s, publish_state)
+    ctx.every(cfg.relay_resend_s, resend_relays)
+    ctx.every(0.02, lambda: emit(mgr.tick(ctx.clock.now_ns())))
+    ctx.every(0.1, maybe_save, sim_time=False)
+
+    # --- commands (queryable) -------------------------------------------------------------
+    queryable = ctx.session.declare_queryable(keys.query_key(ctx.robot, NAME, "cmd"))
+
+    def answer(req: dict[str, Any]) -> dict[str, Any]:
+        op = req.get("op")
+        t = now()
+        if op == "status":
+            return {"ok": True, "status": mgr.status(), "state": mgr.state(t).model_dump(mode="json"),
+                    "state_file": str(store.path), "counters": dict(ctx.counters)}
+        if op == "set-sources":
+            conf = req.get("configuration")
+            if not isinstance(conf, str):
+                raise CommandError("set-sources needs a string 'configuration'")
+            emit(mgr.set_sources(conf, t))
+            return {"ok": True, "configuration": mgr.configuration, "active_pack": mgr.active_pack,
+                    "target": mgr.target_pattern().as_dict(), "phase": mgr.seq.phase.value}
+        if op == "reset-soc":
+            pack, soc = req.get("pack"), req.get("soc", 1.0)
+            if not isinstance(pack, str) or isinstance(soc, bool) or not isinstance(soc, int | float):
+                raise CommandError("reset-soc needs 'pack' (battery1/battery2) and a numeric 'soc'")
+            emit(mgr.reset_soc(pack, float(soc)))
+            return {"ok": True, "pack": pack, "soc": mgr.packs[pack].soc}
+        raise CommandError(f"unknown op {op!r} (status, set-sources, reset-soc)")
+
+    def poll_queries() -> None:
+        while (query := queryable.try_recv()) is not None:
+            try:
+                ctx.counters["commands"] += 1
+                try:
+                    raw = query.payload.to_bytes() if query.payload is not None else b""
+                    req = json.loads(raw) if raw.strip() else dict(parse_qsl(str(query.parameters), separator=";"))
+                    if not isinstance(req, dict):
+                        raise CommandError("request must be a JSON object")
+                    if "soc" in req and isinstance(req["soc"], str):
+                        req["soc"] = float(req["soc"])
+                    reply = answer(req)
+                except (CommandError, ValueError) as exc:
+                    ctx.counters["commands_refused"] += 1
+                    reply = {"ok": False, "error": str(exc).splitlines()[0]}
+                query.reply(query.key_expr, json.dumps(reply).encode(), encoding=zenoh.Encoding("application/json"))
+            finally:
+                query.drop()
+
+    ctx.every(0.02, poll_queries, sim_time=False)
+    ctx.on_close(save)
+    ctx.on_close(queryable.undeclare)
+
+    # --- start ----------------------------------------------------------------------------
+    if loaded.status == "corrupt":
+        ctx.state = "degraded"
+        publish_event("state_corrupt", loaded.message, "error", {"aside": str(loaded.aside)})
+        ctx.message = loaded.message[:500]
+    elif loaded.status == "missing":
+        publish_event("state_missing", loaded.message + "; SOC from config or the packs' voltage", "warning")
+    else:
+        publish_event("state_restored", f"{loaded.message}: " + ", ".join(
+            f"{p} {s:.4f}" for p, s in mgr.socs().items() if s is not None) + f"; active {mgr.active_pack}", "info",
+            {p: s for p, s in mgr.socs().items() if s is not None})
+    emit(mgr.start(now()))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--state-dir", help="SOC state file directory (default $STATE_DIRECTORY or ~/.local/state/hpr)")
+    p.add_argument("--configuration", choices=["battery", "battery+sc", "battery+fc", "battery+sc+fc"],
+                   help="source configuration at start (overrides [power_manager] configuration)")
+    p.add_argument("--trigger", choices=["ann", "vt", "ct"], help="which collapse alarm switches packs")
+
+
+def apply_arguments(section: PowerManagerConfig, args: argparse.Namespace) -> PowerManagerConfig:
+    update: dict[str, Any] = {}
+    if args.state_dir:
+        update["state_dir"] = args.state_dir
+    if args.configuration:
+        update["configuration"] = args.configuration
+    if args.trigger:
+        update["trigger"] = args.trigger
+    return PowerManagerConfig.model_validate({**section.model_dump(), **update}) if update else section
+
+
+SERVICE = ServiceDef(name=NAME, main=main, config_model=PowerManagerConfig, add_arguments=add_arguments,
+                     apply_arguments=apply_arguments,
+                     description="source configurations, SOC per pack (eq. 82), lifetime (eq. 83), "
+                                 "make-before-break switch to the backup pack")
