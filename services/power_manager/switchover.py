@@ -224,8 +224,9 @@ class Sequencer:
     def _command(self, pattern: Pattern, reason: str) -> Command:
         self.commanded = pattern
         self.history.append(pattern)
-        if self.reported != pattern:
-            self._mismatch_since = None
+        self._mismatch_since, self._mismatch_noted, self.mismatched = None, False, frozenset()
+        if self.reported == pattern:
+            self.confirmed = pattern
         return Command(pattern, reason)
 
     def _timeout_note(self, expected: Pattern) -> Note:
