@@ -32,6 +32,12 @@ def query(args: argparse.Namespace, request: dict[str, Any]) -> tuple[int, dict[
     key = keys.query_key(cfg.robot.id, "power_manager", "cmd")
     session = bus.open_session(None, cfg.bus.rendezvous)
     try:
+        # the service declares its queryable before its liveliness token: once the token is seen, the
+        # query is routed to it (a query sent before the routes settle would find nobody)
+        if not bus.wait_for_liveliness(session, keys.health_token(cfg.robot.id, "power_manager"), args.timeout):
+            print(f"hpr power: power_manager of robot {cfg.robot.id} is not running "
+                  f"(no {keys.health_token(cfg.robot.id, 'power_manager')} within {args.timeout:g} s)", file=sys.stderr)
+            return 2, None
         replies = session.get(key, payload=json.dumps(request).encode(), timeout=args.timeout)
         for reply in replies:
             if reply.ok is not None:
