@@ -77,9 +77,10 @@ class PowerManager:
         self.notes_at_start: list[Note] = []
         if restored is not None:
             self._restore(restored)
-        elif cfg.initial_soc is not None:
-            for p in self.packs.values():
-                p.counter = coulomb.CoulombCounter(self.capacity_c, cfg.initial_soc)
+        for name, p in self.packs.items():  # packs with no saved record: configured SOC, else measured later
+            soc = cfg.initial_socs.get(name, cfg.initial_soc)
+            if p.counter is None and soc is not None:
+                p.counter = coulomb.CoulombCounter(self.capacity_c, soc)
                 p.soc_source = "initial"
 
     # --- persistence --------------------------------------------------------------------

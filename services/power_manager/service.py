@@ -20,6 +20,7 @@ from urllib.parse import parse_qsl
 import zenoh
 
 from common import keys
+from common.config import ConfigError, validate_section
 from common.messages import CollapseAlarm, Event, PowerSample, RelayCommand, RelayState
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.power_manager.manager import CommandError, PowerManager
@@ -182,8 +183,11 @@ def main(ctx: ServiceContext) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--state-dir", help="SOC state file directory (default $STATE_DIRECTORY or ~/.local/state/hpr)")
-    p.add_argument("--configuration", choices=["battery", "battery+sc", "battery+fc", "battery+sc+fc"],
+    p.add_argument("--sources", "--configuration", dest="configuration",
+                   choices=["battery", "battery+sc", "battery+fc", "battery+sc+fc"],
                    help="source configuration at start (overrides [power_manager] configuration)")
+    p.add_argument("--initial-soc", action="append", default=[], metavar="PACK=SOC",
+                   help="SOC of a pack that has no saved state (repeatable), e.g. battery1=0.3")
     p.add_argument("--trigger", choices=["ann", "vt", "ct"], help="which collapse alarm switches packs")
 
 
@@ -195,7 +199,20 @@ def apply_arguments(section: PowerManagerConfig, args: argparse.Namespace) -> Po
         update["configuration"] = args.configuration
     if args.trigger:
         update["trigger"] = args.trigger
-    return PowerManagerConfig.model_validate({**section.model_dump(), **update}) if update else section
+    if args.initial_soc:
+        socs = dict(section.initial_socs)
+        for item in args.initial_soc:
+            pack, sep, value = item.partition("=")
+            if not sep or pack not in ("battery1", "battery2"):
+                raise ConfigError(f"--initial-soc {item!r}: expected battery1=SOC or battery2=SOC")
+            try:
+                socs[pack] = float(value)
+            except ValueError:
+                raise ConfigError(f"--initial-soc {item!r}: {value!r} is not a number") from None
+        update["initial_socs"] = socs
+    if not update:
+        return section
+    return validate_section({**section.model_dump(), **update}, PowerManagerConfig, "command line", "power_manager")
 
 
 SERVICE = ServiceDef(name=NAME, main=main, config_model=PowerManagerConfig, add_arguments=add_arguments,

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from common.config import StrictModel
 from common.messages import Configuration, PackName
@@ -24,6 +24,8 @@ class PowerManagerConfig(StrictModel):
     initial_soc: float | None = Field(
         default=None, ge=0.0, le=1.0,
         description="SOC of a pack with no saved state; None = estimate from its voltage (Chen model, models.md)")
+    initial_socs: dict[PackName, float] = Field(
+        default_factory=dict, description="per-pack SOC with no saved state (hpr up --initial-soc PACK=SOC)")
     present_min_v: float = Field(default=5.0, ge=0.0, le=60.0,
                                  description="a source reading below this is absent (MegaMoto 5 V minimum, Table 3)")
     backup_min_soc: float = Field(default=0.10, ge=0.0, le=1.0,
@@ -62,6 +64,14 @@ class PowerManagerConfig(StrictModel):
     lifetime_window_s: float = Field(default=600.0, gt=0.0, le=86400.0)
     lifetime_min_span_s: float = Field(default=30.0, ge=0.0, le=86400.0)
     lifetime_includes_backup: bool = Field(default=True, description="add the backup pack's charge at the same rate")
+
+    @field_validator("initial_socs")
+    @classmethod
+    def _socs_in_range(cls, v: dict[str, float]) -> dict[str, float]:
+        for pack, soc in v.items():
+            if not 0.0 <= soc <= 1.0:
+                raise ValueError(f"initial SOC of {pack} must lie in [0, 1] (got {soc})")
+        return v
 
     def switch_settings(self) -> SwitchSettings:
         return SwitchSettings(relay_timeout_s=self.relay_timeout_s, confirm_timeout_s=self.confirm_timeout_s,
