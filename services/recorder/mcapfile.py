@@ -1,0 +1,519 @@
+"""MCAP files for the bus: the writer the recorder uses, a reader that survives truncation, recovery.
+
+Layout of a recording (issue 8; DESIGN.md "recorder"):
+
+- one channel per Zenoh key (topic = key) and encoding. A payload whose Zenoh encoding is
+  ``application/json;<Model>`` with a model from :data:`common.messages.MODELS_BY_NAME` goes on a
+  ``json`` channel whose schema is that model's JSON Schema (schema encoding ``jsonschema``, schema
+  name = model name); other JSON goes on a schemaless ``json`` channel; anything that is not JSON
+  goes on a raw channel (message encoding ``application/octet-stream``, no schema). The original
+  Zenoh encoding is kept in the channel metadata (``zenoh_encoding``) so replay restores it exactly.
+- log_time = receive time (wall ns), publish_time = the message ``stamp`` (sim time under the
+  simulator; the receive time when the payload has none).
+- derived channels for Foxglove (channel metadata ``derived = "true"``; replay skips them):
+  ``foxglove.LocationFix`` from every ``gps/fix`` and ``foxglove.Log`` from every ``*/events``.
+- zstd chunks; :meth:`BusMcapWriter.flush` closes the chunk in progress and fsyncs, so a file cut
+  short by kill -9 is readable sequentially up to the last flush (:func:`read_recording`).
+- metadata records ``hpr`` (robot id, software version, host, start time, key filters) and
+  ``config`` (the robot configuration as JSON).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from common.messages import MODELS_BY_NAME, json_schema
+
+JSON_PREFIX = "application/json"
+ZENOH_JSON = "application/json;"
+RAW_ENCODING = "application/octet-stream"
+PROFILE = ""  # no ROS profile: plain JSON + jsonschema (Foxglove reads it natively)
+LIBRARY = "hpr-recorder"
+
+# Foxglove well-known schemas (https://docs.foxglove.dev/docs/visualization/message-schemas), JSON flavour.
+_TIME = {"type": "object", "title": "time", "properties": {"sec": {"type": "integer", "minimum": 0},
+                                                           "nsec": {"type": "integer", "minimum": 0}}}
+LOCATION_FIX_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.LocationFix",
+    "description": "A navigation satellite fix for any Global Navigation Satellite System",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "latitude": {"type": "number", "description": "Latitude in degrees"},
+        "longitude": {"type": "number", "description": "Longitude in degrees"},
+        "altitude": {"type": "number", "description": "Altitude in meters"},
+        "position_covariance": {"type": "array", "items": {"type": "number"}, "minItems": 9, "maxItems": 9},
+        "position_covariance_type": {"type": "integer", "oneOf": [
+            {"title": "UNKNOWN", "const": 0}, {"title": "APPROXIMATED", "const": 1},
+            {"title": "DIAGONAL_KNOWN", "const": 2}, {"title": "KNOWN", "const": 3}]},
+    },
+}
+LOG_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.Log",
+    "description": "A log message",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "level": {"type": "integer", "oneOf": [
+            {"title": "UNKNOWN", "const": 0}, {"title": "DEBUG", "const": 1}, {"title": "INFO", "const": 2},
+            {"title": "WARNING", "const": 3}, {"title": "ERROR", "const": 4}, {"title": "FATAL", "const": 5}]},
+        "message": {"type": "string"},
+        "name": {"type": "string"},
+        "file": {"type": "string"},
+        "line": {"type": "integer", "minimum": 0},
+    },
+}
+FOXGLOVE_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4}
+DERIVED_PREFIX = "foxglove/"
+
+
+def derived_topic(key: str) -> str:
+    return DERIVED_PREFIX + key
+
+
+def is_gps_fix_key(key: str) -> bool:
+    return key.endswith("/gps/fix")
+
+
+def is_events_key(key: str) -> bool:
+    return key.endswith("/events")
+
+
+def fast_header(payload: bytes) -> tuple[int, int] | None:
+    """``(stamp, seq)`` of a payload written by pydantic (``{"stamp":N,"seq":M,…``), else None.
+
+    Our publishers serialise with ``model_dump_json`` whose first two fields are always stamp and seq
+    (common/messages.py, ``Message``), so the header is read without parsing the whole JSON.
+    """
+    if not payload.startswith(b'{"stamp":'):
+        return None
+    comma = payload.find(b",", 9, 40)
+    if comma < 0 or payload[comma + 1:comma + 7] != b'"seq":':
+        return None
+    end = comma + 7
+    stop = end
+    n = len(payload)
+    while stop < n and 48 <= payload[stop] <= 57:
+        stop += 1
+    try:
+        return int(payload[9:comma]), int(payload[end:stop])
+    except ValueError:
+        return None
+
+
+def parse_stamp(obj: Any) -> tuple[int, int] | None:
+    if isinstance(obj, dict):
+        stamp, seq = obj.get("stamp"), obj.get("seq")
+        if isinstance(stamp, int) and not isinstance(stamp, bool) and stamp >= 0:
+            return stamp, seq if isinstance(seq, int) and not isinstance(seq, bool) and seq >= 0 else -1
+    return None
+
+
+@dataclass
+class ChannelInfo:
+    channel_id: int
+    kind: str  # "model", "json", "raw"
+    derived_id: int = 0  # foxglove channel fed from this one (0: none)
+
+
+@dataclass
+class WriterStats:
+    written: int = 0
+    raw: int = 0
+    schemaless: int = 0
+    derived: int = 0
+    files: int = 0
+    bytes_closed: int = 0  # size of the files already closed (splits)
+    seq_gaps: int = 0
+
+
+class _CountingFile(io.RawIOBase):
+    """Raw file whose position we can read without a syscall (split-by-size checks)."""
+
+    def __init__(self, path: Path) -> None:
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.position = 0
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, b) -> int:  # type: ignore[override]
+        view = memoryview(b)
+        total = 0
+        while total < len(view):
+            total += os.write(self._fd, view[total:])
+        self.position += total
+        return total
+
+    def tell(self) -> int:
+        return self.position
+
+    def seekable(self) -> bool:
+        return False
+
+    def fsync(self) -> None:
+        os.fsync(self._fd)
+
+    def close(self) -> None:
+        if not self.closed:
+            os.close(self._fd)
+        super().close()
+
+
+def split_path(base: Path, index: int) -> Path:
+    """``run.mcap`` → ``run_000.mcap`` (the names of split parts)."""
+    return base.with_name(f"{base.stem}_{index:03d}{base.suffix or '.mcap'}")
+
+
+class BusMcapWriter:
+    """Writes received bus samples to one MCAP file or a sequence of split parts.
+
+    Not thread-safe: one writer thread owns it (services/recorder/recorder.py).
+    """
+
+    def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
+                 chunk_size: int = 1 << 20, split_size: int = 0, split_duration_ns: int = 0,
+                 fsync: bool = True, foxglove: bool = True,
+                 clock_ns: Callable[[], int] = time.time_ns) -> None:
+        self.base = Path(path)
+        self.metadata = metadata or {}
+        self.chunk_size = chunk_size
+        self.split_size = split_size
+        self.split_duration_ns = split_duration_ns
+        self.do_fsync = fsync
+        self.foxglove = foxglove
+        self.clock_ns = clock_ns
+        self.stats = WriterStats()
+        self.paths: list[Path] = []
+        self._writer: Writer | None = None
+        self._file: _CountingFile | None = None
+        self._buffer: io.BufferedWriter | None = None
+        self._channels: dict[tuple[str, str], ChannelInfo] = {}
+        self._schemas: dict[str, int] = {}
+        self._opened_ns = 0
+        self._last_seq: dict[str, int] = {}
+        self._open_part()
+
+    # --- files --------------------------------------------------------------------------
+    @property
+    def path(self) -> Path:
+        return self.paths[-1]
+
+    @property
+    def splitting(self) -> bool:
+        return self.split_size > 0 or self.split_duration_ns > 0
+
+    def _open_part(self) -> None:
+        path = split_path(self.base, len(self.paths)) if self.splitting else self.base
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = _CountingFile(path)
+        self._buffer = io.BufferedWriter(self._file, buffer_size=1 << 16)
+        self._writer = Writer(self._buffer, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library=LIBRARY)
+        for name, data in self.metadata.items():
+            self._writer.add_metadata(name, data)
+        self._channels.clear()
+        self._schemas.clear()
+        self._opened_ns = self.clock_ns()
+        self.paths.append(path)
+        self.stats.files = len(self.paths)
+
+    def _close_part(self) -> None:
+        assert self._writer is not None and self._buffer is not None and self._file is not None
+        self._writer.finish()
+        self._buffer.flush()
+        if self.do_fsync:
+            self._file.fsync()
+        self.stats.bytes_closed += self._file.position
+        self._buffer.close()
+        self._writer = None
+
+    @property
+    def size(self) -> int:
+        """Bytes written out so far over every part (up to the last flush)."""
+        return self.stats.bytes_closed + (self._file.position if self._file else 0)
+
+    def maybe_split(self) -> bool:
+        """Start a new part if the current one is over the size or duration limit."""
+        if not self.splitting or self._writer is None:
+            return False
+        over_size = self.split_size > 0 and self._file is not None and self._file.position >= self.split_size
+        over_time = self.split_duration_ns > 0 and self.clock_ns() - self._opened_ns >= self.split_duration_ns
+        if over_size or over_time:
+            self._close_part()
+            self._open_part()
+            return True
+        return False
+
+    def flush(self) -> None:
+        """Close the chunk in progress, write it out and fsync (crash-safety point)."""
+        if self._writer is None:
+            return
+        self._writer.flush()
+        if self.do_fsync:
+            self._file.fsync()  # type: ignore[union-attr]
+        self.maybe_split()
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._close_part()
+
+    # --- channels -----------------------------------------------------------------------
+    def _schema_id(self, name: str, schema: dict[str, Any]) -> int:
+        sid = self._schemas.get(name)
+        if sid is None:
+            assert self._writer is not None
+            sid = self._writer.register_schema(name=name, encoding="jsonschema",
+                                               data=json.dumps(schema, separators=(",", ":")).encode())
+            self._schemas[name] = sid
+        return sid
+
+    def _channel(self, key: str, encoding: str, payload: bytes) -> ChannelInfo:
+        assert self._writer is not None
+        model = None
+        if encoding.startswith(ZENOH_JSON):
+            model = MODELS_BY_NAME.get(encoding[len(ZENOH_JSON):])
+        is_json = encoding.split(";", 1)[0] in (JSON_PREFIX, "text/json") or _looks_like_json(payload)
+        meta = {"zenoh_encoding": encoding}
+        if model is not None:
+            sid = self._schema_id(model.__name__, json_schema(model))
+            info = ChannelInfo(self._writer.register_channel(key, "json", sid, meta), "model")
+        elif is_json:
+            info = ChannelInfo(self._writer.register_channel(key, "json", 0, meta), "json")
+        else:
+            info = ChannelInfo(self._writer.register_channel(key, RAW_ENCODING, 0, meta), "raw")
+        if self.foxglove and info.kind != "raw":
+            derived = {"derived": "true", "source_topic": key}
+            if is_gps_fix_key(key):
+                sid = self._schema_id("foxglove.LocationFix", LOCATION_FIX_SCHEMA)
+                info.derived_id = self._writer.register_channel(derived_topic(key), "json", sid, derived)
+            elif is_events_key(key):
+                sid = self._schema_id("foxglove.Log", LOG_SCHEMA)
+                info.derived_id = self._writer.register_channel(derived_topic(key), "json", sid, derived)
+        self._channels[(key, encoding)] = info
+        return info
+
+    # --- messages -----------------------------------------------------------------------
+    def write(self, key: str, payload: bytes, encoding: str, log_time: int) -> None:
+        """Record one received sample exactly as received."""
+        writer = self._writer
+        assert writer is not None
+        info = self._channels.get((key, encoding))
+        if info is None:
+            info = self._channel(key, encoding, payload)
+        header = fast_header(payload) if info.kind != "raw" else None
+        obj: Any = None
+        if info.kind == "raw":
+            self.stats.raw += 1
+        elif header is None or info.derived_id:
+            try:
+                obj = json.loads(payload)
+            except (ValueError, UnicodeDecodeError):
+                obj = None
+                # Declared JSON but is not: keep the bytes on a raw channel of this key.
+                info = self._channels.get((key, "\x00raw")) or self._raw_channel(key, encoding)
+                self.stats.raw += 1
+            if header is None and obj is not None:
+                header = parse_stamp(obj)
+            if info.kind == "json":
+                self.stats.schemaless += 1
+        stamp = log_time
+        if header is not None:
+            stamp = header[0]
+            self._count_gap(key, header[1])
+        writer.add_message(info.channel_id, log_time, payload, stamp, 0)
+        self.stats.written += 1
+        if info.derived_id and obj is not None:
+            derived = foxglove_location_fix(obj, stamp) if is_gps_fix_key(key) else foxglove_log(obj, key, stamp)
+            if derived is not None:
+                writer.add_message(info.derived_id, log_time, derived, stamp, 0)
+                self.stats.derived += 1
+
+    def _raw_channel(self, key: str, encoding: str) -> ChannelInfo:
+        assert self._writer is not None
+        info = ChannelInfo(self._writer.register_channel(key, RAW_ENCODING, 0, {"zenoh_encoding": encoding}), "raw")
+        self._channels[(key, "\x00raw")] = info
+        return info
+
+    def _count_gap(self, key: str, seq: int) -> None:
+        if seq < 0:
+            return
+        last = self._last_seq.get(key)
+        if last is not None and seq > last + 1:
+            self.stats.seq_gaps += seq - last - 1
+        self._last_seq[key] = seq
+
+
+def _looks_like_json(payload: bytes) -> bool:
+    head = payload[:1]
+    if head not in (b"{", b"["):
+        return False
+    try:
+        json.loads(payload)
+    except (ValueError, UnicodeDecodeError):
+        return False
+    return True
+
+
+def _time(ns: int) -> dict[str, int]:
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def foxglove_location_fix(obj: Any, stamp: int) -> bytes | None:
+    """foxglove.LocationFix from a GpsFix payload (None for an invalid fix or a foreign payload)."""
+    if not isinstance(obj, dict) or not obj.get("valid"):
+        return None
+    try:
+        lat, lon, alt = float(obj["lat_deg"]), float(obj["lon_deg"]), float(obj["alt_m"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    acc = obj.get("accuracy_m") or 0.0
+    var = float(acc) ** 2 if isinstance(acc, int | float) else 0.0
+    out = {"timestamp": _time(stamp), "frame_id": "wgs84", "latitude": lat, "longitude": lon, "altitude": alt,
+           "position_covariance": [var, 0, 0, 0, var, 0, 0, 0, var],
+           "position_covariance_type": 1 if var > 0 else 0}
+    return json.dumps(out, separators=(",", ":")).encode()
+
+
+def foxglove_log(obj: Any, key: str, stamp: int) -> bytes | None:
+    """foxglove.Log from an Event payload."""
+    if not isinstance(obj, dict) or "text" not in obj:
+        return None
+    kind = obj.get("kind", "")
+    text = f"{kind}: {obj.get('text')}" if kind else str(obj.get("text"))
+    if obj.get("data"):
+        text += " " + json.dumps(obj["data"], separators=(",", ":"))
+    out = {"timestamp": _time(stamp), "level": FOXGLOVE_LEVEL.get(str(obj.get("level", "info")), 0),
+           "message": text, "name": str(obj.get("service") or key.split("/")[-2]), "file": key, "line": 0}
+    return json.dumps(out, separators=(",", ":")).encode()
+
+
+def default_metadata(robot: str, version: str, config_json: str, keys: list[str],
+                     exclude: list[str]) -> dict[str, dict[str, str]]:
+    return {
+        "hpr": {"robot_id": robot, "software_version": version, "host": socket.gethostname(),
+                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "keys": " ".join(keys), "exclude": " ".join(exclude)},
+        "config": {"robot_config_json": config_json},
+    }
+
+
+# --- reading --------------------------------------------------------------------------------
+@dataclass
+class Recording:
+    """Everything read from one MCAP file, in file order."""
+
+    path: Path
+    complete: bool = True
+    error: str = ""
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+
+
+def iter_recording(path: str | Path, rec: Recording | None = None) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    """Messages of ``path`` in file order; survives a file cut short (kill -9).
+
+    A complete file is read through its summary (the seeking reader); a file without a valid
+    summary is read sequentially record by record and everything up to the first damaged record
+    is kept — ``rec.complete`` turns False and ``rec.error`` says what stopped the read.
+    """
+    rec = rec if rec is not None else Recording(Path(path))
+    with open(path, "rb") as f:
+        summary = None
+        try:
+            from mcap.reader import SeekingReader
+
+            reader = SeekingReader(f)
+            summary = reader.get_summary()
+        except Exception as exc:  # truncated: no footer/summary
+            rec.complete = False
+            rec.error = f"no summary ({type(exc).__name__})"
+        if summary is not None and summary.chunk_indexes:
+            rec.schemas.update(summary.schemas)
+            rec.channels.update(summary.channels)
+            for md in reader.iter_metadata():
+                rec.metadata[md.name] = dict(md.metadata)
+            yield from reader.iter_messages(log_time_order=False)
+            return
+        f.seek(0)
+        yield from _iter_sequential(f, rec)
+
+
+def _iter_sequential(f, rec: Recording) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    records = StreamReader(f, record_size_limit=1 << 30).records
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
+            return
+        except Exception as exc:  # the cut: a partial record or chunk
+            rec.complete = False
+            rec.error = rec.error or f"truncated ({type(exc).__name__})"
+            if "truncated" not in rec.error:
+                rec.error += f"; truncated ({type(exc).__name__})"
+            return
+        if isinstance(record, Schema):
+            rec.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            rec.channels[record.id] = record
+        elif isinstance(record, Metadata):
+            rec.metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Message):
+            channel = rec.channels.get(record.channel_id)
+            if channel is None:
+                continue
+            yield rec.schemas.get(channel.schema_id), channel, record
+
+
+def recover(src: str | Path, dst: str | Path) -> tuple[int, Recording]:
+    """Rewrite ``src`` (possibly truncated) as a complete, indexed MCAP ``dst``; returns messages kept."""
+    rec = Recording(Path(src))
+    tmp = Path(str(dst) + ".tmp")
+    count = 0
+    with open(tmp, "wb") as out:
+        writer = Writer(out, compression=CompressionType.ZSTD)
+        writer.start(profile=PROFILE, library=LIBRARY)
+        schema_map: dict[int, int] = {}
+        channel_map: dict[int, int] = {}
+        metadata_done: set[str] = set()
+        for schema, channel, msg in iter_recording(src, rec):
+            for name, md in rec.metadata.items():
+                if name not in metadata_done:
+                    writer.add_metadata(name, md)
+                    metadata_done.add(name)
+            cid = channel_map.get(channel.id)
+            if cid is None:
+                sid = 0
+                if schema is not None:
+                    sid = schema_map.get(schema.id, 0)
+                    if sid == 0:
+                        sid = writer.register_schema(schema.name, schema.encoding, schema.data)
+                        schema_map[schema.id] = sid
+                cid = writer.register_channel(channel.topic, channel.message_encoding, sid, dict(channel.metadata))
+                channel_map[channel.id] = cid
+            writer.add_message(cid, msg.log_time, msg.data, msg.publish_time, msg.sequence)
+            count += 1
+        for name, md in rec.metadata.items():
+            if name not in metadata_done:
+                writer.add_metadata(name, md)
+        md = {"source": str(src), "complete": str(rec.complete).lower(), "error": rec.error, "messages": str(count)}
+        writer.add_metadata("recovered", md)
+        writer.finish()
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(tmp, dst)
+    return count, rec
