@@ -424,12 +424,14 @@ class Recording:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
 
 
-def iter_recording(path: str | Path, rec: Recording | None = None) -> Iterator[tuple[Schema | None, Channel, Message]]:
+def iter_recording(path: str | Path, rec: Recording | None = None, *,
+                   log_time_order: bool = False) -> Iterator[tuple[Schema | None, Channel, Message]]:
     """Messages of ``path`` in file order; survives a file cut short (kill -9).
 
     A complete file is read through its summary (the seeking reader); a file without a valid
     summary is read sequentially record by record and everything up to the first damaged record
-    is kept — ``rec.complete`` turns False and ``rec.error`` says what stopped the read.
+    is kept — ``rec.complete`` turns False and ``rec.error`` says what stopped the read (a
+    sequential read is in file order, which is receive order for files this writer made).
     """
     rec = rec if rec is not None else Recording(Path(path))
     with open(path, "rb") as f:
@@ -447,7 +449,7 @@ def iter_recording(path: str | Path, rec: Recording | None = None) -> Iterator[t
             rec.channels.update(summary.channels)
             for md in reader.iter_metadata():
                 rec.metadata[md.name] = dict(md.metadata)
-            yield from reader.iter_messages(log_time_order=False)
+            yield from reader.iter_messages(log_time_order=log_time_order)
             return
         f.seek(0)
         yield from _iter_sequential(f, rec)

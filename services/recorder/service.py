@@ -1,0 +1,132 @@
+"""Recorder service: every sample on ``hpr/**`` to MCAP (``hpr run recorder --out FILE``, ``hpr record``).
+
+Reads: the configured key expressions (default ``hpr/**``, every robot), raw Zenoh samples through
+``ctx.session`` — the bytes are recorded as received, never re-encoded.
+Writes: the MCAP file(s); ``recorder/diagnostics`` counters (received, written, dropped, queued,
+seq_gaps, raw, schemaless, files, bytes) and ``recorder/events`` (start, split, stop, errors).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from pydantic import Field, field_validator
+
+from common.config import StrictModel
+from common.keys import check_id
+from common.runner import ServiceContext, ServiceDef, ServiceError
+
+
+class RecorderConfig(StrictModel):
+    """[recorder] section of the robot TOML (deploy/robot.toml)."""
+
+    out: str = Field(default="recordings/{robot}-{utc}.mcap",
+                     description="output file; {robot} and {utc} (YYYYmmddTHHMMSSZ) are filled in")
+    keys: list[str] = Field(default_factory=lambda: ["hpr/**"], min_length=1)
+    exclude: list[str] = Field(default_factory=list)
+    chunk_kb: int = Field(default=1024, gt=0, le=64 * 1024, description="chunk size before compression")
+    flush_period_s: float = Field(default=0.5, gt=0.0, le=1.0, description="chunk close + fsync period")
+    split_size_mb: float = Field(default=0.0, ge=0.0, description="start a new file past this size (0: never)")
+    split_duration_s: float = Field(default=0.0, ge=0.0, description="start a new file after this long (0: never)")
+    fsync: bool = True
+    foxglove: bool = True
+    max_queue: int = Field(default=1_000_000, gt=0, description="samples buffered before drops are counted")
+    duration_s: float = Field(default=0.0, ge=0.0, description="stop after this long (0: until SIGTERM)")
+
+    @field_validator("keys", "exclude")
+    @classmethod
+    def _valid_exprs(cls, v: list[str]) -> list[str]:
+        import zenoh
+
+        for expr in v:
+            try:
+                zenoh.KeyExpr(expr)
+            except Exception:
+                raise ValueError(f"{expr!r} is not a valid Zenoh key expression") from None
+        return v
+
+
+def resolve_out(template: str, robot: str) -> Path:
+    return Path(template.format(robot=check_id(robot, "robot id"),
+                                utc=time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())))
+
+
+def main(ctx: ServiceContext) -> None:
+    from common.cli import version
+    from services.recorder.mcapfile import BusMcapWriter, default_metadata
+    from services.recorder.recorder import Recorder
+
+    cfg: RecorderConfig = ctx.config
+    path = resolve_out(cfg.out, ctx.robot)
+    metadata = default_metadata(ctx.robot, version(), ctx.robot_config.model_dump_json(), cfg.keys, cfg.exclude)
+    try:
+        writer = BusMcapWriter(path, metadata=metadata, chunk_size=cfg.chunk_kb * 1024,
+                               split_size=int(cfg.split_size_mb * 1e6), split_duration_ns=int(cfg.split_duration_s * 1e9),
+                               fsync=cfg.fsync, foxglove=cfg.foxglove)
+    except OSError as exc:
+        raise ServiceError(f"recorder: cannot create {path}: {exc.strerror or exc}") from None
+    rec = Recorder(writer, exclude=cfg.exclude, flush_period_s=cfg.flush_period_s, max_queue=cfg.max_queue).start()
+    rec.subscribe(ctx.session, cfg.keys)  # raw samples on hpr/** (or the configured expressions)
+    started = time.monotonic()
+    files_seen = [1]
+
+    def tick() -> None:
+        c = rec.counts()
+        ctx.counters.update(c.as_counters())
+        lost = c.dropped
+        ctx.state = "error" if rec.error else "degraded" if lost or c.seq_gaps else "ok"
+        ctx.message = (f"{writer.path}: {c.written} written / {c.received} received, {lost} dropped, "
+                       f"{c.seq_gaps} seq gaps, {c.bytes / 1e6:.1f} MB")
+        if c.files != files_seen[0]:
+            files_seen[0] = c.files
+            ctx.event("split", f"recording continues in {writer.path}", path=str(writer.path), part=c.files)
+        if rec.error:
+            ctx.event("write_error", rec.error, level="error")
+            ctx.stop(1)
+        elif cfg.duration_s and time.monotonic() - started >= cfg.duration_s:
+            ctx.stop(0)
+
+    def close() -> None:
+        c = rec.stop()
+        ctx.counters.update(c.as_counters())
+        files = ", ".join(str(p) for p in writer.paths)
+        ctx.log.info("recorded %d of %d messages (%d dropped, %d seq gaps) to %s", c.written, c.received,
+                     c.dropped, c.seq_gaps, files)
+        if rec.error:
+            ctx.log.error("%s", rec.error)
+            ctx.exit_code = 1
+
+    ctx.on_close(close)
+    ctx.every(0.25, tick, sim_time=False)
+    ctx.event("recording", f"recording {', '.join(cfg.keys)} to {path}", path=str(path))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", "-o", help="output MCAP file ({robot}, {utc} placeholders)")
+    p.add_argument("--keys", nargs="+", metavar="EXPR", help="key expressions to record (default hpr/**)")
+    p.add_argument("--exclude", nargs="+", metavar="EXPR", help="key expressions not to record")
+    p.add_argument("--split-size", type=float, metavar="MB", help="start a new file past this size")
+    p.add_argument("--split-duration", type=float, metavar="S", help="start a new file after this many seconds")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after this many seconds")
+    p.add_argument("--no-fsync", action="store_true", help="don't fsync at each flush (faster, less crash-safe)")
+
+
+def apply_arguments(cfg: RecorderConfig, args: argparse.Namespace) -> RecorderConfig:
+    update = {}
+    for name, field in (("out", "out"), ("keys", "keys"), ("exclude", "exclude"), ("split_size", "split_size_mb"),
+                        ("split_duration", "split_duration_s"), ("duration", "duration_s")):
+        value = getattr(args, name, None)
+        if value is not None:
+            update[field] = value
+    if getattr(args, "no_fsync", False):
+        update["fsync"] = False
+    from common.config import validate_section
+
+    return validate_section({**cfg.model_dump(), **update}, RecorderConfig, "command line", "recorder")
+
+
+SERVICE = ServiceDef(name="recorder", main=main, config_model=RecorderConfig,
+                     description="record every bus message to MCAP (Foxglove-ready)",
+                     add_arguments=add_arguments, apply_arguments=apply_arguments)
