@@ -1,0 +1,147 @@
+"""``hpr record``, ``hpr record recover``, ``hpr replay``, ``hpr report`` (issue 8). Import-light."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(registry) -> None:
+    from common.cli import add_common_run_arguments
+
+    rec = registry.command("record", "record the bus to MCAP: hpr record OUT.mcap [--keys EXPR…] | "
+                           "hpr record recover FILE", cmd_record)
+    rec.add_argument("target", metavar="OUT.mcap|recover", help="output file, or 'recover' to repair FILE")
+    rec.add_argument("file", nargs="?", help="(recover) the damaged recording")
+    rec.add_argument("--in-place", action="store_true", help="(recover) replace FILE by the repaired file")
+    rec.add_argument("--recovered", metavar="OUT", help="(recover) where to write (default FILE-recovered.mcap)")
+    add_common_run_arguments(rec)
+    from services.recorder.service import add_arguments
+
+    add_arguments(rec)
+
+    rp = registry.command("replay", "publish a recording back onto the bus", cmd_replay)
+    rp.add_argument("file", help="MCAP recording")
+    pace = rp.add_mutually_exclusive_group()
+    pace.add_argument("--rate", type=float, default=1.0, help="speed factor (1 = recorded pace)")
+    pace.add_argument("--max", action="store_true", help="as fast as possible")
+    rp.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
+    rp.add_argument("--loops", type=int, default=0, metavar="N", help="with --loop: stop after N passes")
+    rp.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    rp.add_argument("--keys", nargs="+", default=[], metavar="EXPR", help="replay only these key expressions")
+    rp.add_argument("--remap-robot", metavar="ID", help="publish under hpr/<ID>/… instead of the recorded robot")
+    rp.add_argument("--clock", action="store_true", help="drive sim/clock from the recording's time")
+    rp.add_argument("--wait", type=float, default=1.0, metavar="S",
+                    help="seconds to let subscribers connect before the first message")
+    rp.add_argument("--config", "-c", help="robot TOML (bus section)")
+    rp.add_argument("--zenoh-config", help="Zenoh JSON5 config file")
+    rp.add_argument("--rendezvous", help="rendezvous endpoint (overrides [bus] rendezvous)")
+
+    rep = registry.command("report", "plots like the thesis figures + summary.md from a recording", cmd_report)
+    rep.add_argument("file", help="MCAP recording")
+    rep.add_argument("--out", "-o", required=True, help="output directory")
+    rep.add_argument("--robot", help="robot id to report on (default: the first one recorded)")
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from common.runner import fail
+
+    if args.target == "recover":
+        if not args.file:
+            return fail("hpr record recover", ValueError("missing FILE"))
+        return _recover(args)
+    if args.file:
+        return fail("hpr record", ValueError(f"unexpected argument {args.file!r} (did you mean --keys?)"))
+    from common import config as cfgmod
+    from common import runner
+    from common.cli import robot_config_from_args
+    from services.recorder.service import SERVICE, apply_arguments
+
+    try:
+        robot_config = robot_config_from_args(args)
+        section = robot_config.section("recorder", SERVICE.config_model)
+        args.out = args.target
+        section = apply_arguments(section, args)
+        return runner.run(SERVICE, robot_config, section, args.zenoh_config)
+    except (cfgmod.ConfigError, runner.ServiceError) as exc:
+        return fail("hpr record", exc)
+    except KeyboardInterrupt:
+        return 130
+
+
+def _recover(args: argparse.Namespace) -> int:
+    from common.runner import fail
+    from services.recorder.mcapfile import recover
+
+    src = Path(args.file)
+    if not src.is_file():
+        return fail("hpr record recover", FileNotFoundError(f"{src}: no such file"))
+    dst = src if args.in_place else Path(args.recovered) if args.recovered else src.with_name(
+        f"{src.stem}-recovered{src.suffix or '.mcap'}")
+    try:
+        count, rec = recover(src, dst)
+    except OSError as exc:
+        return fail("hpr record recover", OSError(f"{dst}: {exc.strerror or exc}"))
+    state = "was complete" if rec.complete else f"was cut short: {rec.error}"
+    print(f"{src}: {count} messages kept ({state}) → {dst}")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+    import time
+
+    from common import bus
+    from common import config as cfgmod
+    from common.runner import fail
+    from services.recorder.replay import ReplayOptions, publish_on_zenoh, replay
+
+    if not Path(args.file).is_file():
+        return fail("hpr replay", FileNotFoundError(f"{args.file}: no such file"))
+    try:
+        opts = ReplayOptions(rate=None if args.max else args.rate, loop=args.loop, start_offset_s=args.start_offset,
+                             keys=args.keys, remap_robot=args.remap_robot, clock=args.clock, max_loops=args.loops)
+        cfg = cfgmod.load(args.config, [f'bus.rendezvous="{args.rendezvous}"'] if args.rendezvous else [])
+        zconf = args.zenoh_config or (str(cfg.bus.zenoh_config) if cfg.bus.zenoh_config else None)
+        session = bus.open_session(zconf, cfg.bus.rendezvous)
+    except (ValueError, FileNotFoundError, cfgmod.ConfigError) as exc:
+        return fail("hpr replay", exc)
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    publish, close = publish_on_zenoh(session)
+    try:
+        time.sleep(max(0.0, args.wait))
+        stats = replay(args.file, opts, publish, should_stop=stop.is_set)
+    except KeyboardInterrupt:
+        return 130
+    except ValueError as exc:
+        return fail("hpr replay", exc)
+    finally:
+        close()
+        session.close()
+        signal.signal(signal.SIGTERM, previous)
+    tail = "" if stats.complete else f" (file cut short: {stats.error}; replayed what was readable)"
+    print(f"replayed {stats.published} messages ({stats.clock_ticks} clock ticks, {stats.loops} pass(es)) "
+          f"in {stats.wall_s:.2f} s{tail}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from common.runner import fail
+
+    if not Path(args.file).is_file():
+        return fail("hpr report", FileNotFoundError(f"{args.file}: no such file"))
+    from services.recorder.report import ReportError, make_report
+
+    try:
+        result = make_report(args.file, args.out, robot=args.robot)
+    except ReportError as exc:
+        return fail("hpr report", exc)
+    for p in result.figures:
+        print(p)
+    print(result.summary_path)
+    if not result.complete:
+        print(f"note: {args.file} was cut short ({result.error}); reported what was readable", file=sys.stderr)
+    return 0

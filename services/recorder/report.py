@@ -1,0 +1,506 @@
+"""``hpr report FILE.mcap --out DIR``: the thesis's result figures and a summary from a recording.
+
+Figures (named after the thesis figures they mirror, §5 "Experimental results"):
+
+- ``fig51_lla_path.png``       GPS fix longitude/latitude (Fig. 51, 57, 65, 73, 86);
+- ``fig52_path.png``           reference path, GPS ENU and odometry (Fig. 52, 58, 66, 74, 89);
+- ``fig53_54_wheel_speeds.png`` reference, measured, estimated speed of the right (Fig. 53) and
+  left (Fig. 54) wheel;
+- ``figNN_MM_sources.png``     current and voltage of every source of the configuration used, the
+  numbers following the test: battery only Fig. 55–56, battery+SC Fig. 61–64, battery+FC
+  Fig. 69–72, battery+SC+FC Fig. 77–82;
+- ``fig83_soc.png``            SOC of each pack and the remaining-lifetime estimate (Fig. 83);
+- ``fig87_90_ann.png``         ANN outputs with γ, the VT/CT baselines and the switch-over
+  (Fig. 87, 90).
+
+``summary.md``: duration, distance, cross-track RMS, energy and charge per source (∫V·I dt and
+∫I dt over io/power, trapezoidal), SOC change per pack, lifetime estimate, alarms and switch-overs.
+Inputs are the documented messages only (common/messages.py).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.messages import PACKS, SOURCES
+from services.recorder.mcapfile import Recording, iter_recording
+
+# Thesis figure numbers of the per-source current/voltage plots by test configuration (§5.2–5.5).
+SOURCE_FIGURES = {
+    "battery": "fig55_56_sources.png",
+    "battery+sc": "fig61_64_sources.png",
+    "battery+fc": "fig69_72_sources.png",
+    "battery+sc+fc": "fig77_82_sources.png",
+}
+CONFIG_SOURCES = {
+    "battery": ("battery",),
+    "battery+sc": ("battery", "supercap"),
+    "battery+fc": ("battery", "fuel_cell"),
+    "battery+sc+fc": ("battery", "supercap", "fuel_cell"),
+}
+LABEL = {"battery1": "battery 1", "battery2": "battery 2", "supercap": "supercapacitor", "fuel_cell": "fuel cell"}
+WANTED = ("motion/state", "motion/mission", "gps/enu", "gps/fix", "io/power", "power/state", "power/events",
+          "collapse/battery1", "collapse/battery2", "recorder/diagnostics")
+
+
+class ReportError(Exception):
+    """The recording cannot be reported on (one line)."""
+
+
+@dataclass
+class Series:
+    """Rows of one topic: stamps (s from the start) and decoded payloads."""
+
+    t: list[float] = field(default_factory=list)
+    rows: list[dict[str, Any]] = field(default_factory=list)
+
+    def col(self, *path: str, default: float = math.nan) -> np.ndarray:
+        out = np.empty(len(self.rows))
+        for i, row in enumerate(self.rows):
+            v: Any = row
+            for p in path:
+                v = v.get(p) if isinstance(v, dict) else None
+            out[i] = default if v is None or isinstance(v, str) else float(v)
+        return out
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.asarray(self.t, dtype=float)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+@dataclass
+class ReportData:
+    robot: str
+    series: dict[str, Series]
+    counts: Counter
+    t0_ns: int
+    span_s: float
+    complete: bool
+    error: str
+    metadata: dict[str, dict[str, str]]
+
+    def get(self, suffix: str) -> Series:
+        return self.series.get(suffix) or Series()
+
+
+@dataclass
+class ReportResult:
+    figures: list[Path]
+    summary_path: Path
+    summary: dict[str, Any]
+    complete: bool
+    error: str
+
+
+def load(path: str | Path, robot: str | None = None) -> ReportData:
+    """Decode the topics the report uses (one robot), stamps relative to the first one."""
+    rec = Recording(Path(path))
+    raw: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
+    counts: Counter = Counter()
+    chosen = robot
+    try:
+        for _schema, channel, msg in iter_recording(path, rec, log_time_order=True):
+            parts = channel.topic.split("/", 2)
+            if channel.metadata.get("derived") == "true" or len(parts) != 3 or parts[0] != "hpr":
+                continue
+            if chosen is None:
+                chosen = parts[1]
+            if parts[1] != chosen:
+                continue
+            counts[parts[2]] += 1
+            if parts[2] in WANTED and channel.message_encoding == "json":
+                raw[parts[2]].append((msg.publish_time, msg.data))
+    except Exception as exc:
+        raise ReportError(f"{path}: not an MCAP recording ({type(exc).__name__}: {exc})") from None
+    if chosen is None or not counts:
+        raise ReportError(f"{path}: no hpr/<robot>/… messages" + (f" for robot {robot}" if robot else ""))
+    stamps = [s for rows in raw.values() for s, _ in rows]
+    t0 = min(stamps) if stamps else 0
+    t1 = max(stamps) if stamps else 0
+    series: dict[str, Series] = {}
+    for suffix, rows in raw.items():
+        s = Series()
+        for stamp, data in sorted(rows, key=lambda r: r[0]):
+            try:
+                obj = json.loads(data)
+            except ValueError:
+                continue
+            if isinstance(obj, dict):
+                s.t.append((stamp - t0) / 1e9)
+                s.rows.append(obj)
+        series[suffix] = s
+    return ReportData(chosen, series, counts, t0, (t1 - t0) / 1e9, rec.complete, rec.error, rec.metadata)
+
+
+# --- headline figures -------------------------------------------------------------------------
+def integrate(t: np.ndarray, y: np.ndarray) -> float:
+    """Trapezoidal ∫ y dt (NaNs dropped)."""
+    ok = np.isfinite(y) & np.isfinite(t)
+    if ok.sum() < 2:
+        return 0.0
+    tt, yy = t[ok], y[ok]
+    return float(np.sum(0.5 * (yy[1:] + yy[:-1]) * np.diff(tt)))
+
+
+def path_length(x: np.ndarray, y: np.ndarray) -> float:
+    ok = np.isfinite(x) & np.isfinite(y)
+    if ok.sum() < 2:
+        return 0.0
+    return float(np.sum(np.hypot(np.diff(x[ok]), np.diff(y[ok]))))
+
+
+def configuration_used(d: ReportData) -> str:
+    """The configuration power/state reported most often, else inferred from which sources delivered current."""
+    ps = d.get("power/state")
+    confs = Counter(r.get("configuration") for r in ps.rows if r.get("configuration") in SOURCE_FIGURES)
+    if confs:
+        return confs.most_common(1)[0][0]
+    pw = d.get("io/power")
+    active = {s for s in ("supercap", "fuel_cell") if len(pw) and np.nanmax(np.abs(pw.col(s, "current"))) > 0.05}
+    return {frozenset(): "battery", frozenset({"supercap"}): "battery+sc", frozenset({"fuel_cell"}): "battery+fc"}.get(
+        frozenset(active), "battery+sc+fc")
+
+
+def switch_overs(d: ReportData) -> list[tuple[float, str]]:
+    """Times (s) of primary→backup switch-overs: power/events about a switch, else an active_pack change."""
+    ev = d.get("power/events")
+    out = [(t, f"{r.get('kind')}: {r.get('text')}") for t, r in zip(ev.t, ev.rows, strict=True)
+           if "switch" in str(r.get("kind", "")).lower() or "switch" in str(r.get("text", "")).lower()]
+    if out:
+        return out
+    ps = d.get("power/state")
+    last = None
+    for t, r in zip(ps.t, ps.rows, strict=True):
+        pack = r.get("active_pack")
+        if last is not None and pack != last:
+            out.append((t, f"active pack {last} → {pack}"))
+        last = pack
+    return out
+
+
+def first_true(s: Series, name: str) -> float | None:
+    for t, r in zip(s.t, s.rows, strict=True):
+        if r.get(name):
+            return t
+    return None
+
+
+def summarize(d: ReportData) -> dict[str, Any]:
+    ms, pw, ps = d.get("motion/state"), d.get("io/power"), d.get("power/state")
+    enu = d.get("gps/enu")
+    out: dict[str, Any] = {"robot": d.robot, "duration_s": d.span_s, "messages": sum(d.counts.values()),
+                           "complete": d.complete, "configuration": configuration_used(d) if (len(ps) or len(pw))
+                           else None}
+    if len(ms):
+        dist = ms.col("distance_m")
+        odo = path_length(ms.col("x_m"), ms.col("y_m"))
+        out["distance_m"] = float(np.nanmax(dist)) if np.isfinite(dist).any() and np.nanmax(dist) > 0 else odo
+        out["odometry_path_m"] = odo
+        driving = np.array([r.get("mode") == "driving" for r in ms.rows])
+        ct = ms.col("cross_track_m")
+        sel = ct[driving] if driving.any() else ct
+        out["cross_track_rms_m"] = float(np.sqrt(np.nanmean(sel ** 2))) if sel.size else None
+        out["cross_track_max_m"] = float(np.nanmax(sel)) if sel.size else None
+        out["goal_reached"] = any(r.get("goal_reached") for r in ms.rows)
+        out["controller"] = ms.rows[-1].get("controller")
+    if len(enu):
+        valid = np.array([bool(r.get("valid")) for r in enu.rows])
+        out["gps_path_m"] = path_length(enu.col("e_m")[valid], enu.col("n_m")[valid])
+    if len(pw):
+        t = pw.times
+        energy, charge = {}, {}
+        for s in SOURCES:
+            v, i = pw.col(s, "voltage"), pw.col(s, "current")
+            energy[s] = integrate(t, v * i) / 3600.0  # Wh
+            charge[s] = integrate(t, i) / 3600.0  # Ah (eq. 82, Coulomb counting)
+        out["energy_wh"] = energy
+        out["charge_ah"] = charge
+        out["load_energy_wh"] = integrate(t, pw.col("bus_v") * pw.col("load_a")) / 3600.0
+        out["bus_v_min"] = float(np.nanmin(pw.col("bus_v")))
+    if len(ps):
+        soc = {}
+        for p in PACKS:
+            col = ps.col(p, "soc")
+            ok = col[np.isfinite(col)]
+            if ok.size:
+                soc[p] = {"start": float(ok[0]), "end": float(ok[-1]), "change": float(ok[-1] - ok[0])}
+        out["soc"] = soc
+        life = [r.get("lifetime_h") for r in ps.rows if r.get("lifetime_h") is not None]
+        out["lifetime_h"] = float(life[-1]) if life else None
+        out["hydrogen_used_g"] = float(ps.rows[-1].get("hydrogen_used_g", 0.0))
+    alarms = {}
+    for p in PACKS:
+        c = d.get(f"collapse/{p}")
+        if len(c):
+            alarms[p] = {"ann_s": first_true(c, "alarm"), "vt_s": first_true(c, "vt_alarm"),
+                         "ct_s": first_true(c, "ct_alarm"), "windows": len(c)}
+    out["alarms"] = alarms
+    out["switch_overs"] = switch_overs(d)
+    diag = d.get("recorder/diagnostics")
+    if len(diag):
+        counters = diag.rows[-1].get("counters", {})
+        out["recorder"] = {k: counters.get(k) for k in ("received", "written", "dropped", "seq_gaps") if k in counters}
+    return out
+
+
+def _fmt(x: Any, unit: str = "", nd: int = 2) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, float):
+        return f"{x:.{nd}f}{(' ' + unit) if unit else ''}"
+    return f"{x}{(' ' + unit) if unit else ''}"
+
+
+def _t(x: float | None) -> str:
+    return "—" if x is None else f"{x:.1f} s"
+
+
+def summary_markdown(s: dict[str, Any], source: str, figures: list[Path]) -> str:
+    lines = [f"# Run report: {Path(source).name}", ""]
+    lines += [f"- robot: `{s['robot']}`", f"- duration: {_fmt(s['duration_s'], 's', 1)}",
+              f"- messages (this robot): {s['messages']}",
+              f"- file: {'complete' if s['complete'] else 'cut short (read up to the last flush)'}",
+              f"- configuration: {s.get('configuration') or '—'}"]
+    if "controller" in s:
+        lines.append(f"- controller: {s['controller']}")
+    lines += ["", "## Motion", "", "| quantity | value |", "|---|---|"]
+    lines.append(f"| distance travelled | {_fmt(s.get('distance_m'), 'm')} |")
+    lines.append(f"| odometry path length | {_fmt(s.get('odometry_path_m'), 'm')} |")
+    lines.append(f"| GPS ENU path length | {_fmt(s.get('gps_path_m'), 'm')} |")
+    lines.append(f"| cross-track RMS (driving) | {_fmt(s.get('cross_track_rms_m'), 'm', 3)} |")
+    lines.append(f"| cross-track max | {_fmt(s.get('cross_track_max_m'), 'm', 3)} |")
+    lines.append(f"| goal reached | {_fmt(s.get('goal_reached'))} |")
+    if "energy_wh" in s:
+        lines += ["", "## Energy per source (io/power, ∫V·I dt; positive = delivered to the bus)", "",
+                  "| source | energy | charge |", "|---|---|---|"]
+        for src in SOURCES:
+            lines.append(f"| {LABEL[src]} | {_fmt(s['energy_wh'][src], 'Wh', 3)} | {_fmt(s['charge_ah'][src], 'Ah', 4)} |")
+        lines.append(f"| load (bus) | {_fmt(s['load_energy_wh'], 'Wh', 3)} | |")
+        lines.append(f"\nminimum bus voltage: {_fmt(s['bus_v_min'], 'V')}")
+    if "soc" in s:
+        lines += ["", "## State of charge and lifetime (power/state)", "", "| pack | start | end | change |",
+                  "|---|---|---|---|"]
+        for p, v in s["soc"].items():
+            lines.append(f"| {LABEL[p]} | {v['start'] * 100:.1f} % | {v['end'] * 100:.1f} % | {v['change'] * 100:+.1f} % |")
+        lines.append(f"\nlifetime estimate at the end (eq. 83): {_fmt(s.get('lifetime_h'), 'h')}")
+        if s.get("hydrogen_used_g"):
+            lines.append(f"\nhydrogen used: {_fmt(s['hydrogen_used_g'], 'g')}")
+    lines += ["", "## Alarms and switch-over", ""]
+    if s["alarms"]:
+        lines += ["| pack | ANN alarm | VT alarm (22 V) | CT alarm (10 % SOC) | windows |", "|---|---|---|---|---|"]
+        for p, a in s["alarms"].items():
+            lines.append(f"| {LABEL[p]} | {_t(a['ann_s'])} | {_t(a['vt_s'])} | {_t(a['ct_s'])} | {a['windows']} |")
+    else:
+        lines.append("no collapse detector output recorded")
+    lines.append("")
+    if s["switch_overs"]:
+        lines += [f"- switch-over at {t:.1f} s — {text}" for t, text in s["switch_overs"]]
+    else:
+        lines.append("- no switch-over")
+    if s.get("recorder"):
+        r = s["recorder"]
+        lines += ["", "## Recorder", "", ", ".join(f"{k}: {v}" for k, v in r.items())]
+    lines += ["", "## Figures", ""] + [f"- ![{p.stem}]({p.name})" for p in figures]
+    return "\n".join(lines) + "\n"
+
+
+# --- figures ----------------------------------------------------------------------------------
+def _finish(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path
+
+
+def _mark_events(ax, events: list[tuple[float, str]], color: str = "k") -> None:
+    for i, (t, _text) in enumerate(events):
+        ax.axvline(t, color=color, ls="--", lw=1.0, label="switch-over" if i == 0 else None)
+
+
+def plot_lla(d: ReportData, out: Path) -> Path | None:
+    fx = d.get("gps/fix")
+    rows = [(r["lon_deg"], r["lat_deg"]) for r in fx.rows if r.get("valid") and "lat_deg" in r]
+    if len(rows) < 2:
+        return None
+    import matplotlib.pyplot as plt
+
+    lon, lat = np.array(rows).T
+    fig, ax = plt.subplots(figsize=(6.4, 5.4))
+    ax.plot(lon, lat, "b.-", ms=2, lw=0.8, label="GPS fix")
+    ax.plot(lon[0], lat[0], "go", label="start")
+    ax.plot(lon[-1], lat[-1], "rs", label="end")
+    ax.set_xlabel("longitude (°)")
+    ax.set_ylabel("latitude (°)")
+    ax.set_title("Robot path, LLA (cf. thesis Fig. 51)")
+    ax.ticklabel_format(useOffset=False)
+    ax.set_aspect(1.0 / max(math.cos(math.radians(float(np.mean(lat)))), 1e-6), adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    return _finish(fig, out / "fig51_lla_path.png")
+
+
+def plot_path(d: ReportData, out: Path) -> Path | None:
+    ms, enu, mission = d.get("motion/state"), d.get("gps/enu"), d.get("motion/mission")
+    if not (len(ms) or len(enu)):
+        return None
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 5.6))
+    if len(mission):
+        wp = mission.rows[-1].get("waypoints", [])
+        if wp:
+            ax.plot([w["e_m"] for w in wp], [w["n_m"] for w in wp], "k--", lw=1.0, label="mission waypoints")
+    if len(ms):
+        ax.plot(ms.col("ref_x_m"), ms.col("ref_y_m"), "r-", lw=1.6, label="reference")
+        ax.plot(ms.col("x_m"), ms.col("y_m"), "b-", lw=1.0, label="odometry / KF")
+    if len(enu):
+        valid = np.array([bool(r.get("valid")) for r in enu.rows])
+        ax.plot(enu.col("e_m")[valid], enu.col("n_m")[valid], "g.", ms=2.5, label="GPS ENU")
+    ax.set_xlabel("East (m)")
+    ax.set_ylabel("North (m)")
+    ax.set_title("Reference and robot path (cf. thesis Fig. 52)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best")
+    return _finish(fig, out / "fig52_path.png")
+
+
+def plot_wheels(d: ReportData, out: Path) -> Path | None:
+    ms = d.get("motion/state")
+    if not len(ms):
+        return None
+    import matplotlib.pyplot as plt
+
+    t = ms.times
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6.4), sharex=True)
+    for ax, side, num in ((axes[0], "right", 53), (axes[1], "left", 54)):
+        ax.plot(t, ms.col(f"{side}_meas"), color="0.6", lw=0.8, label="measured")
+        ax.plot(t, ms.col(f"{side}_est"), "b-", lw=1.0, label="estimated (KF)")
+        ax.plot(t, ms.col(f"{side}_ref"), "r-", lw=1.4, label="reference")
+        ax.set_ylabel("ω (rad/s)")
+        ax.set_title(f"{side.capitalize()} wheel speed (cf. thesis Fig. {num})")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    axes[1].set_xlabel("time (s)")
+    return _finish(fig, out / "fig53_54_wheel_speeds.png")
+
+
+def plot_sources(d: ReportData, out: Path, configuration: str) -> Path | None:
+    pw = d.get("io/power")
+    if not len(pw):
+        return None
+    import matplotlib.pyplot as plt
+
+    t = pw.times
+    groups = CONFIG_SOURCES[configuration]
+    fig, axes = plt.subplots(2, len(groups), figsize=(4.6 * len(groups) + 1, 6.4), sharex=True, squeeze=False)
+    events = switch_overs(d)
+    for j, g in enumerate(groups):
+        members = [p for p in PACKS if np.nanmax(np.abs(pw.col(p, "voltage"))) > 0.5] or ["battery1"] \
+            if g == "battery" else [g]
+        for m in members:
+            axes[0][j].plot(t, pw.col(m, "current"), lw=0.9, label=LABEL[m])
+            axes[1][j].plot(t, pw.col(m, "voltage"), lw=0.9, label=LABEL[m])
+        what = "discharging" if g in ("battery", "fuel_cell") else "charging/discharging"
+        axes[0][j].set_title(f"{LABEL.get(g, g)} {what} current", fontsize=10)
+        axes[1][j].set_title(f"{LABEL.get(g, g)} terminal voltage", fontsize=10)
+        axes[0][j].set_ylabel("current (A)")
+        axes[1][j].set_ylabel("voltage (V)")
+        axes[1][j].set_xlabel("time (s)")
+        for row in (0, 1):
+            _mark_events(axes[row][j], events)
+            axes[row][j].grid(True, alpha=0.3)
+            axes[row][j].legend(loc="best", fontsize=8)
+    name = SOURCE_FIGURES[configuration]
+    nums = name.split("_")[0][3:] + "–" + name.split("_")[1]
+    fig.suptitle(f"Sources, {configuration} test (cf. thesis Fig. {nums})")
+    return _finish(fig, out / name)
+
+
+def plot_soc(d: ReportData, out: Path) -> Path | None:
+    ps = d.get("power/state")
+    if not len(ps):
+        return None
+    import matplotlib.pyplot as plt
+
+    t = ps.times
+    life = ps.col("lifetime_h")
+    has_life = np.isfinite(life).any()
+    fig, axes = plt.subplots(2 if has_life else 1, 1, figsize=(8, 6.4 if has_life else 4), sharex=True, squeeze=False)
+    ax = axes[0][0]
+    for p in PACKS:
+        soc = ps.col(p, "soc")
+        if np.isfinite(soc).any():
+            ax.plot(t, soc * 100.0, lw=1.2, label=LABEL[p])
+    _mark_events(ax, switch_overs(d))
+    ax.set_ylabel("SOC (%)")
+    ax.set_title("State of charge of each pack (cf. thesis Fig. 83)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best")
+    if has_life:
+        axes[1][0].plot(t, life, "m-", lw=1.2, label="remaining lifetime (eq. 83)")
+        axes[1][0].set_ylabel("lifetime (h)")
+        axes[1][0].grid(True, alpha=0.3)
+        axes[1][0].legend(loc="best")
+    axes[-1][0].set_xlabel("time (s)")
+    return _finish(fig, out / "fig83_soc.png")
+
+
+def plot_ann(d: ReportData, out: Path) -> Path | None:
+    packs = [p for p in PACKS if len(d.get(f"collapse/{p}"))]
+    if not packs:
+        return None
+    import matplotlib.pyplot as plt
+
+    events = switch_overs(d)
+    fig, axes = plt.subplots(len(packs), 1, figsize=(8, 3.4 * len(packs) + 0.6), sharex=True, squeeze=False)
+    for ax, p in zip(axes[:, 0], packs, strict=True):
+        c = d.get(f"collapse/{p}")
+        t = c.times
+        ax.plot(t, c.col("output1"), "r-", lw=1.2, label="ANN output 1 (collapse)")
+        ax.plot(t, c.col("output2"), "b-", lw=1.2, label="ANN output 2")
+        ax.plot(t, c.col("gamma"), "k:", lw=1.2, label="γ")
+        for name, color, label in (("alarm", "r", "ANN alarm"), ("vt_alarm", "orange", "VT alarm (22 V)"),
+                                   ("ct_alarm", "purple", "CT alarm (10 % SOC)")):
+            ta = first_true(c, name)
+            if ta is not None:
+                ax.axvline(ta, color=color, lw=1.0, ls="-.", label=f"{label} {ta:.0f} s")
+        _mark_events(ax, events)
+        ax.set_ylabel("output")
+        ax.set_title(f"{LABEL[p]}: ANN outputs vs time (cf. thesis Fig. 87, 90)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    axes[-1][0].set_xlabel("time (s)")
+    return _finish(fig, out / "fig87_90_ann.png")
+
+
+def make_report(path: str | Path, out_dir: str | Path, robot: str | None = None) -> ReportResult:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ReportError(f"{out}: cannot create directory ({exc.strerror or exc})") from None
+    d = load(path, robot)
+    s = summarize(d)
+    figures = [p for p in (plot_lla(d, out), plot_path(d, out), plot_wheels(d, out),
+                           plot_sources(d, out, s["configuration"]) if s.get("configuration") else None,
+                           plot_soc(d, out), plot_ann(d, out)) if p is not None]
+    summary_path = out / "summary.md"
+    summary_path.write_text(summary_markdown(s, str(path), figures))
+    (out / "summary.json").write_text(json.dumps(s, indent=1, default=str))
+    return ReportResult(figures, summary_path, s, d.complete, d.error)
