@@ -336,6 +336,10 @@ class BusMcapWriter:
             self._count_gap(key, header[1])
         writer.add_message(info.channel_id, log_time, payload, stamp, 0)
         self.stats.written += 1
+        if self.split_size and self._file.position >= self.split_size:  # type: ignore[union-attr]
+            self.maybe_split()
+            writer = self._writer
+            info = self._channels.get((key, encoding)) or self._channel(key, encoding, payload)
         if info.derived_id and obj is not None:
             derived = foxglove_location_fix(obj, stamp) if is_gps_fix_key(key) else foxglove_log(obj, key, stamp)
             if derived is not None:

@@ -284,14 +284,16 @@ def summary_markdown(s: dict[str, Any], source: str, figures: list[Path]) -> str
         lines += ["", "## Energy per source (io/power, ∫V·I dt; positive = delivered to the bus)", "",
                   "| source | energy | charge |", "|---|---|---|"]
         for src in SOURCES:
-            lines.append(f"| {LABEL[src]} | {_fmt(s['energy_wh'][src], 'Wh', 3)} | {_fmt(s['charge_ah'][src], 'Ah', 4)} |")
+            e, q = _fmt(s["energy_wh"][src], "Wh", 3), _fmt(s["charge_ah"][src], "Ah", 4)
+            lines.append(f"| {LABEL[src]} | {e} | {q} |")
         lines.append(f"| load (bus) | {_fmt(s['load_energy_wh'], 'Wh', 3)} | |")
         lines.append(f"\nminimum bus voltage: {_fmt(s['bus_v_min'], 'V')}")
     if "soc" in s:
         lines += ["", "## State of charge and lifetime (power/state)", "", "| pack | start | end | change |",
                   "|---|---|---|---|"]
         for p, v in s["soc"].items():
-            lines.append(f"| {LABEL[p]} | {v['start'] * 100:.1f} % | {v['end'] * 100:.1f} % | {v['change'] * 100:+.1f} % |")
+            lines.append(f"| {LABEL[p]} | {v['start'] * 100:.1f} % | {v['end'] * 100:.1f} % "
+                         f"| {v['change'] * 100:+.1f} % |")
         lines.append(f"\nlifetime estimate at the end (eq. 83): {_fmt(s.get('lifetime_h'), 'h')}")
         if s.get("hydrogen_used_g"):
             lines.append(f"\nhydrogen used: {_fmt(s['hydrogen_used_g'], 'g')}")

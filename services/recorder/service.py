@@ -63,7 +63,8 @@ def main(ctx: ServiceContext) -> None:
     metadata = default_metadata(ctx.robot, version(), ctx.robot_config.model_dump_json(), cfg.keys, cfg.exclude)
     try:
         writer = BusMcapWriter(path, metadata=metadata, chunk_size=cfg.chunk_kb * 1024,
-                               split_size=int(cfg.split_size_mb * 1e6), split_duration_ns=int(cfg.split_duration_s * 1e9),
+                               split_size=int(cfg.split_size_mb * 1e6),
+                               split_duration_ns=int(cfg.split_duration_s * 1e9),
                                fsync=cfg.fsync, foxglove=cfg.foxglove)
     except OSError as exc:
         raise ServiceError(f"recorder: cannot create {path}: {exc.strerror or exc}") from None

@@ -1,0 +1,193 @@
+"""Recorder MCAP layer without the network: channels, schemas, Foxglove channels, splits, truncation, recovery."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from mcap.reader import make_reader
+
+from common import messages as m
+from common.bus import encode
+from services.recorder.mcapfile import (
+    BusMcapWriter,
+    Recording,
+    fast_header,
+    iter_recording,
+    recover,
+    split_path,
+)
+from tests.examples import examples
+from tests.recorder_mission import mission
+
+KEY_OF = {
+    "WheelSpeeds": "io/wheels", "PowerSample": "io/power", "RelayState": "io/relays", "RelayCommand": "power/relay_cmd",
+    "MotorCommand": "motion/cmd", "GpsFix": "gps/fix", "EnuPosition": "gps/enu", "Heading": "gps/heading",
+    "MissionPath": "motion/mission", "MotionState": "motion/state", "PowerState": "power/state",
+    "CollapseAlarm": "collapse/battery1", "Clock": "sim/clock", "Diagnostics": "motion/diagnostics",
+    "Event": "power/events",
+}
+
+
+def enc(msg: m.Message) -> str:
+    return "application/json;" + type(msg).__name__
+
+
+def write_examples(path, **kw) -> list[tuple[str, bytes, str, int]]:
+    sent = []
+    w = BusMcapWriter(path, metadata={"hpr": {"robot_id": "r1", "software_version": "t"}}, **kw)
+    for i, msg in enumerate(examples()):
+        key = f"hpr/r1/{KEY_OF[type(msg).__name__]}"
+        item = (key, encode(msg), enc(msg), 5_000_000_000 + i)
+        w.write(*item)
+        sent.append(item)
+    extra = [("hpr/r1/vendor/blob", b"\x00\xffbinary", "application/octet-stream", 6_000_000_000),
+             ("hpr/r1/vendor/json", b'{"a": 1, "stamp": 77}', "application/json", 6_000_000_001),
+             ("hpr/r1/vendor/text", b"hello", "zenoh/bytes", 6_000_000_002),
+             ("hpr/r1/io/wheels", b"{not json", "application/json;WheelSpeeds", 6_000_000_003)]
+    for item in extra:
+        w.write(*item)
+        sent.append(item)
+    w.close()
+    return sent
+
+
+def test_channels_schemas_and_times_read_back_with_the_seeking_reader(tmp_path):
+    path = tmp_path / "a.mcap"
+    sent = write_examples(path)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes, "not an indexed file"
+        got = [(c.topic, msg.data, c, s, msg) for s, c, msg in reader.iter_messages()]
+        md = {x.name: x.metadata for x in reader.iter_metadata()}
+    assert md["hpr"]["robot_id"] == "r1"
+    bus = [g for g in got if not g[0].startswith("foxglove/")]
+    assert [(t, d) for t, d, *_ in bus] == [(k, p) for k, p, _e, _t in sent]
+    for (key, payload, encoding, log_time), (_t, _d, ch, schema, msg) in zip(sent, bus, strict=True):
+        assert msg.log_time == log_time
+        assert ch.metadata["zenoh_encoding"] == encoding
+        model = m.MODELS_BY_NAME.get(encoding.split(";", 1)[-1]) if payload.startswith(b'{"stamp"') else None
+        if model is not None:
+            assert ch.message_encoding == "json"
+            assert schema.name == model.__name__ and schema.encoding == "jsonschema"
+            assert json.loads(schema.data) == m.json_schema(model)
+            assert msg.publish_time == json.loads(payload)["stamp"]
+            model.model_validate_json(msg.data)  # bytes unchanged, still valid
+        elif key.endswith("vendor/json"):
+            assert ch.message_encoding == "json" and schema is None and msg.publish_time == 77
+        else:  # not JSON (or claims JSON and is not): raw bytes channel, receive time as publish time
+            assert ch.message_encoding == "application/octet-stream" and schema is None
+            assert msg.publish_time == log_time
+
+
+def test_foxglove_location_fix_and_log_channels(tmp_path):
+    path = tmp_path / "a.mcap"
+    write_examples(path)
+    fix = next(x for x in examples() if isinstance(x, m.GpsFix))
+    event = next(x for x in examples() if isinstance(x, m.Event))
+    derived = {c.topic: (s, json.loads(msg.data)) for s, c, msg in iter_recording(path)
+               if c.metadata.get("derived") == "true"}
+    schema, loc = derived["foxglove/hpr/r1/gps/fix"]
+    assert schema.name == "foxglove.LocationFix" and schema.encoding == "jsonschema"
+    assert (loc["latitude"], loc["longitude"], loc["altitude"]) == (fix.lat_deg, fix.lon_deg, fix.alt_m)
+    assert loc["timestamp"] == {"sec": fix.stamp // 10**9, "nsec": fix.stamp % 10**9}
+    assert len(loc["position_covariance"]) == 9
+    schema, log = derived["foxglove/hpr/r1/power/events"]
+    assert schema.name == "foxglove.Log"
+    assert log["level"] == 2 and event.text in log["message"] and log["name"] == event.service
+    # the Foxglove schemas say what the messages carry
+    props = json.loads(schema.data)["properties"]
+    assert set(log) <= set(props)
+
+
+def test_fast_header_agrees_with_json_on_every_model():
+    for msg in examples():
+        payload = encode(msg)
+        assert fast_header(payload) == (msg.stamp, msg.seq)
+    assert fast_header(b'{"a":1}') is None
+    assert fast_header(b'{"stamp":12,"other":3}') is None
+
+
+def test_sequence_gaps_counted(tmp_path):
+    w = BusMcapWriter(tmp_path / "g.mcap", foxglove=False)
+    base = examples()[0]
+    for seq in (0, 1, 2, 5, 6, 10):
+        w.write("hpr/r1/io/wheels", encode(base.model_copy(update={"seq": seq})), enc(base), seq)
+    w.close()
+    assert w.stats.seq_gaps == 2 + 3
+    assert w.stats.written == 6
+
+
+def test_split_by_size_and_duration(tmp_path):
+    msgs = list(mission(duration_s=6.0))
+    w = BusMcapWriter(tmp_path / "s.mcap", split_size=60_000, chunk_size=64 * 1024, foxglove=False,
+                      metadata={"hpr": {"robot_id": "r1"}})
+    for i, (key, msg) in enumerate(msgs):
+        w.write(key, encode(msg), enc(msg), 1 + i)
+        if i % 500 == 499:
+            w.flush()  # the recorder flushes every ≤ 1 s; splits are decided there
+    w.close()
+    assert len(w.paths) >= 3, w.paths
+    assert w.paths[0] == split_path(tmp_path / "s.mcap", 0) == tmp_path / "s_000.mcap"
+    total = []
+    for p in w.paths:
+        rec = Recording(p)
+        part = [msg.log_time for _s, _c, msg in iter_recording(p, rec)]
+        assert rec.complete, (p, rec.error)
+        assert rec.metadata["hpr"]["robot_id"] == "r1"
+        total += part
+        assert p.stat().st_size < 60_000 + 64 * 1024 * 2
+    assert total == list(range(1, len(msgs) + 1))
+
+    now = [0]
+    w = BusMcapWriter(tmp_path / "d.mcap", split_duration_ns=10 * 10**9, clock_ns=lambda: now[0])
+    for i, (key, msg) in enumerate(msgs[:3000]):
+        now[0] = i * 10**7  # 100 msgs per simulated second → 30 s
+        w.write(key, encode(msg), enc(msg), now[0])
+        if i % 100 == 0:
+            w.flush()
+    w.close()
+    assert len(w.paths) == 3
+    counts = [sum(1 for _ in iter_recording(p)) for p in w.paths]
+    assert sum(counts) >= 3000 and min(counts) > 0
+
+
+@pytest.mark.parametrize("cut_fraction", [0.35, 0.8, 0.999])
+def test_truncated_file_reads_up_to_the_last_flush_and_recovers(tmp_path, cut_fraction):
+    path = tmp_path / "t.mcap"
+    msgs = list(mission(duration_s=4.0))
+    w = BusMcapWriter(path, metadata={"hpr": {"robot_id": "r1"}})
+    flushed_at: list[tuple[int, int]] = []  # (file size after flush, messages written)
+    for i, (key, msg) in enumerate(msgs):
+        w.write(key, encode(msg), enc(msg), 10 + i)
+        if i % 300 == 299:
+            w.flush()
+            flushed_at.append((w.size, i + 1))
+    w.flush()
+    data = path.read_bytes()  # the file as a kill -9 leaves it: no summary, no footer
+    cut = int(len(data) * cut_fraction)
+    (tmp_path / "cut.mcap").write_bytes(data[:cut])
+    safe = max([n for size, n in flushed_at if size <= cut], default=0)
+
+    with open(tmp_path / "cut.mcap", "rb") as f:
+        with pytest.raises(Exception):  # noqa: B017 - the plain reader gives up on a file without a summary
+            list(make_reader(f).iter_messages())
+    rec = Recording(tmp_path / "cut.mcap")
+    got = [(c.topic, msg.data, msg.log_time) for _s, c, msg in iter_recording(tmp_path / "cut.mcap", rec)
+           if not c.topic.startswith("foxglove/")]
+    assert not rec.complete and rec.error
+    assert len(got) >= safe
+    assert got == [(k, encode(x), 10 + i) for i, (k, x) in enumerate(msgs[:len(got)])]
+    assert rec.metadata["hpr"]["robot_id"] == "r1"
+
+    count, _ = recover(tmp_path / "cut.mcap", tmp_path / "fixed.mcap")
+    with open(tmp_path / "fixed.mcap", "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        again = [(c.topic, msg.data, msg.log_time) for _s, c, msg in reader.iter_messages()
+                 if not c.topic.startswith("foxglove/")]
+        md = {x.name: x.metadata for x in reader.iter_metadata()}
+    assert again == got
+    assert md["recovered"]["complete"] == "false" and md["hpr"]["robot_id"] == "r1"
+    assert count >= len(got)
