@@ -53,6 +53,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         return _recover(args)
     if args.file:
         return fail("hpr record", ValueError(f"unexpected argument {args.file!r} (did you mean --keys?)"))
+    if args.out is not None:
+        return fail("hpr record", ValueError("give the output file once, as OUT.mcap (--out is for hpr run recorder)"))
     from common import config as cfgmod
     from common import runner
     from common.cli import robot_config_from_args
