@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import threading
 import time
@@ -90,7 +91,7 @@ def test_record_over_zenoh_every_message_exact_and_counted(rendezvous, tmp_path)
         s.close()
         client.close()
         stop(proc, 10)
-    assert proc.returncode == 0, proc.stdout.read()
+    assert proc.returncode == 0
     got = bus_messages(out)
     vendor = [g for g in got if "vendor" in g[0]]
     assert len(vendor) == 5 and all(g[2] == "application/octet-stream" for g in vendor)
@@ -99,9 +100,15 @@ def test_record_over_zenoh_every_message_exact_and_counted(rendezvous, tmp_path)
     for key in {k for k, _p, _e in sent}:
         assert [g for g in got if g[0] == key] == [x for x in sent if x[0] == key], key
     last = diags[-1].counters
-    assert last["dropped"] == 0 and last["seq_gaps"] == 0
-    assert last["received"] == last["written"] + last["excluded"] + last["queued"] + last["deletes"]
-    assert last["excluded"] >= 5
+    assert last["dropped"] == 0 and last["seq_gaps"] == 0 and last["excluded"] >= 5
+    # the final account, after the queue is drained: nothing received went missing
+    log = proc.stdout.read()
+    mt = re.search(r"recorded (\d+) of (\d+) messages \((\d+) excluded, (\d+) dropped, (\d+) seq gaps\)", log)
+    assert mt, log
+    written, received, excluded, dropped, gaps = map(int, mt.groups())
+    assert written + excluded == received and dropped == 0 and gaps == 0 and excluded == 5
+    assert written == len(got) + len([1 for _s, c, _m in iter_recording(out)
+                                                   if "/recorder/" in c.topic and not c.topic.startswith("foxglove")])
     with open(out, "rb") as f:  # a complete, indexed file
         reader = make_reader(f)
         assert reader.get_summary() is not None

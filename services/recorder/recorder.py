@@ -120,6 +120,7 @@ class Recorder:
         return self._thread.is_alive()
 
     def counts(self) -> Counts:
+        """Counters (exact once stopped; while running the writer thread may be one sample ahead)."""
         queued = self._q.qsize()
         st = self.writer.stats
         return Counts(received=self._dequeued + self._dropped + queued, written=st.written, dropped=self._dropped,

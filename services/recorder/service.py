@@ -93,8 +93,8 @@ def main(ctx: ServiceContext) -> None:
         c = rec.stop()
         ctx.counters.update(c.as_counters())
         files = ", ".join(str(p) for p in writer.paths)
-        ctx.log.info("recorded %d of %d messages (%d dropped, %d seq gaps) to %s", c.written, c.received,
-                     c.dropped, c.seq_gaps, files)
+        ctx.log.info("recorded %d of %d messages (%d excluded, %d dropped, %d seq gaps) to %s", c.written,
+                     c.received, c.excluded, c.dropped, c.seq_gaps, files)
         if rec.error:
             ctx.log.error("%s", rec.error)
             ctx.exit_code = 1
