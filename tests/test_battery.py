@@ -1,0 +1,114 @@
+"""Li-ion pack model (services/sim/battery.py) against models.md, circuit theory and its own batch API."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.sim.battery import (
+    CUTOFF_V,
+    DEFAULT_PACK,
+    LiIonPack,
+    PackParams,
+    cell_elements,
+    discharge_batch,
+)
+
+
+@pytest.mark.parametrize(("soc", "expected"), [(1.0, 24.6), (0.5, 22.8), (0.1, 22.0), (0.0, 15.9)])
+def test_open_circuit_voltage_matches_models_md(soc: float, expected: float) -> None:
+    pack = LiIonPack(soc0=soc)
+    assert pack.ocv() == pytest.approx(expected, abs=0.06)
+    assert pack.terminal_voltage(0.0) == pytest.approx(pack.ocv())
+
+
+def test_step_response_is_the_rc_circuit() -> None:
+    """Current step: instant drop I·R_s, settling to I·(R_s + R_ts + R_tl) (DC gain of Fig. 4)."""
+    p = PackParams(capacity_ah=6.6)
+    pack = LiIonPack(p, soc0=0.6)
+    _, rs, rts, _, rtl, _ = cell_elements(0.6)
+    i = 2.0
+    v0 = pack.ocv()
+    v1 = pack.step(i, 1e-6)
+    assert v0 - v1 == pytest.approx(i * rs * p.r_scale, rel=1e-3)
+    # hold the SOC nearly constant: tiny capacity drain over 2000 s is accounted by the OCV change
+    for _ in range(2000):
+        v = pack.step(i, 1.0)
+    drop = pack.ocv() - v
+    assert drop == pytest.approx(i * (rs + rts + rtl) * p.r_scale, rel=0.02)
+
+
+def test_constant_current_runtime_matches_capacity() -> None:
+    """1C (6.6 A) to the 18 V cutoff: the charge delivered is the 6.6 Ah less the few % below the knee."""
+    dt = 0.01
+    res = discharge_batch(np.full((1, 400_000), 6.6), dt, record=True)
+    assert res.reached_cutoff[0]
+    delivered_ah = 6.6 * res.end_step[0] * dt / 3600.0
+    assert 0.95 * 6.6 < delivered_ah < 6.6
+    assert res.voltages[0][-1] < CUTOFF_V <= res.voltages[0][-2]
+    # capacity fade scales the runtime (same knee in SOC terms)
+    faded = discharge_batch(np.full((1, 400_000), 6.6), dt, PackParams(capacity_fade=0.2), record=False)
+    assert faded.end_step[0] / res.end_step[0] == pytest.approx(0.8, rel=0.01)
+
+
+def test_exact_exponential_update_is_step_size_independent() -> None:
+    """Exact RC update: Δ = 1 s and Δ = 0.01 s agree under a constant current (Euler at 1 s would not)."""
+    fine, coarse = LiIonPack(soc0=0.8), LiIonPack(soc0=0.8)
+    for _ in range(300):
+        vc = coarse.step(5.0, 1.0)
+        for _ in range(100):
+            vf = fine.step(5.0, 0.01)
+    assert vc == pytest.approx(vf, abs=2e-3)
+    assert coarse.soc == pytest.approx(fine.soc, abs=1e-9)
+
+
+def test_valid_to_end_of_discharge() -> None:
+    """Past the SOC where the fitted capacitances turn negative the RC branches stay passive and bounded."""
+    pack = LiIonPack(soc0=0.03)
+    volts = [pack.step(3.0, 0.01) for _ in range(int(0.04 * DEFAULT_PACK.capacity_as / 3.0 / 0.01))]
+    assert pack.soc == 0.0
+    assert all(math.isfinite(v) for v in volts)
+    _, rs, rts, _, rtl, _ = cell_elements(0.0)
+    bound = 3.0 * (rts + rtl) * DEFAULT_PACK.r_scale
+    assert 0.0 <= pack.x2 + pack.x3 <= bound + 1e-9
+    assert volts[-1] < CUTOFF_V
+
+
+def test_batch_equals_single_step_loop() -> None:
+    rng = np.random.default_rng(7)
+    n, steps = 4, 30_000
+    currents = rng.uniform(0.0, 10.0, (n, steps))
+    params = [PackParams(resistance_scale=1.0 + 0.1 * k, capacity_ah=6.6 - 1.5 * k) for k in range(n)]
+    soc0 = np.array([1.0, 0.5, 0.2, 0.05])
+    res = discharge_batch(currents, 0.01, params, soc0)
+    # the same through an endless generator of uneven chunks
+    def gen():
+        k = 0
+        while True:
+            size = int(rng.integers(50, 3000))
+            yield currents[:, k : k + size] if k < steps else np.zeros((n, size))
+            k += size
+    res2 = discharge_batch(gen(), 0.01, params, soc0, record=True)
+    for j in range(n):
+        pack = LiIonPack(params[j], soc0=soc0[j])
+        loop_v, loop_s = [], []
+        for k in range(res.end_step[j]):
+            loop_v.append(pack.step(currents[j, k], 0.01))
+            loop_s.append(pack.soc_raw)
+        np.testing.assert_allclose(res.voltages[j], loop_v, atol=1e-9)
+        np.testing.assert_allclose(res.socs[j], loop_s, atol=1e-12)
+        if res.reached_cutoff[j]:
+            assert loop_v[-1] < CUTOFF_V and min(loop_v[:-1], default=99.0) >= CUTOFF_V or loop_s[-1] <= 0.0
+            np.testing.assert_allclose(res2.voltages[j], res.voltages[j], atol=1e-9)
+    assert res.reached_cutoff[3] and not res.reached_cutoff[0]
+
+
+def test_bad_input_is_a_one_line_error() -> None:
+    with pytest.raises(ValueError, match="non-finite current"):
+        discharge_batch(np.array([[1.0, float("nan")]]), 0.01)
+    with pytest.raises(ValueError, match="2 PackParams for 1 profiles"):
+        discharge_batch(np.ones((1, 5)), 0.01, [DEFAULT_PACK, DEFAULT_PACK])
+    with pytest.raises(ValueError, match="soc0"):
+        LiIonPack(soc0=1.5)
