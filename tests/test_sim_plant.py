@@ -7,10 +7,10 @@ import math
 import pymap3d
 import pytest
 
-from services.sim.calibration import TARGET_A, drive, rounded_rectangle
+from services.sim.calibration import TARGET_A, default_mission_path, drive, drive_with_motion
 from services.sim.faults import FaultError, parse_fault
 from services.sim.plant import FAULT_BIT_DRIVER, FAULT_BIT_FC_OFF, FAULT_BIT_STUCK, Plant, PlantConfig
-from services.sim.sensors import COUNTS_PER_REV
+from services.sim.sensors import COUNTS_PER_REV, SensorParams
 
 
 def mission_commands(n: int):
@@ -78,10 +78,17 @@ def test_regeneration_without_supercap_is_not_pushed_into_the_pack():
 def test_battery_only_mission_draws_the_table10_current():
     # Table 10: 3.069 h from 6.6 Ah → 2.15 A; the issue allows 3.07 h ± 15 %
     plant = Plant(PlantConfig(sources="battery"))
-    res = drive(plant, rounded_rectangle(), laps=1.0)
-    assert res.distance_m == pytest.approx(112.7, rel=0.05)  # one lap of the 40 m × 20 m loop
+    res = drive(plant, default_mission_path(), laps=1.0)
+    assert res.distance_m == pytest.approx(111.0, rel=0.05)  # one lap of the 40 m × 20 m loop (4 m corners)
     assert res.seconds == pytest.approx(res.distance_m / 0.6, rel=0.05)
     assert res.mean_pack_a == pytest.approx(TARGET_A, rel=0.15)
+    assert res.lifetime_h == pytest.approx(3.069, rel=0.15)
+
+
+def test_battery_only_mission_under_the_motion_controller_meets_table10():
+    # the stack's own GPC + KF + IOSFL closing the loop through the simulated encoders and GPS
+    res = drive_with_motion(Plant(PlantConfig(sources="battery")))
+    assert res.distance_m == pytest.approx(111.0, rel=0.05)
     assert res.lifetime_h == pytest.approx(3.069, rel=0.15)
 
 
@@ -126,7 +133,8 @@ def test_adc_agrees_with_the_io_bridge_calibration():
 
 
 def test_gps_rate_noise_and_lla_against_pymap3d():
-    plant = Plant(PlantConfig(seed=7))
+    # gps_tau_s ≪ the GPS period makes the Gauss–Markov error white: its σ is then measurable in 30 s
+    plant = Plant(PlantConfig(seed=7, sensors=SensorParams(gps_tau_s=1e-3, gps_white_m=0.0)))
     fixes = []
     for _ in range(3000):
         out = plant.step(8.0, 8.5)
@@ -141,6 +149,21 @@ def test_gps_rate_noise_and_lla_against_pymap3d():
         e, n, u = pymap3d.geodetic2enu(g.lat_deg, g.lon_deg, g.alt_m, o.lat0_deg, o.lon0_deg, o.alt0_m)
         assert (e, n, u) == pytest.approx((g.e_m, g.n_m, g.u_m), abs=1e-3)
         assert g.valid and g.fix_type == 3
+
+
+def test_gps_error_of_the_ins_solution_wanders_slowly():
+    # default: σ 0.3 m with τ = 10 s plus 2 cm white: successive fixes differ by centimetres
+    plant = Plant(PlantConfig(seed=3))
+    errs = []
+    for _ in range(6000):
+        out = plant.step(0.0, 0.0)
+        if out.gps is not None:
+            errs.append(out.gps.e_m - out.x_m)
+    steps = [b - a for a, b in zip(errs, errs[1:], strict=False)]
+    rms_step = math.sqrt(sum(d * d for d in steps) / len(steps))
+    # GM increment over 0.1 s: σ·sqrt(2(1 − e^{−0.01})) ≈ 0.042 m, with the white part ≈ 0.05 m
+    assert 0.03 < rms_step < 0.08
+    assert max(abs(e) for e in errs) > 0.1  # but the error itself is decimetres
 
 
 def test_pose_follows_eq52_54_for_a_constant_turn():

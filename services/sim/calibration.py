@@ -4,11 +4,16 @@ Target (thesis Table 10, models.md "Power results"): the battery alone lasts 3.0
 6.6 Ah pack delivers on average 6.6 Ah / 3.069 h ≈ 2.15 A while the robot drives its mission
 (eq. 83 extrapolates the SOC line to 0 %). Accepted band: 3.07 h ± 15 % → 1.87…2.53 A.
 
-Mission: the default loop (owned by the motion engineer): a 40 m × 20 m rectangle with rounded
-corners (3 m radius), driven at 0.6 m/s. Here it is driven by a simple proportional pure-pursuit
-(look-ahead 1.5 m) with the wheel speeds of eq. 58–59 and a motor-voltage feed-forward from the
-steady state of eq. 11–12 plus a proportional speed correction on the encoder speed — a stand-in
-for the GPC, enough to reproduce the current the plant draws at that speed.
+Mission: the default loop of the motion service (services/motion/missions/default.json: a 40 m ×
+20 m rectangle with 4 m corner radii like the AUS parking-area path of thesis Fig. 86) at 0.6 m/s,
+driven two ways:
+
+- ``drive_with_motion``: the motion service's own controller (GPC + KF per wheel, IOSFL, thesis
+  §4.3–4.4) closing the loop through this plant's encoders and simulated GPS — what ``hpr up --sim``
+  runs;
+- ``drive``: a simple proportional pure-pursuit (look-ahead 1.5 m) with the wheel speeds of eq. 58–59
+  and a motor-voltage feed-forward from the steady state of eq. 11–12 plus a proportional speed
+  correction on the encoder speed — independent of the motion code.
 
 Calibrated numbers (services/sim/body.py and plant.py defaults), with their reasoning:
 - electronics 0.45 A (≈ 10.5 W at 23 V): Arduino Mega (~0.1 A), MIDG II (~2.5 W), four current
@@ -16,7 +21,9 @@ Calibrated numbers (services/sim/body.py and plant.py defaults), with their reas
 - mass 22 kg (10 kg chassis, Table 1; 2 × 1 kg packs, 0.5 kg fuel cell, cylinder, supercapacitor,
   electronics), rolling-resistance coefficient and turn scrub torque tuned so that the average
   pack current of one lap is ≈ 2.15 A.
-Measured with the defaults (``python -m services.sim.calibration``): see ``docs/sim.md``.
+Measured with the defaults (``python -m services.sim.calibration``, one lap, battery only):
+pure pursuit 2.154 A (3.06 h); motion's GPC + IOSFL 2.27 A (2.90 h; the GPC reacts to the GPS
+noise, +5 %) — both within Table 10's 3.07 h ± 15 % (see docs/sim.md).
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ from services.sim.plant import Plant, PlantConfig
 TARGET_A = 6.6 / 3.069  # Table 10 battery-only lifetime with the 6.6 Ah pack (Table 4)
 
 
-def rounded_rectangle(length_m: float = 40.0, width_m: float = 20.0, radius_m: float = 3.0,
+def rounded_rectangle(length_m: float = 40.0, width_m: float = 20.0, radius_m: float = 4.0,
                       spacing_m: float = 0.25) -> list[tuple[float, float]]:
     """Closed loop (counter-clockwise, starting at the origin heading East) as dense ENU points."""
     pts: list[tuple[float, float]] = []
@@ -111,10 +118,48 @@ def drive(plant: Plant, path: list[tuple[float, float]], speed_m_s: float = 0.6,
                        cap_ah / mean_a if mean_a > 0 else math.inf, laps)
 
 
+def default_mission_path() -> list[tuple[float, float]]:
+    """Waypoints of the motion service's default mission (ENU metres)."""
+    from services.motion.mission import load
+
+    return [(float(e), float(n)) for e, n in load().waypoints]
+
+
+def drive_with_motion(plant: Plant, max_s: float = 600.0) -> DriveResult:
+    """One run of the default mission under the motion service's controller (no bus: same objects)."""
+    from services.motion.config import MotionSection
+    from services.motion.controller import MotionController
+    from services.motion.mission import load
+
+    ctrl = MotionController(MotionSection(), load())
+    body = plant.body
+    ctrl.on_position(body.x, body.y)
+    zl = zr = 0.0
+    ah0 = plant.ledger.pack_ah[0] + plant.ledger.pack_ah[1]
+    e_bus = e_mot = 0.0
+    steps = 0
+    while not ctrl.done and steps < int(max_s / plant.dt):
+        res = ctrl.step(zl, zr, plant.dt, plant.bus_v)
+        out = plant.step(res.left_v, res.right_v)
+        zl, zr = out.left_rad_s, out.right_rad_s
+        if out.gps is not None and out.gps.valid:
+            ctrl.on_position(out.gps.e_m, out.gps.n_m)
+        e_bus += out.bus_v * out.load_a * plant.dt
+        e_mot += (out.v_left * out.motor_left_a + out.v_right * out.motor_right_a) * plant.dt
+        steps += 1
+    seconds = steps * plant.dt
+    mean_a = (plant.ledger.pack_ah[0] + plant.ledger.pack_ah[1] - ah0) * 3600.0 / seconds
+    cap_ah = plant.packs[0].capacity_as / 3600.0
+    return DriveResult(seconds, body.distance_m, mean_a, e_bus / seconds, e_mot / seconds, cap_ah / mean_a, 1.0)
+
+
 def main() -> None:
-    plant = Plant(PlantConfig(sources="battery"))
-    res = drive(plant, rounded_rectangle(), laps=1.0)
-    print(json.dumps({"target_a": round(TARGET_A, 4), **{k: round(v, 4) for k, v in res.__dict__.items()}}))
+    rows = {}
+    rows["pure_pursuit"] = drive(Plant(PlantConfig(sources="battery")), default_mission_path(), laps=1.0)
+    rows["motion_gpc"] = drive_with_motion(Plant(PlantConfig(sources="battery")))
+    for name, res in rows.items():
+        print(json.dumps({"driver": name, "target_a": round(TARGET_A, 4),
+                          **{k: round(v, 4) for k, v in res.__dict__.items()}}))
 
 
 if __name__ == "__main__":

@@ -212,6 +212,12 @@ class Plant:
         self.v_applied = [0.0, 0.0]
         self._settle(cfg.supercap_v0)
         self._sensor_sigma = (cfg.sensors.gps_sigma_m, cfg.sensors.gps_sigma_alt_m, cfg.sensors.yaw_sigma_rad)
+        sp = cfg.sensors
+        a = math.exp(-self._gps_every * dt / sp.gps_tau_s)
+        self._gm = (a, sp.gps_sigma_m * math.sqrt(1.0 - a * a), sp.gps_sigma_alt_m * math.sqrt(1.0 - a * a))
+        # the error process starts in its stationary distribution
+        self._gps_err = [sp.gps_sigma_m * self.noise.normal(), sp.gps_sigma_m * self.noise.normal(),
+                         sp.gps_sigma_alt_m * self.noise.normal()]
         self.last: PlantOutputs | None = None
 
     def _settle(self, supercap_v0: float | None) -> None:
@@ -490,10 +496,18 @@ class Plant:
         if self.gps_outage or self.gps_dropout or self.brownout:
             lat, lon, alt = self.frame.lat0_deg, self.frame.lon0_deg, self.frame.alt0_m
             return GpsOutput(lat, lon, alt, 0.0, 0.0, 0.0, False, 0, 0, 0.0, 0.0, gps_ms)
-        sig = self._sensor_sigma[0] + self.gps_sigma_extra
-        e = self.body.x + self.gps_bias + sig * self.noise.normal()
-        n = self.body.y + self.gps_bias + sig * self.noise.normal()
-        u = self._sensor_sigma[1] * self.noise.normal()
+        # Gauss–Markov error (σ, τ) advanced over the GPS period, plus white noise (sensors.py)
+        a, b, b_alt = self._gm
+        z = self.noise.take(5)
+        err = self._gps_err
+        err[0] = a * err[0] + b * z[0]
+        err[1] = a * err[1] + b * z[1]
+        err[2] = a * err[2] + b_alt * z[4]
+        white = sp.gps_white_m + self.gps_sigma_extra
+        sig = math.hypot(sp.gps_sigma_m, white)
+        e = self.body.x + self.gps_bias + self._gps_err[0] + white * z[2]
+        n = self.body.y + self.gps_bias + self._gps_err[1] + white * z[3]
+        u = self._gps_err[2]
         lat, lon, alt = self.frame.enu_to_lla(e, n, u)
         return GpsOutput(lat, lon, alt, e, n, u, True, 3, sp.gps_satellites, sp.gps_pdop,
                          math.hypot(sig, sig), gps_ms)

@@ -10,9 +10,11 @@ true plant state, with the same quantisation the hardware has (models.md "Sensor
   (I_PN 20 A wiring), MegaMoto sense 0.0745 V/A (|I| only, Table 3), 56 k/10 k dividers (33 V full
   scale), Arduino Mega 10-bit ADC at 5 V rounding to the nearest count — so the io/power values
   the sim publishes are the ones io_bridge would compute from the same physical quantities.
-- GPS: MIDG II LLA (up to 50 Hz, 10 Hz default), white position noise σ (configurable), fix type
-  3 (3D) with satellites and PDOP, invalid with fix type 0 during an outage; yaw (NAV_SENSOR) with
-  white noise.
+- GPS: MIDG II LLA (up to 50 Hz, 10 Hz default). The MIDG reports an INS-filtered solution
+  (NAV_PV), whose error is not white from sample to sample but wanders slowly: modelled as a
+  first-order Gauss–Markov process per axis (σ ``gps_sigma_m``, correlation time ``gps_tau_s``)
+  plus a small white part (``gps_white_m``). Fix type 3 (3D) with satellites and PDOP, invalid with
+  fix type 0 during an outage; yaw (NAV_SENSOR) with white noise.
 
 Noise comes from one seeded numpy generator, drawn in blocks into a Python list so that a step
 costs list look-ups rather than generator calls (the per-step budget is ~20 µs).
@@ -40,7 +42,9 @@ class SensorParams(StrictModel):
     current_noise_v: float = Field(default=0.003, ge=0.0, description="σ at the ADC input (≈ 0.6 LSB)")
     voltage_noise_v: float = Field(default=0.003, ge=0.0, description="σ at the ADC input")
     gps_rate_hz: float = Field(default=10.0, gt=0.0, le=50.0, description="MIDG II up to 50 Hz")
-    gps_sigma_m: float = Field(default=0.3, ge=0.0, description="horizontal σ per axis")
+    gps_sigma_m: float = Field(default=0.3, ge=0.0, description="horizontal σ per axis of the slowly wandering error")
+    gps_tau_s: float = Field(default=10.0, gt=0.0, description="correlation time of that error (Gauss–Markov)")
+    gps_white_m: float = Field(default=0.02, ge=0.0, description="white noise σ per axis on top")
     gps_sigma_alt_m: float = Field(default=0.6, ge=0.0)
     gps_satellites: int = Field(default=9, ge=0, le=32)
     gps_pdop: float = Field(default=1.6, ge=0.0)
