@@ -190,3 +190,14 @@ def test_emulated_devices_drive_io_bridge_and_gps(rendezvous, session, tmp_path)
                 stop(proc, timeout=10)
         sub.undeclare()
         pub.undeclare()
+
+
+def test_bad_options_are_one_line_errors():
+    for args, needle in ((["--fault", "gps_outage:start=soon"], "start='soon' is not a number"),
+                         (["--initial-soc", "battery1=1.5"], "soc_battery1"),
+                         (["--speed", "-1"], "speed must be 'max'")):
+        proc = spawn(["-m", "common.cli", "run", "sim", *args])
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 2, out
+        lines = [ln for ln in out.strip().splitlines() if ln]
+        assert len(lines) == 1 and needle in lines[0] and lines[0].startswith("hpr run sim: error:"), out

@@ -108,5 +108,5 @@ def apply_arguments(cfg: SimConfig, args: argparse.Namespace) -> SimConfig:
         from common.config import format_error
 
         if isinstance(exc, ValidationError):
-            raise ConfigError(format_error("hpr run sim", "sim", exc)) from None
+            raise ConfigError(format_error("command line", "sim", exc)) from None
         raise ConfigError(str(exc)) from None
