@@ -44,6 +44,7 @@ from services.sim.power import (
     Supercap,
     SupercapParams,
     solve_bus,
+    solve_bus2,
 )
 from services.sim.sensors import Adc, Encoder, NoiseBank, SensorParams
 
@@ -186,6 +187,7 @@ class Plant:
         self.body = DiffDriveBody(cfg.body, cfg.start_x_m, cfg.start_y_m, cfg.start_theta_rad)
         self.supercap = Supercap(cfg.supercap, 0.0, dt)
         self._sc_r = self.supercap.r_eff(dt)
+        self._electronics_a = cfg.electronics_a
         self.fuel_cell = FuelCell(cfg.fuel_cell, dt)
         self.noise = NoiseBank(cfg.seed)
         self.adc = Adc(cfg.sensors, self.noise, calibration)
@@ -197,6 +199,7 @@ class Plant:
         self.relays = list(self.relay_cmd)
         self.stuck: dict[str, bool] = {}
         self.driver_fault = [False, False]
+        self._static_bits = 0
         self.gps_outage = False
         self.yaw_bias = 0.0
         self.yaw_sigma_extra = 0.0
@@ -277,6 +280,7 @@ class Plant:
                 changed = True
         if changed:
             self._apply_relays()
+            self._static_bits = self._static_fault_bits()
 
     def _start_fault(self, f: Fault) -> None:
         p = f.params
@@ -351,6 +355,14 @@ class Plant:
 
     @property
     def fault_bits(self) -> int:
+        bits = self._static_bits
+        if not self.fuel_cell.running:
+            bits |= FAULT_BIT_FC_OFF
+        if self.brownout:
+            bits |= FAULT_BIT_BROWNOUT
+        return bits
+
+    def _static_fault_bits(self) -> int:
         bits = 0
         for name in self.stuck:
             bits |= FAULT_BIT_STUCK[name]
@@ -358,10 +370,6 @@ class Plant:
             bits |= FAULT_BIT_DRIVER["left"]
         if self.driver_fault[1]:
             bits |= FAULT_BIT_DRIVER["right"]
-        if not self.fuel_cell.running:
-            bits |= FAULT_BIT_FC_OFF
-        if self.brownout:
-            bits |= FAULT_BIT_BROWNOUT
         return bits
 
     # --------------------------------------------------------------------------------------- step
@@ -398,21 +406,12 @@ class Plant:
         sc = self.supercap
         e1, e2 = p1.emf(), p2.emf()
         r1, r2 = p1.internal_resistance(), p2.internal_resistance()
-        sol = solve_bus([e1, e2], [r1, r2],
-                        [relays[0], relays[1]], sc.v_c, self._sc_r, relays[2], fc, relays[3],
-                        self.cfg.electronics_a, p_motor, v_prev)
-        if sol.brownout:
-            # nothing can hold the bus up: bridges and electronics are off this step
-            self.brownout = True
-            v = 0.0
-            i1 = i2 = i_sc = i_fc = clamp = load = 0.0
-            if on:
-                p_motor = 0.0
-        else:
-            self.brownout = False
-            v = sol.v
-            i1, i2 = sol.pack_i
-            i_sc, i_fc, clamp, load = sol.sc_i, sol.fc_i, sol.clamp_i, sol.load_i
+        v, i1, i2, i_sc, i_fc, clamp, load, _it, brownout = solve_bus2(
+            e1, r1, relays[0], e2, r2, relays[1], sc.v_c, self._sc_r, relays[2], fc, relays[3],
+            self._electronics_a, p_motor, v_prev)
+        self.brownout = brownout
+        if brownout and on:
+            p_motor = 0.0  # nothing can hold the bus up: bridges and electronics are off this step
         self.bus_v = v
         # pack terminal voltages (source side of the diodes): what the pack voltage sensors read
         v1 = e1 - i1 * r1
@@ -428,14 +427,16 @@ class Plant:
         fc.step(i_fc, v, relays[3], dt)
         fc_v = v if i_fc > 0.0 else (fc.ocv if fc.running else 0.0)
         led = self.ledger
-        led.pack_j[0] += v1 * i1 * dt
-        led.pack_j[1] += v2 * i2 * dt
-        led.pack_ah[0] += i1 * dt / 3600.0
-        led.pack_ah[1] += i2 * dt / 3600.0
+        if i1 != 0.0:
+            led.pack_j[0] += v1 * i1 * dt
+            led.pack_ah[0] += i1 * dt / 3600.0
+        if i2 != 0.0:
+            led.pack_j[1] += v2 * i2 * dt
+            led.pack_ah[1] += i2 * dt / 3600.0
         led.supercap_j += sc_v * i_sc * dt
         led.fuel_cell_j += v * i_fc * dt
         if v > 0.0:
-            led.electronics_j += self.cfg.electronics_a * v * dt
+            led.electronics_j += self._electronics_a * v * dt
             led.motors_j += p_motor * dt
             led.clamp_j += clamp * v * dt
         # 6. body (eq. 52–54) with the step-average wheel speeds

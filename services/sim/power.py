@@ -245,44 +245,62 @@ def solve_bus(
 ) -> BusSolution:
     """Bus voltage where the source currents sum to the load (see the module docstring).
 
-    ``sc_r`` is the supercapacitor's series resistance as the solver sees it (``Supercap.r_eff``).
+    One or two packs (the robot has two). ``sc_r`` is the supercapacitor's series resistance as
+    the solver sees it (``Supercap.r_eff``).
+    """
+    n = len(pack_e)
+    if not 1 <= n <= 2 or len(pack_r) != n or len(pack_on) != n:
+        raise ValueError("solve_bus: one or two packs (matching e, r, on lists)")
+    e2, r2, on2 = (pack_e[1], pack_r[1], pack_on[1]) if n == 2 else (0.0, 1.0, False)
+    v, i1, i2, sc_i, fc_i, clamp_i, load_i, it, brownout = solve_bus2(
+        pack_e[0], pack_r[0], pack_on[0], e2, r2, on2, sc_vc, sc_r, sc_on, fc, fc_on, load_a, motor_power_w,
+        v_guess)
+    return BusSolution(v, [i1, i2][:n], sc_i, fc_i, clamp_i, load_i, it, brownout)
+
+
+def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
+               sc_vc: float, sc_r: float, sc_on: bool, fc: FuelCell | None, fc_on: bool,
+               load_a: float, pm: float, v_guess: float) -> tuple:
+    """Two-pack bus solve; returns (V, i_pack1, i_pack2, i_sc, i_fc, i_clamp, i_load, iterations, brownout).
+
     Safeguarded Newton on f(V) = Σ i_k(V) − i_e − P_m/V inside a shrinking bracket [lo, hi] with
     lo = the brown-out voltage; if the bracket collapses onto lo, the sources cannot hold the bus.
     """
-    n = len(pack_e)
-    act = [j for j in range(n) if pack_on[j]]
     fc_use = fc is not None and fc_on and fc.running
     fc_cap = fc.i_avail if fc_use else 0.0
     v_hi = 0.0
-    for j in act:
-        if pack_e[j] > v_hi:
-            v_hi = pack_e[j]
+    if on1 and e1 > v_hi:
+        v_hi = e1
+    if on2 and e2 > v_hi:
+        v_hi = e2
     if sc_on and sc_vc > v_hi:
         v_hi = sc_vc
     if fc_use and fc.ocv > v_hi:
         v_hi = fc.ocv
     if v_hi <= BROWNOUT_V:
-        return BusSolution(0.0, [0.0] * n, 0.0, 0.0, 0.0, 0.0, 0, True)
-    pm = motor_power_w
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, True
     lo = BROWNOUT_V
     hi = (v_hi if v_hi > TVS_CLAMP_V else TVS_CLAMP_V) + 50.0
     v = v_guess if lo < v_guess < hi else v_hi
     if fc_use:
         table, v_lo_fc, dv, ntab, max_a = fc._table, fc._v_lo, fc.GRID_DV, len(fc._table) - 1, fc.p.max_a
+    g1 = 1.0 / r1
+    g2 = 1.0 / r2
+    gsc = 1.0 / sc_r
     it = 0
     while it < 60:
         it += 1
         total = -load_a - pm / v
         slope = pm / (v * v)
-        for j in act:
-            e = pack_e[j]
-            if e > v:
-                r = pack_r[j]
-                total += (e - v) / r
-                slope -= 1.0 / r
+        if on1 and e1 > v:
+            total += (e1 - v) * g1
+            slope -= g1
+        if on2 and e2 > v:
+            total += (e2 - v) * g2
+            slope -= g2
         if sc_on:
-            total += (sc_vc - v) / sc_r
-            slope -= 1.0 / sc_r
+            total += (sc_vc - v) * gsc
+            slope -= gsc
         if fc_use:
             x = (v - v_lo_fc) / dv
             if x <= 0.0:
@@ -317,16 +335,14 @@ def solve_bus(
             break
         v = v_new
     if hi - BROWNOUT_V < 1e-6:  # f < 0 down to the brown-out voltage: the bus collapses
-        return BusSolution(0.0, [0.0] * n, 0.0, 0.0, 0.0, 0.0, it, True)
-    pack_i = [0.0] * n
-    for j in act:
-        if pack_e[j] > v:
-            pack_i[j] = (pack_e[j] - v) / pack_r[j]
-    sc_i = (sc_vc - v) / sc_r if sc_on else 0.0
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, it, True
+    i1 = (e1 - v) * g1 if on1 and e1 > v else 0.0
+    i2 = (e2 - v) * g2 if on2 and e2 > v else 0.0
+    sc_i = (sc_vc - v) * gsc if sc_on else 0.0
     fc_i = 0.0
     if fc_use:
         fc_i = fc.current_at(v)[0]
         if fc_i > fc_cap:
             fc_i = fc_cap
     clamp_i = (v - TVS_CLAMP_V) / TVS_R_OHM if v > TVS_CLAMP_V else 0.0
-    return BusSolution(v, pack_i, sc_i, fc_i, clamp_i, load_a + pm / v, it, False)
+    return v, i1, i2, sc_i, fc_i, clamp_i, load_a + pm / v, it, False
