@@ -19,7 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.sim.plant import Plant, PlantConfig  # noqa: E402
-from services.sim.power import solve_bus  # noqa: E402
+from services.sim.power import solve_bus2  # noqa: E402
 
 STEPS = 20_000
 REPEATS = 5
@@ -50,8 +50,8 @@ def main() -> None:
 
     def bus(n: int) -> None:
         for _ in range(n):
-            solve_bus([p1.emf(), p2.emf()], [p1.internal_resistance(), p2.internal_resistance()], [True, False],
-                      sc.v_c, 0.05, True, fc, True, 0.45, 60.0, plant.bus_v)
+            solve_bus2(p1.emf(), p1.internal_resistance(), True, p2.emf(), p2.internal_resistance(), False,
+                       sc.v_c, 0.05, True, fc, True, 0.45, 60.0, plant.bus_v)
 
     def packs(n: int) -> None:
         for _ in range(n):

@@ -201,3 +201,17 @@ def test_bad_options_are_one_line_errors():
         assert proc.returncode == 2, out
         lines = [ln for ln in out.strip().splitlines() if ln]
         assert len(lines) == 1 and needle in lines[0] and lines[0].startswith("hpr run sim: error:"), out
+
+
+def test_sigterm_while_waiting_for_motion_is_prompt(rendezvous, session):
+    diags: list[dict] = []
+    sub = session.declare_subscriber(keys.DIAGNOSTICS.key(ROBOT, service="sim"),
+                                     lambda s: diags.append(json.loads(s.payload.to_bytes())))
+    proc = spawn(sim_args(rendezvous, "--speed", "max"))  # waits up to 10 s for motion's liveliness
+    try:
+        assert wait_until(lambda: bool(diags), timeout=20)
+        assert diags[-1]["message"] == "waiting for motion" and diags[-1]["counters"]["steps"] == 0
+    finally:
+        elapsed = stop(proc, timeout=5)
+        sub.undeclare()
+    assert elapsed < 3

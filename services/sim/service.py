@@ -22,10 +22,12 @@ commands the emulated Arduino receives; io_bridge and gps run against the ptys u
 
 from __future__ import annotations
 
+import threading
 import time
 
+import zenoh
+
 from common import keys
-from common.bus import wait_for_liveliness
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.sim.bus_io import CommandLatch, MessageFactory, RelayLatch
 from services.sim.config import SimConfig, add_arguments, apply_arguments
@@ -90,9 +92,37 @@ class SimLoop:
         if cfg.lockstep and cfg.wait_for_motion:
             ctx.state = "starting"
             ctx.message = "waiting for motion"
-            if not wait_for_liveliness(ctx.session, keys.health_token(ctx.robot, "motion"), cfg.motion_timeout_s):
-                ctx.event("no_motion", f"motion not alive after {cfg.motion_timeout_s:g} s: free-running",
-                          level="warning")
+            self._motion_seen = threading.Event()
+
+            def on_token(sample) -> None:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self._motion_seen.set()
+
+            self._motion_sub = ctx.session.liveliness().declare_subscriber(
+                keys.health_token(ctx.robot, "motion"), on_token, history=True)
+            self._motion_deadline = time.monotonic() + cfg.motion_timeout_s
+            ctx.call_soon(self._poll_motion)
+        else:
+            self._begin()
+
+    def _poll_motion(self) -> None:
+        """Wait for motion's liveliness in short slices so diagnostics and SIGTERM stay responsive."""
+        ctx = self.ctx
+        if ctx.stopping:
+            self._motion_sub.undeclare()
+            return
+        seen = self._motion_seen.wait(0.02)
+        if not seen and time.monotonic() < self._motion_deadline:
+            ctx.call_soon(self._poll_motion)
+            return
+        self._motion_sub.undeclare()
+        if not seen:
+            ctx.event("no_motion", f"motion not alive after {self.cfg.motion_timeout_s:g} s: free-running",
+                      level="warning")
+        self._begin()
+
+    def _begin(self) -> None:
+        cfg, ctx = self.cfg, self.ctx
         ctx.state = "ok"
         ctx.message = ""
         self.started = True
