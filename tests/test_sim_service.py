@@ -156,7 +156,7 @@ def test_realtime_relays_and_malformed_commands(rendezvous, session):
 
 def test_emulated_devices_drive_io_bridge_and_gps(rendezvous, session, tmp_path):
     """--devices emulated: io_bridge and gps run unchanged on the ptys; commands reach the plant."""
-    ard, mdg = tmp_path / "arduino", tmp_path / "midg"
+    ard, mdg = tmp_path / "dev" / "arduino", tmp_path / "dev" / "midg"
     got: dict[str, list[dict]] = defaultdict(list)
 
     def on(sample: zenoh.Sample) -> None:
@@ -165,7 +165,7 @@ def test_emulated_devices_drive_io_bridge_and_gps(rendezvous, session, tmp_path)
     sub = session.declare_subscriber(keys.everything(ROBOT), on)
     pub = bus.Publisher(session, keys.MOTOR_CMD.key(ROBOT), MotorCommand, lambda: 1)
     sim = spawn(sim_args(rendezvous, "--speed", "1.0", "--devices", "emulated", "--duration", "20",
-                         "--set", f'sim.arduino_link="{ard}"', "--set", f'sim.midg_link="{mdg}"'))
+                         "--device-dir", str(tmp_path / "dev")))
     procs = [sim]
     try:
         assert wait_until(lambda: ard.exists() and mdg.exists(), timeout=20), "emulator ptys not created"

@@ -62,6 +62,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-wait-motion", action="store_true", help="do not wait for the motion service")
     p.add_argument("--answer-timeout", type=float, help="lockstep wall wait per step for motion's answer [s]")
     p.add_argument("--devices", choices=["bus", "emulated"], help="emulated: serve the Arduino/MIDG II emulators")
+    p.add_argument("--device-dir", metavar="DIR",
+                   help="with --devices emulated: put the pty symlinks at DIR/arduino and DIR/midg")
 
 
 def apply_arguments(cfg: SimConfig, args: argparse.Namespace) -> SimConfig:
@@ -95,6 +97,16 @@ def apply_arguments(cfg: SimConfig, args: argparse.Namespace) -> SimConfig:
         data["answer_timeout_s"] = args.answer_timeout
     if args.devices:
         data["devices"] = args.devices
+    if args.device_dir:
+        from pathlib import Path
+
+        d = Path(args.device_dir)
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--device-dir {d}: {exc.strerror}") from None
+        data["arduino_link"] = str(d / "arduino")
+        data["midg_link"] = str(d / "midg")
     data["faults"] = list(data["faults"]) + list(args.fault)
     try:
         for spec in args.fault:
