@@ -1,1 +1,4 @@
-"""sim service package."""
+"""The simulator (issue 3): the robot's hardware as plain Python models plus the `sim` service.
+
+See docs/sim.md. Models (motor, battery, power, body, sensors, faults, plant) import no Zenoh.
+"""

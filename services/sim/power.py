@@ -106,7 +106,8 @@ class FuelCellParams(StrictModel):
     no_load_v: float = Field(default=32.0, gt=0.0, description="Table 5 datasheet")
     rated_a: float = Field(default=10.0, gt=0.0, description="Table 5: rated 10 A at 21 V")
     rated_v: float = Field(default=21.0, gt=0.0, description="Table 5")
-    max_a: float = Field(default=14.0, gt=0.0, description="end of the usable curve (mass-transport region)")
+    max_a: float = Field(default=14.0, gt=0.0,
+                         description="end of the tabulated curve: 1.4 × rated, where the mass-transport term dominates")
     shutdown_v: float = Field(default=20.0, description="Table 5: low-voltage shutdown 20 V")
     tau_s: float = Field(default=3.0, gt=0.0, description="models.md: first-order lag of a few seconds")
     h2_tank_g: float = Field(default=50.0, gt=0.0, description="not in the thesis: a small composite cylinder")
@@ -135,7 +136,7 @@ class FuelCell:
     piecewise linear: < 1 mA interpolation error) so each step costs one table look-up.
     """
 
-    GRID_DV = 0.001
+    GRID_DV = 0.001  # 1 mV table step: < 1 mA interpolation error on a curve of ≈ −1 A/V
 
     __slots__ = ("p", "jn", "r", "i_avail", "current", "h2_g", "running", "shutdown_reason",
                  "_alpha", "_table", "_v_lo", "_g_per_c", "ocv")
@@ -221,7 +222,7 @@ class FuelCell:
 
 # -------------------------------------------------------------------------------------- the bus
 TVS_CLAMP_V = 34.0  # above the fuel cell's 32 V no-load (Table 5): only regeneration with no absorber reaches it
-TVS_R_OHM = 0.05
+TVS_R_OHM = 0.05  # dynamic resistance of a 600 W-class TVS diode (order of magnitude): a hard clamp
 BROWNOUT_V = 5.0  # MegaMoto minimum 5 V (Table 3): below it the electronics and bridges are off
 
 
@@ -280,7 +281,7 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
     if v_hi <= BROWNOUT_V:
         return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, True
     lo = BROWNOUT_V
-    hi = (v_hi if v_hi > TVS_CLAMP_V else TVS_CLAMP_V) + 50.0
+    hi = (v_hi if v_hi > TVS_CLAMP_V else TVS_CLAMP_V) + 50.0  # f < 0 there: any regen is clamped below it
     v = v_guess if lo < v_guess < hi else v_hi
     if fc_use:
         table, v_lo_fc, dv, ntab, max_a = fc._table, fc._v_lo, fc.GRID_DV, len(fc._table) - 1, fc.p.max_a
