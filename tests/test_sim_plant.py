@@ -235,6 +235,7 @@ def test_faults_act_at_their_start_and_end():
     ("pack_fade:start=1,factor=2", "≤ 1"),
     ("sensor_bias:start=1,channel=bus_v", "value is required"),
     ("gps_outage:start=1,color=red", "unknown parameter"),
+    ("sensor_noise:start=1,channel=encoder_left,sigma=2", "only sensor_dropout"),
 ])
 def test_bad_fault_specs_are_one_line_errors(spec, msg):
     with pytest.raises(FaultError, match=msg) as info:

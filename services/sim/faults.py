@@ -9,10 +9,11 @@ Kinds and their parameters:
 =====================  ========================================================================
 ``pack_fade``          ``pack`` (battery1|battery2), ``factor`` (remaining capacity fraction, 0.8)
 ``pack_resistance``    ``pack``, ``factor`` (series/transient resistance multiplier, 2.0)
-``sensor_bias``        ``channel`` (see sensors.CHANNELS), ``value`` (V at the ADC pin; rad for yaw;
-                       m for gps)
+``sensor_bias``        ``channel`` (see sensors.CHANNELS; not the encoders), ``value`` (V at the ADC
+                       pin; rad for yaw; m on both E and N for gps)
 ``sensor_noise``       ``channel``, ``sigma`` (same units)
-``sensor_dropout``     ``channel``
+``sensor_dropout``     ``channel`` (ADC channels read 0 counts; gps: no fix; yaw: invalid;
+                       encoder_left/right: no counts)
 ``gps_outage``         (none): no fix, fix type 0, ``valid`` false
 ``stuck_relay``        ``relay`` (battery1|battery2|supercap|fuel_cell), ``state`` (open|closed)
 ``encoder_failure``    ``wheel`` (left|right): counts stay at 0
@@ -114,6 +115,8 @@ def parse_fault(spec: str) -> Fault:
                 params[name] = rule
             else:
                 params[name] = _number(spec, name, raw)
+    if kind in ("sensor_bias", "sensor_noise") and str(params["channel"]).startswith("encoder_"):
+        raise FaultError(f"fault {spec!r}: encoders count pulses: only sensor_dropout or encoder_failure apply")
     if kind in ("pack_fade", "pack_resistance") and not (0.0 < float(params["factor"]) <= 100.0):
         raise FaultError(f"fault {spec!r}: factor must be in (0, 100]")
     if kind == "pack_fade" and float(params["factor"]) > 1.0:

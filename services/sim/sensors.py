@@ -117,7 +117,7 @@ class ChannelFaults:
 
 CHANNELS = (
     "battery1_v", "battery1_i", "battery2_v", "battery2_i", "supercap_v", "supercap_i",
-    "fuel_cell_v", "fuel_cell_i", "bus_v", "motor_left_i", "motor_right_i", "gps", "yaw",
+    "fuel_cell_v", "fuel_cell_i", "bus_v", "load_i", "motor_left_i", "motor_right_i", "gps", "yaw",
     "encoder_left", "encoder_right",
 )
 
@@ -148,7 +148,6 @@ class Adc:
         self.calibration = cal
         self.vref = cal.adc_vref
         self.faults: dict[str, ChannelFaults] = {name: ChannelFaults() for name in CHANNELS}
-        self.faults.setdefault("load_i", ChannelFaults())
         self._chan = []
         for name in ADC_CHANNELS:
             ch = getattr(cal.channels, name)
