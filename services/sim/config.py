@@ -18,6 +18,8 @@ class SimConfig(StrictModel):
         default="max", description="'max' = lockstep as fast as possible; a float = real-time factor")
     answer_timeout_s: float = Field(default=0.05, gt=0.0, le=10.0,
                                     description="lockstep: wall wait for the motor command answering a step")
+    first_answer_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0,
+                                          description="lockstep: longer wait until motion's first answer (its warm-up)")
     wait_for_motion: bool = Field(default=True, description="lockstep: wait for hpr/<robot>/health/motion first")
     motion_timeout_s: float = Field(default=10.0, ge=0.0, le=3600.0,
                                     description="how long to wait for motion's liveliness before free-running")

@@ -61,6 +61,7 @@ class SimLoop:
         self._last_wheel_seq = -1
         self._last_faults = 0
         self.started = False
+        self.motion_alive = False
 
     # --- wiring ----------------------------------------------------------------------------------
     def wire(self) -> None:
@@ -116,6 +117,7 @@ class SimLoop:
             ctx.call_soon(self._poll_motion)
             return
         self._motion_sub.undeclare()
+        self.motion_alive = seen
         if not seen:
             ctx.event("no_motion", f"motion not alive after {self.cfg.motion_timeout_s:g} s: free-running",
                       level="warning")
@@ -197,7 +199,11 @@ class SimLoop:
                 self.ctx.counters["misses"] += 1
         else:
             seq = self._step()
-            if not self.commands.wait_for(k, seq, self.cfg.answer_timeout_s):
+            # until motion has answered once (its first step may be slow: imports, matrix set-up) wait longer
+            timeout = self.cfg.answer_timeout_s
+            if self.motion_alive and self.commands.received == 0:
+                timeout = max(timeout, self.cfg.first_answer_timeout_s)
+            if not self.commands.wait_for(k, seq, timeout):
                 self.ctx.counters["misses"] += 1
         self.ctx.call_soon(self.tick_lockstep)
 
