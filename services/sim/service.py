@@ -131,7 +131,9 @@ class SimLoop:
         if cfg.lockstep:
             ctx.call_soon(self.tick_lockstep)
         else:
-            ctx.every(cfg.plant.dt_s / float(cfg.speed), self.tick_realtime, sim_time=False)
+            self._period = cfg.plant.dt_s / float(cfg.speed)
+            self._deadline = time.monotonic()
+            ctx.call_soon(self.pace_realtime)
 
     # --- stepping --------------------------------------------------------------------------------
     def _apply_relay_command(self) -> None:
@@ -206,6 +208,24 @@ class SimLoop:
             if not self.commands.wait_for(k, seq, timeout):
                 self.ctx.counters["misses"] += 1
         self.ctx.call_soon(self.tick_lockstep)
+
+    def pace_realtime(self) -> None:
+        """Step k at wall time t0 + k·Δ/speed; sleep in short slices so the loop stays responsive.
+
+        Behind by more than 0.1 s (a stall), the schedule restarts from now instead of bursting.
+        """
+        if self.ctx.stopping:
+            return
+        now = time.monotonic()
+        wait = self._deadline - now
+        if wait > 0.0:
+            time.sleep(min(wait, 0.005))
+        else:
+            self.tick_realtime()
+            self._deadline += self._period
+            if now - self._deadline > 0.1:
+                self._deadline = now + self._period
+        self.ctx.call_soon(self.pace_realtime)
 
     def tick_realtime(self) -> None:
         if self.ctx.stopping:
