@@ -241,3 +241,19 @@ def test_bad_fault_specs_are_one_line_errors(spec, msg):
     with pytest.raises(FaultError, match=msg) as info:
         parse_fault(spec)
     assert "\n" not in str(info.value) and spec in str(info.value)
+
+
+def test_all_relays_open_is_a_brownout_but_the_sensors_still_read_the_sources():
+    plant = Plant(PlantConfig(sources="battery"))
+    for _ in range(100):
+        plant.step(12.0, 12.0)
+    plant.set_relays(False, False, False, False)
+    outs = [plant.step(12.0, 12.0) for _ in range(100)]
+    last = outs[-1]
+    assert last.brownout and last.bus_v == 0.0 and last.faults & 0x80
+    assert last.motor_left_a == 0.0 and last.v_left == 0.0 and last.omega_left < outs[0].omega_left  # coasting
+    assert last.sensed_v[0] == pytest.approx(plant.packs[0].emf(), abs=0.1)  # the pack side of S1
+    assert abs(last.sensed_bus_v) < 0.1 and last.pack_i == (0.0, 0.0)
+    plant.set_relays(True, False, False, False)
+    back = [plant.step(12.0, 12.0) for _ in range(50)][-1]
+    assert not back.brownout and back.bus_v > 20.0 and back.omega_left > 5.0

@@ -99,7 +99,7 @@ class DevicesBridge:
         self._enc = (self._enc[0] if el.failed else cl, self._enc[1] if er.failed else cr)
         values = (out.pack_v[0], out.pack_v[1], out.sc_v, out.fc_v, out.pack_i[0], out.pack_i[1], out.sc_i,
                   out.fc_i, out.bus_v, out.load_a, abs(out.motor_left_a), abs(out.motor_right_a))
-        by_name = plant.adc.read_counts(values) if out.bus_v > 0.0 else dict.fromkeys(ADC_CHANNELS, 0)
+        by_name = plant.adc.read_counts(values)  # the Arduino is USB-powered: it measures in a brown-out too
         counts = [0] * 16
         for name, pin in zip(ADC_CHANNELS, self._pins, strict=True):
             if pin < 16:
@@ -108,10 +108,9 @@ class DevicesBridge:
 
         r = out.relays
         mask = (1 if r[0] else 0) | (2 if r[1] else 0) | (4 if r[2] else 0) | (8 if r[3] else 0)
-        if not out.brownout:  # a browned-out board sends nothing
-            self.arduino.send_sensors(self._enc[0], self._enc[1], counts[:N_ADC], relays=mask, t_ms=t_ms)
+        self.arduino.send_sensors(self._enc[0], self._enc[1], counts[:N_ADC], relays=mask, t_ms=t_ms)
         g = out.gps
-        if g is not None and not out.brownout:
+        if g is not None and not out.brownout:  # the MIDG II is powered from the bus
             valid = g.valid
             th = out.theta_rad
             v = 0.5 * plant.body.p.wheel_radius_m * (out.omega_left + out.omega_right)

@@ -459,18 +459,14 @@ class Plant:
         k_enc = 2.0 * math.pi / 4096.0 / dt  # counts → rad/s (4096 counts/rev, Table 1)
         ml, mr = self.motors
         powered = v > 0.0
-        if powered:
-            r = self.adc.read((volts[0], volts[1], volts[2], volts[3], amps[0], amps[1], amps[2], amps[3], v,
-                               load, abs(ml.mean_current), abs(mr.mean_current)))
-            sv = (r[0], r[1], r[2], r[3])
-            si = (r[4], r[5], r[6], r[7])
-            sbus = r[8]
-            sload = r[9]
-            sm = (r[10], r[11])
-        else:
-            sv = si = (0.0, 0.0, 0.0, 0.0)
-            sbus = sload = 0.0
-            sm = (0.0, 0.0)
+        # the Arduino runs on the laptop's USB power: it keeps measuring with the bus down (brown-out)
+        r = self.adc.read((volts[0], volts[1], volts[2], volts[3], amps[0], amps[1], amps[2], amps[3], v,
+                           load, abs(ml.mean_current), abs(mr.mean_current)))
+        sv = (r[0], r[1], r[2], r[3])
+        si = (r[4], r[5], r[6], r[7])
+        sbus = r[8]
+        sload = r[9]
+        sm = (r[10], r[11])
         body = self.body
         sig_yaw = self._sensor_sigma[2] + self.yaw_sigma_extra
         yaw = math.remainder(body.theta + self.yaw_bias + (sig_yaw * self.noise.normal() if sig_yaw else 0.0),
