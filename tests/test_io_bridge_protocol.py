@@ -140,6 +140,25 @@ def test_round_trip_within_one_count(i, v):
     assert phys["fuel_cell_v"] == pytest.approx(v, abs=0.5 * 5 / 1024 * 6.6 + 1e-9)
 
 
+@settings(max_examples=100, deadline=None)
+@given(adc12)
+def test_compiled_channels_equal_the_transfer_functions(adc):
+    c = cal.Calibration()
+    assert cal.compile_channels(c).apply(adc) == pytest.approx(
+        [cal.physical_from_adc(c, adc)[n] for n in cal.CHANNEL_NAMES], abs=1e-9)
+
+
+def test_robot_toml_sections_validate():
+    from common import config
+    from tests.conftest import ROOT
+
+    rc = config.load(ROOT / "deploy" / "robot.toml")
+    assert rc.section("io_bridge", IoBridgeConfig).calibration == cal.Calibration()
+    with pytest.raises(config.ConfigError, match="io_bridge.calibration.channels.bus_v"):
+        config.validate_section({"calibration": {"channels": {"bus_v": {"kind": "hall", "adc": 99}}}},
+                                IoBridgeConfig, "robot.toml", "io_bridge")
+
+
 def test_encoder_counts_to_rad_s():
     enc = cal.Encoders()
     # One wheel revolution in one second = 4096 counts = 2π rad/s (1024 P/R × 4, thesis Table 1).

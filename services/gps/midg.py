@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass, field
+from itertools import accumulate
 
 SYNC0 = 0x81
 SYNC1 = 0xA1
@@ -55,11 +56,9 @@ assert _GPS_PV.size == 38 and _NAV_PV.size == 29 and _STATUS.size == 8 and _NAV_
 
 def fletcher(data: bytes | bytearray | memoryview) -> tuple[int, int]:
     """8-bit Fletcher checksum (RFC 1145) as the MIDG II computes it: (CK0, CK1)."""
-    ck0 = ck1 = 0
-    for b in data:
-        ck0 = (ck0 + b) & 0xFF
-        ck1 = (ck1 + ck0) & 0xFF
-    return ck0, ck1
+    # Running sums: ck0 = Σ b (mod 256) and ck1 = Σ of the running ck0 values (mod 256), the same
+    # as updating ck0 += b; ck1 += ck0 byte by byte.
+    return sum(data) & 0xFF, sum(accumulate(data)) & 0xFF
 
 
 def encode_frame(msg_id: int, payload: bytes) -> bytes:

@@ -1,7 +1,8 @@
 """gps: the MIDG II INS/GPS driver.
 
 Reads the MIDG II serial port (device path or pyserial URL; reopened after an unplug), parses mBin
-frames (services/gps/midg.py) and publishes:
+frames (services/gps/midg.py) and publishes, straight from the reader thread (the service has no
+other input, so nothing else touches the parser):
 
 - ``gps/fix``      GpsFix       LLA solution (NAV_PV, or GPS_PV as fallback) with fix validity
 - ``gps/enu``      EnuPosition  the same position in ENU about the configured origin / first fix
@@ -31,7 +32,7 @@ def main(ctx: ServiceContext) -> None:
     solver = GpsSolver(cfg)
     last_frame = [0.0]
 
-    def on_bytes(data: bytes) -> None:
+    def on_bytes(data: bytes) -> None:   # reader thread: parse and publish at once (no other input)
         frames = reader.feed(data)
         if frames:
             last_frame[0] = time.monotonic()
@@ -60,12 +61,12 @@ def main(ctx: ServiceContext) -> None:
                 heading_pub.put(out.heading)
 
     def on_open() -> None:
-        ctx.call_soon(lambda: ctx.event("port", f"opened {cfg.port} at {cfg.baudrate} Bd"))
+        ctx.event("port", f"opened {cfg.port} at {cfg.baudrate} Bd")
 
     def on_close(reason: str) -> None:
-        ctx.call_soon(lambda: ctx.event("port", f"lost {cfg.port}: {reason}", level="warning"))
+        ctx.event("port", f"lost {cfg.port}: {reason}", level="warning")
 
-    port = SerialPort(cfg.port, cfg.baudrate, on_data=lambda d: ctx.call_soon(lambda: on_bytes(d)),
+    port = SerialPort(cfg.port, cfg.baudrate, on_data=on_bytes,
                       on_open=on_open, on_close=on_close, reopen_period_s=cfg.reopen_period_s,
                       read_timeout_s=cfg.read_timeout_s, name="gps")
 

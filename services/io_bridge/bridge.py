@@ -97,6 +97,9 @@ class Bridge:
     _relays_published: tuple[int, int] | None = None
     _last_relay_pub_s: float = -1e9
 
+    def __post_init__(self) -> None:
+        self._channels = cal.compile_channels(self.cfg.calibration)
+
     # --- framing -------------------------------------------------------------------------
     def _frame(self, msg: proto.Payload) -> bytes:
         f = proto.encode(msg, self._tx_seq)
@@ -205,15 +208,16 @@ class Bridge:
         if s.faults & proto.F_WATCHDOG and self._prev is not None and not self._prev.faults & proto.F_WATCHDOG:
             self.counters.firmware_watchdog += 1
         c = self.cfg.calibration
-        phys = cal.physical_from_adc(c, s.adc)
-        self._bus_v = phys["bus_v"]
+        # CHANNEL_NAMES order: b1 V, b1 I, b2 V, b2 I, sc V, sc I, fc V, fc I, bus V, load I, motor L, motor R.
+        b1v, b1i, b2v, b2i, scv, sci, fcv, fci, bus_v, load_i, ml, mr = self._channels.apply(s.adc)
+        self._bus_v = bus_v
         power = None
         try:
             power = PowerSample(
-                stamp=stamp_ns, seq=0, bus_v=phys["bus_v"], load_a=phys["load_i"],
-                **{n: SourceReading(voltage=phys[f"{n}_v"], current=phys[f"{n}_i"])
-                   for n in ("battery1", "battery2", "supercap", "fuel_cell")},
-                motor_left_a=phys["motor_left_i"], motor_right_a=phys["motor_right_i"])
+                stamp=stamp_ns, seq=0, bus_v=bus_v, load_a=load_i,
+                battery1=SourceReading(voltage=b1v, current=b1i), battery2=SourceReading(voltage=b2v, current=b2i),
+                supercap=SourceReading(voltage=scv, current=sci), fuel_cell=SourceReading(voltage=fcv, current=fci),
+                motor_left_a=ml, motor_right_a=mr)
         except ValidationError:
             self.counters.implausible += 1
         wheels = None

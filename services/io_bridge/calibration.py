@@ -16,6 +16,7 @@ counts), so the simulator produces exactly what the real sensors would. Transfer
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Annotated, Literal
 
 from pydantic import Field
@@ -133,6 +134,34 @@ def physical_from_adc(cal: Calibration, adc: tuple[int, ...] | list[int]) -> dic
         counts = adc[ch.adc] if ch.adc < len(adc) else 0
         out[name] = ch.to_physical(adc_to_volts(cal, counts))
     return out
+
+
+@dataclass(frozen=True)
+class CompiledChannels:
+    """Every channel as ``physical = gain · counts + offset`` (CHANNEL_NAMES order), for the 100 Hz path.
+
+    All three transfer functions are affine in the ADC voltage over 0…V_ref (the MegaMoto's
+    max(V, 0) never clips a converter reading), so two evaluations per channel fix them exactly.
+    """
+
+    index: tuple[int, ...]
+    gain: tuple[float, ...]
+    offset: tuple[float, ...]
+
+    def apply(self, adc: tuple[int, ...] | list[int]) -> list[float]:
+        n = len(adc)
+        return [g * (adc[i] if i < n else 0) + o for i, g, o in zip(self.index, self.gain, self.offset, strict=True)]
+
+
+def compile_channels(cal: Calibration) -> CompiledChannels:
+    index, gain, offset = [], [], []
+    for name in CHANNEL_NAMES:
+        ch = getattr(cal.channels, name)
+        f0 = ch.to_physical(0.0)
+        index.append(ch.adc)
+        offset.append(f0)
+        gain.append((ch.to_physical(cal.adc_vref) - f0) / ADC_FULL)
+    return CompiledChannels(tuple(index), tuple(gain), tuple(offset))
 
 
 def adc_from_physical(cal: Calibration, values: dict[str, float], n_adc: int = N_ADC) -> list[int]:

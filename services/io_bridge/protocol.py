@@ -12,6 +12,7 @@ gaps. No I/O here: :class:`FrameReader` is fed the bytes a port returned.
 
 from __future__ import annotations
 
+import binascii
 import struct
 from dataclasses import dataclass, field
 
@@ -51,51 +52,35 @@ DIR_RIGHT_REVERSE = 0x02
 
 # --- CRC and COBS ----------------------------------------------------------------------------
 
-def _crc_table() -> list[int]:
-    table = []
-    for i in range(256):
-        c = i << 8
-        for _ in range(8):
-            c = ((c << 1) ^ 0x1021) if c & 0x8000 else (c << 1)
-        table.append(c & 0xFFFF)
-    return table
-
-
-_CRC_TABLE = _crc_table()
-
-
 def crc16(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
-    """CRC-16/CCITT-FALSE; crc16(b"123456789") == 0x29B1 (the catalogue check value)."""
-    t = _CRC_TABLE
-    for b in data:
-        crc = ((crc << 8) & 0xFFFF) ^ t[(crc >> 8) ^ b]
-    return crc
+    """CRC-16/CCITT-FALSE; crc16(b"123456789") == 0x29B1 (the catalogue check value).
+
+    ``binascii.crc_hqx`` is this CRC (poly 0x1021, MSB first, no final xor) with a given initial value.
+    """
+    return binascii.crc_hqx(data, crc)
 
 
 def cobs_encode(data: bytes | bytearray) -> bytes:
     """Consistent Overhead Byte Stuffing (Cheshire & Baker 1999); the output holds no 0x00 byte.
 
     Minimal form (a 254-byte run that ends the data gets no empty trailing block), byte for byte the
-    same as ``hpr_cobs_encode`` in firmware/hpr_proto.c.
+    same as ``hpr_cobs_encode`` in firmware/hpr_proto.c. Works per zero-delimited segment: each
+    segment is sent as 0xFF blocks of 254 bytes, then a block whose code implies the zero.
     """
-    out = bytearray(b"\x00")
-    code_idx = 0
-    code = 1
-    last = len(data) - 1
-    for i, b in enumerate(data):
-        if b:
-            out.append(b)
-            code += 1
-        if not b or code == 0xFF:
-            out[code_idx] = code
-            code = 1
-            if not b or i < last:
-                code_idx = len(out)
-                out.append(0)
-            else:
-                code_idx = -1
-    if code_idx >= 0:
-        out[code_idx] = code
+    out = bytearray()
+    segments = bytes(data).split(b"\x00")
+    last = len(segments) - 1
+    for i, seg in enumerate(segments):
+        n = len(seg)
+        j = 0
+        while n - j >= 254:
+            out.append(0xFF)
+            out += seg[j:j + 254]
+            j += 254
+        if j == n and n > 0 and i == last:
+            break               # the data ends with a full 254-byte block: nothing implied after it
+        out.append(n - j + 1)
+        out += seg[j:]
     return bytes(out)
 
 

@@ -6,14 +6,18 @@ Writes:  ``io/wheels``  WheelSpeeds  one per SENSORS frame (100 Hz)
          ``io/power``   PowerSample  one per SENSORS frame (100 Hz)
          ``io/relays``  RelayState   on change and at 10 Hz
 
-Serial I/O runs in a reader thread (services/io_bridge/serial_port.py); every decoded frame is
-handled in the service loop by the pure state machine in services/io_bridge/bridge.py. A 20 ms
-wall-clock timer drives handshake retries, heartbeats, the sensor timeout and the host watchdog.
+Serial I/O runs in a reader thread (services/io_bridge/serial_port.py). The pure state machine
+(services/io_bridge/bridge.py) is driven from three places under one lock, so that neither
+direction waits for the service loop: decoded frames in the reader thread (publish at once),
+motor and relay commands inline in Zenoh's callback thread (written to the port at once: the
+lockstep simulator waits for that answer), and a 20 ms wall-clock timer in the service loop
+(handshake retries, heartbeats, the sensor timeout and the host watchdog).
 """
 
 from __future__ import annotations
 
 import argparse
+import threading
 import time
 
 from common import keys
@@ -24,7 +28,7 @@ from services.io_bridge import protocol as proto
 from services.io_bridge.bridge import Bridge, IoBridgeConfig
 from services.io_bridge.serial_port import SerialPort
 
-TICK_S = 0.02
+TICK_S = 0.02   # wall-clock duties (watchdog resolution when no sensor frames arrive)
 
 
 def main(ctx: ServiceContext) -> None:
@@ -34,13 +38,18 @@ def main(ctx: ServiceContext) -> None:
     relays_pub = ctx.publisher(keys.RELAYS)
     bridge = Bridge(cfg)
     reader = proto.host_reader()
+    lock = threading.Lock()
     port: SerialPort
 
     def send(frames: list[bytes]) -> None:
         for f in frames:
             port.write(f)
 
-    def on_bytes(data: bytes) -> None:
+    def on_bytes(data: bytes) -> None:   # reader thread
+        with lock:
+            handle_bytes(data)
+
+    def handle_bytes(data: bytes) -> None:
         now = time.monotonic()
         for seq, msg in reader.feed(data):
             was = bridge.state
@@ -60,28 +69,39 @@ def main(ctx: ServiceContext) -> None:
             if out.wheels is not None:
                 wheels_pub.put(out.wheels)   # last: motion answers it (sim's order: power, relays, wheels)
 
-    def on_open() -> None:
-        ctx.call_soon(lambda: (reader.reset(), send(bridge.on_open(time.monotonic())),
-                               ctx.event("port", f"opened {cfg.port}: handshaking")))
+    def on_open() -> None:   # reader thread, port open, waited and flushed
+        with lock:
+            reader.reset()
+            send(bridge.on_open(time.monotonic()))
+            ctx.event("port", f"opened {cfg.port}: handshaking")
 
     def on_close(reason: str) -> None:
-        ctx.call_soon(lambda: (bridge.on_close(), ctx.event("port", f"lost {cfg.port}: {reason}", level="warning")))
+        with lock:
+            bridge.on_close()
+            ctx.event("port", f"lost {cfg.port}: {reason}", level="warning")
 
-    def on_motor(msg: MotorCommand, _key: str) -> None:
-        send(bridge.motor_command(msg, time.monotonic()))
+    def on_motor(msg: MotorCommand, _key: str) -> None:   # Zenoh thread
+        with lock:
+            send(bridge.motor_command(msg, time.monotonic()))
 
-    def on_relay(msg: RelayCommand, _key: str) -> None:
-        send(bridge.relay_command(msg))
+    def on_relay(msg: RelayCommand, _key: str) -> None:   # Zenoh thread
         mask = proto.mask_from_relays(msg.battery1, msg.battery2, msg.supercap, msg.fuel_cell)
-        ctx.event("relays", f"relay command S4..S1 {mask:04b} ({msg.reason})", mask=mask)
+        with lock:
+            send(bridge.relay_command(msg))
+            ctx.event("relays", f"relay command S4..S1 {mask:04b} ({msg.reason})", mask=mask)
 
-    def tick() -> None:
-        was = bridge.state
-        send(bridge.tick(time.monotonic()))
-        if bridge.state != was:
-            ctx.event("link", f"{was} → {bridge.state}: {bridge.last_error}", level="warning")
+    def tick() -> None:   # service loop
+        with lock:
+            was = bridge.state
+            send(bridge.tick(time.monotonic()))
+            if bridge.state != was:
+                ctx.event("link", f"{was} → {bridge.state}: {bridge.last_error}", level="warning")
 
     def health() -> None:
+        with lock:
+            update_health()
+
+    def update_health() -> None:
         c = bridge.counters
         for name in ("sessions", "sensor_frames", "lost_frames", "implausible", "host_watchdog", "firmware_watchdog",
                      "sensor_timeouts", "hello_rejected"):
@@ -99,17 +119,18 @@ def main(ctx: ServiceContext) -> None:
             ctx.state = "stale"
             ctx.message = f"{bridge.state}: {bridge.last_error or port.last_error}"
 
-    ctx.subscribe(keys.MOTOR_CMD, on_motor)
-    ctx.subscribe(keys.RELAY_CMD, on_relay)
-    port = SerialPort(cfg.port, cfg.baudrate, on_data=lambda d: ctx.call_soon(lambda: on_bytes(d)),
+    ctx.subscribe(keys.MOTOR_CMD, on_motor, inline=True)
+    ctx.subscribe(keys.RELAY_CMD, on_relay, inline=True)
+    port = SerialPort(cfg.port, cfg.baudrate, on_data=on_bytes,
                       on_open=on_open, on_close=on_close, reset_wait_s=cfg.reset_wait_s,
                       reopen_period_s=cfg.reopen_period_s, name="io_bridge")
     ctx.every(TICK_S, tick, sim_time=False)
     ctx.every(1.0, health, sim_time=False)
 
     def close() -> None:
-        if bridge.state == "ready":
-            port.write(proto.encode(proto.Motor(0, 0, 0), 0))   # leave the robot standing
+        with lock:
+            if bridge.state == "ready":
+                port.write(proto.encode(proto.Motor(0, 0, 0), 0))   # leave the robot standing
         port.close()
 
     ctx.on_close(close)

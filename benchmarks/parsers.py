@@ -1,0 +1,194 @@
+"""Reader throughput and service CPU at the devices' full rate.
+
+- midg_frames_per_s: MIDG II frames parsed *and* decoded per second (mixed NAV_PV, GPS_PV,
+  NAV_SENSOR, STATUS in 256-byte reads). Target ≥ 50× the device's maximum: 16 output messages
+  × 50 Hz = 800 frames/s → 40 000.
+- arduino_frames_per_s: SENSORS frames split, COBS-decoded, CRC-checked per second (48-byte
+  reads). Target ≥ 50 × 100 Hz = 5 000.
+- gps_cpu_percent / io_bridge_cpu_percent: % of one core used by each service process (from
+  /proc/<pid>/stat utime + stime) while an emulated device streams at full rate on a pty —
+  MIDG: NAV_PV, GPS_PV, NAV_SENSOR and STATUS each at 50 Hz; Arduino: SENSORS at 100 Hz with a
+  MotorCommand answering each wheel sample, as motion does — and a subscriber takes everything
+  they publish. Target ≤ 5 %.
+
+Prints one JSON object as the last stdout line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from common import bus, keys  # noqa: E402
+from common.messages import MotorCommand, PowerSample, SourceReading  # noqa: E402
+from services.gps import midg  # noqa: E402
+from services.io_bridge import protocol as proto  # noqa: E402
+from services.io_bridge.calibration import Calibration, encoder_counts  # noqa: E402
+from services.sim.emulated_devices import EmulatedArduino, EmulatedMidg, adc_counts_from_power  # noqa: E402
+
+WARMUP_S = 2.0
+WINDOW_S = 6.0
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def midg_throughput(seconds: float = 1.5) -> float:
+    frames = []
+    for k in range(50):
+        frames.append(midg.encode_nav_pv(k * 20, midg.Position("LLA", 55.49 + k * 1e-6, 25.31, 3.0), (1.0, 0.5, 0.0)))
+        frames.append(midg.encode_gps_pv(k * 20, midg.Position("LLA", 55.49, 25.31, 3.0)))
+        frames.append(midg.encode_nav_sensor(k * 20, k * 3.0))
+        frames.append(midg.encode_status(k * 20))
+    data = b"".join(frames)
+    chunks = [data[i:i + 256] for i in range(0, len(data), 256)]
+    n = 0
+    reader = midg.MidgReader()
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        for c in chunks:
+            for f in reader.feed(c):
+                midg.decode(f)
+                n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def arduino_throughput(seconds: float = 1.5) -> float:
+    frames = [proto.encode(proto.Sensors(10 * k, 65 * k, -65 * k, tuple(range(500, 512)), 1, 0, k & 0xFF, 0), k)
+              for k in range(200)]
+    n = 0
+    reader = proto.host_reader()
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        for f in frames:
+            n += len(reader.feed(f))
+    return n / (time.perf_counter() - t0)
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK     # utime, stime (proc(5) fields 14, 15)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def spawn(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "common.cli", "run", *args], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def measure(proc: subprocess.Popen, pace, until: float) -> float:
+    """Run ``pace(k)`` on its schedule; return the service's CPU % over the window after warm-up."""
+    period = 0.01
+    t0 = time.monotonic()
+    k = 0
+    c0 = w0 = None
+    while True:
+        now = time.monotonic()
+        if c0 is None and now - t0 >= WARMUP_S:
+            c0, w0 = cpu_seconds(proc.pid), now
+        if now - t0 >= until:
+            break
+        pace(k)
+        k += 1
+        time.sleep(max(0.0, t0 + k * period - time.monotonic()))
+    return 100.0 * (cpu_seconds(proc.pid) - c0) / (time.monotonic() - w0)
+
+
+def gps_cpu(rendezvous: str, session) -> tuple[float, int]:
+    dev = EmulatedMidg()
+    proc = spawn(["gps", "--rendezvous", rendezvous, "--port", dev.path, "--origin", "25.31,55.49,0"])
+    got = [0]
+    b = bus.Bus(session, "r1")
+    for t in (keys.GPS_FIX, keys.GPS_ENU, keys.GPS_HEADING):
+        b.subscribe(t, lambda _m, _k: got.__setitem__(0, got[0] + 1))
+    try:
+        bus.wait_for_liveliness(session, keys.health_token("r1", "gps"), 20)
+
+        def pace(k: int) -> None:
+            if k % 2:
+                return                                  # 50 Hz for every message
+            t = 10 * k
+            dev.send_nav_pv(t, 25.31 + k * 1e-7, 55.49, 3.0, (0.5, 0.5, 0.0))
+            dev.send_gps_pv(t, 25.31 + k * 1e-7, 55.49, 3.0)
+            dev.send_nav_sensor(t, (k * 0.1) % 360)
+            dev.send_status(t)
+        return measure(proc, pace, WARMUP_S + WINDOW_S), got[0]
+    finally:
+        b.close()
+        proc.terminate()
+        proc.wait(10)
+        dev.close()
+
+
+def io_bridge_cpu(rendezvous: str, session) -> tuple[float, int]:
+    cal = Calibration()
+    dev = EmulatedArduino()
+    proc = spawn(["io_bridge", "--rendezvous", rendezvous, "--port", dev.path, "--reset-wait", "0"])
+    got = [0]
+    b = bus.Bus(session, "r1")
+    cmd = b.publisher(keys.MOTOR_CMD)
+    lock = threading.Lock()
+
+    def on_wheels(msg, _k):          # answer every wheel sample, as motion does
+        with lock:
+            got[0] += 1
+            cmd.put(MotorCommand(stamp=msg.stamp, seq=0, left_v=6.0, right_v=6.0, answers_seq=msg.seq))
+    b.subscribe(keys.WHEELS, on_wheels)
+    b.subscribe(keys.POWER, lambda _m, _k: None)
+    b.subscribe(keys.RELAYS, lambda _m, _k: None)
+    src = SourceReading(voltage=24.2, current=2.0)
+    adc = adc_counts_from_power(cal, PowerSample(stamp=1, seq=0, bus_v=24.0, load_a=4.0, battery1=src, battery2=src,
+                                                 supercap=src, fuel_cell=src, motor_left_a=2.0, motor_right_a=2.0))
+    try:
+        bus.wait_for_liveliness(session, keys.health_token("r1", "io_bridge"), 20)
+        end = time.monotonic() + 10
+        while not dev.streaming and time.monotonic() < end:
+            time.sleep(0.05)
+
+        def pace(k: int) -> None:
+            enc = encoder_counts(cal.encoders, 0.05 * k, 0.05 * k)   # 5 rad/s
+            dev.send_sensors(*enc, adc)
+        return measure(proc, pace, WARMUP_S + WINDOW_S), got[0]
+    finally:
+        b.close()
+        proc.terminate()
+        proc.wait(10)
+        dev.close()
+
+
+def main() -> None:
+    result: dict[str, float | int] = {}
+    result["midg_frames_per_s"] = round(midg_throughput())
+    result["arduino_frames_per_s"] = round(arduino_throughput())
+    with tempfile.TemporaryDirectory():
+        rv = f"tcp/127.0.0.1:{free_port()}"
+        session = bus.open_session(None, rv)
+        try:
+            cpu, n = gps_cpu(rv, session)
+            result["gps_cpu_percent"] = round(cpu, 2)
+            result["gps_messages_received"] = n
+            cpu, n = io_bridge_cpu(rv, session)
+            result["io_bridge_cpu_percent"] = round(cpu, 2)
+            result["io_bridge_wheel_samples_received"] = n
+        finally:
+            session.close()
+    result["midg_target_frames_per_s"] = 50 * 16 * 50
+    result["arduino_target_frames_per_s"] = 50 * 100
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
