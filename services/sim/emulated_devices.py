@@ -284,6 +284,8 @@ class EmulatedArduino:
             raise ValueError(f"send_sensors: {len(adc_counts)} ADC counts, expected {proto.N_ADC}")
         with self._lock:
             if t_ms is not None:
+                if self._external_ms is None:   # switching to the owner's clock: re-base the timers
+                    self._last_rx_ms = self._last_motor_ms = int(t_ms)
                 self._external_ms = int(t_ms)
             now = self._now_ms()
             self._check_timers(now)
