@@ -10,6 +10,8 @@
   MIDG: NAV_PV, GPS_PV, NAV_SENSOR and STATUS each at 50 Hz; Arduino: SENSORS at 100 Hz with a
   MotorCommand answering each wheel sample, as motion does — and a subscriber takes everything
   they publish. Target ≤ 5 %.
+- bus_floor_cpu_percent: the foundation's example service doing only 1 subscription + 1 publish
+  per 10 ms, measured the same way: the share of the figures above that is the bus layer itself.
 
 Prints one JSON object as the last stdout line.
 """
@@ -30,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from common import bus, keys  # noqa: E402
-from common.messages import MotorCommand, PowerSample, SourceReading  # noqa: E402
+from common.messages import MotorCommand, PowerSample, SourceReading, WheelSpeeds  # noqa: E402
 from services.gps import midg  # noqa: E402
 from services.io_bridge import protocol as proto  # noqa: E402
 from services.io_bridge.calibration import Calibration, encoder_counts  # noqa: E402
@@ -169,6 +171,27 @@ def io_bridge_cpu(rendezvous: str, session) -> tuple[float, int]:
         dev.close()
 
 
+def framework_floor_cpu(rendezvous: str, session) -> float:
+    """CPU % of the foundation's example service answering 100 wheel samples/s (1 sub + 1 pub per 10 ms):
+    the cost of the bus layer alone, to read the two figures above against."""
+    proc = subprocess.Popen([sys.executable, "-m", "tests.example_service", "--rendezvous", rendezvous,
+                             "--robot", "r1"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    b = bus.Bus(session, "r1")
+    b.subscribe(keys.MOTOR_CMD, lambda _m, _k: None)
+    pub = b.publisher(keys.WHEELS)
+    try:
+        bus.wait_for_liveliness(session, keys.health_token("r1", "example"), 20)
+
+        def pace(k: int) -> None:
+            pub.put(WheelSpeeds(stamp=k + 1, seq=0, left_rad_s=1.0, right_rad_s=1.0, left_counts=1, right_counts=1,
+                                dt_s=0.01, step=k))
+        return measure(proc, pace, WARMUP_S + WINDOW_S)
+    finally:
+        b.close()
+        proc.terminate()
+        proc.wait(10)
+
+
 def main() -> None:
     result: dict[str, float | int] = {}
     result["midg_frames_per_s"] = round(midg_throughput())
@@ -183,6 +206,7 @@ def main() -> None:
             cpu, n = io_bridge_cpu(rv, session)
             result["io_bridge_cpu_percent"] = round(cpu, 2)
             result["io_bridge_wheel_samples_received"] = n
+            result["bus_floor_cpu_percent"] = round(framework_floor_cpu(rv, session), 2)
         finally:
             session.close()
     result["midg_target_frames_per_s"] = 50 * 16 * 50
