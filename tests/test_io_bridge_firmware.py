@@ -35,10 +35,10 @@ def test_firmware_builds_and_fits_the_mega():
     ram = sec.get("data", 0) + sec.get("bss", 0) + sec.get("noinit", 0)
     assert 1000 < flash <= FLASH_MAX, sizes
     assert 0 < ram <= RAM_MAX, sizes
-    # The image really contains the protocol code (not an empty sketch).
+    # The image really holds the protocol and the encoder decoding (LTO inlines the rest).
     syms = subprocess.run(["avr-nm", "-C", str(elf)], capture_output=True, text=True, check=True).stdout
-    for name in ("hpr_crc16", "hpr_frame_encode", "hpr_frame_decode"):
-        assert name in syms or "lto" in syms, name
+    for name in ("hpr_crc16", "isr_left", "isr_right", "QDEC"):
+        assert re.search(rf"\b{name}\b", syms), f"{name} missing from the firmware image"
 
 
 class CCodec:
