@@ -83,6 +83,8 @@ class SerialPort:
     def _open(self) -> serial.SerialBase:
         port = serial.serial_for_url(self.url, do_not_open=True, baudrate=self.baudrate, bytesize=8,
                                      parity="N", stopbits=1, timeout=self.read_timeout_s, write_timeout=0.5)
+        if "://" not in self.url:
+            port.exclusive = True   # flock: a second driver on the same device fails loudly instead of sharing bytes
         port.open()
         return port
 
