@@ -132,3 +132,19 @@ def test_c_codec_rejects_what_python_rejects(ccodec):
     r = proto.FrameReader()
     assert len(r.feed(stream)) == 4
     assert (r.stats.rejected, r.stats.oversize) == (2, 1)
+
+
+def test_random_frames_identical_in_c_and_python(ccodec):
+    rng = random.Random(2024)
+    sizes = {t: n for t, n in proto.PAYLOAD_SIZE.items()}
+    for _ in range(300):
+        t = rng.choice(list(sizes))
+        seq = rng.randrange(256)
+        payload = bytes(rng.choice((0, 0, 0xFF, rng.randrange(256))) for _ in range(sizes[t]))
+        py_wire = (proto.cobs_encode(proto.encode_raw(t, seq, payload)) + b"\x00").hex()
+        assert ccodec(f"E {t} {seq} {payload.hex()}") == py_wire
+        assert ccodec(f"D {py_wire[:-2]}") == f"{t} {seq} {payload.hex()}"
+    for _ in range(100):
+        data = bytes(rng.choice((0, rng.randrange(256))) for _ in range(rng.randrange(0, 600)))
+        assert ccodec(f"K {data.hex()}") == proto.cobs_encode(data).hex()
+        assert ccodec(f"C {data.hex()}") == f"{proto.crc16(data):04x}"
