@@ -255,3 +255,12 @@ def test_incompatible_firmware_and_sensor_timeout():
     assert b.state == "ready"
     out = b.tick(0.6)                                       # 0.5 s without SENSORS
     assert b.state == "handshaking" and isinstance(proto.device_reader().feed(out[0])[0][1], proto.HelloReq)
+
+
+def test_sim_steps_from_device_time():
+    b = _ready(IoBridgeConfig(sim_steps=True))
+    adc = tuple([512] * 12)
+    b.on_frame(0, proto.Sensors(1230, 0, 0, adc, 1, 0, 0, 0), 0.0, 1)
+    _, out = b.on_frame(1, proto.Sensors(1240, 5, 5, adc, 1, 0, 0, 0), 0.01, 2)
+    assert out.wheels.step == 124
+    assert _ready().cfg.sim_steps is False

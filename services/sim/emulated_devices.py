@@ -14,8 +14,10 @@ How the simulator plugs them in (each 10 ms step)::
     cal = Calibration()                       # the same [io_bridge.calibration] the host reads
     arduino = EmulatedArduino(on_motor=plant.set_duty, on_relays=plant.set_relays, symlink="/tmp/hpr-arduino")
     midg = EmulatedMidg(symlink="/tmp/hpr-midg")
-    # start `hpr run io_bridge --set io_bridge.port="/tmp/hpr-arduino" --set io_bridge.reset_wait_s=0`
-    # and `hpr run gps --set gps.port="/tmp/hpr-midg"`; then per step k (t_ms = 10·k):
+    # start `hpr run io_bridge --port /tmp/hpr-arduino --reset-wait 0 --set io_bridge.sim_steps=true`
+    # (sim_steps: WheelSpeeds.step = t_ms / 10, so motion's answers_step matches k in lockstep)
+    # and `hpr run gps --port /tmp/hpr-midg`; wait until `arduino.streaming` (handshake done);
+    # then per step k (t_ms = 10·k):
     enc_l, enc_r = encoder_counts(cal.encoders, plant.left_angle, plant.right_angle)
     arduino.send_sensors(enc_l, enc_r, adc_counts_from_power(cal, power_sample), t_ms=10 * k)
     if k % 2 == 0:                            # MIDG messages at 50 Hz
