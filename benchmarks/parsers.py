@@ -1,5 +1,8 @@
 """Reader throughput and service CPU at the devices' full rate.
 
+Reader throughputs are per second of this process's CPU time (time.process_time), so that other
+load on a shared machine does not distort them.
+
 - midg_frames_per_s: MIDG II frames parsed *and* decoded per second (mixed NAV_PV, GPS_PV,
   NAV_SENSOR, STATUS in 256-byte reads). Target ≥ 50× the device's maximum: 16 output messages
   × 50 Hz = 800 frames/s → 40 000.
@@ -54,13 +57,13 @@ def midg_throughput(seconds: float = 1.5) -> float:
     chunks = [data[i:i + 256] for i in range(0, len(data), 256)]
     n = 0
     reader = midg.MidgReader()
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+    t0 = time.process_time()
+    while time.process_time() - t0 < seconds:
         for c in chunks:
             for f in reader.feed(c):
                 midg.decode(f)
                 n += 1
-    return n / (time.perf_counter() - t0)
+    return n / (time.process_time() - t0)
 
 
 def arduino_throughput(seconds: float = 1.5) -> float:
@@ -68,11 +71,11 @@ def arduino_throughput(seconds: float = 1.5) -> float:
               for k in range(200)]
     n = 0
     reader = proto.host_reader()
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+    t0 = time.process_time()
+    while time.process_time() - t0 < seconds:
         for f in frames:
             n += len(reader.feed(f))
-    return n / (time.perf_counter() - t0)
+    return n / (time.process_time() - t0)
 
 
 def cpu_seconds(pid: int) -> float:
