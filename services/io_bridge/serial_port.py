@@ -130,8 +130,11 @@ class SerialPort:
             reason = "stopped"
             while not self._stop.is_set():
                 try:
-                    waiting = port.in_waiting
-                    data = port.read(max(1, min(waiting, 65536)))
+                    data = port.read(1)                   # blocks until a byte arrives (or the read timeout)
+                    if data:
+                        waiting = port.in_waiting         # ...then take whatever else is already there
+                        if waiting:
+                            data += port.read(min(waiting, 65536))
                 except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                     reason = str(exc) or type(exc).__name__
                     break
