@@ -40,10 +40,12 @@ def test_socket_url_and_reconnect():
     sp.start()
     try:
         assert accepted.acquire(timeout=5)
+        assert wait_until(lambda: sp.opens == 1, 5)    # opened and flushed (the flush drops earlier bytes)
         conns[0].sendall(midg.encode_status(1) * 3)
         assert wait_until(lambda: len(got) == 3, 5)
         conns[0].close()                            # the far end goes away
         assert accepted.acquire(timeout=5)          # ...and the reader connects again
+        assert wait_until(lambda: sp.opens == 2, 5)
         conns[1].sendall(midg.encode_status(2))
         assert wait_until(lambda: len(got) == 4, 5)
         assert sp.losses == 1 and sp.opens == 2

@@ -40,7 +40,9 @@ def test_port_closed_and_reopened_mid_stream(tmp_path, rendezvous, session):
                 dev.send_nav_pv(t0 + 20 * k, lat, 55.49, 1.0)
                 time.sleep(0.01)
 
-        time.sleep(0.3)
+        deadline = time.monotonic() + 10
+        while not fixes and time.monotonic() < deadline:   # until the service has the pty open and flushed
+            stream(0, 2, 25.3100)
         stream(0, 20, 25.3100)
         assert wait_until(lambda: len(fixes) >= 15, 5), len(fixes)
         # Half a frame, then the cable goes: the reader must not carry the fragment over.

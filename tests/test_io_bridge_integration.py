@@ -69,6 +69,10 @@ def test_services_against_emulated_devices(devices, rendezvous, session):
         assert bus.wait_for_liveliness(session, keys.health_token("r1", "gps"), 20)
         assert wait_until(lambda: ard.streaming, 10), "io_bridge never completed the handshake"
 
+        deadline = time.monotonic() + 10
+        while not got.get("EnuPosition") and time.monotonic() < deadline:   # gps has its port open
+            midg_dev.send_nav_pv(0, 25.3101, 55.4902, 12.0, fmt="ECEF")
+            time.sleep(0.02)
         cal = Calibration()
         sample = _power(24.0, 3.0, 5.0)
         adc = adc_counts_from_power(cal, sample)
