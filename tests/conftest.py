@@ -16,7 +16,10 @@ import zenoh
 from common import bus
 
 ROOT = Path(__file__).resolve().parents[1]
-REFERENCE = ROOT.parent / "shared" / "reference"
+# The thesis tables as CSV: ../shared/reference beside the checkout, else the copy in tests/data
+# (identical files, vendored so that a clone elsewhere still tests against them).
+REFERENCE = next(p for p in (ROOT.parent / "shared" / "reference", Path("/work/shared/reference"),
+                             ROOT / "tests" / "data" / "reference") if p.is_dir())
 
 
 def free_port() -> int:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +14,7 @@ from tests.conftest import REFERENCE
 
 # conftest's REFERENCE is right on main (/work/main/../shared); from a worktree (/work/wt/<name>) it is
 # one level off, so fall back to the same folder found from this file.
-REF = REFERENCE if REFERENCE.is_dir() else Path(__file__).resolve().parents[3] / "shared" / "reference"
+REF = REFERENCE
 NO_LOAD = REF / "thesis-table11-no-load.csv"
 LOCKED = REF / "thesis-table12-locked-rotor.csv"
 

@@ -6,7 +6,6 @@ import csv
 import json
 import math
 import os
-from pathlib import Path
 
 import pytest
 from pydantic import ValidationError
@@ -24,7 +23,7 @@ from tests.power_helpers import MS, alarm, relays, sample
 
 B1, B2, SC, FC = "battery1", "battery2", "supercap", "fuel_cell"
 # shared/ sits beside the checkout in CI and main; a developer worktree finds it at /work/shared
-REF = REFERENCE if REFERENCE.is_dir() else Path("/work/shared/reference")
+REF = REFERENCE
 
 
 def commands(actions) -> list[frozenset[str]]:
