@@ -141,3 +141,43 @@ def test_bad_mission_file_is_one_line_error(tmp_path):
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 2
     assert out.strip().splitlines()[-1].startswith("hpr run motion: error:") and str(bad) in out
+
+
+def test_lockstep_on_the_sim_clock(rendezvous, session):
+    """As the simulator drives it: sim/clock then io/wheels each 10 ms step, waiting for each answer;
+    GPS silence is measured in simulated time (faster than real time here)."""
+    proc = spawn(["-m", "common.cli", "run", "motion", "--rendezvous", rendezvous, "--robot", "t1", "--clock", "sim"])
+    try:
+        assert bus.wait_for_liveliness(session, keys.health_token("t1", "motion"), 30)
+        b = bus.Bus(session, "t1")
+        got: dict[int, m.MotorCommand] = {}
+        states: list[m.MotionState] = []
+        ev = threading.Event()
+
+        def on_cmd(msg, _k):
+            if msg.answers_step >= 0:
+                got[msg.answers_step] = msg
+                ev.set()
+
+        b.subscribe(keys.MOTOR_CMD, on_cmd)
+        b.subscribe(keys.MOTION_STATE, lambda msg, _k: states.append(msg))
+        clock, wheels, enu = b.publisher(keys.SIM_CLOCK), b.publisher(keys.WHEELS), b.publisher(keys.GPS_ENU)
+        time.sleep(0.3)
+        for k in range(1, 301):
+            stamp = k * 10_000_000
+            ev.clear()
+            clock.put(m.Clock(stamp=stamp, seq=0, step=k, dt_s=0.01, lockstep=True))
+            if k <= 100 and k % 10 == 0:  # GPS for the first simulated second only
+                enu.put(m.EnuPosition(stamp=stamp, seq=0, e_m=0.0, n_m=0.0, u_m=0.0, valid=True, origin_lat_deg=25.31,
+                                      origin_lon_deg=55.49, origin_alt_m=0.0))
+            wheels.put(m.WheelSpeeds(stamp=stamp, seq=0, left_rad_s=0.0, right_rad_s=0.0, left_counts=0,
+                                     right_counts=0, dt_s=0.01, step=k))
+            assert ev.wait(2.0), f"no answer to step {k}"
+        assert sorted(got) == list(range(1, 301))
+        assert got[150].left_v > 0.0  # 0.5 s of simulated GPS silence: still driving
+        assert got[300].left_v == 0.0 and not got[300].enable  # > 1 s simulated: stale
+        assert wait_until(lambda: states and states[-1].mode == "stale", 2)
+        assert 0 < states[-1].stamp <= 300 * 10_000_000 and states[-1].stamp % 10_000_000 == 0  # sim time
+        b.close()
+    finally:
+        stop(proc)
