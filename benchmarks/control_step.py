@@ -1,8 +1,9 @@
 """One full motion step as the service runs it at 100 Hz: KF ×2 + odometry + mission reference +
 IOSFL + GPC ×2 (``MotionController.step``) + the MotorCommand encode that goes on the bus.
 
-Prints one JSON object (last stdout line): p50_us, p99_us of the step, plus the split and the
-filterpy reference KF for comparison. Target p99 ≤ 100 µs (the 10 ms period is the budget).
+Prints one JSON object (last stdout line): p50_us, p99_us of the step (wall clock), the same on the
+thread's CPU clock (cpu_*: without the time other processes took the core — on a shared 2-core
+machine the wall p99 is mostly scheduling), the encode share and filterpy's KF for comparison. Target p99 ≤ 100 µs (the 10 ms period is the budget).
 """
 
 from __future__ import annotations
@@ -37,19 +38,21 @@ def main() -> int:
     ctrl.on_position(0.0, 0.0)
     rng = np.random.default_rng(0)
     noise = rng.normal(0.0, 1.0, size=(n, 2))
-    total, enc = [], []
+    total, enc, cpu = [], [], []
     w = 0.0
     gc.collect()
     gc.freeze()  # as the service does after start-up: long-lived objects leave the GC's young generations
     for k in range(n):
         if k % 10 == 0:
             ctrl.on_position(ctrl.odo.x, ctrl.odo.y)
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         res = ctrl.step(w + noise[k, 0], w + noise[k, 1], 0.01, 24.0)
         t1 = time.perf_counter_ns()
         encode(MotorCommand(stamp=k + 1, seq=k, left_v=res.left_v, right_v=res.right_v, answers_seq=k,
                             answers_step=k))
         t2 = time.perf_counter_ns()
+        cpu.append(time.thread_time_ns() - c0)
         total.append(t2 - t0)
         enc.append(t2 - t1)
         w = 0.9 * w + 0.1 * res.left_ref
@@ -63,7 +66,9 @@ def main() -> int:
     p50, p99 = percentiles(total)
     e50, e99 = percentiles(enc)
     f50, f99 = percentiles(fp)
+    c50, c99 = percentiles(cpu)
     print(json.dumps({"p50_us": round(p50, 2), "p99_us": round(p99, 2), "steps": n,
+                      "cpu_p50_us": round(c50, 2), "cpu_p99_us": round(c99, 2),
                       "encode_p50_us": round(e50, 2), "encode_p99_us": round(e99, 2),
                       "filterpy_kf_p50_us": round(f50, 2), "filterpy_kf_p99_us": round(f99, 2),
                       "target_p99_us": 100.0}))

@@ -165,7 +165,7 @@ def rounded_rectangle(width: float = 40.0, height: float = 20.0, radius: float =
 class PathTracker:
     """The moving reference point along a mission, and the robot's cross-track error."""
 
-    def __init__(self, mission: Mission, max_lead_m: float = 2.0, search_m: float = 5.0) -> None:
+    def __init__(self, mission: Mission, max_lead_m: float = 2.0, search_m: float = 2.0) -> None:
         self.mission = mission
         pts = mission.waypoints
         if mission.laps > 1:

@@ -1,0 +1,1 @@
+"""Mission files shipped with the motion service (package data; default.json is the default mission)."""
