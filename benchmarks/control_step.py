@@ -3,7 +3,8 @@ IOSFL + GPC ×2 (``MotionController.step``) + the MotorCommand encode that goes 
 
 Prints one JSON object (last stdout line): p50_us, p99_us of the step (wall clock), the same on the
 thread's CPU clock (cpu_*: without the time other processes took the core — on a shared 2-core
-machine the wall p99 is mostly scheduling), the encode share and filterpy's KF for comparison. Target p99 ≤ 100 µs (the 10 ms period is the budget).
+machine the wall p99 is mostly scheduling), the encode share and filterpy's KF for comparison.
+Target p99 ≤ 100 µs (the 10 ms period is the budget).
 """
 
 from __future__ import annotations
