@@ -115,3 +115,10 @@ def test_reference_waits_for_a_held_robot():
         tr.update(0.0, 0.0, 0.01)
     assert tr.s_ref == pytest.approx(2.0, abs=0.02)
     assert not tr.done
+
+
+def test_laps_repeat_a_closed_loop():
+    one = mission.load()
+    two = mission.Mission(one.name, one.waypoints, one.speed_m_s, one.goal_tolerance_m, laps=2)
+    assert mission.PathTracker(two).length == pytest.approx(2 * mission.PathTracker(one).length)
+    assert mission.PathTracker(one).length == pytest.approx(2 * (40 + 20) - 8 * 4 + 2 * math.pi * 4, rel=1e-3)

@@ -64,3 +64,11 @@ def test_adaptive_estimate_finds_measurement_noise():
 def test_bad_discretisation_is_rejected():
     with pytest.raises(ValueError, match="discretisation"):
         kalman.model_matrices(MotorParams.robot(), 0.01, "tustin")
+
+
+def test_euler_model_of_eq14_is_unstable_for_the_bench_motor_zoh_is_not():
+    """Why the default discretisation is ZOH: eq. 14 (forward Euler) diverges for R_a = 9 Ω at Δ = 0.01 s."""
+    euler, _ = kalman.model_matrices(MotorParams.bench(), 0.01, "euler")
+    zoh, _ = kalman.model_matrices(MotorParams.bench(), 0.01, "zoh")
+    assert max(abs(np.linalg.eigvals(euler))) > 1.0
+    assert max(abs(np.linalg.eigvals(zoh))) < 1.0
