@@ -180,6 +180,22 @@ class PMDCMotor:
         self.current = self._a21 * w + self._a22 * i + self._b21 * v_a + self._b22 * t_load
         return self.omega, self.current
 
+    def coast(self, t_load: float = 0.0) -> tuple[float, float]:
+        """Advance one Δ with the armature open (H-bridge disabled): i_a = 0, eq. 12 alone, exact.
+
+        ω(Δ) = ω₀·e^{−Δ·B/J} − (T_L/B_m)·(1 − e^{−Δ·B/J}).
+        """
+        p = self.params
+        a = math.exp(-self.dt * p.B_m / p.J_eq)
+        w0 = self.omega
+        w1 = w0 * a - (t_load / p.B_m) * (1.0 - a)
+        if w0 != 0.0 and (w1 > 0.0) != (w0 > 0.0):  # Coulomb-like load stops the wheel, never reverses it
+            w1 = 0.0
+        self.omega = w1
+        self.current = 0.0
+        self.mean_current = 0.0
+        return self.omega, 0.0
+
     def reset(self, omega: float = 0.0, current: float = 0.0) -> None:
         self.omega = float(omega)
         self.current = float(current)
