@@ -43,6 +43,11 @@ class MotionSection(StrictModel):
     dt_s: float = Field(default=0.01, gt=0.0, le=1.0)  # controller period Δ (models.md "Robot")
     mission: Path | None = Field(default=None, description="mission JSON (default: the package's default.json)")
     max_lead_m: float = Field(default=2.0, gt=0.0, le=100.0, description="reference waits this far ahead")
+    # Position = odometry corrected by each gps/enu fix: x += g·(x_gps − x). 1 takes every fix as is (the
+    # thesis); 0.3 at 10 Hz is a ≈ 0.3 s complementary filter (0.3 m white GPS noise → ≈ 0.13 m). Measured on
+    # the default mission (σ_GPS 0.3 m, encoder noise 1 rad/s, KF on): g = 1 → RMS cross-track 0.12 m but
+    # 4.2 Wh (the controller chases every fix); g = 0.3 → 0.13 m, 1.44 Wh; g = 0.1 → 0.17 m, 1.20 Wh.
+    gps_gain: float = Field(default=0.3, gt=0.0, le=1.0)
     driver_limit_v: float = Field(default=28.0, gt=0.0, le=100.0)  # MegaMoto 5-28 V (thesis Table 3)
     nominal_bus_v: float = Field(default=22.4, gt=0.0, le=100.0)  # pack nominal (Table 4) until measured
     wheel_timeout_s: float = Field(default=0.05, gt=0.0, le=10.0)  # no wheel sample for 50 ms → stale

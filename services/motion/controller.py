@@ -5,8 +5,8 @@ One :meth:`MotionController.step` per wheel sample (100 Hz):
 
 1. each wheel's KF predicts with the voltage applied over the last period and corrects with the
    measured speed (eq. 47–51) — or passes the measurement through when the KF is off;
-2. odometry (eq. 52–54) integrates the estimated wheel speeds; the position is overwritten by each
-   ``gps/enu`` fix (:meth:`on_position`), the heading comes from odometry (default) or MIDG yaw;
+2. odometry (eq. 52–54) integrates the estimated wheel speeds; each ``gps/enu`` fix pulls the
+   position towards it (:meth:`on_position`); the heading comes from odometry (default) or MIDG yaw;
 3. the mission's moving reference point and IOSFL (eq. 60–69) give (v, ω), saturated to the wheels'
    20 rad/s, and the wheel references (eq. 58–59);
 4. each wheel controller computes its voltage, limited to ±min(V_bus, driver limit) without wind-up.
@@ -109,9 +109,16 @@ class MotionController:
         return self.tracker.done
 
     def on_position(self, e: float, n: float) -> None:
-        """A gps/enu fix: the position of IOSFL (thesis §4.4)."""
-        self.odo.x, self.odo.y = e, n
-        self.have_position = True
+        """A gps/enu fix (thesis §4.4): the first one places the robot; later ones pull the odometry
+        position towards the fix by ``gps_gain`` (complementary filter: GPS for the low frequencies,
+        odometry eq. 52–53 for the high ones; gain 1 = every fix taken as is)."""
+        if not self.have_position:
+            self.odo.x, self.odo.y = e, n
+            self.have_position = True
+            return
+        g = self.cfg.gps_gain
+        self.odo.x += g * (e - self.odo.x)
+        self.odo.y += g * (n - self.odo.y)
 
     def on_heading(self, yaw: float) -> None:
         """MIDG II yaw (ENU, CCW from East); used when [motion.iosfl] heading = "midg"."""

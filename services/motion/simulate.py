@@ -2,7 +2,8 @@
 (``services/sim/motor.py``, exact ZOH, thesis Table 13 parameters referred to the wheel), the
 differential-drive kinematics of eq. 52–54 integrated exactly over each step, an encoder model
 (4096 counts/rev quantisation over Δ plus Gaussian speed noise, models.md "Robot") and a GPS position
-at ``gps_hz`` (10 Hz by default) with optional noise, driving :class:`MotionController`.
+at ``gps_hz`` (10 Hz by default) with white noise (σ = 0.3 m per axis by default, as the sim's
+MIDG model), driving :class:`MotionController`.
 
 Energy is the electrical energy the two armatures take from the bus, E = Σ ∫ v_a·i_a dt (exact
 under ZOH: the mean current over each step), split into drawn (positive) and regenerated parts.
@@ -45,7 +46,7 @@ class Trace:
     duration_s: float = 0.0
 
 
-def run_mission(cfg: MotionSection, mission: Mission, noise_rad_s: float = 0.0, gps_noise_m: float = 0.0,
+def run_mission(cfg: MotionSection, mission: Mission, noise_rad_s: float = 0.0, gps_noise_m: float = 0.3,
                 gps_hz: float = 10.0, bus_v: float = 24.0, seed: int = 1, t_max_s: float | None = None,
                 record_every: int = 10) -> Trace:
     """Drive ``mission`` from its first point, heading along the first segment; deterministic per seed."""
