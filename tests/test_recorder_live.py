@@ -10,6 +10,7 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
 import zenoh
 from mcap.reader import make_reader
 
@@ -17,8 +18,9 @@ from common import bus, keys
 from common import messages as m
 from services.recorder.mcapfile import BusMcapWriter, Recording, iter_recording
 from services.recorder.replay import ReplayOptions, publish_on_zenoh, replay
+from services.recorder.report import make_report
 from tests.conftest import plain_client, spawn, stop, wait_until
-from tests.recorder_mission import mission
+from tests.recorder_mission import Truth, mission
 
 T0 = 1_000_000_000  # stamps start at 1 s so that no publisher treats them as "unset"
 
@@ -74,7 +76,8 @@ def test_record_over_zenoh_every_message_exact_and_counted(rendezvous, tmp_path)
         publish, close = publish_on_zenoh(s)
         time.sleep(0.5)  # let the recorder's subscription reach us
         sent = []
-        for key, msg in mission(duration_s=3.0, t0_ns=T0):
+        truth = Truth()
+        for key, msg in mission(duration_s=3.0, t0_ns=T0, truth=truth):
             payload = bus.encode(msg)
             publish(key, payload, enc(msg))
             sent.append((key, payload, enc(msg)))
@@ -115,6 +118,11 @@ def test_record_over_zenoh_every_message_exact_and_counted(rendezvous, tmp_path)
         md = {x.name: x.metadata for x in reader.iter_metadata()}
     assert md["hpr"]["robot_id"] == "r1" and md["hpr"]["software_version"]
     assert json.loads(md["config"]["robot_config_json"])["bus"]["rendezvous"] == rendezvous
+    # and the recording reports: the drive's headline figures come out of the recorded file
+    summary = make_report(out, tmp_path / "report").summary
+    assert summary["distance_m"] == pytest.approx(truth.distance_m, rel=1e-3)
+    assert summary["energy_wh"]["fuel_cell"] == pytest.approx(truth.energy_wh["fuel_cell"], rel=0.01)
+    assert summary["recorder"]["dropped"] == 0
 
 
 def test_kill_9_keeps_everything_up_to_the_last_flush_and_recover(rendezvous, tmp_path):
@@ -274,3 +282,24 @@ def test_replay_cli_drives_sim_clock_services_on_recorded_time(rendezvous, tmp_p
         s.close()
     got = bus_messages(tmp_path / "t5.mcap", robot="t5")
     assert [p for k, p, _e in got if k == "hpr/t5/io/power"] == [p for k, p, *_ in io if k.endswith("io/power")]
+
+
+def test_disk_full_and_bad_paths_fail_with_one_line(rendezvous, tmp_path):
+    (tmp_path / "file.txt").write_text("a file, not a directory")
+    full = spawn(["-m", "common.cli", "record", "/dev/full", "--rendezvous", rendezvous])
+    bad = spawn(["-m", "common.cli", "record", str(tmp_path / "file.txt" / "x.mcap"), "--rendezvous", rendezvous])
+    try:
+        assert full.wait(30) == 1
+        out = full.stdout.read()
+        assert "write_error: writing /dev/full: OSError: [Errno 28] No space left on device" in out, out
+        assert "Traceback" not in out
+        assert bad.wait(30) == 2
+        err = bad.stdout.read().strip()
+        assert err.startswith("hpr record: error: recorder: cannot create") and "\n" not in err, err
+    finally:
+        for p in (full, bad):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    rp = spawn(["-m", "common.cli", "replay", str(tmp_path / "none.mcap"), "--rendezvous", rendezvous])
+    assert rp.wait(30) == 2 and "no such file" in rp.stdout.read()

@@ -115,7 +115,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     publish, close = publish_on_zenoh(session)
     try:
         time.sleep(max(0.0, args.wait))
-        stats = replay(args.file, opts, publish, should_stop=stop.is_set)
+        stats = replay(args.file, opts, publish, should_stop=stop.is_set, sleep=stop.wait)
     except KeyboardInterrupt:
         return 130
     except ValueError as exc:

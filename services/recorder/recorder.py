@@ -133,7 +133,10 @@ class Recorder:
             self._loop()
         except Exception as exc:  # disk full, permission… : reported by the service, never silent
             self.error = f"writing {self.writer.path}: {type(exc).__name__}: {exc}"
-            log.exception("writer thread failed")
+            if isinstance(exc, OSError):
+                log.error("%s", self.error)
+            else:
+                log.exception("writer thread failed")
             # Keep counting what arrives so the diagnostics show the loss.
             while True:
                 item = self._q.get()
