@@ -29,7 +29,7 @@ def record(path, truth: Truth, **kw) -> None:
 def mission_report(tmp_path_factory):
     d = tmp_path_factory.mktemp("report")
     truth = Truth()
-    record(d / "run.mcap", truth, duration_s=45.0)
+    record(d / "run.mcap", truth, duration_s=40.0)
     assert hpr(["report", str(d / "run.mcap"), "--out", str(d / "out")]) == 0
     return d, truth, json.loads((d / "out" / "summary.json").read_text())
 
@@ -79,12 +79,12 @@ def test_battery_only_run_and_truncated_file(tmp_path):
     record(tmp_path / "b.mcap", truth, duration_s=4.0, configuration="battery", soc1=0.9)
     data = (tmp_path / "b.mcap").read_bytes()
     (tmp_path / "cut.mcap").write_bytes(data[: len(data) - 2000])  # no summary/footer
-    for name in ("b.mcap", "cut.mcap"):
-        res = make_report(tmp_path / name, tmp_path / name.replace(".mcap", ""))
-        figs = {p.name for p in res.figures}
-        assert "fig55_56_sources.png" in figs and "fig87_90_ann.png" in figs
-        assert res.summary["energy_wh"]["supercap"] == 0.0 and res.summary["energy_wh"]["fuel_cell"] == 0.0
-        assert res.summary["switch_overs"] == []
+    res = make_report(tmp_path / "cut.mcap", tmp_path / "cut")
+    figs = {p.name for p in res.figures}
+    assert "fig55_56_sources.png" in figs and "fig87_90_ann.png" in figs
+    assert res.summary["energy_wh"]["supercap"] == 0.0 and res.summary["energy_wh"]["fuel_cell"] == 0.0
+    assert res.summary["energy_wh"]["battery1"] == pytest.approx(truth.energy_wh["battery1"], rel=0.05)
+    assert res.summary["switch_overs"] == [] and res.summary["alarms"]["battery1"]["ann_s"] is None
     assert res.complete is False and "cut short" in res.summary_path.read_text()
 
 

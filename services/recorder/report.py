@@ -109,7 +109,7 @@ def load(path: str | Path, robot: str | None = None) -> ReportData:
     counts: Counter = Counter()
     chosen = robot
     try:
-        for _schema, channel, msg in iter_recording(path, rec, log_time_order=True):
+        for _schema, channel, msg in iter_recording(path, rec):  # file order; sorted by stamp below
             parts = channel.topic.split("/", 2)
             if channel.metadata.get("derived") == "true" or len(parts) != 3 or parts[0] != "hpr":
                 continue
