@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import jsonschema
 import pytest
 from mcap.reader import make_reader
 
@@ -71,9 +72,13 @@ def test_channels_schemas_and_times_read_back_with_the_seeking_reader(tmp_path):
         if model is not None:
             assert ch.message_encoding == "json"
             assert schema.name == model.__name__ and schema.encoding == "jsonschema"
-            assert json.loads(schema.data) == m.json_schema(model)
+            stored = json.loads(schema.data)
+            assert "$ref" not in schema.data.decode() and "$defs" not in stored
+            assert stored["properties"].keys() == m.json_schema(model)["properties"].keys()
+            assert stored["required"] == m.json_schema(model)["required"]
             assert msg.publish_time == json.loads(payload)["stamp"]
             model.model_validate_json(msg.data)  # bytes unchanged, still valid
+            jsonschema.Draft202012Validator(stored).validate(json.loads(msg.data))  # independent validator
         elif key.endswith("vendor/json"):
             assert ch.message_encoding == "json" and schema is None and msg.publish_time == 77
         else:  # not JSON (or claims JSON and is not): raw bytes channel, receive time as publish time
@@ -88,6 +93,8 @@ def test_foxglove_location_fix_and_log_channels(tmp_path):
     event = next(x for x in examples() if isinstance(x, m.Event))
     derived = {c.topic: (s, json.loads(msg.data)) for s, c, msg in iter_recording(path)
                if c.metadata.get("derived") == "true"}
+    for schema, body in derived.values():
+        jsonschema.Draft202012Validator(json.loads(schema.data)).validate(body)
     schema, loc = derived["foxglove/hpr/r1/gps/fix"]
     assert schema.name == "foxglove.LocationFix" and schema.encoding == "jsonschema"
     assert (loc["latitude"], loc["longitude"], loc["altitude"]) == (fix.lat_deg, fix.lon_deg, fix.alt_m)

@@ -80,6 +80,31 @@ FOXGLOVE_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4}
 DERIVED_PREFIX = "foxglove/"
 
 
+def inline_refs(schema: dict[str, Any]) -> dict[str, Any]:
+    """The schema with every local ``$ref`` to ``#/$defs/…`` replaced by its definition.
+
+    pydantic puts nested models (SourceReading, SourceState, Waypoint) in ``$defs``; viewers that
+    derive field lists from a channel's schema (Foxglove's topic/field browser) read a
+    self-contained schema more reliably.
+    """
+    defs = schema.get("$defs", {})
+
+    def walk(node: Any, depth: int = 0) -> Any:
+        if depth > 32:
+            raise ValueError("schema nests too deep (recursive $ref?)")
+        if isinstance(node, dict):
+            ref = node.get("$ref")
+            if isinstance(ref, str) and ref.startswith("#/$defs/") and ref[8:] in defs:
+                merged = {**defs[ref[8:]], **{k: v for k, v in node.items() if k != "$ref"}}
+                return walk(merged, depth + 1)
+            return {k: walk(v, depth + 1) for k, v in node.items() if k != "$defs"}
+        if isinstance(node, list):
+            return [walk(v, depth + 1) for v in node]
+        return node
+
+    return walk(schema)
+
+
 def derived_topic(key: str) -> str:
     return DERIVED_PREFIX + key
 
@@ -289,7 +314,7 @@ class BusMcapWriter:
         is_json = encoding.split(";", 1)[0] in (JSON_PREFIX, "text/json") or _looks_like_json(payload)
         meta = {"zenoh_encoding": encoding}
         if model is not None:
-            sid = self._schema_id(model.__name__, json_schema(model))
+            sid = self._schema_id(model.__name__, inline_refs(json_schema(model)))
             info = ChannelInfo(self._writer.register_channel(key, "json", sid, meta), "model")
         elif is_json:
             info = ChannelInfo(self._writer.register_channel(key, "json", 0, meta), "json")
