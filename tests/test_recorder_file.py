@@ -198,3 +198,37 @@ def test_truncated_file_reads_up_to_the_last_flush_and_recovers(tmp_path, cut_fr
     assert again == got
     assert md["recovered"]["complete"] == "false" and md["hpr"]["robot_id"] == "r1"
     assert count >= len(got)
+
+
+class FakeSample:
+    """What the writer thread reads from a zenoh.Sample."""
+
+    def __init__(self, key: str, payload: bytes, encoding: str) -> None:
+        import zenoh
+
+        self.key_expr, self.encoding, self.kind = key, encoding, zenoh.SampleKind.PUT
+        self.payload = type("P", (), {"to_bytes": lambda _self: payload})()
+
+
+def test_full_queue_counts_drops_and_exclusions(tmp_path):
+    from services.recorder.recorder import Recorder
+
+    base = examples()[0]
+    rec = Recorder(BusMcapWriter(tmp_path / "q.mcap"), exclude=["hpr/*/io/relays"], max_queue=10)
+    for i in range(15):  # writer thread not started: the queue fills, the rest is dropped and counted
+        rec.on_sample(FakeSample("hpr/r1/io/wheels", encode(base.model_copy(update={"seq": i})), enc(base)))
+    c = rec.counts()
+    assert (c.received, c.queued, c.dropped, c.written) == (15, 10, 5, 0)
+    rec.start()
+    c = rec.stop()
+    assert (c.received, c.queued, c.dropped, c.written) == (15, 0, 5, 10)
+    assert c.seq_gaps == 0  # the drops are the newest samples; what was kept is contiguous
+    rec = Recorder(BusMcapWriter(tmp_path / "x.mcap"), exclude=["hpr/*/io/relays"]).start()
+    relays = next(x for x in examples() if isinstance(x, m.RelayState))
+    for key in ("hpr/r1/io/relays", "hpr/r2/io/relays", "hpr/r1/io/wheels"):
+        rec.on_sample(FakeSample(key, encode(relays), enc(relays)))
+    c = rec.stop()
+    assert (c.received, c.excluded, c.written) == (3, 2, 1)
+    assert [ch.topic for _s, ch, _m in iter_recording(tmp_path / "x.mcap")] == ["hpr/r1/io/wheels"]
+    with pytest.raises(ValueError, match="flush_period_s"):
+        Recorder(BusMcapWriter(tmp_path / "y.mcap"), flush_period_s=2.0)

@@ -29,7 +29,8 @@ def register(registry) -> None:
     rp.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
     rp.add_argument("--loops", type=int, default=0, metavar="N", help="with --loop: stop after N passes")
     rp.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
-    rp.add_argument("--keys", nargs="+", default=[], metavar="EXPR", help="replay only these key expressions")
+    rp.add_argument("--keys", nargs="+", default=[], metavar="EXPR",
+                    help="replay only these key expressions (as recorded, before --remap-robot)")
     rp.add_argument("--remap-robot", metavar="ID", help="publish under hpr/<ID>/… instead of the recorded robot")
     rp.add_argument("--clock", action="store_true", help="drive sim/clock from the recording's time")
     rp.add_argument("--wait", type=float, default=1.0, metavar="S",

@@ -62,7 +62,7 @@ class Recorder:
     """Owns the queue and the writer thread; feed it with :meth:`on_sample` (a Zenoh callback)."""
 
     def __init__(self, writer: BusMcapWriter, *, exclude: list[str] | None = None, flush_period_s: float = 0.5,
-                 max_queue: int = 1_000_000) -> None:
+                 max_queue: int = 200_000) -> None:
         if flush_period_s <= 0 or flush_period_s > 1.0:
             raise ValueError(f"flush_period_s {flush_period_s} must be in (0, 1] s (crash safety: ≤ 1 s lost)")
         self.writer = writer

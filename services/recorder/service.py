@@ -32,7 +32,7 @@ class RecorderConfig(StrictModel):
     split_duration_s: float = Field(default=0.0, ge=0.0, description="start a new file after this long (0: never)")
     fsync: bool = True
     foxglove: bool = True
-    max_queue: int = Field(default=1_000_000, gt=0, description="samples buffered before drops are counted")
+    max_queue: int = Field(default=200_000, gt=0, description="samples buffered before drops are counted")
     duration_s: float = Field(default=0.0, ge=0.0, description="stop after this long (0: until SIGTERM)")
 
     @field_validator("keys", "exclude")
