@@ -92,7 +92,10 @@ def test_bad_inputs_one_line_errors(tmp_path, capsys):
     (tmp_path / "x.mcap").write_bytes(b"not an mcap file at all")
     assert hpr(["report", str(tmp_path / "x.mcap"), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("hpr report: error:") and "x.mcap" in err and "\n" not in err
+    assert err == f"hpr report: error: {tmp_path / 'x.mcap'}: not an MCAP file (bad magic)"
+    assert hpr(["record", "recover", str(tmp_path / "x.mcap")]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err
+    assert not list(tmp_path.glob("*.tmp")) and not (tmp_path / "x-recovered.mcap").exists()
     assert hpr(["report", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "o")]) == 2
     assert "no such file" in capsys.readouterr().err
     w = BusMcapWriter(tmp_path / "empty.mcap")

@@ -84,6 +84,8 @@ def _recover(args: argparse.Namespace) -> int:
         f"{src.stem}-recovered{src.suffix or '.mcap'}")
     try:
         count, rec = recover(src, dst)
+    except ValueError as exc:
+        return fail("hpr record recover", exc)
     except OSError as exc:
         return fail("hpr record recover", OSError(f"{dst}: {exc.strerror or exc}"))
     state = "was complete" if rec.complete else f"was cut short: {rec.error}"

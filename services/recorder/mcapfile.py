@@ -41,6 +41,7 @@ ZENOH_JSON = "application/json;"
 RAW_ENCODING = "application/octet-stream"
 PROFILE = ""  # no ROS profile: plain JSON + jsonschema (Foxglove reads it natively)
 LIBRARY = "hpr-recorder"
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # MCAP specification, "Magic"
 
 # Foxglove well-known schemas (https://docs.foxglove.dev/docs/visualization/message-schemas), JSON flavour.
 _TIME = {"type": "object", "title": "time", "properties": {"sec": {"type": "integer", "minimum": 0},
@@ -464,6 +465,9 @@ def iter_recording(path: str | Path, rec: Recording | None = None, *,
     """
     rec = rec if rec is not None else Recording(Path(path))
     with open(path, "rb") as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise ValueError(f"{path}: not an MCAP file (bad magic)")
+        f.seek(0)
         summary = None
         try:
             from mcap.reader import SeekingReader
@@ -514,6 +518,16 @@ def recover(src: str | Path, dst: str | Path) -> tuple[int, Recording]:
     """Rewrite ``src`` (possibly truncated) as a complete, indexed MCAP ``dst``; returns messages kept."""
     rec = Recording(Path(src))
     tmp = Path(str(dst) + ".tmp")
+    try:
+        count = _recover_into(src, tmp, rec)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, dst)
+    return count, rec
+
+
+def _recover_into(src: str | Path, tmp: Path, rec: Recording) -> int:
     count = 0
     with open(tmp, "wb") as out:
         writer = Writer(out, compression=CompressionType.ZSTD)
@@ -546,5 +560,4 @@ def recover(src: str | Path, dst: str | Path) -> tuple[int, Recording]:
         writer.finish()
         out.flush()
         os.fsync(out.fileno())
-    os.replace(tmp, dst)
-    return count, rec
+    return count

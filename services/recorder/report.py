@@ -120,6 +120,8 @@ def load(path: str | Path, robot: str | None = None) -> ReportData:
             counts[parts[2]] += 1
             if parts[2] in WANTED and channel.message_encoding == "json":
                 raw[parts[2]].append((msg.publish_time, msg.data))
+    except ValueError as exc:
+        raise ReportError(str(exc)) from None
     except Exception as exc:
         raise ReportError(f"{path}: not an MCAP recording ({type(exc).__name__}: {exc})") from None
     if chosen is None or not counts:
