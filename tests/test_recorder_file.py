@@ -1,11 +1,13 @@
-"""Recorder MCAP layer without the network: channels, schemas, Foxglove channels, splits, truncation, recovery."""
+"""Recorder MCAP layer and pipeline (no recorder process): channels, schemas, Foxglove channels, splits, truncation."""
 
 from __future__ import annotations
 
 import json
+import time
 
 import jsonschema
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
 from common import messages as m
@@ -232,3 +234,27 @@ def test_full_queue_counts_drops_and_exclusions(tmp_path):
     assert [ch.topic for _s, ch, _m in iter_recording(tmp_path / "x.mcap")] == ["hpr/r1/io/wheels"]
     with pytest.raises(ValueError, match="flush_period_s"):
         Recorder(BusMcapWriter(tmp_path / "y.mcap"), flush_period_s=2.0)
+
+
+def test_overlapping_key_expressions_subscribe_once():
+    from services.recorder.recorder import minimal_exprs
+
+    assert minimal_exprs(["hpr/r1/**", "hpr/**", "hpr/r2/io/*"]) == ["hpr/**"]
+    assert minimal_exprs(["hpr/r1/**", "hpr/r2/**", "hpr/r1/io/wheels", "hpr/r1/**"]) == ["hpr/r1/**", "hpr/r2/**"]
+    assert minimal_exprs(["hpr/*/io/**", "hpr/r1/**"]) == ["hpr/*/io/**", "hpr/r1/**"]  # overlap, neither inside
+
+
+def test_overlapping_subscriptions_record_each_sample_once(tmp_path, session):
+    from services.recorder.recorder import Recorder
+
+    rec = Recorder(BusMcapWriter(tmp_path / "o.mcap"))
+    assert rec.subscribe(session, ["hpr/*/io/**", "hpr/r1/**", "hpr/r1/io/wheels"]) == ["hpr/*/io/**", "hpr/r1/**"]
+    rec.start()
+    base = examples()[0]
+    for i, key in enumerate(["hpr/r1/io/wheels", "hpr/r2/io/wheels", "hpr/r1/motion/x", "hpr/r3/motion/x"]):
+        session.put(key, encode(base.model_copy(update={"seq": i})), encoding=zenoh.Encoding(enc(base)))
+    time.sleep(0.3)
+    c = rec.stop()
+    assert [ch.topic for _s, ch, _m in iter_recording(tmp_path / "o.mcap")] == [
+        "hpr/r1/io/wheels", "hpr/r2/io/wheels", "hpr/r1/motion/x"]
+    assert c.written == 3

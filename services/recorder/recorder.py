@@ -58,6 +58,17 @@ class KeyFilter:
         return hit
 
 
+def minimal_exprs(exprs: list[str]) -> list[str]:
+    """``exprs`` without those another one already includes (``hpr/r1/**`` inside ``hpr/**``)."""
+    kes = [zenoh.KeyExpr(e) for e in dict.fromkeys(exprs)]
+    out = []
+    for i, ke in enumerate(kes):
+        if not any(j != i and other.includes(ke) and not (ke.includes(other) and j > i)
+                   for j, other in enumerate(kes)):
+            out.append(str(ke))
+    return out
+
+
 class Recorder:
     """Owns the queue and the writer thread; feed it with :meth:`on_sample` (a Zenoh callback)."""
 
@@ -89,9 +100,29 @@ class Recorder:
             return
         self._q.put((time.time_ns(), sample))
 
-    def subscribe(self, session: zenoh.Session, key_exprs: list[str]) -> None:
-        for expr in key_exprs:
-            self._subs.append(session.declare_subscriber(expr, self.on_sample))
+    def subscribe(self, session: zenoh.Session, key_exprs: list[str]) -> list[str]:
+        """One raw subscriber per expression; expressions inside another are dropped (no duplicates)."""
+        chosen = minimal_exprs(key_exprs)
+        for i, expr in enumerate(chosen):
+            earlier = [zenoh.KeyExpr(e) for e in chosen[:i] if zenoh.KeyExpr(e).intersects(zenoh.KeyExpr(expr))]
+            callback = self.on_sample if not earlier else self._skip_if_matched(earlier)
+            self._subs.append(session.declare_subscriber(expr, callback))
+        return chosen
+
+    def _skip_if_matched(self, earlier: list[zenoh.KeyExpr]):
+        """Callback for an expression overlapping earlier ones: their subscribers already get those keys."""
+        seen: dict[str, bool] = {}
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            dup = seen.get(key)
+            if dup is None:
+                ke = zenoh.KeyExpr(key)
+                dup = seen[key] = any(e.includes(ke) for e in earlier)
+            if not dup:
+                self.on_sample(sample)
+
+        return on_sample
 
     # --- lifecycle -------------------------------------------------------------------------
     def start(self) -> Recorder:
