@@ -18,7 +18,7 @@ from common import bus, keys
 from common import messages as m
 from services.recorder.mcapfile import BusMcapWriter, Recording, iter_recording
 from services.recorder.replay import ReplayOptions, publish_on_zenoh, replay
-from services.recorder.report import make_report
+from services.recorder.report import load, summarize
 from tests.conftest import plain_client, spawn, stop, wait_until
 from tests.recorder_mission import Truth, mission
 
@@ -119,7 +119,7 @@ def test_record_over_zenoh_every_message_exact_and_counted(rendezvous, tmp_path)
     assert md["hpr"]["robot_id"] == "r1" and md["hpr"]["software_version"]
     assert json.loads(md["config"]["robot_config_json"])["bus"]["rendezvous"] == rendezvous
     # and the recording reports: the drive's headline figures come out of the recorded file
-    summary = make_report(out, tmp_path / "report").summary
+    summary = summarize(load(out))  # the report's numbers (its figures are tested in test_recorder_report)
     assert summary["distance_m"] == pytest.approx(truth.distance_m, rel=1e-3)
     assert summary["energy_wh"]["fuel_cell"] == pytest.approx(truth.energy_wh["fuel_cell"], rel=0.01)
     assert summary["recorder"]["dropped"] == 0
