@@ -125,7 +125,7 @@ def size_per_hour(msgs_s: float = 60.0) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0)
-    ap.add_argument("--rates", type=float, nargs="+", default=[10000, 20000, 30000, 40000, 60000])
+    ap.add_argument("--rates", type=float, nargs="+", default=[10000, 20000, 30000, 40000, 50000, 60000])
     a = ap.parse_args()
     msgs = typical_messages()
     levels = []

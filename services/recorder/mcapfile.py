@@ -23,6 +23,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import socket
 import time
 from collections.abc import Callable, Iterator
@@ -118,26 +119,17 @@ def is_events_key(key: str) -> bool:
     return key.endswith("/events")
 
 
+_HEADER = re.compile(rb'\{"stamp":(\d{1,20}),"seq":(\d{1,20})[,}]')
+
+
 def fast_header(payload: bytes) -> tuple[int, int] | None:
     """``(stamp, seq)`` of a payload written by pydantic (``{"stamp":N,"seq":M,…``), else None.
 
     Our publishers serialise with ``model_dump_json`` whose first two fields are always stamp and seq
     (common/messages.py, ``Message``), so the header is read without parsing the whole JSON.
     """
-    if not payload.startswith(b'{"stamp":'):
-        return None
-    comma = payload.find(b",", 9, 40)
-    if comma < 0 or payload[comma + 1:comma + 7] != b'"seq":':
-        return None
-    end = comma + 7
-    stop = end
-    n = len(payload)
-    while stop < n and 48 <= payload[stop] <= 57:
-        stop += 1
-    try:
-        return int(payload[9:comma]), int(payload[end:stop])
-    except ValueError:
-        return None
+    mt = _HEADER.match(payload)
+    return (int(mt[1]), int(mt[2])) if mt else None
 
 
 def parse_stamp(obj: Any) -> tuple[int, int] | None:
