@@ -88,6 +88,15 @@ def test_channels_schemas_and_times_read_back_with_the_seeking_reader(tmp_path):
             assert msg.publish_time == log_time
 
 
+def test_counts_by_kind(tmp_path):
+    w = BusMcapWriter(tmp_path / "k.mcap")
+    w.write("hpr/r1/vendor/a", b'{"stamp":5,"seq":0}', "application/json", 1)  # schemaless, fast header
+    w.write("hpr/r1/vendor/a", b'{"x": 1}', "application/json", 2)  # schemaless, no stamp
+    w.write("hpr/r1/vendor/b", b"\x01\x02", "zenoh/bytes", 3)  # raw
+    w.close()
+    assert (w.stats.written, w.stats.schemaless, w.stats.raw) == (3, 2, 1)
+
+
 def test_foxglove_location_fix_and_log_channels(tmp_path):
     path = tmp_path / "a.mcap"
     write_examples(path)

@@ -346,8 +346,8 @@ class BusMcapWriter:
                 self.stats.raw += 1
             if header is None and obj is not None:
                 header = parse_stamp(obj)
-            if info.kind == "json":
-                self.stats.schemaless += 1
+        if info.kind == "json":
+            self.stats.schemaless += 1
         stamp = log_time
         if header is not None:
             stamp = header[0]
