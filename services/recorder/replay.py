@@ -179,6 +179,7 @@ def replay(path: str | Path, opts: ReplayOptions, publish: Callable[[str, bytes,
     t_wall0 = time.monotonic()
     pass_start_wall = t_wall0
     pass_index = 0
+    robots: list[str] = []  # robot ids seen so far (after --remap-robot)
     while True:
         rec = Recording(Path(path))
         t_log0: int | None = None
@@ -197,11 +198,13 @@ def replay(path: str | Path, opts: ReplayOptions, publish: Callable[[str, bytes,
             if clock is not None:
                 if pass_first_stamp is None:
                     pass_first_stamp = item.publish_time
+                robot = robot_of(item.key)
+                if robot is not None and robot not in robots:
+                    robots.append(robot)
                 for tick in clock.advance(item.publish_time):
-                    robot = opts.remap_robot or robot_of(item.key)
-                    if robot is not None:
-                        publish(keys.SIM_CLOCK.key(robot), tick.model_dump_json().encode(),
-                                ZENOH_JSON + "Clock")
+                    payload = tick.model_dump_json().encode()
+                    for r in robots:  # every robot of the recording runs on the same recorded time
+                        publish(keys.SIM_CLOCK.key(r), payload, ZENOH_JSON + "Clock")
                         stats.clock_ticks += 1
             publish(item.key, item.payload, item.encoding)
             stats.published += 1
