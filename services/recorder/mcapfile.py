@@ -156,6 +156,7 @@ class WriterStats:
     files: int = 0
     bytes_closed: int = 0  # size of the files already closed (splits)
     seq_gaps: int = 0
+    flushed: int = 0  # messages written out (and fsynced) at the last flush: safe from a crash
 
 
 class _CountingFile(io.RawIOBase):
@@ -256,6 +257,7 @@ class BusMcapWriter:
         if self.do_fsync:
             self._file.fsync()
         self.stats.bytes_closed += self._file.position
+        self.stats.flushed = self.stats.written
         self._buffer.close()
         self._writer = None
 
@@ -283,6 +285,7 @@ class BusMcapWriter:
         self._writer.flush()
         if self.do_fsync:
             self._file.fsync()  # type: ignore[union-attr]
+        self.stats.flushed = self.stats.written
         self.maybe_split()
 
     def close(self) -> None:

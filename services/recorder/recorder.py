@@ -28,6 +28,7 @@ _STOP = object()
 class Counts:
     received: int
     written: int
+    flushed: int
     dropped: int
     excluded: int
     deletes: int
@@ -154,7 +155,8 @@ class Recorder:
         """Counters (exact once stopped; while running the writer thread may be one sample ahead)."""
         queued = self._q.qsize()
         st = self.writer.stats
-        return Counts(received=self._dequeued + self._dropped + queued, written=st.written, dropped=self._dropped,
+        return Counts(received=self._dequeued + self._dropped + queued, written=st.written, flushed=st.flushed,
+                      dropped=self._dropped,
                       excluded=self._excluded, deletes=self._deletes, queued=queued, raw=st.raw,
                       schemaless=st.schemaless, seq_gaps=st.seq_gaps, files=st.files, bytes=self.writer.size)
 

@@ -53,6 +53,12 @@ def resolve_out(template: str, robot: str) -> Path:
                                 utc=time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())))
 
 
+def set_counters(ctx: ServiceContext, values: dict[str, int]) -> None:
+    """Replace (not add to: ``Counter.update`` adds) the diagnostics counters."""
+    for name, value in values.items():
+        ctx.counters[name] = value
+
+
 def main(ctx: ServiceContext) -> None:
     from common.cli import version
     from services.recorder.mcapfile import BusMcapWriter, default_metadata
@@ -75,7 +81,7 @@ def main(ctx: ServiceContext) -> None:
 
     def tick() -> None:
         c = rec.counts()
-        ctx.counters.update(c.as_counters())
+        set_counters(ctx, c.as_counters())
         lost = c.dropped
         ctx.state = "error" if rec.error else "degraded" if lost or c.seq_gaps else "ok"
         ctx.message = (f"{writer.path}: {c.written} written / {c.received} received, {lost} dropped, "
@@ -91,7 +97,7 @@ def main(ctx: ServiceContext) -> None:
 
     def close() -> None:
         c = rec.stop()
-        ctx.counters.update(c.as_counters())
+        set_counters(ctx, c.as_counters())
         files = ", ".join(str(p) for p in writer.paths)
         ctx.log.info("recorded %d of %d messages (%d excluded, %d dropped, %d seq gaps) to %s", c.written,
                      c.received, c.excluded, c.dropped, c.seq_gaps, files)
