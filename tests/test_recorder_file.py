@@ -264,6 +264,7 @@ def test_overlapping_subscriptions_record_each_sample_once(tmp_path, session):
         session.put(key, encode(base.model_copy(update={"seq": i})), encoding=zenoh.Encoding(enc(base)))
     time.sleep(0.3)
     c = rec.stop()
-    assert [ch.topic for _s, ch, _m in iter_recording(tmp_path / "o.mcap")] == [
-        "hpr/r1/io/wheels", "hpr/r2/io/wheels", "hpr/r1/motion/x"]
+    # two subscribers, two callbacks: no order between them, but each sample exactly once
+    assert sorted(ch.topic for _s, ch, _m in iter_recording(tmp_path / "o.mcap")) == [
+        "hpr/r1/io/wheels", "hpr/r1/motion/x", "hpr/r2/io/wheels"]
     assert c.written == 3
