@@ -1,10 +1,13 @@
-"""Recorder MCAP layer without the network: channels, schemas, Foxglove channels, splits, truncation, recovery."""
+"""Recorder MCAP layer and pipeline (no recorder process): channels, schemas, Foxglove channels, splits, truncation."""
 
 from __future__ import annotations
 
 import json
+import time
 
+import jsonschema
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
 from common import messages as m
@@ -71,14 +74,27 @@ def test_channels_schemas_and_times_read_back_with_the_seeking_reader(tmp_path):
         if model is not None:
             assert ch.message_encoding == "json"
             assert schema.name == model.__name__ and schema.encoding == "jsonschema"
-            assert json.loads(schema.data) == m.json_schema(model)
+            stored = json.loads(schema.data)
+            assert "$ref" not in schema.data.decode() and "$defs" not in stored
+            assert stored["properties"].keys() == m.json_schema(model)["properties"].keys()
+            assert stored["required"] == m.json_schema(model)["required"]
             assert msg.publish_time == json.loads(payload)["stamp"]
             model.model_validate_json(msg.data)  # bytes unchanged, still valid
+            jsonschema.Draft202012Validator(stored).validate(json.loads(msg.data))  # independent validator
         elif key.endswith("vendor/json"):
             assert ch.message_encoding == "json" and schema is None and msg.publish_time == 77
         else:  # not JSON (or claims JSON and is not): raw bytes channel, receive time as publish time
             assert ch.message_encoding == "application/octet-stream" and schema is None
             assert msg.publish_time == log_time
+
+
+def test_counts_by_kind(tmp_path):
+    w = BusMcapWriter(tmp_path / "k.mcap")
+    w.write("hpr/r1/vendor/a", b'{"stamp":5,"seq":0}', "application/json", 1)  # schemaless, fast header
+    w.write("hpr/r1/vendor/a", b'{"x": 1}', "application/json", 2)  # schemaless, no stamp
+    w.write("hpr/r1/vendor/b", b"\x01\x02", "zenoh/bytes", 3)  # raw
+    w.close()
+    assert (w.stats.written, w.stats.schemaless, w.stats.raw) == (3, 2, 1)
 
 
 def test_foxglove_location_fix_and_log_channels(tmp_path):
@@ -88,6 +104,8 @@ def test_foxglove_location_fix_and_log_channels(tmp_path):
     event = next(x for x in examples() if isinstance(x, m.Event))
     derived = {c.topic: (s, json.loads(msg.data)) for s, c, msg in iter_recording(path)
                if c.metadata.get("derived") == "true"}
+    for schema, body in derived.values():
+        jsonschema.Draft202012Validator(json.loads(schema.data)).validate(body)
     schema, loc = derived["foxglove/hpr/r1/gps/fix"]
     assert schema.name == "foxglove.LocationFix" and schema.encoding == "jsonschema"
     assert (loc["latitude"], loc["longitude"], loc["altitude"]) == (fix.lat_deg, fix.lon_deg, fix.alt_m)
@@ -191,3 +209,62 @@ def test_truncated_file_reads_up_to_the_last_flush_and_recovers(tmp_path, cut_fr
     assert again == got
     assert md["recovered"]["complete"] == "false" and md["hpr"]["robot_id"] == "r1"
     assert count >= len(got)
+
+
+class FakeSample:
+    """What the writer thread reads from a zenoh.Sample."""
+
+    def __init__(self, key: str, payload: bytes, encoding: str) -> None:
+        import zenoh
+
+        self.key_expr, self.encoding, self.kind = key, encoding, zenoh.SampleKind.PUT
+        self.payload = type("P", (), {"to_bytes": lambda _self: payload})()
+
+
+def test_full_queue_counts_drops_and_exclusions(tmp_path):
+    from services.recorder.recorder import Recorder
+
+    base = examples()[0]
+    rec = Recorder(BusMcapWriter(tmp_path / "q.mcap"), exclude=["hpr/*/io/relays"], max_queue=10)
+    for i in range(15):  # writer thread not started: the queue fills, the rest is dropped and counted
+        rec.on_sample(FakeSample("hpr/r1/io/wheels", encode(base.model_copy(update={"seq": i})), enc(base)))
+    c = rec.counts()
+    assert (c.received, c.queued, c.dropped, c.written) == (15, 10, 5, 0)
+    rec.start()
+    c = rec.stop()
+    assert (c.received, c.queued, c.dropped, c.written) == (15, 0, 5, 10)
+    assert c.seq_gaps == 0  # the drops are the newest samples; what was kept is contiguous
+    rec = Recorder(BusMcapWriter(tmp_path / "x.mcap"), exclude=["hpr/*/io/relays"]).start()
+    relays = next(x for x in examples() if isinstance(x, m.RelayState))
+    for key in ("hpr/r1/io/relays", "hpr/r2/io/relays", "hpr/r1/io/wheels"):
+        rec.on_sample(FakeSample(key, encode(relays), enc(relays)))
+    c = rec.stop()
+    assert (c.received, c.excluded, c.written) == (3, 2, 1)
+    assert [ch.topic for _s, ch, _m in iter_recording(tmp_path / "x.mcap")] == ["hpr/r1/io/wheels"]
+    with pytest.raises(ValueError, match="flush_period_s"):
+        Recorder(BusMcapWriter(tmp_path / "y.mcap"), flush_period_s=2.0)
+
+
+def test_overlapping_key_expressions_subscribe_once():
+    from services.recorder.recorder import minimal_exprs
+
+    assert minimal_exprs(["hpr/r1/**", "hpr/**", "hpr/r2/io/*"]) == ["hpr/**"]
+    assert minimal_exprs(["hpr/r1/**", "hpr/r2/**", "hpr/r1/io/wheels", "hpr/r1/**"]) == ["hpr/r1/**", "hpr/r2/**"]
+    assert minimal_exprs(["hpr/*/io/**", "hpr/r1/**"]) == ["hpr/*/io/**", "hpr/r1/**"]  # overlap, neither inside
+
+
+def test_overlapping_subscriptions_record_each_sample_once(tmp_path, session):
+    from services.recorder.recorder import Recorder
+
+    rec = Recorder(BusMcapWriter(tmp_path / "o.mcap"))
+    assert rec.subscribe(session, ["hpr/*/io/**", "hpr/r1/**", "hpr/r1/io/wheels"]) == ["hpr/*/io/**", "hpr/r1/**"]
+    rec.start()
+    base = examples()[0]
+    for i, key in enumerate(["hpr/r1/io/wheels", "hpr/r2/io/wheels", "hpr/r1/motion/x", "hpr/r3/motion/x"]):
+        session.put(key, encode(base.model_copy(update={"seq": i})), encoding=zenoh.Encoding(enc(base)))
+    time.sleep(0.3)
+    c = rec.stop()
+    # two subscribers, two callbacks: no order between them, but each sample exactly once
+    assert sorted(ch.topic for _s, ch, _m in iter_recording(tmp_path / "o.mcap")) == [
+        "hpr/r1/io/wheels", "hpr/r1/motion/x", "hpr/r2/io/wheels"]
+    assert c.written == 3

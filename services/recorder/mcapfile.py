@@ -23,6 +23,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import socket
 import time
 from collections.abc import Callable, Iterator
@@ -41,6 +42,7 @@ ZENOH_JSON = "application/json;"
 RAW_ENCODING = "application/octet-stream"
 PROFILE = ""  # no ROS profile: plain JSON + jsonschema (Foxglove reads it natively)
 LIBRARY = "hpr-recorder"
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # MCAP specification, "Magic"
 
 # Foxglove well-known schemas (https://docs.foxglove.dev/docs/visualization/message-schemas), JSON flavour.
 _TIME = {"type": "object", "title": "time", "properties": {"sec": {"type": "integer", "minimum": 0},
@@ -80,6 +82,31 @@ FOXGLOVE_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4}
 DERIVED_PREFIX = "foxglove/"
 
 
+def inline_refs(schema: dict[str, Any]) -> dict[str, Any]:
+    """The schema with every local ``$ref`` to ``#/$defs/…`` replaced by its definition.
+
+    pydantic puts nested models (SourceReading, SourceState, Waypoint) in ``$defs``; viewers that
+    derive field lists from a channel's schema (Foxglove's topic/field browser) read a
+    self-contained schema more reliably.
+    """
+    defs = schema.get("$defs", {})
+
+    def walk(node: Any, depth: int = 0) -> Any:
+        if depth > 32:
+            raise ValueError("schema nests too deep (recursive $ref?)")
+        if isinstance(node, dict):
+            ref = node.get("$ref")
+            if isinstance(ref, str) and ref.startswith("#/$defs/") and ref[8:] in defs:
+                merged = {**defs[ref[8:]], **{k: v for k, v in node.items() if k != "$ref"}}
+                return walk(merged, depth + 1)
+            return {k: walk(v, depth + 1) for k, v in node.items() if k != "$defs"}
+        if isinstance(node, list):
+            return [walk(v, depth + 1) for v in node]
+        return node
+
+    return walk(schema)
+
+
 def derived_topic(key: str) -> str:
     return DERIVED_PREFIX + key
 
@@ -92,26 +119,17 @@ def is_events_key(key: str) -> bool:
     return key.endswith("/events")
 
 
+_HEADER = re.compile(rb'\{"stamp":(\d{1,20}),"seq":(\d{1,20})[,}]')
+
+
 def fast_header(payload: bytes) -> tuple[int, int] | None:
     """``(stamp, seq)`` of a payload written by pydantic (``{"stamp":N,"seq":M,…``), else None.
 
     Our publishers serialise with ``model_dump_json`` whose first two fields are always stamp and seq
     (common/messages.py, ``Message``), so the header is read without parsing the whole JSON.
     """
-    if not payload.startswith(b'{"stamp":'):
-        return None
-    comma = payload.find(b",", 9, 40)
-    if comma < 0 or payload[comma + 1:comma + 7] != b'"seq":':
-        return None
-    end = comma + 7
-    stop = end
-    n = len(payload)
-    while stop < n and 48 <= payload[stop] <= 57:
-        stop += 1
-    try:
-        return int(payload[9:comma]), int(payload[end:stop])
-    except ValueError:
-        return None
+    mt = _HEADER.match(payload)
+    return (int(mt[1]), int(mt[2])) if mt else None
 
 
 def parse_stamp(obj: Any) -> tuple[int, int] | None:
@@ -138,6 +156,7 @@ class WriterStats:
     files: int = 0
     bytes_closed: int = 0  # size of the files already closed (splits)
     seq_gaps: int = 0
+    flushed: int = 0  # messages written out (and fsynced) at the last flush: safe from a crash
 
 
 class _CountingFile(io.RawIOBase):
@@ -238,6 +257,7 @@ class BusMcapWriter:
         if self.do_fsync:
             self._file.fsync()
         self.stats.bytes_closed += self._file.position
+        self.stats.flushed = self.stats.written
         self._buffer.close()
         self._writer = None
 
@@ -265,6 +285,7 @@ class BusMcapWriter:
         self._writer.flush()
         if self.do_fsync:
             self._file.fsync()  # type: ignore[union-attr]
+        self.stats.flushed = self.stats.written
         self.maybe_split()
 
     def close(self) -> None:
@@ -289,7 +310,7 @@ class BusMcapWriter:
         is_json = encoding.split(";", 1)[0] in (JSON_PREFIX, "text/json") or _looks_like_json(payload)
         meta = {"zenoh_encoding": encoding}
         if model is not None:
-            sid = self._schema_id(model.__name__, json_schema(model))
+            sid = self._schema_id(model.__name__, inline_refs(json_schema(model)))
             info = ChannelInfo(self._writer.register_channel(key, "json", sid, meta), "model")
         elif is_json:
             info = ChannelInfo(self._writer.register_channel(key, "json", 0, meta), "json")
@@ -328,8 +349,8 @@ class BusMcapWriter:
                 self.stats.raw += 1
             if header is None and obj is not None:
                 header = parse_stamp(obj)
-            if info.kind == "json":
-                self.stats.schemaless += 1
+        if info.kind == "json":
+            self.stats.schemaless += 1
         stamp = log_time
         if header is not None:
             stamp = header[0]
@@ -439,6 +460,9 @@ def iter_recording(path: str | Path, rec: Recording | None = None, *,
     """
     rec = rec if rec is not None else Recording(Path(path))
     with open(path, "rb") as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise ValueError(f"{path}: not an MCAP file (bad magic)")
+        f.seek(0)
         summary = None
         try:
             from mcap.reader import SeekingReader
@@ -489,6 +513,16 @@ def recover(src: str | Path, dst: str | Path) -> tuple[int, Recording]:
     """Rewrite ``src`` (possibly truncated) as a complete, indexed MCAP ``dst``; returns messages kept."""
     rec = Recording(Path(src))
     tmp = Path(str(dst) + ".tmp")
+    try:
+        count = _recover_into(src, tmp, rec)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, dst)
+    return count, rec
+
+
+def _recover_into(src: str | Path, tmp: Path, rec: Recording) -> int:
     count = 0
     with open(tmp, "wb") as out:
         writer = Writer(out, compression=CompressionType.ZSTD)
@@ -521,5 +555,4 @@ def recover(src: str | Path, dst: str | Path) -> tuple[int, Recording]:
         writer.finish()
         out.flush()
         os.fsync(out.fileno())
-    os.replace(tmp, dst)
-    return count, rec
+    return count
