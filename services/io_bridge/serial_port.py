@@ -83,6 +83,8 @@ class SerialPort:
     def _open(self) -> serial.SerialBase:
         port = serial.serial_for_url(self.url, do_not_open=True, baudrate=self.baudrate, bytesize=8,
                                      parity="N", stopbits=1, timeout=self.read_timeout_s, write_timeout=0.5)
+        if "://" not in self.url:
+            port.exclusive = True   # flock: a second driver on the same device fails loudly instead of sharing bytes
         port.open()
         return port
 
@@ -128,8 +130,11 @@ class SerialPort:
             reason = "stopped"
             while not self._stop.is_set():
                 try:
-                    waiting = port.in_waiting
-                    data = port.read(max(1, min(waiting, 65536)))
+                    data = port.read(1)                   # blocks until a byte arrives (or the read timeout)
+                    if data:
+                        waiting = port.in_waiting         # ...then take whatever else is already there
+                        if waiting:
+                            data += port.read(min(waiting, 65536))
                 except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                     reason = str(exc) or type(exc).__name__
                     break
