@@ -1,0 +1,371 @@
+"""Li-ion pack: Chen & Rincón-Mora model (thesis §2.1, eq. 1–10), single pack and vectorised batch.
+
+State (thesis eq. 1–4): x1 = SOC, x2 = voltage over R_ts||C_ts (short transient), x3 = voltage over
+R_tl||C_tl (long transient); current i > 0 discharges:
+
+    dx1/dt = −i / C_c,                    C_c = 3600 · C · f1 · f2          (eq. 1)
+    dx2/dt = −x2 / (R_ts C_ts) + i / C_ts                                  (eq. 2)
+    dx3/dt = −x3 / (R_tl C_tl) + i / C_tl                                  (eq. 3)
+    y      = E_o(x1) − x2 − x3 − i · R_s(x1)                               (eq. 4)
+
+with the SOC-dependent elements of eq. 5–10 from the 850 mAh polymer cell fit of Chen &
+Rincón-Mora (2006), scaled to the 6S 6.6 Ah pack as /work/shared/reference/models.md ("Li-ion
+packs") says: voltages × 6, resistances × 6 · (0.85 / 6.6), capacitances × (6.6 / 0.85) / 6 (the
+cell's time constants R·C are kept).
+
+Discretisation (step k → k+1 of length Δ, current i_k held over the step — zero-order hold): the
+elements are evaluated at the SOC at the start of the step and the two RC branches are updated
+exactly, x ← a·x + (1 − a)·R·i with a = exp(−Δ / (R C)), which is unconditionally stable (any
+Δ, any τ) and exact for a held current; SOC is integrated exactly (eq. 1 is linear in i). The
+terminal voltage returned for a step is eq. 4 at the end of the step.
+
+End of discharge: the fitted capacitances turn negative just above 0 % SOC (C_ts at 0.50 %,
+C_tl at 1.12 %), which would make the RC branches active (τ < 0, unbounded growth). Below
+``SOC_C_FLOOR`` = 2 % both capacitances are held at their 2 % values (cell: 129 F and 954 F),
+keeping τ > 0, while the resistances and E_o keep following their fits (R_tl rises from 0.05 Ω
+to 6.65 Ω per cell near 0 %, which is what makes the terminal voltage collapse). SOC used in
+the element fits is clipped to [0, 1]; the SOC state itself is not clipped (a pack driven past
+0 % keeps the 0 % elements and the batch API stops at the cutoff anyway).
+
+Cutoff: 3.0 V per cell × 6 = 18.0 V (the usual Li-ion/LiPo discharge cutoff, also the lower end
+of the discharge curves that the 850 mAh cell was fitted on), or SOC ≤ 0.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+# --- Cell fit, Chen & Rincón-Mora (2006), models.md "Li-ion packs"; thesis k1…k21 (eq. 5–10) ---------
+K1, K2, K3, K4, K5, K6 = 1.031, 35.0, 3.685, 0.2156, 0.1178, 0.3201  # E_o (eq. 9) [V]
+K7, K8, K9 = 0.3208, 29.14, 0.04669  # R_ts (eq. 5) [Ω]
+K10, K11, K12 = 6.603, 155.2, 0.04984  # R_tl (eq. 6) [Ω]
+K13, K14, K15 = 752.9, 13.51, 703.6  # C_ts (eq. 7) [F]
+K16, K17, K18 = 6056.0, 27.12, 4475.0  # C_tl (eq. 8) [F]
+K19, K20, K21 = 0.1562, 24.37, 0.07446  # R_s (eq. 10) [Ω]
+CELL_FIT_CAPACITY_AH = 0.85  # the fitted cell (models.md)
+
+SOC_C_FLOOR = 0.02  # capacitances held at their 2 % SOC value below it (see module docstring)
+CUTOFF_V_PER_CELL = 3.0  # Li-ion discharge cutoff per cell (module docstring)
+
+
+class PackParams(BaseModel):
+    """Pack description (thesis Table 4 via models.md) plus the factors used for faults and spread."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    capacity_ah: float = Field(default=6.6, gt=0.0, le=1000.0, description="rated capacity C (Table 4)")
+    cells_series: int = Field(default=6, ge=1, le=100, description="6S pack (Table 4)")
+    f1: float = Field(default=1.0, gt=0.0, le=2.0, description="cycle-number capacity factor (eq. 1)")
+    f2: float = Field(default=1.0, gt=0.0, le=2.0, description="temperature capacity factor (eq. 1)")
+    capacity_fade: float = Field(default=0.0, ge=0.0, lt=1.0, description="fault: fraction of capacity lost")
+    resistance_scale: float = Field(default=1.0, gt=0.0, le=100.0, description="fault/spread: × R_s, R_ts, R_tl")
+    capacitance_scale: float = Field(default=1.0, gt=0.0, le=100.0, description="spread: × C_ts, C_tl")
+    ocv_scale: float = Field(default=1.0, gt=0.5, le=1.5, description="spread: × E_o")
+
+    @property
+    def capacity_as(self) -> float:
+        """C_c of eq. 1 in A·s: 3600 · C · f1 · f2, reduced by the capacity-fade fault."""
+        return 3600.0 * self.capacity_ah * self.f1 * self.f2 * (1.0 - self.capacity_fade)
+
+    @property
+    def v_scale(self) -> float:
+        return self.cells_series * self.ocv_scale
+
+    @property
+    def r_scale(self) -> float:
+        """Cell → pack resistance factor: × n_s · (0.85 / C) (models.md), times the fault factor."""
+        return self.cells_series * (CELL_FIT_CAPACITY_AH / self.capacity_ah) * self.resistance_scale
+
+    @property
+    def c_scale(self) -> float:
+        """Cell → pack capacitance factor: × (C / 0.85) / n_s (models.md), times the spread factor."""
+        return (self.capacity_ah / CELL_FIT_CAPACITY_AH) / self.cells_series * self.capacitance_scale
+
+    @property
+    def cutoff_v(self) -> float:
+        return CUTOFF_V_PER_CELL * self.cells_series
+
+
+DEFAULT_PACK = PackParams()
+CUTOFF_V = DEFAULT_PACK.cutoff_v  # 18.0 V for the 6S pack
+
+
+# --- element fits (cell values; scalar math) -------------------------------------------------------------
+def cell_ocv(soc: float) -> float:
+    """E_o(SOC) of the cell, eq. 9 [V]."""
+    s = min(max(soc, 0.0), 1.0)
+    return -K1 * math.exp(-K2 * s) + K3 + K4 * s - K5 * s * s + K6 * s * s * s
+
+
+def cell_elements(soc: float) -> tuple[float, float, float, float, float, float]:
+    """(E_o, R_s, R_ts, C_ts, R_tl, C_tl) of the cell at ``soc`` (eq. 5–10, capacitance floor applied)."""
+    s = min(max(soc, 0.0), 1.0)
+    sc = max(s, SOC_C_FLOOR)
+    eo = -K1 * math.exp(-K2 * s) + K3 + K4 * s - K5 * s * s + K6 * s * s * s
+    rs = K19 * math.exp(-K20 * s) + K21
+    rts = K7 * math.exp(-K8 * s) + K9
+    cts = -K13 * math.exp(-K14 * sc) + K15
+    rtl = K10 * math.exp(-K11 * s) + K12
+    ctl = -K16 * math.exp(-K17 * sc) + K18
+    return eo, rs, rts, cts, rtl, ctl
+
+
+class LiIonPack:
+    """One pack, stepped at a fixed or variable Δ. Scalar math only (cheap for the bus solver)."""
+
+    __slots__ = ("params", "_soc", "x2", "x3", "_eo", "_rs", "_vs", "_rsc", "_csc", "_cc", "last_current")
+
+    def __init__(self, params: PackParams = DEFAULT_PACK, soc0: float = 1.0) -> None:
+        if not (0.0 <= soc0 <= 1.0) or not math.isfinite(soc0):
+            raise ValueError(f"LiIonPack: soc0 must be in [0, 1] (got {soc0!r})")
+        self.params = params
+        self._soc = float(soc0)
+        self.x2 = 0.0  # V over R_ts||C_ts (eq. 2), pack level
+        self.x3 = 0.0  # V over R_tl||C_tl (eq. 3), pack level
+        self.last_current = 0.0
+        self._apply_params()
+        self._refresh()
+
+    # -- parameters / state -----------------------------------------------------------------------------
+    def _apply_params(self) -> None:
+        p = self.params
+        self._vs, self._rsc, self._csc, self._cc = p.v_scale, p.r_scale, p.c_scale, p.capacity_as
+
+    def set_params(self, params: PackParams) -> None:
+        """Change the pack parameters keeping the state (fault injection: capacity fade, R rise)."""
+        self.params = params
+        self._apply_params()
+        self._refresh()
+
+    def reset(self, soc: float = 1.0) -> None:
+        """A rested pack at ``soc`` (RC branches discharged)."""
+        if not (0.0 <= soc <= 1.0):
+            raise ValueError(f"LiIonPack.reset: soc must be in [0, 1] (got {soc!r})")
+        self._soc, self.x2, self.x3, self.last_current = float(soc), 0.0, 0.0, 0.0
+        self._refresh()
+
+    def _refresh(self) -> None:
+        s = min(max(self._soc, 0.0), 1.0)
+        self._eo = self._vs * (-K1 * math.exp(-K2 * s) + K3 + K4 * s - K5 * s * s + K6 * s * s * s)
+        self._rs = self._rsc * (K19 * math.exp(-K20 * s) + K21)
+
+    @property
+    def soc(self) -> float:
+        """x1 clipped to [0, 1]."""
+        return min(max(self._soc, 0.0), 1.0)
+
+    @property
+    def soc_raw(self) -> float:
+        """x1 as integrated (may fall below 0 if the pack is driven past empty)."""
+        return self._soc
+
+    @property
+    def capacity_as(self) -> float:
+        return self._cc
+
+    # -- outputs ----------------------------------------------------------------------------------------
+    def ocv(self) -> float:
+        """Open-circuit voltage E_o(SOC) of the pack (eq. 9 × scaling) [V]."""
+        return self._eo
+
+    def emf(self) -> float:
+        """Thevenin source voltage with the RC branches held: E_o − x2 − x3 [V]."""
+        return self._eo - self.x2 - self.x3
+
+    def internal_resistance(self) -> float:
+        """R_s(SOC) of the pack [Ω] (the instantaneous resistance seen by a current step)."""
+        return self._rs
+
+    def dvdi(self) -> float:
+        """∂y/∂i with the RC voltages held: −R_s [V/A]."""
+        return -self._rs
+
+    def terminal_voltage(self, current_a: float) -> float:
+        """Eq. 4 for a trial current with SOC and RC voltages held (for the bus solver) [V]."""
+        return self._eo - self.x2 - self.x3 - current_a * self._rs
+
+    def current_for_voltage(self, voltage_v: float) -> float:
+        """Inverse of :meth:`terminal_voltage`: the current the pack delivers at terminal voltage V [A]."""
+        return (self._eo - self.x2 - self.x3 - voltage_v) / self._rs
+
+    # -- dynamics ---------------------------------------------------------------------------------------
+    def step(self, current_a: float, dt: float) -> float:
+        """Advance by ``dt`` s with ``current_a`` held (> 0 discharges); returns the terminal voltage (eq. 4)."""
+        s = min(max(self._soc, 0.0), 1.0)
+        sc = s if s > SOC_C_FLOOR else SOC_C_FLOOR
+        rts = self._rsc * (K7 * math.exp(-K8 * s) + K9)
+        cts = self._csc * (-K13 * math.exp(-K14 * sc) + K15)
+        rtl = self._rsc * (K10 * math.exp(-K11 * s) + K12)
+        ctl = self._csc * (-K16 * math.exp(-K17 * sc) + K18)
+        a2 = math.exp(-dt / (rts * cts))
+        a3 = math.exp(-dt / (rtl * ctl))
+        self.x2 = a2 * self.x2 + (1.0 - a2) * rts * current_a
+        self.x3 = a3 * self.x3 + (1.0 - a3) * rtl * current_a
+        self._soc -= current_a * dt / self._cc
+        self.last_current = current_a
+        self._refresh()
+        return self._eo - self.x2 - self.x3 - current_a * self._rs
+
+
+# --- vectorised batch ----------------------------------------------------------------------------------
+@dataclass
+class BatchResult:
+    """Outcome of :func:`discharge_batch` (per profile)."""
+
+    end_step: np.ndarray  # int64 [P]: steps run (the last one is the first below cutoff, if reached)
+    reached_cutoff: np.ndarray  # bool [P]
+    voltages: list[np.ndarray] | None  # per profile, terminal voltage after each step (None if not recorded)
+    socs: list[np.ndarray] | None  # per profile, SOC after each step
+
+    def runtime_s(self, dt: float) -> np.ndarray:
+        return self.end_step * dt
+
+
+ChunkCallback = Callable[[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray], None]
+
+
+def _as_param_arrays(params: PackParams | Sequence[PackParams], n: int) -> dict[str, np.ndarray]:
+    plist = [params] * n if isinstance(params, PackParams) else list(params)
+    if len(plist) != n:
+        raise ValueError(f"discharge_batch: {len(plist)} PackParams for {n} profiles")
+    return {
+        "vs": np.array([p.v_scale for p in plist]),
+        "rsc": np.array([p.r_scale for p in plist]),
+        "csc": np.array([p.c_scale for p in plist]),
+        "cc": np.array([p.capacity_as for p in plist]),
+        "cut": np.array([p.cutoff_v for p in plist]),
+    }
+
+
+def _chunks(currents: np.ndarray | Iterable[np.ndarray]) -> Iterator[np.ndarray]:
+    if isinstance(currents, np.ndarray):
+        yield currents
+    else:
+        yield from currents
+
+
+def discharge_batch(
+    currents: np.ndarray | Iterable[np.ndarray],
+    dt: float,
+    params: PackParams | Sequence[PackParams] = DEFAULT_PACK,
+    soc0: float | np.ndarray = 1.0,
+    *,
+    cutoff_v: float | None = None,
+    record: bool = True,
+    on_chunk: ChunkCallback | None = None,
+    block_steps: int = 256,
+) -> BatchResult:
+    """Discharge P packs under P current profiles at once until each reaches cutoff (or the input ends).
+
+    ``currents``: an array [P, steps] or an iterable of chunks [P, steps_i] (a generator may be
+    endless: iteration stops when every profile has reached cutoff). Each sample is the current
+    held over one step of ``dt`` (integrate faster loads to their average over the step first).
+    ``params``: one PackParams for all or one per profile; ``soc0``: scalar or [P].
+    ``cutoff_v``: override of each pack's cutoff (default 3.0 V/cell); a profile also ends at SOC ≤ 0.
+
+    The recursion is exactly :meth:`LiIonPack.step` per profile; it is evaluated per block of
+    ``block_steps`` samples without a Python loop over time: SOC by cumulative sum, the elements
+    vectorised, and each RC branch's time-varying linear recursion x_{k+1} = a_k x_k + u_k in
+    closed form x_k = G_k (x_0 + Σ_{j≤k} u_j / G_j), G_k = Π_{j≤k} a_j = exp(Σ −Δ/τ_j). Blocks are
+    short enough (τ ≥ ~20 s ≫ block length · Δ / 700) that G never under/overflows; 256 samples
+    keep the temporaries in cache (≈ 70 ns per profile-step on this machine, measured).
+
+    ``on_chunk(rows, start_step, v, soc, n_valid)`` is called for every processed block with the
+    profile indices still running, the block's first step index, the voltages and SOCs [rows, T]
+    and the number of valid samples per row (the rest is past cutoff). With ``record=False`` no
+    traces are kept (use the callback for long grids).
+    """
+    if not (dt > 0.0 and math.isfinite(dt)):
+        raise ValueError(f"discharge_batch: dt must be > 0 (got {dt!r})")
+    it = _chunks(currents)
+    first = next(it, None)
+    if first is None:
+        raise ValueError("discharge_batch: no current samples")
+    first = np.asarray(first, dtype=np.float64)
+    if first.ndim != 2:
+        raise ValueError(f"discharge_batch: currents must be [profiles, steps] (got shape {first.shape})")
+    n = first.shape[0]
+    pa = _as_param_arrays(params, n)
+    if cutoff_v is not None:
+        pa["cut"] = np.full(n, float(cutoff_v))
+    soc = np.broadcast_to(np.asarray(soc0, dtype=np.float64), (n,)).copy()
+    x2 = np.zeros(n)
+    x3 = np.zeros(n)
+    end = np.zeros(n, dtype=np.int64)
+    done = np.zeros(n, dtype=bool)
+    vparts: list[list[np.ndarray]] = [[] for _ in range(n)] if record else []
+    sparts: list[list[np.ndarray]] = [[] for _ in range(n)] if record else []
+    step0 = 0
+
+    def process(block: np.ndarray, rows: np.ndarray, start: int) -> None:
+        i = block  # [R, T] currents of the running rows
+        T = i.shape[1]
+        vs, rsc, csc, cc, cut = (pa[k][rows, None] for k in ("vs", "rsc", "csc", "cc", "cut"))
+        s0 = soc[rows, None]
+        soc_after = s0 - np.cumsum(i, axis=1) * (dt / cc)  # eq. 1, exact for held currents
+        soc_before = np.empty_like(soc_after)
+        soc_before[:, :1] = s0
+        soc_before[:, 1:] = soc_after[:, :-1]
+        s = np.clip(soc_before, 0.0, 1.0)
+        sc = np.maximum(s, SOC_C_FLOOR)
+        rts = rsc * (K7 * np.exp(-K8 * s) + K9)
+        cts = csc * (K15 - K13 * np.exp(-K14 * sc))
+        rtl = rsc * (K10 * np.exp(-K11 * s) + K12)
+        ctl = csc * (K18 - K16 * np.exp(-K17 * sc))
+        xs = []
+        for r, c, x0 in ((rts, cts, x2[rows, None]), (rtl, ctl, x3[rows, None])):
+            nd = -dt / (r * c)
+            a = np.exp(nd)
+            lg = np.cumsum(nd, axis=1)
+            u = (1.0 - a) * r * i
+            x = np.exp(lg) * (x0 + np.cumsum(u * np.exp(-lg), axis=1))
+            xs.append(x)
+        sa = np.clip(soc_after, 0.0, 1.0)
+        eo = vs * (-K1 * np.exp(-K2 * sa) + K3 + K4 * sa - K5 * sa * sa + K6 * sa * sa * sa)
+        rs = rsc * (K19 * np.exp(-K20 * sa) + K21)
+        v = eo - xs[0] - xs[1] - i * rs
+        stop = (v < cut) | (soc_after <= 0.0)
+        hit = stop.any(axis=1)
+        first_hit = np.where(hit, stop.argmax(axis=1), T - 1)
+        n_valid = first_hit + 1
+        # state at the end of the block (only rows that keep running use it)
+        soc[rows] = soc_after[:, -1]
+        x2[rows] = xs[0][:, -1]
+        x3[rows] = xs[1][:, -1]
+        end[rows] = start + n_valid
+        done[rows[hit]] = True
+        if record:
+            for j, r_ in enumerate(rows):
+                vparts[r_].append(v[j, : n_valid[j]].copy())
+                sparts[r_].append(soc_after[j, : n_valid[j]].copy())
+        if on_chunk is not None:
+            on_chunk(rows, start, v, soc_after, n_valid)
+
+    chunk: np.ndarray | None = first
+    while chunk is not None:
+        chunk = np.asarray(chunk, dtype=np.float64)
+        if chunk.ndim != 2 or chunk.shape[0] != n:
+            raise ValueError(f"discharge_batch: chunk of shape {chunk.shape}, expected ({n}, steps)")
+        if not np.isfinite(chunk).all():
+            raise ValueError(f"discharge_batch: non-finite current in the chunk starting at step {step0}")
+        for b in range(0, chunk.shape[1], block_steps):
+            rows = np.flatnonzero(~done)
+            if rows.size == 0:
+                break
+            blk = chunk[rows, b : b + block_steps]
+            process(blk, rows, step0 + b)
+        step0 += chunk.shape[1]
+        if done.all():
+            break
+        chunk = next(it, None)
+    return BatchResult(
+        end_step=end,
+        reached_cutoff=done.copy(),
+        voltages=[np.concatenate(p) if p else np.empty(0) for p in vparts] if record else None,
+        socs=[np.concatenate(p) if p else np.empty(0) for p in sparts] if record else None,
+    )

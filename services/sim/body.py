@@ -1,0 +1,84 @@
+"""Differential-drive robot body (thesis §2.6, eq. 52–57) and its wheel load torque.
+
+Kinematics (odometry model, eq. 52–54) with the wheel speeds as inputs::
+
+    ẋ = (r/2)(ω_R + ω_L)·cos θ,   ẏ = (r/2)(ω_R + ω_L)·sin θ,   θ̇ = (r/L)(ω_R − ω_L)
+
+i.e. the unicycle model (eq. 55–57) with v = r(ω_R + ω_L)/2 and ω = r(ω_R − ω_L)/L. Over one step
+the wheel speeds are taken as their step average, and the pose is integrated exactly along the
+resulting arc (no Euler heading error in turns). x is East, y North, θ counter-clockwise from East,
+so the pose is directly in the ENU frame of the simulated GPS.
+
+Load torque on each wheel (referred to the wheel, like Table 13's motor parameters):
+
+    T_L = (m·g·C_rr·r/2)·tanh(ω/ω_s) + T_turn·tanh(ω/ω_s)·|ω_R − ω_L|/(|ω_R| + |ω_L| + ε)
+
+rolling resistance of half the robot's weight per wheel (smoothed through zero with ω_s so the ZOH
+motor step does not chatter at standstill), plus a scrub torque while turning (skid of the castor
+and tyres). The body's inertia is the identified J_eq of Table 13 (identified on the robot).
+The coefficients are calibrated so that battery-only driving of the default mission draws the
+Table 10 current: see ``services/sim/calibration.py``.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pydantic import Field
+
+from common.config import StrictModel
+
+G = 9.80665
+
+
+class BodyParams(StrictModel):
+    wheel_radius_m: float = Field(default=0.09, gt=0.0, description="Table 1 / models.md")
+    wheel_separation_m: float = Field(default=0.59, gt=0.0, description="Table 1 / models.md")
+    mass_kg: float = Field(default=22.0, gt=0.0, description="chassis 10 kg (Table 1) + 2 packs, FC, SC, laptop, GPS")
+    rolling_coeff: float = Field(default=0.0072, ge=0.0, description="calibrated (calibration.py), see module doc")
+    turn_torque_nm: float = Field(default=0.05, ge=0.0, description="scrub torque while turning, calibrated")
+    smooth_rad_s: float = Field(default=0.2, gt=0.0, description="tanh smoothing of Coulomb terms at standstill")
+
+
+class DiffDriveBody:
+    __slots__ = ("p", "x", "y", "theta", "distance_m", "_roll", "_turn", "_ws", "_r2", "_rl")
+
+    def __init__(self, params: BodyParams, x: float = 0.0, y: float = 0.0, theta: float = 0.0) -> None:
+        self.p = params
+        self.x, self.y, self.theta = float(x), float(y), float(theta)
+        self.distance_m = 0.0
+        self._roll = params.mass_kg * G * params.rolling_coeff * params.wheel_radius_m / 2.0
+        self._turn = params.turn_torque_nm
+        self._ws = params.smooth_rad_s
+        self._r2 = params.wheel_radius_m / 2.0
+        self._rl = params.wheel_radius_m / params.wheel_separation_m
+
+    def load_torques(self, w_left: float, w_right: float) -> tuple[float, float]:
+        """(T_L left, T_L right) in N·m at the given wheel speeds."""
+        ws = self._ws
+        tl = math.tanh(w_left / ws)
+        tr = math.tanh(w_right / ws)
+        scrub = self._turn * abs(w_right - w_left) / (abs(w_left) + abs(w_right) + ws)
+        return (self._roll + scrub) * tl, (self._roll + scrub) * tr
+
+    def step(self, w_left: float, w_right: float, dt: float) -> None:
+        """Advance the pose with step-average wheel speeds (eq. 52–54, exact arc)."""
+        v = self._r2 * (w_right + w_left)  # eq. 52–53 speed
+        w = self._rl * (w_right - w_left)  # eq. 54
+        th = self.theta
+        dth = w * dt
+        if abs(dth) < 1e-9:
+            c, s = math.cos(th + 0.5 * dth), math.sin(th + 0.5 * dth)
+            self.x += v * dt * c
+            self.y += v * dt * s
+        else:
+            rad = v / w
+            self.x += rad * (math.sin(th + dth) - math.sin(th))
+            self.y -= rad * (math.cos(th + dth) - math.cos(th))
+        self.theta = th + dth
+        self.distance_m += abs(v) * dt
+
+    @property
+    def yaw(self) -> float:
+        """Heading wrapped to (−π, π]."""
+        return math.atan2(math.sin(self.theta), math.cos(self.theta))

@@ -1,0 +1,144 @@
+"""The simulator's bus I/O: plant outputs → the hardware's messages, commands → the plant.
+
+Pure conversion (no Zenoh here): ``messages(out)`` gives, in the lockstep order of common.md,
+the messages of one step; ``CommandLatch`` holds the latest motor command and lets the stepping
+loop wait (bounded) for the one that answers a given step.
+"""
+
+from __future__ import annotations
+
+import threading
+
+from common.messages import (
+    Clock,
+    EnuPosition,
+    GpsFix,
+    Heading,
+    MotorCommand,
+    PowerSample,
+    RelayCommand,
+    RelayState,
+    SourceReading,
+    WheelSpeeds,
+)
+from services.sim.plant import PlantOutputs
+
+NS_PER_S = 1_000_000_000
+
+
+def _clip(x: float, lim: float = 99.0) -> float:
+    return lim if x > lim else -lim if x < -lim else x
+
+
+class MessageFactory:
+    """Builds the messages io_bridge and gps would publish from one PlantOutputs."""
+
+    def __init__(self, dt: float, origin: tuple[float, float, float], lockstep: bool) -> None:
+        self.dt = dt
+        self.origin = origin
+        self.lockstep = lockstep
+        self._last_relays: tuple | None = None
+
+    def stamp(self, out: PlantOutputs) -> int:
+        return out.step * int(round(self.dt * NS_PER_S))
+
+    def clock(self, out: PlantOutputs) -> Clock:
+        return Clock(stamp=self.stamp(out), seq=0, step=out.step, dt_s=self.dt, lockstep=self.lockstep)
+
+    def gps(self, out: PlantOutputs) -> tuple[GpsFix, EnuPosition, Heading] | None:
+        g = out.gps
+        if g is None:
+            return None
+        st = self.stamp(out)
+        lat0, lon0, alt0 = self.origin
+        fix = GpsFix(stamp=st, seq=0, lat_deg=g.lat_deg, lon_deg=g.lon_deg, alt_m=g.alt_m, fix_type=g.fix_type,
+                     satellites=g.satellites, pdop=g.pdop, valid=g.valid, source="GPS_PV",
+                     gps_time_ms=g.gps_time_ms, accuracy_m=g.accuracy_m)
+        enu = EnuPosition(stamp=st, seq=0, e_m=g.e_m, n_m=g.n_m, u_m=g.u_m, valid=g.valid,
+                          origin_lat_deg=lat0, origin_lon_deg=lon0, origin_alt_m=alt0)
+        hdg = Heading(stamp=st, seq=0, yaw_rad=out.yaw_rad, valid=out.yaw_valid)
+        return fix, enu, hdg
+
+    def power(self, out: PlantOutputs) -> PowerSample:
+        v, i = out.sensed_v, out.sensed_i
+        return PowerSample(
+            stamp=self.stamp(out), seq=0, bus_v=_clip(out.sensed_bus_v), load_a=_clip(i[0] + i[1] + i[2] + i[3], 499.0),
+            battery1=SourceReading(voltage=_clip(v[0]), current=_clip(i[0], 499.0)),
+            battery2=SourceReading(voltage=_clip(v[1]), current=_clip(i[1], 499.0)),
+            supercap=SourceReading(voltage=_clip(v[2]), current=_clip(i[2], 499.0)),
+            fuel_cell=SourceReading(voltage=_clip(v[3]), current=_clip(i[3], 499.0)),
+            motor_left_a=_clip(out.sensed_motor_a[0], 499.0), motor_right_a=_clip(out.sensed_motor_a[1], 499.0))
+
+    def relays(self, out: PlantOutputs, force: bool) -> RelayState | None:
+        """RelayState on change, or when ``force`` (the 10 Hz tick)."""
+        state = (out.relays, out.faults)
+        if not force and state == self._last_relays:
+            return None
+        self._last_relays = state
+        r = out.relays
+        return RelayState(stamp=self.stamp(out), seq=0, battery1=r[0], battery2=r[1], supercap=r[2],
+                          fuel_cell=r[3], faults=out.faults)
+
+    def wheels(self, out: PlantOutputs) -> WheelSpeeds:
+        return WheelSpeeds(stamp=self.stamp(out), seq=0, left_rad_s=_clip(out.left_rad_s, 999.0),
+                           right_rad_s=_clip(out.right_rad_s, 999.0), left_counts=out.left_counts,
+                           right_counts=out.right_counts, dt_s=self.dt, step=out.step)
+
+
+class CommandLatch:
+    """Latest MotorCommand (written from Zenoh's thread), waitable by step.
+
+    ``wait_for(step, seq, timeout)`` returns True when a command answering ``step`` (answers_step ≥
+    step, or answers_seq ≥ seq of the wheel message when the answer carries no step) has arrived.
+    A command with neither (answers_step = answers_seq = −1: e.g. a teleop tool) is applied as the
+    latest command but never counts as an answer.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self.left_v = 0.0
+        self.right_v = 0.0
+        self.enable = True
+        self.answered_step = -1
+        self.answered_seq = -1
+        self.received = 0
+
+    def put(self, cmd: MotorCommand) -> None:
+        with self._cond:
+            self.left_v = cmd.left_v
+            self.right_v = cmd.right_v
+            self.enable = cmd.enable
+            if cmd.answers_step > self.answered_step:
+                self.answered_step = cmd.answers_step
+            if cmd.answers_seq > self.answered_seq:
+                self.answered_seq = cmd.answers_seq
+            self.received += 1
+            self._cond.notify_all()
+
+    def answered(self, step: int, seq: int) -> bool:
+        return self.answered_step >= step or (self.answered_step < 0 and self.answered_seq >= seq >= 0)
+
+    def wait_for(self, step: int, seq: int, timeout: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: self.answered(step, seq), timeout)
+
+    def volts(self) -> tuple[float, float]:
+        with self._cond:
+            return (self.left_v, self.right_v) if self.enable else (0.0, 0.0)
+
+
+class RelayLatch:
+    """Latest RelayCommand; ``take()`` returns it once (None if nothing new)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._pending: RelayCommand | None = None
+
+    def put(self, cmd: RelayCommand) -> None:
+        with self._lock:
+            self._pending = cmd
+
+    def take(self) -> RelayCommand | None:
+        with self._lock:
+            cmd, self._pending = self._pending, None
+            return cmd

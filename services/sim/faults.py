@@ -1,0 +1,131 @@
+"""Injectable faults with start times (and optional durations), parsed from config or the CLI.
+
+Spec string (``--fault`` / ``[sim] faults = [...]``)::
+
+    <kind>:start=<s>[,duration=<s>][,<param>=<value>...]
+
+Kinds and their parameters:
+
+=====================  ========================================================================
+``pack_fade``          ``pack`` (battery1|battery2), ``factor`` (remaining capacity fraction, 0.8)
+``pack_resistance``    ``pack``, ``factor`` (series/transient resistance multiplier, 2.0)
+``sensor_bias``        ``channel`` (see sensors.CHANNELS), ``value`` (V at the ADC pin; rad for yaw;
+                       m for gps)
+``sensor_noise``       ``channel``, ``sigma`` (same units)
+``sensor_dropout``     ``channel``
+``gps_outage``         (none): no fix, fix type 0, ``valid`` false
+``stuck_relay``        ``relay`` (battery1|battery2|supercap|fuel_cell), ``state`` (open|closed)
+``encoder_failure``    ``wheel`` (left|right): counts stay at 0
+``fc_h2_out``          (none): the hydrogen supply is lost, the stack shuts down
+``motor_driver``       ``wheel`` (left|right): the H-bridge output is disabled (armature open)
+=====================  ========================================================================
+
+A fault is active on [start, start + duration); without a duration it stays. Pack capacity fade
+and hydrogen loss are irreversible (they act once at start).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from services.sim.sensors import CHANNELS
+
+RELAYS = ("battery1", "battery2", "supercap", "fuel_cell")
+PACKS = ("battery1", "battery2")
+WHEELS = ("left", "right")
+
+_PARAMS: dict[str, dict[str, object]] = {
+    # kind: {param: default or a tuple of allowed values (first is the default, None = required)}
+    "pack_fade": {"pack": PACKS, "factor": 0.8},
+    "pack_resistance": {"pack": PACKS, "factor": 2.0},
+    "sensor_bias": {"channel": (None, *CHANNELS), "value": None},
+    "sensor_noise": {"channel": (None, *CHANNELS), "sigma": None},
+    "sensor_dropout": {"channel": (None, *CHANNELS)},
+    "gps_outage": {},
+    "stuck_relay": {"relay": (None, *RELAYS), "state": ("open", "closed")},
+    "encoder_failure": {"wheel": (None, *WHEELS)},
+    "fc_h2_out": {},
+    "motor_driver": {"wheel": (None, *WHEELS)},
+}
+KINDS = tuple(_PARAMS)
+
+
+class FaultError(ValueError):
+    """A malformed fault spec (one-line message naming the spec and the field)."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    kind: str
+    start_s: float
+    duration_s: float = math.inf
+    params: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.duration_s
+
+    def active(self, t: float) -> bool:
+        return self.start_s <= t < self.end_s
+
+    def __str__(self) -> str:
+        extra = "".join(f",{k}={v}" for k, v in self.params.items())
+        dur = "" if math.isinf(self.duration_s) else f",duration={self.duration_s:g}"
+        return f"{self.kind}:start={self.start_s:g}{dur}{extra}"
+
+
+def parse_fault(spec: str) -> Fault:
+    """Parse ``kind:start=…,duration=…,param=…`` (see the module docstring)."""
+    kind, _, rest = spec.strip().partition(":")
+    if kind not in _PARAMS:
+        raise FaultError(f"fault {spec!r}: unknown kind {kind!r} (one of {', '.join(KINDS)})")
+    values: dict[str, str] = {}
+    for item in filter(None, (p.strip() for p in rest.split(","))):
+        name, eq, value = item.partition("=")
+        if not eq:
+            raise FaultError(f"fault {spec!r}: {item!r} is not name=value")
+        values[name.strip()] = value.strip()
+    start = _number(spec, "start", values.pop("start", "0"))
+    duration = _number(spec, "duration", values.pop("duration", "inf"))
+    if start < 0 or duration <= 0:
+        raise FaultError(f"fault {spec!r}: start must be ≥ 0 and duration > 0")
+    params: dict[str, object] = {}
+    allowed = _PARAMS[kind]
+    for name in values:
+        if name not in allowed:
+            raise FaultError(f"fault {spec!r}: unknown parameter {name!r} for {kind} "
+                             f"(allowed: start, duration{''.join(', ' + a for a in allowed)})")
+    for name, rule in allowed.items():
+        raw = values.get(name)
+        if isinstance(rule, tuple):
+            choices = [c for c in rule if c is not None]
+            if raw is None:
+                if rule[0] is None:
+                    raise FaultError(f"fault {spec!r}: {name} is required (one of {', '.join(choices)})")
+                raw = rule[0]
+            if raw not in choices:
+                raise FaultError(f"fault {spec!r}: {name}={raw!r} (one of {', '.join(choices)})")
+            params[name] = raw
+        else:
+            if raw is None:
+                if rule is None:
+                    raise FaultError(f"fault {spec!r}: {name} is required")
+                params[name] = rule
+            else:
+                params[name] = _number(spec, name, raw)
+    if kind in ("pack_fade", "pack_resistance") and not (0.0 < float(params["factor"]) <= 100.0):
+        raise FaultError(f"fault {spec!r}: factor must be in (0, 100]")
+    if kind == "pack_fade" and float(params["factor"]) > 1.0:
+        raise FaultError(f"fault {spec!r}: a capacity fade factor must be ≤ 1")
+    return Fault(kind, start, duration, params)
+
+
+def _number(spec: str, name: str, raw: str) -> float:
+    try:
+        value = float(raw)
+    except ValueError:
+        raise FaultError(f"fault {spec!r}: {name}={raw!r} is not a number") from None
+    if math.isnan(value):
+        raise FaultError(f"fault {spec!r}: {name} is NaN")
+    return value

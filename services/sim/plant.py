@@ -1,0 +1,491 @@
+"""The whole robot plant stepped at Δ = 0.01 s: sources, bus, H-bridges, motors, body, sensors, faults.
+
+One step k → k+1 (all inputs held over the step, zero-order hold):
+
+1. faults due at t_k are applied (services/sim/faults.py);
+2. each MegaMoto H-bridge applies v_a = clip(v_cmd, ±V_bus) — limited by the bus voltage of the
+   previous step (the bridge's PWM duty cannot exceed 100 %) — or leaves the armature open
+   (driver fault, brown-out);
+3. each PMDC motor (eq. 11–14, exact ZOH) is advanced against the body's load torque; its mean
+   armature current ī_a over the step gives the electrical power P = v_a·ī_a the bridge draws
+   from the bus (negative when regenerating);
+4. the bus voltage is solved (services/sim/power.py) so that the source currents sum to the load
+   (electronics + bridges); diodes block reverse pack current, the supercapacitor absorbs
+   regeneration, the fuel cell is limited by its lagged available current;
+5. the packs (Chen & Rincón-Mora, services/sim/battery.py), the supercapacitor and the fuel cell
+   advance with the currents found;
+6. the body pose is advanced along the arc of the step-average wheel speeds (eq. 52–54);
+7. the sensors produce what io_bridge/gps would report: encoder counts, ADC readings, GPS.
+
+Energy bookkeeping (per step, exact for the solved currents): Σ source terminal energy =
+electronics + bridges + over-voltage clamp; the tests check it and the supercapacitor's own balance.
+
+Speed: all scalar ``math`` on floats (numpy on 2-element arrays is ~10× slower per operation);
+see benchmarks/sim_step.py.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+from pydantic import Field
+
+from common.config import StrictModel
+from common.geodesy import DEFAULT_ORIGIN, EnuFrame
+from services.sim.battery import LiIonPack, PackParams
+from services.sim.body import BodyParams, DiffDriveBody
+from services.sim.faults import Fault
+from services.sim.motor import MotorParams, PMDCMotor
+from services.sim.power import (
+    BROWNOUT_V,
+    FuelCell,
+    FuelCellParams,
+    Supercap,
+    SupercapParams,
+    solve_bus,
+)
+from services.sim.sensors import Adc, Encoder, NoiseBank, SensorParams
+
+DT = 0.01  # controller period Δ (Table 1 / models.md)
+RELAY_NAMES = ("battery1", "battery2", "supercap", "fuel_cell")  # S1–S4 (thesis §4.4, Fig. 43)
+SOURCES_TO_RELAYS = {  # thesis Table 10 configurations; the backup pack (S2) starts open
+    "battery": (True, False, False, False),
+    "battery+sc": (True, False, True, False),
+    "battery+fc": (True, False, False, True),
+    "battery+sc+fc": (True, False, True, True),
+}
+# RelayState.faults bit field
+FAULT_BIT_STUCK = {"battery1": 0x01, "battery2": 0x02, "supercap": 0x04, "fuel_cell": 0x08}
+FAULT_BIT_DRIVER = {"left": 0x10, "right": 0x20}
+FAULT_BIT_FC_OFF = 0x40
+FAULT_BIT_BROWNOUT = 0x80
+
+
+class PlantConfig(StrictModel):
+    dt_s: float = Field(default=DT, gt=0.0, le=0.1)
+    sources: str = Field(default="battery", pattern=r"^(battery|battery\+sc|battery\+fc|battery\+sc\+fc)$")
+    soc_battery1: float = Field(default=1.0, ge=0.0, le=1.0)
+    soc_battery2: float = Field(default=1.0, ge=0.0, le=1.0)
+    supercap_v0: float | None = Field(default=None, ge=0.0, le=40.0, description="None: pre-charged to battery 1")
+    electronics_a: float = Field(default=0.45, ge=0.0, le=20.0,
+                                 description="Arduino, MIDG II, sensors, relays: calibrated (calibration.py)")
+    motor: str = Field(default="robot", pattern=r"^(robot|bench)$", description="MotorParams.robot() = Table 13")
+    body: BodyParams = BodyParams()
+    supercap: SupercapParams = SupercapParams()
+    fuel_cell: FuelCellParams = FuelCellParams()
+    sensors: SensorParams = SensorParams()
+    origin_lat_deg: float = Field(default=DEFAULT_ORIGIN.lat0_deg, ge=-90.0, le=90.0)
+    origin_lon_deg: float = Field(default=DEFAULT_ORIGIN.lon0_deg, ge=-180.0, le=180.0)
+    origin_alt_m: float = Field(default=DEFAULT_ORIGIN.alt0_m)
+    start_x_m: float = 0.0
+    start_y_m: float = 0.0
+    start_theta_rad: float = 0.0
+    seed: int = Field(default=1, ge=0)
+
+
+@dataclass(slots=True)
+class GpsOutput:
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    e_m: float
+    n_m: float
+    u_m: float
+    valid: bool
+    fix_type: int
+    satellites: int
+    pdop: float
+    accuracy_m: float
+    gps_time_ms: int
+
+
+@dataclass(slots=True)
+class PlantOutputs:
+    """True and sensed values after one step (a fresh object each step)."""
+
+    step: int
+    t_s: float
+    # true state
+    omega_left: float
+    omega_right: float
+    motor_left_a: float
+    motor_right_a: float
+    v_left: float
+    v_right: float
+    x_m: float
+    y_m: float
+    theta_rad: float
+    bus_v: float
+    load_a: float
+    pack_v: tuple[float, float]
+    pack_i: tuple[float, float]
+    soc: tuple[float, float]
+    sc_v: float
+    sc_i: float
+    fc_v: float
+    fc_i: float
+    clamp_a: float
+    relays: tuple[bool, bool, bool, bool]
+    faults: int
+    brownout: bool
+    # sensed (what io_bridge / gps report)
+    left_counts: int
+    right_counts: int
+    left_rad_s: float
+    right_rad_s: float
+    sensed_bus_v: float
+    sensed_v: tuple[float, float, float, float]  # battery1, battery2, supercap, fuel_cell
+    sensed_i: tuple[float, float, float, float]
+    sensed_motor_a: tuple[float, float]
+    yaw_rad: float
+    yaw_valid: bool
+    gps: GpsOutput | None = None  # only on steps where the GPS reports
+
+    def as_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class EnergyLedger:
+    """Energy in J since the start (sources positive when delivering)."""
+
+    pack_j: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    supercap_j: float = 0.0
+    fuel_cell_j: float = 0.0
+    electronics_j: float = 0.0
+    motors_j: float = 0.0  # electrical energy into the bridges (regeneration negative)
+    clamp_j: float = 0.0
+    pack_ah: list[float] = field(default_factory=lambda: [0.0, 0.0])
+
+    @property
+    def sources_j(self) -> float:
+        return self.pack_j[0] + self.pack_j[1] + self.supercap_j + self.fuel_cell_j
+
+    @property
+    def loads_j(self) -> float:
+        return self.electronics_j + self.motors_j + self.clamp_j
+
+
+class Plant:
+    """The simulated robot. ``step(left_v, right_v)`` advances Δ and returns :class:`PlantOutputs`."""
+
+    def __init__(self, config: PlantConfig | None = None, faults: list[Fault] | tuple[Fault, ...] = (),
+                 pack_params: PackParams | None = None) -> None:
+        self.cfg = cfg = config or PlantConfig()
+        self.dt = dt = cfg.dt_s
+        self.k = 0
+        self.t = 0.0
+        pp = pack_params or PackParams()
+        self.pack_params = [pp, pp]
+        self.packs = [LiIonPack(pp, cfg.soc_battery1), LiIonPack(pp, cfg.soc_battery2)]
+        mp = MotorParams.robot() if cfg.motor == "robot" else MotorParams.bench()
+        self.motors = [PMDCMotor(mp, dt), PMDCMotor(mp, dt)]
+        self.body = DiffDriveBody(cfg.body, cfg.start_x_m, cfg.start_y_m, cfg.start_theta_rad)
+        self.supercap = Supercap(cfg.supercap, 0.0, dt)
+        self._sc_r = self.supercap.r_eff(dt)
+        self.fuel_cell = FuelCell(cfg.fuel_cell, dt)
+        self.noise = NoiseBank(cfg.seed)
+        self.adc = Adc(cfg.sensors, self.noise)
+        self.encoders = [Encoder(), Encoder()]
+        self.frame = EnuFrame(cfg.origin_lat_deg, cfg.origin_lon_deg, cfg.origin_alt_m)
+        self.ledger = EnergyLedger()
+        # commanded and actual relay contacts
+        self.relay_cmd = list(SOURCES_TO_RELAYS[cfg.sources])
+        self.relays = list(self.relay_cmd)
+        self.stuck: dict[str, bool] = {}
+        self.driver_fault = [False, False]
+        self.gps_outage = False
+        self.yaw_bias = 0.0
+        self.yaw_sigma_extra = 0.0
+        self.gps_bias = 0.0
+        self.gps_sigma_extra = 0.0
+        self.gps_dropout = False
+        self.yaw_dropout = False
+        self.faults = sorted(faults, key=lambda f: f.start_s)
+        self._pending = list(self.faults)
+        self._active: list[Fault] = []
+        self._gps_every = max(1, round(1.0 / (cfg.sensors.gps_rate_hz * dt)))
+        self.brownout = False
+        self.v_applied = [0.0, 0.0]
+        self._settle(cfg.supercap_v0)
+        self._sensor_sigma = (cfg.sensors.gps_sigma_m, cfg.sensors.gps_sigma_alt_m, cfg.sensors.yaw_sigma_rad)
+        self.last: PlantOutputs | None = None
+
+    def _settle(self, supercap_v0: float | None) -> None:
+        """Start from the rested steady state: the bus carrying the electronics at standstill.
+
+        The fuel cell's lagged current starts at what it delivers there, and the supercapacitor
+        (unless ``supercap_v0`` is given) is pre-charged to that bus voltage, as it would be after
+        sitting on the bus.
+        """
+        fc = self.fuel_cell
+        fc.i_avail = fc.p.max_a
+        p1, p2 = self.packs
+        sol = solve_bus([p1.emf(), p2.emf()], [p1.internal_resistance(), p2.internal_resistance()],
+                        [self.relays[0], self.relays[1]], 0.0, 1.0, False, fc, self.relays[3],
+                        self.cfg.electronics_a, 0.0, max(self._open_voltages()))
+        v0 = 0.0 if sol.brownout else sol.v
+        fc.i_avail = sol.fc_i
+        self.supercap.v_c = v0 if supercap_v0 is None else supercap_v0
+        self.bus_v = max(v0, self.supercap.v_c if self.relays[2] else 0.0)
+
+    # ------------------------------------------------------------------------------------ commands
+    def set_relays(self, battery1: bool, battery2: bool, supercap: bool, fuel_cell: bool) -> None:
+        """Command the relay contacts S1–S4; stuck relays keep their state."""
+        was_fc = self.relays[3]
+        self.relay_cmd = [bool(battery1), bool(battery2), bool(supercap), bool(fuel_cell)]
+        self._apply_relays()
+        if not was_fc and self.relays[3]:
+            self.fuel_cell.restart()
+
+    def _apply_relays(self) -> None:
+        self.relays = [self.stuck.get(name, self.relay_cmd[j]) for j, name in enumerate(RELAY_NAMES)]
+
+    def _open_voltages(self) -> list[float]:
+        v = [0.0]
+        for j in (0, 1):
+            if self.relays[j]:
+                v.append(self.packs[j].emf())
+        if self.relays[2]:
+            v.append(self.supercap.v_c)
+        if self.relays[3] and self.fuel_cell.running:
+            v.append(self.fuel_cell.ocv)
+        return v
+
+    # ------------------------------------------------------------------------------------- faults
+    def _update_faults(self) -> None:
+        t = self.t + 1e-9
+        changed = False
+        while self._pending and self._pending[0].start_s <= t:
+            f = self._pending.pop(0)
+            self._active.append(f)
+            self._start_fault(f)
+            changed = True
+        for f in list(self._active):
+            if t >= f.end_s:
+                self._active.remove(f)
+                self._end_fault(f)
+                changed = True
+        if changed:
+            self._apply_relays()
+
+    def _start_fault(self, f: Fault) -> None:
+        p = f.params
+        if f.kind in ("pack_fade", "pack_resistance"):
+            j = 0 if p["pack"] == "battery1" else 1
+            pack = self.packs[j]
+            if f.kind == "pack_fade":
+                new = pack.params.model_copy(update={"capacity_fade": 1.0 - float(p["factor"])})
+            else:
+                new = pack.params.model_copy(update={"resistance_scale": float(p["factor"])})
+            pack.set_params(new)
+        elif f.kind in ("sensor_bias", "sensor_noise", "sensor_dropout"):
+            self._channel_fault(f, on=True)
+        elif f.kind == "gps_outage":
+            self.gps_outage = True
+        elif f.kind == "stuck_relay":
+            self.stuck[str(p["relay"])] = p["state"] == "closed"
+        elif f.kind == "encoder_failure":
+            self.encoders[0 if p["wheel"] == "left" else 1].failed = True
+        elif f.kind == "fc_h2_out":
+            self.fuel_cell.h2_g = 0.0
+            self.fuel_cell.shut_down("hydrogen")
+        elif f.kind == "motor_driver":
+            self.driver_fault[0 if p["wheel"] == "left" else 1] = True
+
+    def _end_fault(self, f: Fault) -> None:
+        p = f.params
+        if f.kind == "pack_resistance":
+            j = 0 if p["pack"] == "battery1" else 1
+            self.packs[j].set_params(self.packs[j].params.model_copy(update={"resistance_scale": 1.0}))
+        elif f.kind in ("sensor_bias", "sensor_noise", "sensor_dropout"):
+            self._channel_fault(f, on=False)
+        elif f.kind == "gps_outage":
+            self.gps_outage = False
+        elif f.kind == "stuck_relay":
+            self.stuck.pop(str(p["relay"]), None)
+        elif f.kind == "encoder_failure":
+            self.encoders[0 if p["wheel"] == "left" else 1].failed = False
+        elif f.kind == "motor_driver":
+            self.driver_fault[0 if p["wheel"] == "left" else 1] = False
+        # pack_fade and fc_h2_out are irreversible
+
+    def _channel_fault(self, f: Fault, on: bool) -> None:
+        ch = str(f.params["channel"])
+        sign = 1.0 if on else -1.0
+        if ch == "gps":
+            if f.kind == "sensor_bias":
+                self.gps_bias += sign * float(f.params["value"])
+            elif f.kind == "sensor_noise":
+                self.gps_sigma_extra += sign * float(f.params["sigma"])
+            else:
+                self.gps_dropout = on
+        elif ch == "yaw":
+            if f.kind == "sensor_bias":
+                self.yaw_bias += sign * float(f.params["value"])
+            elif f.kind == "sensor_noise":
+                self.yaw_sigma_extra += sign * float(f.params["sigma"])
+            else:
+                self.yaw_dropout = on
+        elif ch.startswith("encoder_"):
+            enc = self.encoders[0 if ch.endswith("left") else 1]
+            enc.failed = on if f.kind == "sensor_dropout" else enc.failed
+        else:
+            cf = self.adc.faults[ch]
+            if f.kind == "sensor_bias":
+                cf.bias += sign * float(f.params["value"])
+            elif f.kind == "sensor_noise":
+                cf.sigma += sign * float(f.params["sigma"])
+            else:
+                cf.dropout = on
+
+    @property
+    def fault_bits(self) -> int:
+        bits = 0
+        for name in self.stuck:
+            bits |= FAULT_BIT_STUCK[name]
+        if self.driver_fault[0]:
+            bits |= FAULT_BIT_DRIVER["left"]
+        if self.driver_fault[1]:
+            bits |= FAULT_BIT_DRIVER["right"]
+        if not self.fuel_cell.running:
+            bits |= FAULT_BIT_FC_OFF
+        if self.brownout:
+            bits |= FAULT_BIT_BROWNOUT
+        return bits
+
+    # --------------------------------------------------------------------------------------- step
+    def step(self, left_v: float, right_v: float) -> PlantOutputs:
+        """Advance one Δ with armature voltage commands (V) held; returns true and sensed values."""
+        dt = self.dt
+        if self._pending or self._active:
+            self._update_faults()
+        relays = self.relays
+        packs = self.packs
+        ml, mr = self.motors
+        body = self.body
+        v_prev = self.bus_v
+        # 2–3. H-bridges and motors (eq. 11–14) against the body load torque
+        w0l, w0r = ml.omega, mr.omega
+        tl, tr = body.load_torques(w0l, w0r)
+        on = not self.brownout and v_prev > BROWNOUT_V
+        if on and not self.driver_fault[0]:
+            va_l = left_v if -v_prev < left_v < v_prev else (v_prev if left_v > 0 else -v_prev)
+            ml.step(va_l, tl)
+        else:
+            va_l = 0.0
+            ml.coast(tl)
+        if on and not self.driver_fault[1]:
+            va_r = right_v if -v_prev < right_v < v_prev else (v_prev if right_v > 0 else -v_prev)
+            mr.step(va_r, tr)
+        else:
+            va_r = 0.0
+            mr.coast(tr)
+        p_motor = va_l * ml.mean_current + va_r * mr.mean_current
+        # 4. the bus
+        p1, p2 = packs
+        fc = self.fuel_cell
+        sc = self.supercap
+        e1, e2 = p1.emf(), p2.emf()
+        sol = solve_bus([e1, e2], [p1.internal_resistance(), p2.internal_resistance()],
+                        [relays[0], relays[1]], sc.v_c, self._sc_r, relays[2], fc, relays[3],
+                        self.cfg.electronics_a, p_motor, v_prev)
+        if sol.brownout:
+            # nothing can hold the bus up: bridges and electronics are off this step
+            self.brownout = True
+            v = 0.0
+            i1 = i2 = i_sc = i_fc = clamp = load = 0.0
+            if on:
+                p_motor = 0.0
+        else:
+            self.brownout = False
+            v = sol.v
+            i1, i2 = sol.pack_i
+            i_sc, i_fc, clamp, load = sol.sc_i, sol.fc_i, sol.clamp_i, sol.load_i
+        self.bus_v = v
+        # pack terminal voltages (source side of the diodes): what the pack voltage sensors read
+        v1 = e1 - i1 * p1.internal_resistance()
+        v2 = e2 - i2 * p2.internal_resistance()
+        sc_v = sc.v_c - i_sc * self._sc_r
+        # 5. sources advance
+        p1.step(i1, dt)
+        p2.step(i2, dt)
+        sc.step(i_sc, dt)
+        fc.step(i_fc, v, relays[3], dt)
+        fc_v = v if i_fc > 0.0 else (fc.ocv if fc.running else 0.0)
+        led = self.ledger
+        led.pack_j[0] += v1 * i1 * dt
+        led.pack_j[1] += v2 * i2 * dt
+        led.pack_ah[0] += i1 * dt / 3600.0
+        led.pack_ah[1] += i2 * dt / 3600.0
+        led.supercap_j += sc_v * i_sc * dt
+        led.fuel_cell_j += v * i_fc * dt
+        if v > 0.0:
+            led.electronics_j += self.cfg.electronics_a * v * dt
+            led.motors_j += p_motor * dt
+            led.clamp_j += clamp * v * dt
+        # 6. body (eq. 52–54) with the step-average wheel speeds
+        wl = 0.5 * (w0l + ml.omega)
+        wr = 0.5 * (w0r + mr.omega)
+        body.step(wl, wr, dt)
+        self.k += 1
+        self.t = self.k * dt
+        self.v_applied = [va_l, va_r]
+        # 7. sensors
+        out = self._sense(wl, wr, v, load, (v1, v2, sc_v, fc_v), (i1, i2, i_sc, i_fc), clamp)
+        self.last = out
+        return out
+
+    def _sense(self, wl: float, wr: float, v: float, load: float, volts: tuple, amps: tuple,
+               clamp: float) -> PlantOutputs:
+        dt = self.dt
+        cl = self.encoders[0].step(wl, dt)
+        cr = self.encoders[1].step(wr, dt)
+        k_enc = 2.0 * math.pi / 4096.0 / dt  # counts → rad/s (4096 counts/rev, Table 1)
+        ml, mr = self.motors
+        powered = v > 0.0
+        if powered:
+            r = self.adc.read((volts[0], volts[1], volts[2], volts[3], amps[0], amps[1], amps[2], amps[3], v,
+                               abs(ml.mean_current), abs(mr.mean_current)))
+            sv = (r[0], r[1], r[2], r[3])
+            si = (r[4], r[5], r[6], r[7])
+            sbus = r[8]
+            sm = (r[9], r[10])
+        else:
+            sv = si = (0.0, 0.0, 0.0, 0.0)
+            sbus = 0.0
+            sm = (0.0, 0.0)
+        body = self.body
+        sig_yaw = self._sensor_sigma[2] + self.yaw_sigma_extra
+        yaw = body.yaw + self.yaw_bias + (sig_yaw * self.noise.normal() if sig_yaw else 0.0)
+        yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        gps = self._gps() if self.k % self._gps_every == 0 else None
+        return PlantOutputs(
+            step=self.k, t_s=self.t,
+            omega_left=ml.omega, omega_right=mr.omega, motor_left_a=ml.mean_current, motor_right_a=mr.mean_current,
+            v_left=self.v_applied[0], v_right=self.v_applied[1],
+            x_m=body.x, y_m=body.y, theta_rad=body.theta, bus_v=v, load_a=load,
+            pack_v=(volts[0], volts[1]), pack_i=(amps[0], amps[1]),
+            soc=(self.packs[0].soc, self.packs[1].soc), sc_v=volts[2], sc_i=amps[2], fc_v=volts[3], fc_i=amps[3],
+            clamp_a=clamp, relays=(self.relays[0], self.relays[1], self.relays[2], self.relays[3]),
+            faults=self.fault_bits, brownout=self.brownout,
+            left_counts=cl, right_counts=cr, left_rad_s=cl * k_enc, right_rad_s=cr * k_enc,
+            sensed_bus_v=sbus, sensed_v=sv, sensed_i=si, sensed_motor_a=sm,
+            yaw_rad=yaw, yaw_valid=not self.yaw_dropout and powered, gps=gps,
+        )
+
+    def _gps(self) -> GpsOutput:
+        """MIDG II position report (LLA + ENU) at the robot's position with noise, or an outage."""
+        sp = self.cfg.sensors
+        gps_ms = int(round(self.t * 1000.0))
+        if self.gps_outage or self.gps_dropout or self.brownout:
+            lat, lon, alt = self.frame.lat0_deg, self.frame.lon0_deg, self.frame.alt0_m
+            return GpsOutput(lat, lon, alt, 0.0, 0.0, 0.0, False, 0, 0, 0.0, 0.0, gps_ms)
+        sig = self._sensor_sigma[0] + self.gps_sigma_extra
+        e = self.body.x + self.gps_bias + sig * self.noise.normal()
+        n = self.body.y + self.gps_bias + sig * self.noise.normal()
+        u = self._sensor_sigma[1] * self.noise.normal()
+        lat, lon, alt = self.frame.enu_to_lla(e, n, u)
+        return GpsOutput(lat, lon, alt, e, n, u, True, 3, sp.gps_satellites, sp.gps_pdop,
+                         math.hypot(sig, sig), gps_ms)
