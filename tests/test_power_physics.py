@@ -192,3 +192,33 @@ def test_stuck_primary_relay_keeps_both_packs_connected():
     assert mgr.seq.commanded.closed == {"battery1", "battery2"}  # rolled back to the confirmed make pattern
     assert rig.last.relays == (True, True, False, False) and rig.min_bus_v >= 18.0
     assert rig.last.pack_i[1] > 0.3  # the fresh backup carries the load through its diode anyway
+
+
+def test_hydrogen_and_supercap_energy_against_the_plant():
+    """battery+sc+fc over 100 s of ECE-15 (with braking): H2 and SC energy in/out vs the plant's truth."""
+    plant = Plant(PlantConfig(sources="battery+sc+fc", soc_battery1=0.8, soc_battery2=1.0, seed=11))
+    mgr = PowerManager(PowerManagerConfig(configuration="battery+sc+fc", initial_soc=0.8))
+    rig = Rig(plant, mgr)
+    h2_0 = plant.fuel_cell.hydrogen_used_g
+    e_sc0 = plant.supercap.stored_energy_j
+    true = {"in": 0.0, "out": 0.0, "fc_ah": 0.0}
+
+    def acc(r: Rig) -> None:
+        p = r.last.sc_v * r.last.sc_i * r.plant.dt / 3600.0
+        true["out" if p > 0 else "in"] += abs(p)
+        true["fc_ah"] += r.last.fc_i * r.plant.dt / 3600.0
+
+    rig.run(100.0, acc)  # the first three ECE-15 hills, each ending in a braking phase
+    sc = mgr.source_state("supercap")
+    fc = mgr.source_state("fuel_cell")
+    assert true["in"] > 1e-3 and true["out"] > 1e-3, true  # the cycle both recharges and drains the supercap
+    # the net is unbiased; the split rectifies the sensor noise (σ ≈ 0.05 A) around zero current: 5 %
+    assert sc.energy_wh - sc.energy_in_wh == pytest.approx(true["out"] - true["in"], abs=0.02 * true["in"])
+    assert sc.energy_in_wh == pytest.approx(true["in"], rel=0.05)
+    assert sc.energy_wh == pytest.approx(true["out"], rel=0.05)
+    # terminal energy out − in cannot exceed what the capacitor lost (ESR and leakage dissipate the rest)
+    d_stored_wh = (e_sc0 - plant.supercap.stored_energy_j) / 3600.0
+    assert sc.energy_wh - sc.energy_in_wh <= d_stored_wh + 0.03 * (true["in"] + true["out"])
+    assert fc.charge_ah == pytest.approx(true["fc_ah"], rel=0.01)
+    assert mgr.hydrogen_g == pytest.approx(plant.fuel_cell.hydrogen_used_g - h2_0, rel=0.01)
+    assert mgr.state(rig.msgs.stamp(rig.last)).hydrogen_used_g > 0.0
