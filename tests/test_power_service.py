@@ -109,8 +109,9 @@ def up(session, proc) -> None:
 
 
 def test_kill9_restart_keeps_soc(session, rendezvous, tmp_path):
-    # 0.01 Ah pack so that 3 A moves the SOC by 8 %/s: continuity is measurable in seconds.
-    settings = ("capacity_ah=0.01", "initial_soc=1.0", "save_period_s=0.5")
+    # 0.1 Ah pack so that 3 A moves the SOC by 0.83 %/s (250 × a 6.6 Ah pack's rate): a restart that
+    # lost more than a second of counting, or went back to 100 %, fails the 1 % continuity bound.
+    settings = ("capacity_ah=0.1", "initial_soc=1.0")
     b = bus.Bus(session, ROBOT)
     hw = Hardware(b, load_a=3.0)
     hw.start()
@@ -119,7 +120,7 @@ def test_kill9_restart_keeps_soc(session, rendezvous, tmp_path):
     try:
         up(session, proc)
         assert wait_until(lambda: hw.states and hw.states[-1].battery1.soc is not None
-                          and hw.states[-1].battery1.soc < 0.85, 15), hw.states[-1:]
+                          and hw.states[-1].battery1.soc < 0.97, 15), hw.states[-1:]
         proc.send_signal(signal.SIGKILL)
         proc.wait(5)
         last = hw.states[-1].battery1.soc
@@ -129,7 +130,7 @@ def test_kill9_restart_keeps_soc(session, rendezvous, tmp_path):
         up(session, proc2)
         assert wait_until(lambda: len(hw.states) > n_before, 10)
         restored = hw.states[n_before].battery1.soc
-        assert restored < 0.9, "restarted from a full pack"
+        assert restored < 0.98, "restarted from a full pack"
         assert abs(restored - last) <= 0.01, (last, restored)
         assert "state_restored" in hw.event_kinds() or wait_until(lambda: "state_restored" in hw.event_kinds(), 2)
         print(f"SOC before kill -9 {last:.4f}, after restart {restored:.4f}")

@@ -91,8 +91,22 @@ def main(ctx: ServiceContext) -> None:
             save()
 
     # --- inputs ---------------------------------------------------------------------------
+    health = {"power_wall": 0.0, "corrupt": loaded.status == "corrupt"}
+
     def on_power(msg: PowerSample, _key: str) -> None:
+        health["power_wall"] = time.monotonic()
         emit(mgr.on_power(msg, now(msg.stamp)))
+
+    def check_health() -> None:
+        """1 Hz: stale without io/power for 1 s; degraded while a corrupt state file is unresolved."""
+        quiet = time.monotonic() - health["power_wall"]
+        if quiet > 1.0:
+            ctx.state = "stale"
+            ctx.message = "no io/power for " + (f"{quiet:.0f} s" if health["power_wall"] else "ever so far")
+        elif health["corrupt"]:
+            ctx.state = "degraded"
+        elif ctx.state in ("stale", "degraded"):
+            ctx.state, ctx.message = "ok", ""
 
     def on_relays(msg: RelayState, _key: str) -> None:
         emit(mgr.on_relays(msg, now(msg.stamp)))
@@ -119,6 +133,7 @@ def main(ctx: ServiceContext) -> None:
     ctx.every(cfg.relay_resend_s, resend_relays)
     ctx.every(0.02, lambda: emit(mgr.tick(ctx.clock.now_ns())))
     ctx.every(0.1, maybe_save, sim_time=False)
+    ctx.every(1.0, check_health, sim_time=False)
 
     # --- commands (queryable) -------------------------------------------------------------
     queryable = ctx.session.declare_queryable(keys.query_key(ctx.robot, NAME, "cmd"))
@@ -141,6 +156,7 @@ def main(ctx: ServiceContext) -> None:
             if not isinstance(pack, str) or isinstance(soc, bool) or not isinstance(soc, int | float):
                 raise CommandError("reset-soc needs 'pack' (battery1/battery2) and a numeric 'soc'")
             emit(mgr.reset_soc(pack, float(soc)))
+            health["corrupt"] = health["corrupt"] and any(p.soc_source == "voltage" for p in mgr.packs.values())
             return {"ok": True, "pack": pack, "soc": mgr.packs[pack].soc}
         raise CommandError(f"unknown op {op!r} (status, set-sources, reset-soc)")
 
