@@ -385,8 +385,12 @@ def test_supercap_energy_in_out_and_fuel_cell_hydrogen():
     assert sc.charge_ah == pytest.approx((-2.0 * 1.00 + 3.0 * 0.99) / 3600, rel=1e-6)
     assert mgr.hydrogen_g == pytest.approx(coulomb.hydrogen_grams(5.0, 1.99, 35), rel=1e-6)
     st = mgr.state(t * MS)
-    assert st.supercap.soc == pytest.approx((23.0 / 24.0) ** 2)
+    assert st.supercap.soc == pytest.approx((23.0 / 24.0) ** 2) and st.supercap.health == "ok"
     assert st.hydrogen_used_g == pytest.approx(mgr.hydrogen_g)
+    # the fuel cell's open circuit (32 V, Table 5) lifts the bus past the supercap's 24 V rating (Table 6)
+    acts = mgr.on_power(sample(t + 10, b1=(24.0, 0.0), sc=(30.5, -0.3), fc=(30.5, 1.0), bus_v=30.5))
+    assert "supercap_overvoltage" in kinds(acts) and mgr.source_state(SC).health == "degraded"
+    assert mgr.on_power(sample(t + 20, b1=(24.0, 0.0), sc=(30.4, -0.3), fc=(30.4, 1.0), bus_v=30.4)) == []
 
 
 def test_restore_continues_counting_and_reset_soc():

@@ -74,6 +74,7 @@ class PowerManager:
         self._no_backup_noted = False
         self.save_now = False  # set after a change that must reach the disk at once
         self.faults = 0
+        self._sc_over = False
         self.notes_at_start: list[Note] = []
         if restored is not None:
             self._restore(restored)
@@ -177,8 +178,25 @@ class PowerManager:
         active = self.packs[self.active_pack].soc
         if active is not None and not self.seq.busy:
             self.lifetime.add(s.stamp / NS, active)
-        actions = self.seq.on_power(s, now_ns)
+        actions: list[Action] = self._supercap_check(s)
+        actions += self.seq.on_power(s, now_ns)
         return self._handle(actions, now_ns)
+
+    def sc_overvoltage(self, v: float) -> bool:
+        """Above the 24 V rating (Table 6) by 5 %: e.g. the fuel cell's 32 V open circuit (Table 5) on the bus."""
+        return v > 1.05 * self.cfg.sc_rated_v
+
+    def _supercap_check(self, s: PowerSample) -> list[Action]:
+        connected = self.seq.reported is not None and "supercap" in self.seq.reported.closed
+        over = connected and self.sc_overvoltage(s.supercap.voltage)
+        if over == self._sc_over:
+            return []
+        self._sc_over = over
+        if over:
+            return [Note("supercap_overvoltage", "warning",
+                         f"supercap at {s.supercap.voltage:.2f} V, above its {self.cfg.sc_rated_v:g} V rating "
+                         f"(bus {s.bus_v:.2f} V)", {"voltage": s.supercap.voltage})]
+        return [Note("supercap_overvoltage", "info", f"supercap back to {s.supercap.voltage:.2f} V")]
 
     def _integrate(self, s: PowerSample, dt: float) -> None:
         """Eq. 82 with i_k of the previous accepted sample over the real Δ to this one."""
@@ -410,6 +428,8 @@ class PowerManager:
         elif name in self.packs and (self.packs[name].soc_source == "voltage" or (soc is not None and soc < 0.1)):
             health = "degraded"
         elif name == "fuel_cell" and connected and v < self.cfg.fc_min_v:
+            health = "degraded"
+        elif name == "supercap" and connected and self.sc_overvoltage(v):
             health = "degraded"
         else:
             health = "ok"
