@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from common.messages import CollapseAlarm
+from common.messages import SOURCES, CollapseAlarm, PowerSample, SourceReading
 from services.power_manager.manager import PowerManager
 from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.switchover import Command, Note
@@ -73,12 +73,25 @@ class Rig:
         rel = self.msgs.relays(out, force=out.step % 10 == 0)
         if rel is not None:
             new += self.mgr.on_relays(rel, now)
-        new += self.mgr.on_power(self.msgs.power(out), now)
-        new += self.mgr.tick(now)
+        new += self.mgr.on_power(self.power(out), now)
+        if out.step % 2 == 0:  # the service's 20 ms timer
+            new += self.mgr.tick(now)
         for a in new:
             if isinstance(a, Command):
                 self.pending = a
         self.actions += new
+
+    def power(self, out) -> PowerSample:
+        """The sim's PowerSample for this step; built unvalidated for speed, checked against the sim's
+        own (validated) MessageFactory every 1000 steps so the two cannot drift apart."""
+        v, i = out.sensed_v, out.sensed_i
+        msg = PowerSample.model_construct(
+            stamp=self.msgs.stamp(out), seq=0, bus_v=out.sensed_bus_v, load_a=i[0] + i[1] + i[2] + i[3],
+            motor_left_a=out.sensed_motor_a[0], motor_right_a=out.sensed_motor_a[1],
+            **{name: SourceReading.model_construct(voltage=v[j], current=i[j]) for j, name in enumerate(SOURCES)})
+        if out.step % 1000 == 0:
+            assert msg.model_dump() == self.msgs.power(out).model_dump()
+        return msg
 
     def run(self, seconds: float, each=None) -> None:
         for _ in range(int(round(seconds / self.plant.dt))):

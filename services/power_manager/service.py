@@ -130,7 +130,7 @@ def main(ctx: ServiceContext) -> None:
             relay_pub.put(RelayCommand(stamp=0, seq=0, **mgr.seq.commanded.as_dict(), reason="periodic re-send"))
 
     ctx.every(cfg.state_period_s, publish_state)
-    ctx.every(cfg.relay_resend_s, resend_relays)
+    ctx.every(cfg.relay_resend_s, resend_relays, sim_time=False)  # wall: reaches a restarted sim too
     ctx.every(0.02, lambda: emit(mgr.tick(ctx.clock.now_ns())))
     ctx.every(0.1, maybe_save, sim_time=False)
     ctx.every(1.0, check_health, sim_time=False)
