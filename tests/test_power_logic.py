@@ -379,9 +379,11 @@ def test_supercap_energy_in_out_and_fuel_cell_hydrogen():
         t += 10
         mgr.on_power(sample(t, b1=(23.0, 1.0), sc=(23.0, 3.0), fc=(25.0, 5.0), bus_v=23.0, load_a=9.0))
     sc = mgr.source_state(SC)
-    # eq. 82 rectangles carry each sample's value to the next: 100 intervals at −2 A, 99 at +3 A
-    assert sc.energy_in_wh == pytest.approx(24.0 * 2.0 * 1.00 / 3600, rel=1e-6)
-    assert sc.energy_wh == pytest.approx(23.0 * 3.0 * 0.99 / 3600, rel=1e-6)
+    # eq. 82 rectangles carry each sample's value to the next: 100 intervals at −2 A, 99 at +3 A (net exact);
+    # in/out are split per 0.5 s window (50 intervals): the window holding both signs counts its net once
+    assert sc.energy_wh - sc.energy_in_wh == pytest.approx((23.0 * 3.0 * 0.99 - 24.0 * 2.0 * 1.00) / 3600, rel=1e-9)
+    assert sc.energy_in_wh == pytest.approx(24.0 * 2.0 * 0.99 / 3600, rel=1e-6)
+    assert sc.energy_wh == pytest.approx((23.0 * 3.0 * 0.99 - 24.0 * 2.0 * 0.01) / 3600, rel=1e-6)
     assert sc.charge_ah == pytest.approx((-2.0 * 1.00 + 3.0 * 0.99) / 3600, rel=1e-6)
     assert mgr.hydrogen_g == pytest.approx(coulomb.hydrogen_grams(5.0, 1.99, 35), rel=1e-6)
     st = mgr.state(t * MS)

@@ -85,8 +85,10 @@ class Rig:
         """The sim's PowerSample for this step; built unvalidated for speed, checked against the sim's
         own (validated) MessageFactory every 1000 steps so the two cannot drift apart."""
         v, i = out.sensed_v, out.sensed_i
+        load = getattr(out, "sensed_load_a", None)  # newer plants sense the load; older ones sum the sources
         msg = PowerSample.model_construct(
-            stamp=self.msgs.stamp(out), seq=0, bus_v=out.sensed_bus_v, load_a=i[0] + i[1] + i[2] + i[3],
+            stamp=self.msgs.stamp(out), seq=0, bus_v=out.sensed_bus_v,
+            load_a=i[0] + i[1] + i[2] + i[3] if load is None else load,
             motor_left_a=out.sensed_motor_a[0], motor_right_a=out.sensed_motor_a[1],
             **{name: SourceReading.model_construct(voltage=v[j], current=i[j]) for j, name in enumerate(SOURCES)})
         if out.step % 1000 == 0:

@@ -33,24 +33,51 @@ def hydrogen_grams(current_a: float, dt_s: float, cells: int) -> float:
     return cells * max(current_a, 0.0) * dt_s * H2_G_PER_MOL / (2.0 * FARADAY_C_PER_MOL)
 
 
+SPLIT_WINDOW_S = 0.5
+
+
 @dataclass
 class Account:
-    """Charge and energy through one source since its last reset (currents positive = delivering)."""
+    """Charge and energy through one source since its last reset (currents positive = delivering).
+
+    Energy out and in are split on the net energy of short windows (``SPLIT_WINDOW_S``, 50 samples at
+    100 Hz) rather than per sample: the per-sample split would rectify the current sensor's noise
+    around zero (σ ≈ 0.05 A, one ADC LSB) into spurious energy both ways. Regeneration and recharge
+    phases last seconds (braking), so the window keeps them. The net is exact either way.
+    """
 
     charge_ah: float = 0.0  # net charge delivered (signed integral of i dt)
-    energy_out_wh: float = 0.0  # energy delivered to the bus
+    energy_out_wh: float = 0.0  # energy delivered to the bus (closed windows)
     energy_in_wh: float = 0.0  # energy absorbed from the bus (supercapacitor recharge / regen)
+    _win_wh: float = 0.0
+    _win_s: float = 0.0
 
     def add(self, voltage: float, current: float, dt_s: float) -> None:
         self.charge_ah += current * dt_s / SECONDS_PER_HOUR
-        p_wh = voltage * current * dt_s / SECONDS_PER_HOUR
-        if p_wh >= 0:
-            self.energy_out_wh += p_wh
+        self._win_wh += voltage * current * dt_s / SECONDS_PER_HOUR
+        self._win_s += dt_s
+        if self._win_s >= SPLIT_WINDOW_S - 1e-9:  # 50 × 0.01 s may sum to 0.4999…
+            self._close_window()
+
+    def _close_window(self) -> None:
+        if self._win_wh >= 0:
+            self.energy_out_wh += self._win_wh
         else:
-            self.energy_in_wh -= p_wh
+            self.energy_in_wh -= self._win_wh
+        self._win_wh = self._win_s = 0.0
+
+    @property
+    def out_wh(self) -> float:
+        """Energy delivered, including the open window."""
+        return self.energy_out_wh + max(self._win_wh, 0.0)
+
+    @property
+    def in_wh(self) -> float:
+        """Energy absorbed, including the open window."""
+        return self.energy_in_wh + max(-self._win_wh, 0.0)
 
     def reset(self) -> None:
-        self.charge_ah = self.energy_out_wh = self.energy_in_wh = 0.0
+        self.charge_ah = self.energy_out_wh = self.energy_in_wh = self._win_wh = self._win_s = 0.0
 
 
 @dataclass

@@ -112,17 +112,16 @@ class PowerManager:
                 continue
             packs[name] = PackRecord(soc=p.counter.soc, soc_source=p.soc_source, collapsed=p.collapsed,
                                      capacity_ah=self.cfg.capacity_ah, charge_ah=_cap(p.account.charge_ah),
-                                     energy_out_wh=p.account.energy_out_wh, energy_in_wh=p.account.energy_in_wh)
+                                     energy_out_wh=p.account.out_wh, energy_in_wh=p.account.in_wh)
         if not packs:
             return None
         return StoredState(
             saved_wall_ns=wall_ns, saved_clock_ns=max(clock_ns, 0), active_pack=self.active_pack,
             configuration=self.configuration, packs=packs,
-            supercap=AccountRecord(charge_ah=_cap(self.supercap.charge_ah), energy_out_wh=self.supercap.energy_out_wh,
-                                   energy_in_wh=self.supercap.energy_in_wh),
-            fuel_cell=FuelCellRecord(charge_ah=_cap(self.fuel_cell.charge_ah),
-                                     energy_out_wh=self.fuel_cell.energy_out_wh,
-                                     energy_in_wh=self.fuel_cell.energy_in_wh, hydrogen_g=self.hydrogen_g))
+            supercap=AccountRecord(charge_ah=_cap(self.supercap.charge_ah), energy_out_wh=self.supercap.out_wh,
+                                   energy_in_wh=self.supercap.in_wh),
+            fuel_cell=FuelCellRecord(charge_ah=_cap(self.fuel_cell.charge_ah), energy_out_wh=self.fuel_cell.out_wh,
+                                     energy_in_wh=self.fuel_cell.in_wh, hydrogen_g=self.hydrogen_g))
 
     def socs(self) -> dict[str, float | None]:
         return {n: p.soc for n, p in self.packs.items()}
@@ -434,8 +433,8 @@ class PowerManager:
         else:
             health = "ok"
         return SourceState(present=present, connected=connected, voltage=v, current=i, soc=soc,
-                           charge_ah=_cap(acc.charge_ah), energy_wh=min(acc.energy_out_wh, 1e6),
-                           energy_in_wh=min(acc.energy_in_wh, 1e6), health=health)
+                           charge_ah=_cap(acc.charge_ah), energy_wh=min(acc.out_wh, 1e6),
+                           energy_in_wh=min(acc.in_wh, 1e6), health=health)
 
     def state(self, stamp_ns: int) -> PowerState:
         return PowerState(stamp=stamp_ns, seq=0, configuration=self.configuration, active_pack=self.active_pack,
