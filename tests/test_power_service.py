@@ -12,8 +12,6 @@ import signal
 import threading
 import time
 
-import pytest
-
 from common import bus, keys
 from common import messages as m
 from tests.conftest import spawn, stop, wait_until
@@ -214,8 +212,7 @@ def test_switchover_rollback_corrupt_state_and_cli(session, rendezvous, tmp_path
     assert saved["packs"]["battery1"]["soc"] == 1.0
 
 
-@pytest.mark.parametrize("bad_dir", ["file"])
-def test_unwritable_state_dir_is_a_one_line_error(tmp_path, rendezvous, bad_dir):
+def test_unwritable_state_dir_is_a_one_line_error(tmp_path, rendezvous):
     blocker = tmp_path / "f"
     blocker.write_text("x")
     proc = service(rendezvous, blocker / "sub")
