@@ -221,3 +221,59 @@ def test_unwritable_state_dir_is_a_one_line_error(tmp_path, rendezvous):
     line = [ln for ln in out.splitlines() if "error" in ln]
     assert line and "state directory" in line[-1] and str(blocker / "sub") in line[-1], out
     assert os.path.isfile(blocker)
+
+
+def test_timeouts_and_state_follow_the_simulator_clock(session, rendezvous, tmp_path):
+    """With [bus] clock = "sim": a frozen sim/clock freezes the 200 ms relay timeout; stepping it fires it."""
+    b = bus.Bus(session, ROBOT)
+    clock_pub = b.publisher(keys.SIM_CLOCK)
+    relay_pub = b.publisher(keys.RELAYS)
+    power_pub = b.publisher(keys.POWER)
+    alarm_pub = b.publisher(keys.COLLAPSE, pack="battery1")
+    events: list[m.Event] = []
+    states: list[m.PowerState] = []
+    cmds: list[m.RelayCommand] = []
+    b.subscribe(keys.POWER_EVENTS, lambda msg, _k: events.append(msg))
+    b.subscribe(keys.POWER_STATE, lambda msg, _k: states.append(msg))
+    b.subscribe(keys.RELAY_CMD, lambda msg, _k: cmds.append(msg))
+    proc = spawn(["-m", "common.cli", "run", "power_manager", "--rendezvous", rendezvous, "--robot", ROBOT,
+                  "--clock", "sim", "--state-dir", str(tmp_path), "--set", "power_manager.debounce_count=1",
+                  "--set", "power_manager.initial_soc=0.5"])
+    ms = 1_000_000
+    step = [0]
+
+    def advance(n: int) -> None:
+        """n lockstep steps of 10 ms: clock, power, relays (S1 only: S2 is stuck open)."""
+        for _ in range(n):
+            step[0] += 1
+            t = step[0] * 10 * ms
+            clock_pub.put(m.Clock(stamp=t, seq=0, step=step[0], dt_s=0.01, lockstep=True))
+            r = {s: m.SourceReading(voltage=24.0 if s != "battery1" else 22.0, current=0.0) for s in SOURCES}
+            r["battery1"] = m.SourceReading(voltage=22.0, current=2.0)
+            power_pub.put(m.PowerSample(stamp=t, seq=0, bus_v=21.9, load_a=2.0, **r))
+            relay_pub.put(m.RelayState(stamp=t, seq=0, battery1=True, battery2=False, supercap=False,
+                                       fuel_cell=False))
+            time.sleep(0.002)
+
+    try:
+        up(session, proc)
+        time.sleep(0.3)
+        advance(250)  # 2.5 s of sim time (past the 2 s minimum dwell after the startup transition)
+        assert wait_until(lambda: len(states) >= 5, 5), len(states)
+        stamps = [s.stamp for s in states]
+        assert all(0 < st <= step[0] * 10 * ms for st in stamps), stamps  # stamped with sim time, not wall
+        gaps = [b_ - a_ for a_, b_ in zip(stamps, stamps[1:], strict=False)]
+        # 10 Hz on the sim clock: never faster; slower only when the loaded loop skips a beat
+        assert min(gaps) >= 80 * ms and sorted(gaps)[len(gaps) // 2] == 100 * ms, gaps
+        alarm_pub.put(m.CollapseAlarm(stamp=step[0] * 10 * ms, seq=0, pack="battery1", window=1, feature=2.0,
+                                      output1=0.9, output2=0.1, gamma=0.3, alarm=True, vt_alarm=False,
+                                      ct_alarm=False, soc_cc=0.08, voltage=22.0))
+        assert wait_until(lambda: any(c.battery2 for c in cmds), 5)  # make: S2 commanded closed
+        time.sleep(1.0)  # one wall second with the sim clock frozen: no timeout
+        assert not any(e.kind == "relay_timeout" for e in events), [e.kind for e in events]
+        advance(25)  # 250 ms of sim time
+        assert wait_until(lambda: any(e.kind == "relay_timeout" for e in events), 5), [e.kind for e in events]
+        assert wait_until(lambda: cmds and not cmds[-1].battery2 and cmds[-1].battery1, 3)  # rolled back
+    finally:
+        stop(proc)
+        b.close()
