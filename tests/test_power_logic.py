@@ -410,3 +410,23 @@ def test_restore_continues_counting_and_reset_soc():
         again.reset_soc("battery3", 1.0)
     with pytest.raises(CommandError):
         again.reset_soc(B1, 1.5)
+
+
+def test_restart_after_collapse_keeps_backup_and_finishes_the_switch():
+    st = _state()  # battery1 collapsed, battery2 active, battery+fc
+    st = st.model_copy(update={"active_pack": "battery1", "packs": {
+        "battery1": st.packs["battery1"], "battery2": st.packs["battery2"]}})
+    mgr = PowerManager(PowerManagerConfig(min_dwell_s=0.0), st)
+    assert mgr.configuration == "battery+fc"  # the saved configuration survives the restart
+    assert commands(mgr.start(0)) == [{B1, B2, FC}]  # never drops the backup it was switching to
+    mgr.on_relays(relays(10, {B1, B2, FC}))
+    assert mgr.pending_switch
+    acts = mgr.tick(20 * MS)
+    out = []
+    for k in range(3):
+        out += mgr.on_power(sample(30 + 10 * k, b1=(21.0, 0.0), b2=(24.3, 2.0), fc=(26.0, 3.0), bus_v=24.2))
+    assert commands(acts + out) == [{B2, FC}] and mgr.seq.transition.kind == "switch"
+    mgr.on_relays(relays(70, {B2, FC}))
+    assert mgr.active_pack == B2 and not mgr.pending_switch
+    forced = PowerManager(PowerManagerConfig(configuration="battery", override_saved_configuration=True), _state())
+    assert forced.configuration == "battery" and forced.active_pack == B2

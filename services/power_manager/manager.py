@@ -87,7 +87,8 @@ class PowerManager:
     # --- persistence --------------------------------------------------------------------
     def _restore(self, st: StoredState) -> None:
         self.active_pack = st.active_pack
-        self.configuration = st.configuration
+        if not self.cfg.override_saved_configuration:
+            self.configuration = st.configuration  # the operator's last set-sources survives a restart
         for name, rec in st.packs.items():
             p = self.packs[name]
             p.counter = coulomb.CoulombCounter(self.capacity_c, rec.soc)
@@ -133,8 +134,16 @@ class PowerManager:
     def start(self, now_ns: int) -> list[Action]:
         """Command the configured pattern (make-before-break once the relay feedback is known)."""
         actions: list[Action] = list(self.notes_at_start)
-        actions += self._request(self.target_pattern(), "startup",
-                                 f"startup: configuration {self.configuration} on {self.active_pack}", now_ns)
+        self.notes_at_start = []
+        target = self.target_pattern()
+        reason = f"startup: configuration {self.configuration} on {self.active_pack}"
+        backup = backup_of(self.active_pack)
+        if self.packs[self.active_pack].collapsed and not self.packs[backup].collapsed:
+            # restarted mid-switch (or before it): keep the backup connected too and finish the switch
+            target = target | Pattern.of({backup})
+            reason += f" ({self.active_pack} collapsed before the restart: {backup} kept connected)"
+            self.pending_switch = True
+        actions += self._request(target, "startup", reason, now_ns)
         return actions
 
     # --- inputs -------------------------------------------------------------------------

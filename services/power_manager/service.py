@@ -213,6 +213,7 @@ def apply_arguments(section: PowerManagerConfig, args: argparse.Namespace) -> Po
         update["state_dir"] = args.state_dir
     if args.configuration:
         update["configuration"] = args.configuration
+        update["override_saved_configuration"] = True  # an explicit flag beats the saved configuration
     if args.trigger:
         update["trigger"] = args.trigger
     if args.initial_soc:

@@ -14,6 +14,8 @@ from services.power_manager.switchover import SwitchSettings
 
 class PowerManagerConfig(StrictModel):
     configuration: Configuration = Field(default="battery", description="source configuration at start (§5.2)")
+    override_saved_configuration: bool = Field(
+        default=False, description="use `configuration` even if the state file saved another (set by --sources)")
     active_pack: PackName = Field(default="battery1", description="pack used first when no state is saved")
     state_dir: Path | None = Field(default=None, description="default $STATE_DIRECTORY, else ~/.local/state/hpr")
 
