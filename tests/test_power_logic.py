@@ -378,14 +378,20 @@ def test_supercap_energy_in_out_and_fuel_cell_hydrogen():
         t += 10
         mgr.on_power(sample(t, b1=(23.0, 1.0), sc=(23.0, 3.0), fc=(25.0, 5.0), bus_v=23.0, load_a=9.0))
     sc = mgr.source_state(SC)
-    # eq. 82 rectangles carry each sample's value to the next: 100 intervals at −2 A, 99 at +3 A
-    assert sc.energy_in_wh == pytest.approx(24.0 * 2.0 * 1.00 / 3600, rel=1e-6)
-    assert sc.energy_wh == pytest.approx(23.0 * 3.0 * 0.99 / 3600, rel=1e-6)
+    # eq. 82 rectangles carry each sample's value to the next: 100 intervals at −2 A, 99 at +3 A (net exact);
+    # in/out are split per 0.5 s window (50 intervals): the window holding both signs counts its net once
+    assert sc.energy_wh - sc.energy_in_wh == pytest.approx((23.0 * 3.0 * 0.99 - 24.0 * 2.0 * 1.00) / 3600, rel=1e-9)
+    assert sc.energy_in_wh == pytest.approx(24.0 * 2.0 * 0.99 / 3600, rel=1e-6)
+    assert sc.energy_wh == pytest.approx((23.0 * 3.0 * 0.99 - 24.0 * 2.0 * 0.01) / 3600, rel=1e-6)
     assert sc.charge_ah == pytest.approx((-2.0 * 1.00 + 3.0 * 0.99) / 3600, rel=1e-6)
     assert mgr.hydrogen_g == pytest.approx(coulomb.hydrogen_grams(5.0, 1.99, 35), rel=1e-6)
     st = mgr.state(t * MS)
-    assert st.supercap.soc == pytest.approx((23.0 / 24.0) ** 2)
+    assert st.supercap.soc == pytest.approx((23.0 / 24.0) ** 2) and st.supercap.health == "ok"
     assert st.hydrogen_used_g == pytest.approx(mgr.hydrogen_g)
+    # the fuel cell's open circuit (32 V, Table 5) lifts the bus past the supercap's 24 V rating (Table 6)
+    acts = mgr.on_power(sample(t + 10, b1=(24.0, 0.0), sc=(30.5, -0.3), fc=(30.5, 1.0), bus_v=30.5))
+    assert "supercap_overvoltage" in kinds(acts) and mgr.source_state(SC).health == "degraded"
+    assert mgr.on_power(sample(t + 20, b1=(24.0, 0.0), sc=(30.4, -0.3), fc=(30.4, 1.0), bus_v=30.4)) == []
 
 
 def test_restore_continues_counting_and_reset_soc():
@@ -403,3 +409,23 @@ def test_restore_continues_counting_and_reset_soc():
         again.reset_soc("battery3", 1.0)
     with pytest.raises(CommandError):
         again.reset_soc(B1, 1.5)
+
+
+def test_restart_after_collapse_keeps_backup_and_finishes_the_switch():
+    st = _state()  # battery1 collapsed, battery2 active, battery+fc
+    st = st.model_copy(update={"active_pack": "battery1", "packs": {
+        "battery1": st.packs["battery1"], "battery2": st.packs["battery2"]}})
+    mgr = PowerManager(PowerManagerConfig(min_dwell_s=0.0), st)
+    assert mgr.configuration == "battery+fc"  # the saved configuration survives the restart
+    assert commands(mgr.start(0)) == [{B1, B2, FC}]  # never drops the backup it was switching to
+    mgr.on_relays(relays(10, {B1, B2, FC}))
+    assert mgr.pending_switch
+    acts = mgr.tick(20 * MS)
+    out = []
+    for k in range(3):
+        out += mgr.on_power(sample(30 + 10 * k, b1=(21.0, 0.0), b2=(24.3, 2.0), fc=(26.0, 3.0), bus_v=24.2))
+    assert commands(acts + out) == [{B2, FC}] and mgr.seq.transition.kind == "switch"
+    mgr.on_relays(relays(70, {B2, FC}))
+    assert mgr.active_pack == B2 and not mgr.pending_switch
+    forced = PowerManager(PowerManagerConfig(configuration="battery", override_saved_configuration=True), _state())
+    assert forced.configuration == "battery" and forced.active_pack == B2
