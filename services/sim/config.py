@@ -26,6 +26,8 @@ class SimConfig(StrictModel):
     faults: list[str] = Field(default_factory=list, description="fault specs, see services/sim/faults.py")
     devices: Literal["bus", "emulated"] = Field(
         default="bus", description="bus: publish io/* and gps/*; emulated: drive the serial-device emulators")
+    arduino_link: str = Field(default="/tmp/hpr-arduino", description="emulated Arduino pty symlink")
+    midg_link: str = Field(default="/tmp/hpr-midg", description="emulated MIDG II pty symlink")
     plant: PlantConfig = PlantConfig()
 
     @field_validator("speed")
@@ -106,5 +108,5 @@ def apply_arguments(cfg: SimConfig, args: argparse.Namespace) -> SimConfig:
         from common.config import format_error
 
         if isinstance(exc, ValidationError):
-            raise ConfigError(format_error("hpr run sim", "sim", exc)) from None
+            raise ConfigError(format_error("command line", "sim", exc)) from None
         raise ConfigError(str(exc)) from None

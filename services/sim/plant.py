@@ -44,6 +44,7 @@ from services.sim.power import (
     Supercap,
     SupercapParams,
     solve_bus,
+    solve_bus2,
 )
 from services.sim.sensors import Adc, Encoder, NoiseBank, SensorParams
 
@@ -135,6 +136,7 @@ class PlantOutputs:
     left_rad_s: float
     right_rad_s: float
     sensed_bus_v: float
+    sensed_load_a: float
     sensed_v: tuple[float, float, float, float]  # battery1, battery2, supercap, fuel_cell
     sensed_i: tuple[float, float, float, float]
     sensed_motor_a: tuple[float, float]
@@ -171,7 +173,8 @@ class Plant:
     """The simulated robot. ``step(left_v, right_v)`` advances Δ and returns :class:`PlantOutputs`."""
 
     def __init__(self, config: PlantConfig | None = None, faults: list[Fault] | tuple[Fault, ...] = (),
-                 pack_params: PackParams | None = None) -> None:
+                 pack_params: PackParams | None = None, calibration=None) -> None:
+        """``calibration``: the io_bridge Calibration whose sensor models the ADC uses (default: its defaults)."""
         self.cfg = cfg = config or PlantConfig()
         self.dt = dt = cfg.dt_s
         self.k = 0
@@ -184,9 +187,10 @@ class Plant:
         self.body = DiffDriveBody(cfg.body, cfg.start_x_m, cfg.start_y_m, cfg.start_theta_rad)
         self.supercap = Supercap(cfg.supercap, 0.0, dt)
         self._sc_r = self.supercap.r_eff(dt)
+        self._electronics_a = cfg.electronics_a
         self.fuel_cell = FuelCell(cfg.fuel_cell, dt)
         self.noise = NoiseBank(cfg.seed)
-        self.adc = Adc(cfg.sensors, self.noise)
+        self.adc = Adc(cfg.sensors, self.noise, calibration)
         self.encoders = [Encoder(), Encoder()]
         self.frame = EnuFrame(cfg.origin_lat_deg, cfg.origin_lon_deg, cfg.origin_alt_m)
         self.ledger = EnergyLedger()
@@ -195,6 +199,7 @@ class Plant:
         self.relays = list(self.relay_cmd)
         self.stuck: dict[str, bool] = {}
         self.driver_fault = [False, False]
+        self._static_bits = 0
         self.gps_outage = False
         self.yaw_bias = 0.0
         self.yaw_sigma_extra = 0.0
@@ -210,6 +215,12 @@ class Plant:
         self.v_applied = [0.0, 0.0]
         self._settle(cfg.supercap_v0)
         self._sensor_sigma = (cfg.sensors.gps_sigma_m, cfg.sensors.gps_sigma_alt_m, cfg.sensors.yaw_sigma_rad)
+        sp = cfg.sensors
+        a = math.exp(-self._gps_every * dt / sp.gps_tau_s)
+        self._gm = (a, sp.gps_sigma_m * math.sqrt(1.0 - a * a), sp.gps_sigma_alt_m * math.sqrt(1.0 - a * a))
+        # the error process starts in its stationary distribution
+        self._gps_err = [sp.gps_sigma_m * self.noise.normal(), sp.gps_sigma_m * self.noise.normal(),
+                         sp.gps_sigma_alt_m * self.noise.normal()]
         self.last: PlantOutputs | None = None
 
     def _settle(self, supercap_v0: float | None) -> None:
@@ -269,6 +280,7 @@ class Plant:
                 changed = True
         if changed:
             self._apply_relays()
+            self._static_bits = self._static_fault_bits()
 
     def _start_fault(self, f: Fault) -> None:
         p = f.params
@@ -339,9 +351,18 @@ class Plant:
                 cf.sigma += sign * float(f.params["sigma"])
             else:
                 cf.dropout = on
+            self.adc.update_faults()
 
     @property
     def fault_bits(self) -> int:
+        bits = self._static_bits
+        if not self.fuel_cell.running:
+            bits |= FAULT_BIT_FC_OFF
+        if self.brownout:
+            bits |= FAULT_BIT_BROWNOUT
+        return bits
+
+    def _static_fault_bits(self) -> int:
         bits = 0
         for name in self.stuck:
             bits |= FAULT_BIT_STUCK[name]
@@ -349,10 +370,6 @@ class Plant:
             bits |= FAULT_BIT_DRIVER["left"]
         if self.driver_fault[1]:
             bits |= FAULT_BIT_DRIVER["right"]
-        if not self.fuel_cell.running:
-            bits |= FAULT_BIT_FC_OFF
-        if self.brownout:
-            bits |= FAULT_BIT_BROWNOUT
         return bits
 
     # --------------------------------------------------------------------------------------- step
@@ -388,41 +405,38 @@ class Plant:
         fc = self.fuel_cell
         sc = self.supercap
         e1, e2 = p1.emf(), p2.emf()
-        sol = solve_bus([e1, e2], [p1.internal_resistance(), p2.internal_resistance()],
-                        [relays[0], relays[1]], sc.v_c, self._sc_r, relays[2], fc, relays[3],
-                        self.cfg.electronics_a, p_motor, v_prev)
-        if sol.brownout:
-            # nothing can hold the bus up: bridges and electronics are off this step
-            self.brownout = True
-            v = 0.0
-            i1 = i2 = i_sc = i_fc = clamp = load = 0.0
-            if on:
-                p_motor = 0.0
-        else:
-            self.brownout = False
-            v = sol.v
-            i1, i2 = sol.pack_i
-            i_sc, i_fc, clamp, load = sol.sc_i, sol.fc_i, sol.clamp_i, sol.load_i
+        r1, r2 = p1.internal_resistance(), p2.internal_resistance()
+        v, i1, i2, i_sc, i_fc, clamp, load, _it, brownout = solve_bus2(
+            e1, r1, relays[0], e2, r2, relays[1], sc.v_c, self._sc_r, relays[2], fc, relays[3],
+            self._electronics_a, p_motor, v_prev)
+        self.brownout = brownout
+        if brownout and on:
+            p_motor = 0.0  # nothing can hold the bus up: bridges and electronics are off this step
         self.bus_v = v
         # pack terminal voltages (source side of the diodes): what the pack voltage sensors read
-        v1 = e1 - i1 * p1.internal_resistance()
-        v2 = e2 - i2 * p2.internal_resistance()
+        v1 = e1 - i1 * r1
+        v2 = e2 - i2 * r2
         sc_v = sc.v_c - i_sc * self._sc_r
         # 5. sources advance
-        p1.step(i1, dt)
-        p2.step(i2, dt)
+        # a pack at rest with relaxed RC branches stays exactly where it is (eq. 1–3 with i = 0, x = 0)
+        if i1 != 0.0 or p1.x2 != 0.0 or p1.x3 != 0.0:
+            p1.step(i1, dt)
+        if i2 != 0.0 or p2.x2 != 0.0 or p2.x3 != 0.0:
+            p2.step(i2, dt)
         sc.step(i_sc, dt)
         fc.step(i_fc, v, relays[3], dt)
         fc_v = v if i_fc > 0.0 else (fc.ocv if fc.running else 0.0)
         led = self.ledger
-        led.pack_j[0] += v1 * i1 * dt
-        led.pack_j[1] += v2 * i2 * dt
-        led.pack_ah[0] += i1 * dt / 3600.0
-        led.pack_ah[1] += i2 * dt / 3600.0
+        if i1 != 0.0:
+            led.pack_j[0] += v1 * i1 * dt
+            led.pack_ah[0] += i1 * dt / 3600.0
+        if i2 != 0.0:
+            led.pack_j[1] += v2 * i2 * dt
+            led.pack_ah[1] += i2 * dt / 3600.0
         led.supercap_j += sc_v * i_sc * dt
         led.fuel_cell_j += v * i_fc * dt
         if v > 0.0:
-            led.electronics_j += self.cfg.electronics_a * v * dt
+            led.electronics_j += self._electronics_a * v * dt
             led.motors_j += p_motor * dt
             led.clamp_j += clamp * v * dt
         # 6. body (eq. 52–54) with the step-average wheel speeds
@@ -447,19 +461,20 @@ class Plant:
         powered = v > 0.0
         if powered:
             r = self.adc.read((volts[0], volts[1], volts[2], volts[3], amps[0], amps[1], amps[2], amps[3], v,
-                               abs(ml.mean_current), abs(mr.mean_current)))
+                               load, abs(ml.mean_current), abs(mr.mean_current)))
             sv = (r[0], r[1], r[2], r[3])
             si = (r[4], r[5], r[6], r[7])
             sbus = r[8]
-            sm = (r[9], r[10])
+            sload = r[9]
+            sm = (r[10], r[11])
         else:
             sv = si = (0.0, 0.0, 0.0, 0.0)
-            sbus = 0.0
+            sbus = sload = 0.0
             sm = (0.0, 0.0)
         body = self.body
         sig_yaw = self._sensor_sigma[2] + self.yaw_sigma_extra
-        yaw = body.yaw + self.yaw_bias + (sig_yaw * self.noise.normal() if sig_yaw else 0.0)
-        yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        yaw = math.remainder(body.theta + self.yaw_bias + (sig_yaw * self.noise.normal() if sig_yaw else 0.0),
+                             2.0 * math.pi)  # wrapped to [−π, π]
         gps = self._gps() if self.k % self._gps_every == 0 else None
         return PlantOutputs(
             step=self.k, t_s=self.t,
@@ -471,7 +486,7 @@ class Plant:
             clamp_a=clamp, relays=(self.relays[0], self.relays[1], self.relays[2], self.relays[3]),
             faults=self.fault_bits, brownout=self.brownout,
             left_counts=cl, right_counts=cr, left_rad_s=cl * k_enc, right_rad_s=cr * k_enc,
-            sensed_bus_v=sbus, sensed_v=sv, sensed_i=si, sensed_motor_a=sm,
+            sensed_bus_v=sbus, sensed_load_a=sload, sensed_v=sv, sensed_i=si, sensed_motor_a=sm,
             yaw_rad=yaw, yaw_valid=not self.yaw_dropout and powered, gps=gps,
         )
 
@@ -482,10 +497,18 @@ class Plant:
         if self.gps_outage or self.gps_dropout or self.brownout:
             lat, lon, alt = self.frame.lat0_deg, self.frame.lon0_deg, self.frame.alt0_m
             return GpsOutput(lat, lon, alt, 0.0, 0.0, 0.0, False, 0, 0, 0.0, 0.0, gps_ms)
-        sig = self._sensor_sigma[0] + self.gps_sigma_extra
-        e = self.body.x + self.gps_bias + sig * self.noise.normal()
-        n = self.body.y + self.gps_bias + sig * self.noise.normal()
-        u = self._sensor_sigma[1] * self.noise.normal()
+        # Gauss–Markov error (σ, τ) advanced over the GPS period, plus white noise (sensors.py)
+        a, b, b_alt = self._gm
+        z = self.noise.take(5)
+        err = self._gps_err
+        err[0] = a * err[0] + b * z[0]
+        err[1] = a * err[1] + b * z[1]
+        err[2] = a * err[2] + b_alt * z[4]
+        white = sp.gps_white_m + self.gps_sigma_extra
+        sig = math.hypot(sp.gps_sigma_m, white)
+        e = self.body.x + self.gps_bias + self._gps_err[0] + white * z[2]
+        n = self.body.y + self.gps_bias + self._gps_err[1] + white * z[3]
+        u = self._gps_err[2]
         lat, lon, alt = self.frame.enu_to_lla(e, n, u)
         return GpsOutput(lat, lon, alt, e, n, u, True, 3, sp.gps_satellites, sp.gps_pdop,
                          math.hypot(sig, sig), gps_ms)

@@ -20,7 +20,9 @@ from pathlib import Path
 from common import bus as busmod
 from common import keys
 from common import messages as m
+from common.cli import service_names
 from common.clock import seconds
+from common.runner import ServiceError
 from services.stack.summary import MissionSummary, format_text
 from services.stack.supervisor import ChildSpec, Supervisor
 
@@ -67,6 +69,9 @@ def child_specs(o: UpOptions, run_dir: Path) -> list[ChildSpec]:
         names = ["gps", "io_bridge", *names]
     if o.record:
         names.insert(0, "recorder")
+    missing = [n for n in names if n not in service_names()]
+    if missing:
+        raise ServiceError(f"service(s) not available in this install: {', '.join(missing)}")
     for name in names:
         args = hpr_argv(name) + common_args
         if name != "sim":
