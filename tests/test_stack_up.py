@@ -1,0 +1,112 @@
+"""The whole stack as separate processes over loopback Zenoh (issue 9): `hpr up --sim`."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from common import bus, keys
+from common import messages as m
+from services.recorder.mcapfile import iter_recording
+from tests.conftest import ROOT, plain_client, wait_until
+
+MISSION = ROOT / "tests" / "data" / "mission_short.json"
+
+
+def hpr_up(rendezvous: str, robot: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "common.cli", "up", "--sim", "--mission", str(MISSION),
+                             "--rendezvous", rendezvous, "--robot", robot, "--json", "--wall-timeout", "240",
+                             *extra], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def pids_of(robot: str, service: str) -> list[int]:
+    out = subprocess.run(["pgrep", "-f", f"common.cli run {service} --robot {robot} "], capture_output=True,
+                         text=True).stdout
+    return [int(x) for x in out.split()]
+
+
+def test_short_mission_reaches_goal_and_plain_client_sees_keys(rendezvous, tmp_path):
+    robot = f"u{os.getpid()}"
+    rec = tmp_path / "run.mcap"
+    proc = hpr_up(rendezvous, robot, "--sources", "battery+sc", "--record", str(rec))
+    seen: set[str] = set()
+    client = None
+    try:
+        assert wait_until(lambda: pids_of(robot, "sim"), 30), "sim never started"
+        client = plain_client(rendezvous)
+        lock = threading.Lock()
+
+        def on(sample):
+            with lock:
+                seen.add(str(sample.key_expr))
+        client.declare_subscriber(keys.everything(robot), on)
+        out, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        if client is not None:
+            client.close()
+    assert proc.returncode == 0, err[-3000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    for k in ("distance_m", "cross_track_rms_m", "cross_track_max_m", "energy_wh", "soc", "lifetime_h", "alarms",
+              "switchovers", "min_bus_v", "real_time_factor", "restarts", "goal_reached"):
+        assert k in summary
+    assert summary["goal_reached"] is True
+    assert 13.0 < summary["distance_m"] < 20.0  # the path is 15 m long
+    assert summary["cross_track_max_m"] < 1.0
+    assert summary["energy_wh"]["battery1"] > 0 and summary["soc"]["battery1"] < 1.0
+    assert summary["min_bus_v"] > 18.0
+    expected = {keys.WHEELS.key(robot), keys.POWER.key(robot), keys.RELAYS.key(robot), keys.GPS_FIX.key(robot),
+                keys.GPS_ENU.key(robot), keys.MOTOR_CMD.key(robot), keys.MOTION_STATE.key(robot),
+                keys.POWER_STATE.key(robot), keys.SIM_CLOCK.key(robot), keys.COLLAPSE.key(robot, pack="battery1"),
+                keys.DIAGNOSTICS.key(robot, service="motion")}
+    assert expected <= seen, sorted(expected - seen)
+    topics = {channel.topic for _s, channel, _m in iter_recording(rec)}
+    assert keys.WHEELS.key(robot) in topics and keys.POWER_STATE.key(robot) in topics
+    assert not pids_of(robot, "sim") and not pids_of(robot, "motion"), "children left behind"
+
+
+@pytest.mark.parametrize("victims", [("motion", "power_manager", "collapse_detector", "recorder")])
+def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
+    robot = f"k{os.getpid()}"
+    rec = tmp_path / "run.mcap"
+    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--record", str(rec), "--speed", "1.5")
+    s = bus.open_session(None, rendezvous)
+    socs: list[tuple[int, float]] = []
+    states: list[m.MotionState] = []
+    b = bus.Bus(s, robot)
+    b.subscribe(keys.POWER_STATE, lambda msg, _k: socs.append((msg.stamp, msg.battery1.soc)))
+    b.subscribe(keys.MOTION_STATE, lambda msg, _k: states.append(msg))
+    try:
+        assert wait_until(lambda: any(st.mode == "driving" for st in states), 60), "never started driving"
+        for name in victims:
+            old = pids_of(robot, name)
+            assert old, f"{name} not running"
+            os.kill(old[0], signal.SIGKILL)
+            assert wait_until(lambda n=name, o=old: pids_of(robot, n) and pids_of(robot, n) != o, 20), \
+                f"{name} not restarted"
+            time.sleep(1.5)
+        out, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        b.close()
+        s.close()
+    assert proc.returncode == 0, err[-3000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["goal_reached"] is True
+    for name in victims:
+        assert summary["restarts"].get(name, 0) >= 1, summary["restarts"]
+    # SOC continuity: power/state never jumps by more than 1 % between consecutive messages
+    vals = [v for _t, v in sorted(socs) if v is not None]
+    assert vals and max(abs(a - b2) for a, b2 in zip(vals, vals[1:], strict=False)) < 0.01
+    assert vals[-1] < 1.0
+    assert sum(1 for _ in iter_recording(rec)) > 100  # the recording survived its recorder's kill -9
