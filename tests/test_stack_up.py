@@ -110,3 +110,36 @@ def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     assert vals and max(abs(a - b2) for a, b2 in zip(vals, vals[1:], strict=False)) < 0.01
     assert vals[-1] < 1.0
     assert sum(1 for _ in iter_recording(rec)) > 100  # the recording survived its recorder's kill -9
+
+
+def test_flood_of_garbage_and_stale_messages(rendezvous):
+    """10 000 msg/s of garbage and stale-but-valid messages on the keys motion and power_manager read:
+    the loop keeps answering every step, the flood is counted, nothing crashes."""
+    robot = f"f{os.getpid()}"
+    proc = hpr_up(rendezvous, robot, "--sources", "battery")
+    s = bus.open_session(None, rendezvous)
+    diags: dict[str, m.Diagnostics] = {}
+    b = bus.Bus(s, robot)
+    b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.__setitem__(msg.service, msg))
+    flood = None
+    try:
+        assert wait_until(lambda: "sim" in diags and diags["sim"].counters.get("steps", 0) > 200, 60)
+        flood = subprocess.Popen([sys.executable, "-m", "tests.flood", rendezvous, robot, "10000"], cwd=ROOT,
+                                 stdout=subprocess.PIPE, text=True)
+        out, err = proc.communicate(timeout=240)
+    finally:
+        if flood is not None:
+            flood.kill()
+            flood.wait()
+        if proc.poll() is None:
+            proc.kill()
+        b.close()
+        s.close()
+    assert proc.returncode == 0, err[-3000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["goal_reached"] is True and summary["restarts"] == {}
+    motion, pm, sim = diags["motion"].counters, diags["power_manager"].counters, diags["sim"].counters
+    assert motion["rejected"] > 1000 and motion.get("wheels_stale_rejected", 0) > 100, motion
+    assert pm["rejected"] > 1000, pm
+    assert sim["misses"] <= 0.01 * sim["steps"], sim  # motor commands kept answering every 10 ms step
+    assert summary["cross_track_max_m"] < 1.0  # the stale GPS fix 500 m away never reached the controller

@@ -48,7 +48,7 @@ def main(ctx: ServiceContext) -> None:
     state_pub = ctx.publisher(keys.MOTION_STATE)
     mission_pub = ctx.publisher(keys.MISSION)
     st = {"gps_ns": None, "wheel_ns": None, "power_state_ns": None, "bus_v": cfg.nominal_bus_v,
-          "state_ns": None, "mode": "idle", "reason": "waiting for io/wheels and gps/enu", "last_wheels": None}
+          "state_ns": None, "gps_stamp": None, "mode": "idle", "reason": "waiting for io/wheels and gps/enu", "last_wheels": None}
     wheel_timeout = int(cfg.wheel_timeout_s * NS)
     gps_timeout = int(cfg.gps_timeout_s * NS)
 
@@ -72,6 +72,10 @@ def main(ctx: ServiceContext) -> None:
         return f"no gps/enu for {age / 1e9:.2f} s" if age > gps_timeout else ""
 
     def on_wheels(msg: WheelSpeeds, _key: str) -> None:
+        last = st["last_wheels"]
+        if last is not None and msg.stamp <= last.stamp:
+            ctx.counters["wheels_stale_rejected"] += 1  # replayed/foreign sample older than the last one
+            return
         now = ctx.clock.now_ns()
         st["wheel_ns"] = now
         ctx.counters["wheels"] += 1
@@ -120,6 +124,10 @@ def main(ctx: ServiceContext) -> None:
         if not msg.valid:
             ctx.counters["gps_invalid"] += 1
             return
+        if st["gps_stamp"] is not None and msg.stamp <= st["gps_stamp"]:
+            ctx.counters["gps_stale_rejected"] += 1
+            return
+        st["gps_stamp"] = msg.stamp
         st["gps_ns"] = ctx.clock.now_ns()
         ctrl.on_position(msg.e_m, msg.n_m)
 
