@@ -4,7 +4,7 @@ The echo side is a real runner service (typed subscription → service loop → 
 the raw comparison echoes the same bytes with plain zenoh-python on both ends. Prints one JSON
 object as the last line: p50_us, p99_us, raw_p50_us, raw_p99_us, overhead_p50.
 
-    python benchmarks/bus_latency.py [--n 2000]
+    python benchmarks/bus_latency.py [--n 2000] [--inline]
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def echo_main(ctx: ServiceContext) -> None:
         cmd.put(MotorCommand(stamp=msg.stamp, seq=0, left_v=msg.left_rad_s * 0.5, right_v=msg.right_rad_s * 0.5,
                              answers_seq=msg.seq, answers_step=msg.step))
 
-    ctx.subscribe(keys.WHEELS, on_wheels)
+    ctx.subscribe(keys.WHEELS, on_wheels, inline=os.environ.get("HPR_BENCH_INLINE") == "1")
     pong = ctx.session.declare_publisher(RAW_PONG)
     ctx.session.declare_subscriber(RAW_PING, lambda s: pong.put(s.payload))
 
@@ -74,19 +74,23 @@ def measure(n: int, rendezvous: str) -> dict:
         for i in range(n + 100):
             msg = WheelSpeeds(stamp=i + 1, seq=0, left_rad_s=6.5, right_rad_s=6.4, left_counts=42, right_counts=41,
                               dt_s=0.01, step=i)
-            got.clear()
-            t0 = time.perf_counter_ns()
-            pub.put(msg)
-            if not got.wait(1.0):
-                raise SystemExit(f"no answer to ping {i}")
-            t1 = time.perf_counter_ns()
-            payload = bus.encode(msg)
-            raw_got.clear()
-            t2 = time.perf_counter_ns()
-            raw_pub.put(payload)
-            if not raw_got.wait(1.0):
-                raise SystemExit(f"no raw answer to ping {i}")
-            t3 = time.perf_counter_ns()
+            # alternate which goes first so neither pays the other's cache/thread wake-up costs
+            for which in ((0, 1) if i % 2 else (1, 0)):
+                if which == 0:
+                    got.clear()
+                    t0 = time.perf_counter_ns()
+                    pub.put(msg)
+                    if not got.wait(1.0):
+                        raise SystemExit(f"no answer to ping {i}")
+                    t1 = time.perf_counter_ns()
+                else:
+                    payload = bus.encode(msg)
+                    raw_got.clear()
+                    t2 = time.perf_counter_ns()
+                    raw_pub.put(payload)
+                    if not raw_got.wait(1.0):
+                        raise SystemExit(f"no raw answer to ping {i}")
+                    t3 = time.perf_counter_ns()
             if i >= 100:  # warm-up discarded
                 typed.append((t1 - t0) / 1000)
                 raw.append((t3 - t2) / 1000)
@@ -105,7 +109,10 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--n", type=int, default=2000)
     p.add_argument("--echo", metavar="RENDEZVOUS")
+    p.add_argument("--inline", action="store_true", help="echo in Zenoh's callback thread (no service-loop hop)")
     a = p.parse_args()
+    if a.inline:
+        os.environ["HPR_BENCH_INLINE"] = "1"
     if a.echo:
         sys.exit(echo(a.echo))
     with socket.socket() as s:

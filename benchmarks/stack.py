@@ -1,0 +1,128 @@
+"""Whole-stack benchmark (issue 9): lockstep real-time factor, CPU per service at 1x, and the
+sensor-to-command latency through the stack.
+
+1. `hpr up --sim --speed max` on the default mission: real-time factor from the summary.
+2. `hpr up --sim --speed 1.0` for a window: CPU of every service from /proc (utime + stime), and the
+   latency from each io/wheels sample to the motion/cmd answering it, both seen by this process.
+
+Prints one JSON object as the last line: real_time_factor, cpu_percent_total, cpu_percent (per
+service), latency_p50_us, latency_p99_us.
+
+    python benchmarks/stack.py [--window 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from common import bus, keys  # noqa: E402
+
+SERVICES = ("sim", "motion", "power_manager", "collapse_detector")
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def free_rendezvous() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def up(rendezvous: str, robot: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "common.cli", "up", "--sim", "--rendezvous", rendezvous,
+                             "--robot", robot, "--json", "--quiet", *extra], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def pid_of(robot: str, service: str) -> int | None:
+    out = subprocess.run(["pgrep", "-f", f"common.cli run {service} --robot {robot} "], capture_output=True,
+                         text=True).stdout.split()
+    return int(out[0]) if out else None
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def lockstep_rtf() -> dict:
+    proc = up(free_rendezvous(), f"bl{os.getpid()}", "--speed", "max", "--sources", "battery+sc+fc")
+    out, err = proc.communicate(timeout=600)
+    if proc.returncode != 0:
+        raise SystemExit(f"hpr up failed: {err[-2000:]}")
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def realtime_cpu_and_latency(window_s: float) -> dict:
+    rendezvous = free_rendezvous()
+    robot = f"br{os.getpid()}"
+    proc = up(rendezvous, robot, "--speed", "1.0", "--duration", str(window_s + 30))
+    s = bus.open_session(None, rendezvous)
+    b = bus.Bus(s, robot)
+    sent: dict[int, int] = {}
+    lat: list[float] = []
+    lock = threading.Lock()
+
+    def on_wheels(msg, _k):
+        with lock:
+            sent[msg.seq] = time.perf_counter_ns()
+
+    def on_cmd(msg, _k):
+        t = time.perf_counter_ns()
+        with lock:
+            t0 = sent.pop(msg.answers_seq, None)
+            if t0 is not None and measuring.is_set():
+                lat.append((t - t0) / 1000)
+
+    measuring = threading.Event()
+    b.subscribe(keys.WHEELS, on_wheels)
+    b.subscribe(keys.MOTOR_CMD, on_cmd)
+    try:
+        deadline = time.monotonic() + 60
+        pids = {}
+        while time.monotonic() < deadline and len(pids) < len(SERVICES):
+            pids = {n: p for n in SERVICES if (p := pid_of(robot, n))}
+            time.sleep(0.2)
+        time.sleep(8.0)  # past start-up (imports, model load, lockstep wait)
+        c0 = {n: cpu_seconds(p) for n, p in pids.items()}
+        w0 = time.monotonic()
+        measuring.set()
+        time.sleep(window_s)
+        measuring.clear()
+        wall = time.monotonic() - w0
+        cpu = {n: round(100 * (cpu_seconds(p) - c0[n]) / wall, 2) for n, p in pids.items()}
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=60)
+        b.close()
+        s.close()
+    lat.sort()
+    return {"cpu_percent": cpu, "cpu_percent_total": round(sum(cpu.values()), 2),
+            "latency_p50_us": round(statistics.median(lat), 1) if lat else None,
+            "latency_p99_us": round(lat[int(0.99 * (len(lat) - 1))], 1) if lat else None, "latency_n": len(lat)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--window", type=float, default=20.0, help="seconds of 1x running to measure CPU over")
+    a = p.parse_args()
+    summary = lockstep_rtf()
+    result = {"real_time_factor": summary["real_time_factor"], "mission_time_s": summary["mission_time_s"],
+              "goal_reached": summary["goal_reached"]}
+    result.update(realtime_cpu_and_latency(a.window))
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
