@@ -74,6 +74,7 @@ class PowerManager:
         self._no_backup_noted = False
         self.save_now = False  # set after a change that must reach the disk at once
         self.faults = 0
+        self._sc_over = False
         self.notes_at_start: list[Note] = []
         if restored is not None:
             self._restore(restored)
@@ -86,7 +87,8 @@ class PowerManager:
     # --- persistence --------------------------------------------------------------------
     def _restore(self, st: StoredState) -> None:
         self.active_pack = st.active_pack
-        self.configuration = st.configuration
+        if not self.cfg.override_saved_configuration:
+            self.configuration = st.configuration  # the operator's last set-sources survives a restart
         for name, rec in st.packs.items():
             p = self.packs[name]
             p.counter = coulomb.CoulombCounter(self.capacity_c, rec.soc)
@@ -111,17 +113,16 @@ class PowerManager:
                 continue
             packs[name] = PackRecord(soc=p.counter.soc, soc_source=p.soc_source, collapsed=p.collapsed,
                                      capacity_ah=self.cfg.capacity_ah, charge_ah=_cap(p.account.charge_ah),
-                                     energy_out_wh=p.account.energy_out_wh, energy_in_wh=p.account.energy_in_wh)
+                                     energy_out_wh=p.account.out_wh, energy_in_wh=p.account.in_wh)
         if not packs:
             return None
         return StoredState(
             saved_wall_ns=wall_ns, saved_clock_ns=max(clock_ns, 0), active_pack=self.active_pack,
             configuration=self.configuration, packs=packs,
-            supercap=AccountRecord(charge_ah=_cap(self.supercap.charge_ah), energy_out_wh=self.supercap.energy_out_wh,
-                                   energy_in_wh=self.supercap.energy_in_wh),
-            fuel_cell=FuelCellRecord(charge_ah=_cap(self.fuel_cell.charge_ah),
-                                     energy_out_wh=self.fuel_cell.energy_out_wh,
-                                     energy_in_wh=self.fuel_cell.energy_in_wh, hydrogen_g=self.hydrogen_g))
+            supercap=AccountRecord(charge_ah=_cap(self.supercap.charge_ah), energy_out_wh=self.supercap.out_wh,
+                                   energy_in_wh=self.supercap.in_wh),
+            fuel_cell=FuelCellRecord(charge_ah=_cap(self.fuel_cell.charge_ah), energy_out_wh=self.fuel_cell.out_wh,
+                                     energy_in_wh=self.fuel_cell.in_wh, hydrogen_g=self.hydrogen_g))
 
     def socs(self) -> dict[str, float | None]:
         return {n: p.soc for n, p in self.packs.items()}
@@ -133,8 +134,16 @@ class PowerManager:
     def start(self, now_ns: int) -> list[Action]:
         """Command the configured pattern (make-before-break once the relay feedback is known)."""
         actions: list[Action] = list(self.notes_at_start)
-        actions += self._request(self.target_pattern(), "startup",
-                                 f"startup: configuration {self.configuration} on {self.active_pack}", now_ns)
+        self.notes_at_start = []
+        target = self.target_pattern()
+        reason = f"startup: configuration {self.configuration} on {self.active_pack}"
+        backup = backup_of(self.active_pack)
+        if self.packs[self.active_pack].collapsed and not self.packs[backup].collapsed:
+            # restarted mid-switch (or before it): keep the backup connected too and finish the switch
+            target = target | Pattern.of({backup})
+            reason += f" ({self.active_pack} collapsed before the restart: {backup} kept connected)"
+            self.pending_switch = True
+        actions += self._request(target, "startup", reason, now_ns)
         return actions
 
     # --- inputs -------------------------------------------------------------------------
@@ -177,8 +186,25 @@ class PowerManager:
         active = self.packs[self.active_pack].soc
         if active is not None and not self.seq.busy:
             self.lifetime.add(s.stamp / NS, active)
-        actions = self.seq.on_power(s, now_ns)
+        actions: list[Action] = self._supercap_check(s)
+        actions += self.seq.on_power(s, now_ns)
         return self._handle(actions, now_ns)
+
+    def sc_overvoltage(self, v: float) -> bool:
+        """Above the 24 V rating (Table 6) by 5 %: e.g. the fuel cell's 32 V open circuit (Table 5) on the bus."""
+        return v > 1.05 * self.cfg.sc_rated_v
+
+    def _supercap_check(self, s: PowerSample) -> list[Action]:
+        connected = self.seq.reported is not None and "supercap" in self.seq.reported.closed
+        over = connected and self.sc_overvoltage(s.supercap.voltage)
+        if over == self._sc_over:
+            return []
+        self._sc_over = over
+        if over:
+            return [Note("supercap_overvoltage", "warning",
+                         f"supercap at {s.supercap.voltage:.2f} V, above its {self.cfg.sc_rated_v:g} V rating "
+                         f"(bus {s.bus_v:.2f} V)", {"voltage": s.supercap.voltage})]
+        return [Note("supercap_overvoltage", "info", f"supercap back to {s.supercap.voltage:.2f} V")]
 
     def _integrate(self, s: PowerSample, dt: float) -> None:
         """Eq. 82 with i_k of the previous accepted sample over the real Δ to this one."""
@@ -411,11 +437,13 @@ class PowerManager:
             health = "degraded"
         elif name == "fuel_cell" and connected and v < self.cfg.fc_min_v:
             health = "degraded"
+        elif name == "supercap" and connected and self.sc_overvoltage(v):
+            health = "degraded"
         else:
             health = "ok"
         return SourceState(present=present, connected=connected, voltage=v, current=i, soc=soc,
-                           charge_ah=_cap(acc.charge_ah), energy_wh=min(acc.energy_out_wh, 1e6),
-                           energy_in_wh=min(acc.energy_in_wh, 1e6), health=health)
+                           charge_ah=_cap(acc.charge_ah), energy_wh=min(acc.out_wh, 1e6),
+                           energy_in_wh=min(acc.in_wh, 1e6), health=health)
 
     def state(self, stamp_ns: int) -> PowerState:
         return PowerState(stamp=stamp_ns, seq=0, configuration=self.configuration, active_pack=self.active_pack,

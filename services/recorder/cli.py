@@ -29,7 +29,8 @@ def register(registry) -> None:
     rp.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
     rp.add_argument("--loops", type=int, default=0, metavar="N", help="with --loop: stop after N passes")
     rp.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
-    rp.add_argument("--keys", nargs="+", default=[], metavar="EXPR", help="replay only these key expressions")
+    rp.add_argument("--keys", nargs="+", default=[], metavar="EXPR",
+                    help="replay only these key expressions (as recorded, before --remap-robot)")
     rp.add_argument("--remap-robot", metavar="ID", help="publish under hpr/<ID>/… instead of the recorded robot")
     rp.add_argument("--clock", action="store_true", help="drive sim/clock from the recording's time")
     rp.add_argument("--wait", type=float, default=1.0, metavar="S",
@@ -83,6 +84,8 @@ def _recover(args: argparse.Namespace) -> int:
         f"{src.stem}-recovered{src.suffix or '.mcap'}")
     try:
         count, rec = recover(src, dst)
+    except ValueError as exc:
+        return fail("hpr record recover", exc)
     except OSError as exc:
         return fail("hpr record recover", OSError(f"{dst}: {exc.strerror or exc}"))
     state = "was complete" if rec.complete else f"was cut short: {rec.error}"
@@ -115,7 +118,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     publish, close = publish_on_zenoh(session)
     try:
         time.sleep(max(0.0, args.wait))
-        stats = replay(args.file, opts, publish, should_stop=stop.is_set)
+        stats = replay(args.file, opts, publish, should_stop=stop.is_set, sleep=stop.wait)
     except KeyboardInterrupt:
         return 130
     except ValueError as exc:

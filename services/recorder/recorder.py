@@ -28,6 +28,7 @@ _STOP = object()
 class Counts:
     received: int
     written: int
+    flushed: int
     dropped: int
     excluded: int
     deletes: int
@@ -58,11 +59,22 @@ class KeyFilter:
         return hit
 
 
+def minimal_exprs(exprs: list[str]) -> list[str]:
+    """``exprs`` without those another one already includes (``hpr/r1/**`` inside ``hpr/**``)."""
+    kes = [zenoh.KeyExpr(e) for e in dict.fromkeys(exprs)]
+    out = []
+    for i, ke in enumerate(kes):
+        if not any(j != i and other.includes(ke) and not (ke.includes(other) and j > i)
+                   for j, other in enumerate(kes)):
+            out.append(str(ke))
+    return out
+
+
 class Recorder:
     """Owns the queue and the writer thread; feed it with :meth:`on_sample` (a Zenoh callback)."""
 
     def __init__(self, writer: BusMcapWriter, *, exclude: list[str] | None = None, flush_period_s: float = 0.5,
-                 max_queue: int = 1_000_000) -> None:
+                 max_queue: int = 200_000) -> None:
         if flush_period_s <= 0 or flush_period_s > 1.0:
             raise ValueError(f"flush_period_s {flush_period_s} must be in (0, 1] s (crash safety: ≤ 1 s lost)")
         self.writer = writer
@@ -89,9 +101,29 @@ class Recorder:
             return
         self._q.put((time.time_ns(), sample))
 
-    def subscribe(self, session: zenoh.Session, key_exprs: list[str]) -> None:
-        for expr in key_exprs:
-            self._subs.append(session.declare_subscriber(expr, self.on_sample))
+    def subscribe(self, session: zenoh.Session, key_exprs: list[str]) -> list[str]:
+        """One raw subscriber per expression; expressions inside another are dropped (no duplicates)."""
+        chosen = minimal_exprs(key_exprs)
+        for i, expr in enumerate(chosen):
+            earlier = [zenoh.KeyExpr(e) for e in chosen[:i] if zenoh.KeyExpr(e).intersects(zenoh.KeyExpr(expr))]
+            callback = self.on_sample if not earlier else self._skip_if_matched(earlier)
+            self._subs.append(session.declare_subscriber(expr, callback))
+        return chosen
+
+    def _skip_if_matched(self, earlier: list[zenoh.KeyExpr]):
+        """Callback for an expression overlapping earlier ones: their subscribers already get those keys."""
+        seen: dict[str, bool] = {}
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            dup = seen.get(key)
+            if dup is None:
+                ke = zenoh.KeyExpr(key)
+                dup = seen[key] = any(e.includes(ke) for e in earlier)
+            if not dup:
+                self.on_sample(sample)
+
+        return on_sample
 
     # --- lifecycle -------------------------------------------------------------------------
     def start(self) -> Recorder:
@@ -123,7 +155,8 @@ class Recorder:
         """Counters (exact once stopped; while running the writer thread may be one sample ahead)."""
         queued = self._q.qsize()
         st = self.writer.stats
-        return Counts(received=self._dequeued + self._dropped + queued, written=st.written, dropped=self._dropped,
+        return Counts(received=self._dequeued + self._dropped + queued, written=st.written, flushed=st.flushed,
+                      dropped=self._dropped,
                       excluded=self._excluded, deletes=self._deletes, queued=queued, raw=st.raw,
                       schemaless=st.schemaless, seq_gaps=st.seq_gaps, files=st.files, bytes=self.writer.size)
 
@@ -133,7 +166,10 @@ class Recorder:
             self._loop()
         except Exception as exc:  # disk full, permission… : reported by the service, never silent
             self.error = f"writing {self.writer.path}: {type(exc).__name__}: {exc}"
-            log.exception("writer thread failed")
+            if isinstance(exc, OSError):
+                log.error("%s", self.error)
+            else:
+                log.exception("writer thread failed")
             # Keep counting what arrives so the diagnostics show the loss.
             while True:
                 item = self._q.get()

@@ -32,7 +32,7 @@ class RecorderConfig(StrictModel):
     split_duration_s: float = Field(default=0.0, ge=0.0, description="start a new file after this long (0: never)")
     fsync: bool = True
     foxglove: bool = True
-    max_queue: int = Field(default=1_000_000, gt=0, description="samples buffered before drops are counted")
+    max_queue: int = Field(default=200_000, gt=0, description="samples buffered before drops are counted")
     duration_s: float = Field(default=0.0, ge=0.0, description="stop after this long (0: until SIGTERM)")
 
     @field_validator("keys", "exclude")
@@ -51,6 +51,12 @@ class RecorderConfig(StrictModel):
 def resolve_out(template: str, robot: str) -> Path:
     return Path(template.format(robot=check_id(robot, "robot id"),
                                 utc=time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())))
+
+
+def set_counters(ctx: ServiceContext, values: dict[str, int]) -> None:
+    """Replace (not add to: ``Counter.update`` adds) the diagnostics counters."""
+    for name, value in values.items():
+        ctx.counters[name] = value
 
 
 def main(ctx: ServiceContext) -> None:
@@ -75,7 +81,7 @@ def main(ctx: ServiceContext) -> None:
 
     def tick() -> None:
         c = rec.counts()
-        ctx.counters.update(c.as_counters())
+        set_counters(ctx, c.as_counters())
         lost = c.dropped
         ctx.state = "error" if rec.error else "degraded" if lost or c.seq_gaps else "ok"
         ctx.message = (f"{writer.path}: {c.written} written / {c.received} received, {lost} dropped, "
@@ -91,7 +97,7 @@ def main(ctx: ServiceContext) -> None:
 
     def close() -> None:
         c = rec.stop()
-        ctx.counters.update(c.as_counters())
+        set_counters(ctx, c.as_counters())
         files = ", ".join(str(p) for p in writer.paths)
         ctx.log.info("recorded %d of %d messages (%d excluded, %d dropped, %d seq gaps) to %s", c.written,
                      c.received, c.excluded, c.dropped, c.seq_gaps, files)
