@@ -68,6 +68,9 @@ class PlantConfig(StrictModel):
     sources: str = Field(default="battery", pattern=r"^(battery|battery\+sc|battery\+fc|battery\+sc\+fc)$")
     soc_battery1: float = Field(default=1.0, ge=0.0, le=1.0)
     soc_battery2: float = Field(default=1.0, ge=0.0, le=1.0)
+    pack_battery1: PackParams = Field(default_factory=PackParams,
+                                      description="primary pack: Table 4, f1/f2 (eq. 1), spread factors")
+    pack_battery2: PackParams = Field(default_factory=PackParams, description="backup pack")
     supercap_v0: float | None = Field(default=None, ge=0.0, le=40.0, description="None: pre-charged to battery 1")
     electronics_a: float = Field(default=0.45, ge=0.0, le=20.0,
                                  description="Arduino, MIDG II, sensors, relays: calibrated (calibration.py)")
@@ -174,14 +177,15 @@ class Plant:
 
     def __init__(self, config: PlantConfig | None = None, faults: list[Fault] | tuple[Fault, ...] = (),
                  pack_params: PackParams | None = None, calibration=None) -> None:
-        """``calibration``: the io_bridge Calibration whose sensor models the ADC uses (default: its defaults)."""
+        """``pack_params`` (if given) replaces both packs' parameters; ``calibration``: the io_bridge
+        Calibration whose sensor models the ADC uses (default: its defaults)."""
         self.cfg = cfg = config or PlantConfig()
         self.dt = dt = cfg.dt_s
         self.k = 0
         self.t = 0.0
-        pp = pack_params or PackParams()
-        self.pack_params = [pp, pp]
-        self.packs = [LiIonPack(pp, cfg.soc_battery1), LiIonPack(pp, cfg.soc_battery2)]
+        self.pack_params = [pack_params or cfg.pack_battery1, pack_params or cfg.pack_battery2]
+        self.packs = [LiIonPack(self.pack_params[0], cfg.soc_battery1),
+                      LiIonPack(self.pack_params[1], cfg.soc_battery2)]
         mp = MotorParams.robot() if cfg.motor == "robot" else MotorParams.bench()
         self.motors = [PMDCMotor(mp, dt), PMDCMotor(mp, dt)]
         self.body = DiffDriveBody(cfg.body, cfg.start_x_m, cfg.start_y_m, cfg.start_theta_rad)
