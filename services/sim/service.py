@@ -69,8 +69,13 @@ class SimLoop:
         if self.cfg.devices == "emulated":
             from services.sim.devices_bridge import DevicesBridge
 
-            self.devices = DevicesBridge(self.plant, self.cfg, self.calibration)
+            try:
+                self.devices = DevicesBridge(self.plant, self.cfg, self.calibration)
+            except OSError as exc:
+                raise ServiceError(f"sim: emulated devices ({self.cfg.arduino_link}, {self.cfg.midg_link}): "
+                                   f"{exc.strerror or exc}") from None
             ctx.on_close(self.devices.close)
+            self.pub_clock = ctx.publisher(keys.SIM_CLOCK)
             ctx.message = f"arduino {self.devices.arduino_path}, midg {self.devices.midg_path}"
             ctx.log.info("emulated devices: Arduino on %s, MIDG II on %s",
                          self.devices.arduino_path, self.devices.midg_path)
@@ -84,8 +89,6 @@ class SimLoop:
             self.pub_power = ctx.publisher(keys.POWER)
             self.pub_relays = ctx.publisher(keys.RELAYS)
             self.pub_wheels = ctx.publisher(keys.WHEELS)
-        if self.devices is not None:
-            self.pub_clock = ctx.publisher(keys.SIM_CLOCK)
         ctx.call_soon(self.start)
 
     def start(self) -> None:
