@@ -187,6 +187,9 @@ class SimLoop:
             if rel is not None:
                 self.pub_relays.put(rel)
             seq = self.pub_wheels.put(f.wheels(out)).seq
+        if out.step % 100 == 0:  # 1 Hz of simulated time: what an operator wants to see in diagnostics
+            ctx.message = (f"t {out.t_s:.0f} s, bus {out.bus_v:.2f} V, SOC {out.soc[0]:.3f}/{out.soc[1]:.3f}, "
+                           f"pose ({out.x_m:.1f}, {out.y_m:.1f}) m" + (" BROWN-OUT" if out.brownout else ""))
         dur = self.cfg.duration_s
         if dur is not None and out.t_s >= dur - 1e-9:
             ctx.event("done", f"simulated {out.t_s:.2f} s", steps=out.step)
