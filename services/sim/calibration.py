@@ -150,7 +150,8 @@ def drive_with_motion(plant: Plant, max_s: float = 600.0) -> DriveResult:
     seconds = steps * plant.dt
     mean_a = (plant.ledger.pack_ah[0] + plant.ledger.pack_ah[1] - ah0) * 3600.0 / seconds
     cap_ah = plant.packs[0].capacity_as / 3600.0
-    return DriveResult(seconds, body.distance_m, mean_a, e_bus / seconds, e_mot / seconds, cap_ah / mean_a, 1.0)
+    return DriveResult(seconds, body.distance_m, mean_a, e_bus / seconds, e_mot / seconds,
+                       cap_ah / mean_a if mean_a > 0 else math.inf, 1.0)
 
 
 def main() -> None:
