@@ -54,13 +54,31 @@ class SensorParams(StrictModel):
 class NoiseBank:
     """Standard normal samples from a seeded generator, served from a list refilled in blocks."""
 
-    __slots__ = ("_rng", "_buf", "_k", "_block")
+    __slots__ = ("_rng", "_buf", "_k", "_block", "_rows", "_rk", "_rw")
 
     def __init__(self, seed: int, block: int = 8192) -> None:
         self._rng = np.random.default_rng(seed)
         self._block = block
         self._buf: list[float] = []
         self._k = 0
+        self._rows: list[list[float]] = []
+        self._rk = 0
+        self._rw = 0
+
+    def row(self, n: int) -> list[float]:
+        """``n`` samples as one pre-built row (rows of width ``n`` come from a block [B, n]: no slicing).
+
+        Rows are drawn from the same generator as ``normal``/``take``, a block at a time, so the
+        whole sequence stays a deterministic function of the seed and the call sequence.
+        """
+        rows = self._rows
+        if self._rk >= len(rows) or self._rw != n:
+            self._rows = rows = self._rng.standard_normal((max(1, self._block // n), n)).tolist()
+            self._rk = 0
+            self._rw = n
+        r = rows[self._rk]
+        self._rk += 1
+        return r
 
     def take(self, n: int) -> list[float]:
         """``n`` consecutive samples (same stream as ``normal``)."""
@@ -173,7 +191,7 @@ class Adc:
 
     def read(self, values: list[float] | tuple[float, ...]) -> list[float]:
         """Sensed engineering values for the true ``values`` in ADC_CHANNELS order (motor currents ≥ 0)."""
-        normals = self.noise.take(len(ADC_CHANNELS))
+        normals = self.noise.row(len(ADC_CHANNELS))
         scale = self._scale
         out = []
         if not self._any_fault:
@@ -195,5 +213,5 @@ class Adc:
 
     def read_counts(self, values: list[float] | tuple[float, ...]) -> dict[str, int]:
         """Raw 10-bit counts per channel name for ``values`` in ADC_CHANNELS order (emulated Arduino)."""
-        counts = self._counts(values, self.noise.take(len(ADC_CHANNELS)))
+        counts = self._counts(values, self.noise.row(len(ADC_CHANNELS)))
         return dict(zip(ADC_CHANNELS, counts, strict=True))
