@@ -175,7 +175,11 @@ def test_emulated_devices_drive_io_bridge_and_gps(rendezvous, session, tmp_path)
         procs.append(spawn(["-m", "common.cli", "run", "gps", *common, "--set", f'gps.port="{mdg}"']))
         assert wait_until(lambda: len(got["io/wheels"]) > 10 and len(got["gps/fix"]) > 2, timeout=20)
         # drive: io_bridge turns volts into MegaMoto duty, the emulated Arduino hands it to the plant
-        for _ in range(150):
+        end = time.monotonic() + 15.0  # generous under load; a healthy chain needs ≈ 0.3 s
+        while time.monotonic() < end and not (got["io/wheels"][-1]["left_rad_s"] > 5.0):
+            pub.put(MotorCommand(stamp=0, seq=0, left_v=12.0, right_v=12.0))
+            time.sleep(0.01)
+        for _ in range(30):  # settle
             pub.put(MotorCommand(stamp=0, seq=0, left_v=12.0, right_v=12.0))
             time.sleep(0.01)
         w = got["io/wheels"][-1]
