@@ -49,6 +49,9 @@ K16, K17, K18 = 6056.0, 27.12, 4475.0  # C_tl (eq. 8) [F]
 K19, K20, K21 = 0.1562, 24.37, 0.07446  # R_s (eq. 10) [Ω]
 CELL_FIT_CAPACITY_AH = 0.85  # the fitted cell (models.md)
 
+# Above 25 % SOC the R_tl exponential is < 1e-16 of R_tl (6.603·e^(−155.2·0.25) ≈ 1e-16 Ω): the batch
+# API drops it there (≤ 1e-15 relative difference to the single-pack step, which keeps it).
+R_TL_EXP_NEGLIGIBLE_SOC = 0.25
 SOC_C_FLOOR = 0.02  # capacitances held at their 2 % SOC value below it (see module docstring)
 CUTOFF_V_PER_CELL = 3.0  # Li-ion discharge cutoff per cell (module docstring)
 
@@ -226,7 +229,7 @@ class BatchResult:
         return self.end_step * dt
 
 
-ChunkCallback = Callable[[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray], None]
+ChunkCallback = Callable[[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray], None]
 
 
 def _as_param_arrays(params: PackParams | Sequence[PackParams], n: int) -> dict[str, np.ndarray]:
@@ -275,8 +278,9 @@ def discharge_batch(
     short enough (τ ≥ ~20 s ≫ block length · Δ / 700) that G never under/overflows; 256 samples
     keep the temporaries in cache (≈ 70 ns per profile-step on this machine, measured).
 
-    ``on_chunk(rows, start_step, v, soc, n_valid)`` is called for every processed block with the
-    profile indices still running, the block's first step index, the voltages and SOCs [rows, T]
+    ``on_chunk(rows, start_step, i, v, soc, n_valid)`` is called for every processed block with the
+    profile indices still running, the block's first step index, the currents, voltages and SOCs
+    [rows, T] (blocks start at multiples of ``block_steps`` within each input chunk)
     and the number of valid samples per row (the rest is past cutoff). With ``record=False`` no
     traces are kept (use the callback for long grids).
     """
@@ -313,20 +317,46 @@ def discharge_batch(
         soc_before[:, 1:] = soc_after[:, :-1]
         s = np.clip(soc_before, 0.0, 1.0)
         sc = np.maximum(s, SOC_C_FLOOR)
-        rts = rsc * (K7 * np.exp(-K8 * s) + K9)
-        cts = csc * (K15 - K13 * np.exp(-K14 * sc))
-        rtl = rsc * (K10 * np.exp(-K11 * s) + K12)
-        ctl = csc * (K18 - K16 * np.exp(-K17 * sc))
+        rts = np.exp(s * -K8)
+        rts *= K7
+        rts += K9
+        rts *= rsc
+        cts = np.exp(sc * -K14)
+        cts *= -K13
+        cts += K15
+        cts *= csc
+        if s.min() > R_TL_EXP_NEGLIGIBLE_SOC:
+            rtl = np.broadcast_to(rsc * K12, s.shape)
+        else:
+            rtl = np.exp(s * -K11)
+            rtl *= K10
+            rtl += K12
+            rtl *= rsc
+        ctl = np.exp(sc * -K17)
+        ctl *= -K16
+        ctl += K18
+        ctl *= csc
         xs = []
         for r, c, x0 in ((rts, cts, x2[rows, None]), (rtl, ctl, x3[rows, None])):
-            nd = -dt / (r * c)
-            a = np.exp(nd)
-            lg = np.cumsum(nd, axis=1)
-            u = (1.0 - a) * r * i
-            x = np.exp(lg) * (x0 + np.cumsum(u * np.exp(-lg), axis=1))
+            # G_k = prod_{j<=k} a_j with a_j = exp(-dt / (R_j C_j)); a_k recovered as G_k / G_{k-1}
+            nd = r * c
+            np.divide(-dt, nd, out=nd)
+            g = np.cumsum(nd, axis=1)
+            np.exp(g, out=g)
+            ginv = np.divide(1.0, g)
+            u = np.empty_like(g)  # u_k = (1 - a_k) R_k i_k
+            u[:, 0] = 1.0 - g[:, 0]
+            np.multiply(g[:, 1:], ginv[:, :-1], out=u[:, 1:])
+            np.subtract(1.0, u[:, 1:], out=u[:, 1:])
+            u *= r
+            u *= i
+            u *= ginv
+            x = np.cumsum(u, axis=1)
+            x += x0
+            x *= g
             xs.append(x)
         sa = np.clip(soc_after, 0.0, 1.0)
-        eo = vs * (-K1 * np.exp(-K2 * sa) + K3 + K4 * sa - K5 * sa * sa + K6 * sa * sa * sa)
+        eo = vs * (-K1 * np.exp(-K2 * sa) + K3 + sa * (K4 + sa * (K6 * sa - K5)))
         rs = rsc * (K19 * np.exp(-K20 * sa) + K21)
         v = eo - xs[0] - xs[1] - i * rs
         stop = (v < cut) | (soc_after <= 0.0)
@@ -344,7 +374,7 @@ def discharge_batch(
                 vparts[r_].append(v[j, : n_valid[j]].copy())
                 sparts[r_].append(soc_after[j, : n_valid[j]].copy())
         if on_chunk is not None:
-            on_chunk(rows, start, v, soc_after, n_valid)
+            on_chunk(rows, start, i, v, soc_after, n_valid)
 
     chunk: np.ndarray | None = first
     while chunk is not None:

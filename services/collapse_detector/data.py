@@ -1,0 +1,132 @@
+"""Training data: the thesis grid discharged through the pack model's batch API, cut into windows.
+
+Each profile runs from SOC 1 to the pack cutoff (services/sim/battery.py) at Ts = 0.01 s.
+Windows follow Algorithm 1 (N = 200, advancing by N − 1); a window's target is 1 ("collapse")
+when the SOC at its last sample is ≤ ``collapse_soc`` (10 %) and 0 otherwise, with the complement
+as the second target (thesis §4.1.1, Fig. 15). All rich features are computed (the thesis
+feature is one of their columns), so one generation serves every model.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.collapse_detector.features import RICH_NAMES, FeatureExtractor, FeatureSettings
+from services.collapse_detector.profiles import TS, Profile, grid_chunks, thesis_grid
+from services.sim.battery import DEFAULT_PACK, PackParams, discharge_batch
+
+THESIS_COLUMN = RICH_NAMES.index("fft_0.78")
+
+
+@dataclass
+class Dataset:
+    features: np.ndarray  # [W, 8] rich features (float64)
+    soc: np.ndarray  # [W] SOC at each window's last sample
+    profile: np.ndarray  # [W] profile index
+    collapse_soc: float
+    profiles: list[Profile]
+
+    @property
+    def target(self) -> np.ndarray:
+        """[W, 2]: (collapse, complement) — thesis §4.1.4."""
+        t1 = (self.soc <= self.collapse_soc).astype(np.float32)
+        return np.column_stack([t1, 1.0 - t1])
+
+    def inputs(self, settings: FeatureSettings) -> np.ndarray:
+        return self.features[:, [THESIS_COLUMN]] if settings.kind == "thesis" else self.features
+
+    def digest(self) -> str:
+        """SHA-256 of the features and SOCs (as float64 little-endian) — the data hash of the metadata."""
+        h = hashlib.sha256()
+        h.update(np.ascontiguousarray(self.features, dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(self.soc, dtype="<f8").tobytes())
+        return h.hexdigest()
+
+
+def _generate_part(profiles: list[Profile], params: PackParams, window: int, stride: int) -> tuple[np.ndarray, ...]:
+    settings = FeatureSettings(kind="rich", window=window, stride=stride)
+    if stride != window - 1:
+        raise ValueError("data generation needs windows that share one sample (stride = N − 1, Algorithm 1)")
+    ext = FeatureExtractor(settings)
+    p = len(profiles)
+    prev_v = np.zeros((p, stride))
+    prev_i = np.zeros((p, stride))
+    have = np.zeros(p, dtype=bool)
+    feats: list[np.ndarray] = []
+    socs: list[np.ndarray] = []
+    rows_out: list[np.ndarray] = []
+
+    def on_block(rows: np.ndarray, start: int, i: np.ndarray, v: np.ndarray, soc: np.ndarray, n_valid: np.ndarray):
+        # block b = samples [b·stride, (b+1)·stride); window b−1 = previous block + this block's first sample
+        ready = rows[have[rows]]
+        if ready.size:
+            sel = have[rows]
+            wv = np.concatenate([prev_v[ready], v[sel, :1]], axis=1)
+            wi = np.concatenate([prev_i[ready], i[sel, :1]], axis=1)
+            feats.append(ext(wv, wi))
+            socs.append(soc[sel, 0].copy())
+            rows_out.append(ready.copy())
+        full = n_valid == v.shape[1]
+        have[rows] = full
+        prev_v[rows[full]] = v[full]
+        prev_i[rows[full]] = i[full]
+
+    chunk = stride * 64
+    discharge_batch(grid_chunks(profiles, chunk), TS, params, 1.0, record=False, on_chunk=on_block, block_steps=stride)
+    if not feats:
+        return np.empty((0, len(RICH_NAMES))), np.empty(0), np.empty(0, dtype=np.int64)
+    return np.concatenate(feats), np.concatenate(socs), np.concatenate(rows_out)
+
+
+def _expected_steps(p: Profile) -> float:
+    mean = p.amplitude_a if p.shape == "constant" else p.amplitude_a / 2.0
+    return 1.0 / mean
+
+
+def generate(
+    profiles: list[Profile] | None = None,
+    params: PackParams = DEFAULT_PACK,
+    settings: FeatureSettings | None = None,
+    workers: int = 1,
+) -> Dataset:
+    """Discharge ``profiles`` (default: the thesis grid) and return every window's features, SOC and origin.
+
+    ``workers`` > 1 splits the profiles into groups of equal expected length (∝ 1/mean current)
+    run in separate processes; the result is ordered by (profile, window) either way, so it and
+    its digest do not depend on ``workers``.
+    """
+    profiles = thesis_grid() if profiles is None else profiles
+    settings = settings or FeatureSettings()
+    groups: list[list[int]] = [[] for _ in range(max(1, workers))]
+    load = [0.0] * len(groups)
+    for j in sorted(range(len(profiles)), key=lambda j: -_expected_steps(profiles[j])):
+        g = int(np.argmin(load))
+        groups[g].append(j)
+        load[g] += _expected_steps(profiles[j])
+    groups = [g for g in groups if g]
+    args = [([profiles[j] for j in g], params, settings.window, settings.stride) for g in groups]
+    if len(groups) == 1:
+        parts = [_generate_part(*args[0])]
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(len(groups), mp_context=mp.get_context("fork")) as pool:
+            parts = list(pool.map(_generate_part, *zip(*args, strict=True)))
+    f_all, s_all, p_all, w_all = [], [], [], []
+    for g, (f, s, r) in zip(groups, parts, strict=True):
+        glob = np.asarray(g, dtype=np.int64)[r.astype(np.int64)]
+        # window order within a profile = emission order
+        f_all.append(f)
+        s_all.append(s)
+        p_all.append(glob)
+        w_all.append(np.arange(len(glob)))
+    f = np.concatenate(f_all)
+    s = np.concatenate(s_all)
+    pidx = np.concatenate(p_all)
+    emit = np.concatenate([w + (k << 40) for k, w in enumerate(w_all)])
+    order = np.lexsort((emit, pidx))
+    return Dataset(f[order], s[order], pidx[order], settings.collapse_soc, profiles)
