@@ -40,10 +40,14 @@ class Dataset:
         return self.features[:, [THESIS_COLUMN]] if settings.kind == "thesis" else self.features
 
     def digest(self) -> str:
-        """SHA-256 of the features and SOCs (as float64 little-endian) — the data hash of the metadata."""
+        """SHA-256 of the features and SOCs rounded to 1e-6 (float64 little-endian) — the metadata's data hash.
+
+        Rounding makes the hash independent of last-bit differences between numpy's SIMD exp
+        implementations on different CPUs."""
         h = hashlib.sha256()
-        h.update(np.ascontiguousarray(self.features, dtype="<f8").tobytes())
-        h.update(np.ascontiguousarray(self.soc, dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(np.round(self.features, 6), dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(np.round(self.soc, 6), dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(self.profile, dtype="<i8").tobytes())
         return h.hexdigest()
 
 

@@ -1,0 +1,123 @@
+"""``hpr collapse train|detect`` and ``hpr experiment collapse`` (import-light: heavy imports in handlers)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+REFERENCE = Path("/work/shared/reference")
+
+
+def register(registry) -> None:
+    p = registry.subcommand("collapse", "train", "generate the thesis grid data and train the collapse network", cmd_train)
+    p.add_argument("--features", choices=["thesis", "rich"], default="thesis", help="feature set (thesis: 1 input)")
+    p.add_argument("--hidden", type=int, default=20, help="hidden neurons n (thesis: 10…60)")
+    p.add_argument("--optimizer", default="adam", help="lbfgs, adam, rmsprop, rprop, sgd, sgd_momentum, adagrad")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2, help="processes for the data generation")
+    p.add_argument("--out", type=Path, help="weight file to write (.pt; metadata beside it as .json)")
+    p.add_argument("--table8", action="store_true", help="run the Table 8 study (optimisers × n) instead")
+    p.add_argument("--table8-dir", type=Path, default=Path("."), help="where the Table 8 Markdown/CSV go")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    d = registry.subcommand("collapse", "detect", "run Algorithm 1 and the VT/CT baselines on traces", cmd_detect)
+    d.add_argument("files", nargs="+", type=Path, help="CSV (t,voltage,current at 100 Hz) or MCAP recordings")
+    d.add_argument("--capacity-ah", type=float, default=6.6)
+    d.add_argument("--initial-soc", type=float, default=1.0)
+    d.add_argument("--gamma", type=float, default=0.2)
+    d.add_argument("--model", type=Path, help="weight file (default: the shipped model)")
+    d.add_argument("--pack", default="battery1", choices=["battery1", "battery2"], help="pack in an MCAP file")
+    d.add_argument("--json", action="store_true", help="one JSON line per file")
+
+    e = registry.experiment("collapse", "Table 14 situations and a randomized study of VT/CT/ANN alarms", cmd_experiment)
+    e.add_argument("--runs", type=int, default=200, help="randomized discharges (≥ 200 for the report)")
+    e.add_argument("--seed", type=int, default=1)
+    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--json", action="store_true")
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import time
+
+    from services.collapse_detector.data import generate
+    from services.collapse_detector.features import FeatureSettings
+    from services.collapse_detector.model import save_model
+    from services.collapse_detector.train import table8, table8_markdown, train, training_metadata
+
+    settings = FeatureSettings(kind=args.features)
+    t0 = time.perf_counter()
+    print(f"generating the thesis grid ({args.workers} workers)…", file=sys.stderr)
+    ds = generate(settings=settings, workers=args.workers)
+    gen_s = time.perf_counter() - t0
+    print(f"{len(ds.soc)} windows in {gen_s:.1f} s (data sha256 {ds.digest()[:16]}…)", file=sys.stderr)
+    if args.table8:
+        hiddens = [10, 20, 30, 40, 50, 60]
+        opts = ["lbfgs", "adam", "rmsprop", "rprop", "sgd", "sgd_momentum", "adagrad"]
+        rows = table8(ds, settings, opts, hiddens, args.seed)
+        ref = REFERENCE / "thesis-table08-ann-training.csv"
+        thesis = ref.read_text() if ref.exists() else None
+        md = table8_markdown(rows, hiddens, thesis)
+        args.table8_dir.mkdir(parents=True, exist_ok=True)
+        (args.table8_dir / "collapse_table8.md").write_text(md)
+        cols = ["algorithm"] + [f"n{n}_{k}" for n in hiddens for k in ("mse", "s", "acc")]
+        csv_text = ",".join(cols) + "\n" + "".join(",".join(str(r[c]) for c in cols) + "\n" for r in rows)
+        (args.table8_dir / "collapse_table8.csv").write_text(csv_text)
+        print(json.dumps({"rows": rows}) if args.json else md)
+        return 0
+    res = train(ds, settings, hidden=args.hidden, optimizer=args.optimizer, seed=args.seed, progress=True)
+    name = args.out.stem if args.out else f"{args.features}-n{args.hidden}"
+    meta = training_metadata(ds, settings, res, gen_s, name)
+    out = args.out or Path(f"collapse-{name}.pt")
+    save_model(out, res.net, settings, meta)
+    summary = {"model": str(out), "train_seconds": round(time.perf_counter() - t0, 2),
+               "val_mse": res.metrics["val_mse"], "test_accuracy": res.metrics["test_accuracy"],
+               "test_confusion": res.metrics["test_confusion"]}
+    print(json.dumps(summary) if args.json else "\n".join(f"{k}: {v}" for k, v in summary.items()))
+    return 0
+
+
+def cmd_detect(args: argparse.Namespace) -> int:
+    from services.collapse_detector.detect import detect_trace
+    from services.collapse_detector.model import ModelError, load_model
+    from services.collapse_detector.traces import TraceError, read_trace
+
+    if not (0.0 < args.capacity_ah <= 1000.0):
+        print(f"hpr collapse detect: --capacity-ah must be in (0, 1000] (got {args.capacity_ah})", file=sys.stderr)
+        return 2
+    if not (0.0 <= args.initial_soc <= 1.0) or not (0.0 <= args.gamma <= 1.0):
+        print("hpr collapse detect: --initial-soc and --gamma must be in [0, 1]", file=sys.stderr)
+        return 2
+    try:
+        det = load_model(args.model)
+    except ModelError as exc:
+        print(f"hpr collapse detect: {exc}", file=sys.stderr)
+        return 2
+    failed = 0
+    for path in args.files:
+        try:
+            t, v, i = read_trace(path, args.pack)
+        except TraceError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        r = detect_trace(det, t, v, i, args.capacity_ah, args.initial_soc, args.gamma)
+        out = {"file": str(path), **r.as_json()}
+        if args.json:
+            print(json.dumps(out), flush=True)
+        else:
+            print(f"{path}: ANN alarm t={out['ann']['alarm_t']} (max output {r.output_max:.3f}), "
+                  f"VT t={out['vt']['alarm_t']}, CT t={out['ct']['alarm_t']}", flush=True)
+    return 1 if failed else 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from services.collapse_detector.experiment import print_report, run_experiment
+
+    report = run_experiment(runs=args.runs, seed=args.seed, workers=args.workers)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print_report(report)
+    return 0
