@@ -44,7 +44,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     from services.collapse_detector.data import generate
     from services.collapse_detector.features import FeatureSettings
     from services.collapse_detector.model import save_model
-    from services.collapse_detector.train import table8, table8_markdown, train, training_metadata
+    from services.collapse_detector.train import (
+        reduced_reproduction,
+        table8,
+        table8_markdown,
+        train,
+        training_metadata,
+    )
 
     settings = FeatureSettings(kind=args.features)
     t0 = time.perf_counter()
@@ -69,9 +75,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     res = train(ds, settings, hidden=args.hidden, optimizer=args.optimizer, seed=args.seed, progress=True)
     name = args.out.stem if args.out else f"{args.features}-n{args.hidden}"
     meta = training_metadata(ds, settings, res, gen_s, name)
+    total_s = time.perf_counter() - t0
+    print("recording the reduced reproduction run…", file=sys.stderr)
+    meta["reproduction"] = reduced_reproduction(settings, args.hidden, args.optimizer, args.seed, args.workers)
     out = args.out or Path(f"collapse-{name}.pt")
     save_model(out, res.net, settings, meta)
-    summary = {"model": str(out), "train_seconds": round(time.perf_counter() - t0, 2),
+    summary = {"model": str(out), "train_seconds": round(total_s, 2),
                "val_mse": res.metrics["val_mse"], "test_accuracy": res.metrics["test_accuracy"],
                "test_confusion": res.metrics["test_confusion"]}
     print(json.dumps(summary) if args.json else "\n".join(f"{k}: {v}" for k, v in summary.items()))

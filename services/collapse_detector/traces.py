@@ -85,7 +85,9 @@ def read_mcap(path: Path, pack: str, robot: str | None = None) -> tuple[np.ndarr
 
     def consume(reader) -> None:
         nonlocal rejected
-        for _schema, channel, message in reader.iter_messages():
+        # file order (log_time_order=False): a sorted read would buffer everything and lose it all
+        # at a truncated tail; the samples are sorted by stamp afterwards anyway
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
             topic = channel.topic
             if not topic.endswith(suffix) or (robot is not None and topic != keys.POWER.key(robot)):
                 continue

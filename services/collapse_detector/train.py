@@ -214,3 +214,36 @@ def table8_markdown(rows: list[dict[str, Any]], hiddens: list[int], thesis_csv: 
             cells = [f"{float(t[f'n{n}_mse']):.4f} ({t[f'n{n}_s']} s)" if f"n{n}_mse" in t else "—" for n in hiddens]
             lines.append(f"| thesis {t['algorithm']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+REDUCED_MIN_AMPLITUDE_A = 8.0  # the reduced recipe: thesis-grid profiles of 8, 9 and 10 A only
+PROBE_POINTS = 16
+
+
+def reduced_reproduction(settings: FeatureSettings, hidden: int, optimizer: str, seed: int,
+                         workers: int = 2) -> dict[str, Any]:
+    """A cheap exact re-run of the pipeline (data generation + training) recorded in the metadata.
+
+    The full grid takes ~40 s to regenerate; the same code on the 8–10 A profiles takes a few
+    seconds, so a test can re-run it and compare the data hash and the network outputs on fixed
+    probe inputs with what was recorded when the shipped model was trained.
+    """
+    from services.collapse_detector.data import generate
+    from services.collapse_detector.profiles import thesis_grid
+
+    profiles = [p for p in thesis_grid() if p.amplitude_a >= REDUCED_MIN_AMPLITUDE_A]
+    ds = generate(profiles, settings=settings, workers=workers)
+    res = train(ds, settings, hidden=hidden, optimizer=optimizer, seed=seed)
+    probe = probe_inputs(ds, settings)
+    import torch
+
+    with torch.no_grad():
+        out = res.net(torch.tensor(probe, dtype=torch.float32)).numpy()
+    return {"min_amplitude_a": REDUCED_MIN_AMPLITUDE_A, "windows": int(len(ds.soc)), "data_sha256": ds.digest(),
+            "val_mse": res.metrics["val_mse"], "probe_outputs": [round(float(x), 6) for x in out[:, 0]]}
+
+
+def probe_inputs(ds: Dataset, settings: FeatureSettings) -> np.ndarray:
+    """Fixed probe rows: evenly spaced windows of the data set (deterministic given the data)."""
+    x = ds.inputs(settings)
+    return x[np.linspace(0, len(x) - 1, PROBE_POINTS).astype(np.int64)]

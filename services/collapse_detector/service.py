@@ -1,0 +1,124 @@
+"""collapse_detector service: thesis Algorithm 1 per pack, with the VT and CT baselines.
+
+Reads   io/power      (PowerSample, 100 Hz: battery1/battery2 voltage and current)
+        power/state   (PowerState: a pack whose SOC the power manager resets — recharged or
+                       swapped, SOC up by ≥ RESET_SOC_JUMP — is reset here too)
+Writes  collapse/<pack> (CollapseAlarm, once per window of N = 200 samples, i.e. every 1.99 s)
+Serves  collapse_detector/reset (queryable; payload "battery1", "battery2" or empty = both):
+        clears the window, the latched alarms and the Coulomb counter (to the payload-less
+        initial SOC of the config). Latching: every alarm stays raised until such a reset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from pydantic import Field
+
+from common import keys
+from common.config import StrictModel
+from common.messages import PACKS, CollapseAlarm, PowerSample, PowerState
+from common.runner import ServiceContext, ServiceDef, ServiceError
+from services.collapse_detector.detect import CT_SOC, GAMMA, VT_V, PackMonitor
+from services.collapse_detector.model import ModelError, load_model
+
+RESET_SOC_JUMP = 0.2  # a pack SOC reported ≥ 20 points higher than before = recharged/swapped pack
+DT_NOMINAL_S = 0.01  # io/power at 100 Hz (DESIGN.md, lockstep protocol)
+DT_MAX_S = 0.1  # a gap longer than this counts as one nominal sample (no charge invented across outages)
+
+
+class CollapseConfig(StrictModel):
+    model: Path | None = Field(default=None, description="weight file (.pt); default: the shipped model")
+    gamma: float = Field(default=GAMMA, ge=0.0, le=1.0, description="threshold on ANN output 1 (thesis: 0.2)")
+    capacity_ah: float = Field(default=6.6, gt=0.0, le=1000.0, description="rated pack capacity for CT (Table 4)")
+    initial_soc: float = Field(default=1.0, ge=0.0, le=1.0, description="SOC assumed at start/reset for CT")
+    vt_v: float = Field(default=VT_V, gt=0.0, le=100.0, description="VT baseline threshold (thesis: 22 V)")
+    ct_soc: float = Field(default=CT_SOC, ge=0.0, le=1.0, description="CT baseline threshold (thesis: 10 %)")
+
+
+def main(ctx: ServiceContext) -> None:
+    cfg: CollapseConfig = ctx.config or CollapseConfig()
+    try:
+        det = load_model(cfg.model)
+    except ModelError as exc:
+        raise ServiceError(str(exc)) from None
+    monitors = {p: PackMonitor(det, cfg.capacity_ah, cfg.initial_soc, cfg.gamma, cfg.vt_v, cfg.ct_soc) for p in PACKS}
+    pubs = {p: ctx.publisher(keys.COLLAPSE, pack=p) for p in PACKS}
+    last_stamp: dict[str, int | None] = {p: None for p in PACKS}
+    last_soc: dict[str, float | None] = {p: None for p in PACKS}
+    model_name = det.name[:100]
+
+    def reset(pack: str, soc: float, why: str) -> None:
+        monitors[pack].reset(soc)
+        last_stamp[pack] = None
+        ctx.counters["resets"] += 1
+        ctx.event("reset", f"{pack}: collapse detector reset ({why}), SOC {soc:.2f}", pack=pack)
+
+    def on_power(msg: PowerSample, _key: str) -> None:
+        ctx.counters["samples"] += 1
+        for pack in PACKS:
+            src = getattr(msg, pack)
+            prev = last_stamp[pack]
+            dt = DT_NOMINAL_S if prev is None else (msg.stamp - prev) * 1e-9
+            if not (0.0 < dt <= DT_MAX_S):
+                dt = DT_NOMINAL_S
+            last_stamp[pack] = msg.stamp
+            mon = monitors[pack]
+            was = mon.alarm
+            res = mon.add(src.voltage, src.current, dt)
+            if res is None:
+                continue
+            ctx.counters["windows"] += 1
+            pubs[pack].put(CollapseAlarm(
+                stamp=msg.stamp, seq=0, pack=pack, window=res.window, feature=min(res.feature, 1e9),
+                output1=res.output1, output2=res.output2, gamma=cfg.gamma, alarm=res.alarm,
+                vt_alarm=res.vt_alarm, ct_alarm=res.ct_alarm, soc_cc=res.soc_cc, voltage=src.voltage,
+                model=model_name))
+            if res.alarm and not was:
+                ctx.event("collapse", f"{pack}: terminal-voltage collapse predicted (output {res.output1:.2f} ≥ "
+                          f"γ {cfg.gamma})", level="warning", pack=pack, window=res.window, output1=res.output1)
+        ctx.message = " ".join(f"{p}:{'ALARM' if monitors[p].alarm else 'ok'}" for p in PACKS)
+
+    def on_power_state(msg: PowerState, _key: str) -> None:
+        for pack in PACKS:
+            soc = getattr(msg, pack).soc
+            if soc is None:
+                continue
+            prev = last_soc[pack]
+            last_soc[pack] = soc
+            if prev is not None and soc - prev >= RESET_SOC_JUMP:
+                reset(pack, soc, "power manager SOC reset")
+
+    def on_reset_query(query) -> None:  # Zenoh's thread: hand the work to the service loop
+        payload = query.payload.to_bytes().decode(errors="replace").strip() if query.payload is not None else ""
+        packs = list(PACKS) if payload in ("", "all") else [payload]
+        if any(p not in PACKS for p in packs):
+            query.reply_err(json.dumps({"error": f"unknown pack {payload!r} (battery1, battery2 or empty)"}))
+            return
+        for p in packs:
+            ctx.call_soon(lambda p=p: reset(p, cfg.initial_soc, "reset query"))
+        query.reply(query.key_expr, json.dumps({"reset": packs}))
+
+    ctx.subscribe(keys.POWER, on_power)
+    ctx.subscribe(keys.POWER_STATE, on_power_state)
+    queryable = ctx.session.declare_queryable(keys.query_key(ctx.robot, "collapse_detector", "reset"), on_reset_query)
+    ctx.on_close(queryable.undeclare)
+    ctx.log.info("model %s (%s features), γ %.2f", model_name, det.settings.kind, cfg.gamma)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", type=Path, help="weight file (.pt)")
+    p.add_argument("--gamma", type=float, help="threshold on ANN output 1")
+
+
+def apply_arguments(section: CollapseConfig | None, args: argparse.Namespace) -> CollapseConfig:
+    section = section or CollapseConfig()
+    upd = {k: v for k, v in (("model", args.model), ("gamma", args.gamma)) if v is not None}
+    return CollapseConfig.model_validate(section.model_dump() | upd) if upd else section
+
+
+SERVICE = ServiceDef(name="collapse_detector", main=main, config_model=CollapseConfig,
+                     description="battery terminal-voltage collapse detection (thesis Algorithm 1)",
+                     add_arguments=add_arguments, apply_arguments=apply_arguments)
