@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from services.collapse_detector.data import THESIS_COLUMN, generate
+from services.collapse_detector.data import generate
 from services.collapse_detector.detect import PackMonitor, alarm_class, detect_trace
 from services.collapse_detector.features import FeatureExtractor, FeatureSettings, trace_windows
 from services.collapse_detector.model import DEFAULT_MODEL, load_model

@@ -11,7 +11,8 @@ REFERENCE = Path("/work/shared/reference")
 
 
 def register(registry) -> None:
-    p = registry.subcommand("collapse", "train", "generate the thesis grid data and train the collapse network", cmd_train)
+    p = registry.subcommand("collapse", "train", "generate the thesis grid data and train the collapse network",
+                            cmd_train)
     p.add_argument("--features", choices=["thesis", "rich"], default="thesis", help="feature set (thesis: 1 input)")
     p.add_argument("--hidden", type=int, default=20, help="hidden neurons n (thesis: 10…60)")
     p.add_argument("--optimizer", default="adam", help="lbfgs, adam, rmsprop, rprop, sgd, sgd_momentum, adagrad")
@@ -31,7 +32,8 @@ def register(registry) -> None:
     d.add_argument("--pack", default="battery1", choices=["battery1", "battery2"], help="pack in an MCAP file")
     d.add_argument("--json", action="store_true", help="one JSON line per file")
 
-    e = registry.experiment("collapse", "Table 14 situations and a randomized study of VT/CT/ANN alarms", cmd_experiment)
+    e = registry.experiment("collapse", "Table 14 situations and a randomized study of VT/CT/ANN alarms",
+                            cmd_experiment)
     e.add_argument("--runs", type=int, default=200, help="randomized discharges (≥ 200 for the report)")
     e.add_argument("--seed", type=int, default=1)
     e.add_argument("--workers", type=int, default=2)
