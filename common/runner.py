@@ -33,6 +33,10 @@ log = logging.getLogger("hpr.runner")
 
 DIAG_PERIOD_S = 1.0
 _STOP = object()
+# Under the simulator these are stamped with simulated time by the clock source itself, so each one
+# advances a SimClock as sim/clock does (sim/clock then need not tick every step).
+CLOCK_SOURCE_TOPICS = (keys.SIM_CLOCK, keys.WHEELS, keys.POWER, keys.RELAYS, keys.GPS_FIX, keys.GPS_ENU,
+                       keys.GPS_HEADING)
 
 
 class ServiceError(Exception):
@@ -104,9 +108,12 @@ class ServiceContext:
                   robot: str | None = None, **params: str) -> busmod.Subscription:
         """Call ``handler(msg, key)`` in the service loop (or in Zenoh's thread if ``inline``)."""
         meter = self.rate(topic.suffix)
+        sim_clock = self.clock if isinstance(self.clock, SimClock) and topic in CLOCK_SOURCE_TOPICS else None
 
         def deliver(msg: Any, key: str) -> None:
             meter.tick()
+            if sim_clock is not None:
+                sim_clock.update(msg.stamp)  # stamped by the simulator: its time has reached this stamp
             if inline:
                 handler(msg, key)
             else:

@@ -4,7 +4,6 @@ Reads   io/wheels (WheelSpeeds)      → one motion/cmd per sample, first thing 
         gps/enu (EnuPosition)        → position for IOSFL (stale after gps_timeout_s)
         gps/heading (Heading)        → MIDG yaw, used when [motion.iosfl] heading = "midg"
         power/state (PowerState)     → bus voltage, the command limit ±min(V_bus, driver limit)
-        io/power (PowerSample)       → bus voltage when power/state is absent
         motion/mission (MissionPath) → replaces the active mission
 Writes  motion/cmd (MotorCommand)    answers_seq/answers_step = the wheel sample's seq/step
         motion/state (MotionState)   every state_period_s of service-clock time
@@ -25,7 +24,6 @@ from common.messages import (
     MissionPath,
     MotionState,
     MotorCommand,
-    PowerSample,
     PowerState,
     WheelSpeeds,
 )
@@ -48,7 +46,8 @@ def main(ctx: ServiceContext) -> None:
     state_pub = ctx.publisher(keys.MOTION_STATE)
     mission_pub = ctx.publisher(keys.MISSION)
     st = {"gps_ns": None, "wheel_ns": None, "power_state_ns": None, "bus_v": cfg.nominal_bus_v,
-          "state_ns": None, "gps_stamp": None, "mode": "idle", "reason": "waiting for io/wheels and gps/enu", "last_wheels": None}
+          "state_ns": None, "gps_stamp": None, "mode": "idle", "reason": "waiting for io/wheels and gps/enu",
+          "last_wheels": None}
     wheel_timeout = int(cfg.wheel_timeout_s * NS)
     gps_timeout = int(cfg.gps_timeout_s * NS)
 
@@ -107,6 +106,16 @@ def main(ctx: ServiceContext) -> None:
             distance_m=odo.distance, progress=tr.progress, goal_reached=tr.done,
             stale_reason=st["reason"][:200] if st["mode"] in ("stale", "idle") else ""))
 
+    def check_power_state() -> None:
+        """No power/state for power_state_timeout_s: limit commands by the nominal pack voltage (Table 4)
+        rather than a bus voltage that may no longer hold (io/power is not read: 100 Hz for a 10 Hz need)."""
+        ps = st["power_state_ns"]
+        if ps is not None and ctx.clock.now_ns() - ps > int(cfg.power_state_timeout_s * NS) \
+                and st["bus_v"] != cfg.nominal_bus_v:
+            st["bus_v"] = cfg.nominal_bus_v
+            ctx.event("power_state_stale", f"no power/state for {cfg.power_state_timeout_s:g} s: limiting commands "
+                      f"by the nominal {cfg.nominal_bus_v:g} V", level="warning")
+
     def check_wheels() -> None:
         """No wheel sample for wheel_timeout_s: command zero (the io_bridge watchdog does too)."""
         if st["wheel_ns"] is None or st["mode"] == "stale" and st["reason"].startswith("no io/wheels"):
@@ -139,11 +148,6 @@ def main(ctx: ServiceContext) -> None:
         st["power_state_ns"] = ctx.clock.now_ns()
         st["bus_v"] = msg.bus_v
 
-    def on_power(msg: PowerSample, _key: str) -> None:
-        ps = st["power_state_ns"]
-        if ps is None or ctx.clock.now_ns() - ps > int(cfg.power_state_timeout_s * NS):
-            st["bus_v"] = msg.bus_v
-
     def on_mission(msg: MissionPath, _key: str) -> None:
         new = missionmod.Mission.from_message(msg)
         if _same(new, ctrl.mission):
@@ -156,9 +160,9 @@ def main(ctx: ServiceContext) -> None:
     ctx.subscribe(keys.GPS_ENU, on_enu)
     ctx.subscribe(keys.GPS_HEADING, on_heading)
     ctx.subscribe(keys.POWER_STATE, on_power_state)
-    ctx.subscribe(keys.POWER, on_power)
     ctx.subscribe(keys.MISSION, on_mission)
     ctx.every(cfg.wheel_timeout_s / 2.0, check_wheels)
+    ctx.every(cfg.power_state_timeout_s / 2.0, check_power_state)
     ctx.every(cfg.mission_period_s, lambda: mission_pub.put(ctrl.mission.to_message()), sim_time=False)
     mission_pub.put(ctrl.mission.to_message())
     set_mode("idle", st["reason"])

@@ -1,8 +1,8 @@
 """Mission summary from bus messages (pure logic; `hpr up` feeds it, tests call it directly).
 
-Energy per source is integrated from the power samples (E = Σ V·I·Δt with the stamps' Δt);
-cross-track error statistics from motion/state; SOC and lifetime from power/state; alarms from
-collapse/<pack>; switch-overs from power/events.
+Energy per source (delivered minus absorbed), SOC, lifetime and the bus voltage come from
+power/state (the power manager's eq. 82 accounts, 10 Hz); cross-track error statistics from
+motion/state; alarms from collapse/<pack>; switch-overs from power/events.
 """
 
 from __future__ import annotations
@@ -12,8 +12,6 @@ from dataclasses import dataclass, field
 
 from common import messages as m
 from common.clock import seconds
-
-MAX_GAP_S = 0.5  # a longer gap between power samples is not integrated (restart, outage)
 
 
 @dataclass
@@ -32,7 +30,6 @@ class MissionSummary:
     min_bus_v: float | None = None
     first_stamp_ns: int | None = None
     last_stamp_ns: int = 0
-    _last_power_ns: int | None = None
     _alarmed: set[tuple[str, str]] = field(default_factory=set)
 
     # --- feeding ----------------------------------------------------------------------
@@ -50,21 +47,14 @@ class MissionSummary:
             self.cross_track_max_m = max(self.cross_track_max_m, s.cross_track_m)
         self.goal_reached = self.goal_reached or s.goal_reached
 
-    def on_power(self, p: m.PowerSample) -> None:
-        self._stamp(p.stamp)
-        if self._last_power_ns is not None:
-            dt = seconds(p.stamp - self._last_power_ns)
-            if 0 < dt <= MAX_GAP_S:
-                for name in m.SOURCES:
-                    r: m.SourceReading = getattr(p, name)
-                    self.energy_wh[name] += r.voltage * r.current * dt / 3600.0
-        if self._last_power_ns is None or p.stamp > self._last_power_ns:
-            self._last_power_ns = p.stamp
-        if any(getattr(p, s).current > 0.05 for s in m.SOURCES) or p.bus_v > 1.0:
-            self.min_bus_v = p.bus_v if self.min_bus_v is None else min(self.min_bus_v, p.bus_v)
-
     def on_power_state(self, s: m.PowerState) -> None:
+        """SOC, lifetime, bus voltage and energy per source as the power manager accounts them (eq. 82)."""
         self._stamp(s.stamp)
+        for name in m.SOURCES:
+            src: m.SourceState = getattr(s, name)
+            self.energy_wh[name] = src.energy_wh - src.energy_in_wh
+        if s.bus_v > 1.0:
+            self.min_bus_v = s.bus_v if self.min_bus_v is None else min(self.min_bus_v, s.bus_v)
         for pack in m.PACKS:
             soc = getattr(s, pack).soc
             if soc is not None:
@@ -82,7 +72,7 @@ class MissionSummary:
                                     "soc_cc": round(a.soc_cc, 4)})
 
     def on_event(self, e: m.Event) -> None:
-        if e.kind.startswith("switchover") and e.kind.endswith("done"):
+        if e.kind == "switched":  # power manager: make-before-break switch to the backup pack completed
             self.switchovers.append({"t_s": round(self.mission_time(e.stamp), 2), "text": e.text})
 
     # --- results ----------------------------------------------------------------------

@@ -90,8 +90,13 @@ def child_specs(o: UpOptions, run_dir: Path) -> list[ChildSpec]:
                 args += ["--mission", o.mission]
         elif name == "power_manager":
             args += ["--sources", o.sources, "--state-dir", str(run_dir / "state")]
-            for s in o.initial_soc:
+            # the simulator's packs start full unless told otherwise: the power manager starts from the same
+            for s in (["battery1=1.0", "battery2=1.0"] if o.sim else []) + o.initial_soc:
                 args += ["--initial-soc", s]
+        elif name == "collapse_detector":
+            for s in o.initial_soc:  # the CT baseline counts from the active pack's initial SOC
+                if s.startswith("battery1="):
+                    args += ["--set", f"collapse_detector.initial_soc={s.split('=', 1)[1]}"]
         elif name == "recorder":
             args += ["--out", o.record]
         elif name in DEVICE_SERVICES and o.devices == "emulated":
@@ -121,7 +126,6 @@ class Monitor:
 
         s = self.summary
         self.bus.subscribe(keys.MOTION_STATE, guarded(self._on_motion))
-        self.bus.subscribe(keys.POWER, guarded(s.on_power))
         self.bus.subscribe(keys.POWER_STATE, guarded(s.on_power_state))
         self.bus.subscribe(keys.COLLAPSE, guarded(s.on_collapse))
         self.bus.subscribe(keys.POWER_EVENTS, guarded(s.on_event))
