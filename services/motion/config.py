@@ -55,6 +55,8 @@ class MotionSection(StrictModel):
     power_state_timeout_s: float = Field(default=1.0, gt=0.0, le=60.0)  # then limit by nominal_bus_v
     state_period_s: float = Field(default=0.05, gt=0.0, le=10.0)  # motion/state at 20 Hz
     mission_period_s: float = Field(default=5.0, gt=0.0, le=3600.0)  # re-announce motion/mission
+    state_dir: Path | None = Field(default=None, description="mission progress kept across restarts (progress.py)")
+    progress_period_s: float = Field(default=0.25, gt=0.0, le=60.0)  # wall s between progress saves
     gpc: GpcSection = GpcSection()
     kalman: KalmanSection = KalmanSection()
     iosfl: IosflSection = IosflSection()

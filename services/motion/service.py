@@ -29,6 +29,7 @@ from common.messages import (
 )
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.motion import mission as missionmod
+from services.motion import progress as progressmod
 from services.motion.config import MotionSection
 from services.motion.controller import MotionController, wrap_angle
 
@@ -42,11 +43,20 @@ def main(ctx: ServiceContext) -> None:
     except missionmod.MissionError as exc:
         raise ServiceError(str(exc)) from None
     ctrl = MotionController(cfg, active)
+    restored = progressmod.load(cfg.state_dir, active) if cfg.state_dir else None
+    if restored is not None:  # a restart mid-mission: carry on where the robot is
+        tr = ctrl.tracker
+        tr.s_ref, tr.s_robot, tr.done = restored.s_ref, restored.s_robot, restored.done
+        ctrl.odo.x, ctrl.odo.y, ctrl.odo.theta = restored.x, restored.y, restored.theta
+        ctrl.odo.distance = restored.distance
+        ctrl.have_position = True
+        ctx.event("resumed_mission", f"mission {active.name!r} resumed at {100 * tr.progress:.1f} %", level="warning")
     cmd_pub = ctx.publisher(keys.MOTOR_CMD)
     state_pub = ctx.publisher(keys.MOTION_STATE)
     mission_pub = ctx.publisher(keys.MISSION)
     st = {"gps_ns": None, "wheel_ns": None, "power_state_ns": None, "bus_v": cfg.nominal_bus_v,
-          "state_ns": None, "gps_stamp": None, "mode": "idle", "reason": "waiting for io/wheels and gps/enu",
+          "state_ns": None, "gps_stamp": None, "heading_known": False, "mode": "idle",
+          "reason": "waiting for io/wheels and gps/enu",
           "last_wheels": None}
     wheel_timeout = int(cfg.wheel_timeout_s * NS)
     gps_timeout = int(cfg.gps_timeout_s * NS)
@@ -141,8 +151,20 @@ def main(ctx: ServiceContext) -> None:
         ctrl.on_position(msg.e_m, msg.n_m)
 
     def on_heading(msg: Heading, _key: str) -> None:
-        if msg.valid:
-            ctrl.on_heading(msg.yaw_rad)
+        if not msg.valid:
+            return
+        if not st["heading_known"]:
+            # odometry heading (eq. 54) is relative: the INS yaw anchors it at start and after a restart
+            st["heading_known"] = True
+            ctrl.odo.theta = msg.yaw_rad
+            ctx.event("heading", f"heading initialised from the MIDG yaw: {msg.yaw_rad:.3f} rad")
+        ctrl.on_heading(msg.yaw_rad)
+
+    def save_progress() -> None:
+        tr, odo = ctrl.tracker, ctrl.odo
+        progressmod.save(cfg.state_dir, progressmod.Progress(
+            mission=mission_id, s_ref=tr.s_ref, s_robot=tr.s_robot, x=odo.x, y=odo.y, theta=odo.theta,
+            distance=odo.distance, done=tr.done, stamp=ctx.clock.now_ns()))
 
     def on_power_state(msg: PowerState, _key: str) -> None:
         st["power_state_ns"] = ctx.clock.now_ns()
@@ -163,6 +185,10 @@ def main(ctx: ServiceContext) -> None:
     ctx.subscribe(keys.MISSION, on_mission)
     ctx.every(cfg.wheel_timeout_s / 2.0, check_wheels)
     ctx.every(cfg.power_state_timeout_s / 2.0, check_power_state)
+    if cfg.state_dir is not None:
+        mission_id = progressmod.mission_id(active)
+        ctx.every(cfg.progress_period_s, save_progress, sim_time=False)
+        ctx.on_close(save_progress)
     ctx.every(cfg.mission_period_s, lambda: mission_pub.put(ctrl.mission.to_message()), sim_time=False)
     mission_pub.put(ctrl.mission.to_message())
     set_mode("idle", st["reason"])
@@ -181,6 +207,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=["gpc", "pi-cc", "pid-zn"], help="wheel speed controller")
     p.add_argument("--mission", metavar="FILE", help="mission JSON (ENU or lat/lon waypoints)")
     p.add_argument("--no-kf", action="store_true", help="control on the raw encoder speed (no Kalman filter)")
+    p.add_argument("--state-dir", help="where mission progress is kept across restarts")
 
 
 def apply_arguments(section: MotionSection, args: argparse.Namespace) -> MotionSection:
@@ -191,6 +218,8 @@ def apply_arguments(section: MotionSection, args: argparse.Namespace) -> MotionS
         data["mission"] = args.mission
     if args.no_kf:
         data["kalman"]["enabled"] = False
+    if args.state_dir:
+        data["state_dir"] = args.state_dir
     return MotionSection.model_validate(data)
 
 

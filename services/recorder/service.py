@@ -49,8 +49,16 @@ class RecorderConfig(StrictModel):
 
 
 def resolve_out(template: str, robot: str) -> Path:
-    return Path(template.format(robot=check_id(robot, "robot id"),
+    """The output path; never an existing file (a restarted recorder must not truncate what its
+    predecessor wrote before a crash: it continues in ``run-1.mcap``, ``run-2.mcap``, …)."""
+    path = Path(template.format(robot=check_id(robot, "robot id"),
                                 utc=time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())))
+    n = 0
+    candidate = path
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
+    return candidate
 
 
 def set_counters(ctx: ServiceContext, values: dict[str, int]) -> None:

@@ -25,6 +25,8 @@ class SimConfig(StrictModel):
                                     description="how long to wait for motion's liveliness before free-running")
     duration_s: float | None = Field(default=None, gt=0.0, description="stop after this much simulated time")
     relay_period_s: float = Field(default=0.1, gt=0.0, description="io/relays also at 10 Hz (common.md)")
+    watchdog_s: float = Field(default=0.2, gt=0.0, le=10.0,
+                              description="motor-command watchdog, as the firmware's (issue 5: 200 ms)")
     faults: list[str] = Field(default_factory=list, description="fault specs, see services/sim/faults.py")
     devices: Literal["bus", "emulated"] = Field(
         default="bus", description="bus: publish io/* and gps/*; emulated: drive the serial-device emulators")

@@ -61,6 +61,10 @@ class SimLoop:
         self._last_wheel_seq = -1
         self._last_faults = 0
         self.started = False
+        self._cmd_count = 0
+        self._cmd_step = 0
+        self._watchdog_steps = max(1, round(cfg.watchdog_s / pc.dt_s))
+        self._watchdog_tripped = False
         self.motion_alive = False
 
     # --- wiring ----------------------------------------------------------------------------------
@@ -165,6 +169,20 @@ class SimLoop:
         else:
             self._apply_relay_command()
             left_v, right_v = self.commands.volts()
+            # the firmware's command watchdog (io_bridge PROTOCOL.md): no fresh command for watchdog_s
+            # of simulated time ⇒ motors to zero, as the Arduino does on the robot
+            received = self.commands.received
+            if received != self._cmd_count:
+                self._cmd_count, self._cmd_step = received, self.plant.k
+            elif self.plant.k - self._cmd_step >= self._watchdog_steps and (left_v or right_v):
+                left_v = right_v = 0.0
+                if not self._watchdog_tripped:
+                    self._watchdog_tripped = True
+                    self.ctx.counters["watchdog_trips"] += 1
+                    self.ctx.event("watchdog", f"no motor command for {self.cfg.watchdog_s:g} s: motors to zero",
+                                   level="warning")
+            if received != self._cmd_count or self.plant.k - self._cmd_step < self._watchdog_steps:
+                self._watchdog_tripped = False
         out = self.plant.step(left_v, right_v)
         ctx = self.ctx
         ctx.counters["steps"] += 1

@@ -29,6 +29,7 @@ from services.stack.supervisor import ChildSpec, Supervisor
 SIM_SERVICES = ("power_manager", "collapse_detector", "motion", "sim")
 DEVICE_SERVICES = ("gps", "io_bridge")
 ROBOT_SERVICES = ("gps", "io_bridge", "power_manager", "collapse_detector", "motion")
+START_TIMEOUT_S = 60.0  # imports (torch) and Zenoh start-up take a few seconds per service
 
 
 @dataclass
@@ -85,7 +86,7 @@ def child_specs(o: UpOptions, run_dir: Path) -> list[ChildSpec]:
             if o.devices == "emulated":
                 args += ["--devices", "emulated", "--device-dir", str(run_dir / "dev")]
         elif name == "motion":
-            args += ["--controller", o.controller]
+            args += ["--controller", o.controller, "--state-dir", str(run_dir / "state")]
             if o.mission:
                 args += ["--mission", o.mission]
         elif name == "power_manager":
@@ -173,7 +174,22 @@ def up(o: UpOptions) -> dict:
     wall_start = time.monotonic()
     last_progress = 0.0
     try:
-        sup.start_all()
+        # everything but the simulator first; the world starts once every service listens (else the
+        # first seconds of a lockstep run, faster than real time, would go unseen by the slow starters)
+        for spec in specs:
+            if spec.name != "sim":
+                sup.start(spec.name)
+        waiting = [s.name for s in specs if s.name != "sim"]
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while waiting and time.monotonic() < deadline and not stop.is_set():
+            sup.poll()
+            waiting = [n for n in waiting if not busmod.wait_for_liveliness(
+                session, keys.health_token(o.robot, n), 0.05)]
+        if waiting:
+            print(f"hpr up: {', '.join(waiting)} not up after {START_TIMEOUT_S:.0f} s; starting anyway "
+                  f"(logs in {run_dir / 'logs'})", file=sys.stderr)
+        if "sim" in sup.children:
+            sup.start("sim")
         while not stop.is_set() and not monitor.done.is_set():
             sup.poll()
             if o.duration_s is not None and monitor.sim_time_s() >= o.duration_s:
