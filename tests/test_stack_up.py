@@ -74,7 +74,7 @@ def test_short_mission_reaches_goal_and_plain_client_sees_keys(rendezvous, tmp_p
     assert not pids_of(robot, "sim") and not pids_of(robot, "motion"), "children left behind"
 
 
-@pytest.mark.parametrize("victims", [("motion", "power_manager", "collapse_detector", "recorder")])
+@pytest.mark.parametrize("victims", [("motion", "power_manager", "collapse_detector", "recorder", "sim")])
 def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     robot = f"k{os.getpid()}"
     rec = tmp_path / "run.mcap"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, field_validator
@@ -25,6 +26,8 @@ class SimConfig(StrictModel):
                                     description="how long to wait for motion's liveliness before free-running")
     duration_s: float | None = Field(default=None, gt=0.0, description="stop after this much simulated time")
     relay_period_s: float = Field(default=0.1, gt=0.0, description="io/relays also at 10 Hz (common.md)")
+    state_dir: Path | None = Field(default=None, description="plant snapshots: a restarted sim resumes (snapshot.py)")
+    snapshot_steps: int = Field(default=100, ge=1, le=1_000_000, description="snapshot every 1 s of simulated time")
     watchdog_s: float = Field(default=0.2, gt=0.0, le=10.0,
                               description="motor-command watchdog, as the firmware's (issue 5: 200 ms)")
     faults: list[str] = Field(default_factory=list, description="fault specs, see services/sim/faults.py")
@@ -66,6 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-wait-motion", action="store_true", help="do not wait for the motion service")
     p.add_argument("--answer-timeout", type=float, help="lockstep wall wait per step for motion's answer [s]")
     p.add_argument("--devices", choices=["bus", "emulated"], help="emulated: serve the Arduino/MIDG II emulators")
+    p.add_argument("--state-dir", help="keep plant snapshots here; a restarted sim resumes from the last one")
     p.add_argument("--device-dir", metavar="DIR",
                    help="with --devices emulated: put the pty symlinks at DIR/arduino and DIR/midg")
 
@@ -101,6 +105,8 @@ def apply_arguments(cfg: SimConfig, args: argparse.Namespace) -> SimConfig:
         data["answer_timeout_s"] = args.answer_timeout
     if args.devices:
         data["devices"] = args.devices
+    if getattr(args, "state_dir", None):
+        data["state_dir"] = args.state_dir
     if args.device_dir:
         from pathlib import Path
 

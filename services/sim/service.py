@@ -33,6 +33,7 @@ from services.sim.bus_io import CommandLatch, MessageFactory, RelayLatch
 from services.sim.config import SimConfig, add_arguments, apply_arguments
 from services.sim.faults import parse_fault
 from services.sim.plant import Plant
+from services.sim.snapshot import Snapshotter
 
 
 def io_bridge_calibration(ctx: ServiceContext):
@@ -51,7 +52,14 @@ class SimLoop:
         self.ctx = ctx
         self.cfg = cfg
         self.calibration = io_bridge_calibration(ctx)
-        self.plant = Plant(cfg.plant, faults=[parse_fault(s) for s in cfg.faults], calibration=self.calibration)
+        self.snapshots = Snapshotter(cfg.state_dir, cfg.snapshot_steps) if cfg.state_dir is not None else None
+        restored = self.snapshots.load() if self.snapshots is not None else None
+        if restored is not None:  # a restart: the simulated robot carries on from where it was
+            self.plant = restored
+            ctx.event("resumed", f"plant restored from {cfg.state_dir} at step {restored.k} "
+                      f"({restored.t:.2f} s)", level="warning", step=restored.k)
+        else:
+            self.plant = Plant(cfg.plant, faults=[parse_fault(s) for s in cfg.faults], calibration=self.calibration)
         pc = cfg.plant
         self.factory = MessageFactory(pc.dt_s, (pc.origin_lat_deg, pc.origin_lon_deg, pc.origin_alt_m), cfg.lockstep)
         self.commands = CommandLatch()
@@ -184,6 +192,8 @@ class SimLoop:
             if received != self._cmd_count or self.plant.k - self._cmd_step < self._watchdog_steps:
                 self._watchdog_tripped = False
         out = self.plant.step(left_v, right_v)
+        if self.snapshots is not None:
+            self.snapshots.after_step(self.plant)
         ctx = self.ctx
         ctx.counters["steps"] += 1
         if out.faults != self._last_faults:
@@ -275,6 +285,9 @@ def main(ctx: ServiceContext) -> None:
     except ValueError as exc:
         raise ServiceError(f"sim: {exc}") from None
     loop.wire()
+    if loop.snapshots is not None:
+        snaps = loop.snapshots
+        ctx.on_close(lambda: (snaps.save(loop.plant), snaps.close()))
     ctx.state = "starting"
     ctx.message = f"{cfg.plant.sources}, speed {cfg.speed}, seed {cfg.plant.seed}"
     ctx.counters.update(steps=0, misses=0)

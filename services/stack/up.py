@@ -78,7 +78,8 @@ def child_specs(o: UpOptions, run_dir: Path) -> list[ChildSpec]:
         if name != "sim":
             args += clock
         if name == "sim":
-            args += ["--speed", o.speed, "--sources", o.sources, "--seed", str(o.seed)]
+            args += ["--speed", o.speed, "--sources", o.sources, "--seed", str(o.seed), "--state-dir",
+                     str(run_dir / "state")]
             for f in o.faults:
                 args += ["--fault", f]
             for s in o.initial_soc:
