@@ -34,6 +34,7 @@ from services.motion.config import MotionSection
 from services.motion.controller import MotionController, wrap_angle
 
 NS = 1_000_000_000
+MAX_PENDING_FIXES = 20  # GPS fixes waiting for a wheel sample (2 s at 10 Hz): older ones are superseded
 
 
 def main(ctx: ServiceContext) -> None:
@@ -58,6 +59,7 @@ def main(ctx: ServiceContext) -> None:
           "state_ns": None, "gps_stamp": None, "heading_known": False, "mode": "idle",
           "reason": "waiting for io/wheels and gps/enu",
           "last_wheels": None}
+    pending_fixes: list[tuple[int, float, float]] = []
     wheel_timeout = int(cfg.wheel_timeout_s * NS)
     gps_timeout = int(cfg.gps_timeout_s * NS)
 
@@ -88,6 +90,7 @@ def main(ctx: ServiceContext) -> None:
         now = ctx.clock.now_ns()
         st["wheel_ns"] = now
         ctx.counters["wheels"] += 1
+        apply_fixes(msg.stamp)
         problem = gps_problem(now)
         if ctrl.done:
             res, mode = ctrl.hold(msg.left_rad_s, msg.right_rad_s, msg.dt_s), "done"
@@ -148,7 +151,15 @@ def main(ctx: ServiceContext) -> None:
             return
         st["gps_stamp"] = msg.stamp
         st["gps_ns"] = ctx.clock.now_ns()
-        ctrl.on_position(msg.e_m, msg.n_m)
+        pending_fixes.append((msg.stamp, msg.e_m, msg.n_m))
+        del pending_fixes[:-MAX_PENDING_FIXES]
+
+    def apply_fixes(before_ns: int) -> None:
+        """Fixes stamped before this wheel sample, in stamp order: the same fixes at the same step
+        whatever the order Zenoh's threads delivered them in (a lockstep run stays repeatable)."""
+        while pending_fixes and pending_fixes[0][0] < before_ns:
+            _t, e, n = pending_fixes.pop(0)
+            ctrl.on_position(e, n)
 
     def on_heading(msg: Heading, _key: str) -> None:
         if not msg.valid:
