@@ -106,9 +106,10 @@ class MissionSummary:
 def format_text(d: dict) -> str:
     """The human-readable summary `hpr up` prints."""
     soc = ", ".join(f"{k} {v * 100:.1f} %" if v is not None else f"{k} –" for k, v in d["soc"].items())
-    energy = ", ".join(f"{k} {v:.2f} Wh" for k, v in d["energy_wh"].items())
+    energy = ", ".join(f"{k} {round(v, 2) + 0.0:.2f} Wh" for k, v in d["energy_wh"].items())
     alarms = ", ".join(f"{a['pack']}/{a['method']} at {a['t_s']:.0f} s" for a in d["alarms"]) or "none"
-    life = f"{d['lifetime_h']:.2f} h" if d["lifetime_h"] is not None else "–"
+    life = "–" if d["lifetime_h"] is None else (f"{d['lifetime_h']:.2f} h (active + backup pack, eq. 83)"
+                                                if d["lifetime_h"] < 1000 else "> 1000 h (the packs are barely used)")
     minv = f"{d['min_bus_v']:.2f} V" if d["min_bus_v"] is not None else "–"
     rows = [
         ("goal reached", "yes" if d["goal_reached"] else "NO"),

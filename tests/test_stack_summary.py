@@ -1,0 +1,34 @@
+"""The mission summary folds bus messages as documented (pure logic, no bus)."""
+
+from __future__ import annotations
+
+from common import messages as m
+from services.stack.summary import MissionSummary, format_text
+from tests.examples import SOURCE_STATE, examples
+
+
+def test_summary_from_messages():
+    ex = {type(x): x for x in examples()}
+    s = MissionSummary()
+    ms = ex[m.MotionState]
+    for i, ct in enumerate([0.1, 0.3, 0.2]):
+        s.on_motion(ms.model_copy(update={"stamp": (i + 1) * 10**9, "cross_track_m": ct, "distance_m": 5.0 * i}))
+    s.on_motion(ms.model_copy(update={"stamp": 4 * 10**9, "mode": "done", "goal_reached": True, "cross_track_m": 9}))
+    ps = ex[m.PowerState]
+    b1 = SOURCE_STATE.model_copy(update={"soc": 0.9, "energy_wh": 12.0, "energy_in_wh": 2.0})
+    s.on_power_state(ps.model_copy(update={"stamp": 2 * 10**9, "battery1": b1, "bus_v": 23.1, "lifetime_h": 2.5}))
+    s.on_power_state(ps.model_copy(update={"stamp": 3 * 10**9, "battery1": b1.model_copy(update={"soc": 0.8}),
+                                           "bus_v": 24.0, "lifetime_h": None}))
+    alarm = ex[m.CollapseAlarm].model_copy(update={"stamp": 3 * 10**9, "vt_alarm": True})
+    s.on_collapse(alarm)
+    s.on_collapse(alarm)  # latched: counted once
+    s.on_event(ex[m.Event].model_copy(update={"kind": "switched", "stamp": 4 * 10**9}))
+    d = s.as_dict(real_time_factor=20.0, restarts={"motion": 1})
+    assert d["goal_reached"] and d["distance_m"] == 10.0 and d["mission_time_s"] == 3.0
+    assert abs(d["cross_track_rms_m"] - ((0.01 + 0.09 + 0.04) / 3) ** 0.5) < 1e-4  # "done" samples excluded
+    assert d["cross_track_max_m"] == 0.3
+    assert d["energy_wh"]["battery1"] == 10.0 and d["soc"]["battery1"] == 0.8 and d["lifetime_h"] == 2.5
+    assert d["min_bus_v"] == 23.1 and len(d["alarms"]) == 1 and d["alarms"][0]["method"] == "vt"
+    assert len(d["switchovers"]) == 1
+    text = format_text(d)
+    assert "goal reached" in text and "motion 1" in text and "2.50 h" in text
