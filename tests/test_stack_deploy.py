@@ -43,3 +43,10 @@ def test_systemd_analyze_verify(tmp_path):
 @pytest.mark.parametrize("name", ["peer-loopback", "robot", "fleet-tls"])
 def test_zenoh_configs_parse(name):
     zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh" / f"{name}.json5"))
+
+
+def test_committed_units_match_the_renderer():
+    """deploy/systemd/ holds the units for the standard install (/opt/hpr/.venv), kept in step with deploy.py."""
+    files = render(Install(venv=Path("/opt/hpr/.venv")))
+    for name, text in files.items():
+        assert (ROOT / "deploy" / "systemd" / name).read_text() == text, f"re-render deploy/systemd/{name}"

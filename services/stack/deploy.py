@@ -49,12 +49,14 @@ def unit(service: str, inst: Install) -> str:
         args += ["--state-dir", "/var/lib/hpr"]
         extra.append("StateDirectory=hpr")
     if service == "recorder":
-        args += ["--out-dir", str(inst.record_dir)]
+        # hourly files named by robot and start time (the recorder never overwrites a file)
+        args += ["--out", str(inst.record_dir / "{robot}-{utc}.mcap"), "--split-duration", "3600"]
         extra.append("StateDirectory=hpr hpr/recordings")
     if service in DEVICE_SERVICES:
         dev = f"dev-{DEVICE_SERVICES[service]}.device"
         after.append(dev)
-        extra.append(f"# Started when the device appears (udev SYSTEMD_WANTS); {dev} is its unit.")
+        extra.append(f"# {dev} exists through TAG+=\"systemd\" in deploy/99-hpr.rules; the service reopens")
+        extra.append("# the port itself after an unplug, so it does not bind to (stop with) the device unit.")
     lines = [
         "[Unit]",
         f"Description=hpr {service}: {DESCRIPTIONS[service]}",

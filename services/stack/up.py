@@ -176,11 +176,13 @@ def up(o: UpOptions) -> dict:
     last_progress = 0.0
     try:
         # everything but the simulator first; the world starts once every service listens (else the
-        # first seconds of a lockstep run, faster than real time, would go unseen by the slow starters)
-        for spec in specs:
-            if spec.name != "sim":
-                sup.start(spec.name)
-        waiting = [s.name for s in specs if s.name != "sim"]
+        # first seconds of a lockstep run, faster than real time, would go unseen by the slow starters).
+        # Emulated devices come last: their serial ports are the simulator's pseudo-terminals.
+        late = {"sim", *(DEVICE_SERVICES if o.devices == "emulated" else ())}
+        first = [s.name for s in specs if s.name not in late]
+        for name in first:
+            sup.start(name)
+        waiting = list(first)
         deadline = time.monotonic() + START_TIMEOUT_S
         while waiting and time.monotonic() < deadline and not stop.is_set():
             sup.poll()
@@ -189,8 +191,8 @@ def up(o: UpOptions) -> dict:
         if waiting:
             print(f"hpr up: {', '.join(waiting)} not up after {START_TIMEOUT_S:.0f} s; starting anyway "
                   f"(logs in {run_dir / 'logs'})", file=sys.stderr)
-        if "sim" in sup.children:
-            sup.start("sim")
+        for name in sorted((n for n in sup.children if n not in first), key=lambda n: n != "sim"):
+            sup.start(name)  # the simulator first: it creates the emulated devices' ports
         while not stop.is_set() and not monitor.done.is_set():
             sup.poll()
             if o.duration_s is not None and monitor.sim_time_s() >= o.duration_s:
