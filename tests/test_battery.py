@@ -83,12 +83,12 @@ def test_batch_equals_single_step_loop() -> None:
     params = [PackParams(resistance_scale=1.0 + 0.1 * k, capacity_ah=6.6 - 1.5 * k) for k in range(n)]
     soc0 = np.array([1.0, 0.5, 0.2, 0.05])
     res = discharge_batch(currents, 0.01, params, soc0)
-    # the same through an endless generator of uneven chunks
+    # the same through a generator of uneven chunks (it ends with the input: profile 0 never reaches cutoff)
     def gen():
         k = 0
-        while True:
+        while k < steps:
             size = int(rng.integers(50, 3000))
-            yield currents[:, k : k + size] if k < steps else np.zeros((n, size))
+            yield currents[:, k : k + size]
             k += size
     res2 = discharge_batch(gen(), 0.01, params, soc0, record=True)
     for j in range(n):
