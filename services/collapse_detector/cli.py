@@ -17,6 +17,8 @@ def register(registry) -> None:
     p.add_argument("--hidden", type=int, default=20, help="hidden neurons n (thesis: 10…60)")
     p.add_argument("--optimizer", default="adam", help="lbfgs, adam, rmsprop, rprop, sgd, sgd_momentum, adagrad")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--augment-seed", type=int, help="add measured copies of every window (noise, offset, ADC)")
+    p.add_argument("--collapse-soc", type=float, default=0.10, help="collapse region: SOC ≤ this (default 10 %%)")
     p.add_argument("--workers", type=int, default=2, help="processes for the data generation")
     p.add_argument("--out", type=Path, help="weight file to write (.pt; metadata beside it as .json)")
     p.add_argument("--table8", action="store_true", help="run the Table 8 study (optimisers × n) instead")
@@ -37,6 +39,8 @@ def register(registry) -> None:
     e.add_argument("--runs", type=int, default=200, help="randomized discharges (≥ 200 for the report)")
     e.add_argument("--seed", type=int, default=1)
     e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--model", type=Path, action="append", default=[], help="also evaluate this weight file")
+    e.add_argument("--gamma", type=float, default=0.2, help="threshold on ANN output 1")
     e.add_argument("--json", action="store_true")
 
 
@@ -54,10 +58,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         training_metadata,
     )
 
-    settings = FeatureSettings(kind=args.features)
+    settings = FeatureSettings(kind=args.features, collapse_soc=args.collapse_soc)
     t0 = time.perf_counter()
     print(f"generating the thesis grid ({args.workers} workers)…", file=sys.stderr)
-    ds = generate(settings=settings, workers=args.workers)
+    ds = generate(settings=settings, workers=args.workers, augment_seed=args.augment_seed)
     gen_s = time.perf_counter() - t0
     print(f"{len(ds.soc)} windows in {gen_s:.1f} s (data sha256 {ds.digest()[:16]}…)", file=sys.stderr)
     if args.table8:
@@ -77,9 +81,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     res = train(ds, settings, hidden=args.hidden, optimizer=args.optimizer, seed=args.seed, progress=True)
     name = args.out.stem if args.out else f"{args.features}-n{args.hidden}"
     meta = training_metadata(ds, settings, res, gen_s, name)
+    meta["data"]["augment_seed"] = args.augment_seed
     total_s = time.perf_counter() - t0
     print("recording the reduced reproduction run…", file=sys.stderr)
-    meta["reproduction"] = reduced_reproduction(settings, args.hidden, args.optimizer, args.seed, args.workers)
+    meta["reproduction"] = reduced_reproduction(settings, args.hidden, args.optimizer, args.seed, args.workers,
+                                                 args.augment_seed)
     out = args.out or Path(f"collapse-{name}.pt")
     save_model(out, res.net, settings, meta)
     summary = {"model": str(out), "train_seconds": round(total_s, 2),
@@ -126,7 +132,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
 def cmd_experiment(args: argparse.Namespace) -> int:
     from services.collapse_detector.experiment import print_report, run_experiment
 
-    report = run_experiment(runs=args.runs, seed=args.seed, workers=args.workers)
+    report = run_experiment(runs=args.runs, seed=args.seed, workers=args.workers, models=args.model, gamma=args.gamma)
     if args.json:
         print(json.dumps(report))
     else:

@@ -17,6 +17,7 @@ import numpy as np
 
 from services.collapse_detector.features import RICH_NAMES, FeatureExtractor, FeatureSettings
 from services.collapse_detector.profiles import TS, Profile, grid_chunks, thesis_grid
+from services.collapse_detector.sensors import I_OFFSET_MAX_A, measure
 from services.sim.battery import DEFAULT_PACK, PackParams, discharge_batch
 
 THESIS_COLUMN = RICH_NAMES.index("fft_0.78")
@@ -51,7 +52,8 @@ class Dataset:
         return h.hexdigest()
 
 
-def _generate_part(profiles: list[Profile], params: PackParams, window: int, stride: int) -> tuple[np.ndarray, ...]:
+def _generate_part(profiles: list[Profile], params: PackParams, window: int, stride: int,
+                   augment_seed: int | None = None) -> tuple[np.ndarray, ...]:
     settings = FeatureSettings(kind="rich", window=window, stride=stride)
     if stride != window - 1:
         raise ValueError("data generation needs windows that share one sample (stride = N − 1, Algorithm 1)")
@@ -63,6 +65,14 @@ def _generate_part(profiles: list[Profile], params: PackParams, window: int, str
     feats: list[np.ndarray] = []
     socs: list[np.ndarray] = []
     rows_out: list[np.ndarray] = []
+    if augment_seed is not None:
+        # per-profile measurement chain (sensors.py): σ_v 5–50 mV, σ_i 0.02–0.3 A, offset ±0.4 A
+        arng = np.random.default_rng([augment_seed, *(hash_profile(p_) for p_ in profiles)])
+        v_noise = arng.uniform(0.005, 0.05, (p, 1))
+        i_noise = arng.uniform(0.02, 0.3, (p, 1))
+        i_off = arng.uniform(-I_OFFSET_MAX_A, I_OFFSET_MAX_A, (p, 1))
+        prev_vm = np.zeros((p, stride))
+        prev_im = np.zeros((p, stride))
 
     def on_block(rows: np.ndarray, start: int, i: np.ndarray, v: np.ndarray, soc: np.ndarray, n_valid: np.ndarray):
         # block b = samples [b·stride, (b+1)·stride); window b−1 = previous block + this block's first sample
@@ -74,16 +84,31 @@ def _generate_part(profiles: list[Profile], params: PackParams, window: int, str
             feats.append(ext(wv, wi))
             socs.append(soc[sel, 0].copy())
             rows_out.append(ready.copy())
+        if augment_seed is not None:
+            vm, im = measure(arng, v, i, v_noise[rows], i_noise[rows], i_off[rows])
+            if ready.size:
+                feats.append(ext(np.concatenate([prev_vm[ready], vm[sel, :1]], axis=1),
+                                 np.concatenate([prev_im[ready], im[sel, :1]], axis=1)))
+                socs.append(soc[sel, 0].copy())
+                rows_out.append(ready + p)  # augmented copies: profile index + P
         full = n_valid == v.shape[1]
         have[rows] = full
         prev_v[rows[full]] = v[full]
         prev_i[rows[full]] = i[full]
+        if augment_seed is not None:
+            prev_vm[rows[full]] = vm[full]
+            prev_im[rows[full]] = im[full]
 
     chunk = stride * 64
     discharge_batch(grid_chunks(profiles, chunk), TS, params, 1.0, record=False, on_chunk=on_block, block_steps=stride)
     if not feats:
         return np.empty((0, len(RICH_NAMES))), np.empty(0), np.empty(0, dtype=np.int64)
     return np.concatenate(feats), np.concatenate(socs), np.concatenate(rows_out)
+
+
+def hash_profile(p: Profile) -> int:
+    """A stable integer per profile (seeds its augmentation noise independently of grouping)."""
+    return int(hashlib.sha256(p.name.encode()).hexdigest()[:8], 16)
 
 
 def _expected_steps(p: Profile) -> float:
@@ -96,12 +121,17 @@ def generate(
     params: PackParams = DEFAULT_PACK,
     settings: FeatureSettings | None = None,
     workers: int = 1,
+    augment_seed: int | None = None,
 ) -> Dataset:
     """Discharge ``profiles`` (default: the thesis grid) and return every window's features, SOC and origin.
 
     ``workers`` > 1 splits the profiles into groups of equal expected length (∝ 1/mean current)
     run in separate processes; the result is ordered by (profile, window) either way, so it and
     its digest do not depend on ``workers``.
+
+    ``augment_seed``: also emit every window as *measured* (sensors.py: noise, transducer offset,
+    10-bit quantisation; σ and offset drawn per profile), as extra rows with profile index + P, so
+    the network learns what the real signal chain delivers. Clean rows are kept.
     """
     profiles = thesis_grid() if profiles is None else profiles
     settings = settings or FeatureSettings()
@@ -112,7 +142,7 @@ def generate(
         groups[g].append(j)
         load[g] += _expected_steps(profiles[j])
     groups = [g for g in groups if g]
-    args = [([profiles[j] for j in g], params, settings.window, settings.stride) for g in groups]
+    args = [([profiles[j] for j in g], params, settings.window, settings.stride, augment_seed) for g in groups]
     if len(groups) == 1:
         parts = [_generate_part(*args[0])]
     else:
@@ -122,7 +152,9 @@ def generate(
             parts = list(pool.map(_generate_part, *zip(*args, strict=True)))
     f_all, s_all, p_all, w_all = [], [], [], []
     for g, (f, s, r) in zip(groups, parts, strict=True):
-        glob = np.asarray(g, dtype=np.int64)[r.astype(np.int64)]
+        r = r.astype(np.int64)
+        aug = r >= len(g)
+        glob = np.asarray(g, dtype=np.int64)[np.where(aug, r - len(g), r)] + aug * len(profiles)
         # window order within a profile = emission order
         f_all.append(f)
         s_all.append(s)

@@ -4,10 +4,7 @@ Every discharge runs through the pack model's batch API (services/sim/battery.py
 detectors see *measured* signals and are scored on the *true* SOC at their first alarm:
 FA above 10 %, TA 10 … 7 %, LA below 7 % or never (thesis §4.1, models.md).
 
-Measurement chain (models.md "Sensors"): voltage through a divider onto the Arduino's 10-bit ADC
-at 5 V reference, full scale 30 V assumed for a 25.2 V pack (LSB 29.3 mV); current through a LEM
-transducer wired for I_PN = 20 A, Vout = 2.5 V + 0.625 V · I / I_PN (0.03125 V/A) on the same ADC
-(LSB 0.156 A) with its ±12.5 mV offset (±0.4 A). Gaussian noise is added before quantisation.
+Measurement chain: services/collapse_detector/sensors.py (10-bit ADC, LEM current transducer).
 
 Table 14 situations (the thesis's own loads are not published; these follow its description):
 test 1 — a bulb switched ON/OFF: 4 A square wave, 20 s period; test 2 — continuous discharge:
@@ -26,6 +23,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,10 +32,9 @@ import numpy as np
 from services.collapse_detector.detect import CT_SOC, GAMMA, VT_V, alarm_class
 from services.collapse_detector.model import DEFAULT_MODEL, PACKAGE_DIR, Detector, load_model
 from services.collapse_detector.profiles import TS, drive_like, random_switching
+from services.collapse_detector.sensors import measure
 from services.sim.battery import DEFAULT_PACK, PackParams, discharge_batch
 
-V_LSB = 30.0 / 1023  # 10-bit ADC, 30 V full scale through the divider (module docstring)
-I_LSB = (5.0 / 1023) / 0.03125  # 10-bit ADC on the LEM output at 0.03125 V/A (I_PN 20 A)
 STRIDE = 199
 
 
@@ -80,9 +77,7 @@ def _measure(rng: np.random.Generator, v: np.ndarray, i: np.ndarray, cases: list
     vn = np.array([cases[r].v_noise for r in rows])[:, None]
     inn = np.array([cases[r].i_noise for r in rows])[:, None]
     off = np.array([cases[r].i_offset for r in rows])[:, None]
-    vm = np.round((v + rng.normal(size=v.shape) * vn) / V_LSB) * V_LSB
-    im = np.round((i + off + rng.normal(size=i.shape) * inn) / I_LSB) * I_LSB
-    return vm, im
+    return measure(rng, v, i, vn, inn, off)
 
 
 def run_cases(cases: list[Case], detectors: dict[str, Detector], gamma: float = GAMMA) -> list[dict[str, Any]]:
@@ -169,15 +164,12 @@ def random_cases(runs: int, seed: int) -> list[Case]:
     return out
 
 
-def _detectors() -> dict[str, Detector]:
-    dets = {}
+def _detectors(extra: list[Path] | None = None) -> dict[str, Detector]:
+    """The shipped thesis-feature and default models, plus any ``extra`` weight files."""
     models = PACKAGE_DIR / "models"
-    for name in ("thesis", "rich"):
-        path = models / f"{name}.pt"
-        if path.exists():
-            dets[f"ann_{name}"] = load_model(path)
-    if not dets:
-        dets["ann_default"] = load_model(DEFAULT_MODEL)
+    dets = {"ann_thesis": load_model(models / "thesis.pt"), "ann_default": load_model(DEFAULT_MODEL)}
+    for path in extra or []:
+        dets[f"ann_{path.stem}"] = load_model(path)
     return dets
 
 
@@ -194,11 +186,12 @@ def summarize(rows: list[dict[str, Any]], methods: list[str]) -> dict[str, dict[
     return out
 
 
-def run_experiment(runs: int = 200, seed: int = 1, workers: int = 1) -> dict[str, Any]:
+def run_experiment(runs: int = 200, seed: int = 1, workers: int = 1, models: list[Path] | None = None,
+                   gamma: float = GAMMA) -> dict[str, Any]:
     t0 = time.perf_counter()
-    dets = _detectors()
+    dets = _detectors(models)
     methods = ["vt", "ct", *dets]
-    t14 = run_cases(table14_cases(), dets)
+    t14 = run_cases(table14_cases(), dets, gamma)
     cases = random_cases(runs, seed)
     if workers > 1 and runs > 1:
         import multiprocessing as mp
@@ -206,11 +199,11 @@ def run_experiment(runs: int = 200, seed: int = 1, workers: int = 1) -> dict[str
 
         parts = [cases[w::workers] for w in range(workers)]
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
-            res = list(pool.map(run_cases, parts, [dets] * workers))
+            res = list(pool.map(run_cases, parts, [dets] * workers, [gamma] * workers))
         rows = [r for part in res for r in part]
         rows.sort(key=lambda r: r["name"])
     else:
-        rows = run_cases(cases, dets)
+        rows = run_cases(cases, dets, gamma)
     return {
         "table14": t14,
         "thesis_table14": {"preliminary_test1_square_load": {"vt": "FA soc=12%", "ct": "TA soc=10%", "ann": "TA 7.73%"},
@@ -218,6 +211,8 @@ def run_experiment(runs: int = 200, seed: int = 1, workers: int = 1) -> dict[str
                            "robot_battery_test": {"vt": "FA t=0.39h", "ct": "LA t=1.8h", "ann": "TA t=1.668h"}},
         "random": {"runs": runs, "seed": seed, "summary": summarize(rows, methods), "rows": rows},
         "methods": methods,
+        "gamma": gamma,
+        "models": {k: d.name for k, d in dets.items()},
         "seconds": round(time.perf_counter() - t0, 2),
     }
 

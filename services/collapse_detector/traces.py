@@ -32,6 +32,24 @@ class TraceError(Exception):
 
 
 def read_csv(path: Path, ts: float = TS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fast path: numpy's C parser and vectorised checks; any problem → the line-by-line reader names the line."""
+    try:
+        with open(path, newline="") as fh:
+            header = fh.readline()
+            names = [h.strip().lower() for h in header.strip().split(",")]
+            if all(c in names for c in REQUIRED):
+                cols = [names.index(c) for c in REQUIRED]
+                a = np.loadtxt(fh, delimiter=",", usecols=cols, ndmin=2, dtype=np.float64)
+                if len(a) and np.isfinite(a).all():
+                    d = np.diff(a[:, 0])
+                    if ((d > 0) & (np.abs(d - ts) <= TS_TOL * ts)).all():
+                        return a[:, 0].copy(), a[:, 1].copy(), a[:, 2].copy()
+    except (OSError, ValueError, UnicodeDecodeError):
+        pass
+    return _read_csv_checked(path, ts)
+
+
+def _read_csv_checked(path: Path, ts: float = TS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     try:
         fh = open(path, newline="")  # noqa: SIM115
     except OSError as exc:

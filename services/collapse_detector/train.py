@@ -221,7 +221,7 @@ PROBE_POINTS = 16
 
 
 def reduced_reproduction(settings: FeatureSettings, hidden: int, optimizer: str, seed: int,
-                         workers: int = 2) -> dict[str, Any]:
+                         workers: int = 2, augment_seed: int | None = None) -> dict[str, Any]:
     """A cheap exact re-run of the pipeline (data generation + training) recorded in the metadata.
 
     The full grid takes ~40 s to regenerate; the same code on the 8–10 A profiles takes a few
@@ -232,7 +232,7 @@ def reduced_reproduction(settings: FeatureSettings, hidden: int, optimizer: str,
     from services.collapse_detector.profiles import thesis_grid
 
     profiles = [p for p in thesis_grid() if p.amplitude_a >= REDUCED_MIN_AMPLITUDE_A]
-    ds = generate(profiles, settings=settings, workers=workers)
+    ds = generate(profiles, settings=settings, workers=workers, augment_seed=augment_seed)
     res = train(ds, settings, hidden=hidden, optimizer=optimizer, seed=seed)
     probe = probe_inputs(ds, settings)
     import torch
