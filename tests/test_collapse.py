@@ -179,3 +179,15 @@ def test_detect_cli_many_files_and_mcap(tmp_path) -> None:
     k = int(round(lines[0]["ann"]["alarm_t"] / 0.01))
     assert soc[k] < 0.2
     assert lines[2]["ann"]["output_max"] <= lines[1]["ann"]["output_max"]
+
+
+def test_shipped_models_are_package_data() -> None:
+    """models/ is a package, and pyproject's package-data ships its .pt and .json files."""
+    import tomllib
+
+    pkg = ROOT / "services" / "collapse_detector" / "models"
+    assert (pkg / "__init__.py").exists()
+    patterns = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["*"]
+    assert "*.pt" in patterns and "*.json" in patterns
+    for name in ("default", "thesis"):
+        assert (pkg / f"{name}.pt").stat().st_size < 100_000 and (pkg / f"{name}.json").exists()

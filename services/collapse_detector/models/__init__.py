@@ -1,0 +1,1 @@
+"""Shipped collapse-detector weights (.pt) and their metadata (.json); package data."""
