@@ -41,6 +41,7 @@ def register(registry) -> None:
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--model", type=Path, action="append", default=[], help="also evaluate this weight file")
     e.add_argument("--gamma", type=float, default=0.2, help="threshold on ANN output 1")
+    e.add_argument("--confirm", type=int, default=1, help="consecutive windows ≥ γ for an alarm (thesis: 1)")
     e.add_argument("--json", action="store_true")
 
 
@@ -132,7 +133,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
 def cmd_experiment(args: argparse.Namespace) -> int:
     from services.collapse_detector.experiment import print_report, run_experiment
 
-    report = run_experiment(runs=args.runs, seed=args.seed, workers=args.workers, models=args.model, gamma=args.gamma)
+    report = run_experiment(runs=args.runs, seed=args.seed, workers=args.workers, models=args.model, gamma=args.gamma,
+                            confirm=args.confirm)
     if args.json:
         print(json.dumps(report))
     else:

@@ -80,8 +80,12 @@ def _measure(rng: np.random.Generator, v: np.ndarray, i: np.ndarray, cases: list
     return measure(rng, v, i, vn, inn, off)
 
 
-def run_cases(cases: list[Case], detectors: dict[str, Detector], gamma: float = GAMMA) -> list[dict[str, Any]]:
-    """Discharge every case to cutoff; first alarm of VT, CT and each detector with the true SOC there."""
+def run_cases(cases: list[Case], detectors: dict[str, Detector], gamma: float = GAMMA,
+              confirm: int = 1) -> list[dict[str, Any]]:
+    """Discharge every case to cutoff; first alarm of VT, CT and each detector with the true SOC there.
+
+    ``confirm``: consecutive windows with output 1 ≥ γ needed for an ANN alarm (Algorithm 1: 1).
+    """
     n = len(cases)
     loads = [_Load(c) for c in cases]
     noise_rng = np.random.default_rng([c.seed for c in cases])
@@ -92,6 +96,7 @@ def run_cases(cases: list[Case], detectors: dict[str, Detector], gamma: float = 
     alarms: dict[str, np.ndarray] = {m: np.full(n, np.nan) for m in ("vt", "ct", *detectors)}
     alarm_t: dict[str, np.ndarray] = {m: np.full(n, np.nan) for m in alarms}
     cap = 3600.0 * DEFAULT_PACK.capacity_ah
+    streak = {name: np.zeros(n, dtype=np.int64) for name in detectors}
 
     def chunks() -> Iterator[np.ndarray]:
         while True:
@@ -120,7 +125,9 @@ def run_cases(cases: list[Case], detectors: dict[str, Detector], gamma: float = 
             wi = np.concatenate([prev_i[ready], im[sel, :1]], axis=1)
             for name, det in detectors.items():
                 _, out = det.window_outputs(wv, wi)
-                m = (out[:, 0] >= gamma)[:, None]
+                above = out[:, 0] >= gamma
+                streak[name][ready] = np.where(above, streak[name][ready] + 1, 0)
+                m = (streak[name][ready] >= confirm)[:, None]
                 first_into(name, ready, m, soc[sel, :1], start)
         full = n_valid == v.shape[1]
         have[rows] = full
@@ -187,11 +194,11 @@ def summarize(rows: list[dict[str, Any]], methods: list[str]) -> dict[str, dict[
 
 
 def run_experiment(runs: int = 200, seed: int = 1, workers: int = 1, models: list[Path] | None = None,
-                   gamma: float = GAMMA) -> dict[str, Any]:
+                   gamma: float = GAMMA, confirm: int = 1) -> dict[str, Any]:
     t0 = time.perf_counter()
     dets = _detectors(models)
     methods = ["vt", "ct", *dets]
-    t14 = run_cases(table14_cases(), dets, gamma)
+    t14 = run_cases(table14_cases(), dets, gamma, confirm)
     cases = random_cases(runs, seed)
     if workers > 1 and runs > 1:
         import multiprocessing as mp
@@ -199,11 +206,11 @@ def run_experiment(runs: int = 200, seed: int = 1, workers: int = 1, models: lis
 
         parts = [cases[w::workers] for w in range(workers)]
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
-            res = list(pool.map(run_cases, parts, [dets] * workers, [gamma] * workers))
+            res = list(pool.map(run_cases, parts, [dets] * workers, [gamma] * workers, [confirm] * workers))
         rows = [r for part in res for r in part]
         rows.sort(key=lambda r: r["name"])
     else:
-        rows = run_cases(cases, dets, gamma)
+        rows = run_cases(cases, dets, gamma, confirm)
     return {
         "table14": t14,
         "thesis_table14": {"preliminary_test1_square_load": {"vt": "FA soc=12%", "ct": "TA soc=10%", "ann": "TA 7.73%"},
@@ -212,6 +219,7 @@ def run_experiment(runs: int = 200, seed: int = 1, workers: int = 1, models: lis
         "random": {"runs": runs, "seed": seed, "summary": summarize(rows, methods), "rows": rows},
         "methods": methods,
         "gamma": gamma,
+        "confirm": confirm,
         "models": {k: d.name for k, d in dets.items()},
         "seconds": round(time.perf_counter() - t0, 2),
     }
