@@ -83,12 +83,12 @@ def test_batch_equals_single_step_loop() -> None:
     params = [PackParams(resistance_scale=1.0 + 0.1 * k, capacity_ah=6.6 - 1.5 * k) for k in range(n)]
     soc0 = np.array([1.0, 0.5, 0.2, 0.05])
     res = discharge_batch(currents, 0.01, params, soc0)
-    # the same through an endless generator of uneven chunks
+    # the same through a generator of uneven chunks
     def gen():
         k = 0
-        while True:
+        while k < steps:
             size = int(rng.integers(50, 3000))
-            yield currents[:, k : k + size] if k < steps else np.zeros((n, size))
+            yield currents[:, k : k + size]
             k += size
     res2 = discharge_batch(gen(), 0.01, params, soc0, record=True)
     for j in range(n):
@@ -101,7 +101,8 @@ def test_batch_equals_single_step_loop() -> None:
         np.testing.assert_allclose(res.socs[j], loop_s, atol=1e-12)
         if res.reached_cutoff[j]:
             assert loop_v[-1] < CUTOFF_V and min(loop_v[:-1], default=99.0) >= CUTOFF_V or loop_s[-1] <= 0.0
-            np.testing.assert_allclose(res2.voltages[j], res.voltages[j], atol=1e-9)
+        np.testing.assert_allclose(res2.voltages[j], res.voltages[j], atol=1e-9)
+    np.testing.assert_array_equal(res2.end_step, res.end_step)
     assert res.reached_cutoff[3] and not res.reached_cutoff[0]
 
 
