@@ -103,6 +103,14 @@ def test_batch_equals_single_step_loop() -> None:
             assert loop_v[-1] < CUTOFF_V and min(loop_v[:-1], default=99.0) >= CUTOFF_V or loop_s[-1] <= 0.0
         np.testing.assert_allclose(res2.voltages[j], res.voltages[j], atol=1e-9)
     np.testing.assert_array_equal(res2.end_step, res.end_step)
+    # an endless zero-current tail never empties pack 0: max_steps bounds the run
+    def endless():
+        yield currents
+        while True:
+            yield np.zeros((n, 1000))
+    res3 = discharge_batch(endless(), 0.01, params, soc0, record=False, max_steps=steps + 5000)
+    np.testing.assert_array_equal(res3.end_step, np.where(res.reached_cutoff, res.end_step, steps + 5000))
+    np.testing.assert_array_equal(res3.reached_cutoff, res.reached_cutoff)
     assert res.reached_cutoff[3] and not res.reached_cutoff[0]
 
 

@@ -262,6 +262,7 @@ def discharge_batch(
     record: bool = True,
     on_chunk: ChunkCallback | None = None,
     block_steps: int = 256,
+    max_steps: int | None = None,
 ) -> BatchResult:
     """Discharge P packs under P current profiles at once until each reaches cutoff (or the input ends).
 
@@ -282,7 +283,8 @@ def discharge_batch(
     profile indices still running, the block's first step index, the currents, voltages and SOCs
     [rows, T] (blocks start at multiples of ``block_steps`` within each input chunk)
     and the number of valid samples per row (the rest is past cutoff). With ``record=False`` no
-    traces are kept (use the callback for long grids).
+    traces are kept (use the callback for long grids). ``max_steps`` bounds the run (an endless
+    generator whose load never empties a pack would otherwise never return).
     """
     if not (dt > 0.0 and math.isfinite(dt)):
         raise ValueError(f"discharge_batch: dt must be > 0 (got {dt!r})")
@@ -383,6 +385,8 @@ def discharge_batch(
             raise ValueError(f"discharge_batch: chunk of shape {chunk.shape}, expected ({n}, steps)")
         if not np.isfinite(chunk).all():
             raise ValueError(f"discharge_batch: non-finite current in the chunk starting at step {step0}")
+        if max_steps is not None:
+            chunk = chunk[:, : max(0, max_steps - step0)]
         for b in range(0, chunk.shape[1], block_steps):
             rows = np.flatnonzero(~done)
             if rows.size == 0:
@@ -390,7 +394,7 @@ def discharge_batch(
             blk = chunk[rows, b : b + block_steps]
             process(blk, rows, step0 + b)
         step0 += chunk.shape[1]
-        if done.all():
+        if done.all() or (max_steps is not None and step0 >= max_steps):
             break
         chunk = next(it, None)
     return BatchResult(
