@@ -57,6 +57,10 @@ def main(ctx: ServiceContext) -> None:
         ctx.event("reset", f"{pack}: collapse detector reset ({why}), SOC {soc:.2f}", pack=pack)
 
     def on_power(msg: PowerSample, _key: str) -> None:
+        newest = max((t for t in last_stamp.values() if t is not None), default=None)
+        if newest is not None and msg.stamp <= newest:
+            ctx.counters["stale_rejected"] += 1  # replayed/foreign sample: would corrupt the windows
+            return
         ctx.counters["samples"] += 1
         for pack in PACKS:
             src = getattr(msg, pack)
