@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 import jsonschema
 import pytest
@@ -268,3 +269,15 @@ def test_overlapping_subscriptions_record_each_sample_once(tmp_path, session):
     assert sorted(ch.topic for _s, ch, _m in iter_recording(tmp_path / "o.mcap")) == [
         "hpr/r1/io/wheels", "hpr/r1/motion/x", "hpr/r2/io/wheels"]
     assert c.written == 3
+
+
+def test_restarted_recorder_never_truncates_the_earlier_file(tmp_path):
+    from services.recorder.service import resolve_out
+
+    first = tmp_path / "run.mcap"
+    assert resolve_out(str(first), "r1") == first
+    first.write_bytes(b"earlier recording")
+    assert resolve_out(str(first), "r1") == tmp_path / "run-1.mcap"
+    (tmp_path / "run-1.mcap").write_bytes(b"x")
+    assert resolve_out(str(first), "r1") == tmp_path / "run-2.mcap"
+    assert resolve_out("/dev/null", "r1") == Path("/dev/null")  # devices are written as given

@@ -55,7 +55,7 @@ def resolve_out(template: str, robot: str) -> Path:
                                 utc=time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())))
     n = 0
     candidate = path
-    while candidate.exists():
+    while candidate.is_file():  # a regular file only: a device (/dev/full, a FIFO) is written as given
         n += 1
         candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
     return candidate

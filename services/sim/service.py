@@ -73,6 +73,7 @@ class SimLoop:
         self._cmd_step = 0
         self._watchdog_steps = max(1, round(cfg.watchdog_s / pc.dt_s))
         self._watchdog_tripped = False
+        self._clock_every = max(1, round(cfg.clock_period_s / pc.dt_s))
         self.motion_alive = False
 
     # --- wiring ----------------------------------------------------------------------------------
@@ -200,7 +201,8 @@ class SimLoop:
             ctx.event("faults", f"fault bits 0x{self._last_faults:02x} → 0x{out.faults:02x}", bits=out.faults)
             self._last_faults = out.faults
         f = self.factory
-        self.pub_clock.put(f.clock(out))
+        if out.step % self._clock_every == 0:  # consumers also follow the stamps of io/* (common/runner.py)
+            self.pub_clock.put(f.clock(out))
         if self.devices is not None:
             self.devices.feed(out)
             seq = out.step
