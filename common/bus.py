@@ -158,7 +158,9 @@ class Subscription(Generic[M]):
         self.received = 0
         self._handler = handler
         self._rejects = rejects
-        self._sub = session.declare_subscriber(key_expr, self._on_sample)
+        # direct: the callback runs in the Zenoh thread that received the sample (no extra Python thread and
+        # wake-up per delivery); it only decodes and hands over (runner queue) or does O(1) inline work
+        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.Callback(self._on_sample, indirect=False))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import threading
 
 from common import keys
 from common.messages import (
@@ -189,17 +190,28 @@ def main(ctx: ServiceContext) -> None:
         ctx.counters["missions"] += 1
         ctx.event("mission", f"new mission {new.name!r}: {len(new.waypoints)} points, {new.speed_m_s} m/s")
 
-    ctx.subscribe(keys.WHEELS, on_wheels)
-    ctx.subscribe(keys.GPS_ENU, on_enu)
-    ctx.subscribe(keys.GPS_HEADING, on_heading)
-    ctx.subscribe(keys.POWER_STATE, on_power_state)
-    ctx.subscribe(keys.MISSION, on_mission)
-    ctx.every(cfg.wheel_timeout_s / 2.0, check_wheels)
-    ctx.every(cfg.power_state_timeout_s / 2.0, check_power_state)
+    # Handlers run inline in Zenoh's receiving thread: the motor command leaves without waking the service
+    # loop (one thread hand-over less per 10 ms step, the lockstep simulator's critical path). One lock
+    # serialises every handler and timer, so the control logic still sees one event at a time.
+    lock = threading.Lock()
+
+    def serialized(fn):
+        def call(*args):
+            with lock:
+                return fn(*args)
+        return call
+
+    ctx.subscribe(keys.WHEELS, serialized(on_wheels), inline=True)
+    ctx.subscribe(keys.GPS_ENU, serialized(on_enu), inline=True)
+    ctx.subscribe(keys.GPS_HEADING, serialized(on_heading), inline=True)
+    ctx.subscribe(keys.POWER_STATE, serialized(on_power_state), inline=True)
+    ctx.subscribe(keys.MISSION, serialized(on_mission), inline=True)
+    ctx.every(cfg.wheel_timeout_s / 2.0, serialized(check_wheels))
+    ctx.every(cfg.power_state_timeout_s / 2.0, serialized(check_power_state))
     if cfg.state_dir is not None:
         mission_id = progressmod.mission_id(active)
-        ctx.every(cfg.progress_period_s, save_progress, sim_time=False)
-        ctx.on_close(save_progress)
+        ctx.every(cfg.progress_period_s, serialized(save_progress), sim_time=False)
+        ctx.on_close(serialized(save_progress))
     ctx.every(cfg.mission_period_s, lambda: mission_pub.put(ctrl.mission.to_message()), sim_time=False)
     mission_pub.put(ctrl.mission.to_message())
     set_mode("idle", st["reason"])
