@@ -28,6 +28,11 @@ GROUP_HELP = {
     "config": "configuration files",
     "deploy": "deployment on the robot (systemd units)",
     "experiment": "deterministic experiments (tables, CSV, plots)",
+    "collapse": "battery collapse detector: train, detect offline",
+    "gps": "MIDG II captures: decode",
+    "motor": "PMDC motor identification",
+    "power": "power manager: status, set-sources, reset-soc",
+    "sim": "simulator tools: discharge",
 }
 
 
