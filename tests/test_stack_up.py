@@ -143,3 +143,14 @@ def test_flood_of_garbage_and_stale_messages(rendezvous):
     assert pm["rejected"] > 1000, pm
     assert sim["misses"] <= 0.01 * sim["steps"], sim  # motor commands kept answering every 10 ms step
     assert summary["cross_track_max_m"] < 1.0  # the stale GPS fix 500 m away never reached the controller
+
+
+def test_hardware_in_the_loop_with_emulated_devices(rendezvous):
+    """--devices emulated: gps and io_bridge run unchanged against the simulator's pseudo-terminals."""
+    robot = f"e{os.getpid()}"
+    proc = hpr_up(rendezvous, robot, "--devices", "emulated")
+    out, err = proc.communicate(timeout=240)
+    assert proc.returncode == 0, err[-3000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["goal_reached"] is True and 13.0 < summary["distance_m"] < 20.0
+    assert summary["cross_track_max_m"] < 1.0 and summary["restarts"] == {}

@@ -200,6 +200,8 @@ class Bridge:
         return out
 
     def _on_sensors(self, seq: int, s: proto.Sensors, now_s: float, stamp_ns: int) -> SensorOutput:
+        if self.cfg.sim_steps:  # the emulated board runs on the simulator's step clock: its time is sim time
+            stamp_ns = s.t_ms * 1_000_000
         self.counters.sensor_frames += 1
         self._last_sensor_s = now_s
         if self._prev_seq >= 0:

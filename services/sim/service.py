@@ -73,7 +73,8 @@ class SimLoop:
         self._cmd_step = 0
         self._watchdog_steps = max(1, round(cfg.watchdog_s / pc.dt_s))
         self._watchdog_tripped = False
-        self._clock_every = max(1, round(cfg.clock_period_s / pc.dt_s))
+        # with emulated devices sim/clock is the drivers' (gps, io_bridge) only time source: every step
+        self._clock_every = 1 if cfg.devices == "emulated" else max(1, round(cfg.clock_period_s / pc.dt_s))
         self.motion_alive = False
 
     # --- wiring ----------------------------------------------------------------------------------

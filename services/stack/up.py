@@ -103,6 +103,8 @@ def child_specs(o: UpOptions, run_dir: Path) -> list[ChildSpec]:
             args += ["--out", o.record]
         elif name in DEVICE_SERVICES and o.devices == "emulated":
             args += ["--port", str(run_dir / "dev" / ("midg" if name == "gps" else "arduino"))]
+            if name == "io_bridge":  # the emulated board counts simulated time: stamps and steps from it
+                args += ["--set", "io_bridge.sim_steps=true"]
         args += o.extra.get(name, [])
         specs.append(ChildSpec(name=name, argv=args))
     return specs
