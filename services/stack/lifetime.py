@@ -148,8 +148,13 @@ def _plots(out: Path, runs: dict[str, RunResult], discharge: RunResult | None) -
     names = list(runs)
     sim = [lifetime_h(r.soc_slope_per_h()) for r in runs.values()]
     xs = range(len(names))
-    ax.bar([x - 0.2 for x in xs], [s if math.isfinite(s) else 0 for s in sim], 0.4, label="simulation")
+    top = 1.5 * max(THESIS_LIFETIME_H.values())  # bars beyond this are clipped and labelled
+    ax.bar([x - 0.2 for x in xs], [min(s, top) for s in sim], 0.4, label="simulation")
     ax.bar([x + 0.2 for x in xs], [THESIS_LIFETIME_H[n] for n in names], 0.4, label="thesis Table 10")
+    for x, s in zip(xs, sim, strict=True):
+        ax.text(x - 0.2, min(s, top), "∞" if not math.isfinite(s) else f"{s:.3g} h", ha="center", va="bottom",
+                fontsize=8)
+    ax.set_ylim(0, top * 1.1)
     ax.set_xticks(list(xs), names)
     ax.set_ylabel("battery lifetime [h] (eq. 83)")
     ax.set_title("Battery lifetime (as thesis Fig. 84)")
