@@ -110,10 +110,15 @@ class ServiceContext:
         meter = self.rate(topic.suffix)
         sim_clock = self.clock if isinstance(self.clock, SimClock) and topic in CLOCK_SOURCE_TOPICS else None
 
+        if sim_clock is not None:  # stamped by the simulator: its time has reached this stamp
+            user_handler = handler
+
+            def handler(msg: Any, key: str) -> None:  # the clock moves as the service takes the sample
+                sim_clock.update(msg.stamp)
+                user_handler(msg, key)
+
         def deliver(msg: Any, key: str) -> None:
             meter.tick()
-            if sim_clock is not None:
-                sim_clock.update(msg.stamp)  # stamped by the simulator: its time has reached this stamp
             if inline:
                 handler(msg, key)
             else:
