@@ -85,6 +85,55 @@ class PackMonitor:
         return res
 
 
+DT_NOMINAL_S = 0.01  # io/power at 100 Hz (DESIGN.md, lockstep protocol)
+DT_MAX_S = 0.1  # a gap longer than this counts as one nominal sample (no charge invented across outages)
+
+
+class PowerSampleDetector:
+    """Both packs' :class:`PackMonitor` fed from bus power samples: Δt from the stamps, samples not
+    newer than the last one rejected (``stale``), a ``CollapseAlarm`` per completed window.
+    The collapse_detector service and the whole-robot harness (services/stack/closedloop.py) share it."""
+
+    def __init__(self, detector: Detector, capacity_ah: float = 6.6, initial_soc: float = 1.0,
+                 gamma: float = GAMMA, vt_v: float = VT_V, ct_soc: float = CT_SOC) -> None:
+        from common.messages import PACKS
+
+        self.gamma = gamma
+        self.model_name = detector.name[:100]
+        self.monitors = {p: PackMonitor(detector, capacity_ah, initial_soc, gamma, vt_v, ct_soc) for p in PACKS}
+        self.last_stamp: dict[str, int | None] = {p: None for p in PACKS}
+        self.stale = 0
+
+    def reset(self, pack: str, soc: float) -> None:
+        self.monitors[pack].reset(soc)
+        self.last_stamp[pack] = None
+
+    def on_power(self, msg) -> list:
+        """``msg``: a common.messages.PowerSample; returns the CollapseAlarm messages it completes."""
+        from common.messages import CollapseAlarm
+
+        newest = max((t for t in self.last_stamp.values() if t is not None), default=None)
+        if newest is not None and msg.stamp <= newest:
+            self.stale += 1  # replayed/foreign sample: would corrupt the windows
+            return []
+        out = []
+        for pack, mon in self.monitors.items():
+            src = getattr(msg, pack)
+            prev = self.last_stamp[pack]
+            dt = DT_NOMINAL_S if prev is None else (msg.stamp - prev) * 1e-9
+            if not (0.0 < dt <= DT_MAX_S):
+                dt = DT_NOMINAL_S
+            self.last_stamp[pack] = msg.stamp
+            res = mon.add(src.voltage, src.current, dt)
+            if res is not None:
+                out.append(CollapseAlarm(
+                    stamp=msg.stamp, seq=0, pack=pack, window=res.window, feature=min(res.feature, 1e9),
+                    output1=res.output1, output2=res.output2, gamma=self.gamma, alarm=res.alarm,
+                    vt_alarm=res.vt_alarm, ct_alarm=res.ct_alarm, soc_cc=res.soc_cc, voltage=src.voltage,
+                    model=self.model_name))
+        return out
+
+
 @dataclass
 class TraceResult:
     ann_alarm_t: float | None

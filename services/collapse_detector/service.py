@@ -19,14 +19,12 @@ from pydantic import Field
 
 from common import keys
 from common.config import StrictModel
-from common.messages import PACKS, CollapseAlarm, PowerSample, PowerState
+from common.messages import PACKS, PowerSample, PowerState
 from common.runner import ServiceContext, ServiceDef, ServiceError
-from services.collapse_detector.detect import CT_SOC, GAMMA, VT_V, PackMonitor
+from services.collapse_detector.detect import CT_SOC, GAMMA, VT_V, PowerSampleDetector
 from services.collapse_detector.model import ModelError, load_model
 
 RESET_SOC_JUMP = 0.2  # a pack SOC reported ≥ 20 points higher than before = recharged/swapped pack
-DT_NOMINAL_S = 0.01  # io/power at 100 Hz (DESIGN.md, lockstep protocol)
-DT_MAX_S = 0.1  # a gap longer than this counts as one nominal sample (no charge invented across outages)
 
 
 class CollapseConfig(StrictModel):
@@ -44,45 +42,31 @@ def main(ctx: ServiceContext) -> None:
         det = load_model(cfg.model)
     except ModelError as exc:
         raise ServiceError(str(exc)) from None
-    monitors = {p: PackMonitor(det, cfg.capacity_ah, cfg.initial_soc, cfg.gamma, cfg.vt_v, cfg.ct_soc) for p in PACKS}
+    det_all = PowerSampleDetector(det, cfg.capacity_ah, cfg.initial_soc, cfg.gamma, cfg.vt_v, cfg.ct_soc)
+    monitors = det_all.monitors
     pubs = {p: ctx.publisher(keys.COLLAPSE, pack=p) for p in PACKS}
-    last_stamp: dict[str, int | None] = {p: None for p in PACKS}
     last_soc: dict[str, float | None] = {p: None for p in PACKS}
-    model_name = det.name[:100]
+    model_name = det_all.model_name
 
     def reset(pack: str, soc: float, why: str) -> None:
-        monitors[pack].reset(soc)
-        last_stamp[pack] = None
+        det_all.reset(pack, soc)
         ctx.counters["resets"] += 1
         ctx.event("reset", f"{pack}: collapse detector reset ({why}), SOC {soc:.2f}", pack=pack)
 
     def on_power(msg: PowerSample, _key: str) -> None:
-        newest = max((t for t in last_stamp.values() if t is not None), default=None)
-        if newest is not None and msg.stamp <= newest:
-            ctx.counters["stale_rejected"] += 1  # replayed/foreign sample: would corrupt the windows
+        was = {p: m.alarm for p, m in monitors.items()}
+        stale = det_all.stale
+        alarms = det_all.on_power(msg)
+        if det_all.stale != stale:
+            ctx.counters["stale_rejected"] = det_all.stale  # replayed/foreign sample: not windowed
             return
         ctx.counters["samples"] += 1
-        for pack in PACKS:
-            src = getattr(msg, pack)
-            prev = last_stamp[pack]
-            dt = DT_NOMINAL_S if prev is None else (msg.stamp - prev) * 1e-9
-            if not (0.0 < dt <= DT_MAX_S):
-                dt = DT_NOMINAL_S
-            last_stamp[pack] = msg.stamp
-            mon = monitors[pack]
-            was = mon.alarm
-            res = mon.add(src.voltage, src.current, dt)
-            if res is None:
-                continue
+        for a in alarms:
             ctx.counters["windows"] += 1
-            pubs[pack].put(CollapseAlarm(
-                stamp=msg.stamp, seq=0, pack=pack, window=res.window, feature=min(res.feature, 1e9),
-                output1=res.output1, output2=res.output2, gamma=cfg.gamma, alarm=res.alarm,
-                vt_alarm=res.vt_alarm, ct_alarm=res.ct_alarm, soc_cc=res.soc_cc, voltage=src.voltage,
-                model=model_name))
-            if res.alarm and not was:
-                ctx.event("collapse", f"{pack}: terminal-voltage collapse predicted (output {res.output1:.2f} ≥ "
-                          f"γ {cfg.gamma})", level="warning", pack=pack, window=res.window, output1=res.output1)
+            pubs[a.pack].put(a)
+            if a.alarm and not was[a.pack]:
+                ctx.event("collapse", f"{a.pack}: terminal-voltage collapse predicted (output {a.output1:.2f} ≥ "
+                          f"γ {cfg.gamma})", level="warning", pack=a.pack, window=a.window, output1=a.output1)
         ctx.message = " ".join(f"{p}:{'ALARM' if monitors[p].alarm else 'ok'}" for p in PACKS)
 
     def on_power_state(msg: PowerState, _key: str) -> None:

@@ -106,7 +106,6 @@ def run(sources: str, duration_s: float, *, initial_soc: dict[str, float] | None
     energy = {"battery1": 0.0, "battery2": 0.0, "supercap": 0.0, "fuel_cell": 0.0}
     min_bus = math.inf
     laps = 0
-    lap_start_distance = 0.0
     distance = 0.0
     last_xy: tuple[float, float] | None = None
     record_every = max(1, int(round(record_every_s / dt)))
@@ -159,7 +158,6 @@ def run(sources: str, duration_s: float, *, initial_soc: dict[str, float] | None
         u_l, u_r = res.left_v, res.right_v
         if ctrl.done:  # next lap: the path is a loop
             laps += 1
-            lap_start_distance = distance
             ctrl.set_mission(mission)
         if k % record_every == 0:
             t = k * dt
@@ -182,7 +180,6 @@ def run(sources: str, duration_s: float, *, initial_soc: dict[str, float] | None
                 and min(out.soc) <= 0.0:
             end_reason = "backup exhausted"
             break
-    del lap_start_distance
     return RunResult(sources=sources, duration_s=k * dt, distance_m=distance, laps=laps, trace=trace,
                      energy_wh=energy, switch_t_s=switch_t, alarms=alarms, end_reason=end_reason,
                      min_bus_v=min_bus, notes=notes)

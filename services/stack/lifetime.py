@@ -28,33 +28,12 @@ THESIS_BACKUP_EXTRA_H = 3.0  # abstract: "the backup battery adds about 3 h"
 
 
 def collapse_detector_factory(gamma: float | None = None):
-    """Algorithm 1 over both packs with the shipped default model, as the collapse_detector service runs
-    it (services/collapse_detector/detect.PackMonitor): PowerSample → CollapseAlarm per completed window."""
-    from common.messages import PACKS, CollapseAlarm
-    from services.collapse_detector.detect import GAMMA, PackMonitor
+    """Algorithm 1 over both packs with the shipped default model, exactly as the collapse_detector
+    service runs it (PowerSampleDetector): PowerSample → CollapseAlarm per completed window."""
+    from services.collapse_detector.detect import GAMMA, PowerSampleDetector
     from services.collapse_detector.model import load_model
 
-    det = load_model(None)
-    g = GAMMA if gamma is None else gamma
-    monitors = {p: PackMonitor(det, gamma=g) for p in PACKS}
-    last: dict[str, int | None] = {p: None for p in PACKS}
-
-    def on_power(sample) -> list:
-        alarms = []
-        for pack in PACKS:
-            src = getattr(sample, pack)
-            prev = last[pack]
-            dt = 0.01 if prev is None else (sample.stamp - prev) * 1e-9
-            last[pack] = sample.stamp
-            res = monitors[pack].add(src.voltage, src.current, dt)
-            if res is not None:
-                alarms.append(CollapseAlarm(stamp=sample.stamp, seq=0, pack=pack, window=res.window,
-                                            feature=min(res.feature, 1e9), output1=res.output1, output2=res.output2,
-                                            gamma=g, alarm=res.alarm, vt_alarm=res.vt_alarm, ct_alarm=res.ct_alarm,
-                                            soc_cc=res.soc_cc, voltage=src.voltage, model=det.name[:100]))
-        return alarms
-
-    return on_power
+    return PowerSampleDetector(load_model(None), gamma=GAMMA if gamma is None else gamma).on_power
 
 
 def configurations(duration_s: float, progress=None) -> dict[str, RunResult]:
