@@ -27,7 +27,7 @@ from services.collapse_detector.features import FeatureSettings  # noqa: E402
 from services.collapse_detector.model import load_model  # noqa: E402
 from services.collapse_detector.traces import read_csv  # noqa: E402
 from services.collapse_detector.train import train  # noqa: E402
-from services.sim.battery import discharge_batch  # noqa: E402
+from models.battery import discharge_batch  # noqa: E402
 
 
 def main() -> None:

@@ -25,7 +25,7 @@ from common.messages import MotorCommand  # noqa: E402
 from services.motion import kalman, mission  # noqa: E402
 from services.motion.config import MotionSection  # noqa: E402
 from services.motion.controller import MotionController  # noqa: E402
-from services.sim.motor import MotorParams  # noqa: E402
+from models.motor import MotorParams  # noqa: E402
 
 
 def percentiles(samples_ns: list[int]) -> tuple[float, float]:

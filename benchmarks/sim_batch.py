@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.sim.battery import discharge_batch  # noqa: E402
+from models.battery import discharge_batch  # noqa: E402
 from services.sim.loads import GridSampler, thesis_grid  # noqa: E402
 
 DT = 0.01

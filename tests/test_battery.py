@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from services.sim.battery import (
+from models.battery import (
     CUTOFF_V,
     DEFAULT_PACK,
     LiIonPack,

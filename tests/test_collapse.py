@@ -15,7 +15,7 @@ from services.collapse_detector.features import FeatureExtractor, FeatureSetting
 from services.collapse_detector.model import DEFAULT_MODEL, load_model
 from services.collapse_detector.profiles import Profile, sampled_currents
 from services.collapse_detector.traces import TraceError, read_csv
-from services.sim.battery import discharge_batch
+from models.battery import discharge_batch
 from tests.conftest import ROOT
 
 

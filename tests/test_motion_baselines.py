@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from services.motion import baselines as bl
-from services.sim.motor import MotorParams, PMDCMotor
+from models.motor import MotorParams, PMDCMotor
 
 
 def test_fit_recovers_a_known_fopdt():

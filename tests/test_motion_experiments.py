@@ -9,7 +9,7 @@ import pytest
 
 from common import cli
 from services.motion import experiments, gpc
-from services.sim.motor import MotorParams
+from models.motor import MotorParams
 
 
 def test_nedc_profile_matches_models_md():

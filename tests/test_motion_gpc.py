@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from services.motion import gpc
-from services.sim.motor import MotorParams, PMDCMotor
+from models.motor import MotorParams, PMDCMotor
 
 
 def bench_model():

@@ -9,7 +9,7 @@ import pytest
 
 from common import cli
 from services.motion import identify
-from services.sim.motor import MotorParams
+from models.motor import MotorParams
 from tests.conftest import REFERENCE
 
 # conftest's REFERENCE is right on main (/work/main/../shared); from a worktree (/work/wt/<name>) it is

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from services.motion import kalman
-from services.sim.motor import MotorParams, PMDCMotor
+from models.motor import MotorParams, PMDCMotor
 
 
 @pytest.mark.parametrize("adaptive", [None, kalman.AdaptiveConfig(window=50)])

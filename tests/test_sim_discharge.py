@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from services.sim.battery import LiIonPack, PackParams
+from models.battery import LiIonPack, PackParams
 from services.sim.discharge import discharge
 from services.sim.loads import GridSampler, LoadError, parse_load, thesis_grid
 from tests.conftest import ROOT

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from services.sim.motor import MotorParams, PMDCMotor
+from models.motor import MotorParams, PMDCMotor
 
 
 def test_robot_dc_gain_matches_models_md():

@@ -260,7 +260,7 @@ def test_all_relays_open_is_a_brownout_but_the_sensors_still_read_the_sources():
 
 
 def test_per_pack_parameters_from_config():
-    from services.sim.battery import PackParams
+    from models.battery import PackParams
 
     plant = Plant(PlantConfig(pack_battery2=PackParams(f1=0.8, f2=0.9), soc_battery2=0.5))
     assert plant.packs[1].capacity_as == pytest.approx(3600 * 6.6 * 0.8 * 0.9)  # eq. 1: C_c = 3600·C·f1·f2

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from services.sim.power import (
+from models.power import (
     FARADAY,
     TVS_CLAMP_V,
     FuelCell,

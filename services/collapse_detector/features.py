@@ -24,7 +24,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.sim.battery import DEFAULT_PACK, cell_elements
+from models.battery import DEFAULT_PACK, cell_elements
 
 N_WINDOW = 200  # thesis §4.1 (window size N)
 STRIDE = N_WINDOW - 1  # Algorithm 1, lines 14–15

@@ -78,7 +78,7 @@ def sampled_currents(profiles: list[Profile], k0: int, n: int, ts: float = TS) -
 
 
 def grid_chunks(profiles: list[Profile], chunk_steps: int, ts: float = TS) -> Iterator[np.ndarray]:
-    """Endless generator of current chunks for :func:`services.sim.battery.discharge_batch`."""
+    """Endless generator of current chunks for :func:`models.battery.discharge_batch`."""
     k0 = 0
     while True:
         yield sampled_currents(profiles, k0, chunk_steps, ts)

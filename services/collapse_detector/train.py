@@ -161,7 +161,7 @@ def training_metadata(ds: Dataset, settings: FeatureSettings, result: TrainResul
     """Everything needed to reproduce a model: data recipe and hash, seed, optimiser, metrics."""
     import torch
 
-    from services.sim.battery import DEFAULT_PACK, SOC_C_FLOOR
+    from models.battery import DEFAULT_PACK, SOC_C_FLOOR
 
     return {
         "name": name,

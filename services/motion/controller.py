@@ -25,7 +25,7 @@ import numpy as np
 from services.motion import baselines, gpc, iosfl, kalman
 from services.motion.config import MotionSection
 from services.motion.mission import Mission, PathTracker
-from services.sim.motor import MotorParams, PMDCMotor
+from models.motor import MotorParams, PMDCMotor
 
 
 def motor_params(name: str) -> MotorParams:

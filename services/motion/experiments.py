@@ -29,7 +29,7 @@ import numpy as np
 from services.motion import baselines, gpc, mission, simulate
 from services.motion.config import MotionSection
 from services.motion.controller import baseline_gains, gpc_gains
-from services.sim.motor import MotorParams, PMDCMotor
+from models.motor import MotorParams, PMDCMotor
 
 DT = 0.01  # controller period Δ (models.md "Robot")
 V_BUS = 24.0  # nominal bus for the comparisons (MegaMoto supply; packs ≈ 22–25 V, models.md)

@@ -20,7 +20,7 @@ from services.motion.config import MotionSection
 from services.motion.controller import MotionController
 from services.motion.iosfl import Odometry
 from services.motion.mission import Mission
-from services.sim.motor import PMDCMotor
+from models.motor import PMDCMotor
 
 COUNTS_PER_REV = 4096  # 1024 pulses/rev ×4 decoding (models.md "Robot")
 

@@ -17,9 +17,9 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.sim.battery import LiIonPack, PackParams
+from models.battery import LiIonPack, PackParams
 from services.sim.loads import LoadProfile
-from services.sim.power import FuelCell, FuelCellParams, Supercap, SupercapParams, solve_bus
+from models.power import FuelCell, FuelCellParams, Supercap, SupercapParams, solve_bus
 
 BLOCK = 4096
 

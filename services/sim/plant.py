@@ -33,11 +33,11 @@ from pydantic import Field
 
 from common.config import StrictModel
 from common.geodesy import DEFAULT_ORIGIN, EnuFrame
-from services.sim.battery import LiIonPack, PackParams
-from services.sim.body import BodyParams, DiffDriveBody
+from models.battery import LiIonPack, PackParams
+from models.body import BodyParams, DiffDriveBody
 from services.sim.faults import Fault
-from services.sim.motor import MotorParams, PMDCMotor
-from services.sim.power import (
+from models.motor import MotorParams, PMDCMotor
+from models.power import (
     BROWNOUT_V,
     FuelCell,
     FuelCellParams,
