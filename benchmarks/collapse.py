@@ -21,13 +21,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from models.battery import discharge_batch  # noqa: E402
 from services.collapse_detector.data import generate  # noqa: E402
 from services.collapse_detector.detect import PackMonitor, detect_trace  # noqa: E402
 from services.collapse_detector.features import FeatureSettings  # noqa: E402
 from services.collapse_detector.model import load_model  # noqa: E402
 from services.collapse_detector.traces import read_csv  # noqa: E402
 from services.collapse_detector.train import train  # noqa: E402
-from models.battery import discharge_batch  # noqa: E402
 
 
 def main() -> None:

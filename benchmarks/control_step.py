@@ -22,10 +22,10 @@ import numpy as np  # noqa: E402
 
 from common.bus import encode  # noqa: E402
 from common.messages import MotorCommand  # noqa: E402
+from models.motor import MotorParams  # noqa: E402
 from services.motion import kalman, mission  # noqa: E402
 from services.motion.config import MotionSection  # noqa: E402
 from services.motion.controller import MotionController  # noqa: E402
-from models.motor import MotorParams  # noqa: E402
 
 
 def percentiles(samples_ns: list[int]) -> tuple[float, float]:

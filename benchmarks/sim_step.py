@@ -18,8 +18,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.sim.plant import Plant, PlantConfig  # noqa: E402
 from models.power import solve_bus2  # noqa: E402
+from services.sim.plant import Plant, PlantConfig  # noqa: E402
 
 STEPS = 20_000
 REPEATS = 5

@@ -9,13 +9,13 @@ import sys
 import numpy as np
 import pytest
 
+from models.battery import discharge_batch
 from services.collapse_detector.data import generate
 from services.collapse_detector.detect import PackMonitor, alarm_class, detect_trace
 from services.collapse_detector.features import FeatureExtractor, FeatureSettings, trace_windows
 from services.collapse_detector.model import DEFAULT_MODEL, load_model
 from services.collapse_detector.profiles import Profile, sampled_currents
 from services.collapse_detector.traces import TraceError, read_csv
-from models.battery import discharge_batch
 from tests.conftest import ROOT
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.motion import baselines as bl
 from models.motor import MotorParams, PMDCMotor
+from services.motion import baselines as bl
 
 
 def test_fit_recovers_a_known_fopdt():

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from common import cli
-from services.motion import experiments, gpc
 from models.motor import MotorParams
+from services.motion import experiments, gpc
 
 
 def test_nedc_profile_matches_models_md():

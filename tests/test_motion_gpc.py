@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.motion import gpc
 from models.motor import MotorParams, PMDCMotor
+from services.motion import gpc
 
 
 def bench_model():

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from common import cli
-from services.motion import identify
 from models.motor import MotorParams
+from services.motion import identify
 from tests.conftest import REFERENCE
 
 # conftest's REFERENCE is right on main (/work/main/../shared); from a worktree (/work/wt/<name>) it is

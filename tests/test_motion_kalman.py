@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.motion import kalman
 from models.motor import MotorParams, PMDCMotor
+from services.motion import kalman
 
 
 @pytest.mark.parametrize("adaptive", [None, kalman.AdaptiveConfig(window=50)])

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from models.battery import DEFAULT_PACK, PackParams, discharge_batch
 from services.collapse_detector.features import RICH_NAMES, FeatureExtractor, FeatureSettings
 from services.collapse_detector.profiles import TS, Profile, grid_chunks, thesis_grid
 from services.collapse_detector.sensors import I_OFFSET_MAX_A, measure
-from models.battery import DEFAULT_PACK, PackParams, discharge_batch
 
 THESIS_COLUMN = RICH_NAMES.index("fft_0.78")
 

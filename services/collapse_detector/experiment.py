@@ -29,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from models.battery import DEFAULT_PACK, PackParams, discharge_batch
 from services.collapse_detector.detect import CT_SOC, GAMMA, VT_V, alarm_class
 from services.collapse_detector.model import DEFAULT_MODEL, PACKAGE_DIR, Detector, load_model
 from services.collapse_detector.profiles import TS, drive_like, random_switching
 from services.collapse_detector.sensors import measure
-from models.battery import DEFAULT_PACK, PackParams, discharge_batch
 
 STRIDE = 199
 

@@ -22,10 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from models.motor import MotorParams, PMDCMotor
 from services.motion import baselines, gpc, iosfl, kalman
 from services.motion.config import MotionSection
 from services.motion.mission import Mission, PathTracker
-from models.motor import MotorParams, PMDCMotor
 
 
 def motor_params(name: str) -> MotorParams:

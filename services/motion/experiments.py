@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+from models.motor import MotorParams, PMDCMotor
 from services.motion import baselines, gpc, mission, simulate
 from services.motion.config import MotionSection
 from services.motion.controller import baseline_gains, gpc_gains
-from models.motor import MotorParams, PMDCMotor
 
 DT = 0.01  # controller period Δ (models.md "Robot")
 V_BUS = 24.0  # nominal bus for the comparisons (MegaMoto supply; packs ≈ 22–25 V, models.md)

@@ -16,11 +16,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from models.motor import PMDCMotor
 from services.motion.config import MotionSection
 from services.motion.controller import MotionController
 from services.motion.iosfl import Odometry
 from services.motion.mission import Mission
-from models.motor import PMDCMotor
 
 COUNTS_PER_REV = 4096  # 1024 pulses/rev ×4 decoding (models.md "Robot")
 

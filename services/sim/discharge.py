@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from models.battery import LiIonPack, PackParams
-from services.sim.loads import LoadProfile
 from models.power import FuelCell, FuelCellParams, Supercap, SupercapParams, solve_bus
+from services.sim.loads import LoadProfile
 
 BLOCK = 4096
 

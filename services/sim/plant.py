@@ -35,7 +35,6 @@ from common.config import StrictModel
 from common.geodesy import DEFAULT_ORIGIN, EnuFrame
 from models.battery import LiIonPack, PackParams
 from models.body import BodyParams, DiffDriveBody
-from services.sim.faults import Fault
 from models.motor import MotorParams, PMDCMotor
 from models.power import (
     BROWNOUT_V,
@@ -46,6 +45,7 @@ from models.power import (
     solve_bus,
     solve_bus2,
 )
+from services.sim.faults import Fault
 from services.sim.sensors import Adc, Encoder, NoiseBank, SensorParams
 
 DT = 0.01  # controller period Δ (Table 1 / models.md)
