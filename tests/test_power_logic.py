@@ -11,9 +11,9 @@ import pytest
 from pydantic import ValidationError
 
 from common.messages import PowerSample
+from models.lifetime import LifetimeEstimator, lifetime_from_slope
 from services.power_manager import coulomb
 from services.power_manager.configurations import Pattern, backup_of, parse_configuration, pattern_for
-from models.lifetime import LifetimeEstimator, lifetime_from_slope
 from services.power_manager.manager import CommandError, PowerManager
 from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.state_store import StateStore, StoredState
