@@ -2,7 +2,7 @@
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
-# torch first: `pip install torch==2.13.0` takes the CPU build from local disk (DEVELOPERS.md);
+# torch first: `pip install torch==2.13.0` takes the CPU build wherever pip is configured to find it (find-links);
 # the package's torch range is then already satisfied and pulls nothing more.
 TORCH  := torch==2.13.0
 

@@ -1,4 +1,4 @@
-"""Bus round trip between two processes: a WheelSpeeds out, a MotorCommand back (issue 2).
+"""Bus round trip between two processes: a WheelSpeeds out, a MotorCommand back.
 
 The echo side is a real runner service (typed subscription → service loop → typed publisher);
 the raw comparison echoes the same bytes with plain zenoh-python on both ends. Prints one JSON

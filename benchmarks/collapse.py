@@ -1,4 +1,4 @@
-"""Collapse-detector benchmark (issue 7 targets): prints ONE JSON object as the last stdout line.
+"""Collapse-detector benchmark (targets below): prints ONE JSON object as the last stdout line.
 
 train_seconds            data generation (thesis grid, 2 processes) + training of the n = 20 thesis
                          model (target ≤ 60 s, with val_mse ≤ 0.045)

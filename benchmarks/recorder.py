@@ -9,7 +9,7 @@
    file. ``msgs_per_s`` is the highest achieved rate with zero loss.
 2. Size. The mission mix written through the recorder's writer with its real-time flush cadence
    (a chunk every 0.5 s of mission time), extrapolated to one hour at the full stack's
-   ~1 000 msg/s (issue 8) → ``mb_per_hour``; ``mission_mb_per_hour`` is the same at the mix's own rate.
+   ~1 000 msg/s (sizing target) → ``mb_per_hour``; ``mission_mb_per_hour`` is the same at the mix's own rate.
 
 Run: python benchmarks/recorder.py [--seconds 3] [--rates 10000 20000 30000 40000]
 Prints one JSON object as the last line.
@@ -35,7 +35,7 @@ from services.recorder.mcapfile import BusMcapWriter, iter_recording  # noqa: E4
 from services.recorder.replay import publish_on_zenoh  # noqa: E402
 from tests.recorder_mission import mission  # noqa: E402
 
-STACK_MSGS_PER_S = 1000.0  # issue 8: "the full stack produces about 1,000 msg/s"
+STACK_MSGS_PER_S = 1000.0  # sizing target: the full stack on the robot produces about 1 000 msg/s
 
 
 def free_port() -> int:

@@ -1,4 +1,4 @@
-"""Whole-stack benchmark (issue 9): lockstep real-time factor, CPU per service at 1x, and the
+"""Whole-stack benchmark: lockstep real-time factor, CPU per service at 1x, and the
 sensor-to-command latency through the stack.
 
 1. `hpr up --sim --speed max` on the default mission: real-time factor from the summary.

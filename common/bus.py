@@ -1,10 +1,10 @@
-"""Zenoh session and typed publish/subscribe (DESIGN.md, "Bus conventions").
+"""Zenoh session and typed publish/subscribe (README.md, "The bus"; keys in docs/bus.md).
 
 Session config, in order: an explicit ``--zenoh-config`` JSON5 file, the ``ZENOH_CONFIG``
 environment variable (a file path), or the default — a peer on loopback only, multicast scouting
 off, listening on an ephemeral loopback port *and* on the rendezvous ``tcp/127.0.0.1:7447``
 (``exit_on_failure: false``: the first service binds it, the rest connect to it). Gossip then
-links every pair of peers, so the mesh survives the rendezvous holder dying (DEVELOPERS.md).
+links every pair of peers, so the mesh survives the rendezvous holder dying (tests/test_stack_mesh.py).
 ``HPR_RENDEZVOUS`` overrides the rendezvous endpoint (tests use their own port).
 
 Payloads are JSON of a :mod:`common.messages` model with encoding ``application/json;<Model>``.

@@ -1,7 +1,7 @@
 """Time for control logic: the wall clock on the robot, the simulator's clock on one host.
 
 Services never call ``time.time()`` for control logic; they ask their :class:`Clock`. The
-simulator's clock follows ``hpr/<robot>/sim/clock`` (DESIGN.md, "Time"), so a lockstep run
+simulator's clock follows ``hpr/<robot>/sim/clock`` (docs/sim.md, "Lockstep protocol"), so a lockstep run
 faster than real time looks like real time to every service.
 """
 

@@ -1,4 +1,4 @@
-"""WGS-84 geodesy: LLA ↔ ECEF ↔ local ENU (thesis eq. 70–73; constants from midg2-protocol.md).
+"""WGS-84 geodesy: LLA ↔ ECEF ↔ local ENU (thesis eq. 70–73; constants in docs/midg2.md).
 
 Angles in degrees at the interface, metres everywhere. Used by the gps service (fix → ENU), the
 simulator (pose → the fix the MIDG II would report) and missions given as lat/lon.

@@ -1,4 +1,4 @@
-"""Bus messages: one strict pydantic model per topic (DESIGN.md, "Bus conventions").
+"""Bus messages: one strict pydantic model per topic (README.md, "The bus"; docs/bus.md).
 
 Every message carries ``stamp`` (ns on the robot clock) and ``seq``. Validation is strict:
 NaN/inf, out-of-range values and unknown fields are rejected, so a malformed payload never

@@ -9,7 +9,7 @@ R_tl||C_tl (long transient); current i > 0 discharges:
     y      = E_o(x1) − x2 − x3 − i · R_s(x1)                               (eq. 4)
 
 with the SOC-dependent elements of eq. 5–10 from the 850 mAh polymer cell fit of Chen &
-Rincón-Mora (2006), scaled to the 6S 6.6 Ah pack as /work/shared/reference/models.md ("Li-ion
+Rincón-Mora (2006), scaled to the 6S 6.6 Ah pack as docs/models.md ("Li-ion
 packs") says: voltages × 6, resistances × 6 · (0.85 / 6.6), capacitances × (6.6 / 0.85) / 6 (the
 cell's time constants R·C are kept).
 

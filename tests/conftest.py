@@ -16,10 +16,8 @@ import zenoh
 from common import bus
 
 ROOT = Path(__file__).resolve().parents[1]
-# The thesis tables as CSV: ../shared/reference beside the checkout, else the copy in tests/data
-# (identical files, vendored so that a clone elsewhere still tests against them).
-REFERENCE = next(p for p in (ROOT.parent / "shared" / "reference", Path("/work/shared/reference"),
-                             ROOT / "tests" / "data" / "reference") if p.is_dir())
+# The thesis tables as CSV (typed from the thesis; the independent truth the tests compare against).
+REFERENCE = ROOT / "tests" / "data" / "reference"
 
 
 def free_port() -> int:

@@ -38,7 +38,7 @@ def test_status_frame_bytes_by_hand():
 
 
 def test_gps_pv_lla_bytes_by_hand():
-    # X = longitude, Y = latitude in 1e-7°, Z = altitude in cm, all big-endian (midg2-protocol.md).
+    # X = longitude, Y = latitude in 1e-7°, Z = altitude in cm, all big-endian (docs/midg2.md).
     det = (9 << 12) | (3 << 8) | 0x80 | 0x10 | (2 << 2)
     payload = (struct.pack(">IHH", 5000, 2100, det) + struct.pack(">iii", 554_900_000, 253_100_000, 1234)
                + struct.pack(">iii", 100, -200, 3) + struct.pack(">HHH", 150, 250, 10))

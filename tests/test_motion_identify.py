@@ -12,8 +12,6 @@ from models.motor import MotorParams
 from services.motion import identify
 from tests.conftest import REFERENCE
 
-# conftest's REFERENCE is right on main (/work/main/../shared); from a worktree (/work/wt/<name>) it is
-# one level off, so fall back to the same folder found from this file.
 REF = REFERENCE
 NO_LOAD = REF / "thesis-table11-no-load.csv"
 LOCKED = REF / "thesis-table12-locked-rotor.csv"

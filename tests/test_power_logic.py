@@ -22,7 +22,6 @@ from tests.conftest import REFERENCE
 from tests.power_helpers import MS, alarm, relays, sample
 
 B1, B2, SC, FC = "battery1", "battery2", "supercap", "fuel_cell"
-# shared/ sits beside the checkout in CI and main; a developer worktree finds it at /work/shared
 REF = REFERENCE
 
 

@@ -1,4 +1,4 @@
-"""The mesh outlives the process holding the rendezvous endpoint (issue 9, "Under load and faults")."""
+"""The mesh outlives the process holding the rendezvous endpoint (gossip links every pair of peers)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The whole stack as separate processes over loopback Zenoh (issue 9): `hpr up --sim`."""
+"""The whole stack as separate processes over loopback Zenoh: `hpr up --sim`."""
 
 from __future__ import annotations
 

@@ -7,7 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-REFERENCE = Path("/work/shared/reference")
+# Thesis Table 8 (ANN training results) as CSV, package data: the reference rows of `--table8`.
+THESIS_TABLE8_CSV = Path(__file__).resolve().parent / "thesis-table08-ann-training.csv"
 
 
 def register(registry) -> None:
@@ -69,7 +70,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         hiddens = [10, 20, 30, 40, 50, 60]
         opts = ["lbfgs", "adam", "rmsprop", "rprop", "sgd", "sgd_momentum", "adagrad"]
         rows = table8(ds, settings, opts, hiddens, args.seed)
-        ref = REFERENCE / "thesis-table08-ann-training.csv"
+        ref = THESIS_TABLE8_CSV
         thesis = ref.read_text() if ref.exists() else None
         md = table8_markdown(rows, hiddens, thesis)
         args.table8_dir.mkdir(parents=True, exist_ok=True)

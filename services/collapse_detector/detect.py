@@ -85,7 +85,7 @@ class PackMonitor:
         return res
 
 
-DT_NOMINAL_S = 0.01  # io/power at 100 Hz (DESIGN.md, lockstep protocol)
+DT_NOMINAL_S = 0.01  # io/power at 100 Hz (docs/bus.md; docs/sim.md, lockstep protocol)
 DT_MAX_S = 0.1  # a gap longer than this counts as one nominal sample (no charge invented across outages)
 
 

@@ -1,6 +1,6 @@
 """MIDG II "mBin" binary protocol: framing, Fletcher checksum, payload codecs (no I/O).
 
-Written from ../shared/reference/midg2-protocol.md (vendor message specification, firmware V2.2):
+Written from docs/midg2.md (the facts of the vendor message specification, firmware V2.2):
 
     0x81 0xA1 | ID (U1) | COUNT (U1) | payload (COUNT bytes) | CK0 | CK1      (length COUNT + 6)
 
@@ -23,7 +23,7 @@ SYNC_PAIR = bytes((SYNC0, SYNC1))
 HEADER_LEN = 4          # sync0, sync1, id, count
 OVERHEAD = 6            # header + 2 checksum bytes ("Total length N + 6")
 
-# Message IDs (midg2-protocol.md, "Output message IDs").
+# Message IDs (docs/midg2.md, "Message IDs").
 STATUS = 1
 IMU_DATA = 2
 IMU_MAG = 3
@@ -35,7 +35,7 @@ GPS_PV = 20
 ACK = 40
 NACK = 41
 
-# Payload lengths the spec fixes (midg2-protocol.md tables).
+# Payload lengths the spec fixes (docs/midg2.md tables).
 PAYLOAD_LEN = {STATUS: 8, NAV_SENSOR: 39, NAV_PV: 29, GPS_PV: 38}
 NAMES = {STATUS: "STATUS", IMU_DATA: "IMU_DATA", IMU_MAG: "IMU_MAG", NAV_SENSOR: "NAV_SENSOR", NAV_PV: "NAV_PV",
          NAV_HDG: "NAV_HDG", NAV_ACC: "NAV_ACC", GPS_PV: "GPS_PV", 21: "GPS_SVI", 22: "GPS_RAW", 23: "GPS_CLK",
@@ -174,7 +174,7 @@ class MidgReader:
 # --- payloads --------------------------------------------------------------------------------
 
 def position_format(details: int) -> str:
-    """Details bits 2–3: 0 ECEF, 1 ENU, 2 or 3 LLA (midg2-protocol.md)."""
+    """Details bits 2–3: 0 ECEF, 1 ENU, 2 or 3 LLA (docs/midg2.md)."""
     code = (details >> 2) & 0x3
     return FMT_ECEF if code == 0 else FMT_ENU if code == 1 else FMT_LLA
 
@@ -347,7 +347,7 @@ def _u2(v: float, what: str) -> int:
 def gps_details(fmt: str, *, satellites: int = 8, fix_type: int = 3, fix_valid: bool = True, tow_valid: bool = True,
                 week_valid: bool = True, differential: bool = False, vel_enu: bool = True,
                 enu_first_fix: bool = False) -> int:
-    """GPS_PV details bitfield (midg2-protocol.md, "Details")."""
+    """GPS_PV details bitfield (docs/midg2.md, GPS_PV)."""
     return ((min(max(satellites, 0), 15) << 12) | ((fix_type & 0xF) << 8) | (0x80 if tow_valid else 0)
             | (0x40 if week_valid else 0) | (0x20 if differential else 0) | (0x10 if fix_valid else 0)
             | _format_bits(fmt) | (0x02 if vel_enu else 0) | (0x01 if enu_first_fix else 0))

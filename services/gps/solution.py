@@ -26,7 +26,7 @@ from services.gps import midg
 
 class GpsConfig(StrictModel):
     port: str = Field(default="/dev/hpr-midg", description="device path or pyserial URL (socket://, loop://, …)")
-    baudrate: int = Field(default=115200, description="midg2-protocol.md: 115200 8N1 (57600…9600 configurable)")
+    baudrate: int = Field(default=115200, description="docs/midg2.md: 115200 8N1 (57600…9600 configurable)")
     origin: tuple[float, float, float] | None = Field(
         default=None, description="ENU origin (lat°, lon°, alt m); None: the first valid fix")
     device_enu_origin: tuple[float, float, float] | None = Field(
@@ -83,7 +83,7 @@ class GpsSolver:
     def lla(self, pos: midg.Position) -> tuple[float, float, float] | None:
         """Latitude, longitude, altitude of a position in any wire format (None if it cannot be placed)."""
         if pos.fmt == midg.FMT_LLA:
-            return pos.y, pos.x, pos.z           # X = longitude, Y = latitude (midg2-protocol.md)
+            return pos.y, pos.x, pos.z           # X = longitude, Y = latitude (docs/midg2.md)
         if pos.fmt == midg.FMT_ECEF:
             return ecef_to_lla(pos.x, pos.y, pos.z)
         ref = self.device_frame or self.frame

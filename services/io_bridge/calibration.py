@@ -2,7 +2,7 @@
 
 The same functions serve the host (counts → physical) and the device emulator (physical →
 counts), so the simulator produces exactly what the real sensors would. Transfer functions
-(../shared/reference/models.md, "Sensors" and "MegaMoto"):
+(docs/models.md, "Sensors" and "MegaMoto"):
 
 - ADC: ATmega2560 10-bit converter, ADC = V_in · 1024 / V_ref (datasheet §26.7), V_ref = 5 V.
 - LEM LA-25 NP / HXS 20-NP current sensors: V_out = 2.5 V + 0.625 V · I / I_PN (offset ±12.5 mV

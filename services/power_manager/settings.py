@@ -33,7 +33,7 @@ class PowerManagerConfig(StrictModel):
     backup_min_soc: float = Field(default=0.10, ge=0.0, le=1.0,
                                   description="backup below this is not switched to (CT threshold 10 %, models.md)")
 
-    # Sample plausibility (issue 6): a pack current beyond the fuse is a sensor fault.
+    # Sample plausibility: a pack current beyond the fuse is a sensor fault.
     fuse_a: float = Field(default=60.0, gt=0.0, le=500.0,
                           description="2 × MegaMoto 30 A surge (thesis Table 3): no source can deliver more")
     max_dt_s: float = Field(default=0.1, gt=0.0, le=10.0, description="cap on Δ of eq. 82 across a sample gap")
@@ -49,7 +49,7 @@ class PowerManagerConfig(StrictModel):
     min_dwell_s: float = Field(default=2.0, ge=0.0, le=3600.0, description="minimum time between relay transitions")
     retry_holdoff_s: float = Field(default=5.0, ge=0.0, le=3600.0)
     max_retries: int = Field(default=3, ge=1, le=100)
-    relay_timeout_s: float = Field(default=0.2, gt=0.0, le=10.0, description="issue 6: 200 ms")
+    relay_timeout_s: float = Field(default=0.2, gt=0.0, le=10.0, description="relay feedback within 200 ms")
     confirm_timeout_s: float = Field(default=1.0, gt=0.0, le=60.0)
     confirm_samples: int = Field(default=3, ge=1, le=1000)
     confirm_current_a: float = Field(default=0.2, ge=0.0, le=100.0)
@@ -59,7 +59,7 @@ class PowerManagerConfig(StrictModel):
                               description="a source this high can still feed the H-bridges (MegaMoto 5–28 V, Table 3)")
 
     # Outputs.
-    state_period_s: float = Field(default=0.1, gt=0.0, le=60.0, description="power/state at 10 Hz (issue 6)")
+    state_period_s: float = Field(default=0.1, gt=0.0, le=60.0, description="power/state at 10 Hz (docs/bus.md)")
     relay_resend_s: float = Field(default=1.0, gt=0.0, le=60.0)
     save_period_s: float = Field(default=2.0, gt=0.0, le=3600.0, description="wall seconds between state saves")
     save_soc_delta: float = Field(default=0.002, gt=0.0, le=1.0, description="save sooner once any SOC moved this much")

@@ -11,7 +11,7 @@ backup "in real time" while the wheel-speed control carries on):
    ``confirm_samples`` consecutive samples.
 3. BREAK: open what the target does not need, wait for the feedback.
 
-A relay that does not report the commanded state within ``relay_timeout_s`` (200 ms, issue 6), or
+A relay that does not report the commanded state within ``relay_timeout_s`` (200 ms by default), or
 a backup that never carries the load within ``confirm_timeout_s``, raises an event and rolls back to
 the last pattern the feedback confirmed. The interlock refuses any command that would leave the bus
 without a live source: a command either only closes contacts, or keeps closed at least one source
@@ -35,7 +35,7 @@ NS = 1_000_000_000
 
 @dataclass(frozen=True)
 class SwitchSettings:
-    relay_timeout_s: float = 0.2  # issue 6: relay feedback within 200 ms
+    relay_timeout_s: float = 0.2  # requirement: relay feedback within 200 ms
     confirm_timeout_s: float = 1.0
     confirm_samples: int = 3  # consecutive 100 Hz power samples (30 ms)
     confirm_current_a: float = 0.2

@@ -1,4 +1,4 @@
-"""Recorder, replay and reports (issue 8): every bus message to MCAP, replay at any pace, thesis-style plots.
+"""Recorder, replay and reports: every bus message to MCAP, replay at any pace, thesis-style plots.
 
 - ``mcapfile``: the MCAP layout (channels per key, JSON Schema, Foxglove channels), truncation-proof
   reading and ``recover``;

@@ -1,4 +1,4 @@
-"""``hpr record``, ``hpr record recover``, ``hpr replay``, ``hpr report`` (issue 8). Import-light."""
+"""``hpr record``, ``hpr record recover``, ``hpr replay``, ``hpr report``. Import-light."""
 
 from __future__ import annotations
 

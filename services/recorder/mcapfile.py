@@ -1,6 +1,6 @@
 """MCAP files for the bus: the writer the recorder uses, a reader that survives truncation, recovery.
 
-Layout of a recording (issue 8; DESIGN.md "recorder"):
+Layout of a recording (services/recorder/README.md):
 
 - one channel per Zenoh key (topic = key) and encoding. A payload whose Zenoh encoding is
   ``application/json;<Model>`` with a model from :data:`common.messages.MODELS_BY_NAME` goes on a

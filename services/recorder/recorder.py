@@ -1,4 +1,4 @@
-"""The recording pipeline: Zenoh callback → queue → one writer thread → MCAP (issue 8).
+"""The recording pipeline: Zenoh callback → queue → one writer thread → MCAP.
 
 The Zenoh callback only stamps the receive time and enqueues the sample (it never blocks the
 network thread on disk I/O); the writer thread turns samples into MCAP records

@@ -1,4 +1,4 @@
-"""Replay: publish a recording back onto the bus with the original keys and encodings (issue 8).
+"""Replay: publish a recording back onto the bus with the original keys and encodings.
 
 Pacing follows the receive times (MCAP log_time): message i goes out at
 ``t_wall0 + (log_time_i − log_time_start) / rate`` (``rate=None``: as fast as possible). The Zenoh
@@ -25,7 +25,7 @@ from common import keys
 from common.messages import MODELS_BY_NAME, Clock
 from services.recorder.mcapfile import RAW_ENCODING, ZENOH_JSON, Recording, iter_recording
 
-CLOCK_DT_S = 0.01  # the simulator's 10 ms step (DESIGN.md, lockstep protocol)
+CLOCK_DT_S = 0.01  # the simulator's 10 ms step (docs/sim.md, lockstep protocol)
 SIM_CLOCK_SUFFIX = "/" + keys.SIM_CLOCK.suffix
 
 

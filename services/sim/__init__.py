@@ -1,4 +1,4 @@
-"""The simulator (issue 3): the robot's hardware as plain Python models plus the `sim` service.
+"""The simulator: the robot's hardware as plain Python models plus the `sim` service.
 
 See docs/sim.md. Models (motor, battery, power, body, sensors, faults, plant) import no Zenoh.
 """

@@ -1,6 +1,6 @@
 """The simulator's bus I/O: plant outputs → the hardware's messages, commands → the plant.
 
-Pure conversion (no Zenoh here): ``messages(out)`` gives, in the lockstep order of common.md,
+Pure conversion (no Zenoh here): ``messages(out)`` gives, in the lockstep order of docs/sim.md,
 the messages of one step; ``CommandLatch`` holds the latest motor command and lets the stepping
 loop wait (bounded) for the one that answers a given step.
 """

@@ -25,13 +25,13 @@ class SimConfig(StrictModel):
     motion_timeout_s: float = Field(default=10.0, ge=0.0, le=3600.0,
                                     description="how long to wait for motion's liveliness before free-running")
     duration_s: float | None = Field(default=None, gt=0.0, description="stop after this much simulated time")
-    relay_period_s: float = Field(default=0.1, gt=0.0, description="io/relays also at 10 Hz (common.md)")
+    relay_period_s: float = Field(default=0.1, gt=0.0, description="io/relays also at 10 Hz (docs/bus.md)")
     state_dir: Path | None = Field(default=None, description="plant snapshots: a restarted sim resumes (snapshot.py)")
     snapshot_steps: int = Field(default=100, ge=1, le=1_000_000, description="snapshot every 1 s of simulated time")
     clock_period_s: float = Field(default=0.1, gt=0.0, le=10.0,
                                   description="sim/clock period; services also follow the stamped io/* samples")
     watchdog_s: float = Field(default=0.2, gt=0.0, le=10.0,
-                              description="motor-command watchdog, as the firmware's (issue 5: 200 ms)")
+                              description="motor-command watchdog, as the firmware's (200 ms)")
     faults: list[str] = Field(default_factory=list, description="fault specs, see services/sim/faults.py")
     devices: Literal["bus", "emulated"] = Field(
         default="bus", description="bus: publish io/* and gps/*; emulated: drive the serial-device emulators")

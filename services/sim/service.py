@@ -1,4 +1,4 @@
-"""`hpr run sim`: the simulated robot hardware on the bus (issue 3; lockstep protocol in common.md).
+"""`hpr run sim`: the simulated robot hardware on the bus (lockstep protocol in docs/sim.md).
 
 Reads:   hpr/<robot>/motion/cmd        MotorCommand  (armature volts per wheel, answers a wheel step)
          hpr/<robot>/power/relay_cmd   RelayCommand  (S1–S4)

@@ -1,4 +1,4 @@
-"""Render the systemd units that run the stack on the robot (issue 9, deploy/).
+"""Render the systemd units that run the stack on the robot (deploy/).
 
 One unit per service (``hpr-<service>.service``) and ``hpr.target`` grouping the robot's
 services. Units run as a dedicated user in the ``dialout`` group (serial ports), restart on

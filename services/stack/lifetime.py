@@ -20,7 +20,7 @@ from pathlib import Path
 from services.stack.closedloop import RunResult, lifetime_h, run
 
 CONFIGURATIONS = ("battery", "battery+sc", "battery+fc", "battery+sc+fc")
-# Thesis Table 10 (../shared/reference/thesis-table10-lifetime.csv): lifetime in hours. Its slopes are
+# Thesis Table 10 (tests/data/reference/thesis-table10-lifetime.csv): lifetime in hours. Its slopes are
 # per minute (1/0.0054/60 = 3.09 h), although the CSV column says per hour.
 THESIS_LIFETIME_H = {"battery": 3.069, "battery+sc": 3.1885, "battery+fc": 12.804, "battery+sc+fc": 16.65}
 THESIS_SLOPE_PER_MIN = {"battery": 0.0054, "battery+sc": 0.0052, "battery+fc": 0.0011, "battery+sc+fc": 0.001}

@@ -13,7 +13,7 @@
 #define HPR_BAUD 115200UL            /* 46-byte SENSORS frames at 100 Hz use ~42 % of the line */
 
 /* Defaults until the host's HELLO_REQ says otherwise. */
-#define HPR_WATCHDOG_MS 200          /* no fresh MOTOR frame => motors to zero (issue 5) */
+#define HPR_WATCHDOG_MS 200          /* no fresh MOTOR frame => motors to zero (safety stop) */
 #define HPR_LINK_TIMEOUT_MS 1000     /* host silent => stop streaming, motors to zero */
 #define HPR_SENSOR_PERIOD_MS 10      /* 100 Hz, controller period 0.01 s (thesis Table 1 / models.md) */
 
