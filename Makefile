@@ -38,11 +38,14 @@ system-deps:
 	  $$sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$sudo apt-get install -y -qq $$missing; \
 	fi
 
-test: install-dev system-deps firmware-toolchain
+# Lint and type checks first (CI runs `make test`); then the suite. `pytest -m "not slow"` skips the
+# long integration tests during development.
+test: install-dev system-deps firmware-toolchain lint
 	$(BIN)/python -m pytest -q -p no:cacheprovider; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
 lint: install-dev
-	$(BIN)/ruff check common services tests benchmarks
+	$(BIN)/ruff check common models services tests benchmarks
+	$(BIN)/mypy
 
 bench: install-dev
 	for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

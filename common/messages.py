@@ -22,6 +22,8 @@ SOURCES = ("battery1", "battery2", "supercap", "fuel_cell")
 SourceName = Literal["battery1", "battery2", "supercap", "fuel_cell"]
 PackName = Literal["battery1", "battery2"]
 Configuration = Literal["battery", "battery+sc", "battery+fc", "battery+sc+fc"]
+ServiceState = Literal["starting", "ok", "degraded", "stale", "error", "stopping"]
+EventLevel = Literal["debug", "info", "warning", "error"]
 
 
 class Message(BaseModel):
@@ -226,7 +228,7 @@ class Diagnostics(Message):
     """<service>/diagnostics: 1 Hz health of a service."""
 
     service: str = Field(max_length=64)
-    state: Literal["starting", "ok", "degraded", "stale", "error", "stopping"]
+    state: ServiceState
     uptime_s: float = Field(ge=0.0)
     rates_hz: dict[str, Annotated[float, Field(ge=0.0)]] = Field(default_factory=dict)
     counters: dict[str, Annotated[int, Field(ge=0)]] = Field(default_factory=dict)
@@ -237,7 +239,7 @@ class Event(Message):
     """<service>/events: something that happened (a relay change and its reason, a restart…)."""
 
     service: str = Field(max_length=64)
-    level: Literal["debug", "info", "warning", "error"] = "info"
+    level: EventLevel = "info"
     kind: str = Field(max_length=64)
     text: str = Field(max_length=1000)
     data: dict[str, float | int | bool | str] = Field(default_factory=dict)

@@ -27,7 +27,7 @@ from common import bus as busmod
 from common import config as cfgmod
 from common import keys
 from common.clock import Clock, SimClock, WallClock
-from common.messages import Diagnostics, Event
+from common.messages import Diagnostics, Event, EventLevel, ServiceState
 
 log = logging.getLogger("hpr.runner")
 
@@ -85,7 +85,7 @@ class ServiceContext:
     clock: Clock
     log: logging.Logger
     counters: Counter = field(default_factory=Counter)
-    state: str = "starting"
+    state: ServiceState = "starting"
     message: str = ""
     _queue: queue.SimpleQueue = field(default_factory=queue.SimpleQueue)
     _timers: list[_Timer] = field(default_factory=list)
@@ -143,7 +143,7 @@ class ServiceContext:
     def rate(self, name: str) -> RateMeter:
         return self._rates.setdefault(name, RateMeter())
 
-    def event(self, kind: str, text: str, level: str = "info", **data: Any) -> None:
+    def event(self, kind: str, text: str, level: EventLevel = "info", **data: Any) -> None:
         """Publish on ``<service>/events`` and log it."""
         getattr(self.log, "warning" if level == "warning" else "error" if level == "error" else "info")(
             "%s: %s", kind, text)

@@ -268,7 +268,7 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
     lo = the brown-out voltage; if the bracket collapses onto lo, the sources cannot hold the bus.
     """
     fc_use = fc is not None and fc_on and fc.running
-    fc_cap = fc.i_avail if fc_use else 0.0
+    fc_cap = fc.i_avail if fc_use and fc is not None else 0.0
     v_hi = 0.0
     if on1 and e1 > v_hi:
         v_hi = e1
@@ -276,14 +276,14 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
         v_hi = e2
     if sc_on and sc_vc > v_hi:
         v_hi = sc_vc
-    if fc_use and fc.ocv > v_hi:
+    if fc_use and fc is not None and fc.ocv > v_hi:
         v_hi = fc.ocv
     if v_hi <= BROWNOUT_V:
         return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, True
     lo = BROWNOUT_V
     hi = (v_hi if v_hi > TVS_CLAMP_V else TVS_CLAMP_V) + 50.0  # f < 0 there: any regen is clamped below it
     v = v_guess if lo < v_guess < hi else v_hi
-    if fc_use:
+    if fc_use and fc is not None:
         table, v_lo_fc, dv, ntab, max_a = fc._table, fc._v_lo, fc.GRID_DV, len(fc._table) - 1, fc.p.max_a
     g1 = 1.0 / r1
     g2 = 1.0 / r2
@@ -341,7 +341,7 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
     i2 = (e2 - v) * g2 if on2 and e2 > v else 0.0
     sc_i = (sc_vc - v) * gsc if sc_on else 0.0
     fc_i = 0.0
-    if fc_use:
+    if fc_use and fc is not None:
         fc_i = fc.current_at(v)[0]
         if fc_i > fc_cap:
             fc_i = fc_cap
