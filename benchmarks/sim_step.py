@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from models.power import solve_bus2  # noqa: E402
+from models.bus import solve_bus2  # noqa: E402
 from services.sim.plant import Plant, PlantConfig  # noqa: E402
 
 STEPS = 20_000

@@ -8,16 +8,17 @@ R_tl||C_tl (long transient); current i > 0 discharges:
     dx3/dt = −x3 / (R_tl C_tl) + i / C_tl                                  (eq. 3)
     y      = E_o(x1) − x2 − x3 − i · R_s(x1)                               (eq. 4)
 
-with the SOC-dependent elements of eq. 5–10 from the 850 mAh polymer cell fit of Chen &
-Rincón-Mora (2006), scaled to the 6S 6.6 Ah pack as /work/shared/reference/models.md ("Li-ion
-packs") says: voltages × 6, resistances × 6 · (0.85 / 6.6), capacitances × (6.6 / 0.85) / 6 (the
-cell's time constants R·C are kept).
+with the SOC-dependent elements of eq. 5–10 (one function each, combined by ``cell_elements``) from
+the 850 mAh polymer cell fit of Chen & Rincón-Mora (2006), scaled to the 6S 6.6 Ah pack as
+docs/models.md ("Li-ion packs") says: voltages × 6, resistances × 6 · (0.85 / 6.6), capacitances
+× (6.6 / 0.85) / 6 (the cell's time constants R·C are kept).
 
 Discretisation (step k → k+1 of length Δ, current i_k held over the step — zero-order hold): the
 elements are evaluated at the SOC at the start of the step and the two RC branches are updated
 exactly, x ← a·x + (1 − a)·R·i with a = exp(−Δ / (R C)), which is unconditionally stable (any
-Δ, any τ) and exact for a held current; SOC is integrated exactly (eq. 1 is linear in i). The
-terminal voltage returned for a step is eq. 4 at the end of the step.
+Δ, any τ) and exact for a held current; SOC is integrated exactly (eq. 1 is linear in i, so its
+exact step is the Coulomb count of eq. 82, ``models.coulomb``). The terminal voltage returned for
+a step is eq. 4 at the end of the step.
 
 End of discharge: the fitted capacitances turn negative just above 0 % SOC (C_ts at 0.50 %,
 C_tl at 1.12 %), which would make the RC branches active (τ < 0, unbounded growth). Below
@@ -36,33 +37,92 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-# --- Cell fit, Chen & Rincón-Mora (2006), models.md "Li-ion packs"; thesis k1…k21 (eq. 5–10) ---------
+from models.coulomb import capacity_coulombs, soc_after, soc_step
+
+# --- Cell fit, Chen & Rincón-Mora (2006), docs/models.md "Li-ion packs"; thesis k1…k21 (eq. 5–10) --------
 K1, K2, K3, K4, K5, K6 = 1.031, 35.0, 3.685, 0.2156, 0.1178, 0.3201  # E_o (eq. 9) [V]
 K7, K8, K9 = 0.3208, 29.14, 0.04669  # R_ts (eq. 5) [Ω]
 K10, K11, K12 = 6.603, 155.2, 0.04984  # R_tl (eq. 6) [Ω]
 K13, K14, K15 = 752.9, 13.51, 703.6  # C_ts (eq. 7) [F]
 K16, K17, K18 = 6056.0, 27.12, 4475.0  # C_tl (eq. 8) [F]
 K19, K20, K21 = 0.1562, 24.37, 0.07446  # R_s (eq. 10) [Ω]
-CELL_FIT_CAPACITY_AH = 0.85  # the fitted cell (models.md)
+CELL_FIT_CAPACITY_AH = 0.85  # the fitted cell (docs/models.md)
+CELLS_SERIES = 6  # thesis Table 4: 6 cells in series
+PACK_CAPACITY_AH = 6.6  # thesis Table 4: 6600 mAh
 
-# Above 25 % SOC the R_tl exponential is < 1e-16 of R_tl (6.603·e^(−155.2·0.25) ≈ 1e-16 Ω): the batch
-# API drops it there (≤ 1e-15 relative difference to the single-pack step, which keeps it).
-R_TL_EXP_NEGLIGIBLE_SOC = 0.25
 SOC_C_FLOOR = 0.02  # capacitances held at their 2 % SOC value below it (see module docstring)
 CUTOFF_V_PER_CELL = 3.0  # Li-ion discharge cutoff per cell (module docstring)
 
+Soc = TypeVar("Soc", float, np.ndarray)
+Exp = Callable[[Any], Any]
+
+
+# --- element fits, one function per equation (cell values; floats or numpy arrays) ---------------------
+# ``exp`` is math.exp for a float SOC (the per-step pack) and np.exp for arrays (the batch).
+def r_ts(soc: Soc, exp: Exp = np.exp) -> Soc:
+    """Short-transient resistance R_ts(SOC) of the cell, thesis eq. 5 [Ω]."""
+    return K7 * exp(-K8 * soc) + K9
+
+
+def r_tl(soc: Soc, exp: Exp = np.exp) -> Soc:
+    """Long-transient resistance R_tl(SOC) of the cell, thesis eq. 6 [Ω]."""
+    return K10 * exp(-K11 * soc) + K12
+
+
+def c_ts(soc: Soc, exp: Exp = np.exp) -> Soc:
+    """Short-transient capacitance C_ts(SOC) of the cell, thesis eq. 7 [F]."""
+    return -K13 * exp(-K14 * soc) + K15
+
+
+def c_tl(soc: Soc, exp: Exp = np.exp) -> Soc:
+    """Long-transient capacitance C_tl(SOC) of the cell, thesis eq. 8 [F]."""
+    return -K16 * exp(-K17 * soc) + K18
+
+
+def e_o(soc: Soc, exp: Exp = np.exp) -> Soc:
+    """Open-circuit voltage E_o(SOC) of the cell, thesis eq. 9 [V]."""
+    return -K1 * exp(-K2 * soc) + K3 + K4 * soc - K5 * soc * soc + K6 * soc * soc * soc
+
+
+def r_s(soc: Soc, exp: Exp = np.exp) -> Soc:
+    """Series resistance R_s(SOC) of the cell, thesis eq. 10 [Ω]."""
+    return K19 * exp(-K20 * soc) + K21
+
+
+def cell_elements(soc: Soc) -> tuple[Soc, Soc, Soc, Soc, Soc, Soc]:
+    """(E_o, R_s, R_ts, C_ts, R_tl, C_tl) of the cell at ``soc`` (thesis eq. 5–10).
+
+    SOC is clipped to [0, 1] and the capacitances use max(SOC, ``SOC_C_FLOOR``) (module docstring).
+    A float gives floats (math.exp, the per-step pack), a numpy array gives arrays (the batch).
+    """
+    if isinstance(soc, np.ndarray):
+        s = np.clip(soc, 0.0, 1.0)
+        sc = np.maximum(s, SOC_C_FLOOR)
+        exp: Exp = np.exp
+    else:
+        s = min(max(float(soc), 0.0), 1.0)
+        sc = s if s > SOC_C_FLOOR else SOC_C_FLOOR
+        exp = math.exp
+    return e_o(s, exp), r_s(s, exp), r_ts(s, exp), c_ts(sc, exp), r_tl(s, exp), c_tl(sc, exp)
+
+
+def cell_ocv(soc: float) -> float:
+    """E_o(SOC) of the cell, eq. 9, SOC clipped to [0, 1] [V]."""
+    return e_o(min(max(soc, 0.0), 1.0), math.exp)
+
 
 class PackParams(BaseModel):
-    """Pack description (thesis Table 4 via models.md) plus the factors used for faults and spread."""
+    """Pack description (thesis Table 4) plus the factors used for faults and spread."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
-    capacity_ah: float = Field(default=6.6, gt=0.0, le=1000.0, description="rated capacity C (Table 4)")
-    cells_series: int = Field(default=6, ge=1, le=100, description="6S pack (Table 4)")
+    capacity_ah: float = Field(default=PACK_CAPACITY_AH, gt=0.0, le=1000.0, description="rated capacity C (Table 4)")
+    cells_series: int = Field(default=CELLS_SERIES, ge=1, le=100, description="6S pack (Table 4)")
     f1: float = Field(default=1.0, gt=0.0, le=2.0, description="cycle-number capacity factor (eq. 1)")
     f2: float = Field(default=1.0, gt=0.0, le=2.0, description="temperature capacity factor (eq. 1)")
     capacity_fade: float = Field(default=0.0, ge=0.0, lt=1.0, description="fault: fraction of capacity lost")
@@ -73,20 +133,21 @@ class PackParams(BaseModel):
     @property
     def capacity_as(self) -> float:
         """C_c of eq. 1 in A·s: 3600 · C · f1 · f2, reduced by the capacity-fade fault."""
-        return 3600.0 * self.capacity_ah * self.f1 * self.f2 * (1.0 - self.capacity_fade)
+        return capacity_coulombs(self.capacity_ah, self.f1, self.f2) * (1.0 - self.capacity_fade)
 
     @property
     def v_scale(self) -> float:
+        """Cell → pack voltage factor: × n_s (docs/models.md), times the spread factor."""
         return self.cells_series * self.ocv_scale
 
     @property
     def r_scale(self) -> float:
-        """Cell → pack resistance factor: × n_s · (0.85 / C) (models.md), times the fault factor."""
+        """Cell → pack resistance factor: × n_s · (0.85 / C) (docs/models.md), times the fault factor."""
         return self.cells_series * (CELL_FIT_CAPACITY_AH / self.capacity_ah) * self.resistance_scale
 
     @property
     def c_scale(self) -> float:
-        """Cell → pack capacitance factor: × (C / 0.85) / n_s (models.md), times the spread factor."""
+        """Cell → pack capacitance factor: × (C / 0.85) / n_s (docs/models.md), times the spread factor."""
         return (self.capacity_ah / CELL_FIT_CAPACITY_AH) / self.cells_series * self.capacitance_scale
 
     @property
@@ -98,30 +159,43 @@ DEFAULT_PACK = PackParams()
 CUTOFF_V = DEFAULT_PACK.cutoff_v  # 18.0 V for the 6S pack
 
 
-# --- element fits (cell values; scalar math) -------------------------------------------------------------
-def cell_ocv(soc: float) -> float:
-    """E_o(SOC) of the cell, eq. 9 [V]."""
-    s = min(max(soc, 0.0), 1.0)
-    return -K1 * math.exp(-K2 * s) + K3 + K4 * s - K5 * s * s + K6 * s * s * s
+# --- quasi-static pack voltage (the power manager's voltage model) -----------------------------------
+def quasi_static_voltage(soc: float, current_a: float, params: PackParams = DEFAULT_PACK) -> float:
+    """Pack terminal voltage with the RC branches at rest, eq. 4 with x2 = x3 = 0: E_o − i·R_s [V]."""
+    eo, rs, *_ = cell_elements(soc)
+    return params.v_scale * eo - current_a * params.r_scale * rs
 
 
-def cell_elements(soc: float) -> tuple[float, float, float, float, float, float]:
-    """(E_o, R_s, R_ts, C_ts, R_tl, C_tl) of the cell at ``soc`` (eq. 5–10, capacitance floor applied)."""
-    s = min(max(soc, 0.0), 1.0)
-    sc = max(s, SOC_C_FLOOR)
-    eo = -K1 * math.exp(-K2 * s) + K3 + K4 * s - K5 * s * s + K6 * s * s * s
-    rs = K19 * math.exp(-K20 * s) + K21
-    rts = K7 * math.exp(-K8 * s) + K9
-    cts = -K13 * math.exp(-K14 * sc) + K15
-    rtl = K10 * math.exp(-K11 * s) + K12
-    ctl = -K16 * math.exp(-K17 * sc) + K18
-    return eo, rs, rts, cts, rtl, ctl
+def soc_from_voltage(voltage: float, current_a: float, params: PackParams = DEFAULT_PACK) -> float:
+    """SOC whose quasi-static terminal voltage (eq. 4 at rest) is ``voltage`` at ``current_a`` (bisection).
+
+    The curve is monotone in SOC (E_o rises, R_s falls), so bisection is exact to 1e-6. The RC
+    branches (eq. 2–3) are ignored: the estimate is good for a pack at rest or under a steady load
+    and is meant for when no saved SOC exists.
+    """
+    lo, hi = 0.0, 1.0
+    if voltage <= quasi_static_voltage(lo, current_a, params):
+        return 0.0
+    if voltage >= quasi_static_voltage(hi, current_a, params):
+        return 1.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if quasi_static_voltage(mid, current_a, params) < voltage:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
 
 
 class LiIonPack:
-    """One pack, stepped at a fixed or variable Δ. Scalar math only (cheap for the bus solver)."""
+    """One pack, stepped at a fixed or variable Δ. Scalar math only (cheap for the bus solver).
 
-    __slots__ = ("params", "_soc", "x2", "x3", "_eo", "_rs", "_vs", "_rsc", "_csc", "_cc", "last_current")
+    The pack-level elements are cached at the present SOC (``_refresh``): the values that give the
+    output after one step (eq. 4 at the end) are those the RC branches use in the next one.
+    """
+
+    __slots__ = ("params", "_soc", "x2", "x3", "_eo", "_rs", "_rts", "_cts", "_rtl", "_ctl",
+                 "_vs", "_rsc", "_csc", "_cc", "last_current")
 
     def __init__(self, params: PackParams = DEFAULT_PACK, soc0: float = 1.0) -> None:
         if not (0.0 <= soc0 <= 1.0) or not math.isfinite(soc0):
@@ -153,9 +227,11 @@ class LiIonPack:
         self._refresh()
 
     def _refresh(self) -> None:
-        s = min(max(self._soc, 0.0), 1.0)
-        self._eo = self._vs * (-K1 * math.exp(-K2 * s) + K3 + K4 * s - K5 * s * s + K6 * s * s * s)
-        self._rs = self._rsc * (K19 * math.exp(-K20 * s) + K21)
+        eo, rs, rts, cts, rtl, ctl = cell_elements(self._soc)
+        rsc, csc = self._rsc, self._csc
+        self._eo = self._vs * eo
+        self._rs = rsc * rs
+        self._rts, self._cts, self._rtl, self._ctl = rsc * rts, csc * cts, rsc * rtl, csc * ctl
 
     @property
     def soc(self) -> float:
@@ -198,18 +274,16 @@ class LiIonPack:
 
     # -- dynamics ---------------------------------------------------------------------------------------
     def step(self, current_a: float, dt: float) -> float:
-        """Advance by ``dt`` s with ``current_a`` held (> 0 discharges); returns the terminal voltage (eq. 4)."""
-        s = min(max(self._soc, 0.0), 1.0)
-        sc = s if s > SOC_C_FLOOR else SOC_C_FLOOR
-        rts = self._rsc * (K7 * math.exp(-K8 * s) + K9)
-        cts = self._csc * (-K13 * math.exp(-K14 * sc) + K15)
-        rtl = self._rsc * (K10 * math.exp(-K11 * s) + K12)
-        ctl = self._csc * (-K16 * math.exp(-K17 * sc) + K18)
-        a2 = math.exp(-dt / (rts * cts))
-        a3 = math.exp(-dt / (rtl * ctl))
+        """Advance by ``dt`` s with ``current_a`` held (> 0 discharges); returns the terminal voltage (eq. 4).
+
+        Eq. 2–3 exactly for a held current: x ← a·x + (1 − a)·R·i, a = exp(−Δ/(R·C)); eq. 1 / 82 for SOC.
+        """
+        rts, rtl = self._rts, self._rtl
+        a2 = math.exp(-dt / (rts * self._cts))
+        a3 = math.exp(-dt / (rtl * self._ctl))
         self.x2 = a2 * self.x2 + (1.0 - a2) * rts * current_a
         self.x3 = a3 * self.x3 + (1.0 - a3) * rtl * current_a
-        self._soc -= current_a * dt / self._cc
+        self._soc = soc_step(self._soc, current_a, dt, self._cc)
         self.last_current = current_a
         self._refresh()
         return self._eo - self.x2 - self.x3 - current_a * self._rs
@@ -313,31 +387,14 @@ def discharge_batch(
         T = i.shape[1]
         vs, rsc, csc, cc, cut = (pa[k][rows, None] for k in ("vs", "rsc", "csc", "cc", "cut"))
         s0 = soc[rows, None]
-        soc_after = s0 - np.cumsum(i, axis=1) * (dt / cc)  # eq. 1, exact for held currents
-        soc_before = np.empty_like(soc_after)
-        soc_before[:, :1] = s0
-        soc_before[:, 1:] = soc_after[:, :-1]
-        s = np.clip(soc_before, 0.0, 1.0)
-        sc = np.maximum(s, SOC_C_FLOOR)
-        rts = np.exp(s * -K8)
-        rts *= K7
-        rts += K9
-        rts *= rsc
-        cts = np.exp(sc * -K14)
-        cts *= -K13
-        cts += K15
-        cts *= csc
-        if s.min() > R_TL_EXP_NEGLIGIBLE_SOC:
-            rtl = np.broadcast_to(rsc * K12, s.shape)
-        else:
-            rtl = np.exp(s * -K11)
-            rtl *= K10
-            rtl += K12
-            rtl *= rsc
-        ctl = np.exp(sc * -K17)
-        ctl *= -K16
-        ctl += K18
-        ctl *= csc
+        soc_end = soc_after(s0, np.cumsum(i, axis=1) * dt, cc)  # eq. 82 (eq. 1 exactly, held currents)
+        # elements at [SOC before step 0, SOC after each step]: the RC branches use the SOC at the
+        # start of each step, the output (eq. 4) the SOC at its end — as LiIonPack.step
+        eo_c, rs_c, rts_c, cts_c, rtl_c, ctl_c = cell_elements(np.concatenate((s0, soc_end), axis=1))
+        rts = rsc * rts_c[:, :-1]
+        cts = csc * cts_c[:, :-1]
+        rtl = rsc * rtl_c[:, :-1]
+        ctl = csc * ctl_c[:, :-1]
         xs = []
         for r, c, x0 in ((rts, cts, x2[rows, None]), (rtl, ctl, x3[rows, None])):
             # G_k = prod_{j<=k} a_j with a_j = exp(-dt / (R_j C_j)); a_k recovered as G_k / G_{k-1}
@@ -357,16 +414,13 @@ def discharge_batch(
             x += x0
             x *= g
             xs.append(x)
-        sa = np.clip(soc_after, 0.0, 1.0)
-        eo = vs * (-K1 * np.exp(-K2 * sa) + K3 + sa * (K4 + sa * (K6 * sa - K5)))
-        rs = rsc * (K19 * np.exp(-K20 * sa) + K21)
-        v = eo - xs[0] - xs[1] - i * rs
-        stop = (v < cut) | (soc_after <= 0.0)
+        v = vs * eo_c[:, 1:] - xs[0] - xs[1] - i * (rsc * rs_c[:, 1:])  # eq. 4 at the end of each step
+        stop = (v < cut) | (soc_end <= 0.0)
         hit = stop.any(axis=1)
         first_hit = np.where(hit, stop.argmax(axis=1), T - 1)
         n_valid = first_hit + 1
         # state at the end of the block (only rows that keep running use it)
-        soc[rows] = soc_after[:, -1]
+        soc[rows] = soc_end[:, -1]
         x2[rows] = xs[0][:, -1]
         x3[rows] = xs[1][:, -1]
         end[rows] = start + n_valid
@@ -374,9 +428,9 @@ def discharge_batch(
         if record:
             for j, r_ in enumerate(rows):
                 vparts[r_].append(v[j, : n_valid[j]].copy())
-                sparts[r_].append(soc_after[j, : n_valid[j]].copy())
+                sparts[r_].append(soc_end[j, : n_valid[j]].copy())
         if on_chunk is not None:
-            on_chunk(rows, start, i, v, soc_after, n_valid)
+            on_chunk(rows, start, i, v, soc_end, n_valid)
 
     chunk: np.ndarray | None = first
     while chunk is not None:

@@ -17,7 +17,7 @@ rolling resistance of half the robot's weight per wheel (smoothed through zero w
 motor step does not chatter at standstill), plus a scrub torque while turning (skid of the castor
 and tyres). The body's inertia is the identified J_eq of Table 13 (identified on the robot).
 The coefficients are calibrated so that battery-only driving of the default mission draws the
-Table 10 current: see ``services/sim/calibration.py``.
+current behind Table 10's battery-only lifetime (docs/models.md "Robot body and load").
 """
 
 from __future__ import annotations
@@ -27,15 +27,22 @@ import math
 from pydantic import Field
 
 from common.config import StrictModel
+from models.robot import CHASSIS_MASS_KG, WHEEL_RADIUS_M, WHEEL_SEPARATION_M
 
-G = 9.80665
+G = 9.80665  # standard gravity [m/s²]
+PACK_MASS_KG = 1.0  # thesis Table 4: one Li-ion pack
+FUEL_CELL_MASS_KG = 0.5  # thesis Table 5: Aerostak 200 W stack
+# laptop, hydrogen cylinder, supercapacitor, MIDG II, relays and wiring: not weighed in the thesis (docs/models.md)
+ACCESSORIES_MASS_KG = 9.5
+ROBOT_MASS_KG = CHASSIS_MASS_KG + 2 * PACK_MASS_KG + FUEL_CELL_MASS_KG + ACCESSORIES_MASS_KG  # 22 kg
 
 
 class BodyParams(StrictModel):
-    wheel_radius_m: float = Field(default=0.09, gt=0.0, description="Table 1 / models.md")
-    wheel_separation_m: float = Field(default=0.59, gt=0.0, description="Table 1 / models.md")
-    mass_kg: float = Field(default=22.0, gt=0.0, description="chassis 10 kg (Table 1) + 2 packs, FC, SC, laptop, GPS")
-    rolling_coeff: float = Field(default=0.0072, ge=0.0, description="calibrated (calibration.py), see module doc")
+    wheel_radius_m: float = Field(default=WHEEL_RADIUS_M, gt=0.0, description="Table 1")
+    wheel_separation_m: float = Field(default=WHEEL_SEPARATION_M, gt=0.0, description="Table 1")
+    mass_kg: float = Field(default=ROBOT_MASS_KG, gt=0.0,
+                           description="chassis (Table 1) + 2 packs (Table 4) + fuel cell (Table 5) + accessories")
+    rolling_coeff: float = Field(default=0.0072, ge=0.0, description="calibrated to Table 10's current, see module doc")
     turn_torque_nm: float = Field(default=0.05, ge=0.0, description="scrub torque while turning, calibrated")
     smooth_rad_s: float = Field(default=0.2, gt=0.0, description="tanh smoothing of Coulomb terms at standstill")
 

@@ -1,18 +1,16 @@
-"""power_manager pure logic: configurations, eq. 1/82 counting, eq. 83 lifetime, state file, sequencing."""
+"""power_manager pure logic: configurations, state file, sequencing, the manager fed samples."""
 
 from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 
 import pytest
 from pydantic import ValidationError
 
 from common.messages import PowerSample
-from models.lifetime import LifetimeEstimator, lifetime_from_slope
-from services.power_manager import coulomb
+from models import coulomb
 from services.power_manager.configurations import Pattern, backup_of, parse_configuration, pattern_for
 from services.power_manager.manager import CommandError, PowerManager
 from services.power_manager.settings import PowerManagerConfig
@@ -22,7 +20,6 @@ from tests.conftest import REFERENCE
 from tests.power_helpers import MS, alarm, relays, sample
 
 B1, B2, SC, FC = "battery1", "battery2", "supercap", "fuel_cell"
-# shared/ sits beside the checkout in CI and main; a developer worktree finds it at /work/shared
 REF = REFERENCE
 
 
@@ -49,86 +46,6 @@ def test_configuration_patterns_follow_relay_mapping():
     assert [parse_configuration(n) for n in names] == ["battery", "battery+sc", "battery+fc", "battery+sc+fc"]
     with pytest.raises(ValueError, match="unknown source configuration 'sc'"):
         parse_configuration("sc")
-
-
-# --- Coulomb counting (eq. 1, eq. 82) ---------------------------------------------------------
-def test_capacity_eq1_and_constant_current_discharge():
-    cc = coulomb.capacity_coulombs(6.6)  # thesis Table 4 pack
-    assert cc == pytest.approx(23760.0)
-    assert coulomb.capacity_coulombs(6.6, 0.9, 0.95) == pytest.approx(3600 * 6.6 * 0.9 * 0.95)
-    counter = coulomb.CoulombCounter(cc, 1.0)
-    for _ in range(36000):  # 3.3 A (C/2) for one hour at 100 ms steps
-        counter.step(3.3, 0.1)
-    assert counter.soc == pytest.approx(0.5, abs=1e-9)
-    with pytest.raises(ValueError):
-        coulomb.capacity_coulombs(0.0)
-
-
-def test_coulomb_counter_with_irregular_steps_matches_exact_integral():
-    cc = coulomb.capacity_coulombs(6.6)
-    counter = coulomb.CoulombCounter(cc, 0.9)
-    t, q = 0.0, 0.0
-    for k in range(5000):
-        dt = 0.005 + 0.01 * ((k * 7919) % 13) / 13  # 5…15 ms, deterministic jitter
-        i = 2.0 + 1.5 * math.sin(0.37 * k)
-        counter.step(i, dt)
-        q += i * dt
-        t += dt
-    assert counter.soc == pytest.approx(0.9 - q / cc, abs=1e-12)
-    counter.step(-1e6, 1.0)  # cannot exceed a full pack
-    assert counter.soc == 1.0 and counter.saturations == 1
-
-
-def test_hydrogen_matches_larminie_dicks_rule():
-    # Larminie & Dicks, "Fuel Cell Systems Explained", eq. A2.8: m_H2 = 1.05e-8 · Pe / Vc kg/s,
-    # with Pe = N·Vc·I for a stack of N cells: 35 cells (Table 5) at 10 A for one hour.
-    expected_g = 1.05e-8 * 35 * 10.0 * 3600 * 1000
-    assert coulomb.hydrogen_grams(10.0, 3600.0, 35) == pytest.approx(expected_g, rel=0.01)  # 1.05e-8 rounded
-    assert coulomb.hydrogen_grams(-1.0, 10.0, 35) == 0.0  # a diode-isolated stack cannot run backwards
-
-
-def test_soc_from_voltage_against_models_md_curve():
-    # models.md: full pack open circuit ≈ 24.6 V, 22.8 V at 50 %, 22.0 V at 10 %
-    assert coulomb.soc_from_voltage(22.8, 0.0, 6.6) == pytest.approx(0.5, abs=0.03)
-    assert coulomb.soc_from_voltage(22.0, 0.0, 6.6) == pytest.approx(0.10, abs=0.03)
-    assert coulomb.soc_from_voltage(25.5, 0.0, 6.6) == 1.0
-    assert coulomb.soc_from_voltage(10.0, 0.0, 6.6) == 0.0
-    # under load the IR drop is compensated: the same SOC is found from the loaded voltage
-    v_loaded = coulomb.pack_voltage(0.6, 5.0, 6.6)
-    assert v_loaded < coulomb.pack_voltage(0.6, 0.0, 6.6)
-    assert coulomb.soc_from_voltage(v_loaded, 5.0, 6.6) == pytest.approx(0.6, abs=1e-5)
-
-
-# --- lifetime (eq. 83, Table 10) --------------------------------------------------------------
-def test_lifetime_eq83_reproduces_table10():
-    with open(REF / "thesis-table10-lifetime.csv") as f:
-        rows = list(csv.DictReader(f))
-    for row in rows:
-        a_per_min = float(row["soc_slope_per_hour"])  # the thesis's slopes are per minute (see lifetime.py)
-        t2 = lifetime_from_slope(-a_per_min * 60.0)
-        listed = float(row["battery_lifetime_h"])
-        if row["configuration"] == "battery+fuel_cell":
-            assert abs(t2 - listed) / listed > 0.1  # the thesis's own inconsistency, documented
-        else:
-            assert t2 == pytest.approx(listed, rel=0.01), row
-    assert lifetime_from_slope(0.0) is None
-
-
-def test_online_lifetime_estimate_recovers_slope_with_noise():
-    est = LifetimeEstimator(window_s=600.0, sample_period_s=1.0, min_span_s=30.0)
-    slope_per_h = -1 / 3.069  # battery-only test, Table 10
-    assert est.remaining_h() is None
-    for k in range(0, 900):  # 15 min of 10 Hz samples with ±0.2 % noise
-        t = k * 1.0
-        noise = 0.002 * math.sin(1.7 * k) * math.cos(0.31 * k)
-        est.add(t, 0.95 + slope_per_h * t / 3600 + noise)
-    soc_now = 0.95 + slope_per_h * 899 / 3600
-    assert est.slope_per_h() == pytest.approx(slope_per_h, rel=0.02)
-    assert est.remaining_h(soc_now) == pytest.approx(soc_now * 3.069, rel=0.02)
-    flat = LifetimeEstimator(min_span_s=10.0)
-    for k in range(60):
-        flat.add(float(k), 0.8)
-    assert flat.remaining_h() is None  # not discharging: no lifetime
 
 
 # --- state file -------------------------------------------------------------------------------

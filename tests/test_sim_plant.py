@@ -7,10 +7,11 @@ import math
 import pymap3d
 import pytest
 
+from models.robot import ENCODER_COUNTS_PER_REV as COUNTS_PER_REV
 from services.sim.calibration import TARGET_A, default_mission_path, drive, drive_with_motion
 from services.sim.faults import FaultError, parse_fault
 from services.sim.plant import FAULT_BIT_DRIVER, FAULT_BIT_FC_OFF, FAULT_BIT_STUCK, Plant, PlantConfig
-from services.sim.sensors import COUNTS_PER_REV, SensorParams
+from services.sim.sensors import SensorParams
 
 
 def mission_commands(n: int):

@@ -2,7 +2,7 @@
 
 The same functions serve the host (counts → physical) and the device emulator (physical →
 counts), so the simulator produces exactly what the real sensors would. Transfer functions
-(../shared/reference/models.md, "Sensors" and "MegaMoto"):
+(docs/models.md, "Sensors" and "Power topology"):
 
 - ADC: ATmega2560 10-bit converter, ADC = V_in · 1024 / V_ref (datasheet §26.7), V_ref = 5 V.
 - LEM LA-25 NP / HXS 20-NP current sensors: V_out = 2.5 V + 0.625 V · I / I_PN (offset ±12.5 mV
@@ -10,7 +10,7 @@ counts), so the simulator produces exactly what the real sensors would. Transfer
 - MegaMoto current sense: 0.0745 V/A (thesis Table 3), magnitude only (the sense output cannot
   tell the direction of the armature current).
 - Voltage dividers: V_in = V_adc · (R_top + R_bottom) / R_bottom.
-- Encoders: 1024 pulses/rev, ×4 quadrature decoding = 4096 counts/rev (thesis Table 1).
+- Encoders: 1024 pulses/rev, ×4 quadrature decoding = 4096 counts/rev (thesis Table 1, ``models.robot``).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from typing import Annotated, Literal
 from pydantic import Field
 
 from common.config import StrictModel
+from models.robot import ENCODER_COUNTS_PER_REV
 from services.io_bridge.protocol import N_ADC
 
 ADC_FULL = 1024            # 10-bit ADC, ADC = V·1024/V_ref (ATmega2560 datasheet §26.7)
@@ -29,7 +30,7 @@ ADC_MAX = ADC_FULL - 1
 
 
 class HallCurrent(StrictModel):
-    """LEM LA-25 NP / HXS 20-NP: V_out = v_zero + v_at_ipn · I / I_PN (models.md, "Sensors")."""
+    """LEM LA-25 NP / HXS 20-NP: V_out = v_zero + v_at_ipn · I / I_PN (docs/models.md, "Sensors")."""
 
     kind: Literal["hall"] = "hall"
     adc: int = Field(ge=0, lt=16, description="Arduino analog input A<n>")
@@ -103,7 +104,7 @@ class Channels(StrictModel):
 
 
 class Encoders(StrictModel):
-    counts_per_rev: int = Field(default=4096, gt=0, description="1024 P/R × 4 (thesis Table 1, models.md)")
+    counts_per_rev: int = Field(default=ENCODER_COUNTS_PER_REV, gt=0, description="1024 P/R × 4 (thesis Table 1)")
     gear_ratio: float = Field(default=1.0, gt=0.0, description="encoder revolutions per wheel revolution")
     invert_left: bool = Field(default=False, description="left encoder counts down when the wheel drives forward")
     invert_right: bool = Field(default=False, description="right encoder counts down when the wheel drives forward")

@@ -8,10 +8,11 @@ from typing import Literal
 from pydantic import Field
 
 from common.config import StrictModel
+from models.robot import CONTROL_PERIOD_S, MAX_WHEEL_RAD_S, WHEEL_RADIUS_M, WHEEL_SEPARATION_M
 
 
 class GpcSection(StrictModel):
-    # Thesis §4.3.3: the bench tests used n_y = 10, λ = 1 (models.md "Control").
+    # Thesis §4.3.3: the bench tests used n_y = 10, λ = 1 (docs/models.md "Control").
     n_y: int = Field(default=10, ge=1, le=500, description="prediction horizon, samples")
     n_u: int | None = Field(default=None, ge=1, le=500, description="control horizon (default n_y, as the thesis)")
     lam: float = Field(default=1.0, ge=0.0, le=1e9, description="λ, weight on Δu (eq. 36)")
@@ -32,15 +33,15 @@ class IosflSection(StrictModel):
     k_y: float = Field(default=1.0, gt=0.0, le=100.0)  # eq. 69
     feedforward: bool = True  # add the reference velocity to eq. 68-69 (False: the thesis as printed)
     heading: Literal["odometry", "midg"] = "odometry"  # θ from eq. 54 (thesis §4.4) or MIDG II yaw
-    max_wheel_rad_s: float = Field(default=20.0, gt=0.0, le=200.0)  # thesis Table 1
-    wheel_radius_m: float = Field(default=0.09, gt=0.0, le=2.0)  # thesis Table 1
-    wheel_separation_m: float = Field(default=0.59, gt=0.0, le=5.0)  # thesis Table 1
+    max_wheel_rad_s: float = Field(default=MAX_WHEEL_RAD_S, gt=0.0, le=200.0)  # thesis Table 1
+    wheel_radius_m: float = Field(default=WHEEL_RADIUS_M, gt=0.0, le=2.0)  # thesis Table 1
+    wheel_separation_m: float = Field(default=WHEEL_SEPARATION_M, gt=0.0, le=5.0)  # thesis Table 1
 
 
 class MotionSection(StrictModel):
     controller: Literal["gpc", "pi-cc", "pid-zn"] = "gpc"
-    motor: Literal["robot", "bench"] = "robot"  # robot: Table 13; bench: Table 9 modified (models.md)
-    dt_s: float = Field(default=0.01, gt=0.0, le=1.0)  # controller period Δ (models.md "Robot")
+    motor: Literal["robot", "bench"] = "robot"  # robot: Table 13; bench: Table 9 modified (docs/models.md)
+    dt_s: float = Field(default=CONTROL_PERIOD_S, gt=0.0, le=1.0)  # controller period Δ
     mission: Path | None = Field(default=None, description="mission JSON (default: the package's default.json)")
     max_lead_m: float = Field(default=2.0, gt=0.0, le=100.0, description="reference waits this far ahead")
     # Position = odometry corrected by each gps/enu fix: x += g·(x_gps − x). 1 takes every fix as is (the

@@ -17,7 +17,7 @@ speed. ``feedforward=True`` (default) adds the reference velocity (ẋ_des, ẏ_
 trajectory-tracking form of the same law (exact asymptotic tracking of B); ``False`` is the thesis.
 
 Wheel speeds from (v, ω) (eq. 58–59): v_R = (2v + ωL)/(2r), v_L = (2v − ωL)/(2r). The wheels can
-do |ω_wheel| ≤ 20 rad/s (thesis Table 1, models.md "Robot"): when a wheel reference would exceed
+do |ω_wheel| ≤ 20 rad/s (thesis Table 1, ``models.robot``): when a wheel reference would exceed
 that, v and ω are scaled down together (the path curvature v/ω is kept), then v and ω are also
 clipped to their own limits.
 """
@@ -27,10 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-# models.md "Robot" (thesis Table 1).
-WHEEL_RADIUS_M = 0.09
-WHEEL_SEPARATION_M = 0.59
-MAX_WHEEL_RAD_S = 20.0
+from models.robot import MAX_SPEED_M_S, MAX_TURN_RAD_S, MAX_WHEEL_RAD_S, WHEEL_RADIUS_M, WHEEL_SEPARATION_M
 
 
 @dataclass(frozen=True)
@@ -41,8 +38,8 @@ class IosflParams:
     wheel_radius: float = WHEEL_RADIUS_M
     wheel_separation: float = WHEEL_SEPARATION_M
     max_wheel_rad_s: float = MAX_WHEEL_RAD_S
-    max_v: float = MAX_WHEEL_RAD_S * WHEEL_RADIUS_M  # 1.8 m/s: both wheels at 20 rad/s
-    max_omega: float = 2.0 * MAX_WHEEL_RAD_S * WHEEL_RADIUS_M / WHEEL_SEPARATION_M  # wheels opposite
+    max_v: float = MAX_SPEED_M_S  # 1.8 m/s: both wheels at 20 rad/s
+    max_omega: float = MAX_TURN_RAD_S  # wheels opposite
     feedforward: bool = True
 
     def __post_init__(self) -> None:

@@ -6,11 +6,11 @@ Outputs: :class:`~services.power_manager.switchover.Command` (→ power/relay_cm
 :class:`~services.power_manager.switchover.Note` (→ power/events) and :meth:`PowerManager.state`
 (→ power/state), plus :meth:`PowerManager.stored` for the state file.
 
-- SOC per pack by Coulomb counting, thesis eq. 82 with C_c of eq. 1 (coulomb.py); the real Δ between
+- SOC per pack by Coulomb counting, thesis eq. 82 with C_c of eq. 1 (``models.coulomb``); the real Δ between
   accepted samples, capped at ``max_dt_s``. A pack whose relay the feedback reports open carries no
   current (blocking diodes D1/D2 and an open contact, §4.4), so its sensor offset is not integrated.
 - Per-source charge and energy delivered/absorbed, fuel-cell hydrogen (Faraday).
-- Lifetime by the eq. 83 fit (lifetime.py) of the active pack's SOC.
+- Lifetime by the eq. 83 fit (``models.lifetime``) of the active pack's SOC.
 - Switch-over to the backup pack on a debounced collapse alarm of the active pack (§5.3.2), through
   the make-before-break sequencer (switchover.py), with a minimum dwell and bounded retries.
 """
@@ -22,8 +22,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from common.messages import PACKS, SOURCES, CollapseAlarm, PowerSample, PowerState, RelayState, SourceState
+from models import coulomb
+from models.battery import PackParams, soc_from_voltage
 from models.lifetime import LifetimeEstimator
-from services.power_manager import coulomb
+from models.supercap import energy_fraction
 from services.power_manager.configurations import Pattern, backup_of, parse_configuration, pattern_for
 from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.state_store import AccountRecord, FuelCellRecord, PackRecord, StoredState
@@ -57,6 +59,7 @@ class PowerManager:
         self.cfg = cfg
         self.counters: Counter = counters if counters is not None else Counter()
         self.capacity_c = coulomb.capacity_coulombs(cfg.capacity_ah, cfg.f1, cfg.f2)  # eq. 1
+        self.pack_params = PackParams(capacity_ah=cfg.capacity_ah)  # the voltage model behind an SOC estimate
         self.packs = {p: PackState(p) for p in PACKS}
         self.supercap = coulomb.Account()
         self.fuel_cell = coulomb.Account()
@@ -227,7 +230,7 @@ class PowerManager:
             r = getattr(s, name)
             if r.voltage < self.cfg.present_min_v:
                 continue  # no pack there to estimate from
-            soc = coulomb.soc_from_voltage(r.voltage, max(r.current, 0.0), self.cfg.capacity_ah)
+            soc = soc_from_voltage(r.voltage, max(r.current, 0.0), self.pack_params)
             p.counter = coulomb.CoulombCounter(self.capacity_c, soc)
             p.soc_source = "voltage"
             self.save_now = True
@@ -424,7 +427,7 @@ class PowerManager:
             soc = p.soc
         elif name == "supercap":
             acc = self.supercap
-            soc = coulomb.supercap_soc(v, self.cfg.sc_rated_v) if r else None
+            soc = energy_fraction(v, self.cfg.sc_rated_v) if r else None
         else:
             acc = self.fuel_cell
         if r is None or not present:

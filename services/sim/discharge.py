@@ -18,7 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from models.battery import LiIonPack, PackParams
-from models.power import FuelCell, FuelCellParams, Supercap, SupercapParams, solve_bus
+from models.bus import solve_bus
+from models.fuel_cell import FuelCell, FuelCellParams
+from models.supercap import Supercap, SupercapParams
 from services.sim.loads import LoadProfile
 
 BLOCK = 4096

@@ -2,17 +2,17 @@
 
 One step k → k+1 (all inputs held over the step, zero-order hold):
 
-1. faults due at t_k are applied (services/sim/faults.py);
+1. faults due at t_k are applied (``services.sim.faults``);
 2. each MegaMoto H-bridge applies v_a = clip(v_cmd, ±V_bus) — limited by the bus voltage of the
    previous step (the bridge's PWM duty cannot exceed 100 %) — or leaves the armature open
    (driver fault, brown-out);
 3. each PMDC motor (eq. 11–14, exact ZOH) is advanced against the body's load torque; its mean
    armature current ī_a over the step gives the electrical power P = v_a·ī_a the bridge draws
    from the bus (negative when regenerating);
-4. the bus voltage is solved (services/sim/power.py) so that the source currents sum to the load
+4. the bus voltage is solved (``models.bus``) so that the source currents sum to the load
    (electronics + bridges); diodes block reverse pack current, the supercapacitor absorbs
    regeneration, the fuel cell is limited by its lagged available current;
-5. the packs (Chen & Rincón-Mora, services/sim/battery.py), the supercapacitor and the fuel cell
+5. the packs (Chen & Rincón-Mora, ``models.battery``), the supercapacitor and the fuel cell
    advance with the currents found;
 6. the body pose is advanced along the arc of the step-average wheel speeds (eq. 52–54);
 7. the sensors produce what io_bridge/gps would report: encoder counts, ADC readings, GPS.
@@ -35,20 +35,16 @@ from common.config import StrictModel
 from common.geodesy import DEFAULT_ORIGIN, EnuFrame
 from models.battery import LiIonPack, PackParams
 from models.body import BodyParams, DiffDriveBody
+from models.bus import BROWNOUT_V, solve_bus, solve_bus2
+from models.coulomb import SECONDS_PER_HOUR
+from models.fuel_cell import FuelCell, FuelCellParams
 from models.motor import MotorParams, PMDCMotor
-from models.power import (
-    BROWNOUT_V,
-    FuelCell,
-    FuelCellParams,
-    Supercap,
-    SupercapParams,
-    solve_bus,
-    solve_bus2,
-)
+from models.robot import CONTROL_PERIOD_S, RAD_PER_COUNT
+from models.supercap import Supercap, SupercapParams
 from services.sim.faults import Fault
 from services.sim.sensors import Adc, Encoder, NoiseBank, SensorParams
 
-DT = 0.01  # controller period Δ (Table 1 / models.md)
+DT = CONTROL_PERIOD_S  # controller period Δ
 RELAY_NAMES = ("battery1", "battery2", "supercap", "fuel_cell")  # S1–S4 (thesis §4.4, Fig. 43)
 SOURCES_TO_RELAYS = {  # thesis Table 10 configurations; the backup pack (S2) starts open
     "battery": (True, False, False, False),
@@ -433,10 +429,10 @@ class Plant:
         led = self.ledger
         if i1 != 0.0:
             led.pack_j[0] += v1 * i1 * dt
-            led.pack_ah[0] += i1 * dt / 3600.0
+            led.pack_ah[0] += i1 * dt / SECONDS_PER_HOUR
         if i2 != 0.0:
             led.pack_j[1] += v2 * i2 * dt
-            led.pack_ah[1] += i2 * dt / 3600.0
+            led.pack_ah[1] += i2 * dt / SECONDS_PER_HOUR
         led.supercap_j += sc_v * i_sc * dt
         led.fuel_cell_j += v * i_fc * dt
         if v > 0.0:
@@ -460,7 +456,7 @@ class Plant:
         dt = self.dt
         cl = self.encoders[0].step(wl, dt)
         cr = self.encoders[1].step(wr, dt)
-        k_enc = 2.0 * math.pi / 4096.0 / dt  # counts → rad/s (4096 counts/rev, Table 1)
+        k_enc = RAD_PER_COUNT / dt  # counts → rad/s (4096 counts/rev, Table 1)
         ml, mr = self.motors
         powered = v > 0.0
         # the Arduino runs on the laptop's USB power: it keeps measuring with the bus down (brown-out)

@@ -1,9 +1,9 @@
 """Sensor models: encoders, 10-bit ADC channels behind the current/voltage sensors, MIDG II GPS and yaw.
 
 Everything the robot's ``io_bridge`` and ``gps`` services would report is produced here from the
-true plant state, with the same quantisation the hardware has (models.md "Sensors"):
+true plant state, with the same quantisation the hardware has (docs/models.md "Sensors"):
 
-- Encoders: 1024 P/R incremental, ×4 decoding → 4096 counts/rev (Table 1), counts per 10 ms;
+- Encoders: 1024 P/R incremental, ×4 decoding → 4096 counts/rev (Table 1, ``models.robot``), counts per 10 ms;
   the speed is counts·2π/4096/Δ (0.153 rad/s per count at Δ = 0.01 s).
 - ADC channels: exactly the io_bridge's calibration (services/io_bridge/calibration.py, the
   [io_bridge.calibration] section): LEM LA-25 NP / HXS 20-NP Vout = 2.5 V + 0.625 V·I/I_PN
@@ -28,8 +28,8 @@ import numpy as np
 from pydantic import Field
 
 from common.config import StrictModel
+from models.robot import ENCODER_COUNTS_PER_REV
 
-COUNTS_PER_REV = 4096  # 1024 P/R × 4 (Table 1)
 ADC_COUNTS = 1024  # 10-bit Arduino Mega 2560 ADC
 ADC_VREF = 5.0
 
@@ -38,7 +38,7 @@ class SensorParams(StrictModel):
     """Noise and the sensors' true offset; the transfer functions are the io_bridge calibration's."""
 
     current_offset_v: float = Field(default=0.0, ge=-0.0125, le=0.0125,
-                                    description="true sensor offset at the pin, within ±12.5 mV (models.md)")
+                                    description="true sensor offset at the pin, within ±12.5 mV (docs/models.md)")
     current_noise_v: float = Field(default=0.003, ge=0.0, description="σ at the ADC input (≈ 0.6 LSB)")
     voltage_noise_v: float = Field(default=0.003, ge=0.0, description="σ at the ADC input")
     gps_rate_hz: float = Field(default=10.0, gt=0.0, le=50.0, description="MIDG II up to 50 Hz")
@@ -116,7 +116,7 @@ class Encoder:
 
     def step(self, mean_speed: float, dt: float) -> int:
         self.angle += mean_speed * dt
-        count = math.floor(self.angle * (COUNTS_PER_REV / (2.0 * math.pi)))
+        count = math.floor(self.angle * (ENCODER_COUNTS_PER_REV / (2.0 * math.pi)))
         delta = count - self._last_count
         self._last_count = count
         return 0 if self.failed else delta

@@ -6,15 +6,10 @@ import math
 
 import pytest
 
-from models.power import (
-    FARADAY,
-    TVS_CLAMP_V,
-    FuelCell,
-    FuelCellParams,
-    Supercap,
-    SupercapParams,
-    solve_bus,
-)
+from models.bus import TVS_CLAMP_V, solve_bus
+from models.coulomb import FARADAY_C_PER_MOL as FARADAY
+from models.fuel_cell import FuelCell, FuelCellParams
+from models.supercap import Supercap, SupercapParams
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Li-ion pack model (services/sim/battery.py) against models.md, circuit theory and its own batch API."""
+"""Li-ion pack model (models.battery) against the published cell fit, circuit theory and its own batch API."""
 
 from __future__ import annotations
 
@@ -13,12 +13,55 @@ from models.battery import (
     LiIonPack,
     PackParams,
     cell_elements,
+    cell_ocv,
     discharge_batch,
+    quasi_static_voltage,
+    soc_from_voltage,
 )
 
 
+def test_cell_elements_are_the_published_fit() -> None:
+    """Thesis eq. 5–10 with the coefficients of the 850 mAh cell (Chen & Rincón-Mora 2006, docs/models.md)."""
+    for soc in (0.05, 0.3, 0.6, 1.0):
+        eo, rs, rts, cts, rtl, ctl = cell_elements(soc)
+        assert rts == pytest.approx(0.3208 * math.exp(-29.14 * soc) + 0.04669, rel=1e-12)  # eq. 5
+        assert rtl == pytest.approx(6.603 * math.exp(-155.2 * soc) + 0.04984, rel=1e-12)  # eq. 6
+        assert cts == pytest.approx(-752.9 * math.exp(-13.51 * soc) + 703.6, rel=1e-12)  # eq. 7
+        assert ctl == pytest.approx(-6056 * math.exp(-27.12 * soc) + 4475, rel=1e-12)  # eq. 8
+        assert eo == pytest.approx(-1.031 * math.exp(-35 * soc) + 3.685 + 0.2156 * soc - 0.1178 * soc**2
+                                   + 0.3201 * soc**3, rel=1e-12)  # eq. 9
+        assert rs == pytest.approx(0.1562 * math.exp(-24.37 * soc) + 0.07446, rel=1e-12)  # eq. 10
+        assert cell_ocv(soc) == eo
+    # below the 2 % floor the capacitances stay positive (the fit's would be negative at 0 %)
+    _, _, _, cts0, _, ctl0 = cell_elements(0.0)
+    assert cts0 == pytest.approx(-752.9 * math.exp(-13.51 * 0.02) + 703.6) and cts0 > 0 and ctl0 > 0
+    # one formula for floats and arrays: the batch gets the very same values
+    socs = np.linspace(-0.1, 1.1, 25)
+    arrays = cell_elements(socs)
+    for k, soc in enumerate(socs):
+        np.testing.assert_allclose([a[k] for a in arrays], cell_elements(float(soc)), rtol=1e-14)
+
+
+def test_soc_from_voltage_inverts_the_pack_at_rest() -> None:
+    # docs/models.md: full pack open circuit ≈ 24.6 V, 22.8 V at 50 %, 22.0 V at 10 %
+    assert soc_from_voltage(22.8, 0.0) == pytest.approx(0.5, abs=0.03)
+    assert soc_from_voltage(22.0, 0.0) == pytest.approx(0.10, abs=0.03)
+    assert soc_from_voltage(25.5, 0.0) == 1.0
+    assert soc_from_voltage(10.0, 0.0) == 0.0
+    # the voltage model is the simulated pack's eq. 4 with its RC branches at rest
+    for soc, i in ((0.6, 5.0), (0.2, 1.0), (0.9, 0.0)):
+        assert quasi_static_voltage(soc, i) == pytest.approx(LiIonPack(soc0=soc).terminal_voltage(i), rel=1e-14)
+    # under load the IR drop is compensated: the same SOC is found from the loaded voltage
+    v_loaded = quasi_static_voltage(0.6, 5.0)
+    assert v_loaded < quasi_static_voltage(0.6, 0.0)
+    assert soc_from_voltage(v_loaded, 5.0) == pytest.approx(0.6, abs=1e-5)
+    small = PackParams(capacity_ah=3.3)  # half the capacity: twice the pack resistance (docs/models.md scaling)
+    drop_small = quasi_static_voltage(0.6, 0.0, small) - quasi_static_voltage(0.6, 1.0, small)
+    assert drop_small == pytest.approx(2 * (quasi_static_voltage(0.6, 0.0) - quasi_static_voltage(0.6, 1.0)))
+
+
 @pytest.mark.parametrize(("soc", "expected"), [(1.0, 24.6), (0.5, 22.8), (0.1, 22.0), (0.0, 15.9)])
-def test_open_circuit_voltage_matches_models_md(soc: float, expected: float) -> None:
+def test_open_circuit_voltage_matches_the_documented_curve(soc: float, expected: float) -> None:
     pack = LiIonPack(soc0=soc)
     assert pack.ocv() == pytest.approx(expected, abs=0.06)
     assert pack.terminal_voltage(0.0) == pytest.approx(pack.ocv())

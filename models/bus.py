@@ -1,0 +1,157 @@
+"""The passive-parallel bus: diodes, over-voltage clamp, brown-out and the bus-voltage solver (thesis §4.4, Fig. 43).
+
+Topology (docs/models.md "Power topology"): battery 1 (S1, D1), battery 2 (S2, D2), supercapacitor
+(S3) and fuel cell (S4, diode-isolated) all sit directly on one bus; there is no converter. Each
+step the bus voltage V is the root of
+
+    f(V) = Σ_k i_k(V) − i_load(V) = 0
+
+with every source current i_k(V) non-increasing in V:
+
+- pack j (through its diode): i = max(0, (E_j − V)/R_j), E_j = E_o(SOC) − v_ts − v_tl with the RC
+  voltages held over the step and R_j = R_s(SOC) (``models.battery``, eq. 4);
+- supercapacitor: i = (v_C − V)/R_eff, either sign (it absorbs regeneration; ``models.supercap``);
+- fuel cell: i = min(i_pol(V), i_avail) ≥ 0 — the inverse polarization curve limited by the slowly
+  responding available current (``models.fuel_cell``);
+- an over-voltage clamp (TVS, 34 V: above the fuel cell's 32 V no-load voltage, Table 5) that only
+  conducts when regeneration has nowhere else to go (no SC connected, packs blocked by their diodes).
+
+The load is the electronics (constant current) plus the two H-bridges, which draw the motors'
+electrical power P_m = v_a·ī_a from the bus: i_load(V) = i_e + P_m / V (ideal PWM bridge, power
+conserving; P_m < 0 during regeneration). The root is found by safeguarded Newton from the
+previous step's voltage (the physical, high-voltage root); with only linear sources it converges
+in two or three iterations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from models.fuel_cell import FuelCell
+
+TVS_CLAMP_V = 34.0  # above the fuel cell's 32 V no-load (Table 5): only regeneration with no absorber reaches it
+TVS_R_OHM = 0.05  # dynamic resistance of a 600 W-class TVS diode (order of magnitude): a hard clamp
+BROWNOUT_V = 5.0  # MegaMoto minimum supply 5 V (thesis Table 3): below it the electronics and bridges are off
+
+
+@dataclass(slots=True)
+class BusSolution:
+    v: float
+    pack_i: list[float]
+    sc_i: float
+    fc_i: float
+    clamp_i: float
+    load_i: float
+    iterations: int
+    brownout: bool
+
+
+def solve_bus(
+    pack_e: list[float], pack_r: list[float], pack_on: list[bool],
+    sc_vc: float, sc_r: float, sc_on: bool,
+    fc: FuelCell | None, fc_on: bool,
+    load_a: float, motor_power_w: float, v_guess: float,
+) -> BusSolution:
+    """Bus voltage where the source currents sum to the load (see the module docstring).
+
+    One or two packs (the robot has two). ``sc_r`` is the supercapacitor's series resistance as
+    the solver sees it (``Supercap.r_eff``).
+    """
+    n = len(pack_e)
+    if not 1 <= n <= 2 or len(pack_r) != n or len(pack_on) != n:
+        raise ValueError("solve_bus: one or two packs (matching e, r, on lists)")
+    e2, r2, on2 = (pack_e[1], pack_r[1], pack_on[1]) if n == 2 else (0.0, 1.0, False)
+    v, i1, i2, sc_i, fc_i, clamp_i, load_i, it, brownout = solve_bus2(
+        pack_e[0], pack_r[0], pack_on[0], e2, r2, on2, sc_vc, sc_r, sc_on, fc, fc_on, load_a, motor_power_w,
+        v_guess)
+    return BusSolution(v, [i1, i2][:n], sc_i, fc_i, clamp_i, load_i, it, brownout)
+
+
+def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
+               sc_vc: float, sc_r: float, sc_on: bool, fc: FuelCell | None, fc_on: bool,
+               load_a: float, pm: float, v_guess: float) -> tuple:
+    """Two-pack bus solve; returns (V, i_pack1, i_pack2, i_sc, i_fc, i_clamp, i_load, iterations, brownout).
+
+    Safeguarded Newton on f(V) = Σ i_k(V) − i_e − P_m/V inside a shrinking bracket [lo, hi] with
+    lo = the brown-out voltage; if the bracket collapses onto lo, the sources cannot hold the bus.
+    """
+    fc_use = fc is not None and fc_on and fc.running
+    fc_cap = fc.i_avail if fc_use else 0.0
+    v_hi = 0.0
+    if on1 and e1 > v_hi:
+        v_hi = e1
+    if on2 and e2 > v_hi:
+        v_hi = e2
+    if sc_on and sc_vc > v_hi:
+        v_hi = sc_vc
+    if fc_use and fc.ocv > v_hi:
+        v_hi = fc.ocv
+    if v_hi <= BROWNOUT_V:
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, True
+    lo = BROWNOUT_V
+    hi = (v_hi if v_hi > TVS_CLAMP_V else TVS_CLAMP_V) + 50.0  # f < 0 there: any regen is clamped below it
+    v = v_guess if lo < v_guess < hi else v_hi
+    if fc_use:
+        table, v_lo_fc, dv, ntab, max_a = fc._table, fc._v_lo, fc.GRID_DV, len(fc._table) - 1, fc.p.max_a
+    g1 = 1.0 / r1
+    g2 = 1.0 / r2
+    gsc = 1.0 / sc_r
+    it = 0
+    while it < 60:
+        it += 1
+        total = -load_a - pm / v
+        slope = pm / (v * v)
+        if on1 and e1 > v:
+            total += (e1 - v) * g1
+            slope -= g1
+        if on2 and e2 > v:
+            total += (e2 - v) * g2
+            slope -= g2
+        if sc_on:
+            total += (sc_vc - v) * gsc
+            slope -= gsc
+        if fc_use:
+            x = (v - v_lo_fc) / dv
+            if x <= 0.0:
+                ipol, dipol = max_a, 0.0
+            else:
+                k = int(x)
+                if k >= ntab:
+                    ipol, dipol = 0.0, 0.0
+                else:
+                    i0 = table[k]
+                    d = table[k + 1] - i0
+                    ipol, dipol = i0 + (x - k) * d, d / dv
+            if ipol < fc_cap:
+                total += ipol
+                slope += dipol
+            else:
+                total += fc_cap
+        if v > TVS_CLAMP_V:
+            total -= (v - TVS_CLAMP_V) / TVS_R_OHM
+            slope -= 1.0 / TVS_R_OHM
+        if total > 0.0:
+            lo = v
+        else:
+            hi = v
+        if -1e-9 < total < 1e-9:
+            break
+        v_new = v - total / slope if slope < 0.0 else 0.5 * (lo + hi)
+        if not (lo < v_new < hi):
+            v_new = 0.5 * (lo + hi)
+        if -1e-10 < v_new - v < 1e-10:
+            v = v_new
+            break
+        v = v_new
+    if hi - BROWNOUT_V < 1e-6:  # f < 0 down to the brown-out voltage: the bus collapses
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, it, True
+    i1 = (e1 - v) * g1 if on1 and e1 > v else 0.0
+    i2 = (e2 - v) * g2 if on2 and e2 > v else 0.0
+    sc_i = (sc_vc - v) * gsc if sc_on else 0.0
+    fc_i = 0.0
+    if fc_use:
+        fc_i = fc.current_at(v)[0]
+        if fc_i > fc_cap:
+            fc_i = fc_cap
+    clamp_i = (v - TVS_CLAMP_V) / TVS_R_OHM if v > TVS_CLAMP_V else 0.0
+    return v, i1, i2, sc_i, fc_i, clamp_i, load_a + pm / v, it, False

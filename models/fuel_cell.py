@@ -1,0 +1,160 @@
+"""PEM fuel cell: Aerostak 200 W stack (thesis Table 5, §3.6) with a Larminie–Dicks polarization curve.
+
+Per cell, j = i / area in A/cm² (docs/models.md "PEM fuel cell")::
+
+    V_cell = V0 − B·ln(j + j_n) − R·j − m·e^(n·j)
+
+activation (Tafel), ohmic and mass-transport losses, with j_n the internal current density that
+sets the no-load voltage. The stack is diode-isolated (it cannot absorb current), its available
+current follows a first-order lag of a few seconds, and it consumes hydrogen by Faraday's law
+(``models.coulomb.hydrogen_g_per_coulomb``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import Field
+
+from common.config import StrictModel
+from models.coulomb import hydrogen_g_per_coulomb
+
+STACK_CELLS = 35  # thesis Table 5: Aerostak 200 W, 35 cells
+LOW_VOLTAGE_SHUTDOWN_V = 20.0  # thesis Table 5
+
+
+class FuelCellParams(StrictModel):
+    """Aerostak 200 W PEM stack (thesis Table 5) with the Larminie–Dicks polarization (docs/models.md).
+
+    The published fit (V0 0.83 V, B 0.014 V, R 0.24 Ω·cm², m 5.63e-6 V, n 11.42 cm²/A) is kept except R,
+    which is calibrated so the curve passes through the datasheet's 21 V at 10 A (the published R
+    gives ≈ 24 V), and the internal current density j_n, chosen so the no-load voltage is the
+    datasheet's 32 V. Both are computed (``calibrated()``) rather than typed in, so the curve passes
+    exactly through the points.
+    """
+
+    cells: int = Field(default=STACK_CELLS, ge=1, description="Table 5")
+    area_cm2: float = Field(default=16.8, gt=0.0, description="docs/models.md: active area")
+    v0: float = Field(default=0.83, description="docs/models.md published fit")
+    b: float = Field(default=0.014, ge=0.0, description="docs/models.md published fit")
+    r_ohm_cm2: float | None = Field(default=None, description="None: calibrated to 21 V at 10 A")
+    m: float = Field(default=5.63e-6, ge=0.0, description="docs/models.md published fit")
+    n: float = Field(default=11.42, ge=0.0, description="docs/models.md published fit")
+    jn: float | None = Field(default=None, description="None: calibrated to 32 V at no load")
+    no_load_v: float = Field(default=32.0, gt=0.0, description="Table 5 datasheet")
+    rated_a: float = Field(default=10.0, gt=0.0, description="Table 5: rated 10 A at 21 V")
+    rated_v: float = Field(default=21.0, gt=0.0, description="Table 5")
+    max_a: float = Field(default=14.0, gt=0.0,
+                         description="end of the tabulated curve: 1.4 × rated, where the mass-transport term dominates")
+    shutdown_v: float = Field(default=LOW_VOLTAGE_SHUTDOWN_V, description="Table 5: low-voltage shutdown 20 V")
+    tau_s: float = Field(default=3.0, gt=0.0, description="docs/models.md: first-order lag of a few seconds")
+    h2_tank_g: float = Field(default=50.0, gt=0.0, description="not in the thesis: a small composite cylinder")
+    h2_initial_g: float | None = Field(default=None, description="None: full tank")
+
+    def calibrated(self) -> tuple[float, float]:
+        """(j_n, R) such that V(0) = no_load_v and V(rated_a) = rated_v."""
+        jn = self.jn
+        if jn is None:
+            jn = math.exp((self.v0 - self.m - self.no_load_v / self.cells) / self.b) if self.b > 0 else 1e-3
+        r = self.r_ohm_cm2
+        if r is None:
+            j = self.rated_a / self.area_cm2
+            v_cell = self.rated_v / self.cells
+            r = (self.v0 - self.b * math.log(j + jn) - self.m * math.exp(self.n * j) - v_cell) / j
+        return jn, r
+
+
+def stack_voltage(current_a: float | np.ndarray, p: FuelCellParams, jn: float, r: float) -> float | np.ndarray:
+    """Larminie–Dicks stack voltage: cells · (V0 − B·ln(j + j_n) − R·j − m·e^(n·j)), j = i/area [V].
+
+    Floats and numpy arrays; negative currents are taken as 0 (the stack is diode-isolated).
+    """
+    j = np.maximum(current_a, 0.0) / p.area_cm2
+    cell = p.v0 - p.b * np.log(j + jn) - r * j - p.m * np.exp(p.n * j)
+    return float(cell) * p.cells if np.ndim(cell) == 0 else p.cells * cell
+
+
+class FuelCell:
+    """Stack voltage from the polarization curve; current lagged, diode-isolated, H2 consumed ∝ charge.
+
+    The stack shuts down (latched until its relay S4 is opened) below the 20 V low-voltage
+    threshold (Table 5) or when the tank is empty (or on an injected hydrogen-out fault).
+    For the bus solver the inverse curve i_pol(V) is tabulated on a 1 mV grid once (monotone,
+    piecewise linear: < 1 mA interpolation error) so each step costs one table look-up.
+    """
+
+    GRID_DV = 0.001  # 1 mV table step: < 1 mA interpolation error on a curve of ≈ −1 A/V
+
+    __slots__ = ("p", "jn", "r", "i_avail", "current", "h2_g", "running", "shutdown_reason",
+                 "_alpha", "_table", "_v_lo", "_g_per_c", "ocv")
+
+    def __init__(self, params: FuelCellParams, dt: float) -> None:
+        self.p = params
+        self.jn, self.r = params.calibrated()
+        if self.r <= 0:
+            raise ValueError("fuel_cell: calibrated ohmic term R ≤ 0: datasheet points inconsistent with the fit")
+        self.i_avail = 0.0
+        self.current = 0.0
+        self.h2_g = params.h2_tank_g if params.h2_initial_g is None else params.h2_initial_g
+        self.running = self.h2_g > 0.0
+        self.shutdown_reason = "" if self.running else "hydrogen"
+        self._alpha = 1.0 - math.exp(-dt / params.tau_s)
+        self._g_per_c = hydrogen_g_per_coulomb(params.cells)
+        self.ocv = self.voltage(0.0)
+        self._v_lo = self.voltage(params.max_a)
+        n = int((self.ocv - self._v_lo) / self.GRID_DV) + 2
+        # invert on a dense current grid (build time only; V(i) is strictly decreasing)
+        cur = np.linspace(0.0, params.max_a, 200_001)
+        volt = stack_voltage(cur, params, self.jn, self.r)
+        grid = self._v_lo + np.arange(n) * self.GRID_DV
+        self._table: list[float] = np.interp(grid, volt[::-1], cur[::-1]).tolist()
+
+    def voltage(self, current: float) -> float:
+        """Stack terminal voltage at ``current`` A (Larminie–Dicks, per cell × cells)."""
+        return float(stack_voltage(current, self.p, self.jn, self.r))
+
+    def current_at(self, v: float) -> tuple[float, float]:
+        """(i_pol(V), di/dV) from the table (i = max_a below the table, 0 above the OCV)."""
+        x = (v - self._v_lo) / self.GRID_DV
+        if x <= 0.0:
+            return self.p.max_a, 0.0
+        k = int(x)
+        t = self._table
+        if k >= len(t) - 1:
+            return 0.0, 0.0
+        i0 = t[k]
+        slope = (t[k + 1] - i0) / self.GRID_DV
+        return i0 + (x - k) * (t[k + 1] - i0), slope
+
+    @property
+    def hydrogen_used_g(self) -> float:
+        start = self.p.h2_tank_g if self.p.h2_initial_g is None else self.p.h2_initial_g
+        return start - self.h2_g
+
+    def step(self, current: float, bus_v: float, connected: bool, dt: float) -> None:
+        """Advance the lag toward what the stack would deliver at the bus voltage; consume H2."""
+        self.current = current
+        if current > 0.0:
+            self.h2_g -= self._g_per_c * current * dt
+            if self.h2_g <= 0.0:
+                self.h2_g = 0.0
+                self.shut_down("hydrogen")
+        if not self.running or not connected:
+            self.i_avail += self._alpha * (0.0 - self.i_avail)
+            return
+        if current > 0.0 and bus_v < self.p.shutdown_v:
+            self.shut_down("low_voltage")
+            return
+        target, _ = self.current_at(bus_v)
+        self.i_avail += self._alpha * (target - self.i_avail)
+
+    def shut_down(self, reason: str) -> None:
+        self.running = False
+        self.shutdown_reason = reason
+
+    def restart(self) -> None:
+        """Relay S4 re-closed after a low-voltage shutdown (an empty tank stays off)."""
+        if not self.running and self.shutdown_reason == "low_voltage":
+            self.running = True
+            self.shutdown_reason = ""
