@@ -1,12 +1,13 @@
 """A synthetic but physically consistent mission for the recorder/replay/report tests and benchmark.
 
-The robot (r = 0.09 m, L = 0.59 m, models.md "Robot") drives a circle of radius R at v, so the
-wheel speeds are (v ± ωL/2)/r with ω = v/R (eq. 58–59). Sources are in passive parallel (every
-source sits at the bus voltage) and their currents add up to the load current exactly, so the
-report's energy per source must sum to the load energy. The primary pack starts near 10 % SOC and
-is Coulomb-counted (eq. 82) from 6.6 Ah (models.md "Li-ion packs"); its open-circuit voltage is
-the Chen & Rincón-Mora E_o × 6 minus R_s·I. When its SOC falls below 10 % the synthetic detector
-raises the alarm and the power manager switches to the backup pack (power/events "switch_over").
+The robot (r = 0.09 m, L = 0.59 m, thesis Table 1, ``models.robot``) drives a circle of radius R
+at v, so the wheel speeds are (v ± ωL/2)/r with ω = v/R (eq. 58–59). Sources are in passive
+parallel (every source sits at the bus voltage) and their currents add up to the load current
+exactly, so the report's energy per source must sum to the load energy. The primary pack starts
+near 10 % SOC and is Coulomb-counted (eq. 82) from 6.6 Ah (thesis Table 4); its terminal voltage
+is the Chen & Rincón-Mora pack at rest, E_o − R_s·I (``models.battery.quasi_static_voltage``).
+When its SOC falls below 10 % the synthetic detector raises the alarm and the power manager
+switches to the backup pack (power/events "switch_over").
 The lockstep order of the simulator is kept: sim/clock, GPS, io/power, io/relays, io/wheels, then
 motion/cmd and motion/state.
 """
@@ -20,22 +21,14 @@ from dataclasses import dataclass
 from common import keys
 from common import messages as m
 from common.geodesy import DEFAULT_ORIGIN
+from models.battery import DEFAULT_PACK, quasi_static_voltage
+from models.coulomb import SECONDS_PER_HOUR, soc_step
+from models.robot import CONTROL_PERIOD_S, ENCODER_COUNTS_PER_REV, WHEEL_RADIUS_M, WHEEL_SEPARATION_M
 
-WHEEL_R = 0.09  # m, models.md "Robot"
-TRACK_L = 0.59  # m
-CAPACITY_AH = 6.6  # models.md "Li-ion packs"
-DT = 0.01  # s, controller period
-
-
-def pack_ocv(soc: float) -> float:
-    """Pack open-circuit voltage: cell E_o (Chen & Rincón-Mora, models.md) × 6 cells."""
-    s = min(max(soc, 0.0), 1.0)
-    return 6 * (-1.031 * math.exp(-35 * s) + 3.685 + 0.2156 * s - 0.1178 * s ** 2 + 0.3201 * s ** 3)
-
-
-def pack_rs(soc: float) -> float:
-    """Pack series resistance: cell R_s × 6 × 0.85/6.6 (models.md pack scaling)."""
-    return (0.1562 * math.exp(-24.37 * soc) + 0.07446) * 6 * 0.85 / 6.6
+WHEEL_R = WHEEL_RADIUS_M
+TRACK_L = WHEEL_SEPARATION_M
+CAPACITY_C = DEFAULT_PACK.capacity_as  # eq. 1 for the Table 4 pack
+DT = CONTROL_PERIOD_S
 
 
 @dataclass
@@ -71,7 +64,7 @@ def mission(duration_s: float = 40.0, robot: str = "r1", radius_m: float = 5.0, 
     vt = dict(alarm)
     ct = dict(alarm)
     fc_i = 0.0
-    k_fc = DT / 3.0  # fuel-cell current first-order lag, τ ≈ 3 s (models.md "PEM fuel cell")
+    k_fc = DT / 3.0  # fuel-cell current first-order lag, τ ≈ 3 s (docs/models.md "PEM fuel cell")
     use_sc = "sc" in configuration
     use_fc = "fc" in configuration
     seqs: dict[str, int] = {}
@@ -123,19 +116,19 @@ def mission(duration_s: float = 40.0, robot: str = "r1", radius_m: float = 5.0, 
         fc_i += k_fc * (fc_target - fc_i)
         sc_i = (2.0 if t < 2.0 else -0.3 * math.exp(-(t - 2.0) / 3.0)) if use_sc else 0.0
         batt_i = load - fc_i - sc_i
-        bus_v = pack_ocv(soc[active]) - pack_rs(soc[active]) * batt_i
+        bus_v = quasi_static_voltage(soc[active], batt_i)
         cur = {"battery1": batt_i if active == "battery1" else 0.0,
                "battery2": batt_i if active == "battery2" else 0.0, "supercap": sc_i, "fuel_cell": fc_i}
-        volts = {"battery1": bus_v if active == "battery1" else pack_ocv(soc["battery1"]),
-                 "battery2": bus_v if active == "battery2" else pack_ocv(soc["battery2"]),
+        volts = {"battery1": bus_v if active == "battery1" else quasi_static_voltage(soc["battery1"], 0.0),
+                 "battery2": bus_v if active == "battery2" else quasi_static_voltage(soc["battery2"], 0.0),
                  "supercap": bus_v if use_sc else 0.0, "fuel_cell": bus_v if use_fc else 0.0}
         readings = {s: m.SourceReading(voltage=volts[s], current=cur[s]) for s in m.SOURCES}
         for s in m.SOURCES:
             if k > 0:
-                charge[s] += cur[s] * DT / 3600.0
-                energy[s] += cur[s] * readings[s].voltage * DT / 3600.0
+                charge[s] += cur[s] * DT / SECONDS_PER_HOUR
+                energy[s] += cur[s] * readings[s].voltage * DT / SECONDS_PER_HOUR
         if k > 0:
-            truth.load_wh += bus_v * load * DT / 3600.0
+            truth.load_wh += bus_v * load * DT / SECONDS_PER_HOUR
         kk = key(keys.POWER)
         yield kk, m.PowerSample(stamp=stamp, seq=nxt(kk), bus_v=bus_v, load_a=load, **readings,
                                 motor_left_a=0.06 * abs(w_l), motor_right_a=0.06 * abs(w_r))
@@ -147,8 +140,8 @@ def mission(duration_s: float = 40.0, robot: str = "r1", radius_m: float = 5.0, 
             prev_relays = relays
         kk = key(keys.WHEELS)
         yield kk, m.WheelSpeeds(stamp=stamp, seq=nxt(kk), left_rad_s=w_l, right_rad_s=w_r,
-                                left_counts=round(w_l * DT * 4096 / (2 * math.pi)),
-                                right_counts=round(w_r * DT * 4096 / (2 * math.pi)), dt_s=DT, step=k)
+                                left_counts=round(w_l * DT * ENCODER_COUNTS_PER_REV / (2 * math.pi)),
+                                right_counts=round(w_r * DT * ENCODER_COUNTS_PER_REV / (2 * math.pi)), dt_s=DT, step=k)
         kk = key(keys.MOTOR_CMD)
         yield kk, m.MotorCommand(stamp=stamp, seq=nxt(kk), left_v=w_l / 0.81, right_v=w_r / 0.81,
                                  answers_seq=k, answers_step=k)
@@ -163,9 +156,9 @@ def mission(duration_s: float = 40.0, robot: str = "r1", radius_m: float = 5.0, 
         sq_ct += lateral ** 2
         # Coulomb counting (eq. 82) on the packs.
         for p in m.PACKS:
-            soc[p] -= cur[p] * DT / (3600.0 * CAPACITY_AH)
+            soc[p] = soc_step(soc[p], cur[p], DT, CAPACITY_C)
         if k % 10 == 0:
-            rate = batt_i / (3600.0 * CAPACITY_AH)  # SOC per s
+            rate = batt_i / CAPACITY_C  # SOC per s
             life = soc["battery1"] + soc["battery2"]
             kk = key(keys.POWER_STATE)
             yield kk, m.PowerState(
@@ -176,7 +169,7 @@ def mission(duration_s: float = 40.0, robot: str = "r1", radius_m: float = 5.0, 
                                        current=sc_i, energy_wh=energy["supercap"]),
                 fuel_cell=m.SourceState(present=use_fc, connected=use_fc, voltage=readings["fuel_cell"].voltage,
                                         current=fc_i, energy_wh=energy["fuel_cell"]),
-                bus_v=bus_v, lifetime_h=life / rate / 3600.0 if rate > 0 else None)
+                bus_v=bus_v, lifetime_h=life / rate / SECONDS_PER_HOUR if rate > 0 else None)
         if k % 199 == 198:  # one detector window (N − 1 samples, models.md "collapse detection")
             for p in m.PACKS:
                 out1 = 1.0 / (1.0 + math.exp(min(50.0, (soc[p] - 0.0995) * 3000.0)))
