@@ -69,14 +69,16 @@ def solve_bus(
 
 def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
                sc_vc: float, sc_r: float, sc_on: bool, fc: FuelCell | None, fc_on: bool,
-               load_a: float, pm: float, v_guess: float) -> tuple:
+               load_a: float, pm: float, v_guess: float
+               ) -> tuple[float, float, float, float, float, float, float, int, bool]:
     """Two-pack bus solve; returns (V, i_pack1, i_pack2, i_sc, i_fc, i_clamp, i_load, iterations, brownout).
 
     Safeguarded Newton on f(V) = Σ i_k(V) − i_e − P_m/V inside a shrinking bracket [lo, hi] with
     lo = the brown-out voltage; if the bracket collapses onto lo, the sources cannot hold the bus.
     """
-    fc_use = fc is not None and fc_on and fc.running
-    fc_cap = fc.i_avail if fc_use else 0.0
+    fcr = fc if fc is not None and fc_on and fc.running else None  # the stack, if it takes part
+    fc_use = fcr is not None
+    fc_cap = fcr.i_avail if fcr is not None else 0.0
     v_hi = 0.0
     if on1 and e1 > v_hi:
         v_hi = e1
@@ -84,15 +86,18 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
         v_hi = e2
     if sc_on and sc_vc > v_hi:
         v_hi = sc_vc
-    if fc_use and fc.ocv > v_hi:
-        v_hi = fc.ocv
+    if fcr is not None and fcr.ocv > v_hi:
+        v_hi = fcr.ocv
     if v_hi <= BROWNOUT_V:
         return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, True
     lo = BROWNOUT_V
     hi = (v_hi if v_hi > TVS_CLAMP_V else TVS_CLAMP_V) + 50.0  # f < 0 there: any regen is clamped below it
     v = v_guess if lo < v_guess < hi else v_hi
-    if fc_use:
-        table, v_lo_fc, dv, ntab, max_a = fc._table, fc._v_lo, fc.GRID_DV, len(fc._table) - 1, fc.p.max_a
+    table: list[float] = []
+    v_lo_fc = dv = max_a = 0.0
+    ntab = 0
+    if fcr is not None:  # the inverse polarization table, inlined below (the solver's hot loop)
+        table, v_lo_fc, dv, ntab, max_a = fcr.table, fcr.v_lo, fcr.GRID_DV, len(fcr.table) - 1, fcr.p.max_a
     g1 = 1.0 / r1
     g2 = 1.0 / r2
     gsc = 1.0 / sc_r
@@ -149,8 +154,8 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
     i2 = (e2 - v) * g2 if on2 and e2 > v else 0.0
     sc_i = (sc_vc - v) * gsc if sc_on else 0.0
     fc_i = 0.0
-    if fc_use:
-        fc_i = fc.current_at(v)[0]
+    if fcr is not None:
+        fc_i = fcr.current_at(v)[0]
         if fc_i > fc_cap:
             fc_i = fc_cap
     clamp_i = (v - TVS_CLAMP_V) / TVS_R_OHM if v > TVS_CLAMP_V else 0.0

@@ -13,16 +13,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import overload
 
 import numpy as np
 
 FARADAY_C_PER_MOL = 96485.33212  # Faraday constant, CODATA 2018
 H2_G_PER_MOL = 2.01588  # molar mass of H2
 SECONDS_PER_HOUR = 3600.0
-
-SocT = TypeVar("SocT", float, np.ndarray)
-
 
 def capacity_coulombs(capacity_ah: float, f1: float = 1.0, f2: float = 1.0) -> float:
     """Thesis eq. 1: C_c = 3600·C·f1·f2 [A·s]."""
@@ -31,7 +28,12 @@ def capacity_coulombs(capacity_ah: float, f1: float = 1.0, f2: float = 1.0) -> f
     return SECONDS_PER_HOUR * capacity_ah * f1 * f2
 
 
-def soc_after(soc: SocT, charge_c: SocT, capacity_c: float | np.ndarray) -> SocT:
+@overload
+def soc_after(soc: float, charge_c: float, capacity_c: float) -> float: ...
+@overload
+def soc_after(soc: np.ndarray, charge_c: np.ndarray, capacity_c: float | np.ndarray) -> np.ndarray: ...
+def soc_after(soc: float | np.ndarray, charge_c: float | np.ndarray,
+              capacity_c: float | np.ndarray) -> float | np.ndarray:
     """Thesis eq. 82 over any stretch: SOC − q / C_c for the charge q = Σ i_k·Δ delivered [A·s].
 
     Works on floats and on numpy arrays (the batch discharge passes the cumulative charge).

@@ -87,7 +87,7 @@ class FuelCell:
     GRID_DV = 0.001  # 1 mV table step: < 1 mA interpolation error on a curve of ≈ −1 A/V
 
     __slots__ = ("p", "jn", "r", "i_avail", "current", "h2_g", "running", "shutdown_reason",
-                 "_alpha", "_table", "_v_lo", "_g_per_c", "ocv")
+                 "_alpha", "table", "v_lo", "_g_per_c", "ocv")
 
     def __init__(self, params: FuelCellParams, dt: float) -> None:
         self.p = params
@@ -102,13 +102,14 @@ class FuelCell:
         self._alpha = 1.0 - math.exp(-dt / params.tau_s)
         self._g_per_c = hydrogen_g_per_coulomb(params.cells)
         self.ocv = self.voltage(0.0)
-        self._v_lo = self.voltage(params.max_a)
-        n = int((self.ocv - self._v_lo) / self.GRID_DV) + 2
+        self.v_lo = self.voltage(params.max_a)  # the stack voltage at max_a: the table starts there
+        n = int((self.ocv - self.v_lo) / self.GRID_DV) + 2
         # invert on a dense current grid (build time only; V(i) is strictly decreasing)
         cur = np.linspace(0.0, params.max_a, 200_001)
-        volt = stack_voltage(cur, params, self.jn, self.r)
-        grid = self._v_lo + np.arange(n) * self.GRID_DV
-        self._table: list[float] = np.interp(grid, volt[::-1], cur[::-1]).tolist()
+        volt = np.asarray(stack_voltage(cur, params, self.jn, self.r))
+        grid = self.v_lo + np.arange(n) * self.GRID_DV
+        # i_pol at v_lo + k·GRID_DV (a list: scalar look-ups in the bus solver are faster than on an array)
+        self.table: list[float] = np.interp(grid, volt[::-1], cur[::-1]).tolist()
 
     def voltage(self, current: float) -> float:
         """Stack terminal voltage at ``current`` A (Larminie–Dicks, per cell × cells)."""
@@ -116,11 +117,11 @@ class FuelCell:
 
     def current_at(self, v: float) -> tuple[float, float]:
         """(i_pol(V), di/dV) from the table (i = max_a below the table, 0 above the OCV)."""
-        x = (v - self._v_lo) / self.GRID_DV
+        x = (v - self.v_lo) / self.GRID_DV
         if x <= 0.0:
             return self.p.max_a, 0.0
         k = int(x)
-        t = self._table
+        t = self.table
         if k >= len(t) - 1:
             return 0.0, 0.0
         i0 = t[k]
