@@ -37,6 +37,37 @@ ACCESSORIES_MASS_KG = 9.5
 ROBOT_MASS_KG = CHASSIS_MASS_KG + 2 * PACK_MASS_KG + FUEL_CELL_MASS_KG + ACCESSORIES_MASS_KG  # 22 kg
 
 
+def unicycle(v_r: float, v_l: float, r: float = WHEEL_RADIUS_M, L: float = WHEEL_SEPARATION_M) -> tuple[float, float]:
+    """(v, ω) from the wheel speeds: the odometry model (eq. 52–54) equated to the unicycle (eq. 55–57).
+
+    v = r·(v_R + v_L)/2,  ω = r·(v_R − v_L)/L.
+    """
+    return r * (v_r + v_l) / 2.0, r * (v_r - v_l) / L
+
+
+def wheel_speeds(v: float, omega: float, r: float = WHEEL_RADIUS_M,
+                 L: float = WHEEL_SEPARATION_M) -> tuple[float, float]:
+    """(v_R, v_L) wheel angular speeds for the unicycle inputs (v, ω), eq. 58–59.
+
+    v_R = (2v + ωL)/(2r),  v_L = (2v − ωL)/(2r).
+    """
+    return (2.0 * v + omega * L) / (2.0 * r), (2.0 * v - omega * L) / (2.0 * r)
+
+
+def integrate_pose(x: float, y: float, theta: float, v: float, omega: float, dt: float) -> tuple[float, float, float]:
+    """Pose after ``dt`` of constant (v, ω): the exact integral of the unicycle model, eq. 55–57.
+
+    ẋ = v·cos θ, ẏ = v·sin θ, θ̇ = ω: an arc of radius v/ω (a straight line when ω·Δ ≈ 0).
+    """
+    dth = omega * dt
+    if abs(dth) < 1e-9:  # straight: θ constant over the step (midpoint heading)
+        mid = theta + 0.5 * dth
+        return x + v * dt * math.cos(mid), y + v * dt * math.sin(mid), theta + dth
+    rad = v / omega
+    return (x + rad * (math.sin(theta + dth) - math.sin(theta)),
+            y - rad * (math.cos(theta + dth) - math.cos(theta)), theta + dth)
+
+
 class BodyParams(StrictModel):
     wheel_radius_m: float = Field(default=WHEEL_RADIUS_M, gt=0.0, description="Table 1")
     wheel_separation_m: float = Field(default=WHEEL_SEPARATION_M, gt=0.0, description="Table 1")
@@ -48,7 +79,7 @@ class BodyParams(StrictModel):
 
 
 class DiffDriveBody:
-    __slots__ = ("p", "x", "y", "theta", "distance_m", "_roll", "_turn", "_ws", "_r2", "_rl")
+    __slots__ = ("p", "x", "y", "theta", "distance_m", "_roll", "_turn", "_ws", "_r", "_sep")
 
     def __init__(self, params: BodyParams, x: float = 0.0, y: float = 0.0, theta: float = 0.0) -> None:
         self.p = params
@@ -57,8 +88,8 @@ class DiffDriveBody:
         self._roll = params.mass_kg * G * params.rolling_coeff * params.wheel_radius_m / 2.0
         self._turn = params.turn_torque_nm
         self._ws = params.smooth_rad_s
-        self._r2 = params.wheel_radius_m / 2.0
-        self._rl = params.wheel_radius_m / params.wheel_separation_m
+        self._r = params.wheel_radius_m
+        self._sep = params.wheel_separation_m
 
     def load_torques(self, w_left: float, w_right: float) -> tuple[float, float]:
         """(T_L left, T_L right) in N·m at the given wheel speeds."""
@@ -69,20 +100,9 @@ class DiffDriveBody:
         return (self._roll + scrub) * tl, (self._roll + scrub) * tr
 
     def step(self, w_left: float, w_right: float, dt: float) -> None:
-        """Advance the pose with step-average wheel speeds (eq. 52–54, exact arc)."""
-        v = self._r2 * (w_right + w_left)  # eq. 52–53 speed
-        w = self._rl * (w_right - w_left)  # eq. 54
-        th = self.theta
-        dth = w * dt
-        if abs(dth) < 1e-9:
-            c, s = math.cos(th + 0.5 * dth), math.sin(th + 0.5 * dth)
-            self.x += v * dt * c
-            self.y += v * dt * s
-        else:
-            rad = v / w
-            self.x += rad * (math.sin(th + dth) - math.sin(th))
-            self.y -= rad * (math.cos(th + dth) - math.cos(th))
-        self.theta = th + dth
+        """Advance the pose with step-average wheel speeds (eq. 52–57, exact arc)."""
+        v, w = unicycle(w_right, w_left, self._r, self._sep)
+        self.x, self.y, self.theta = integrate_pose(self.x, self.y, self.theta, v, w, dt)
         self.distance_m += abs(v) * dt
 
     @property

@@ -27,7 +27,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from models.body import integrate_pose, unicycle
+from models.body import wheel_speeds as wheel_refs
 from models.robot import MAX_SPEED_M_S, MAX_TURN_RAD_S, MAX_WHEEL_RAD_S, WHEEL_RADIUS_M, WHEEL_SEPARATION_M
+
+__all__ = ["IosflParams", "Odometry", "control", "point_b", "saturate", "unicycle", "wheel_refs"]
 
 
 @dataclass(frozen=True)
@@ -52,18 +56,8 @@ class IosflParams:
 
 
 def point_b(x: float, y: float, theta: float, b: float) -> tuple[float, float]:
-    """Eq. 60–61."""
+    """Point B at distance b ahead of the axle: x_b = x + b·cosθ, y_b = y + b·sinθ (eq. 60–61)."""
     return x + b * math.cos(theta), y + b * math.sin(theta)
-
-
-def wheel_refs(v: float, omega: float, r: float, L: float) -> tuple[float, float]:
-    """(v_R, v_L) wheel angular speeds from the unicycle inputs (eq. 58–59)."""
-    return (2.0 * v + omega * L) / (2.0 * r), (2.0 * v - omega * L) / (2.0 * r)
-
-
-def unicycle(v_r: float, v_l: float, r: float, L: float) -> tuple[float, float]:
-    """(v, ω) from the wheel speeds: eq. 52–54 compared with eq. 55–57."""
-    return r * (v_r + v_l) / 2.0, r * (v_r - v_l) / L
 
 
 def saturate(v: float, omega: float, p: IosflParams) -> tuple[float, float, bool]:
@@ -82,9 +76,13 @@ def saturate(v: float, omega: float, p: IosflParams) -> tuple[float, float, bool
 
 def control(x: float, y: float, theta: float, x_des: float, y_des: float, p: IosflParams,
             vx_des: float = 0.0, vy_des: float = 0.0) -> tuple[float, float, bool]:
-    """IOSFL (eq. 60–69): pose and desired point (and its velocity) → saturated (v, ω, saturated)."""
+    """IOSFL (eq. 62–69): pose and desired point (and its velocity) → saturated (v, ω, saturated).
+
+    B (eq. 60–61) is driven toward the desired point by eq. 68–69; eq. 67 (the inverse of eq. 65,
+    invertible since det = b ≠ 0, eq. 66) turns B's velocity into (v, ω).
+    """
     c, s = math.cos(theta), math.sin(theta)
-    xb, yb = x + p.b * c, y + p.b * s  # eq. 60–61
+    xb, yb = point_b(x, y, theta, p.b)  # eq. 60–61
     xbd = p.k_x * (x_des - xb)  # eq. 68
     ybd = p.k_y * (y_des - yb)  # eq. 69
     if p.feedforward:
@@ -107,15 +105,6 @@ class Odometry:
     distance: float = 0.0
 
     def step(self, v_r: float, v_l: float, dt: float) -> None:
-        v, omega = unicycle(v_r, v_l, self.r, self.L)
-        dth = omega * dt
-        if abs(dth) < 1e-9:  # straight: eq. 52–53 with θ constant
-            mid = self.theta + 0.5 * dth
-            self.x += v * dt * math.cos(mid)
-            self.y += v * dt * math.sin(mid)
-        else:  # arc of radius v/ω: the exact integral of eq. 52–54
-            rad = v / omega
-            self.x += rad * (math.sin(self.theta + dth) - math.sin(self.theta))
-            self.y -= rad * (math.cos(self.theta + dth) - math.cos(self.theta))
-        self.theta += dth  # eq. 54
+        v, omega = unicycle(v_r, v_l, self.r, self.L)  # eq. 52–54 as (v, ω)
+        self.x, self.y, self.theta = integrate_pose(self.x, self.y, self.theta, v, omega, dt)  # eq. 55–57
         self.distance += abs(v) * dt
