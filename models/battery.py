@@ -111,6 +111,45 @@ def cell_elements(soc: Soc) -> tuple[Soc, Soc, Soc, Soc, Soc, Soc]:
     return e_o(s, exp), r_s(s, exp), r_ts(s, exp), c_ts(sc, exp), r_tl(s, exp), c_tl(sc, exp)
 
 
+def rc_step(x: float, r: float, c: float, current_a: float, dt: float) -> float:
+    """One exact step of an RC branch, thesis eq. 2 (R_ts, C_ts) or eq. 3 (R_tl, C_tl), current held.
+
+    dx/dt = −x/(R·C) + i/C  ⇒  x(Δ) = a·x + (1 − a)·R·i,  a = exp(−Δ/(R·C)).
+    """
+    a = math.exp(-dt / (r * c))
+    return a * x + (1.0 - a) * r * current_a
+
+
+def rc_steps(x0: np.ndarray, r: np.ndarray, c: np.ndarray, current_a: np.ndarray, dt: float) -> np.ndarray:
+    """:func:`rc_step` repeated over a block [rows, T] in closed form (eq. 2 or 3, no loop over time).
+
+    x_{k+1} = a_k·x_k + u_k with a_k = exp(−Δ/(R_k·C_k)), u_k = (1 − a_k)·R_k·i_k is solved as
+    x_k = G_k·(x_0 + Σ_{j≤k} u_j / G_j), G_k = Π_{j≤k} a_j = exp(Σ −Δ/τ_j); returns x after each step.
+    Blocks must be short enough that G neither under- nor overflows (τ ≥ ~20 s: a few hundred steps).
+    """
+    nd = r * c
+    np.divide(-dt, nd, out=nd)
+    g = np.cumsum(nd, axis=1)
+    np.exp(g, out=g)
+    ginv = np.divide(1.0, g)
+    u = np.empty_like(g)  # u_k / G_k, built in place: a_k = G_k / G_{k−1}
+    u[:, 0] = 1.0 - g[:, 0]
+    np.multiply(g[:, 1:], ginv[:, :-1], out=u[:, 1:])
+    np.subtract(1.0, u[:, 1:], out=u[:, 1:])
+    u *= r
+    u *= current_a
+    u *= ginv
+    x = np.cumsum(u, axis=1)
+    x += x0
+    x *= g
+    return x
+
+
+def terminal_voltage(eo: Soc, rs: Soc, x2: Soc, x3: Soc, current_a: Soc) -> Soc:
+    """Output of the pack, thesis eq. 4: y = E_o − x2 − x3 − i·R_s (floats or arrays) [V]."""
+    return eo - x2 - x3 - current_a * rs
+
+
 def cell_ocv(soc: float) -> float:
     """E_o(SOC) of the cell, eq. 9, SOC clipped to [0, 1] [V]."""
     return e_o(min(max(soc, 0.0), 1.0), math.exp)
@@ -163,7 +202,7 @@ CUTOFF_V = DEFAULT_PACK.cutoff_v  # 18.0 V for the 6S pack
 def quasi_static_voltage(soc: float, current_a: float, params: PackParams = DEFAULT_PACK) -> float:
     """Pack terminal voltage with the RC branches at rest, eq. 4 with x2 = x3 = 0: E_o − i·R_s [V]."""
     eo, rs, *_ = cell_elements(soc)
-    return params.v_scale * eo - current_a * params.r_scale * rs
+    return terminal_voltage(params.v_scale * eo, params.r_scale * rs, 0.0, 0.0, current_a)
 
 
 def soc_from_voltage(voltage: float, current_a: float, params: PackParams = DEFAULT_PACK) -> float:
@@ -266,7 +305,7 @@ class LiIonPack:
 
     def terminal_voltage(self, current_a: float) -> float:
         """Eq. 4 for a trial current with SOC and RC voltages held (for the bus solver) [V]."""
-        return self._eo - self.x2 - self.x3 - current_a * self._rs
+        return terminal_voltage(self._eo, self._rs, self.x2, self.x3, current_a)
 
     def current_for_voltage(self, voltage_v: float) -> float:
         """Inverse of :meth:`terminal_voltage`: the current the pack delivers at terminal voltage V [A]."""
@@ -276,17 +315,14 @@ class LiIonPack:
     def step(self, current_a: float, dt: float) -> float:
         """Advance by ``dt`` s with ``current_a`` held (> 0 discharges); returns the terminal voltage (eq. 4).
 
-        Eq. 2–3 exactly for a held current: x ← a·x + (1 − a)·R·i, a = exp(−Δ/(R·C)); eq. 1 / 82 for SOC.
+        Eq. 2–3 exactly for a held current (``rc_step``), eq. 1 / 82 for SOC, eq. 4 for the output.
         """
-        rts, rtl = self._rts, self._rtl
-        a2 = math.exp(-dt / (rts * self._cts))
-        a3 = math.exp(-dt / (rtl * self._ctl))
-        self.x2 = a2 * self.x2 + (1.0 - a2) * rts * current_a
-        self.x3 = a3 * self.x3 + (1.0 - a3) * rtl * current_a
-        self._soc = soc_step(self._soc, current_a, dt, self._cc)
+        self.x2 = rc_step(self.x2, self._rts, self._cts, current_a, dt)  # eq. 2
+        self.x3 = rc_step(self.x3, self._rtl, self._ctl, current_a, dt)  # eq. 3
+        self._soc = soc_step(self._soc, current_a, dt, self._cc)  # eq. 1 / 82
         self.last_current = current_a
         self._refresh()
-        return self._eo - self.x2 - self.x3 - current_a * self._rs
+        return terminal_voltage(self._eo, self._rs, self.x2, self.x3, current_a)  # eq. 4
 
 
 # --- vectorised batch ----------------------------------------------------------------------------------
@@ -395,34 +431,17 @@ def discharge_batch(
         cts = csc * cts_c[:, :-1]
         rtl = rsc * rtl_c[:, :-1]
         ctl = csc * ctl_c[:, :-1]
-        xs = []
-        for r, c, x0 in ((rts, cts, x2[rows, None]), (rtl, ctl, x3[rows, None])):
-            # G_k = prod_{j<=k} a_j with a_j = exp(-dt / (R_j C_j)); a_k recovered as G_k / G_{k-1}
-            nd = r * c
-            np.divide(-dt, nd, out=nd)
-            g = np.cumsum(nd, axis=1)
-            np.exp(g, out=g)
-            ginv = np.divide(1.0, g)
-            u = np.empty_like(g)  # u_k = (1 - a_k) R_k i_k
-            u[:, 0] = 1.0 - g[:, 0]
-            np.multiply(g[:, 1:], ginv[:, :-1], out=u[:, 1:])
-            np.subtract(1.0, u[:, 1:], out=u[:, 1:])
-            u *= r
-            u *= i
-            u *= ginv
-            x = np.cumsum(u, axis=1)
-            x += x0
-            x *= g
-            xs.append(x)
-        v = vs * eo_c[:, 1:] - xs[0] - xs[1] - i * (rsc * rs_c[:, 1:])  # eq. 4 at the end of each step
+        x2_blk = rc_steps(x2[rows, None], rts, cts, i, dt)  # eq. 2
+        x3_blk = rc_steps(x3[rows, None], rtl, ctl, i, dt)  # eq. 3
+        v = terminal_voltage(vs * eo_c[:, 1:], rsc * rs_c[:, 1:], x2_blk, x3_blk, i)  # eq. 4 after each step
         stop = (v < cut) | (soc_end <= 0.0)
         hit = stop.any(axis=1)
         first_hit = np.where(hit, stop.argmax(axis=1), T - 1)
         n_valid = first_hit + 1
         # state at the end of the block (only rows that keep running use it)
         soc[rows] = soc_end[:, -1]
-        x2[rows] = xs[0][:, -1]
-        x3[rows] = xs[1][:, -1]
+        x2[rows] = x2_blk[:, -1]
+        x3[rows] = x3_blk[:, -1]
         end[rows] = start + n_valid
         done[rows[hit]] = True
         if record:
