@@ -17,7 +17,7 @@ EP2 = (A * A - B * B) / (B * B)    # second eccentricity squared
 
 
 def prime_vertical_radius(lat_rad: float) -> float:
-    """N(φ) = a / sqrt(1 − e² sin²φ) (eq. 71)."""
+    """Prime-vertical radius N(φ) = a / sqrt(1 − e² sin²φ), the N of eq. 70–72."""
     s = math.sin(lat_rad)
     return A / math.sqrt(1.0 - E2 * s * s)
 
@@ -69,6 +69,7 @@ class EnuFrame:
         return lla_to_ecef(self.lat0_deg, self.lon0_deg, self.alt0_m)
 
     def ecef_to_enu(self, x: float, y: float, z: float) -> tuple[float, float, float]:
+        """ECEF → local (e, n, u) about the origin: the rotation of eq. 73 applied to (x − x0, y − y0, z − z0)."""
         x0, y0, z0 = self.origin_ecef
         dx, dy, dz = x - x0, y - y0, z - z0
         sp, cp, sl, cl = _rotation(self.lat0_deg, self.lon0_deg)

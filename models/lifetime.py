@@ -19,7 +19,7 @@ SECONDS_PER_HOUR = 3600.0
 
 
 def lifetime_from_slope(slope_per_h: float, soc_start: float = 1.0, soc_end: float = 0.0) -> float | None:
-    """Eq. 83 solved for T_2 − T_1 (hours) given the slope a in SOC per hour (None if a ≥ 0)."""
+    """Eq. 83, SOC_2 − SOC_1 = a·(T_2 − T_1), solved for T_2 − T_1 [h] given a in SOC per hour (None if a ≥ 0)."""
     if slope_per_h >= 0.0:
         return None
     return (soc_end - soc_start) / slope_per_h

@@ -67,14 +67,14 @@ class MotorParams:
 
     # ----------------------------------------------------------------------------- continuous model
     def state_matrices(self) -> tuple[np.ndarray, np.ndarray]:
-        """(A_c, B_c) of eq. 13; x = [ω_m, i_a], u = [v_a, T_L]."""
+        """(A_c, B_c) of eq. 13, eq. 11 (armature) and eq. 12 (shaft) in state form; x = [ω_m, i_a], u = [v_a, T_L]."""
         J, L = self.J_eq, self.L_a
         a = np.array([[-self.B_m / J, self.K_t / J], [-self.K_b / L, -self.R_a / L]])
         b = np.array([[0.0, -1.0 / J], [1.0 / L, 0.0]])
         return a, b
 
     def continuous_tf(self) -> tuple[list[float], list[float]]:
-        """ω_m/v_a of eq. 79 (typo corrected) as (num, den) in descending powers of s."""
+        """ω_m/v_a = C_c(sI − A_c)⁻¹B_c (eq. 78), i.e. eq. 79 (typo corrected), as (num, den) in powers of s."""
         num = [self.K_t]
         den = [
             self.L_a * self.J_eq,
@@ -96,7 +96,7 @@ class MotorParams:
 
     # ------------------------------------------------------------------------------ discretisations
     def tustin_tf(self, dt: float) -> tuple[list[float], list[float]]:
-        """Bilinear (Tustin) discretisation of eq. 79 at step dt: (num, den) in powers of z⁻¹, den[0] = 1.
+        """Eq. 80: bilinear (Tustin) discretisation of eq. 79 at step dt: (num, den) in powers of z⁻¹, den[0] = 1.
 
         With s = c·(z−1)/(z+1), c = 2/dt, for G(s) = b0 / (a2·s² + a1·s + a0)::
 

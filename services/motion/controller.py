@@ -131,7 +131,10 @@ class MotionController:
         return self.kf_left.step(self.left.u, w_l), self.kf_right.step(self.right.u, w_r)
 
     def step(self, w_l: float, w_r: float, dt: float, bus_v: float) -> StepResult:
-        """One control period with the measured wheel speeds (rad/s); returns the voltages to apply."""
+        """One control period with the measured wheel speeds (rad/s); returns the voltages to apply.
+
+        The wheel GPCs are fed the Kalman estimates (eq. 81) when the KF is on.
+        """
         est_l, est_r = self._filter(w_l, w_r)  # eq. 47-51 (eq. 81: the GPC uses the estimate)
         self.odo.step(est_r, est_l, dt)  # eq. 52-54
         xd, yd, vxd, vyd = self.tracker.update(self.odo.x, self.odo.y, dt)

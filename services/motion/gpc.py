@@ -57,7 +57,7 @@ class GpcGains:
 
 
 def carima_A(a: Sequence[float]) -> np.ndarray:
-    """A(z) = a(z)·(1 − z⁻¹) (eq. 27) as coefficients [1, A_1, …, A_{n+1}]."""
+    """A(z) = a(z)·(1 − z⁻¹) (eq. 27) as coefficients [1, A_1, …, A_{n+1}]: the incremental model of eq. 25–26."""
     a = np.asarray(a, dtype=float)
     if a.ndim != 1 or a.size < 1 or a[0] != 1.0:
         raise ValueError(f"a(z) must start with 1 (monic), got {list(a)}")
@@ -66,7 +66,9 @@ def carima_A(a: Sequence[float]) -> np.ndarray:
 
 def prediction_matrices(a: Sequence[float], b: Sequence[float], n_y: int,
                         n_u: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(H, P, Q) of eq. 35 for a(z) = [1, a_1, …, a_n], b(z) = [b_1, …, b_m] (coefficients of z⁻¹…z⁻ᵐ).
+    """(H, P, Q) of eq. 35 (the predictions of eq. 28–31 stacked as eq. 32–34).
+
+    a(z) = [1, a_1, …, a_n], b(z) = [b_1, …, b_m] (coefficients of z⁻¹…z⁻ᵐ).
 
     Rows are y_{k+1} … y_{k+n_y}; H has n_u columns (Δu_k … Δu_{k+n_u−1}), P has m−1 columns
     (Δu_{k−1} … Δu_{k−m+1}) and Q has n+1 columns (y_k … y_{k−n}).
@@ -111,7 +113,7 @@ def prediction_matrices(a: Sequence[float], b: Sequence[float], n_y: int,
 
 
 def design(a: Sequence[float], b: Sequence[float], n_y: int, lam: float, n_u: int | None = None) -> GpcGains:
-    """Control-law gains P_r, D, N (eq. 41–44)."""
+    """Control-law gains P_r, D, N (eq. 41–44): the minimum of the cost J (eq. 36–40) over Δu→."""
     if not (math.isfinite(lam) and lam >= 0.0):
         raise ValueError(f"λ must be a finite number ≥ 0, got {lam}")
     H, P, Q = prediction_matrices(a, b, n_y, n_u)
@@ -122,7 +124,11 @@ def design(a: Sequence[float], b: Sequence[float], n_y: int, lam: float, n_u: in
 
 
 def plant_from_tustin(num: Sequence[float], den: Sequence[float]) -> tuple[list[float], list[float]]:
-    """(a, b) for the CARIMA model from a Tustin (num, den) in z⁻¹: b(z) = z⁻¹·num(z) (see module doc)."""
+    """(a, b) of the CARIMA model (eq. 20–24) from a Tustin (num, den) in z⁻¹: b(z) = z⁻¹·num(z) (see module doc).
+
+    a(z)·y_k = b(z)·u_k + d_k with a(z) monic (eq. 21–22) and b(z) = b_1 z⁻¹ + … (eq. 23); d_k (eq. 24)
+    is the disturbance that the incremental form removes.
+    """
     den = [float(x) for x in den]
     if den[0] == 0.0:
         raise ValueError("den[0] must be non-zero")
@@ -182,7 +188,7 @@ class Gpc:
         self.saturated = False
 
     def step(self, r: float, y: float, u_max: float | None = None, r_future: Sequence[float] | None = None) -> float:
-        """New measurement y_k and reference r → applied u_k (eq. 44 + clipping).
+        """New measurement y_k and reference r → applied u_k (eq. 44 + clipping; eq. 81 when y_k is the KF estimate).
 
         ``r_future`` (optional) is the reference known in advance for y_{k+1} … y_{k+n_y} (the r→ of
         eq. 42; padded with its last value when shorter); without it r is held over the horizon.

@@ -56,7 +56,10 @@ def model_matrices(params, dt: float, discretisation: str = "zoh") -> tuple[np.n
 
 
 class WheelKF:
-    """Scalar-arithmetic KF for x = [ω, i] with a scalar measurement of ω (eq. 47–51)."""
+    """Scalar-arithmetic KF for x = [ω, i] with a scalar measurement of ω (eq. 47–51).
+
+    Process noise Q = diag(q11, q22) (eq. 45) and measurement noise R = r11 (eq. 46): ``q`` and ``r``.
+    """
 
     __slots__ = ("a11", "a12", "a21", "a22", "b1", "b2", "q1", "q2", "r",
                  "w", "i", "p11", "p12", "p22", "innovation", "s", "k1", "k2",
@@ -80,7 +83,7 @@ class WheelKF:
         self._window.clear()
 
     def predict(self, u: float) -> None:
-        """Eq. 47–48 with the applied voltage u."""
+        """Prediction, eq. 47–48, with the applied voltage u."""
         a11, a12, a21, a22 = self.a11, self.a12, self.a21, self.a22
         w, i = self.w, self.i
         self.w = a11 * w + a12 * i + self.b1 * u
@@ -96,7 +99,7 @@ class WheelKF:
         self.p22 = t21 * a21 + t22 * a22 + self.q2
 
     def update(self, z: float) -> float:
-        """Eq. 49–51 with the measured speed z; returns the filtered speed."""
+        """Update, eq. 49–51, with the measured speed z; returns the filtered speed."""
         p11, p12, p22 = self.p11, self.p12, self.p22
         s = p11 + self.r
         k1 = p11 / s

@@ -1,0 +1,78 @@
+"""docs/equations.md: every thesis equation the project uses maps to one importable, documented function."""
+
+from __future__ import annotations
+
+import importlib
+import re
+from pathlib import Path
+
+import pytest
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "equations.md"
+# the equations the project uses (thesis numbering) and Algorithm 1
+REQUIRED = {*range(1, 15), *range(20, 74), *range(78, 84)}
+_EQ_LIST = re.compile(r"eq\.\s*(\d+(?:\s*(?:[–-]|,|/)\s*\d+)*)", re.IGNORECASE)
+
+
+def _numbers(text: str) -> set[int]:
+    """{2, 3, 4} from "2–4", {18, 77} from "18/77", {45, 46} from "45, 46"."""
+    out: set[int] = set()
+    for part in re.split(r"\s*[,/]\s*", text.strip()):
+        lo, _, hi = part.partition("–") if "–" in part else part.partition("-")
+        out.update(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def _docstring_equations(doc: str) -> set[int]:
+    return set().union(*(_numbers(m) for m in _EQ_LIST.findall(doc))) if doc else set()
+
+
+def _rows() -> list[tuple[str, str]]:
+    rows = []
+    for line in DOC.read_text(encoding="utf-8").splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 3 and cells[2].startswith("`") and ":" in cells[2]:
+            rows.append((cells[0], cells[2].strip("`")))
+    return rows
+
+
+def _resolve(target: str):
+    module, _, qualname = target.partition(":")
+    obj = importlib.import_module(module)
+    for name in qualname.split("."):
+        obj = getattr(obj, name)
+    return obj
+
+
+ROWS = _rows()
+
+
+def test_table_parses_and_covers_every_equation_once():
+    assert len(ROWS) >= 35, f"only {len(ROWS)} rows parsed from {DOC}"
+    seen: dict[int, str] = {}
+    for eqs, target in ROWS:
+        if eqs.startswith("Algorithm"):
+            continue
+        for n in _numbers(eqs):
+            assert n not in seen, f"eq. {n} is mapped twice: {seen[n]} and {target}"
+            seen[n] = target
+    missing = sorted(REQUIRED - seen.keys())
+    assert not missing, f"docs/equations.md maps no function to eq. {missing}"
+    assert any(eqs == "Algorithm 1" for eqs, _ in ROWS)
+
+
+@pytest.mark.parametrize(("eqs", "target"), ROWS, ids=[f"{e}:{t}" for e, t in ROWS])
+def test_entry_resolves_to_a_callable_whose_docstring_names_the_equation(eqs: str, target: str):
+    obj = _resolve(target)
+    assert callable(obj), f"{target} is not callable"
+    doc = obj.__doc__ or ""
+    if eqs.startswith("Algorithm"):
+        assert eqs in doc, f"{target}: docstring does not name {eqs}"
+        return
+    missing = sorted(_numbers(eqs) - _docstring_equations(doc))
+    assert not missing, f"{target}: docstring does not name eq. {missing} ({doc.splitlines()[0] if doc else 'none'})"
+
+
+def test_the_parser_reads_the_forms_the_docstrings_use():
+    assert _docstring_equations("(Eq. 2–4) and eq. 18/77, eq. 45, 46; eq. 1 / 82") == {1, 2, 3, 4, 18, 45, 46, 77, 82}
+    assert _docstring_equations("no equation here") == set()
