@@ -75,3 +75,22 @@ def stop(proc: subprocess.Popen, timeout: float = 5.0) -> float:
         proc.wait()
         raise AssertionError(f"process {proc.args} did not exit within {timeout} s of SIGTERM") from None
     return time.monotonic() - t0
+
+
+class TokenWatch:
+    """When each liveliness token matching ``key_expr`` last appeared (time.monotonic), from a subscriber."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str) -> None:
+        self.appeared: dict[str, float] = {}
+        self._sub = session.liveliness().declare_subscriber(key_expr, self._on, history=True)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.appeared[str(sample.key_expr)] = time.monotonic()
+
+    def since(self, key: str, t: float) -> bool:
+        """The token ``key`` (re)appeared after ``t``."""
+        return self.appeared.get(key, -1.0) > t
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -1,7 +1,11 @@
 """A foreign publisher for the flood test: garbage and valid-but-stale messages on the keys motion and
 power_manager read, at a target rate, until killed.
 
-Run: python -m tests.flood RENDEZVOUS ROBOT RATE
+Run: python -m tests.flood RENDEZVOUS ROBOT RATE [--hold]
+
+It prints ``ready`` once its session is open and its publishers are declared; with ``--hold`` it then
+waits for a line on stdin before flooding, so a test can pay the start-up (imports, Zenoh) in advance
+and release the flood at a moment of its choosing.
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ def payloads(robot: str) -> list[tuple[str, bytes, str | None]]:
     return out
 
 
-def main(rendezvous: str, robot: str, rate: float) -> None:
+def main(rendezvous: str, robot: str, rate: float, hold: bool = False) -> None:
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", f'["{rendezvous}"]')
@@ -47,6 +51,9 @@ def main(rendezvous: str, robot: str, rate: float) -> None:
         pub = pubs.get((key, enc)) or s.declare_publisher(key, encoding=zenoh.Encoding(enc) if enc else None)
         pubs[(key, enc)] = pub
         items.append((pub, data))
+    print("ready", flush=True)
+    if hold:
+        sys.stdin.readline()
     period = 1.0 / rate
     t_next = time.perf_counter()
     sent = 0
@@ -67,4 +74,4 @@ def main(rendezvous: str, robot: str, rate: float) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2], float(sys.argv[3]))
+    main(sys.argv[1], sys.argv[2], float(sys.argv[3]), hold="--hold" in sys.argv[4:])

@@ -15,7 +15,7 @@ import pytest
 from common import bus, keys
 from common import messages as m
 from services.recorder.mcapfile import iter_recording
-from tests.conftest import ROOT, plain_client, wait_until
+from tests.conftest import ROOT, TokenWatch, plain_client, wait_until
 
 MISSION = ROOT / "tests" / "data" / "mission_short.json"
 
@@ -85,19 +85,24 @@ def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     b = bus.Bus(s, robot)
     b.subscribe(keys.POWER_STATE, lambda msg, _k: socs.append((msg.stamp, msg.battery1.soc)))
     b.subscribe(keys.MOTION_STATE, lambda msg, _k: states.append(msg))
+    tokens = TokenWatch(s, keys.health_pattern(robot))
     try:
         assert wait_until(lambda: any(st.mode == "driving" for st in states), 60), "never started driving"
         for name in victims:
             old = pids_of(robot, name)
             assert old, f"{name} not running"
+            killed_at = time.monotonic()
             os.kill(old[0], signal.SIGKILL)
             assert wait_until(lambda n=name, o=old: pids_of(robot, n) and pids_of(robot, n) != o, 20), \
                 f"{name} not restarted"
-            time.sleep(1.5)
+            # the restarted process is back on the bus (its token comes after its set-up) before the next kill
+            assert wait_until(lambda n=name, t=killed_at: tokens.since(keys.health_token(robot, n), t), 60), \
+                f"{name} restarted but never came back on the bus"
         out, err = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:
             proc.kill()
+        tokens.close()
         b.close()
         s.close()
     assert proc.returncode == 0, err[-3000:]
@@ -112,25 +117,34 @@ def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     assert sum(1 for _ in iter_recording(rec)) > 100  # the recording survived its recorder's kill -9
 
 
-def test_flood_of_garbage_and_stale_messages(rendezvous):
+def test_flood_of_garbage_and_stale_messages(rendezvous, tmp_path):
     """10 000 msg/s of garbage and stale-but-valid messages on the keys motion and power_manager read:
     the loop keeps answering every step, the flood is counted, nothing crashes."""
     robot = f"f{os.getpid()}"
-    proc = hpr_up(rendezvous, robot, "--sources", "battery")
+    # A miss is a step motion did not answer: the simulator waits up to 1 s of wall time for each answer
+    # (its default 50 ms is a real-time deadline, which a machine shared with other CPU-bound work cannot
+    # promise while a flood is also being decoded; that latency is measured in benchmarks/stack.py).
+    config = tmp_path / "robot.toml"
+    config.write_text("[sim]\nanswer_timeout_s = 1.0\n")
+    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--config", str(config))
     s = bus.open_session(None, rendezvous)
     diags: dict[str, m.Diagnostics] = {}
     b = bus.Bus(s, robot)
     b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.__setitem__(msg.service, msg))
-    flood = None
+    # The flood starts (imports, Zenoh session, publishers) while the stack does, and is released only
+    # once the stack has real data flowing (so its messages are stale), at most a second into a mission
+    # of ≈ 27 s: a flood that took longer to start than the rest of the mission would test nothing.
+    flood = subprocess.Popen([sys.executable, "-m", "tests.flood", rendezvous, robot, "10000", "--hold"], cwd=ROOT,
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
+        assert flood.stdout.readline().strip() == "ready", "flood publisher did not start"
         assert wait_until(lambda: "sim" in diags and diags["sim"].counters.get("steps", 0) > 200, 60)
-        flood = subprocess.Popen([sys.executable, "-m", "tests.flood", rendezvous, robot, "10000"], cwd=ROOT,
-                                 stdout=subprocess.PIPE, text=True)
+        flood.stdin.write("go\n")
+        flood.stdin.flush()
         out, err = proc.communicate(timeout=240)
     finally:
-        if flood is not None:
-            flood.kill()
-            flood.wait()
+        flood.kill()
+        flood.wait()
         if proc.poll() is None:
             proc.kill()
         b.close()
