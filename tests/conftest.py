@@ -94,3 +94,16 @@ class TokenWatch:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+def wait_matched(session: zenoh.Session, key: str, timeout: float = 10.0) -> bool:
+    """Until a put on ``key`` from ``session`` would reach a subscriber (Zenoh matching status).
+
+    What is published before the subscriber's declaration has arrived is lost, so a test waits for
+    this instead of sleeping "until the subscription propagates".
+    """
+    pub = session.declare_publisher(key)
+    try:
+        return wait_until(lambda: pub.matching_status.matching, timeout)
+    finally:
+        pub.undeclare()

@@ -19,7 +19,7 @@ from common import messages as m
 from services.recorder.mcapfile import BusMcapWriter, Recording, iter_recording
 from services.recorder.replay import ReplayOptions, publish_on_zenoh, replay
 from services.recorder.report import load, summarize
-from tests.conftest import plain_client, spawn, stop, wait_until
+from tests.conftest import plain_client, spawn, stop, wait_matched, wait_until
 from tests.recorder_mission import Truth, mission
 
 T0 = 1_000_000_000  # stamps start at 1 s so that no publisher treats them as "unset"
@@ -74,7 +74,8 @@ def test_record_over_zenoh_every_message_exact_and_counted(rendezvous, tmp_path)
         b = bus.Bus(s, "r1")
         b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.append(msg), service="recorder")
         publish, close = publish_on_zenoh(s)
-        time.sleep(0.5)  # let the recorder's subscription reach us
+        assert wait_matched(s, keys.WHEELS.key("r1")), "the recorder's subscription never reached us"
+        assert wait_matched(client, "hpr/r1/vendor/blob"), "the recorder's subscription never reached the client"
         sent = []
         truth = Truth()
         for key, msg in mission(duration_s=3.0, t0_ns=T0, truth=truth):
@@ -86,9 +87,10 @@ def test_record_over_zenoh_every_message_exact_and_counted(rendezvous, tmp_path)
             client.put("hpr/r1/secret/token", b"not for the file")
             sent.append(("hpr/r1/vendor/blob", bytes([0, 255, i]), "application/octet-stream"))
         n = len(sent)
-        # written also counts the recorder's own start event and diagnostics: wait for n + 1, then a margin
-        assert wait_until(lambda: diags and diags[-1].counters.get("written", 0) >= n + 1, 20), diags[-1:]
-        time.sleep(0.5)
+        # written also counts the recorder's own start event and, when diagnostics k (seq k) is taken, its
+        # k earlier diagnostics: every message sent is in the file once written reaches n + 1 + seq
+        assert wait_until(lambda: diags and diags[-1].counters.get("written", 0) >= n + 1 + diags[-1].seq, 20), \
+            diags[-1:]
         close()
         b.close()
     finally:
@@ -138,7 +140,7 @@ def test_kill_9_keeps_everything_up_to_the_last_flush_and_recover(rendezvous, tm
         b = bus.Bus(s, "r1")
         b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.append(msg), service="recorder")
         publish, close = publish_on_zenoh(s)
-        time.sleep(0.5)
+        assert wait_matched(s, keys.WHEELS.key("r1")), "the recorder's subscription never reached us"
 
         def publisher() -> None:  # the simulator's step mix at real-time pace, until the kill
             step: list[tuple[str, m.Message]] = []
@@ -208,7 +210,7 @@ def test_replay_max_rate_keys_remap_clock(rendezvous, tmp_path, session):
     try:
         col = Collector(listener)
         publish, close = publish_on_zenoh(session)
-        time.sleep(0.6)
+        assert wait_matched(session, keys.WHEELS.key("r1")), "the listener's subscription never reached us"
         # --max: everything, in order, bytes and encodings as recorded
         stats = replay(path, ReplayOptions(rate=None), publish)
         assert stats.published == len(written)
