@@ -1,4 +1,4 @@
-"""WGS-84 geodesy: LLA ↔ ECEF ↔ local ENU (thesis eq. 70–73; constants from midg2-protocol.md).
+"""WGS-84 geodesy: LLA ↔ ECEF ↔ local ENU (thesis eq. 70–73; the WGS-84 constants the MIDG II uses).
 
 Angles in degrees at the interface, metres everywhere. Used by the gps service (fix → ENU), the
 simulator (pose → the fix the MIDG II would report) and missions given as lat/lon.
@@ -93,5 +93,5 @@ class EnuFrame:
         return ecef_to_lla(*self.enu_to_ecef(e, n, u))
 
 
-# Default origin: the AUS parking area of the field tests (models.md, "Test site").
+# Default origin: the AUS parking area of the field tests (docs/models.md, "Test site").
 DEFAULT_ORIGIN = EnuFrame(25.31, 55.49, 0.0)

@@ -170,7 +170,7 @@ def mission(duration_s: float = 40.0, robot: str = "r1", radius_m: float = 5.0, 
                 fuel_cell=m.SourceState(present=use_fc, connected=use_fc, voltage=readings["fuel_cell"].voltage,
                                         current=fc_i, energy_wh=energy["fuel_cell"]),
                 bus_v=bus_v, lifetime_h=life / rate / SECONDS_PER_HOUR if rate > 0 else None)
-        if k % 199 == 198:  # one detector window (N − 1 samples, models.md "collapse detection")
+        if k % 199 == 198:  # one detector window (N − 1 samples, docs/models.md "collapse detection")
             for p in m.PACKS:
                 out1 = 1.0 / (1.0 + math.exp(min(50.0, (soc[p] - 0.0995) * 3000.0)))
                 alarm[p] = alarm[p] or out1 > 0.2

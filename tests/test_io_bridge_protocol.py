@@ -106,7 +106,7 @@ def test_direction_filter():
     assert proto.device_reader().feed(host_frame) == [(0, proto.Motor(1, 2, 0))]
 
 
-# --- calibration: the transfer functions of models.md, written out independently ------------
+# --- calibration: the transfer functions of docs/models.md, written out independently ------------
 
 def test_hall_sensor_transfer_function():
     c = cal.Calibration()

@@ -1,4 +1,4 @@
-"""PMDC motor (eq. 11–14, 79): DC gain, Tustin coefficients (models.md), ZOH exactness."""
+"""PMDC motor (eq. 11–14, 79): DC gain, Tustin coefficients (docs/models.md), ZOH exactness."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from models.motor import MotorParams, PMDCMotor
 
 
 def test_robot_dc_gain_matches_models_md():
-    # models.md: "DC gain ≈ 0.81 rad/s per V, so 24 V gives ≈ 19.5 rad/s"
+    # docs/models.md: "DC gain ≈ 0.81 rad/s per V, so 24 V gives ≈ 19.5 rad/s"
     p = MotorParams.robot()
     assert p.dc_gain() == pytest.approx(0.81, abs=0.005)
     motor = PMDCMotor(p, dt=0.01)

@@ -18,7 +18,7 @@ def fc() -> FuelCell:
 
 
 def test_fuel_cell_curve_passes_through_datasheet_points(fc):
-    # Table 5 / models.md: about 32 V at no load, 21 V at the rated 10 A
+    # Table 5 / docs/models.md: about 32 V at no load, 21 V at the rated 10 A
     assert fc.voltage(0.0) == pytest.approx(32.0, abs=1e-6)
     assert fc.voltage(10.0) == pytest.approx(21.0, abs=1e-6)
     # calibration moved R from the published 0.24 to what the datasheet needs, keeping the other terms
@@ -32,7 +32,7 @@ def test_fuel_cell_curve_passes_through_datasheet_points(fc):
 
 
 def test_published_fit_would_give_24_v_at_10_a():
-    # models.md: "This fit gives ≈ 24 V at 10 A where the datasheet says 21 V"
+    # docs/models.md: "This fit gives ≈ 24 V at 10 A where the datasheet says 21 V"
     raw = FuelCell(FuelCellParams(r_ohm_cm2=0.24), 0.01)
     assert raw.voltage(10.0) == pytest.approx(24.0, abs=0.3)
 

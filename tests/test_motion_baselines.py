@@ -1,4 +1,4 @@
-"""PI Cohen–Coon / PID Ziegler–Nichols baselines from a FOPDT fit (models.md "Control")."""
+"""PI Cohen–Coon / PID Ziegler–Nichols baselines from a FOPDT fit (docs/models.md "Control")."""
 
 from __future__ import annotations
 

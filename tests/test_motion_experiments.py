@@ -16,7 +16,7 @@ def test_nedc_profile_matches_models_md():
     t, v = experiments.nedc_points()
     assert t[-1] == 1180.0
     dist_km = np.trapezoid(v / 3.6, t) / 1000.0
-    assert dist_km == pytest.approx(11.03, abs=0.01)  # models.md: "integrating these points gives ≈ 11.03 km"
+    assert dist_km == pytest.approx(11.03, abs=0.01)  # docs/models.md: "integrating these points gives ≈ 11.03 km"
 
 
 def test_controllers_experiment(tmp_path, capsys):

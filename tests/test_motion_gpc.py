@@ -31,7 +31,7 @@ def test_tustin_model_matches_models_md():
     a, b = bench_model()
     assert np.allclose(b, [0.03829, 0.07657, 0.03829], atol=5e-6)
     assert np.allclose(a, [1.0, -0.88098, -0.10372], atol=5e-6)
-    assert sum(b) / sum(a) == pytest.approx(10.0, abs=0.02)  # DC gain (models.md)
+    assert sum(b) / sum(a) == pytest.approx(10.0, abs=0.02)  # DC gain (docs/models.md)
 
 
 def test_prediction_matrices_equal_forward_simulation():

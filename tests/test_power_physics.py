@@ -21,7 +21,7 @@ from services.sim.bus_io import MessageFactory
 from services.sim.faults import parse_fault
 from services.sim.plant import Plant, PlantConfig
 
-# ECE-15 urban cycle (models.md "NEDC drive cycle"), (s, km/h); scaled to the motor: 50 km/h → 20 V
+# ECE-15 urban cycle (docs/models.md "NEDC drive cycle"), (s, km/h); scaled to the motor: 50 km/h → 20 V
 ECE15 = [(0, 0), (11, 0), (15, 15), (23, 15), (25, 10), (28, 0), (49, 0), (54, 15), (56, 15), (61, 32), (85, 32),
          (93, 10), (96, 0), (117, 0), (122, 15), (124, 15), (133, 35), (135, 35), (143, 50), (155, 50), (163, 35),
          (176, 35), (178, 35), (185, 10), (188, 0), (195, 0)]

@@ -35,7 +35,7 @@ class IoBridgeConfig(StrictModel):
     handshake_retry_s: float = Field(default=0.25, gt=0.0, le=5.0)
     watchdog_ms: int = Field(default=200, ge=20, le=10_000, description="no fresh motor command ⇒ motors to zero")
     link_timeout_ms: int = Field(default=1000, ge=100, le=60_000, description="firmware: host silent ⇒ stop, zero")
-    sensor_period_ms: int = Field(default=10, ge=5, le=100, description="100 Hz sensor frames (models.md Δ = 0.01 s)")
+    sensor_period_ms: int = Field(default=10, ge=5, le=100, description="100 Hz sensor frames (Δ = 0.01 s)")
     heartbeat_period_s: float = Field(default=0.2, gt=0.0, le=10.0)
     sensor_timeout_s: float = Field(default=0.5, gt=0.0, le=10.0, description="no SENSORS this long ⇒ re-handshake")
     reopen_period_s: float = Field(default=1.0, gt=0.0)

@@ -6,7 +6,7 @@ sampled curve (scipy ``least_squares``), started from the two-point (28 %/63 %) 
 (1972). For a controller sampled at Δ with a zero-order hold, the hold adds Δ/2 of dead time
 (Åström & Hägglund, "Advanced PID control", §13.2); the tuning uses θ + Δ/2.
 
-Tuning rules (models.md "Control"), r = θ/τ:
+Tuning rules (docs/models.md "Control"), r = θ/τ:
 - Ziegler–Nichols PID: K_p = 1.2·τ/(K·θ), T_i = 2θ, T_d = 0.5θ
 - Cohen–Coon PI:       K_p = (τ/(K·θ))·(0.9 + r/12),  T_i = θ·(30 + 3r)/(9 + 20r)
 
@@ -76,13 +76,13 @@ class PidGains:
 
 
 def ziegler_nichols_pid(m: Fopdt) -> PidGains:
-    """models.md: K_p = 1.2τ/(Kθ), T_i = 2θ, T_d = 0.5θ."""
+    """docs/models.md: K_p = 1.2τ/(Kθ), T_i = 2θ, T_d = 0.5θ."""
     _check(m)
     return PidGains(1.2 * m.tau / (m.K * m.theta), 2.0 * m.theta, 0.5 * m.theta, "ziegler-nichols PID")
 
 
 def cohen_coon_pi(m: Fopdt) -> PidGains:
-    """models.md: K_p = (τ/(Kθ))(0.9 + r/12), T_i = θ(30 + 3r)/(9 + 20r), r = θ/τ."""
+    """docs/models.md: K_p = (τ/(Kθ))(0.9 + r/12), T_i = θ(30 + 3r)/(9 + 20r), r = θ/τ."""
     _check(m)
     r = m.theta / m.tau
     return PidGains(m.tau / (m.K * m.theta) * (0.9 + r / 12.0), m.theta * (30.0 + 3.0 * r) / (9.0 + 20.0 * r), 0.0,

@@ -33,7 +33,7 @@ def motor_params(name: str) -> MotorParams:
 
 
 def gpc_gains(params: MotorParams, dt: float, n_y: int, lam: float, n_u: int | None = None) -> gpc.GpcGains:
-    """GPC designed on the Tustin transfer function of the motor (thesis §4.3.1, models.md)."""
+    """GPC designed on the Tustin transfer function of the motor (thesis §4.3.1, docs/models.md)."""
     a, b = gpc.plant_from_tustin(*params.tustin_tf(dt))
     return gpc.design(a, b, n_y, lam, n_u)
 

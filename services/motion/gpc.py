@@ -23,7 +23,7 @@ law is three short dot products (the reference is held constant over the horizon
 ``sum(P_r)·r``).
 
 Plant transfer function: the motor's ω_m/v_a of eq. 79 (typo corrected) discretised by Tustin at
-Δ = 0.01 s (``MotorParams.tustin_tf``; eq. 80 as printed cannot be reproduced — models.md). The
+Δ = 0.01 s (``MotorParams.tustin_tf``; eq. 80 as printed cannot be reproduced — docs/models.md). The
 Tustin numerator [n_0, n_1, n_2] has a direct term; the controller computes u_k from y_k, so the
 command can only act from the next sample: b(z) = z⁻¹·(n_0 + n_1 z⁻¹ + n_2 z⁻²), i.e.
 b_1 = n_0, b_2 = n_1, b_3 = n_2 — the thesis's own indexing of eq. 80 (b_1 + b_2 z⁻¹ + b_3 z⁻²)

@@ -6,7 +6,7 @@ encoder. Prediction and update (eq. 47–51)::
     x⁻ = A_d·x⁺ + B_d·u          P⁻ = A_d·P·A_dᵀ + Q                          (eq. 47, 48)
     K = P⁻Cᵀ(C·P⁻Cᵀ + R)⁻¹       x⁺ = x⁻ + K(z − C·x⁻)    P⁺ = (I − KC)P⁻      (eq. 49–51)
 
-Q = diag(0.03, 0.03), R = 0.1 (thesis §5.1, models.md "Control"). The discrete model is eq. 14:
+Q = diag(0.03, 0.03), R = 0.1 (thesis §5.1, docs/models.md "Control"). The discrete model is eq. 14:
 ``discretisation="euler"`` is the thesis's forward-Euler A_d = I + A_cΔ; the default ``"zoh"`` is
 the exact one (e^{A_cΔ}), because Euler is unstable for the bench motor (|1 − R_aΔ/L_a| = 1.48 with
 R_a = 9 Ω) and biased for the robot motor.
