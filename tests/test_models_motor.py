@@ -1,14 +1,28 @@
-"""PMDC motor (eq. 11–14, 79): DC gain, Tustin coefficients (docs/models.md), ZOH exactness."""
+"""PMDC motor (eq. 11–14, 78–80): thesis Tables 9/13, DC gain, Tustin coefficients (docs/models.md), ZOH exactness."""
 
 from __future__ import annotations
 
+import csv
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
 from models.motor import MotorParams, PMDCMotor
+
+MOTORS = Path(__file__).resolve().parent / "data" / "reference" / "thesis-motor-parameters.csv"
+
+
+def test_parameter_sets_are_thesis_tables_9_and_13():
+    with MOTORS.open() as f:
+        rows = {r["motor"]: r for r in csv.DictReader(f)}
+    for name, params in (("robot", MotorParams.robot()), ("dspace_modified", MotorParams.bench())):
+        r = rows[name]
+        assert (params.R_a, params.K_b, params.K_t, params.L_a, params.B_m, params.J_eq) == pytest.approx(
+            (float(r["R_a_ohm"]), float(r["K_b"]), float(r["K_t_Nm_per_A"]), float(r["L_a_H"]), float(r["B_m"]),
+             float(r["J_eq"])), rel=1e-12)
 
 
 def test_robot_dc_gain_matches_models_md():

@@ -1,4 +1,4 @@
-"""Fuel cell, supercapacitor and bus solver (services/sim/power.py) against datasheet points and physics."""
+"""Fuel cell, supercapacitor and bus solver (models.fuel_cell, .supercap, .bus) against datasheet points and physics."""
 
 from __future__ import annotations
 
@@ -119,3 +119,18 @@ def test_fuel_cell_in_parallel_carries_light_load_and_battery_covers_the_step(fc
 def test_nothing_connected_is_a_brownout():
     sol = solve_bus([24.0], [0.1], [False], 0.0, 1.0, False, None, False, 0.45, 0.0, 24.0)
     assert sol.brownout and sol.v == 0.0
+
+
+def test_all_sources_power_balance_and_each_iv_law_holds(fc):
+    """Σ V·i_k = electronics + motors + clamp, and every current obeys its own law at the solved V."""
+    fc.i_avail = 4.0
+    e, r = [24.3, 23.9], [0.12, 0.12]
+    for p_motor in (150.0, 20.0, -60.0):
+        sol = solve_bus(e, r, [True, True], 24.1, 0.0517, True, fc, True, 0.45, p_motor, 24.0)
+        v = sol.v
+        supplied = v * (sum(sol.pack_i) + sol.sc_i + sol.fc_i)
+        assert supplied == pytest.approx(0.45 * v + p_motor + sol.clamp_i * v, abs=1e-6)
+        for ek, rk, ik in zip(e, r, sol.pack_i, strict=True):
+            assert ik == pytest.approx(max(0.0, (ek - v) / rk), abs=1e-9)  # ideal diodes D1/D2
+        assert sol.sc_i == pytest.approx((24.1 - v) / 0.0517, abs=1e-9)
+        assert sol.fc_i == pytest.approx(min(fc.current_at(v)[0], 4.0), abs=1e-9)
