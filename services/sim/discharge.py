@@ -1,9 +1,9 @@
 """Discharge a pack (or a source configuration) under a load profile to cutoff, without the robot.
 
 ``battery``: the load current is drawn from battery 1 alone (Chen & Rincón-Mora pack,
-services/sim/battery.py) until its terminal voltage falls below the pack cutoff (or SOC reaches 0).
+``models.battery``) until its terminal voltage falls below the pack cutoff (or SOC reaches 0).
 Other configurations (``battery+sc``, ``battery+fc``, ``battery+sc+fc``) connect the same sources as
-the robot's bus (services/sim/power.py) and draw the load from the bus; the run ends when the
+the robot's bus (``models.bus``) and draw the load from the bus; the run ends when the
 pack's terminal voltage reaches its cutoff (the fuel cell and supercapacitor only delay it).
 
 Result: runtime, energy delivered to the load, the pack's end voltage, and optionally the trace
