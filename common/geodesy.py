@@ -93,5 +93,5 @@ class EnuFrame:
         return ecef_to_lla(*self.enu_to_ecef(e, n, u))
 
 
-# Default origin: the AUS parking area of the field tests (models.md, "Test site").
+# Default origin: the AUS parking area of the field tests (docs/models.md, "Test site").
 DEFAULT_ORIGIN = EnuFrame(25.31, 55.49, 0.0)
