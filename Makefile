@@ -42,7 +42,7 @@ test: install-dev system-deps firmware-toolchain
 	$(BIN)/python -m pytest -q -p no:cacheprovider; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
 lint: install-dev
-	$(BIN)/ruff check common services tests benchmarks
+	$(BIN)/ruff check common models services experiments tests benchmarks
 
 bench: install-dev
 	for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

@@ -3,8 +3,9 @@
 Built in: ``hpr run <service>``, ``hpr config check FILE``, ``hpr --version``. Everything else
 plugs in: a service package ``services/<name>/`` with a ``service.py`` defining ``SERVICE``
 (a :class:`common.runner.ServiceDef`) is runnable as ``hpr run <name>``; a package with a
-``cli.py`` defining ``register(registry)`` adds its own subcommands and experiments. No central
-list to edit. ``cli.py`` modules must stay light (import heavy things inside their handlers).
+``cli.py`` defining ``register(registry)`` adds its own subcommands and experiments, and so does
+the top-level ``experiments`` package. No central list of commands to edit. ``cli.py`` modules
+must stay light (import heavy things inside their handlers).
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from common import config as cfgmod
 from common.runner import ServiceDef, ServiceError, fail
 
 Handler = Callable[[argparse.Namespace], int]
+# Top-level packages (beside services/) whose cli.py registers commands the same way.
+PLUGIN_PACKAGES = ("experiments",)
 
 # Help lines of the command groups several packages share.
 GROUP_HELP = {
@@ -168,6 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     for mod in pkgutil.iter_modules(services.__path__):
         if mod.ispkg and (Path(services.__path__[0]) / mod.name / "cli.py").is_file():
             importlib.import_module(f"services.{mod.name}.cli").register(registry)
+    for package in PLUGIN_PACKAGES:
+        importlib.import_module(f"{package}.cli").register(registry)
     return parser
 
 

@@ -1,11 +1,12 @@
-"""The pure motion loop (IOSFL + KF + wheel controllers) on simulated motors and kinematics."""
+"""The pure motion loop (IOSFL + KF + wheel controllers), alone and on the simulator's plant (experiments.harness)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from services.motion import mission, simulate
+from experiments.harness import run_mission
+from services.motion import mission
 from services.motion.config import MotionSection
 from services.motion.controller import MotionController
 
@@ -15,11 +16,11 @@ L_PATH = mission.Mission("L", np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 4.0]]), 0.
 @pytest.mark.parametrize("controller", ["gpc", "pi-cc", "pid-zn"])
 def test_each_controller_follows_a_path(controller):
     cfg = MotionSection.model_validate({"controller": controller})
-    tr = simulate.run_mission(cfg, L_PATH, noise_rad_s=0.5)
-    assert tr.done
-    assert max(tr.cross_track) < 0.5  # the 90° corner is cut by less than half a metre
-    assert tr.duration_s == pytest.approx(12.0 / 0.6, rel=0.1)
-    assert max(max(map(abs, tr.left_v)), max(map(abs, tr.right_v))) <= 24.0 + 1e-9  # the bus limit
+    r = run_mission(cfg, L_PATH, encoder_noise_rad_s=0.5)
+    assert r.end_reason == "done"
+    assert max(r.trace["cross_track"]) < 0.5  # the 90° corner is cut by less than half a metre
+    assert r.totals.seconds == pytest.approx(12.0 / 0.6, rel=0.1)
+    assert max(max(map(abs, r.trace["left_v"])), max(map(abs, r.trace["right_v"]))) <= 24.0 + 1e-9  # the bus limit
 
 
 def test_command_limited_by_bus_voltage_and_zero_without_bus():

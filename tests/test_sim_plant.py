@@ -1,4 +1,4 @@
-"""The whole plant (services/sim/plant.py): energy balance, diodes, regeneration, calibration, sensors, faults."""
+"""The whole plant (services/sim/plant.py): energy balance, diodes, regeneration, sensors, faults."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import math
 import pymap3d
 import pytest
 
-from services.sim.calibration import TARGET_A, default_mission_path, drive, drive_with_motion
 from services.sim.faults import FaultError, parse_fault
 from services.sim.plant import FAULT_BIT_DRIVER, FAULT_BIT_FC_OFF, FAULT_BIT_STUCK, Plant, PlantConfig
 from services.sim.sensors import COUNTS_PER_REV, SensorParams
@@ -73,23 +72,6 @@ def test_regeneration_without_supercap_is_not_pushed_into_the_pack():
     outs = [plant.step(8.0, 8.0) for _ in range(60)]  # regenerating ≈ 2 × 50 W > electronics
     assert all(o.pack_i[0] >= 0.0 for o in outs)
     assert any(o.pack_i[0] == 0.0 for o in outs)  # the diode blocked while regenerating
-
-
-def test_battery_only_mission_draws_the_table10_current():
-    # Table 10: 3.069 h from 6.6 Ah → 2.15 A; the issue allows 3.07 h ± 15 %
-    plant = Plant(PlantConfig(sources="battery"))
-    res = drive(plant, default_mission_path(), laps=1.0)
-    assert res.distance_m == pytest.approx(111.0, rel=0.05)  # one lap of the 40 m × 20 m loop (4 m corners)
-    assert res.seconds == pytest.approx(res.distance_m / 0.6, rel=0.05)
-    assert res.mean_pack_a == pytest.approx(TARGET_A, rel=0.15)
-    assert res.lifetime_h == pytest.approx(3.069, rel=0.15)
-
-
-def test_battery_only_mission_under_the_motion_controller_meets_table10():
-    # the stack's own GPC + KF + IOSFL closing the loop through the simulated encoders and GPS
-    res = drive_with_motion(Plant(PlantConfig(sources="battery")))
-    assert res.distance_m == pytest.approx(111.0, rel=0.05)
-    assert res.lifetime_h == pytest.approx(3.069, rel=0.15)
 
 
 def test_encoder_counts_and_speed_quantisation():

@@ -1,4 +1,4 @@
-"""``hpr motor identify``, ``hpr experiment controllers``, ``hpr experiment kf`` (import-light)."""
+"""``hpr motor identify`` (import-light); the motion experiments are in the top-level ``experiments`` package."""
 
 from __future__ import annotations
 
@@ -29,22 +29,6 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_controllers(args: argparse.Namespace) -> int:
-    from services.motion import experiments
-
-    res = experiments.controllers(args.out)
-    print(json.dumps(res) if args.json else experiments.summary_text(res))
-    return 0
-
-
-def cmd_kf(args: argparse.Namespace) -> int:
-    from services.motion import experiments
-
-    res = experiments.kf(args.out, noise_rad_s=args.noise, seed=args.seed, mission_file=args.mission)
-    print(json.dumps(res) if args.json else experiments.summary_text(res))
-    return 0
-
-
 def register(registry) -> None:
     p = registry.subcommand("motor", "identify", "PMDC parameters from no-load / locked-rotor recordings "
                             "(thesis §2.3)", cmd_identify)
@@ -53,14 +37,3 @@ def register(registry) -> None:
     p.add_argument("--spin-down", metavar="FILE.csv", help="columns t_s, omega_rad_s (gives J_eq)")
     p.add_argument("--step", metavar="FILE.csv", help="locked-rotor voltage step: t_s, v_a_V, i_a_A (gives L_a)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p = registry.experiment("controllers", "GPC vs PI (Cohen-Coon) vs PID (Ziegler-Nichols): step and NEDC "
-                            "(thesis Fig. 23-42)", cmd_controllers)
-    p.add_argument("--out", default="out/controllers", help="output folder (Markdown, CSV, PNG)")
-    p.add_argument("--json", action="store_true")
-    p = registry.experiment("kf", "default mission with and without the wheel Kalman filter under encoder noise "
-                            "(thesis Fig. 49-50)", cmd_kf)
-    p.add_argument("--out", default="out/kf", help="output folder (Markdown, CSV, PNG)")
-    p.add_argument("--noise", type=float, default=1.0, help="encoder speed noise σ, rad/s (default 1.0)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--mission", help="mission JSON (default: the package's default mission)")
-    p.add_argument("--json", action="store_true")

@@ -73,7 +73,7 @@ class PlantConfig(StrictModel):
     pack_battery2: PackParams = Field(default_factory=PackParams, description="backup pack")
     supercap_v0: float | None = Field(default=None, ge=0.0, le=40.0, description="None: pre-charged to battery 1")
     electronics_a: float = Field(default=0.45, ge=0.0, le=20.0,
-                                 description="Arduino, MIDG II, sensors, relays: calibrated (calibration.py)")
+                                 description="Arduino, MIDG II, sensors, relays (experiments/calibration.py)")
     motor: str = Field(default="robot", pattern=r"^(robot|bench)$", description="MotorParams.robot() = Table 13")
     body: BodyParams = BodyParams()
     supercap: SupercapParams = SupercapParams()

@@ -1,4 +1,4 @@
-"""`hpr up`, `hpr deploy install` and the whole-stack experiments."""
+"""`hpr up` and `hpr deploy install` (the experiments are in the top-level ``experiments`` package)."""
 
 from __future__ import annotations
 
@@ -69,39 +69,3 @@ def register(registry) -> None:
     d.add_argument("--user", default="hpr")
     d.add_argument("--group", default="hpr")
     d.add_argument("--services", nargs="*", help="subset of services (default: the robot's)")
-    register_experiments(registry)
-
-
-def cmd_lifetime(args: argparse.Namespace) -> int:
-    import json
-
-    from services.stack.lifetime import experiment
-
-    socs = {}
-    for item in args.initial_soc:
-        pack, _, value = item.partition("=")
-        socs[pack] = float(value)
-
-    def progress(t: float) -> None:
-        if not args.json:
-            print(f"  … {t / 60:6.1f} min simulated", file=sys.stderr, flush=True)
-
-    result = experiment(args.duration, full=not args.no_full, max_hours=args.max_hours, initial_soc=socs or None,
-                        out=Path(args.out), progress=progress)
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print((Path(args.out) / "lifetime.md").read_text())
-    return 0
-
-
-def register_experiments(registry) -> None:
-    p = registry.experiment("lifetime", "battery lifetime per source configuration (Table 10) and the backup's hours",
-                            cmd_lifetime)
-    p.add_argument("--duration", type=float, default=1200.0, help="simulated driving per configuration [s]")
-    p.add_argument("--no-full", action="store_true", help="skip the full discharge with switch-over")
-    p.add_argument("--max-hours", type=float, default=12.0, help="cap of the full discharge [h]")
-    p.add_argument("--initial-soc", action="append", default=[], metavar="PACK=SOC",
-                   help="start the full discharge from this SOC (e.g. battery1=0.3 for a quick run)")
-    p.add_argument("--out", default="out/lifetime", help="output folder (Markdown, CSV, PNG, JSON)")
-    p.add_argument("--json", action="store_true")

@@ -9,11 +9,12 @@ import pytest
 
 from common import cli
 from models.motor import MotorParams
-from services.motion import experiments, gpc
+from experiments import motion
+from services.motion import gpc
 
 
 def test_nedc_profile_matches_models_md():
-    t, v = experiments.nedc_points()
+    t, v = motion.nedc_points()
     assert t[-1] == 1180.0
     dist_km = np.trapezoid(v / 3.6, t) / 1000.0
     assert dist_km == pytest.approx(11.03, abs=0.01)  # models.md: "integrating these points gives ≈ 11.03 km"
