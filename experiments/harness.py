@@ -72,9 +72,10 @@ def speed_loop(params: MotorParams, ctrl, ref: np.ndarray, load: np.ndarray | No
     w = z = 0.0
     for k in range(n):
         y[k] = w
-        meas[k] = z if encoder else w
-        uk = ctrl.step(float(ref[k]), meas[k], r_future=ref[k + 1:k + 1 + ctrl.gains.pr.size]) if preview \
-            else ctrl.step(float(ref[k]), meas[k])
+        zk = z if encoder else w  # a Python float: numpy scalars would slow the controller's arithmetic
+        meas[k] = zk
+        uk = ctrl.step(float(ref[k]), zk, r_future=ref[k + 1:k + 1 + ctrl.gains.pr.size]) if preview \
+            else ctrl.step(float(ref[k]), zk)
         u[k] = uk
         w_prev = w
         w, i = motor.step(uk, 0.0 if load is None else float(load[k]))

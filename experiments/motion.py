@@ -116,6 +116,26 @@ def _runs_csv(path: Path, t: np.ndarray, ref: np.ndarray, runs: dict[str, dict[s
               zip(*([t[rows], ref[rows]] + [runs[c][k][rows] for c in runs for k in ("y", "u", "i")]), strict=True))
 
 
+def _plot_runs(path: Path, ref: np.ndarray, runs: dict[str, dict[str, np.ndarray]], panels: list[tuple[str, str]],
+               title: str, figsize: tuple[float, float], ref_lw: float | None = None,
+               limit_v: float | None = None) -> None:
+    """One panel per (signal, label) of ``panels``, every run on each; the reference on the first;
+    ``limit_v``: the ±limit drawn on the voltage panel."""
+    t = next(iter(runs.values()))["t"]
+    with figure(path, len(panels), figsize=figsize, sharex=True, title=title) as ax:
+        ax[0].plot(t, ref, "k--", label="reference", **({} if ref_lw is None else {"lw": ref_lw}))
+        for c, r in runs.items():
+            for a_, (key, _label) in zip(ax, panels, strict=True):
+                a_.plot(r["t"], r[key], label=c)
+        for a_, (key, label) in zip(ax, panels, strict=True):
+            if key == "u" and limit_v is not None:
+                a_.axhline(limit_v, color="grey", lw=0.8)
+                a_.axhline(-limit_v, color="grey", lw=0.8)
+            style(a_, ylabel=label)
+        style(ax[0], legend=True)
+        style(ax[-1], xlabel="t [s]")
+
+
 def controllers(out_dir: str | Path) -> dict:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -131,16 +151,8 @@ def controllers(out_dir: str | Path) -> dict:
     for c, r in runs.items():
         res["step"][c]["disturbance_iae"] = float(np.sum(np.abs(r["r"][200:] - r["y"][200:])) * DT)
     _runs_csv(out / "step_bench.csv", runs["gpc"]["t"], ref, runs)
-    with figure(out / "step_bench.png", 3, figsize=(8, 8), sharex=True,
-                title="Bench motor step 0→100 rad/s, ±24 V, 0.01 N·m load step at 2 s (cf. thesis Fig. 28–30)") as ax:
-        ax[0].plot(runs["gpc"]["t"], ref, "k--", label="reference")
-        for c, r in runs.items():
-            ax[0].plot(r["t"], r["y"], label=c)
-            ax[1].plot(r["t"], r["u"], label=c)
-            ax[2].plot(r["t"], r["i"], label=c)
-        style(ax[0], ylabel="ω [rad/s]", legend=True)
-        style(ax[1], ylabel="v_a [V]")
-        style(ax[2], ylabel="i_a [A]", xlabel="t [s]")
+    _plot_runs(out / "step_bench.png", ref, runs, [("y", "ω [rad/s]"), ("u", "v_a [V]"), ("i", "i_a [A]")],
+               "Bench motor step 0→100 rad/s, ±24 V, 0.01 N·m load step at 2 s (cf. thesis Fig. 28–30)", (8, 8))
 
     # 2. Robot wheel step 0 → 10 rad/s.
     n = 200
@@ -148,14 +160,8 @@ def controllers(out_dir: str | Path) -> dict:
     runs_r = {c: speed_loop(robot, make_controller(c, robot, V_BUS), ref_r) for c in CONTROLLERS}
     res["step_robot"] = {c: criteria(r) for c, r in runs_r.items()}
     _runs_csv(out / "step_robot.csv", runs_r["gpc"]["t"], ref_r, runs_r)
-    with figure(out / "step_robot.png", 2, figsize=(8, 6), sharex=True,
-                title="Robot motor (Table 13) wheel-speed step 0→10 rad/s") as ax:
-        ax[0].plot(runs_r["gpc"]["t"], ref_r, "k--", label="reference")
-        for c, r in runs_r.items():
-            ax[0].plot(r["t"], r["y"], label=c)
-            ax[1].plot(r["t"], r["u"], label=c)
-        style(ax[0], ylabel="wheel ω [rad/s]", legend=True)
-        style(ax[1], ylabel="v_a [V]", xlabel="t [s]")
+    _plot_runs(out / "step_robot.png", ref_r, runs_r, [("y", "wheel ω [rad/s]"), ("u", "v_a [V]")],
+               "Robot motor (Table 13) wheel-speed step 0→10 rad/s", (8, 6))
 
     # 3. NEDC scaled to the bench motor (Fig. 36-42).
     w_max = 0.8 * V_BUS * bench.dc_gain()
@@ -211,16 +217,8 @@ def controllers(out_dir: str | Path) -> dict:
     res["constraint"] = {k: {**criteria(r, step=False), "settling_after_drop_s": criteria(
         {kk: vv[200:] for kk, vv in r.items()} | {"t": r["t"][200:]}, step=True)["settling_s"]}
         for k, r in runs_c.items()}
-    with figure(out / "constraint.png", 2, figsize=(8, 6), sharex=True,
-                title="GPC (n_y=10, λ=1) with the ±24 V bus limit, bench motor") as ax:
-        ax[0].plot(np.arange(n) * DT, ref_c, "k--", lw=1, label="reference")
-        for k, r in runs_c.items():
-            ax[0].plot(r["t"], r["y"], label=k)
-            ax[1].plot(r["t"], r["u"], label=k)
-        ax[1].axhline(V_BUS, color="grey", lw=0.8)
-        ax[1].axhline(-V_BUS, color="grey", lw=0.8)
-        style(ax[0], ylabel="ω [rad/s]", legend=True)
-        style(ax[1], ylabel="v_a [V]", xlabel="t [s]")
+    _plot_runs(out / "constraint.png", ref_c, runs_c, [("y", "ω [rad/s]"), ("u", "v_a [V]")],
+               "GPC (n_y=10, λ=1) with the ±24 V bus limit, bench motor", (8, 6), ref_lw=1.0, limit_v=V_BUS)
 
     res["tuning"] = {"pi_cc": baseline_gains(bench, DT, "pi-cc").as_dict(),
                      "pid_zn": baseline_gains(bench, DT, "pid-zn").as_dict(),

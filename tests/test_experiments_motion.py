@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from common import cli
-from models.motor import MotorParams
 from experiments import motion
+from models.motor import MotorParams
 from services.motion import gpc
 
 
