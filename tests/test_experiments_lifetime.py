@@ -70,3 +70,10 @@ def test_lifetime_cli_json_reports_the_true_soc_at_the_switch_and_the_end(tmp_pa
     assert json.loads((tmp_path / "lifetime.json").read_text()) == res
     for f in ("lifetime.md", "lifetime.csv", "fig83_soc.png", "fig84_lifetime.png", "full_discharge.png"):
         assert (tmp_path / f).stat().st_size > 100, f
+
+
+def test_lifetime_cli_rejects_a_bad_initial_soc_in_one_line(tmp_path, capsys):
+    for bad in ("battery3=0.5", "battery1=1.5", "battery1"):
+        assert cli.main(["experiment", "lifetime", "--initial-soc", bad, "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and bad in err and "--initial-soc" in err
