@@ -287,13 +287,15 @@ def run(plant: Plant, driver: Driver, observers: Sequence[Observer] = (), *, dur
         out = plant.step(u_l, u_r)
         for obs in observers:
             obs.on_step(out)
-        for v, i in ((out.v_left, out.motor_left_a), (out.v_right, out.motor_right_a)):
-            p = v * i * dt
+        i_l, i_r = out.motor_left_a, out.motor_right_a
+        for p in (out.v_left * i_l * dt, out.v_right * i_r * dt):
             if p >= 0.0:
                 tot.motor_drawn_j += p
             else:
                 tot.motor_regen_j -= p
-            tot.peak_motor_a = max(tot.peak_motor_a, abs(i))
+        peak = abs(i_l) if abs(i_l) > abs(i_r) else abs(i_r)
+        if peak > tot.peak_motor_a:
+            tot.peak_motor_a = peak
         tot.bus_j += out.bus_v * out.load_a * dt
         tot.min_bus_v = min(tot.min_bus_v, out.bus_v)
         u_l, u_r = driver.command(out)
@@ -307,9 +309,12 @@ def run(plant: Plant, driver: Driver, observers: Sequence[Observer] = (), *, dur
                 trace.setdefault(name, []).append(value)
         if progress is not None and k % progress_every == 0:
             progress(out.t_s)
-        reasons = [obs.end_reason for obs in observers if obs.end_reason]
-        if driver.done or out.brownout or reasons:
-            end_reason = "done" if driver.done else ("brownout" if out.brownout else reasons[0])
+        if driver.done or out.brownout:
+            end_reason = "done" if driver.done else "brownout"
+            break
+        reason = next((obs.end_reason for obs in observers if obs.end_reason), None)
+        if reason is not None:
+            end_reason = reason
             break
     pack_j, pack_ah, sc_j, fc_j = _ledger(plant)
     tot.seconds = plant.t if out is None else out.t_s
