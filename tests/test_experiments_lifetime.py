@@ -2,18 +2,33 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from common import cli
-from experiments.lifetime import THESIS_LIFETIME_H, drive, full_discharge, lifetime_h
+from experiments.lifetime import THESIS_LIFETIME_H, THESIS_SLOPE_PER_MIN, drive, full_discharge, lifetime_h
+
+TABLE10 = Path(__file__).parent / "data" / "reference" / "thesis-table10-lifetime.csv"
 
 
 def test_eq83_lifetime():
     assert lifetime_h(-0.5) == 2.0 and math.isinf(lifetime_h(0.0))
+
+
+def test_thesis_figures_are_table10():
+    names = {"battery": "battery", "battery+supercap": "battery+sc", "battery+fuel_cell": "battery+fc",
+             "battery+supercap+fuel_cell": "battery+sc+fc"}
+    with TABLE10.open() as f:
+        rows = {names[r["configuration"]]: r for r in csv.DictReader(f)}
+    assert set(rows) == set(THESIS_LIFETIME_H)
+    for name, r in rows.items():
+        assert THESIS_LIFETIME_H[name] == float(r["battery_lifetime_h"])
+        assert THESIS_SLOPE_PER_MIN[name] == float(r["soc_slope_per_hour"])  # the CSV's "per hour" is per minute
 
 
 def test_battery_only_lifetime_near_table10_and_fuel_cell_extends_it():
