@@ -44,7 +44,7 @@ test: install-dev system-deps firmware-toolchain lint
 	$(BIN)/python -m pytest -q -p no:cacheprovider; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
 lint: install-dev
-	$(BIN)/ruff check common models services tests benchmarks
+	$(BIN)/ruff check common models services experiments tests benchmarks
 	$(BIN)/mypy
 
 bench: install-dev
