@@ -33,6 +33,8 @@ import numpy as np
 
 from common.messages import CollapseAlarm, PowerSample
 from models.motor import MotorParams, PMDCMotor
+from models.robot import CONTROL_PERIOD_S
+from models.robot import ENCODER_COUNTS_PER_REV as COUNTS_PER_REV
 from services.motion.config import MotionSection
 from services.motion.controller import MotionController
 from services.motion.mission import Mission
@@ -41,9 +43,9 @@ from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.switchover import Command, Note
 from services.sim.bus_io import MessageFactory
 from services.sim.plant import Plant, PlantConfig, PlantOutputs
-from services.sim.sensors import COUNTS_PER_REV, Encoder
+from services.sim.sensors import Encoder
 
-DT = 0.01  # controller period Δ (Table 1)
+DT = CONTROL_PERIOD_S  # controller period Δ (Table 1)
 PACKS = ("battery1", "battery2")
 RELAY_TICK_STEPS = 10  # io/relays at 10 Hz, as the sim publishes it
 STATE_TICK_STEPS = 10  # power manager tick at 10 Hz (its power/state period)

@@ -30,11 +30,12 @@ from experiments.harness import run_mission, speed_loop
 from experiments.plotting import figure, style
 from experiments.report import json_safe, metrics_csv, metrics_table, write_csv
 from models.motor import MotorParams
+from models.robot import CONTROL_PERIOD_S
 from services.motion import baselines, gpc, mission
 from services.motion.config import MotionSection
 from services.motion.controller import baseline_gains, gpc_gains
 
-DT = 0.01  # controller period Δ (models.md "Robot")
+DT = CONTROL_PERIOD_S  # controller period Δ (docs/models.md "Robot")
 V_BUS = 24.0  # nominal bus for the comparisons (MegaMoto supply; packs ≈ 22–25 V, models.md)
 CONTROLLERS = ("gpc", "pi_cc", "pid_zn")
 

@@ -10,10 +10,10 @@ import pytest
 from experiments.calibration import TARGET_A, default_mission_path, drive, drive_with_motion
 from experiments.harness import MotionDriver, run, run_mission, speed_loop
 from models.motor import MotorParams
+from models.robot import ENCODER_COUNTS_PER_REV as COUNTS_PER_REV
 from services.motion import mission
 from services.motion.config import MotionSection
 from services.sim.plant import Plant, PlantConfig
-from services.sim.sensors import COUNTS_PER_REV
 
 LINE = mission.Mission("line", np.array([[0.0, 0.0], [6.0, 0.0]]), 0.6)
 
