@@ -4,7 +4,7 @@ The echo side is a real runner service (typed subscription → service loop → 
 the raw comparison echoes the same bytes with plain zenoh-python on both ends. Prints one JSON
 object as the last line: p50_us, p99_us, raw_p50_us, raw_p99_us, overhead_p50.
 
-    python benchmarks/bus_latency.py [--n 2000] [--inline]
+    python benchmarks/bus_latency.py [--n 2000]
 """
 
 from __future__ import annotations
@@ -39,14 +39,14 @@ def echo_main(ctx: ServiceContext) -> None:
         cmd.put(MotorCommand(stamp=msg.stamp, seq=0, left_v=msg.left_rad_s * 0.5, right_v=msg.right_rad_s * 0.5,
                              answers_seq=msg.seq, answers_step=msg.step))
 
-    ctx.subscribe(keys.WHEELS, on_wheels, inline=os.environ.get("HPR_BENCH_INLINE") == "1")
+    ctx.subscribe(keys.WHEELS, on_wheels)
     pong = ctx.session.declare_publisher(RAW_PONG)
     ctx.session.declare_subscriber(RAW_PING, lambda s: pong.put(s.payload))
 
 
 def echo(rendezvous: str) -> int:
     cfg = cfgmod.load(None, [f'bus.rendezvous="{rendezvous}"', 'robot.id="bench"'])
-    return run(ServiceDef(name="bench_echo", main=echo_main), cfg)
+    return run(ServiceDef(name="bench_echo", main=echo_main, reads=(keys.WHEELS,), writes=(keys.MOTOR_CMD,)), cfg)
 
 
 def percentile(xs: list[float], q: float) -> float:
@@ -109,10 +109,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--n", type=int, default=2000)
     p.add_argument("--echo", metavar="RENDEZVOUS")
-    p.add_argument("--inline", action="store_true", help="echo in Zenoh's callback thread (no service-loop hop)")
     a = p.parse_args()
-    if a.inline:
-        os.environ["HPR_BENCH_INLINE"] = "1"
     if a.echo:
         sys.exit(echo(a.echo))
     with socket.socket() as s:

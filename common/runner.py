@@ -1,15 +1,26 @@
 """Service runner: session, liveliness, 1 Hz diagnostics, one event loop, clean close.
 
 A service is a :class:`ServiceDef` whose ``main(ctx)`` wires handlers and timers onto a
-:class:`ServiceContext` and returns. The runner then spins one loop in the main thread: every
-subscribed message is handed over from the Zenoh thread through a queue, so service logic is
-single-threaded and needs no locks. SIGTERM/SIGINT stop the loop; the session is always closed
-explicitly (zenoh-python can hang at exit otherwise).
+:class:`ServiceContext` and returns; its ServiceDef declares every topic it reads and writes and
+every queryable it serves (``docs/graph.md`` is generated from those declarations, and the runner
+refuses a subscription, publisher or queryable that is not declared).
+
+Threading model — one rule: every subscription, queryable, timer and reader handler runs on the
+service loop, the one thread that called :func:`run`. Zenoh's threads only decode a sample (or
+take a query) and put it on the loop's queue; a blocking device read (a serial port) runs on a
+reader thread the runner owns (:meth:`ServiceContext.reader`), which hands what it read to the
+loop the same way. One queue, one consumer: a service's messages are handled one at a time, in
+arrival order, and service logic needs no locks. Handlers must not block (a lockstep wait uses
+:meth:`ServiceContext.run_until`, which keeps handling messages on the loop while it waits).
+
+SIGTERM/SIGINT stop the loop; reader threads are joined, then the close hooks run, then the
+session is closed explicitly (zenoh-python can hang at exit otherwise).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import queue
 import signal
@@ -21,6 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import zenoh
 from pydantic import BaseModel
 
 from common import bus as busmod
@@ -32,15 +44,29 @@ from common.messages import Diagnostics, Event
 log = logging.getLogger("hpr.runner")
 
 DIAG_PERIOD_S = 1.0
+READER_JOIN_S = 3.0  # a reader's read() returns within its device timeout once stop is set
 _STOP = object()
-# Under the simulator these are stamped with simulated time by the clock source itself, so each one
-# advances a SimClock as sim/clock does (sim/clock then need not tick every step).
-CLOCK_SOURCE_TOPICS = (keys.SIM_CLOCK, keys.WHEELS, keys.POWER, keys.RELAYS, keys.GPS_FIX, keys.GPS_ENU,
-                       keys.GPS_HEADING)
 
 
 class ServiceError(Exception):
     """A fatal condition (device missing, bad input file…): one clear line, non-zero exit."""
+
+
+class QueryRefused(Exception):
+    """Raised by a queryable handler: the query gets an error reply ``{"error": "<text>"}``."""
+
+
+@dataclass(frozen=True)
+class Request:
+    """One query as a queryable handler sees it."""
+
+    key: str
+    payload: bytes
+    parameters: str
+
+    @property
+    def text(self) -> str:
+        return self.payload.decode(errors="replace").strip()
 
 
 @dataclass
@@ -54,6 +80,12 @@ class ServiceDef:
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None
     # Applies parsed CLI flags to the validated config section; returns the new section.
     apply_arguments: Callable[[Any, argparse.Namespace], Any] | None = None
+    # The service's keys (docs/graph.md); the runner refuses anything not declared here.
+    reads: tuple[keys.Topic, ...] = ()
+    writes: tuple[keys.Topic, ...] = ()
+    serves: tuple[keys.Query, ...] = ()
+    events: keys.Topic = keys.EVENTS  # where ctx.event publishes (``{service}/events`` by default)
+    raw_reads: str = ""  # key expressions read as raw samples through ctx.session (the recorder)
 
 
 @dataclass
@@ -62,6 +94,14 @@ class _Timer:
     fn: Callable[[], Any]
     sim_time: bool
     next_ns: int = 0
+
+
+@dataclass
+class _Reader:
+    name: str
+    read: Callable[[threading.Event], Any]
+    handler: Callable[[Any, str], Any]
+    thread: threading.Thread | None = None
 
 
 @dataclass
@@ -93,6 +133,9 @@ class ServiceContext:
     _on_close: list[Callable[[], Any]] = field(default_factory=list)
     _stop: threading.Event = field(default_factory=threading.Event)
     _events_pub: Any = None
+    _readers: list[_Reader] = field(default_factory=list)
+    _queryables: list[Any] = field(default_factory=list)
+    defn: ServiceDef | None = None  # its declarations are enforced when set (always, under run())
     exit_code: int = 0
 
     @property
@@ -104,11 +147,17 @@ class ServiceContext:
         return self.bus.session
 
     # --- wiring -------------------------------------------------------------------------
-    def subscribe(self, topic: keys.Topic, handler: Callable[[Any, str], Any], *, inline: bool = False,
-                  robot: str | None = None, **params: str) -> busmod.Subscription:
-        """Call ``handler(msg, key)`` in the service loop (or in Zenoh's thread if ``inline``)."""
+    def _check(self, what: str, item: keys.Topic | keys.Query, declared: tuple) -> None:
+        if self.defn is not None and item not in declared:
+            raise ServiceError(f"{self.name}: {what} {item.suffix} is not declared in its ServiceDef "
+                               f"(add it to {'serves' if isinstance(item, keys.Query) else what + 's'})")
+
+    def subscribe(self, topic: keys.Topic, handler: Callable[[Any, str], Any], *, robot: str | None = None,
+                  **params: str) -> busmod.Subscription:
+        """Call ``handler(msg, key)`` on the service loop for every valid sample, in arrival order."""
+        self._check("read", topic, self.defn.reads if self.defn else ())
         meter = self.rate(topic.suffix)
-        sim_clock = self.clock if isinstance(self.clock, SimClock) and topic in CLOCK_SOURCE_TOPICS else None
+        sim_clock = self.clock if isinstance(self.clock, SimClock) and topic.sim_stamped else None
 
         if sim_clock is not None:  # stamped by the simulator: its time has reached this stamp
             user_handler = handler
@@ -117,17 +166,99 @@ class ServiceContext:
                 sim_clock.update(msg.stamp)
                 user_handler(msg, key)
 
-        def deliver(msg: Any, key: str) -> None:
+        put = self._queue.put
+
+        def deliver(msg: Any, key: str) -> None:  # Zenoh's thread: count and hand over, nothing else
             meter.tick()
-            if inline:
-                handler(msg, key)
-            else:
-                self._queue.put((handler, msg, key))
+            put((handler, msg, key))
 
         return self.bus.subscribe(topic, deliver, robot=robot, **params)
 
     def publisher(self, topic: keys.Topic, **params: str) -> busmod.Publisher:
+        self._check("write", topic, self.defn.writes if self.defn else ())
         return self.bus.publisher(topic, **params)
+
+    def queryable(self, query: keys.Query, handler: Callable[[Request], Any]) -> None:
+        """Serve ``query``: ``handler(request)`` runs on the service loop and returns the reply.
+
+        A dict or list is sent as JSON (``application/json``), a str as UTF-8, bytes as they are.
+        :class:`QueryRefused` becomes the error reply ``{"error": text}``; any other exception is
+        counted (``query_errors``), logged and answered the same way — never raised out of the loop.
+        """
+        self._check("serve", query, self.defn.serves if self.defn else ())
+        key = query.key(self.robot)
+        put = self._queue.put
+
+        def on_query(q: zenoh.Query) -> None:  # Zenoh's thread: hand the query to the loop
+            put((self._answer, (q, handler), key))
+
+        self._queryables.append(self.session.declare_queryable(key, zenoh.handlers.Callback(on_query, indirect=False)))
+
+    def _answer(self, item: tuple[zenoh.Query, Callable[[Request], Any]], key: str) -> None:
+        q, handler = item
+        try:
+            self.counters["queries"] += 1
+            req = Request(key=str(q.key_expr), payload=q.payload.to_bytes() if q.payload is not None else b"",
+                          parameters=str(q.parameters))
+            try:
+                reply = handler(req)
+            except QueryRefused as exc:
+                q.reply_err(json.dumps({"error": str(exc)}))
+                return
+            except ServiceError as exc:
+                q.reply_err(json.dumps({"error": f"{self.name}: {exc}"}))
+                raise
+            except Exception as exc:
+                self.counters["query_errors"] += 1
+                self.log.exception("queryable %s failed", key)
+                q.reply_err(json.dumps({"error": f"{self.name}: {key}: {type(exc).__name__}: {exc}".splitlines()[0]}))
+                return
+            if isinstance(reply, dict | list):
+                q.reply(q.key_expr, json.dumps(reply).encode(), encoding=zenoh.Encoding("application/json"))
+            else:
+                q.reply(q.key_expr, reply.encode() if isinstance(reply, str) else bytes(reply))
+        finally:
+            q.drop()
+
+    def reader(self, read: Callable[[threading.Event], Any], handler: Callable[[Any], Any], *, name: str) -> None:
+        """A blocking device reader on a runner-owned thread ``<service>-<name>``.
+
+        ``read(stop)`` is called over and over; each result that is not None goes to
+        ``handler(result)`` on the service loop, in order. ``read`` must return soon after ``stop``
+        is set (a read timeout on the device, ``stop.wait`` for pauses). The thread starts once
+        ``main`` has returned and is joined before the close hooks run. An exception in ``read`` is
+        logged and counted (``reader_errors``) and the reader carries on after a second; a
+        :class:`ServiceError` stops the service with that error.
+        """
+        self._readers.append(_Reader(name, read, lambda item, _key: handler(item)))
+
+    def _run_reader(self, r: _Reader) -> None:
+        while not self._stop.is_set():
+            try:
+                item = r.read(self._stop)
+            except ServiceError as exc:
+                self._queue.put((_reraise, exc, r.name))
+                return
+            except Exception:
+                self.counters["reader_errors"] += 1
+                self.log.exception("reader %s failed", r.name)
+                self._stop.wait(1.0)
+                continue
+            if item is not None:
+                self._queue.put((r.handler, item, r.name))
+
+    def _start_readers(self) -> None:
+        for r in self._readers:
+            r.thread = threading.Thread(target=self._run_reader, args=(r,), name=f"{self.name}-{r.name}", daemon=True)
+            r.thread.start()
+
+    def _join_readers(self) -> None:
+        self._stop.set()
+        for r in self._readers:
+            if r.thread is not None:
+                r.thread.join(READER_JOIN_S)
+                if r.thread.is_alive():
+                    self.log.warning("reader %s did not stop within %.0f s", r.name, READER_JOIN_S)
 
     def every(self, period_s: float, fn: Callable[[], Any], *, sim_time: bool = True) -> None:
         """Run ``fn`` every ``period_s`` on the service clock (wall time if ``sim_time`` is False)."""
@@ -137,19 +268,48 @@ class ServiceContext:
         """Run ``fn`` in the service loop (thread-safe)."""
         self._queue.put((lambda _m, _k: fn(), None, ""))
 
+    def run_until(self, done: Callable[[], bool], timeout_s: float) -> bool:
+        """Handle queued messages on the loop until ``done()`` or ``timeout_s`` of wall time passes.
+
+        For a handler that must wait for an answer (the lockstep simulator waits for the motor
+        command answering its step): the answer's handler still runs on this thread. Timers do not
+        fire meanwhile; a stop requested meanwhile takes effect when the wait ends. Returns ``done()``.
+        """
+        deadline = time.monotonic() + timeout_s
+        stop_seen = False
+        try:
+            while not done():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0:
+                    return False
+                try:
+                    item = self._queue.get(timeout=remaining)
+                except queue.Empty:
+                    return done()
+                if item is _STOP:
+                    stop_seen = True
+                    continue
+                handler, msg, key = item
+                self._safe(handler, msg, key)
+            return True
+        finally:
+            if stop_seen:
+                self._queue.put(_STOP)  # for the outer loop
+
     def on_close(self, fn: Callable[[], Any]) -> None:
         self._on_close.append(fn)
 
     def rate(self, name: str) -> RateMeter:
         return self._rates.setdefault(name, RateMeter())
 
-    def event(self, kind: str, text: str, level: str = "info", **data: Any) -> None:
-        """Publish on ``<service>/events`` and log it."""
+    def event(self, kind: str, text: str, /, level: str = "info", **data: Any) -> None:
+        """Log and publish an Event on the service's events topic (``<service>/events`` unless its
+        ServiceDef names another). ``data`` values that are not a number, bool or str (None) are left out."""
         getattr(self.log, "warning" if level == "warning" else "error" if level == "error" else "info")(
             "%s: %s", kind, text)
         if self._events_pub is not None:
-            self._events_pub.put(Event(stamp=0, seq=0, service=self.name, level=level, kind=kind,
-                                       text=text[:1000], data=data))
+            self._events_pub.put(Event(stamp=0, seq=0, service=self.name, level=level, kind=kind, text=text[:1000],
+                                       data={k: v for k, v in data.items() if isinstance(v, float | int | bool | str)}))
 
     def stop(self, exit_code: int = 0) -> None:
         self.exit_code = exit_code
@@ -206,6 +366,10 @@ class ServiceContext:
                 wait = 0.0
 
 
+def _reraise(exc: BaseException, _key: str) -> None:
+    raise exc
+
+
 def diagnostics_message(ctx: ServiceContext, started: float, period_s: float) -> Diagnostics:
     for meter in ctx._rates.values():
         meter.hz = (meter.count - meter._last_count) / period_s
@@ -234,7 +398,7 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         raise ServiceError(str(exc)) from None
     bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns)
     ctx = ServiceContext(name=defn.name, robot_config=robot_config, config=section, bus=bus, clock=clock,
-                         log=logging.getLogger(f"hpr.{defn.name}"))
+                         log=logging.getLogger(f"hpr.{defn.name}"), defn=defn)
     token = None
     previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
@@ -244,7 +408,8 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         if isinstance(clock, SimClock):
             sim_clock = clock
             bus.subscribe(keys.SIM_CLOCK, lambda msg, _k: sim_clock.update(msg.stamp, msg.step))
-        ctx._events_pub = bus.publisher(keys.EVENTS, service=defn.name)
+        ctx._events_pub = (bus.publisher(defn.events, service=defn.name) if "{service}" in defn.events.suffix
+                           else bus.publisher(defn.events))
         diag_pub = bus.publisher(keys.DIAGNOSTICS, service=defn.name)
         started = time.monotonic()
         defn.main(ctx)
@@ -253,9 +418,11 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         token = session.liveliness().declare_token(keys.health_token(bus.robot, defn.name))
         ctx.every(DIAG_PERIOD_S, lambda: diag_pub.put(diagnostics_message(ctx, started, DIAG_PERIOD_S)),
                   sim_time=False)
+        ctx._start_readers()
         ctx.spin()
         ctx.state = "stopping"
     finally:
+        ctx._join_readers()
         for fn in reversed(ctx._on_close):
             try:
                 fn()
@@ -263,6 +430,8 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
                 log.exception("close hook failed")
         if token is not None:
             token.undeclare()
+        for qy in ctx._queryables:
+            qy.undeclare()
         bus.close()
         session.close()
         if threading.current_thread() is threading.main_thread():

@@ -32,7 +32,7 @@ class ExampleConfig(cfgmod.StrictModel):
 
 
 SERVICE = ServiceDef(name="example", main=main, config_model=ExampleConfig,
-                     description="echo wheel speeds as motor commands")
+                     description="echo wheel speeds as motor commands", reads=(keys.WHEELS,), writes=(keys.MOTOR_CMD,))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ Serves  collapse_detector/reset (queryable; payload "battery1", "battery2" or em
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from pydantic import Field
@@ -20,7 +19,7 @@ from pydantic import Field
 from common import keys
 from common.config import StrictModel
 from common.messages import PACKS, PowerSample, PowerState
-from common.runner import ServiceContext, ServiceDef, ServiceError
+from common.runner import QueryRefused, Request, ServiceContext, ServiceDef, ServiceError
 from services.collapse_detector.detect import CT_SOC, GAMMA, VT_V, PowerSampleDetector
 from services.collapse_detector.model import ModelError, load_model
 
@@ -79,20 +78,17 @@ def main(ctx: ServiceContext) -> None:
             if prev is not None and soc - prev >= RESET_SOC_JUMP:
                 reset(pack, soc, "power manager SOC reset")
 
-    def on_reset_query(query) -> None:  # Zenoh's thread: hand the work to the service loop
-        payload = query.payload.to_bytes().decode(errors="replace").strip() if query.payload is not None else ""
-        packs = list(PACKS) if payload in ("", "all") else [payload]
+    def on_reset_query(query: Request) -> dict[str, list[str]]:
+        packs = list(PACKS) if query.text in ("", "all") else [query.text]
         if any(p not in PACKS for p in packs):
-            query.reply_err(json.dumps({"error": f"unknown pack {payload!r} (battery1, battery2 or empty)"}))
-            return
+            raise QueryRefused(f"unknown pack {query.text!r} (battery1, battery2 or empty)")
         for p in packs:
-            ctx.call_soon(lambda p=p: reset(p, cfg.initial_soc, "reset query"))
-        query.reply(query.key_expr, json.dumps({"reset": packs}))
+            reset(p, cfg.initial_soc, "reset query")
+        return {"reset": packs}
 
     ctx.subscribe(keys.POWER, on_power)
     ctx.subscribe(keys.POWER_STATE, on_power_state)
-    queryable = ctx.session.declare_queryable(keys.query_key(ctx.robot, "collapse_detector", "reset"), on_reset_query)
-    ctx.on_close(queryable.undeclare)
+    ctx.queryable(keys.COLLAPSE_RESET, on_reset_query)
     ctx.log.info("model %s (%s features), γ %.2f", model_name, det.settings.kind, cfg.gamma)
 
 
@@ -109,4 +105,5 @@ def apply_arguments(section: CollapseConfig | None, args: argparse.Namespace) ->
 
 SERVICE = ServiceDef(name="collapse_detector", main=main, config_model=CollapseConfig,
                      description="battery terminal-voltage collapse detection (thesis Algorithm 1)",
-                     add_arguments=add_arguments, apply_arguments=apply_arguments)
+                     add_arguments=add_arguments, apply_arguments=apply_arguments,
+                     reads=(keys.POWER, keys.POWER_STATE), writes=(keys.COLLAPSE,), serves=(keys.COLLAPSE_RESET,))

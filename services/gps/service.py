@@ -1,8 +1,7 @@
 """gps: the MIDG II INS/GPS driver.
 
-Reads the MIDG II serial port (device path or pyserial URL; reopened after an unplug), parses mBin
-frames (services/gps/midg.py) and publishes, straight from the reader thread (the service has no
-other input, so nothing else touches the parser):
+Reads the MIDG II serial port (device path or pyserial URL; reopened after an unplug) on the
+runner's reader thread; the service loop parses the mBin frames (services/gps/midg.py) and publishes:
 
 - ``gps/fix``      GpsFix       LLA solution (NAV_PV, or GPS_PV as fallback) with fix validity
 - ``gps/enu``      EnuPosition  the same position in ENU about the configured origin / first fix
@@ -20,7 +19,7 @@ from common import keys
 from common.runner import ServiceContext, ServiceDef
 from services.gps import midg
 from services.gps.solution import BAUDRATES, GpsConfig, GpsSolver
-from services.io_bridge.serial_port import SerialPort
+from services.io_bridge.serial_port import Data, Lost, Opened, PortEvent, SerialPort
 
 
 def main(ctx: ServiceContext) -> None:
@@ -32,7 +31,7 @@ def main(ctx: ServiceContext) -> None:
     solver = GpsSolver(cfg)
     last_frame = [0.0]
 
-    def on_bytes(data: bytes) -> None:   # reader thread: parse and publish at once (no other input)
+    def on_bytes(data: bytes) -> None:
         frames = reader.feed(data)
         if frames:
             last_frame[0] = time.monotonic()
@@ -60,14 +59,15 @@ def main(ctx: ServiceContext) -> None:
                 out.heading.stamp = ctx.clock.now_ns()
                 heading_pub.put(out.heading)
 
-    def on_open() -> None:
-        ctx.event("port", f"opened {cfg.port} at {cfg.baudrate} Bd")
+    def on_port(ev: PortEvent) -> None:
+        if isinstance(ev, Data):
+            on_bytes(ev.data)
+        elif isinstance(ev, Opened):
+            ctx.event("port", f"opened {cfg.port} at {cfg.baudrate} Bd")
+        elif isinstance(ev, Lost):
+            ctx.event("port", f"lost {cfg.port}: {ev.reason}", level="warning")
 
-    def on_close(reason: str) -> None:
-        ctx.event("port", f"lost {cfg.port}: {reason}", level="warning")
-
-    port = SerialPort(cfg.port, cfg.baudrate, on_data=on_bytes,
-                      on_open=on_open, on_close=on_close, reopen_period_s=cfg.reopen_period_s,
+    port = SerialPort(cfg.port, cfg.baudrate, reopen_period_s=cfg.reopen_period_s,
                       read_timeout_s=cfg.read_timeout_s, name="gps")
 
     def health() -> None:
@@ -86,9 +86,9 @@ def main(ctx: ServiceContext) -> None:
         else:
             ctx.state, ctx.message = "ok", ""
 
+    ctx.reader(port.read, on_port, name="midg")
     ctx.every(1.0, health, sim_time=False)
     ctx.on_close(port.close)
-    port.start()
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -125,4 +125,5 @@ def apply_arguments(cfg: GpsConfig, args: argparse.Namespace) -> GpsConfig:
 
 SERVICE = ServiceDef(name="gps", main=main, config_model=GpsConfig, add_arguments=add_arguments,
                      apply_arguments=apply_arguments,
-                     description="MIDG II INS/GPS driver: gps/fix, gps/enu, gps/heading")
+                     description="MIDG II INS/GPS driver: gps/fix, gps/enu, gps/heading",
+                     writes=(keys.GPS_FIX, keys.GPS_ENU, keys.GPS_HEADING))

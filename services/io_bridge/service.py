@@ -6,18 +6,15 @@ Writes:  ``io/wheels``  WheelSpeeds  one per SENSORS frame (100 Hz)
          ``io/power``   PowerSample  one per SENSORS frame (100 Hz)
          ``io/relays``  RelayState   on change and at 10 Hz
 
-Serial I/O runs in a reader thread (services/io_bridge/serial_port.py). The pure state machine
-(services/io_bridge/bridge.py) is driven from three places under one lock, so that neither
-direction waits for the service loop: decoded frames in the reader thread (publish at once),
-motor and relay commands inline in Zenoh's callback thread (written to the port at once: the
-lockstep simulator waits for that answer), and a 20 ms wall-clock timer in the service loop
-(handshake retries, heartbeats, the sensor timeout and the host watchdog).
+The serial port is read on the runner's reader thread (services/io_bridge/serial_port.py); the
+pure state machine (services/io_bridge/bridge.py) is driven on the service loop by what was read,
+by the motor and relay commands, and by a 20 ms wall-clock timer (handshake retries, heartbeats,
+the sensor timeout and the host watchdog).
 """
 
 from __future__ import annotations
 
 import argparse
-import threading
 import time
 
 from common import keys
@@ -26,7 +23,7 @@ from common.messages import MotorCommand, RelayCommand
 from common.runner import ServiceContext, ServiceDef
 from services.io_bridge import protocol as proto
 from services.io_bridge.bridge import Bridge, IoBridgeConfig
-from services.io_bridge.serial_port import SerialPort
+from services.io_bridge.serial_port import Data, Lost, Opened, PortEvent, SerialPort
 
 TICK_S = 0.02   # wall-clock duties (watchdog resolution when no sensor frames arrive)
 
@@ -38,18 +35,14 @@ def main(ctx: ServiceContext) -> None:
     relays_pub = ctx.publisher(keys.RELAYS)
     bridge = Bridge(cfg)
     reader = proto.host_reader()
-    lock = threading.Lock()
-    port: SerialPort
+    port = SerialPort(cfg.port, cfg.baudrate, reset_wait_s=cfg.reset_wait_s, reopen_period_s=cfg.reopen_period_s,
+                      name="io_bridge")
 
     def send(frames: list[bytes]) -> None:
         for f in frames:
             port.write(f)
 
-    def on_bytes(data: bytes) -> None:   # reader thread
-        with lock:
-            handle_bytes(data)
-
-    def handle_bytes(data: bytes) -> None:
+    def on_bytes(data: bytes) -> None:
         now = time.monotonic()
         for seq, msg in reader.feed(data):
             was = bridge.state
@@ -69,39 +62,32 @@ def main(ctx: ServiceContext) -> None:
             if out.wheels is not None:
                 wheels_pub.put(out.wheels)   # last: motion answers it (sim's order: power, relays, wheels)
 
-    def on_open() -> None:   # reader thread, port open, waited and flushed
-        with lock:
+    def on_port(ev: PortEvent) -> None:
+        if isinstance(ev, Data):
+            on_bytes(ev.data)
+        elif isinstance(ev, Opened):   # open, waited and flushed
             reader.reset()
             send(bridge.on_open(time.monotonic()))
             ctx.event("port", f"opened {cfg.port}: handshaking")
-
-    def on_close(reason: str) -> None:
-        with lock:
+        elif isinstance(ev, Lost):
             bridge.on_close()
-            ctx.event("port", f"lost {cfg.port}: {reason}", level="warning")
+            ctx.event("port", f"lost {cfg.port}: {ev.reason}", level="warning")
 
-    def on_motor(msg: MotorCommand, _key: str) -> None:   # Zenoh thread
-        with lock:
-            send(bridge.motor_command(msg, time.monotonic()))
+    def on_motor(msg: MotorCommand, _key: str) -> None:
+        send(bridge.motor_command(msg, time.monotonic()))
 
-    def on_relay(msg: RelayCommand, _key: str) -> None:   # Zenoh thread
+    def on_relay(msg: RelayCommand, _key: str) -> None:
         mask = proto.mask_from_relays(msg.battery1, msg.battery2, msg.supercap, msg.fuel_cell)
-        with lock:
-            send(bridge.relay_command(msg))
-            ctx.event("relays", f"relay command S4..S1 {mask:04b} ({msg.reason})", mask=mask)
+        send(bridge.relay_command(msg))
+        ctx.event("relays", f"relay command S4..S1 {mask:04b} ({msg.reason})", mask=mask)
 
-    def tick() -> None:   # service loop
-        with lock:
-            was = bridge.state
-            send(bridge.tick(time.monotonic()))
-            if bridge.state != was:
-                ctx.event("link", f"{was} → {bridge.state}: {bridge.last_error}", level="warning")
+    def tick() -> None:
+        was = bridge.state
+        send(bridge.tick(time.monotonic()))
+        if bridge.state != was:
+            ctx.event("link", f"{was} → {bridge.state}: {bridge.last_error}", level="warning")
 
     def health() -> None:
-        with lock:
-            update_health()
-
-    def update_health() -> None:
         c = bridge.counters
         for name in ("sessions", "sensor_frames", "lost_frames", "implausible", "host_watchdog", "firmware_watchdog",
                      "sensor_timeouts", "hello_rejected"):
@@ -119,22 +105,18 @@ def main(ctx: ServiceContext) -> None:
             ctx.state = "stale"
             ctx.message = f"{bridge.state}: {bridge.last_error or port.last_error}"
 
-    ctx.subscribe(keys.MOTOR_CMD, on_motor, inline=True)
-    ctx.subscribe(keys.RELAY_CMD, on_relay, inline=True)
-    port = SerialPort(cfg.port, cfg.baudrate, on_data=on_bytes,
-                      on_open=on_open, on_close=on_close, reset_wait_s=cfg.reset_wait_s,
-                      reopen_period_s=cfg.reopen_period_s, name="io_bridge")
+    ctx.subscribe(keys.MOTOR_CMD, on_motor)
+    ctx.subscribe(keys.RELAY_CMD, on_relay)
+    ctx.reader(port.read, on_port, name="serial")
     ctx.every(TICK_S, tick, sim_time=False)
     ctx.every(1.0, health, sim_time=False)
 
-    def close() -> None:
-        with lock:
-            if bridge.state == "ready":
-                port.write(proto.encode(proto.Motor(0, 0, 0), 0))   # leave the robot standing
+    def close() -> None:   # after the reader has stopped
+        if bridge.state == "ready":
+            port.write(proto.encode(proto.Motor(0, 0, 0), 0))   # leave the robot standing
         port.close()
 
     ctx.on_close(close)
-    port.start()
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -158,4 +140,5 @@ def apply_arguments(cfg: IoBridgeConfig, args: argparse.Namespace) -> IoBridgeCo
 
 SERVICE = ServiceDef(name="io_bridge", main=main, config_model=IoBridgeConfig, add_arguments=add_arguments,
                      apply_arguments=apply_arguments,
-                     description="Arduino Mega link: io/wheels, io/power, io/relays; motion/cmd, power/relay_cmd")
+                     description="Arduino Mega link: io/wheels, io/power, io/relays; motion/cmd, power/relay_cmd",
+                     reads=(keys.MOTOR_CMD, keys.RELAY_CMD), writes=(keys.WHEELS, keys.POWER, keys.RELAYS))

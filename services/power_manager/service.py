@@ -17,12 +17,10 @@ import time
 from typing import Any
 from urllib.parse import parse_qsl
 
-import zenoh
-
 from common import keys
 from common.config import ConfigError, validate_section
-from common.messages import CollapseAlarm, Event, PowerSample, RelayCommand, RelayState
-from common.runner import ServiceContext, ServiceDef, ServiceError
+from common.messages import CollapseAlarm, PowerSample, RelayCommand, RelayState
+from common.runner import Request, ServiceContext, ServiceDef, ServiceError
 from services.power_manager.manager import CommandError, PowerManager
 from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.state_store import StateStore, default_state_dir
@@ -42,29 +40,23 @@ def main(ctx: ServiceContext) -> None:
 
     state_pub = ctx.publisher(keys.POWER_STATE)
     relay_pub = ctx.publisher(keys.RELAY_CMD)
-    events_pub = ctx.publisher(keys.POWER_EVENTS)
     mgr = PowerManager(cfg, loaded.state, ctx.counters)
     saved = {"wall": 0.0, "socs": mgr.socs()}
 
     def now(stamp: int = 0) -> int:
         return ctx.clock.now_ns() or stamp
 
-    def publish_event(kind: str, text: str, level: str = "info", data: dict[str, Any] | None = None) -> None:
-        getattr(ctx.log, {"warning": "warning", "error": "error"}.get(level, "info"))("%s: %s", kind, text)
-        events_pub.put(Event(stamp=0, seq=0, service=NAME, level=level, kind=kind, text=text[:1000],
-                             data={k: v for k, v in (data or {}).items() if isinstance(v, float | int | bool | str)}))
-
     def emit(actions: list[Action]) -> None:
         for a in [*mgr.take_notes(), *actions]:
             if isinstance(a, Command):
                 relay_pub.put(RelayCommand(stamp=0, seq=0, **a.pattern.as_dict(), reason=a.reason[:200]))
                 ctx.counters["relay_commands"] += 1
-                publish_event("relay_command", f"command {a.pattern.describe()}: {a.reason}", "info",
-                              {**a.pattern.as_dict(), "reason": a.reason[:200]})
+                ctx.event("relay_command", f"command {a.pattern.describe()}: {a.reason}", "info",
+                          **a.pattern.as_dict(), reason=a.reason[:200])
             elif isinstance(a, Note):
                 if a.level in ("warning", "error"):
                     ctx.message = f"{a.kind}: {a.text}"[:500]
-                publish_event(a.kind, a.text, a.level, a.data)
+                ctx.event(a.kind, a.text, a.level, **a.data)
         if mgr.save_now:
             save()
 
@@ -136,8 +128,6 @@ def main(ctx: ServiceContext) -> None:
     ctx.every(1.0, check_health, sim_time=False)
 
     # --- commands (queryable) -------------------------------------------------------------
-    queryable = ctx.session.declare_queryable(keys.query_key(ctx.robot, NAME, "cmd"))
-
     def answer(req: dict[str, Any]) -> dict[str, Any]:
         op = req.get("op")
         t = now()
@@ -160,40 +150,35 @@ def main(ctx: ServiceContext) -> None:
             return {"ok": True, "pack": pack, "soc": mgr.packs[pack].soc}
         raise CommandError(f"unknown op {op!r} (status, set-sources, reset-soc)")
 
-    def poll_queries() -> None:
-        while (query := queryable.try_recv()) is not None:
-            try:
-                ctx.counters["commands"] += 1
-                try:
-                    raw = query.payload.to_bytes() if query.payload is not None else b""
-                    req = json.loads(raw) if raw.strip() else dict(parse_qsl(str(query.parameters), separator=";"))
-                    if not isinstance(req, dict):
-                        raise CommandError("request must be a JSON object")
-                    if "soc" in req and isinstance(req["soc"], str):
-                        req["soc"] = float(req["soc"])
-                    reply = answer(req)
-                except (CommandError, ValueError) as exc:
-                    ctx.counters["commands_refused"] += 1
-                    reply = {"ok": False, "error": str(exc).splitlines()[0]}
-                query.reply(query.key_expr, json.dumps(reply).encode(), encoding=zenoh.Encoding("application/json"))
-            finally:
-                query.drop()
+    def on_command(query: Request) -> dict[str, Any]:
+        """JSON payload, or ``op=status;pack=…`` parameters; a refused command is an ok=false reply."""
+        ctx.counters["commands"] += 1
+        try:
+            raw = query.payload
+            req = json.loads(raw) if raw.strip() else dict(parse_qsl(query.parameters, separator=";"))
+            if not isinstance(req, dict):
+                raise CommandError("request must be a JSON object")
+            if "soc" in req and isinstance(req["soc"], str):
+                req["soc"] = float(req["soc"])
+            return answer(req)
+        except (CommandError, ValueError) as exc:
+            ctx.counters["commands_refused"] += 1
+            return {"ok": False, "error": str(exc).splitlines()[0]}
 
-    ctx.every(0.02, poll_queries, sim_time=False)
+    ctx.queryable(keys.POWER_CMD, on_command)
     ctx.on_close(save)
-    ctx.on_close(queryable.undeclare)
 
     # --- start ----------------------------------------------------------------------------
     if loaded.status == "corrupt":
         ctx.state = "degraded"
-        publish_event("state_corrupt", loaded.message, "error", {"aside": str(loaded.aside)})
+        ctx.event("state_corrupt", loaded.message, "error", aside=str(loaded.aside))
         ctx.message = loaded.message[:500]
     elif loaded.status == "missing":
-        publish_event("state_missing", loaded.message + "; SOC from config or the packs' voltage", "warning")
+        ctx.event("state_missing", loaded.message + "; SOC from config or the packs' voltage", "warning")
     else:
-        publish_event("state_restored", f"{loaded.message}: " + ", ".join(
+        ctx.event("state_restored", f"{loaded.message}: " + ", ".join(
             f"{p} {s:.4f}" for p, s in mgr.socs().items() if s is not None) + f"; active {mgr.active_pack}", "info",
-            {p: s for p, s in mgr.socs().items() if s is not None})
+            **{p: s for p, s in mgr.socs().items() if s is not None})
     emit(mgr.start(now()))
 
 
@@ -234,5 +219,7 @@ def apply_arguments(section: PowerManagerConfig, args: argparse.Namespace) -> Po
 
 SERVICE = ServiceDef(name=NAME, main=main, config_model=PowerManagerConfig, add_arguments=add_arguments,
                      apply_arguments=apply_arguments,
+                     reads=(keys.POWER, keys.RELAYS, keys.COLLAPSE), writes=(keys.POWER_STATE, keys.RELAY_CMD),
+                     serves=(keys.POWER_CMD,), events=keys.POWER_EVENTS,
                      description="source configurations, SOC per pack (eq. 82), lifetime (eq. 83), "
                                  "make-before-break switch to the backup pack")

@@ -144,4 +144,5 @@ def apply_arguments(cfg: RecorderConfig, args: argparse.Namespace) -> RecorderCo
 
 SERVICE = ServiceDef(name="recorder", main=main, config_model=RecorderConfig,
                      description="record every bus message to MCAP (Foxglove-ready)",
-                     add_arguments=add_arguments, apply_arguments=apply_arguments)
+                     add_arguments=add_arguments, apply_arguments=apply_arguments,
+                     raw_reads="every key matching [recorder] keys (default hpr/**, every robot) minus exclude")

@@ -1,13 +1,11 @@
 """The simulator's bus I/O: plant outputs → the hardware's messages, commands → the plant.
 
-Pure conversion (no Zenoh here): ``messages(out)`` gives, in the lockstep order of common.md,
-the messages of one step; ``CommandLatch`` holds the latest motor command and lets the stepping
-loop wait (bounded) for the one that answers a given step.
+Pure conversion (no Zenoh here): ``MessageFactory`` gives, in the lockstep order, the messages of
+one step; ``CommandLatch`` holds the latest motor command and tells the stepping loop whether the
+one answering a given step has arrived.
 """
 
 from __future__ import annotations
-
-import threading
 
 from common.messages import (
     Clock,
@@ -86,16 +84,15 @@ class MessageFactory:
 
 
 class CommandLatch:
-    """Latest MotorCommand (written from Zenoh's thread), waitable by step.
+    """Latest MotorCommand, and whether the one answering a step has arrived (service loop only).
 
-    ``wait_for(step, seq, timeout)`` returns True when a command answering ``step`` (answers_step ≥
-    step, or answers_seq ≥ seq of the wheel message when the answer carries no step) has arrived.
-    A command with neither (answers_step = answers_seq = −1: e.g. a teleop tool) is applied as the
-    latest command but never counts as an answer.
+    ``answered(step, seq)`` is True once a command answering ``step`` (answers_step ≥ step, or
+    answers_seq ≥ seq of the wheel message when the answer carries no step) has arrived. A command
+    with neither (answers_step = answers_seq = −1: e.g. a teleop tool) is applied as the latest
+    command but never counts as an answer.
     """
 
     def __init__(self) -> None:
-        self._cond = threading.Condition()
         self.left_v = 0.0
         self.right_v = 0.0
         self.enable = True
@@ -104,41 +101,31 @@ class CommandLatch:
         self.received = 0
 
     def put(self, cmd: MotorCommand) -> None:
-        with self._cond:
-            self.left_v = cmd.left_v
-            self.right_v = cmd.right_v
-            self.enable = cmd.enable
-            if cmd.answers_step > self.answered_step:
-                self.answered_step = cmd.answers_step
-            if cmd.answers_seq > self.answered_seq:
-                self.answered_seq = cmd.answers_seq
-            self.received += 1
-            self._cond.notify_all()
+        self.left_v = cmd.left_v
+        self.right_v = cmd.right_v
+        self.enable = cmd.enable
+        if cmd.answers_step > self.answered_step:
+            self.answered_step = cmd.answers_step
+        if cmd.answers_seq > self.answered_seq:
+            self.answered_seq = cmd.answers_seq
+        self.received += 1
 
     def answered(self, step: int, seq: int) -> bool:
         return self.answered_step >= step or (self.answered_step < 0 and self.answered_seq >= seq >= 0)
 
-    def wait_for(self, step: int, seq: int, timeout: float) -> bool:
-        with self._cond:
-            return self._cond.wait_for(lambda: self.answered(step, seq), timeout)
-
     def volts(self) -> tuple[float, float]:
-        with self._cond:
-            return (self.left_v, self.right_v) if self.enable else (0.0, 0.0)
+        return (self.left_v, self.right_v) if self.enable else (0.0, 0.0)
 
 
 class RelayLatch:
     """Latest RelayCommand; ``take()`` returns it once (None if nothing new)."""
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
         self._pending: RelayCommand | None = None
 
     def put(self, cmd: RelayCommand) -> None:
-        with self._lock:
-            self._pending = cmd
+        self._pending = cmd
 
     def take(self) -> RelayCommand | None:
-        with self._lock:
-            cmd, self._pending = self._pending, None
-            return cmd
+        cmd, self._pending = self._pending, None
+        return cmd

@@ -1,4 +1,4 @@
-"""`hpr run sim`: the simulated robot hardware on the bus (issue 3; lockstep protocol in common.md).
+"""`hpr run sim`: the simulated robot hardware on the bus.
 
 Reads:   hpr/<robot>/motion/cmd        MotorCommand  (armature volts per wheel, answers a wheel step)
          hpr/<robot>/power/relay_cmd   RelayCommand  (S1–S4)
@@ -94,8 +94,8 @@ class SimLoop:
             ctx.log.info("emulated devices: Arduino on %s, MIDG II on %s",
                          self.devices.arduino_path, self.devices.midg_path)
         else:
-            ctx.subscribe(keys.MOTOR_CMD, lambda msg, _k: self.commands.put(msg), inline=True)
-            ctx.subscribe(keys.RELAY_CMD, lambda msg, _k: self.relay_cmds.put(msg), inline=True)
+            ctx.subscribe(keys.MOTOR_CMD, lambda msg, _k: self.commands.put(msg))
+            ctx.subscribe(keys.RELAY_CMD, lambda msg, _k: self.relay_cmds.put(msg))
             self.pub_clock = ctx.publisher(keys.SIM_CLOCK)
             self.pub_fix = ctx.publisher(keys.GPS_FIX)
             self.pub_enu = ctx.publisher(keys.GPS_ENU)
@@ -202,7 +202,7 @@ class SimLoop:
             ctx.event("faults", f"fault bits 0x{self._last_faults:02x} → 0x{out.faults:02x}", bits=out.faults)
             self._last_faults = out.faults
         f = self.factory
-        if out.step % self._clock_every == 0:  # consumers also follow the stamps of io/* (common/runner.py)
+        if out.step % self._clock_every == 0:  # consumers also follow the stamps of io/* (Topic.sim_stamped)
             self.pub_clock.put(f.clock(out))
         if self.devices is not None:
             self.devices.feed(out)
@@ -242,7 +242,8 @@ class SimLoop:
             timeout = self.cfg.answer_timeout_s
             if self.motion_alive and self.commands.received == 0:
                 timeout = max(timeout, self.cfg.first_answer_timeout_s)
-            if not self.commands.wait_for(k, seq, timeout):
+            # the answer is handled on this loop while it waits (runner threading model)
+            if not self.ctx.run_until(lambda: self.commands.answered(k, seq), timeout):
                 self.ctx.counters["misses"] += 1
         self.ctx.call_soon(self.tick_lockstep)
 
@@ -305,4 +306,6 @@ SERVICE = ServiceDef(
     description="simulated hybrid-power robot: sources, bus, motors, body, sensors, faults (lockstep or real time)",
     add_arguments=add_arguments,
     apply_arguments=apply_arguments,
+    reads=(keys.MOTOR_CMD, keys.RELAY_CMD),
+    writes=(keys.SIM_CLOCK, keys.GPS_FIX, keys.GPS_ENU, keys.GPS_HEADING, keys.POWER, keys.RELAYS, keys.WHEELS),
 )

@@ -1,0 +1,159 @@
+"""The runner's threading model, queryables, events and declarations, on a real loopback Zenoh network.
+
+The service runs in a thread of this process (``run`` skips signal handling off the main thread);
+its queries come from a separate session, its reader reads a real pipe.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import threading
+
+import pytest
+import zenoh
+
+from common import bus, keys
+from common import config as cfgmod
+from common.messages import Event, MotorCommand, WheelSpeeds
+from common.runner import QueryRefused, Request, ServiceContext, ServiceDef, ServiceError, run
+from tests.conftest import ROOT, wait_until
+
+ROBOT = "rt1"
+ECHO = keys.Query("runner_test", "echo", '{"n": <int>} or "refuse" or "crash"')
+
+
+class Probe:
+    """A service that records on which thread each of its handlers ran, and what it saw."""
+
+    def __init__(self) -> None:
+        self.threads: dict[str, set[int]] = {}
+        self.seqs: list[int] = []
+        self.read: list[bytes] = []
+        self.ctx: ServiceContext | None = None
+        self.loop_thread = 0
+        self.rfd, self.wfd = os.pipe()
+
+    def saw(self, what: str) -> None:
+        self.threads.setdefault(what, set()).add(threading.get_ident())
+
+    def read_pipe(self, stop: threading.Event) -> bytes | None:
+        ready, _, _ = select.select([self.rfd], [], [], 0.05)
+        return os.read(self.rfd, 4096) if ready else None
+
+    def main(self, ctx: ServiceContext) -> None:
+        self.ctx = ctx
+        self.loop_thread = threading.get_ident()
+        cmd = ctx.publisher(keys.MOTOR_CMD)
+
+        def on_wheels(msg: WheelSpeeds, _key: str) -> None:
+            self.saw("subscription")
+            self.seqs.append(msg.seq)
+            cmd.put(MotorCommand(stamp=0, seq=0, left_v=0.0, right_v=0.0, answers_seq=msg.seq))
+
+        def on_echo(q: Request) -> dict:
+            self.saw("queryable")
+            if q.text == "refuse":
+                raise QueryRefused("refused on purpose")
+            if q.text == "crash":
+                raise RuntimeError("handler bug")
+            return {"n": json.loads(q.payload)["n"] + 1, "loop": threading.get_ident() == self.loop_thread}
+
+        def on_read(data: bytes) -> None:
+            self.saw("reader")
+            self.read.append(data)
+            ctx.event("read", f"{len(data)} bytes", n=len(data), skipped=None)
+
+        ctx.subscribe(keys.WHEELS, on_wheels)
+        ctx.queryable(ECHO, on_echo)
+        ctx.reader(self.read_pipe, on_read, name="pipe")
+        ctx.every(0.01, lambda: self.saw("timer"), sim_time=False)
+
+
+@pytest.fixture
+def probe(rendezvous):
+    p = Probe()
+    cfg = cfgmod.load(None, [f'bus.rendezvous="{rendezvous}"', f'robot.id="{ROBOT}"'])
+    defn = ServiceDef(name="runner_test", main=p.main, reads=(keys.WHEELS,), writes=(keys.MOTOR_CMD,),
+                      serves=(ECHO,), events=keys.POWER_EVENTS)
+    th = threading.Thread(target=run, args=(defn, cfg), daemon=True)
+    th.start()
+    s = bus.open_session(None, rendezvous)
+    assert bus.wait_for_liveliness(s, keys.health_token(ROBOT, "runner_test"), 10)
+    yield p, s
+    p.ctx.stop()
+    th.join(10)
+    assert not th.is_alive(), "the service did not stop (reader not joined?)"
+    s.close()
+    os.close(p.rfd)
+    os.close(p.wfd)
+
+
+def ask(s: zenoh.Session, payload: str) -> tuple[bool, dict]:
+    replies = list(s.get(ECHO.key(ROBOT), payload=payload.encode(), timeout=5.0))
+    assert len(replies) == 1
+    r = replies[0]
+    if r.ok is not None:
+        return True, json.loads(r.ok.payload.to_bytes())
+    return False, json.loads(r.err.payload.to_bytes())
+
+
+def test_every_handler_runs_on_the_loop_thread_in_arrival_order(probe):
+    p, s = probe
+    b = bus.Bus(s, ROBOT)
+    answers: list[int] = []
+    b.subscribe(keys.MOTOR_CMD, lambda m, _k: answers.append(m.answers_seq))
+    wheels = b.publisher(keys.WHEELS)
+    for i in range(300):
+        wheels.put(WheelSpeeds(stamp=0, seq=i + 1, left_rad_s=0, right_rad_s=0, left_counts=0, right_counts=0,
+                               dt_s=0.01))
+    os.write(p.wfd, b"abc")
+    assert wait_until(lambda: len(p.seqs) == 300 and p.read, 10), (len(p.seqs), p.read)
+    assert ask(s, '{"n": 1}') == (True, {"n": 2, "loop": True})
+    assert p.seqs == list(range(1, 301)), "one publisher's messages handled out of order"
+    assert wait_until(lambda: len(answers) == 300, 10)
+    assert {k: v == {p.loop_thread} for k, v in p.threads.items()} == {
+        "subscription": True, "queryable": True, "reader": True, "timer": True}
+    assert p.read == [b"abc"]
+
+
+def test_query_errors_are_replies_and_the_loop_carries_on(probe):
+    p, s = probe
+    assert ask(s, "refuse") == (False, {"error": "refused on purpose"})
+    ok, err = ask(s, "crash")
+    assert not ok and "RuntimeError: handler bug" in err["error"] and err["error"].startswith("runner_test:")
+    ok, err = ask(s, "not json")  # a JSONDecodeError inside the handler
+    assert not ok and "JSONDecodeError" in err["error"]
+    assert ask(s, '{"n": 41}') == (True, {"n": 42, "loop": True})
+    assert p.ctx.counters["query_errors"] == 2 and p.ctx.counters["queries"] == 4
+
+
+def test_event_goes_to_the_declared_events_topic_without_non_scalars(probe):
+    p, s = probe
+    got: list[Event] = []
+    bus.Bus(s, ROBOT).subscribe(keys.POWER_EVENTS, lambda m, _k: got.append(m))
+    # the event subscriber must be linked before the service publishes: write until one arrives
+    assert wait_until(lambda: got or os.write(p.wfd, b"xy") and False, 10, period=0.1)
+    ev = got[0]
+    assert (ev.service, ev.kind, ev.data) == ("runner_test", "read", {"n": ev.data["n"]})
+
+
+def test_undeclared_topic_is_refused(rendezvous):
+    cfg = cfgmod.load(None, [f'bus.rendezvous="{rendezvous}"', f'robot.id="{ROBOT}"'])
+
+    def main(ctx: ServiceContext) -> None:
+        ctx.subscribe(keys.POWER, lambda m, _k: None)
+
+    with pytest.raises(ServiceError, match="read io/power is not declared"):
+        run(ServiceDef(name="undeclared", main=main, reads=(keys.WHEELS,)), cfg)
+
+
+def test_graph_doc_is_in_step_with_the_service_declarations():
+    from common.docs import render_graph
+
+    text = render_graph()
+    assert (ROOT / "docs" / "graph.md").read_text() == text, "regenerate: python -m common.docs graph > docs/graph.md"
+    # independent truth: the hardware keys' producers are the driver on the robot and the simulator on a host
+    assert "| `hpr/<robot>/io/wheels` | WheelSpeeds | `io_bridge`, `sim` | `motion` |" in text
+    assert "| `hpr/<robot>/power_manager/cmd` | `power_manager` |" in text
