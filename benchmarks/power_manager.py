@@ -20,8 +20,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.messages import PowerSample, RelayState, SourceReading  # noqa: E402
+from services.power_manager.config import PowerManagerConfig  # noqa: E402
 from services.power_manager.manager import PowerManager  # noqa: E402
-from services.power_manager.settings import PowerManagerConfig  # noqa: E402
 from services.power_manager.state_store import StateStore  # noqa: E402
 
 N = 50_000

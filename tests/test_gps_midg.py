@@ -12,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.gps import midg
-from services.gps.solution import GpsConfig, GpsSolver, enu_yaw
+from services.gps.config import GpsConfig
+from services.gps.solution import GpsSolver, enu_yaw
 
 
 def fletcher_rfc1145(data: bytes) -> tuple[int, int]:

@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 from common.messages import MotorCommand, RelayCommand
 from services.io_bridge import calibration as cal
 from services.io_bridge import protocol as proto
-from services.io_bridge.bridge import Bridge, IoBridgeConfig
+from services.io_bridge.bridge import Bridge
+from services.io_bridge.config import IoBridgeConfig
 
 adc12 = st.lists(st.integers(0, 1023), min_size=12, max_size=12).map(tuple)
 sensors = st.builds(proto.Sensors, st.integers(0, 2**32 - 1), st.integers(-2**31, 2**31 - 1),

@@ -13,9 +13,9 @@ from pydantic import ValidationError
 from common.messages import PowerSample
 from models.lifetime import LifetimeEstimator, lifetime_from_slope
 from services.power_manager import coulomb
+from services.power_manager.config import PowerManagerConfig
 from services.power_manager.configurations import Pattern, backup_of, parse_configuration, pattern_for
 from services.power_manager.manager import CommandError, PowerManager
-from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.state_store import StateStore, StoredState
 from services.power_manager.switchover import Command, Finished, Note, Refused, Sequencer, SwitchSettings
 from tests.conftest import REFERENCE

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from common.messages import SOURCES, CollapseAlarm, PowerSample, SourceReading
+from services.power_manager.config import PowerManagerConfig
 from services.power_manager.manager import PowerManager
-from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.switchover import Command, Note
 from services.sim.bus_io import MessageFactory
 from services.sim.faults import parse_fault

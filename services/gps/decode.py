@@ -22,7 +22,8 @@ from common.bus import ENCODING_PREFIX
 from common.config import ConfigError
 from common.messages import Message, json_schema
 from services.gps import midg
-from services.gps.solution import GpsConfig, GpsSolver
+from services.gps.config import GpsConfig
+from services.gps.solution import GpsSolver
 
 CHUNK = 65536
 

@@ -18,7 +18,8 @@ import time
 from common import keys
 from common.runner import ServiceContext, ServiceDef
 from services.gps import midg
-from services.gps.solution import BAUDRATES, GpsConfig, GpsSolver
+from services.gps.config import BAUDRATES, GpsConfig
+from services.gps.solution import GpsSolver
 from services.io_bridge.serial_port import Data, Lost, Opened, PortEvent, SerialPort
 
 

@@ -22,7 +22,8 @@ from common.config import validate_section
 from common.messages import MotorCommand, RelayCommand
 from common.runner import ServiceContext, ServiceDef
 from services.io_bridge import protocol as proto
-from services.io_bridge.bridge import Bridge, IoBridgeConfig
+from services.io_bridge.bridge import Bridge
+from services.io_bridge.config import IoBridgeConfig
 from services.io_bridge.serial_port import Data, Lost, Opened, PortEvent, SerialPort
 
 TICK_S = 0.02   # wall-clock duties (watchdog resolution when no sensor frames arrive)

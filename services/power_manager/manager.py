@@ -24,8 +24,8 @@ from typing import Any
 from common.messages import PACKS, SOURCES, CollapseAlarm, PowerSample, PowerState, RelayState, SourceState
 from models.lifetime import LifetimeEstimator
 from services.power_manager import coulomb
+from services.power_manager.config import PowerManagerConfig
 from services.power_manager.configurations import Pattern, backup_of, parse_configuration, pattern_for
-from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.state_store import AccountRecord, FuelCellRecord, PackRecord, StoredState
 from services.power_manager.switchover import Action, Command, Finished, Note, Refused, Sequencer
 

@@ -21,8 +21,8 @@ from common import keys
 from common.config import ConfigError, validate_section
 from common.messages import CollapseAlarm, PowerSample, RelayCommand, RelayState
 from common.runner import Request, ServiceContext, ServiceDef, ServiceError
+from services.power_manager.config import PowerManagerConfig
 from services.power_manager.manager import CommandError, PowerManager
-from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.state_store import StateStore, default_state_dir
 from services.power_manager.switchover import Action, Command, Note
 

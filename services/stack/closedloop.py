@@ -25,8 +25,8 @@ from services.motion.config import MotionSection
 from services.motion.controller import MotionController
 from services.motion.mission import Mission
 from services.motion.mission import load as load_mission
+from services.power_manager.config import PowerManagerConfig
 from services.power_manager.manager import PowerManager
-from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.switchover import Command, Note
 from services.sim.bus_io import MessageFactory
 from services.sim.plant import Plant, PlantConfig
