@@ -107,3 +107,16 @@ def test_simulated_time_watchdog_is_deterministic(board):
     for k in range(20, 25):
         dev.send_sensors(0, 0, adc, t_ms=10 * k)
     assert motors[-1] == (0.0, 1, 0.0, 1)    # > 200 ms of device time without MOTOR
+
+
+def test_firmware_watchdog_trips_after_the_timeout_latches_and_is_fed_by_a_command():
+    from services.sim.emulated_devices import FirmwareWatchdog
+
+    wd = FirmwareWatchdog(200)
+    wd.feed(1000)
+    assert not wd.check(1200, moving=True)          # exactly 200 ms: the firmware's test is '>'
+    assert wd.check(1201, moving=True) and wd.expired
+    assert not wd.check(1500, moving=True)          # latched: trips once per outage
+    wd.feed(1600)
+    assert not wd.expired and not wd.check(1700, moving=True)
+    assert not wd.check(1801, moving=False) and wd.expired  # expired with the motors already stopped

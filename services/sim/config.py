@@ -31,7 +31,7 @@ class SimConfig(StrictModel):
     clock_period_s: float = Field(default=0.1, gt=0.0, le=10.0,
                                   description="sim/clock period; services also follow the stamped io/* samples")
     watchdog_s: float = Field(default=0.2, gt=0.0, le=10.0,
-                              description="motor-command watchdog, as the firmware's (issue 5: 200 ms)")
+                              description="motor-command watchdog, as the firmware's (hpr_config.h: 200 ms)")
     faults: list[str] = Field(default_factory=list, description="fault specs, see services/sim/faults.py")
     devices: Literal["bus", "emulated"] = Field(
         default="bus", description="bus: publish io/* and gps/*; emulated: drive the serial-device emulators")

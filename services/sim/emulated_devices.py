@@ -73,6 +73,32 @@ DEFAULT_RELAYS = 0x01        # firmware power-on default: S1 (primary battery) c
 OVERCURRENT_A = 30.0
 
 
+@dataclass
+class FirmwareWatchdog:
+    """The firmware's motor-command watchdog (hpr_config.h HPR_WATCHDOG_MS, default 200 ms).
+
+    No MOTOR command for more than ``timeout_ms`` ⇒ the motors stop and stay stopped until the next
+    command; ``expired`` is latched until :meth:`feed`. Time is the device's milliseconds (the
+    simulator passes simulated time, so a lockstep run trips at the same step every time).
+    """
+
+    timeout_ms: int = 200
+    last_ms: int = 0
+    expired: bool = False
+
+    def feed(self, now_ms: int) -> None:
+        """A motor command arrived."""
+        self.last_ms = now_ms
+        self.expired = False
+
+    def check(self, now_ms: int, moving: bool) -> bool:
+        """True when the watchdog trips now with a motor running: stop the motors."""
+        if self.expired or now_ms - self.last_ms <= self.timeout_ms:
+            return False
+        self.expired = True
+        return moving
+
+
 class PtyPort:
     """The device end of a pseudo-terminal pair; the host opens :attr:`path`.
 
@@ -241,7 +267,7 @@ class EmulatedArduino:
 
     @property
     def watchdog_tripped(self) -> bool:
-        return bool(self._faults & proto.F_WATCHDOG)
+        return self._watchdog.expired
 
     def start(self) -> None:
         if self._thread is None:
@@ -287,7 +313,7 @@ class EmulatedArduino:
         with self._lock:
             if t_ms is not None:
                 if self._external_ms is None:   # switching to the owner's clock: re-base the timers
-                    self._last_rx_ms = self._last_motor_ms = int(t_ms)
+                    self._last_rx_ms = self._watchdog.last_ms = int(t_ms)
                 self._external_ms = int(t_ms)
             now = self._now_ms()
             self._check_timers(now)
@@ -297,7 +323,8 @@ class EmulatedArduino:
             self._check_overcurrent(adc)
             msg = proto.Sensors(now & 0xFFFFFFFF, int(encoder_left), int(encoder_right), adc,
                                 self._relays if relays is None else relays & 0xFF,
-                                (self._faults | faults) & 0xFFFF, self._cmd_seq, self.stats.rx_bad)
+                                (self._faults | faults | (proto.F_WATCHDOG if self._watchdog.expired else 0)) & 0xFFFF,
+                                self._cmd_seq, self.stats.rx_bad)
             # Per-frame flags: reported once, then cleared (over-current is cycle-by-cycle, not latched).
             self._faults &= ~(proto.F_BOOT | proto.F_RX_ERROR | proto.F_OVERCURRENT_L | proto.F_OVERCURRENT_R)
             frame = proto.encode(msg, self._tx_seq)
@@ -311,12 +338,11 @@ class EmulatedArduino:
         self._motor: tuple[float, int, float, int] = (0.0, 1, 0.0, 1)
         self._relays = self.initial_relays
         self._faults = proto.F_BOOT
-        self._watchdog_ms = 200
+        self._watchdog = FirmwareWatchdog()
         self._link_timeout_ms = 1000
         self._period_ms = 10
         self._tx_seq = 0
         self._cmd_seq = 0
-        self._last_motor_ms = 0
         self._last_rx_ms = 0
         self._reader.reset()
 
@@ -341,12 +367,9 @@ class EmulatedArduino:
             self._streaming = False
             self._set_motor(0.0, 1, 0.0, 1, notify=True)
             return
-        moving = self._motor[0] > 0.0 or self._motor[2] > 0.0
-        if now - self._last_motor_ms > self._watchdog_ms and not self._faults & proto.F_WATCHDOG:
-            self._faults |= proto.F_WATCHDOG
-            if moving:
-                self.stats.watchdog_trips += 1
-                self._set_motor(0.0, self._motor[1], 0.0, self._motor[3], notify=True)
+        if self._watchdog.check(now, moving=self._motor[0] > 0.0 or self._motor[2] > 0.0):
+            self.stats.watchdog_trips += 1
+            self._set_motor(0.0, self._motor[1], 0.0, self._motor[3], notify=True)
 
     def _check_overcurrent(self, adc: tuple[int, ...]) -> None:
         ch = self.calibration.channels
@@ -364,14 +387,15 @@ class EmulatedArduino:
         now = self._now_ms()
         if isinstance(msg, proto.HelloReq):
             self.stats.hello += 1
-            self._watchdog_ms = max(msg.watchdog_ms, 20)
+            self._watchdog.timeout_ms = max(msg.watchdog_ms, 20)
             self._link_timeout_ms = max(msg.link_timeout_ms, 100)
             self._period_ms = max(msg.sensor_period_ms, 1)
             self._streaming = msg.protocol == proto.PROTOCOL_VERSION
-            self._last_rx_ms = self._last_motor_ms = now
+            self._last_rx_ms = now
+            self._watchdog.feed(now)
             self._faults = proto.F_BOOT
             self._set_motor(0.0, 1, 0.0, 1, notify=True)
-            hello = proto.Hello(proto.PROTOCOL_VERSION, *self.firmware, proto.N_ADC, self._watchdog_ms,
+            hello = proto.Hello(proto.PROTOCOL_VERSION, *self.firmware, proto.N_ADC, self._watchdog.timeout_ms,
                                 self._link_timeout_ms, self._period_ms)
             self.port.write(proto.encode(hello, self._tx_seq))
             self._tx_seq = (self._tx_seq + 1) & 0xFF
@@ -381,9 +405,8 @@ class EmulatedArduino:
         self._last_rx_ms = now
         if isinstance(msg, proto.Motor):
             self.stats.motor_cmds += 1
-            self._last_motor_ms = now
+            self._watchdog.feed(now)
             self._cmd_seq = seq
-            self._faults &= ~proto.F_WATCHDOG
             dl = min(msg.duty_left, proto.DUTY_FULL) / proto.DUTY_FULL
             dr = min(msg.duty_right, proto.DUTY_FULL) / proto.DUTY_FULL
             self._set_motor(dl, -1 if msg.left_reverse else 1, dr, -1 if msg.right_reverse else 1, notify=True)

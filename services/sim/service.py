@@ -31,6 +31,7 @@ from common import keys
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.sim.bus_io import CommandLatch, MessageFactory, RelayLatch
 from services.sim.config import SimConfig, add_arguments, apply_arguments
+from services.sim.emulated_devices import FirmwareWatchdog
 from services.sim.faults import parse_fault
 from services.sim.plant import Plant
 from services.sim.snapshot import Snapshotter
@@ -70,9 +71,8 @@ class SimLoop:
         self._last_faults = 0
         self.started = False
         self._cmd_count = 0
-        self._cmd_step = 0
-        self._watchdog_steps = max(1, round(cfg.watchdog_s / pc.dt_s))
-        self._watchdog_tripped = False
+        self._dt_ms = pc.dt_s * 1000.0
+        self.watchdog = FirmwareWatchdog(round(cfg.watchdog_s * 1000))  # the board's, on simulated time
         # with emulated devices sim/clock is the drivers' (gps, io_bridge) only time source: every step
         self._clock_every = 1 if cfg.devices == "emulated" else max(1, round(cfg.clock_period_s / pc.dt_s))
         self.motion_alive = False
@@ -179,20 +179,17 @@ class SimLoop:
         else:
             self._apply_relay_command()
             left_v, right_v = self.commands.volts()
-            # the firmware's command watchdog (io_bridge PROTOCOL.md): no fresh command for watchdog_s
-            # of simulated time ⇒ motors to zero, as the Arduino does on the robot
-            received = self.commands.received
-            if received != self._cmd_count:
-                self._cmd_count, self._cmd_step = received, self.plant.k
-            elif self.plant.k - self._cmd_step >= self._watchdog_steps and (left_v or right_v):
+            # no fresh command for watchdog_s of simulated time ⇒ motors to zero, as the Arduino does
+            now_ms = round(self.plant.k * self._dt_ms)
+            if self.commands.received != self._cmd_count:
+                self._cmd_count = self.commands.received
+                self.watchdog.feed(now_ms)
+            if self.watchdog.check(now_ms, moving=bool(left_v or right_v)):
+                self.ctx.counters["watchdog_trips"] += 1
+                self.ctx.event("watchdog", f"no motor command for {self.cfg.watchdog_s:g} s: motors to zero",
+                               level="warning")
+            if self.watchdog.expired:
                 left_v = right_v = 0.0
-                if not self._watchdog_tripped:
-                    self._watchdog_tripped = True
-                    self.ctx.counters["watchdog_trips"] += 1
-                    self.ctx.event("watchdog", f"no motor command for {self.cfg.watchdog_s:g} s: motors to zero",
-                                   level="warning")
-            if received != self._cmd_count or self.plant.k - self._cmd_step < self._watchdog_steps:
-                self._watchdog_tripped = False
         out = self.plant.step(left_v, right_v)
         if self.snapshots is not None:
             self.snapshots.after_step(self.plant)
