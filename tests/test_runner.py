@@ -16,7 +16,7 @@ import zenoh
 
 from common import bus, keys
 from common import config as cfgmod
-from common.messages import Event, MotorCommand, WheelSpeeds
+from common.messages import EnuPosition, Event, MotorCommand, WheelSpeeds
 from common.runner import QueryRefused, Request, ServiceContext, ServiceDef, ServiceError, run
 from tests.conftest import ROOT, wait_until
 
@@ -30,6 +30,7 @@ class Probe:
     def __init__(self) -> None:
         self.threads: dict[str, set[int]] = {}
         self.seqs: list[int] = []
+        self.order: list[tuple[str, int]] = []
         self.read: list[bytes] = []
         self.ctx: ServiceContext | None = None
         self.loop_thread = 0
@@ -50,6 +51,7 @@ class Probe:
         def on_wheels(msg: WheelSpeeds, _key: str) -> None:
             self.saw("subscription")
             self.seqs.append(msg.seq)
+            self.order.append(("wheels", msg.stamp))
             cmd.put(MotorCommand(stamp=0, seq=0, left_v=0.0, right_v=0.0, answers_seq=msg.seq))
 
         def on_echo(q: Request) -> dict:
@@ -65,7 +67,12 @@ class Probe:
             self.read.append(data)
             ctx.event("read", f"{len(data)} bytes", n=len(data), skipped=None)
 
+        def on_enu(msg: EnuPosition, _key: str) -> None:
+            self.saw("subscription")
+            self.order.append(("enu", msg.stamp))
+
         ctx.subscribe(keys.WHEELS, on_wheels)
+        ctx.subscribe(keys.GPS_ENU, on_enu)
         ctx.queryable(ECHO, on_echo)
         ctx.reader(self.read_pipe, on_read, name="pipe")
         ctx.every(0.01, lambda: self.saw("timer"), sim_time=False)
@@ -75,8 +82,8 @@ class Probe:
 def probe(rendezvous):
     p = Probe()
     cfg = cfgmod.load(None, [f'bus.rendezvous="{rendezvous}"', f'robot.id="{ROBOT}"'])
-    defn = ServiceDef(name="runner_test", main=p.main, reads=(keys.WHEELS,), writes=(keys.MOTOR_CMD,),
-                      serves=(ECHO,), events=keys.POWER_EVENTS)
+    defn = ServiceDef(name="runner_test", main=p.main, reads=(keys.WHEELS, keys.GPS_ENU),
+                      writes=(keys.MOTOR_CMD,), serves=(ECHO,), events=keys.POWER_EVENTS)
     th = threading.Thread(target=run, args=(defn, cfg), daemon=True)
     th.start()
     s = bus.open_session(None, rendezvous)
@@ -104,14 +111,17 @@ def test_every_handler_runs_on_the_loop_thread_in_arrival_order(probe):
     b = bus.Bus(s, ROBOT)
     answers: list[int] = []
     b.subscribe(keys.MOTOR_CMD, lambda m, _k: answers.append(m.answers_seq))
-    wheels = b.publisher(keys.WHEELS)
-    for i in range(300):
-        wheels.put(WheelSpeeds(stamp=0, seq=i + 1, left_rad_s=0, right_rad_s=0, left_counts=0, right_counts=0,
+    wheels, enu = b.publisher(keys.WHEELS), b.publisher(keys.GPS_ENU)
+    for i in range(300):  # as the simulator does each step: the fix, then the wheel sample
+        enu.put(EnuPosition(stamp=i + 1, seq=0, e_m=0, n_m=0, u_m=0, valid=True, origin_lat_deg=0, origin_lon_deg=0,
+                            origin_alt_m=0))
+        wheels.put(WheelSpeeds(stamp=i + 1, seq=i + 1, left_rad_s=0, right_rad_s=0, left_counts=0, right_counts=0,
                                dt_s=0.01))
     os.write(p.wfd, b"abc")
     assert wait_until(lambda: len(p.seqs) == 300 and p.read, 10), (len(p.seqs), p.read)
     assert ask(s, '{"n": 1}') == (True, {"n": 2, "loop": True})
     assert p.seqs == list(range(1, 301)), "one publisher's messages handled out of order"
+    assert p.order == [(k, i) for i in range(1, 301) for k in ("enu", "wheels")], "order across keys lost"
     assert wait_until(lambda: len(answers) == 300, 10)
     assert {k: v == {p.loop_thread} for k, v in p.threads.items()} == {
         "subscription": True, "queryable": True, "reader": True, "timer": True}
