@@ -12,17 +12,16 @@ State:   <state_dir>/power_manager.json (atomic; restored on start; a corrupt fi
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from typing import Any
-from urllib.parse import parse_qsl
 
 from common import keys
 from common.config import ConfigError, validate_section
 from common.messages import CollapseAlarm, PowerSample, RelayCommand, RelayState
 from common.runner import Request, ServiceContext, ServiceDef, ServiceError
+from services.power_manager import commands
 from services.power_manager.config import PowerManagerConfig
-from services.power_manager.manager import CommandError, PowerManager
+from services.power_manager.manager import PowerManager
 from services.power_manager.state_store import StateStore, default_state_dir
 from services.power_manager.switchover import Action, Command, Note
 
@@ -128,42 +127,15 @@ def main(ctx: ServiceContext) -> None:
     ctx.every(1.0, check_health, sim_time=False)
 
     # --- commands (queryable) -------------------------------------------------------------
-    def answer(req: dict[str, Any]) -> dict[str, Any]:
-        op = req.get("op")
-        t = now()
-        if op == "status":
-            return {"ok": True, "status": mgr.status(), "state": mgr.state(t).model_dump(mode="json"),
-                    "state_file": str(store.path), "counters": dict(ctx.counters)}
-        if op == "set-sources":
-            conf = req.get("configuration")
-            if not isinstance(conf, str):
-                raise CommandError("set-sources needs a string 'configuration'")
-            emit(mgr.set_sources(conf, t))
-            return {"ok": True, "configuration": mgr.configuration, "active_pack": mgr.active_pack,
-                    "target": mgr.target_pattern().as_dict(), "phase": mgr.seq.phase.value}
-        if op == "reset-soc":
-            pack, soc = req.get("pack"), req.get("soc", 1.0)
-            if not isinstance(pack, str) or isinstance(soc, bool) or not isinstance(soc, int | float):
-                raise CommandError("reset-soc needs 'pack' (battery1/battery2) and a numeric 'soc'")
-            emit(mgr.reset_soc(pack, float(soc)))
-            health["corrupt"] = health["corrupt"] and any(p.soc_source == "voltage" for p in mgr.packs.values())
-            return {"ok": True, "pack": pack, "soc": mgr.packs[pack].soc}
-        raise CommandError(f"unknown op {op!r} (status, set-sources, reset-soc)")
-
     def on_command(query: Request) -> dict[str, Any]:
-        """JSON payload, or ``op=status;pack=…`` parameters; a refused command is an ok=false reply."""
         ctx.counters["commands"] += 1
-        try:
-            raw = query.payload
-            req = json.loads(raw) if raw.strip() else dict(parse_qsl(query.parameters, separator=";"))
-            if not isinstance(req, dict):
-                raise CommandError("request must be a JSON object")
-            if "soc" in req and isinstance(req["soc"], str):
-                req["soc"] = float(req["soc"])
-            return answer(req)
-        except (CommandError, ValueError) as exc:
-            ctx.counters["commands_refused"] += 1
-            return {"ok": False, "error": str(exc).splitlines()[0]}
+        out = commands.handle(mgr, query.payload, query.parameters, now(), state_file=str(store.path),
+                              counters=dict(ctx.counters))
+        ctx.counters["commands_refused"] += out.refused
+        emit(out.actions)
+        if out.op == "reset-soc":
+            health["corrupt"] = health["corrupt"] and any(p.soc_source == "voltage" for p in mgr.packs.values())
+        return out.reply
 
     ctx.queryable(keys.POWER_CMD, on_command)
     ctx.on_close(save)
