@@ -142,6 +142,8 @@ def test_io_bridge_reconnects_after_unplug(devices, rendezvous, session):
         got = Collector()
         b.subscribe(keys.WHEELS, got)
         relay_pub = b.publisher(keys.RELAY_CMD)
+        # its relay subscriber is declared before its token: once the token is here, a command reaches it
+        assert bus.wait_for_liveliness(session, keys.health_token("r1", "io_bridge"), 20)
         assert wait_until(lambda: ard.streaming, 20)
         relay_pub.put(m.RelayCommand(stamp=1, seq=0, battery1=False, battery2=True, supercap=False,
                                      fuel_cell=False))

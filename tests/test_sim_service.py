@@ -221,3 +221,17 @@ def test_sigterm_while_waiting_for_motion_is_prompt(rendezvous, session):
         elapsed = stop(proc, timeout=5)
         sub.undeclare()
     assert elapsed < 3
+
+
+def test_command_latch_applies_the_boards_watchdog_on_simulated_time():
+    from services.sim.bus_io import CommandLatch
+
+    latch = CommandLatch(watchdog_ms=200)
+    latch.put(MotorCommand(stamp=0, seq=0, left_v=6.0, right_v=-6.0, answers_step=1))
+    assert latch.applied(10) == (6.0, -6.0, False)
+    assert latch.applied(210) == (6.0, -6.0, False)      # 200 ms after the command: still driving
+    assert latch.applied(220) == (0.0, 0.0, True)        # > 200 ms: zero, tripped once
+    assert latch.applied(500) == (0.0, 0.0, False)       # stays zero, no second trip
+    latch.put(MotorCommand(stamp=0, seq=0, left_v=3.0, right_v=3.0, answers_step=2))
+    assert latch.applied(510) == (3.0, 3.0, False)       # a fresh command feeds it
+    assert latch.answered(2, -1) and not latch.answered(3, -1)

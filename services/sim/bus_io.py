@@ -19,6 +19,7 @@ from common.messages import (
     SourceReading,
     WheelSpeeds,
 )
+from services.sim.emulated_devices import FirmwareWatchdog
 from services.sim.plant import PlantOutputs
 
 NS_PER_S = 1_000_000_000
@@ -84,7 +85,8 @@ class MessageFactory:
 
 
 class CommandLatch:
-    """Latest MotorCommand, and whether the one answering a step has arrived (service loop only).
+    """Latest MotorCommand, whether the one answering a step has arrived, and the board's command
+    watchdog on simulated time (service loop only).
 
     ``answered(step, seq)`` is True once a command answering ``step`` (answers_step ≥ step, or
     answers_seq ≥ seq of the wheel message when the answer carries no step) has arrived. A command
@@ -92,7 +94,9 @@ class CommandLatch:
     command but never counts as an answer.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, watchdog_ms: int = 200) -> None:
+        self.watchdog = FirmwareWatchdog(watchdog_ms)
+        self._fed = 0
         self.left_v = 0.0
         self.right_v = 0.0
         self.enable = True
@@ -113,8 +117,15 @@ class CommandLatch:
     def answered(self, step: int, seq: int) -> bool:
         return self.answered_step >= step or (self.answered_step < 0 and self.answered_seq >= seq >= 0)
 
-    def volts(self) -> tuple[float, float]:
-        return (self.left_v, self.right_v) if self.enable else (0.0, 0.0)
+    def applied(self, now_ms: int) -> tuple[float, float, bool]:
+        """(left, right) volts to apply at device time ``now_ms``, and whether the watchdog tripped just
+        now: no fresh command for more than ``watchdog_ms`` ⇒ zero until the next one, as the Arduino does."""
+        if self.received != self._fed:
+            self._fed = self.received
+            self.watchdog.feed(now_ms)
+        left, right = (self.left_v, self.right_v) if self.enable else (0.0, 0.0)
+        tripped = self.watchdog.check(now_ms, moving=bool(left or right))
+        return (0.0, 0.0, tripped) if self.watchdog.expired else (left, right, tripped)
 
 
 class RelayLatch:

@@ -31,7 +31,6 @@ from common import keys
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.sim.bus_io import CommandLatch, MessageFactory, RelayLatch
 from services.sim.config import SimConfig, add_arguments, apply_arguments
-from services.sim.emulated_devices import FirmwareWatchdog
 from services.sim.faults import parse_fault
 from services.sim.plant import Plant
 from services.sim.snapshot import Snapshotter
@@ -63,16 +62,14 @@ class SimLoop:
             self.plant = Plant(cfg.plant, faults=[parse_fault(s) for s in cfg.faults], calibration=self.calibration)
         pc = cfg.plant
         self.factory = MessageFactory(pc.dt_s, (pc.origin_lat_deg, pc.origin_lon_deg, pc.origin_alt_m), cfg.lockstep)
-        self.commands = CommandLatch()
+        self.commands = CommandLatch(round(cfg.watchdog_s * 1000))  # the board's watchdog, on simulated time
         self.relay_cmds = RelayLatch()
         self.devices = None
         self._relay_every = max(1, round(cfg.relay_period_s / pc.dt_s))
         self._last_wheel_seq = -1
         self._last_faults = 0
         self.started = False
-        self._cmd_count = 0
         self._dt_ms = pc.dt_s * 1000.0
-        self.watchdog = FirmwareWatchdog(round(cfg.watchdog_s * 1000))  # the board's, on simulated time
         # with emulated devices sim/clock is the drivers' (gps, io_bridge) only time source: every step
         self._clock_every = 1 if cfg.devices == "emulated" else max(1, round(cfg.clock_period_s / pc.dt_s))
         self.motion_alive = False
@@ -178,18 +175,11 @@ class SimLoop:
             left_v, right_v = self.devices.volts()
         else:
             self._apply_relay_command()
-            left_v, right_v = self.commands.volts()
-            # no fresh command for watchdog_s of simulated time ⇒ motors to zero, as the Arduino does
-            now_ms = round(self.plant.k * self._dt_ms)
-            if self.commands.received != self._cmd_count:
-                self._cmd_count = self.commands.received
-                self.watchdog.feed(now_ms)
-            if self.watchdog.check(now_ms, moving=bool(left_v or right_v)):
+            left_v, right_v, tripped = self.commands.applied(round(self.plant.k * self._dt_ms))
+            if tripped:
                 self.ctx.counters["watchdog_trips"] += 1
                 self.ctx.event("watchdog", f"no motor command for {self.cfg.watchdog_s:g} s: motors to zero",
                                level="warning")
-            if self.watchdog.expired:
-                left_v = right_v = 0.0
         out = self.plant.step(left_v, right_v)
         if self.snapshots is not None:
             self.snapshots.after_step(self.plant)
