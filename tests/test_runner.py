@@ -167,3 +167,26 @@ def test_graph_doc_is_in_step_with_the_service_declarations():
     # independent truth: the hardware keys' producers are the driver on the robot and the simulator on a host
     assert "| `hpr/<robot>/io/wheels` | WheelSpeeds | `io_bridge`, `sim` | `motion` |" in text
     assert "| `hpr/<robot>/power_manager/cmd` | `power_manager` |" in text
+
+
+def test_reader_errors_are_counted_and_a_fatal_one_stops_the_service(rendezvous):
+    cfg = cfgmod.load(None, [f'bus.rendezvous="{rendezvous}"', f'robot.id="{ROBOT}"'])
+    calls = {"n": 0}
+    seen: list[int] = []
+    ctx_box: list[ServiceContext] = []
+
+    def read(stop: threading.Event) -> int:
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise OSError("transient read error")
+        if calls["n"] <= 3:
+            return calls["n"]
+        raise ServiceError("device /dev/x vanished for good")
+
+    def main(ctx: ServiceContext) -> None:
+        ctx_box.append(ctx)
+        ctx.reader(read, seen.append, name="dev")
+
+    with pytest.raises(ServiceError, match="device /dev/x vanished for good"):
+        run(ServiceDef(name="fatal_reader", main=main), cfg)
+    assert seen == [2, 3] and ctx_box[0].counters["reader_errors"] == 1
