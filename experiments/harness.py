@@ -38,8 +38,8 @@ from models.robot import ENCODER_COUNTS_PER_REV as COUNTS_PER_REV
 from services.motion.config import MotionSection
 from services.motion.controller import MotionController
 from services.motion.mission import Mission
+from services.power_manager.config import PowerManagerConfig
 from services.power_manager.manager import PowerManager
-from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.switchover import Command, Note
 from services.sim.bus_io import MessageFactory
 from services.sim.plant import Plant, PlantConfig, PlantOutputs

@@ -26,8 +26,8 @@ from models import coulomb
 from models.battery import PackParams, soc_from_voltage
 from models.lifetime import LifetimeEstimator
 from models.supercap import energy_fraction
+from services.power_manager.config import PowerManagerConfig
 from services.power_manager.configurations import Pattern, backup_of, parse_configuration, pattern_for
-from services.power_manager.settings import PowerManagerConfig
 from services.power_manager.state_store import AccountRecord, FuelCellRecord, PackRecord, StoredState
 from services.power_manager.switchover import Action, Command, Finished, Note, Refused, Sequencer
 

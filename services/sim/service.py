@@ -62,17 +62,14 @@ class SimLoop:
             self.plant = Plant(cfg.plant, faults=[parse_fault(s) for s in cfg.faults], calibration=self.calibration)
         pc = cfg.plant
         self.factory = MessageFactory(pc.dt_s, (pc.origin_lat_deg, pc.origin_lon_deg, pc.origin_alt_m), cfg.lockstep)
-        self.commands = CommandLatch()
+        self.commands = CommandLatch(round(cfg.watchdog_s * 1000))  # the board's watchdog, on simulated time
         self.relay_cmds = RelayLatch()
         self.devices = None
         self._relay_every = max(1, round(cfg.relay_period_s / pc.dt_s))
         self._last_wheel_seq = -1
         self._last_faults = 0
         self.started = False
-        self._cmd_count = 0
-        self._cmd_step = 0
-        self._watchdog_steps = max(1, round(cfg.watchdog_s / pc.dt_s))
-        self._watchdog_tripped = False
+        self._dt_ms = pc.dt_s * 1000.0
         # with emulated devices sim/clock is the drivers' (gps, io_bridge) only time source: every step
         self._clock_every = 1 if cfg.devices == "emulated" else max(1, round(cfg.clock_period_s / pc.dt_s))
         self.motion_alive = False
@@ -94,8 +91,8 @@ class SimLoop:
             ctx.log.info("emulated devices: Arduino on %s, MIDG II on %s",
                          self.devices.arduino_path, self.devices.midg_path)
         else:
-            ctx.subscribe(keys.MOTOR_CMD, lambda msg, _k: self.commands.put(msg), inline=True)
-            ctx.subscribe(keys.RELAY_CMD, lambda msg, _k: self.relay_cmds.put(msg), inline=True)
+            ctx.subscribe(keys.MOTOR_CMD, lambda msg, _k: self.commands.put(msg))
+            ctx.subscribe(keys.RELAY_CMD, lambda msg, _k: self.relay_cmds.put(msg))
             self.pub_clock = ctx.publisher(keys.SIM_CLOCK)
             self.pub_fix = ctx.publisher(keys.GPS_FIX)
             self.pub_enu = ctx.publisher(keys.GPS_ENU)
@@ -178,21 +175,11 @@ class SimLoop:
             left_v, right_v = self.devices.volts()
         else:
             self._apply_relay_command()
-            left_v, right_v = self.commands.volts()
-            # the firmware's command watchdog (io_bridge PROTOCOL.md): no fresh command for watchdog_s
-            # of simulated time ⇒ motors to zero, as the Arduino does on the robot
-            received = self.commands.received
-            if received != self._cmd_count:
-                self._cmd_count, self._cmd_step = received, self.plant.k
-            elif self.plant.k - self._cmd_step >= self._watchdog_steps and (left_v or right_v):
-                left_v = right_v = 0.0
-                if not self._watchdog_tripped:
-                    self._watchdog_tripped = True
-                    self.ctx.counters["watchdog_trips"] += 1
-                    self.ctx.event("watchdog", f"no motor command for {self.cfg.watchdog_s:g} s: motors to zero",
-                                   level="warning")
-            if received != self._cmd_count or self.plant.k - self._cmd_step < self._watchdog_steps:
-                self._watchdog_tripped = False
+            left_v, right_v, tripped = self.commands.applied(round(self.plant.k * self._dt_ms))
+            if tripped:
+                self.ctx.counters["watchdog_trips"] += 1
+                self.ctx.event("watchdog", f"no motor command for {self.cfg.watchdog_s:g} s: motors to zero",
+                               level="warning")
         out = self.plant.step(left_v, right_v)
         if self.snapshots is not None:
             self.snapshots.after_step(self.plant)
@@ -202,7 +189,7 @@ class SimLoop:
             ctx.event("faults", f"fault bits 0x{self._last_faults:02x} → 0x{out.faults:02x}", bits=out.faults)
             self._last_faults = out.faults
         f = self.factory
-        if out.step % self._clock_every == 0:  # consumers also follow the stamps of io/* (common/runner.py)
+        if out.step % self._clock_every == 0:  # consumers also follow the stamps of io/* (Topic.sim_stamped)
             self.pub_clock.put(f.clock(out))
         if self.devices is not None:
             self.devices.feed(out)
@@ -242,7 +229,8 @@ class SimLoop:
             timeout = self.cfg.answer_timeout_s
             if self.motion_alive and self.commands.received == 0:
                 timeout = max(timeout, self.cfg.first_answer_timeout_s)
-            if not self.commands.wait_for(k, seq, timeout):
+            # the answer is handled on this loop while it waits (runner threading model)
+            if not self.ctx.run_until(lambda: self.commands.answered(k, seq), timeout):
                 self.ctx.counters["misses"] += 1
         self.ctx.call_soon(self.tick_lockstep)
 
@@ -305,4 +293,6 @@ SERVICE = ServiceDef(
     description="simulated hybrid-power robot: sources, bus, motors, body, sensors, faults (lockstep or real time)",
     add_arguments=add_arguments,
     apply_arguments=apply_arguments,
+    reads=(keys.MOTOR_CMD, keys.RELAY_CMD),
+    writes=(keys.SIM_CLOCK, keys.GPS_FIX, keys.GPS_ENU, keys.GPS_HEADING, keys.POWER, keys.RELAYS, keys.WHEELS),
 )
