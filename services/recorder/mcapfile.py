@@ -16,6 +16,14 @@ Layout of a recording (issue 8; DESIGN.md "recorder"):
   short by kill -9 is readable sequentially up to the last flush (:func:`read_recording`).
 - metadata records ``hpr`` (robot id, software version, host, start time, key filters) and
   ``config`` (the robot configuration as JSON).
+
+Hostile input (a process on the bus can publish anything): every record is checked before it is
+written, so a file never holds a record the reader cannot read back. A stamp that does not fit
+MCAP's unsigned 64-bit time (negative, ≥ 2^64, NaN, a float) is replaced by the receive time and
+counted (``bad_stamps``); JSON too deep for the parser is recorded raw. MCAP channel ids are 16-bit:
+past :data:`MAX_CHANNELS` channels in one file part, new keys go to the single aggregate channel
+:data:`OVERFLOW_TOPIC` (message encoding :data:`OVERFLOW_ENCODING`, each message framed by
+:func:`pack_overflow`) and are counted (``overflow``); replay unpacks them to their own keys.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ import json
 import os
 import re
 import socket
+import struct
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -81,6 +90,42 @@ LOG_SCHEMA: dict[str, Any] = {
 FOXGLOVE_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4}
 DERIVED_PREFIX = "foxglove/"
 
+UINT64_MAX = (1 << 64) - 1  # MCAP specification: log_time and publish_time are uint64 (ns)
+CHANNEL_ID_MAX = (1 << 16) - 1  # MCAP specification: channel ids are uint16, 0 is reserved
+# Own channels per file part: the rest of the id space is for the aggregate channel and a margin
+# for the two Foxglove channels a key may derive.
+MAX_CHANNELS = CHANNEL_ID_MAX - 16
+OVERFLOW_TOPIC = "hpr-recorder/overflow"
+OVERFLOW_ENCODING = "hpr-overflow"  # payload framing: see pack_overflow
+_OVERFLOW_HEAD = struct.Struct("<II")  # key length, encoding length (bytes, UTF-8)
+
+
+def pack_overflow(key: str, encoding: str, payload: bytes) -> bytes:
+    """One aggregate-channel message: ``u32 len(key) | u32 len(encoding) | key | encoding | payload``."""
+    k, e = key.encode(), encoding.encode()
+    return _OVERFLOW_HEAD.pack(len(k), len(e)) + k + e + payload
+
+
+def unpack_overflow(data: bytes) -> tuple[str, str, bytes] | None:
+    """``(key, encoding, payload)`` of an aggregate-channel message (None if it is not one)."""
+    if len(data) < _OVERFLOW_HEAD.size:
+        return None
+    nk, ne = _OVERFLOW_HEAD.unpack_from(data)
+    start = _OVERFLOW_HEAD.size
+    if start + nk + ne > len(data):
+        return None
+    try:
+        key = data[start:start + nk].decode()
+        encoding = data[start + nk:start + nk + ne].decode()
+    except UnicodeDecodeError:
+        return None
+    return key, encoding, data[start + nk + ne:]
+
+
+def valid_time(ns: Any) -> bool:
+    """True for an integer time MCAP can store (uint64 ns); bools, floats and NaN are not."""
+    return isinstance(ns, int) and not isinstance(ns, bool) and 0 <= ns <= UINT64_MAX
+
 
 def inline_refs(schema: dict[str, Any]) -> dict[str, Any]:
     """The schema with every local ``$ref`` to ``#/$defs/…`` replaced by its definition.
@@ -133,11 +178,23 @@ def fast_header(payload: bytes) -> tuple[int, int] | None:
 
 
 def parse_stamp(obj: Any) -> tuple[int, int] | None:
+    """``(stamp, seq)`` of a parsed payload (seq −1 when absent or invalid); None without a valid stamp."""
     if isinstance(obj, dict):
         stamp, seq = obj.get("stamp"), obj.get("seq")
-        if isinstance(stamp, int) and not isinstance(stamp, bool) and stamp >= 0:
-            return stamp, seq if isinstance(seq, int) and not isinstance(seq, bool) and seq >= 0 else -1
+        if valid_time(stamp):
+            return stamp, seq if valid_time(seq) else -1
     return None
+
+
+NOT_JSON = object()
+
+
+def _loads(payload: bytes) -> Any:
+    """Parsed JSON, or :data:`NOT_JSON` when it is not JSON or nests deeper than the parser's recursion limit."""
+    try:
+        return json.loads(payload)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return NOT_JSON
 
 
 @dataclass
@@ -157,6 +214,8 @@ class WriterStats:
     bytes_closed: int = 0  # size of the files already closed (splits)
     seq_gaps: int = 0
     flushed: int = 0  # messages written out (and fsynced) at the last flush: safe from a crash
+    bad_stamps: int = 0  # stamp unusable as an MCAP time: recorded with the receive time instead
+    overflow: int = 0  # written to the aggregate channel (channel ids used up in the part)
 
 
 class _CountingFile(io.RawIOBase):
@@ -222,6 +281,8 @@ class BusMcapWriter:
         self._buffer: io.BufferedWriter | None = None
         self._channels: dict[tuple[str, str], ChannelInfo] = {}
         self._schemas: dict[str, int] = {}
+        self._n_channels = 0  # ids used in the current part (own, derived, aggregate)
+        self._overflow_id = 0
         self._opened_ns = 0
         self._last_seq: dict[str, int] = {}
         self._open_part()
@@ -246,6 +307,8 @@ class BusMcapWriter:
             self._writer.add_metadata(name, data)
         self._channels.clear()
         self._schemas.clear()
+        self._n_channels = 0
+        self._overflow_id = 0
         self._opened_ns = self.clock_ns()
         self.paths.append(path)
         self.stats.files = len(self.paths)
@@ -302,8 +365,22 @@ class BusMcapWriter:
             self._schemas[name] = sid
         return sid
 
-    def _channel(self, key: str, encoding: str, payload: bytes) -> ChannelInfo:
+    def _register(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str]) -> int:
         assert self._writer is not None
+        cid = self._writer.register_channel(topic, message_encoding, schema_id, metadata)
+        self._n_channels += 1
+        return cid
+
+    def _overflow_channel(self) -> int:
+        if not self._overflow_id:
+            self._overflow_id = self._register(OVERFLOW_TOPIC, OVERFLOW_ENCODING, 0, {"aggregate": "true"})
+        return self._overflow_id
+
+    def _channel(self, key: str, encoding: str, payload: bytes) -> ChannelInfo | None:
+        """The channel of a new (key, encoding); None once the part has no channel ids left."""
+        assert self._writer is not None
+        if self._n_channels >= MAX_CHANNELS:
+            return None
         model = None
         if encoding.startswith(ZENOH_JSON):
             model = MODELS_BY_NAME.get(encoding[len(ZENOH_JSON):])
@@ -311,71 +388,104 @@ class BusMcapWriter:
         meta = {"zenoh_encoding": encoding}
         if model is not None:
             sid = self._schema_id(model.__name__, inline_refs(json_schema(model)))
-            info = ChannelInfo(self._writer.register_channel(key, "json", sid, meta), "model")
+            info = ChannelInfo(self._register(key, "json", sid, meta), "model")
         elif is_json:
-            info = ChannelInfo(self._writer.register_channel(key, "json", 0, meta), "json")
+            info = ChannelInfo(self._register(key, "json", 0, meta), "json")
         else:
-            info = ChannelInfo(self._writer.register_channel(key, RAW_ENCODING, 0, meta), "raw")
+            info = ChannelInfo(self._register(key, RAW_ENCODING, 0, meta), "raw")
         if self.foxglove and info.kind != "raw":
             derived = {"derived": "true", "source_topic": key}
             if is_gps_fix_key(key):
                 sid = self._schema_id("foxglove.LocationFix", LOCATION_FIX_SCHEMA)
-                info.derived_id = self._writer.register_channel(derived_topic(key), "json", sid, derived)
+                info.derived_id = self._register(derived_topic(key), "json", sid, derived)
             elif is_events_key(key):
                 sid = self._schema_id("foxglove.Log", LOG_SCHEMA)
-                info.derived_id = self._writer.register_channel(derived_topic(key), "json", sid, derived)
+                info.derived_id = self._register(derived_topic(key), "json", sid, derived)
         self._channels[(key, encoding)] = info
         return info
 
     # --- messages -----------------------------------------------------------------------
     def write(self, key: str, payload: bytes, encoding: str, log_time: int) -> None:
-        """Record one received sample exactly as received."""
+        """Record one received sample exactly as received.
+
+        Everything is computed and checked before the first record goes into the chunk, so an
+        exception can never leave half a record in the file.
+        """
         writer = self._writer
         assert writer is not None
+        if not valid_time(log_time):
+            raise ValueError(f"log time {log_time!r} is not a uint64 ns time")
         info = self._channels.get((key, encoding))
         if info is None:
             info = self._channel(key, encoding, payload)
+            if info is None:
+                self._write_overflow(key, payload, encoding, log_time)
+                return
         header = fast_header(payload) if info.kind != "raw" else None
         obj: Any = None
         if info.kind == "raw":
             self.stats.raw += 1
         elif header is None or info.derived_id:
-            try:
-                obj = json.loads(payload)
-            except (ValueError, UnicodeDecodeError):
+            obj = _loads(payload)
+            if obj is NOT_JSON:
                 obj = None
-                # Declared JSON but is not: keep the bytes on a raw channel of this key.
-                info = self._channels.get((key, "\x00raw")) or self._raw_channel(key, encoding)
+                # Declared JSON but is not (or nests too deep): keep the bytes on a raw channel of this key.
+                raw = self._channels.get((key, "\x00raw")) or self._raw_channel(key, encoding)
+                if raw is None:
+                    self._write_overflow(key, payload, encoding, log_time)
+                    return
+                info = raw
                 self.stats.raw += 1
             if header is None and obj is not None:
                 header = parse_stamp(obj)
         if info.kind == "json":
             self.stats.schemaless += 1
         stamp = log_time
-        if header is not None:
+        if header is not None and valid_time(header[0]):
             stamp = header[0]
             self._count_gap(key, header[1])
+        elif header is not None or (isinstance(obj, dict) and "stamp" in obj):
+            self.stats.bad_stamps += 1
+        derived = None
+        if info.derived_id and obj is not None:
+            try:
+                derived = foxglove_location_fix(obj, stamp) if is_gps_fix_key(key) else foxglove_log(obj, key, stamp)
+            except (ValueError, TypeError, OverflowError, RecursionError):
+                derived = None  # a foreign payload the Foxglove view cannot show: the message itself is kept
         writer.add_message(info.channel_id, log_time, payload, stamp, 0)
         self.stats.written += 1
         if self.split_size and self._file.position >= self.split_size:  # type: ignore[union-attr]
-            self.maybe_split()
-            writer = self._writer
-            info = self._channels.get((key, encoding)) or self._channel(key, encoding, payload)
-        if info.derived_id and obj is not None:
-            derived = foxglove_location_fix(obj, stamp) if is_gps_fix_key(key) else foxglove_log(obj, key, stamp)
-            if derived is not None:
-                writer.add_message(info.derived_id, log_time, derived, stamp, 0)
-                self.stats.derived += 1
+            if self.maybe_split() and derived is not None:
+                writer = self._writer
+                info = self._channels.get((key, encoding)) or self._channel(key, encoding, payload)
+                if info is None or not info.derived_id:
+                    derived = None
+        if derived is not None:
+            writer.add_message(info.derived_id, log_time, derived, stamp, 0)
+            self.stats.derived += 1
 
-    def _raw_channel(self, key: str, encoding: str) -> ChannelInfo:
+    def _write_overflow(self, key: str, payload: bytes, encoding: str, log_time: int) -> None:
+        """A sample whose key found no channel id left: the aggregate channel, receive time as stamp."""
         assert self._writer is not None
-        info = ChannelInfo(self._writer.register_channel(key, RAW_ENCODING, 0, {"zenoh_encoding": encoding}), "raw")
+        self._writer.add_message(self._overflow_channel(), log_time, pack_overflow(key, encoding, payload),
+                                 log_time, 0)
+        self.stats.written += 1
+        self.stats.overflow += 1
+        if self.split_size and self._file.position >= self.split_size:  # type: ignore[union-attr]
+            self.maybe_split()
+
+    def _raw_channel(self, key: str, encoding: str) -> ChannelInfo | None:
+        if self._n_channels >= MAX_CHANNELS:
+            return None
+        info = ChannelInfo(self._register(key, RAW_ENCODING, 0, {"zenoh_encoding": encoding}), "raw")
         self._channels[(key, "\x00raw")] = info
         return info
 
     def _count_gap(self, key: str, seq: int) -> None:
         if seq < 0:
             return
+        if len(self._last_seq) > 2 * MAX_CHANNELS:  # keys of earlier split parts: bounded memory
+            self._last_seq.clear()
         last = self._last_seq.get(key)
         if last is not None and seq > last + 1:
             self.stats.seq_gaps += seq - last - 1
@@ -386,11 +496,7 @@ def _looks_like_json(payload: bytes) -> bool:
     head = payload[:1]
     if head not in (b"{", b"["):
         return False
-    try:
-        json.loads(payload)
-    except (ValueError, UnicodeDecodeError):
-        return False
-    return True
+    return _loads(payload) is not NOT_JSON
 
 
 def _time(ns: int) -> dict[str, int]:
@@ -460,7 +566,12 @@ def iter_recording(path: str | Path, rec: Recording | None = None, *,
     """
     rec = rec if rec is not None else Recording(Path(path))
     with open(path, "rb") as f:
-        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        head = f.read(len(MCAP_MAGIC))
+        if head != MCAP_MAGIC:
+            if MCAP_MAGIC.startswith(head):  # cut short inside the magic: an empty recording
+                rec.complete = False
+                rec.error = f"truncated ({len(head)} bytes, inside the file magic)"
+                return
             raise ValueError(f"{path}: not an MCAP file (bad magic)")
         f.seek(0)
         summary = None
@@ -469,16 +580,27 @@ def iter_recording(path: str | Path, rec: Recording | None = None, *,
 
             reader = SeekingReader(f)
             summary = reader.get_summary()
+            if summary is not None and summary.chunk_indexes:
+                metadata = {md.name: dict(md.metadata) for md in reader.iter_metadata()}
         except Exception as exc:  # truncated: no footer/summary
+            summary = None
             rec.complete = False
             rec.error = f"no summary ({type(exc).__name__})"
         if summary is not None and summary.chunk_indexes:
             rec.schemas.update(summary.schemas)
             rec.channels.update(summary.channels)
-            for md in reader.iter_metadata():
-                rec.metadata[md.name] = dict(md.metadata)
-            yield from reader.iter_messages(log_time_order=log_time_order)
-            return
+            rec.metadata.update(metadata)
+            messages = reader.iter_messages(log_time_order=log_time_order)
+            while True:
+                try:
+                    item = next(messages)
+                except StopIteration:
+                    return
+                except Exception as exc:  # a summary but a damaged chunk: keep what was read
+                    rec.complete = False
+                    rec.error = f"damaged chunk ({type(exc).__name__})"
+                    return
+                yield item
         f.seek(0)
         yield from _iter_sequential(f, rec)
 

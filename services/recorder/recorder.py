@@ -4,7 +4,9 @@ The Zenoh callback only stamps the receive time and enqueues the sample (it neve
 network thread on disk I/O); the writer thread turns samples into MCAP records
 (:class:`services.recorder.mcapfile.BusMcapWriter`), closes a chunk and fsyncs at least every
 ``flush_period_s`` (crash safety), and splits files by size/duration. Nothing is lost silently:
-``received = written + excluded + deletes + dropped + queued`` and a full queue counts drops.
+``received = written + excluded + deletes + dropped + rejected + queued``; a full queue counts drops,
+and a sample the writer refuses (:class:`ValueError` and kin, before anything reached the file)
+counts as rejected — no payload ends the writer thread; only a file error (:class:`OSError`) does.
 """
 
 from __future__ import annotations
@@ -38,23 +40,35 @@ class Counts:
     seq_gaps: int
     files: int
     bytes: int
+    rejected: int = 0
+    bad_stamps: int = 0
+    overflow: int = 0
 
     def as_counters(self) -> dict[str, int]:
         return dict(self.__dict__)
 
 
+# Decisions cached per concrete key; past this many keys the cache starts again (a key flood must
+# not grow memory without bound; the regular keys of a robot are a few dozen).
+KEY_CACHE_MAX = 100_000
+
+
 class KeyFilter:
-    """Exclude key expressions, decided once per concrete key (cached)."""
+    """Exclude key expressions, decided once per concrete key (cached, bounded)."""
 
     def __init__(self, exclude: list[str]) -> None:
         self._exclude = [zenoh.KeyExpr(e) for e in exclude]
         self._cache: dict[str, bool] = {}
 
     def excluded(self, key: str) -> bool:
+        if not self._exclude:
+            return False
         hit = self._cache.get(key)
         if hit is None:
             ke = zenoh.KeyExpr(key)
             hit = any(ex.intersects(ke) for ex in self._exclude)
+            if len(self._cache) >= KEY_CACHE_MAX:
+                self._cache.clear()
             self._cache[key] = hit
         return hit
 
@@ -87,6 +101,8 @@ class Recorder:
         self._dropped = 0
         self._excluded = 0
         self._deletes = 0
+        self._rejected = 0
+        self.last_reject = ""
         self._drop_lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._subs: list[Any] = []
@@ -119,7 +135,10 @@ class Recorder:
             dup = seen.get(key)
             if dup is None:
                 ke = zenoh.KeyExpr(key)
-                dup = seen[key] = any(e.includes(ke) for e in earlier)
+                dup = any(e.includes(ke) for e in earlier)
+                if len(seen) >= KEY_CACHE_MAX:
+                    seen.clear()
+                seen[key] = dup
             if not dup:
                 self.on_sample(sample)
 
@@ -158,7 +177,8 @@ class Recorder:
         return Counts(received=self._dequeued + self._dropped + queued, written=st.written, flushed=st.flushed,
                       dropped=self._dropped,
                       excluded=self._excluded, deletes=self._deletes, queued=queued, raw=st.raw,
-                      schemaless=st.schemaless, seq_gaps=st.seq_gaps, files=st.files, bytes=self.writer.size)
+                      schemaless=st.schemaless, seq_gaps=st.seq_gaps, files=st.files, bytes=self.writer.size,
+                      rejected=self._rejected, bad_stamps=st.bad_stamps, overflow=st.overflow)
 
     # --- writer thread ---------------------------------------------------------------------
     def _run(self) -> None:
@@ -225,4 +245,10 @@ class Recorder:
         if excluded(key):
             self._excluded += 1
             return
-        writer.write(key, sample.payload.to_bytes(), str(sample.encoding), log_time)
+        try:
+            writer.write(key, sample.payload.to_bytes(), str(sample.encoding), log_time)
+        except OSError:
+            raise
+        except Exception as exc:  # checked before any byte reached the file: count it and go on
+            self._rejected += 1
+            self.last_reject = f"{key}: {type(exc).__name__}: {exc}"[:200]

@@ -23,10 +23,21 @@ from mcap.records import Channel, Schema
 
 from common import keys
 from common.messages import MODELS_BY_NAME, Clock
-from services.recorder.mcapfile import RAW_ENCODING, ZENOH_JSON, Recording, iter_recording
+from services.recorder.mcapfile import (
+    OVERFLOW_ENCODING,
+    OVERFLOW_TOPIC,
+    RAW_ENCODING,
+    ZENOH_JSON,
+    Recording,
+    iter_recording,
+    unpack_overflow,
+)
 
 CLOCK_DT_S = 0.01  # the simulator's 10 ms step (DESIGN.md, lockstep protocol)
 SIM_CLOCK_SUFFIX = "/" + keys.SIM_CLOCK.suffix
+# Declared publishers (and cached key decisions) kept at most; keys past it are put one by one.
+# A robot has a few dozen keys; a recording of a key flood must not hold a publisher per key.
+MAX_PUBLISHERS = 10_000
 
 
 @dataclass
@@ -116,8 +127,13 @@ class KeySelector:
             return True
         hit = self._cache.get(key)
         if hit is None:
-            k = self._ke(key)
+            try:
+                k = self._ke(key)
+            except Exception:  # not a key (a damaged or foreign file): never replayed
+                return False
             hit = any(e.intersects(k) for e in self._exprs)
+            if len(self._cache) >= MAX_PUBLISHERS:
+                self._cache.clear()
             self._cache[key] = hit
         return hit
 
@@ -127,20 +143,43 @@ def iter_items(path: str | Path, opts: ReplayOptions, rec: Recording | None = No
     selector = KeySelector(opts.keys)
     start: int | None = None
     offset_ns = int(opts.start_offset_s * 1e9)
+    topic_ok: dict[int, bool] = {}  # per channel: its topic is a concrete Zenoh key
     for schema, channel, msg in iter_recording(path, rec, log_time_order=True):
         if channel.metadata.get("derived") == "true":
+            continue
+        ok = topic_ok.get(channel.id)
+        if ok is None:
+            ok = topic_ok[channel.id] = _valid_key(channel.topic)
+        if not ok:
             continue
         if start is None:
             start = msg.log_time
         if msg.log_time - start < offset_ns:
             continue
-        key = channel.topic
+        key, data, encoding = channel.topic, msg.data, None
+        if key == OVERFLOW_TOPIC and channel.message_encoding == OVERFLOW_ENCODING:
+            unpacked = unpack_overflow(data)
+            if unpacked is None:
+                continue
+            key, encoding, data = unpacked
+            if not _valid_key(key):
+                continue
         if not selector.wanted(key):
             continue
         if opts.clock and key.endswith(SIM_CLOCK_SUFFIX):
             continue  # replaced by the clock we drive
-        yield ReplayItem(remap(key, opts.remap_robot), msg.data, zenoh_encoding(schema, channel), msg.log_time,
-                         msg.publish_time)
+        yield ReplayItem(remap(key, opts.remap_robot), data, encoding or zenoh_encoding(schema, channel),
+                         msg.log_time, msg.publish_time)
+
+
+def _valid_key(key: str) -> bool:
+    import zenoh
+
+    try:
+        zenoh.KeyExpr(key)
+    except Exception:
+        return False
+    return "*" not in key
 
 
 class ClockDriver:
@@ -233,6 +272,9 @@ def publish_on_zenoh(session, block: bool = True) -> tuple[Callable[[str, bytes,
     def publish(key: str, payload: bytes, encoding: str) -> None:
         pub = pubs.get((key, encoding))
         if pub is None:
+            if len(pubs) >= MAX_PUBLISHERS:
+                session.put(key, payload, encoding=zenoh.Encoding(encoding), congestion_control=cc)
+                return
             pub = session.declare_publisher(key, encoding=zenoh.Encoding(encoding), congestion_control=cc)
             pubs[(key, encoding)] = pub
         pub.put(payload)

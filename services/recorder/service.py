@@ -3,7 +3,8 @@
 Reads: the configured key expressions (default ``hpr/**``, every robot), raw Zenoh samples through
 ``ctx.session`` — the bytes are recorded as received, never re-encoded.
 Writes: the MCAP file(s); ``recorder/diagnostics`` counters (received, written, dropped, queued,
-seq_gaps, raw, schemaless, files, bytes) and ``recorder/events`` (start, split, stop, errors).
+seq_gaps, raw, schemaless, files, bytes, rejected, bad_stamps, overflow) and ``recorder/events``
+(start, split, stop, errors).
 """
 
 from __future__ import annotations
@@ -91,7 +92,8 @@ def main(ctx: ServiceContext) -> None:
         c = rec.counts()
         set_counters(ctx, c.as_counters())
         lost = c.dropped
-        ctx.state = "error" if rec.error else "degraded" if lost or c.seq_gaps else "ok"
+        hostile = c.rejected or c.bad_stamps or c.overflow  # recorded (or counted) but not as sent
+        ctx.state = "error" if rec.error else "degraded" if lost or c.seq_gaps or hostile else "ok"
         ctx.message = (f"{writer.path}: {c.written} written / {c.received} received, {lost} dropped, "
                        f"{c.seq_gaps} seq gaps, {c.bytes / 1e6:.1f} MB")
         if c.files != files_seen[0]:
