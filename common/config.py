@@ -2,15 +2,19 @@
 
 Errors are one line naming the file, the field and what is allowed, e.g.
 ``deploy/robot.toml: motion.gpc.lam: Input should be greater than 0 (got -1)``.
-CLI flags override the file (``--set section.field=value`` or a service's own flags).
+CLI flags override the file (``--set section.field=value`` or a service's own flags). An override
+must name a known section (``robot``, ``bus`` or a service) and a field of its model: the section it
+touches is validated at load time, so ``--set nosuch.x=1`` or ``--set motion.nosuch=1`` is an error
+for every command, not only for the service that owns the section.
 """
 
 from __future__ import annotations
 
 import os
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -21,6 +25,17 @@ C = TypeVar("C", bound=BaseModel)
 
 class ConfigError(Exception):
     """A configuration problem, with a one-line message for the user."""
+
+
+# Geodetic coordinates (WGS-84, degrees) and the altitudes the MIDG II reports (as common/messages.py GpsFix).
+Latitude = Annotated[float, Field(ge=-90.0, le=90.0)]
+Longitude = Annotated[float, Field(ge=-180.0, le=180.0)]
+Altitude = Annotated[float, Field(ge=-1000.0, le=20000.0)]
+GeodeticPoint = tuple[Latitude, Longitude, Altitude]
+# A covariance/variance entry: finite (allow_inf_nan=False) and positive, bounded so that products in
+# the filters (P·Fᵀ, Q sums) stay far from float overflow: 1e6 is 2500× the largest wheel-speed
+# variance the robot can show ((20 rad/s)², thesis Table 1).
+Variance = Annotated[float, Field(gt=0.0, le=1e6)]
 
 
 class StrictModel(BaseModel):
@@ -78,8 +93,25 @@ def default_path() -> Path | None:
     return Path(env) if env else None
 
 
-def load(path: str | Path | None = None, overrides: list[str] | None = None) -> RobotConfig:
-    """Load and validate the robot TOML (or defaults when no file is given)."""
+COMMON_SECTIONS = ("robot", "bus")
+
+
+def service_section_model(name: str) -> type[BaseModel] | None:
+    """The config model of service ``name``; raises :class:`ConfigError` for a name that is no service."""
+    from common.cli import load_service, service_names  # import-light: services are found on disk
+
+    if name not in service_names():
+        raise ConfigError(f"unknown section {name!r} (allowed: {', '.join([*COMMON_SECTIONS, *service_names()])})")
+    return load_service(name).config_model
+
+
+def load(path: str | Path | None = None, overrides: list[str] | None = None,
+         section_model: Callable[[str], type[BaseModel] | None] = service_section_model) -> RobotConfig:
+    """Load and validate the robot TOML (or defaults when no file is given).
+
+    Each service section an override touches is validated with ``section_model(name)`` (by default
+    the service's own config model).
+    """
     p = Path(path) if path else default_path()
     data: dict[str, Any] = {}
     source = "<defaults>"
@@ -91,22 +123,34 @@ def load(path: str | Path | None = None, overrides: list[str] | None = None) -> 
             raise ConfigError(f"{p}: no such file") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{p}: invalid TOML: {exc}") from None
+    touched: dict[str, str] = {}
     for item in overrides or []:
-        apply_override(data, item)
+        touched.setdefault(apply_override(data, item), item)
     try:
         cfg = RobotConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_error(source, "", exc)) from None
     cfg.source = source
     check_id(cfg.robot.id, "robot id")
+    for name, item in touched.items():
+        if name in COMMON_SECTIONS:
+            continue  # validated with RobotConfig above
+        try:
+            model = section_model(name)
+        except ConfigError as exc:
+            raise ConfigError(f"--set {item!r}: {exc}") from None
+        if model is not None:
+            validate_section(cfg.raw_section(name), model, f"{source} with --set", name)
     return cfg
 
 
-def apply_override(data: dict[str, Any], item: str) -> None:
-    """Apply ``a.b.c=value`` (value parsed as TOML, else taken as a string)."""
+def apply_override(data: dict[str, Any], item: str) -> str:
+    """Apply ``a.b.c=value`` (value parsed as TOML, else taken as a string); returns the section ``a``."""
     if "=" not in item:
         raise ConfigError(f"--set {item!r}: expected section.field=value")
     dotted, value = item.split("=", 1)
+    if "." not in dotted or any(not p.strip() for p in dotted.split(".")):
+        raise ConfigError(f"--set {item!r}: expected section.field=value")
     try:
         parsed = tomllib.loads(f"v = {value}")["v"]
     except tomllib.TOMLDecodeError:
@@ -118,3 +162,4 @@ def apply_override(data: dict[str, Any], item: str) -> None:
         if not isinstance(node, dict):
             raise ConfigError(f"--set {item!r}: {part} is not a table")
     node[parts[-1]] = parsed
+    return parts[0]

@@ -38,7 +38,7 @@ def test_bad_toml_and_bad_common_section(tmp_path):
 
 
 def test_overrides():
-    cfg = cfgmod.load(None, ["motion.lam=3.5", 'robot.id="r7"'])
+    cfg = cfgmod.load(None, ["motion.lam=3.5", 'robot.id="r7"'], section_model=lambda name: MotionLike)
     assert cfg.robot.id == "r7"
     assert cfg.section("motion", MotionLike).lam == 3.5
 

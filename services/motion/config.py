@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from common.config import StrictModel
+from common.config import StrictModel, Variance
 
 
 class GpcSection(StrictModel):
@@ -19,8 +19,8 @@ class GpcSection(StrictModel):
 
 class KalmanSection(StrictModel):
     enabled: bool = True  # the thesis's final design: GPC on the filtered speed (eq. 81)
-    q: tuple[float, float] = (0.03, 0.03)  # thesis §5.1
-    r: float = Field(default=0.1, gt=0.0)  # thesis §5.1
+    q: tuple[Variance, Variance] = (0.03, 0.03)  # thesis §5.1; finite, positive (common/config.py)
+    r: Variance = 0.1  # thesis §5.1
     discretisation: Literal["zoh", "euler"] = "zoh"  # euler = thesis eq. 14 (see kalman.py)
     adaptive: bool = False  # online Q/R estimation (innovation-based), the thesis's suggestion
     adaptive_window: int = Field(default=100, ge=10, le=100_000)

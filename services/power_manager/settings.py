@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
 
@@ -26,7 +26,7 @@ class PowerManagerConfig(StrictModel):
     initial_soc: float | None = Field(
         default=None, ge=0.0, le=1.0,
         description="SOC of a pack with no saved state; None = estimate from its voltage (Chen model, models.md)")
-    initial_socs: dict[PackName, float] = Field(
+    initial_socs: dict[PackName, Annotated[float, Field(ge=0.0, le=1.0)]] = Field(
         default_factory=dict, description="per-pack SOC with no saved state (hpr up --initial-soc PACK=SOC)")
     present_min_v: float = Field(default=5.0, ge=0.0, le=60.0,
                                  description="a source reading below this is absent (MegaMoto 5 V minimum, Table 3)")

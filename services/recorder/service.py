@@ -29,12 +29,14 @@ class RecorderConfig(StrictModel):
     exclude: list[str] = Field(default_factory=list)
     chunk_kb: int = Field(default=1024, gt=0, le=64 * 1024, description="chunk size before compression")
     flush_period_s: float = Field(default=0.5, gt=0.0, le=1.0, description="chunk close + fsync period")
-    split_size_mb: float = Field(default=0.0, ge=0.0, description="start a new file past this size (0: never)")
-    split_duration_s: float = Field(default=0.0, ge=0.0, description="start a new file after this long (0: never)")
+    split_size_mb: float = Field(default=0.0, ge=0.0, le=1e6, description="start a new file past this size (0: never)")
+    split_duration_s: float = Field(default=0.0, ge=0.0, le=1e7,
+                                    description="start a new file after this long (0: never)")
     fsync: bool = True
     foxglove: bool = True
-    max_queue: int = Field(default=200_000, gt=0, description="samples buffered before drops are counted")
-    duration_s: float = Field(default=0.0, ge=0.0, description="stop after this long (0: until SIGTERM)")
+    max_queue: int = Field(default=200_000, gt=0, le=10_000_000,
+                           description="samples buffered before drops are counted")
+    duration_s: float = Field(default=0.0, ge=0.0, le=1e9, description="stop after this long (0: until SIGTERM)")
 
     @field_validator("keys", "exclude")
     @classmethod

@@ -10,7 +10,7 @@ from typing import Literal
 from pydantic import Field, field_validator
 
 from common.config import ConfigError, StrictModel
-from services.sim.faults import FaultError, parse_fault
+from services.sim.faults import MAX_TIME_S, FaultError, parse_fault
 from services.sim.plant import PlantConfig
 
 
@@ -24,8 +24,9 @@ class SimConfig(StrictModel):
     wait_for_motion: bool = Field(default=True, description="lockstep: wait for hpr/<robot>/health/motion first")
     motion_timeout_s: float = Field(default=10.0, ge=0.0, le=3600.0,
                                     description="how long to wait for motion's liveliness before free-running")
-    duration_s: float | None = Field(default=None, gt=0.0, description="stop after this much simulated time")
-    relay_period_s: float = Field(default=0.1, gt=0.0, description="io/relays also at 10 Hz (common.md)")
+    duration_s: float | None = Field(default=None, gt=0.0, le=MAX_TIME_S,
+                                     description="stop after this much simulated time")
+    relay_period_s: float = Field(default=0.1, gt=0.0, le=10.0, description="io/relays also at 10 Hz (common.md)")
     state_dir: Path | None = Field(default=None, description="plant snapshots: a restarted sim resumes (snapshot.py)")
     snapshot_steps: int = Field(default=100, ge=1, le=1_000_000, description="snapshot every 1 s of simulated time")
     clock_period_s: float = Field(default=0.1, gt=0.0, le=10.0,

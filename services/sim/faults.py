@@ -23,6 +23,11 @@ Kinds and their parameters:
 
 A fault is active on [start, start + duration); without a duration it stays. Pack capacity fade
 and hydrogen loss are irreversible (they act once at start).
+
+Every number is bounded by what the sensor or the mission can physically show (:func:`value_range`):
+``start`` and ``duration`` within :data:`MAX_TIME_S`; an ADC-channel bias within ±V_ref and its σ
+within V_ref (beyond, the 10-bit reading only saturates); a yaw bias within ±π and σ ≤ π; a GPS
+bias and σ within :data:`MAX_GPS_ERROR_M`. A value outside is a one-line :class:`FaultError`.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from services.sim.sensors import CHANNELS
+from services.sim.sensors import ADC_CHANNELS, ADC_VREF, CHANNELS
 
 RELAYS = ("battery1", "battery2", "supercap", "fuel_cell")
 PACKS = ("battery1", "battery2")
@@ -50,6 +55,24 @@ _PARAMS: dict[str, dict[str, object]] = {
     "motor_driver": {"wheel": (None, *WHEELS)},
 }
 KINDS = tuple(_PARAMS)
+
+# A fault may start at most a year of mission time in, and last at most as long (or forever: no
+# duration): far beyond any pack's endurance (hours, thesis §5.2), finite so times stay exact.
+MAX_TIME_S = 365.0 * 24 * 3600
+# GPS error bound: 10 km is beyond any receiver fault that still reports a fix and is the extent of
+# the local tangent plane the ENU positions are computed in (common/geodesy.py, eq. 73).
+MAX_GPS_ERROR_M = 10_000.0
+
+
+def value_range(channel: str) -> tuple[float, float, str]:
+    """(bias bound, σ bound, unit) of ``channel``: ±bias and [0, σ]."""
+    if channel in ADC_CHANNELS:
+        return ADC_VREF, ADC_VREF, "V at the ADC pin (V_ref 5 V)"
+    if channel == "yaw":
+        return math.pi, math.pi, "rad"
+    if channel == "gps":
+        return MAX_GPS_ERROR_M, MAX_GPS_ERROR_M, "m"
+    raise KeyError(channel)
 
 
 class FaultError(ValueError):
@@ -89,8 +112,10 @@ def parse_fault(spec: str) -> Fault:
         values[name.strip()] = value.strip()
     start = _number(spec, "start", values.pop("start", "0"))
     duration = _number(spec, "duration", values.pop("duration", "inf"))
-    if start < 0 or duration <= 0:
-        raise FaultError(f"fault {spec!r}: start must be ≥ 0 and duration > 0")
+    if not 0.0 <= start <= MAX_TIME_S:
+        raise FaultError(f"fault {spec!r}: start={start:g} s must be in [0, {MAX_TIME_S:g}] s")
+    if not (0.0 < duration <= MAX_TIME_S or duration == math.inf):
+        raise FaultError(f"fault {spec!r}: duration={duration:g} s must be in (0, {MAX_TIME_S:g}] s (omit: forever)")
     params: dict[str, object] = {}
     allowed = _PARAMS[kind]
     for name in values:
@@ -117,6 +142,12 @@ def parse_fault(spec: str) -> Fault:
                 params[name] = _number(spec, name, raw)
     if kind in ("sensor_bias", "sensor_noise") and str(params["channel"]).startswith("encoder_"):
         raise FaultError(f"fault {spec!r}: encoders count pulses: only sensor_dropout or encoder_failure apply")
+    if kind in ("sensor_bias", "sensor_noise"):
+        bias_max, sigma_max, unit = value_range(str(params["channel"]))
+        if kind == "sensor_bias" and not -bias_max <= float(params["value"]) <= bias_max:
+            raise FaultError(f"fault {spec!r}: value={params['value']:g} must be within ±{bias_max:g} {unit}")
+        if kind == "sensor_noise" and not 0.0 <= float(params["sigma"]) <= sigma_max:
+            raise FaultError(f"fault {spec!r}: sigma={params['sigma']:g} must be in [0, {sigma_max:g}] {unit}")
     if kind in ("pack_fade", "pack_resistance") and not (0.0 < float(params["factor"]) <= 100.0):
         raise FaultError(f"fault {spec!r}: factor must be in (0, 100]")
     if kind == "pack_fade" and float(params["factor"]) > 1.0:
@@ -131,4 +162,6 @@ def _number(spec: str, name: str, raw: str) -> float:
         raise FaultError(f"fault {spec!r}: {name}={raw!r} is not a number") from None
     if math.isnan(value):
         raise FaultError(f"fault {spec!r}: {name} is NaN")
+    if math.isinf(value) and name != "duration":
+        raise FaultError(f"fault {spec!r}: {name} is infinite")
     return value

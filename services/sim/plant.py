@@ -81,10 +81,11 @@ class PlantConfig(StrictModel):
     sensors: SensorParams = SensorParams()
     origin_lat_deg: float = Field(default=DEFAULT_ORIGIN.lat0_deg, ge=-90.0, le=90.0)
     origin_lon_deg: float = Field(default=DEFAULT_ORIGIN.lon0_deg, ge=-180.0, le=180.0)
-    origin_alt_m: float = Field(default=DEFAULT_ORIGIN.alt0_m)
-    start_x_m: float = 0.0
-    start_y_m: float = 0.0
-    start_theta_rad: float = 0.0
+    origin_alt_m: float = Field(default=DEFAULT_ORIGIN.alt0_m, ge=-1000.0, le=20000.0)  # as GpsFix.alt_m
+    # Start pose in the local ENU plane: within the 10 km the tangent plane is used for (eq. 73).
+    start_x_m: float = Field(default=0.0, ge=-10_000.0, le=10_000.0)
+    start_y_m: float = Field(default=0.0, ge=-10_000.0, le=10_000.0)
+    start_theta_rad: float = Field(default=0.0, ge=-math.pi, le=math.pi)
     seed: int = Field(default=1, ge=0)
 
 

@@ -39,16 +39,18 @@ class SensorParams(StrictModel):
 
     current_offset_v: float = Field(default=0.0, ge=-0.0125, le=0.0125,
                                     description="true sensor offset at the pin, within ±12.5 mV (models.md)")
-    current_noise_v: float = Field(default=0.003, ge=0.0, description="σ at the ADC input (≈ 0.6 LSB)")
-    voltage_noise_v: float = Field(default=0.003, ge=0.0, description="σ at the ADC input")
+    # σ bounds: the ADC span (V_ref 5 V), the GPS error bound of faults.py (10 km), half a turn for yaw.
+    current_noise_v: float = Field(default=0.003, ge=0.0, le=5.0, description="σ at the ADC input (≈ 0.6 LSB)")
+    voltage_noise_v: float = Field(default=0.003, ge=0.0, le=5.0, description="σ at the ADC input")
     gps_rate_hz: float = Field(default=10.0, gt=0.0, le=50.0, description="MIDG II up to 50 Hz")
-    gps_sigma_m: float = Field(default=0.3, ge=0.0, description="horizontal σ per axis of the slowly wandering error")
-    gps_tau_s: float = Field(default=10.0, gt=0.0, description="correlation time of that error (Gauss–Markov)")
-    gps_white_m: float = Field(default=0.02, ge=0.0, description="white noise σ per axis on top")
-    gps_sigma_alt_m: float = Field(default=0.6, ge=0.0)
+    gps_sigma_m: float = Field(default=0.3, ge=0.0, le=10_000.0,
+                               description="horizontal σ per axis of the slowly wandering error")
+    gps_tau_s: float = Field(default=10.0, gt=0.0, le=1e6, description="correlation time of that error (Gauss–Markov)")
+    gps_white_m: float = Field(default=0.02, ge=0.0, le=10_000.0, description="white noise σ per axis on top")
+    gps_sigma_alt_m: float = Field(default=0.6, ge=0.0, le=10_000.0)
     gps_satellites: int = Field(default=9, ge=0, le=32)
-    gps_pdop: float = Field(default=1.6, ge=0.0)
-    yaw_sigma_rad: float = Field(default=0.01, ge=0.0, description="≈ 0.6°")
+    gps_pdop: float = Field(default=1.6, ge=0.0, le=655.35)  # MIDG II GPS_PV PDOP: u16 × 0.01
+    yaw_sigma_rad: float = Field(default=0.01, ge=0.0, le=math.pi, description="≈ 0.6°")
 
 
 class NoiseBank:

@@ -15,6 +15,14 @@ def cmd_up(args: argparse.Namespace) -> int:
     if not args.sim and args.devices:
         print("hpr up: error: --devices only applies with --sim (the robot has real devices)", file=sys.stderr)
         return 2
+    from services.stack.flags import check_up_flags
+
+    try:
+        check_up_flags(duration_s=args.duration, wall_timeout_s=args.wall_timeout, speed=args.speed,
+                       initial_soc=args.initial_soc, faults=args.fault, robot=args.robot, seed=args.seed)
+    except ValueError as exc:
+        print(f"hpr up: error: {exc}", file=sys.stderr)
+        return 2
     o = UpOptions(sim=args.sim, sources=args.sources, mission=args.mission, controller=args.controller,
                   duration_s=args.duration, speed=args.speed, devices=args.devices, record=args.record,
                   faults=args.fault, initial_soc=args.initial_soc, config=args.config, robot=args.robot,
