@@ -21,7 +21,7 @@ import zenoh
 
 from common import keys
 from common.config import ConfigError, validate_section
-from common.messages import CollapseAlarm, Event, PowerSample, RelayCommand, RelayState
+from common.messages import PACKS, CollapseAlarm, Event, PowerSample, RelayCommand, RelayState
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.power_manager.manager import CommandError, PowerManager
 from services.power_manager.settings import PowerManagerConfig
@@ -119,7 +119,8 @@ def main(ctx: ServiceContext) -> None:
 
     ctx.subscribe(keys.POWER, on_power)
     ctx.subscribe(keys.RELAYS, on_relays)
-    ctx.subscribe(keys.COLLAPSE, on_alarm)
+    for pack in PACKS:  # the known packs only: a flood of collapse/<anything else> never reaches the manager
+        ctx.subscribe(keys.COLLAPSE, on_alarm, pack=pack)
 
     # --- outputs --------------------------------------------------------------------------
     def publish_state() -> None:
