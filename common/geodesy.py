@@ -92,5 +92,10 @@ class EnuFrame:
         return ecef_to_lla(*self.enu_to_ecef(e, n, u))
 
 
+# How far from its origin a local ENU frame is used here (missions, simulated poses, GPS errors):
+# 10 km, where the tangent plane departs from the ellipsoid by ≈ 8 m (d²/2R) — beyond a ground
+# robot's mission area (the thesis's test site is a ≈ 40 m parking loop).
+ENU_EXTENT_M = 10_000.0
+
 # Default origin: the AUS parking area of the field tests (models.md, "Test site").
 DEFAULT_ORIGIN = EnuFrame(25.31, 55.49, 0.0)

@@ -14,6 +14,14 @@ The reference advances at the desired speed along the arc length s(t) = v_des·t
 robot falls more than ``max_lead_m`` behind (so a robot held back — stale inputs, a slope — does not
 end up cutting corners to catch up a reference far ahead). The mission is done when the reference
 has reached the end and the robot is within the goal tolerance of the last point.
+
+Bounds (a mission may come from anyone on the bus, or a hand-written file): at most
+:data:`MAX_WAYPOINTS` points and :data:`MAX_LAPS` laps, at most :data:`MAX_TRACK_POINTS` points once
+the laps are laid end to end (what :class:`PathTracker` holds in memory), every point finite and
+within :data:`common.geodesy.ENU_EXTENT_M` of the origin (lla points: a valid latitude/longitude),
+and a total path length of at most :data:`MAX_PATH_M`. Each violation is one :class:`MissionError`
+line. :class:`MissionIntake` prepares a mission received on the bus on its own thread (parse, check,
+expand) so the control loop only swaps in a ready tracker.
 """
 
 from __future__ import annotations
@@ -21,16 +29,32 @@ from __future__ import annotations
 import bisect
 import json
 import math
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from common.geodesy import DEFAULT_ORIGIN, EnuFrame
+from common.bus import decode
+from common.geodesy import DEFAULT_ORIGIN, ENU_EXTENT_M, EnuFrame
 from common.messages import MissionPath, Waypoint
 
 DEFAULT_MISSION = "default.json"
+# 10 km of path at the default mission's 0.5 m spacing (rounded_rectangle): a mission area's worth.
+MAX_WAYPOINTS = 20_000
+# Laps and length: the default loop is ≈ 115 m; the robot drives ≤ 5 m/s (MissionPath.speed_m_s) for
+# a few hours on all its sources (thesis §5.2): 100 km and 1000 laps are beyond any mission it can finish.
+MAX_LAPS = 1000
+MAX_PATH_M = 100_000.0
+# Points the tracker holds once laps are laid end to end: ≈ 60 MB of per-segment lists at most
+# (≈ 300 B per point, measured), so a mission can never exhaust the controller's memory.
+MAX_TRACK_POINTS = 200_000
+MAX_MISSION_FILE_BYTES = 8 * 1024 * 1024  # 20 000 lla points with 3 coordinates are ≈ 1.5 MB of JSON
+# A MissionPath of MAX_WAYPOINTS is ≈ 1 MB of JSON (≈ 52 bytes per full-precision waypoint): a larger
+# payload is refused by its size, before the parser (which holds the interpreter for ≈ 0.3 s per MB) runs.
+MAX_MISSION_MESSAGE_BYTES = 2 * 1024 * 1024
 
 
 class MissionError(ValueError):
@@ -47,18 +71,32 @@ class Mission:
 
     def __post_init__(self) -> None:
         w = self.waypoints
+        where = f"mission {self.name[:100]!r}"
         if w.ndim != 2 or w.shape[1] != 2 or w.shape[0] < 2:
-            raise MissionError(f"mission {self.name!r}: needs at least 2 waypoints [e, n]")
+            raise MissionError(f"{where}: needs at least 2 waypoints [e, n]")
+        if w.shape[0] > MAX_WAYPOINTS:
+            raise MissionError(f"{where}: {w.shape[0]} waypoints, more than {MAX_WAYPOINTS}")
         if not np.all(np.isfinite(w)):
-            raise MissionError(f"mission {self.name!r}: waypoints must be finite numbers")
+            raise MissionError(f"{where}: waypoints must be finite numbers")
+        far = int(np.argmax(np.abs(w).max(axis=1)))
+        if abs(w[far]).max() > ENU_EXTENT_M:
+            raise MissionError(f"{where}: waypoint {far} ({w[far, 0]:g}, {w[far, 1]:g}) m is more than "
+                               f"{ENU_EXTENT_M:g} m from the origin")
         if not (math.isfinite(self.speed_m_s) and 0.0 < self.speed_m_s <= 5.0):
-            raise MissionError(f"mission {self.name!r}: speed_m_s must be in (0, 5], got {self.speed_m_s}")
-        if not (math.isfinite(self.goal_tolerance_m) and self.goal_tolerance_m > 0.0):
-            raise MissionError(f"mission {self.name!r}: goal_tolerance_m must be > 0")
-        if self.laps < 1:
-            raise MissionError(f"mission {self.name!r}: laps must be ≥ 1")
-        if float(np.sum(np.hypot(*np.diff(w, axis=0).T))) <= 0.0:
-            raise MissionError(f"mission {self.name!r}: the path has zero length")
+            raise MissionError(f"{where}: speed_m_s must be in (0, 5], got {self.speed_m_s}")
+        if not (math.isfinite(self.goal_tolerance_m) and 0.0 < self.goal_tolerance_m <= 100.0):
+            raise MissionError(f"{where}: goal_tolerance_m must be in (0, 100] m")
+        if not 1 <= self.laps <= MAX_LAPS:
+            raise MissionError(f"{where}: laps must be in [1, {MAX_LAPS}], got {self.laps}")
+        if w.shape[0] * self.laps > MAX_TRACK_POINTS:
+            raise MissionError(f"{where}: {w.shape[0]} waypoints × {self.laps} laps = {w.shape[0] * self.laps} "
+                               f"track points, more than {MAX_TRACK_POINTS}")
+        lap_m = float(np.sum(np.hypot(*np.diff(w, axis=0).T)))
+        if lap_m <= 0.0:
+            raise MissionError(f"{where}: the path has zero length")
+        if lap_m * self.laps > MAX_PATH_M:
+            raise MissionError(f"{where}: path of {lap_m * self.laps / 1000:.1f} km ({self.laps} × {lap_m:.0f} m), "
+                               f"more than {MAX_PATH_M / 1000:g} km")
 
     def to_message(self) -> MissionPath:
         return MissionPath(stamp=0, seq=0, name=self.name[:100],
@@ -67,6 +105,8 @@ class Mission:
 
     @classmethod
     def from_message(cls, msg: MissionPath) -> Mission:
+        if len(msg.waypoints) > MAX_WAYPOINTS:  # before building anything from it
+            raise MissionError(f"mission {msg.name!r}: {len(msg.waypoints)} waypoints, more than {MAX_WAYPOINTS}")
         pts = np.array([[w.e_m, w.n_m] for w in msg.waypoints], dtype=float)
         return cls(msg.name, pts, msg.speed_m_s, msg.goal_tolerance_m, msg.laps)
 
@@ -83,10 +123,15 @@ def parse(data: object, where: str) -> Mission:
     raw = data.get("waypoints")
     if not isinstance(raw, list) or len(raw) < 2:
         raise MissionError(f"{where}: waypoints must be a list of at least 2 points")
+    if len(raw) > MAX_WAYPOINTS:
+        raise MissionError(f"{where}: {len(raw)} waypoints, more than {MAX_WAYPOINTS}")
     try:
         pts = [[float(v) for v in p] for p in raw]
     except (TypeError, ValueError):
         raise MissionError(f"{where}: waypoints must be lists of numbers") from None
+    bad = next((i for i, p in enumerate(pts) if not all(math.isfinite(v) for v in p)), None)
+    if bad is not None:
+        raise MissionError(f"{where}: waypoint {bad}: coordinates must be finite numbers")
     if frame == "enu":
         if any(len(p) != 2 for p in pts):
             raise MissionError(f"{where}: enu waypoints are [e, n]")
@@ -96,22 +141,35 @@ def parse(data: object, where: str) -> Mission:
         try:
             origin = DEFAULT_ORIGIN if o is None else EnuFrame(float(o["lat_deg"]), float(o["lon_deg"]),
                                                                  float(o.get("alt_m", 0.0)))
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError, AttributeError):
             raise MissionError(f"{where}: origin needs lat_deg, lon_deg (and optional alt_m)") from None
+        if not _geodetic(origin.lat0_deg, origin.lon0_deg, origin.alt0_m):
+            raise MissionError(f"{where}: origin must be lat_deg in ±90, lon_deg in ±180, alt_m in −1000…20000")
         out = []
         for i, p in enumerate(pts):
-            if len(p) not in (2, 3) or not (-90 <= p[0] <= 90 and -180 <= p[1] <= 180):
-                raise MissionError(f"{where}: waypoint {i}: lla points are [lat_deg, lon_deg(, alt_m)] in range")
+            if len(p) not in (2, 3) or not _geodetic(p[0], p[1], p[2] if len(p) == 3 else 0.0):
+                raise MissionError(f"{where}: waypoint {i}: lla points are [lat_deg ±90, lon_deg ±180(, alt_m "
+                                   f"−1000…20000)]")
             e, n, _u = origin.lla_to_enu(p[0], p[1], p[2] if len(p) == 3 else origin.alt0_m)
             out.append([e, n])
         enu = np.array(out)
     else:
         raise MissionError(f"{where}: frame must be 'enu' or 'lla', got {frame!r}")
+    laps = data.get("laps", 1)
+    if isinstance(laps, bool) or not isinstance(laps, int):
+        raise MissionError(f"{where}: laps must be an integer in [1, {MAX_LAPS}]")
     try:
-        return Mission(str(data.get("name", "mission")), enu, float(data.get("speed_m_s", 0.6)),
-                       float(data.get("goal_tolerance_m", 0.5)), int(data.get("laps", 1)))
-    except (TypeError, ValueError) as exc:
+        return Mission(str(data.get("name", "mission"))[:100], enu, float(data.get("speed_m_s", 0.6)),
+                       float(data.get("goal_tolerance_m", 0.5)), laps)
+    except MissionError as exc:
         raise MissionError(f"{where}: {exc}") from None
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise MissionError(f"{where}: {exc}") from None
+
+
+def _geodetic(lat: float, lon: float, alt: float) -> bool:
+    """WGS-84 latitude/longitude in range and an altitude the MIDG II reports (as GpsFix)."""
+    return -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 20000.0
 
 
 def load(path: str | Path | None = None) -> Mission:
@@ -123,13 +181,21 @@ def load(path: str | Path | None = None) -> Mission:
         p = Path(path)
         where = str(p)
         try:
+            if not p.is_file():
+                raise MissionError(f"{p}: no such mission file" if not p.exists() else f"{p}: not a regular file")
+            if p.stat().st_size > MAX_MISSION_FILE_BYTES:
+                raise MissionError(f"{p}: larger than {MAX_MISSION_FILE_BYTES // (1024 * 1024)} MB")
             text = p.read_text()
-        except FileNotFoundError:
-            raise MissionError(f"{p}: no such mission file") from None
+        except OSError as exc:
+            raise MissionError(f"{p}: {exc.strerror or exc}") from None
+        except UnicodeDecodeError:
+            raise MissionError(f"{p}: not UTF-8 text") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise MissionError(f"{where}: invalid JSON: {exc}") from None
+    except RecursionError:
+        raise MissionError(f"{where}: JSON nested too deep") from None
     return parse(data, where)
 
 
@@ -238,3 +304,114 @@ class PathTracker:
     @property
     def progress(self) -> float:
         return min(max(self.s_ref / self.length, 0.0), 1.0)
+
+
+def same_mission(a: Mission, b: Mission) -> bool:
+    """The same path, speed, tolerance and laps (our own re-announcement coming back, for instance)."""
+    return (a.name, a.speed_m_s, a.goal_tolerance_m, a.laps) == (b.name, b.speed_m_s, b.goal_tolerance_m, b.laps) \
+        and a.waypoints.shape == b.waypoints.shape and bool((abs(a.waypoints - b.waypoints) < 1e-9).all())
+
+
+@dataclass(frozen=True)
+class PreparedMission:
+    """A checked mission with its tracker built, ready to be swapped in, and the message announcing it."""
+
+    mission: Mission
+    tracker: PathTracker
+    message: MissionPath
+
+
+class MissionIntake:
+    """Prepares missions received on the bus on its own thread, so the control loop never waits for one.
+
+    :meth:`submit` (any thread, O(1); the raw payload as received) keeps only the latest unprepared
+    message — a flood of missions costs one preparation at a time, never a queue. The worker refuses
+    a payload over :data:`MAX_MISSION_MESSAGE_BYTES` unread, decodes the rest, checks the bounds and
+    builds the :class:`PathTracker`; :meth:`take` (the control loop, O(1)) hands over the latest ready one,
+    which the loop swaps in as a whole. Refusals are kept as one-line reasons for :meth:`take_errors`.
+    """
+
+    MAX_ERRORS = 16  # reasons kept between two take_errors calls (the count is exact)
+
+    def __init__(self, max_lead_m: float, current: Callable[[], Mission]) -> None:
+        self.max_lead_m = max_lead_m
+        self._current = current
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._pending: tuple[bytes, str] | None = None
+        self._ready: PreparedMission | None = None
+        self._errors: list[str] = []
+        self._closed = False
+        self._busy = False
+        self.submitted = 0
+        self.superseded = 0  # replaced by a newer message before being prepared, or before being taken
+        self.rejected = 0
+        self._thread = threading.Thread(target=self._run, name="mission-intake", daemon=True)
+        self._thread.start()
+
+    def submit(self, payload: bytes, encoding: str = "") -> None:
+        with self._lock:
+            self.submitted += 1
+            if self._pending is not None:
+                self.superseded += 1
+            self._pending = (payload, encoding)
+        self._wake.set()
+
+    def take(self) -> PreparedMission | None:
+        with self._lock:
+            ready, self._ready = self._ready, None
+        return ready
+
+    def take_errors(self) -> list[str]:
+        with self._lock:
+            errors, self._errors = self._errors, []
+        return errors
+
+    def settled(self) -> bool:
+        """Nothing waiting to be prepared and nothing being prepared (what is ready stays until taken)."""
+        with self._lock:
+            return self._pending is None and not self._busy
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        self._closed = True
+        self._wake.set()
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while not self._closed:
+            self._wake.wait()
+            self._wake.clear()
+            with self._lock:
+                item, self._pending = self._pending, None
+                self._busy = item is not None
+            if item is None:
+                continue
+            try:
+                prepared = self.prepare(*item)
+            except MissionError as exc:
+                with self._lock:
+                    self.rejected += 1
+                    if len(self._errors) < self.MAX_ERRORS:
+                        self._errors.append(str(exc).splitlines()[0][:300])
+                    self._busy = False
+                continue
+            with self._lock:
+                if prepared is not None:
+                    if self._ready is not None:
+                        self.superseded += 1
+                    self._ready = prepared
+                self._busy = False
+
+    def prepare(self, payload: bytes, encoding: str = "") -> PreparedMission | None:
+        """The checked mission and its tracker; None if it is the mission already running."""
+        if len(payload) > MAX_MISSION_MESSAGE_BYTES:
+            raise MissionError(f"motion/mission: {len(payload)} bytes, more than {MAX_MISSION_MESSAGE_BYTES} "
+                               f"(at most {MAX_WAYPOINTS} waypoints)")
+        try:
+            msg = decode(MissionPath, payload, encoding)
+        except ValueError as exc:
+            raise MissionError(f"motion/mission: {str(exc).splitlines()[0]}") from None
+        new = Mission.from_message(msg)
+        if same_mission(new, self._current()):
+            return None
+        return PreparedMission(new, PathTracker(new, self.max_lead_m), msg)

@@ -18,11 +18,12 @@ import argparse
 import gc
 import threading
 
+import zenoh
+
 from common import keys
 from common.messages import (
     EnuPosition,
     Heading,
-    MissionPath,
     MotionState,
     MotorCommand,
     PowerState,
@@ -182,13 +183,22 @@ def main(ctx: ServiceContext) -> None:
         st["power_state_ns"] = ctx.clock.now_ns()
         st["bus_v"] = msg.bus_v
 
-    def on_mission(msg: MissionPath, _key: str) -> None:
-        new = missionmod.Mission.from_message(msg)
-        if _same(new, ctrl.mission):
-            return  # our own announcement
-        ctrl.set_mission(new)
-        ctx.counters["missions"] += 1
-        ctx.event("mission", f"new mission {new.name!r}: {len(new.waypoints)} points, {new.speed_m_s} m/s")
+    intake = missionmod.MissionIntake(cfg.max_lead_m, lambda: ctrl.mission)  # prepares off the control loop
+    announced = {"msg": ctrl.mission.to_message()}
+
+    def on_mission(sample) -> None:
+        intake.submit(sample.payload.to_bytes(), str(sample.encoding))  # O(1): decoded on the intake's thread
+
+    def adopt_mission() -> None:
+        for why in intake.take_errors():
+            ctx.counters["missions_rejected"] += 1
+            ctx.event("mission_rejected", why, level="warning")
+        ready = intake.take()
+        if ready is not None:  # swapped in whole: the tracker was built on the intake's thread
+            ctrl.mission, ctrl.tracker, announced["msg"] = ready.mission, ready.tracker, ready.message
+            ctx.counters["missions"] += 1
+            ctx.event("mission", f"new mission {ready.mission.name!r}: {len(ready.mission.waypoints)} points, "
+                                 f"{ready.mission.speed_m_s} m/s")
 
     # Handlers run inline in Zenoh's receiving thread: the motor command leaves without waking the service
     # loop (one thread hand-over less per 10 ms step, the lockstep simulator's critical path). One lock
@@ -205,25 +215,24 @@ def main(ctx: ServiceContext) -> None:
     ctx.subscribe(keys.GPS_ENU, serialized(on_enu), inline=True)
     ctx.subscribe(keys.GPS_HEADING, serialized(on_heading), inline=True)
     ctx.subscribe(keys.POWER_STATE, serialized(on_power_state), inline=True)
-    ctx.subscribe(keys.MISSION, serialized(on_mission), inline=True)
+    mission_sub = ctx.session.declare_subscriber(  # raw, others' only: our own announcements never come back
+        keys.MISSION.key(ctx.robot), on_mission, allowed_origin=zenoh.Locality.REMOTE)
+    ctx.on_close(mission_sub.undeclare)
+    ctx.every(0.05, serialized(adopt_mission))
+    ctx.on_close(intake.close)
     ctx.every(cfg.wheel_timeout_s / 2.0, serialized(check_wheels))
     ctx.every(cfg.power_state_timeout_s / 2.0, serialized(check_power_state))
     if cfg.state_dir is not None:
         mission_id = progressmod.mission_id(active)
         ctx.every(cfg.progress_period_s, serialized(save_progress), sim_time=False)
         ctx.on_close(serialized(save_progress))
-    ctx.every(cfg.mission_period_s, lambda: mission_pub.put(ctrl.mission.to_message()), sim_time=False)
-    mission_pub.put(ctrl.mission.to_message())
+    ctx.every(cfg.mission_period_s, lambda: mission_pub.put(announced["msg"]), sim_time=False)
+    mission_pub.put(announced["msg"])
     set_mode("idle", st["reason"])
     gc.collect()
     gc.freeze()  # start-up objects (gains, mission, numpy) need no more GC passes: shorter pauses at 100 Hz
     ctx.log.info("controller %s on the %s motor, mission %r (%d points, %.2f m/s, %.1f m)", cfg.controller,
                  cfg.motor, active.name, len(active.waypoints), active.speed_m_s, ctrl.tracker.length)
-
-
-def _same(a: missionmod.Mission, b: missionmod.Mission) -> bool:
-    return (a.name, a.speed_m_s, a.goal_tolerance_m, a.laps) == (b.name, b.speed_m_s, b.goal_tolerance_m, b.laps) \
-        and a.waypoints.shape == b.waypoints.shape and bool((abs(a.waypoints - b.waypoints) < 1e-9).all())
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

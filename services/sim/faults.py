@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from common.geodesy import ENU_EXTENT_M
 from services.sim.sensors import ADC_CHANNELS, ADC_VREF, CHANNELS
 
 RELAYS = ("battery1", "battery2", "supercap", "fuel_cell")
@@ -59,9 +60,9 @@ KINDS = tuple(_PARAMS)
 # A fault may start at most a year of mission time in, and last at most as long (or forever: no
 # duration): far beyond any pack's endurance (hours, thesis §5.2), finite so times stay exact.
 MAX_TIME_S = 365.0 * 24 * 3600
-# GPS error bound: 10 km is beyond any receiver fault that still reports a fix and is the extent of
-# the local tangent plane the ENU positions are computed in (common/geodesy.py, eq. 73).
-MAX_GPS_ERROR_M = 10_000.0
+# GPS error bound: the extent of the local tangent plane the ENU positions are computed in
+# (common/geodesy.py, eq. 73) — beyond any receiver fault that still reports a fix.
+MAX_GPS_ERROR_M = ENU_EXTENT_M
 
 
 def value_range(channel: str) -> tuple[float, float, str]:

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field, fields
 from pydantic import Field
 
 from common.config import StrictModel
-from common.geodesy import DEFAULT_ORIGIN, EnuFrame
+from common.geodesy import DEFAULT_ORIGIN, ENU_EXTENT_M, EnuFrame
 from models.battery import LiIonPack, PackParams
 from models.body import BodyParams, DiffDriveBody
 from models.motor import MotorParams, PMDCMotor
@@ -82,9 +82,9 @@ class PlantConfig(StrictModel):
     origin_lat_deg: float = Field(default=DEFAULT_ORIGIN.lat0_deg, ge=-90.0, le=90.0)
     origin_lon_deg: float = Field(default=DEFAULT_ORIGIN.lon0_deg, ge=-180.0, le=180.0)
     origin_alt_m: float = Field(default=DEFAULT_ORIGIN.alt0_m, ge=-1000.0, le=20000.0)  # as GpsFix.alt_m
-    # Start pose in the local ENU plane: within the 10 km the tangent plane is used for (eq. 73).
-    start_x_m: float = Field(default=0.0, ge=-10_000.0, le=10_000.0)
-    start_y_m: float = Field(default=0.0, ge=-10_000.0, le=10_000.0)
+    # Start pose in the local ENU plane: within the extent the tangent plane is used for (eq. 73).
+    start_x_m: float = Field(default=0.0, ge=-ENU_EXTENT_M, le=ENU_EXTENT_M)
+    start_y_m: float = Field(default=0.0, ge=-ENU_EXTENT_M, le=ENU_EXTENT_M)
     start_theta_rad: float = Field(default=0.0, ge=-math.pi, le=math.pi)
     seed: int = Field(default=1, ge=0)
 
