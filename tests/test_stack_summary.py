@@ -32,3 +32,21 @@ def test_summary_from_messages():
     assert len(d["switchovers"]) == 1
     text = format_text(d)
     assert "goal reached" in text and "motion 1" in text and "2.50 h" in text
+
+
+def test_min_bus_v_is_the_true_minimum_and_brownout_time_is_counted():
+    ex = {type(x): x for x in examples()}
+    ps = ex[m.PowerState]
+    zero = SOURCE_STATE.model_copy(update={"voltage": 0.0, "current": 0.0})
+    s = MissionSummary()
+    # before any io/power the power manager reports all zeros: no measurement yet
+    s.on_power_state(ps.model_copy(update={"stamp": 10**9, "bus_v": 0.0, "battery1": zero, "battery2": zero,
+                                           "supercap": zero, "fuel_cell": zero}))
+    assert s.min_bus_v is None
+    volts = [24.0, 23.5, 0.0, 0.0, 0.4, 23.0, 4.9, 24.0]  # every relay cut for 3 states, then a dip under 5 V
+    for i, v in enumerate(volts):
+        s.on_power_state(ps.model_copy(update={"stamp": (2 + i) * 10**9, "bus_v": v}))
+    d = s.as_dict(real_time_factor=1.0, restarts={})
+    assert d["min_bus_v"] == 0.0
+    assert d["brownout_s"] == 3.0 + 1.0  # 0.0 V at 4 s until 23.0 V at 7 s, 4.9 V at 8 s until 24 V at 9 s
+    assert "bus below 5 V" in format_text(d) and "4.0 s" in format_text(d)

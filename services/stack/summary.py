@@ -3,6 +3,10 @@
 Energy per source (delivered minus absorbed), SOC, lifetime and the bus voltage come from
 power/state (the power manager's eq. 82 accounts, 10 Hz); cross-track error statistics from
 motion/state; alarms from collapse/<pack>; switch-overs from power/events.
+
+``min_bus_v`` is the true minimum of the bus voltage — 0 V when every source was cut — over the
+power states that carry a measurement (before the first io/power sample the power manager reports
+all zeros); ``brownout_s`` is the mission time the bus spent below :data:`BROWNOUT_V`.
 """
 
 from __future__ import annotations
@@ -12,6 +16,8 @@ from dataclasses import dataclass, field
 
 from common import messages as m
 from common.clock import seconds
+
+BROWNOUT_V = 5.0  # MegaMoto minimum supply voltage (thesis Table 3): below it the motor drivers drop out
 
 
 @dataclass
@@ -28,6 +34,8 @@ class MissionSummary:
     alarms: list[dict] = field(default_factory=list)
     switchovers: list[dict] = field(default_factory=list)
     min_bus_v: float | None = None
+    brownout_s: float = 0.0
+    _bus_low_since_ns: int | None = None  # stamp of the power state that last found the bus below BROWNOUT_V
     first_stamp_ns: int | None = None
     last_stamp_ns: int = 0
     _alarmed: set[tuple[str, str]] = field(default_factory=set)
@@ -53,8 +61,12 @@ class MissionSummary:
         for name in m.SOURCES:
             src: m.SourceState = getattr(s, name)
             self.energy_wh[name] = src.energy_wh - src.energy_in_wh
-        if s.bus_v > 1.0:
+        measured = s.bus_v > 0.0 or any(getattr(s, name).voltage > 0.0 for name in m.SOURCES)
+        if measured or self.min_bus_v is not None:
             self.min_bus_v = s.bus_v if self.min_bus_v is None else min(self.min_bus_v, s.bus_v)
+            if self._bus_low_since_ns is not None and s.stamp > self._bus_low_since_ns:
+                self.brownout_s += seconds(s.stamp - self._bus_low_since_ns)  # low since the previous state
+            self._bus_low_since_ns = s.stamp if s.bus_v < BROWNOUT_V else None
         for pack in m.PACKS:
             soc = getattr(s, pack).soc
             if soc is not None:
@@ -97,6 +109,7 @@ class MissionSummary:
             "alarms": self.alarms,
             "switchovers": self.switchovers,
             "min_bus_v": round(self.min_bus_v, 3) if self.min_bus_v is not None else None,
+            "brownout_s": round(self.brownout_s, 2),
             "real_time_factor": round(real_time_factor, 2),
             "restarts": dict(restarts),
             "goal_reached": self.goal_reached,
@@ -122,6 +135,7 @@ def format_text(d: dict) -> str:
         ("alarms", alarms),
         ("switch-overs", str(len(d["switchovers"]))),
         ("minimum bus voltage", minv),
+        ("bus below 5 V", f"{d.get('brownout_s', 0.0):.1f} s"),
         ("real-time factor", f"{d['real_time_factor']:.1f}x"),
         ("restarts", ", ".join(f"{k} {v}" for k, v in d["restarts"].items() if v) or "none"),
     ]
