@@ -10,6 +10,7 @@
  *   PS t l r a0..a11 relays faults cmd rxbad | PH proto maj min pat nadc wd lt period
  *   PA nonce t | PQ proto wd lt period | PM dl dr dir         -> payload hex
  *   US <hex> | UH <hex> | UQ <hex> | UM <hex>                  -> decimal fields
+ *   RN <current> <request>   -> "<outputs now> <refused>" (relay interlock, decimal)
  */
 #include <stdio.h>
 #include <stdlib.h>
@@ -130,6 +131,12 @@ int main(void) {
             unhex(arg, in, sizeof in);
             hpr_unpack_hello_req(in, &m);
             printf("%u %u %u %u", m.protocol, m.watchdog_ms, m.link_timeout_ms, m.sensor_period_ms);
+        } else if (!strcmp(cmd, "RN")) {
+            unsigned c, r;
+            uint8_t refused;
+            sscanf(arg, "%u %u", &c, &r);
+            uint8_t next = hpr_relay_next((uint8_t)c, (uint8_t)r, &refused);
+            printf("%u %u", next, refused);
         } else if (!strcmp(cmd, "UM")) {
             hpr_motor_t m;
             unhex(arg, in, sizeof in);

@@ -47,7 +47,8 @@ def test_handshake_commands_watchdog_and_link_timeout(board):
     assert dev.streaming and motors[-1] == (0.0, 1, 0.0, 1)
     port.write(proto.encode(proto.Motor(2500, 10000, proto.DIR_LEFT_REVERSE), 7))
     port.write(proto.encode(proto.Relays(0b1010), 8))
-    assert wait_until(lambda: relays == [0b1010], 2)
+    # S1 was the only closed source: make (S1 kept, S2 + S4 closed), then break after the settle time
+    assert wait_until(lambda: relays == [0b1011, 0b1010], 2)
     assert motors[-1] == (0.25, -1, 1.0, 1)
     assert dev.send_sensors(10, -10, adc)
     (_, s), = read_frames(port, reader)

@@ -64,6 +64,7 @@ class BridgeCounters:
     sensor_timeouts: int = 0
     motor_cmds: int = 0
     relay_cmds: int = 0
+    relay_refused: int = 0  # commands that would have left the bus without a source (no e-stop)
 
 
 @dataclass
@@ -94,7 +95,9 @@ class Bridge:
     _last_motor_s: float = -1e9
     _driving: bool = False
     _host_faults: int = 0
-    _relay_mask: int | None = None
+    _relay_mask: int | None = None  # the RELAYS byte requested last (e-stop bit included)
+    _relay_made: int | None = None  # make-before-break: the made pattern sent, waiting for SENSORS to show it
+    _device_relays: int | None = None  # the outputs the last SENSORS frame reported
     _relays_published: tuple[int, int] | None = None
     _last_relay_pub_s: float = -1e9
 
@@ -174,7 +177,7 @@ class Bridge:
             return [], None
         if isinstance(msg, proto.Sensors) and self.state == "ready":
             out = self._on_sensors(seq, msg, now_s, stamp_ns)
-            return self.watchdog(now_s), out
+            return self.watchdog(now_s) + self._relay_break(msg.relays), out
         return [], None
 
     def _on_hello(self, msg: proto.Hello, now_s: float) -> list[bytes]:
@@ -196,8 +199,10 @@ class Bridge:
         self._prev_seq = -1
         self._driving = False
         out = [self._frame(proto.Motor(0, 0, 0))]
+        self._device_relays = None  # a rebooted board is back at its power-on pattern: learn it from SENSORS
+        self._relay_made = None
         if self._relay_mask is not None:
-            out.append(self._frame(proto.Relays(self._relay_mask)))
+            out.append(self._frame(proto.Relays(self._relay_mask)))  # the firmware's own interlock applies
         return out
 
     def _on_sensors(self, seq: int, s: proto.Sensors, now_s: float, stamp_ns: int) -> SensorOutput:
@@ -279,8 +284,29 @@ class Bridge:
         return [self._frame(proto.Motor(dl, dr, direction))]
 
     def relay_command(self, cmd: RelayCommand) -> list[bytes]:
+        """RELAYS for a relay command, through the interlock (protocol.relay_next, as the firmware's):
+        a command opening every source is refused unless it is an e-stop, and a switch that keeps no
+        closed source closed is sent as make (old ∪ new) first, the break once SENSORS shows the make."""
         self.counters.relay_cmds += 1
-        self._relay_mask = proto.mask_from_relays(cmd.battery1, cmd.battery2, cmd.supercap, cmd.fuel_cell)
+        request = proto.mask_from_relays(cmd.battery1, cmd.battery2, cmd.supercap, cmd.fuel_cell, cmd.estop)
+        if request == 0:
+            self.counters.relay_refused += 1
+            return []
+        self._relay_mask = request
+        self._relay_made = None
         if self.state != "ready":
             return []   # sent once the session is up
+        if self._device_relays is not None:
+            first, _ = proto.relay_next(self._device_relays, request)
+            if first != request & proto.RELAY_MASK:
+                self._relay_made = first
+                return [self._frame(proto.Relays(first))]
+        return [self._frame(proto.Relays(request))]
+
+    def _relay_break(self, device_relays: int) -> list[bytes]:
+        """On SENSORS: once the device reports the made pattern, send the requested one (the break)."""
+        self._device_relays = device_relays & proto.RELAY_MASK
+        if self._relay_made is None or self._relay_mask is None or self._device_relays != self._relay_made:
+            return []
+        self._relay_made = None
         return [self._frame(proto.Relays(self._relay_mask))]

@@ -37,13 +37,21 @@ F_OVERCURRENT_R = 0x0004
 F_RX_ERROR = 0x0008        # a corrupted host frame was dropped since the last sensor frame
 F_LOOP_OVERRUN = 0x0010    # the 10 ms sensor period was missed
 F_BOOT = 0x0020            # first sensor frame after reset/handshake
+F_RELAY_REFUSED = 0x0040   # a RELAYS command that would open every source without the e-stop bit was refused
 F_HOST_WATCHDOG = 0x0100   # set by the host (never on the wire): the host zeroed the motors
 FAULT_NAMES = {F_WATCHDOG: "watchdog", F_OVERCURRENT_L: "overcurrent_left", F_OVERCURRENT_R: "overcurrent_right",
                F_RX_ERROR: "rx_error", F_LOOP_OVERRUN: "loop_overrun", F_BOOT: "boot",
+               F_RELAY_REFUSED: "relay_refused",
                F_HOST_WATCHDOG: "host_watchdog"}
 
 # Relay mask bits: S1 battery1, S2 battery2, S3 supercap, S4 fuel_cell (thesis §4.4, Fig. 43).
 RELAY_BITS = {"battery1": 0x01, "battery2": 0x02, "supercap": 0x04, "fuel_cell": 0x08}
+RELAY_MASK = 0x0F
+RELAY_ESTOP = 0x80  # RELAYS byte bit 7: explicit emergency stop, the only command that may open every source
+# Make-before-break settle time: the new source's contact is held closed this long before the old one
+# opens — five sensor periods (10 ms, hpr_config.h), so the host sees the made pattern in SENSORS first,
+# before the old contact opens.
+RELAY_SETTLE_MS = 50
 
 DUTY_FULL = 10000          # duty on the wire: 0…10000 = 0…100.00 %
 DIR_LEFT_REVERSE = 0x01
@@ -378,9 +386,70 @@ def device_reader() -> FrameReader:
     return FrameReader(accept=HOST_TYPES)
 
 
-def mask_from_relays(battery1: bool, battery2: bool, supercap: bool, fuel_cell: bool) -> int:
+def mask_from_relays(battery1: bool, battery2: bool, supercap: bool, fuel_cell: bool, estop: bool = False) -> int:
     return ((RELAY_BITS["battery1"] if battery1 else 0) | (RELAY_BITS["battery2"] if battery2 else 0)
-            | (RELAY_BITS["supercap"] if supercap else 0) | (RELAY_BITS["fuel_cell"] if fuel_cell else 0))
+            | (RELAY_BITS["supercap"] if supercap else 0) | (RELAY_BITS["fuel_cell"] if fuel_cell else 0)
+            | (RELAY_ESTOP if estop else 0))
+
+
+def relay_next(current: int, request: int) -> tuple[int, bool]:
+    """The relay outputs to drive now for ``request`` (RELAYS byte) given the closed ``current``, and
+    whether the request was refused. Twin of ``hpr_relay_next`` in firmware/hpr_proto.c.
+
+    - e-stop bit set: the requested pattern at once (usually all open) — the only way to darken the bus;
+    - no source requested: refused, ``current`` kept;
+    - make-before-break: if no currently closed source stays closed, first close the new ones while
+      keeping the old (``current | request``); the break follows once they have been closed for
+      :data:`RELAY_SETTLE_MS` (a second call with the same request then returns it).
+    """
+    current &= RELAY_MASK
+    want = request & RELAY_MASK
+    if request & RELAY_ESTOP:
+        return want, False
+    if want == 0:
+        return current, True
+    if current == 0 or current & want:
+        return want, False
+    return current | want, False
+
+
+class RelayInterlock:
+    """Device-side relay state: the interlock of :func:`relay_next` with its pending break.
+
+    ``command(request, now_ms)`` applies a RELAYS byte; ``poll(now_ms)`` completes a make-before-break
+    once the made pattern has been closed for :data:`RELAY_SETTLE_MS`. ``outputs`` is what is driven.
+    """
+
+    def __init__(self, outputs: int) -> None:
+        self.outputs = outputs & RELAY_MASK
+        self.target = self.outputs
+        self.made_ms = 0
+        self.refused = 0
+
+    def command(self, request: int, now_ms: int) -> bool:
+        """Apply ``request``; False if it was refused (the outputs do not change)."""
+        nxt, refused = relay_next(self.outputs, request)
+        if refused:
+            self.refused += 1
+            return False
+        self.target = request & RELAY_MASK
+        if nxt != self.outputs:
+            self.outputs = nxt
+            self.made_ms = now_ms
+        return True
+
+    def pattern(self) -> tuple[bool, bool, bool, bool]:
+        """The driven outputs as (battery1, battery2, supercap, fuel_cell)."""
+        return tuple(bool(self.outputs & RELAY_BITS[name]) for name in RELAY_BITS)  # type: ignore[return-value]
+
+    def poll(self, now_ms: int) -> bool:
+        """Break what the target no longer needs once the make has settled; True if the outputs changed."""
+        if self.outputs == self.target or now_ms - self.made_ms < RELAY_SETTLE_MS:
+            return False
+        nxt, _ = relay_next(self.outputs, self.target)
+        changed = nxt != self.outputs
+        self.outputs = nxt
+        return changed
 
 
 def relays_from_mask(mask: int) -> dict[str, bool]:

@@ -104,7 +104,7 @@ def main(ctx: ServiceContext) -> None:
     def update_health() -> None:
         c = bridge.counters
         for name in ("sessions", "sensor_frames", "lost_frames", "implausible", "host_watchdog", "firmware_watchdog",
-                     "sensor_timeouts", "hello_rejected"):
+                     "sensor_timeouts", "hello_rejected", "relay_refused"):
             ctx.counters[name] = getattr(c, name)
         ctx.counters["frames_rejected"] = reader.stats.rejected + reader.stats.oversize
         ctx.counters["port_opens"] = port.opens

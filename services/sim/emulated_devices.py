@@ -184,6 +184,7 @@ class ArduinoStats:
     hello: int = 0
     motor_cmds: int = 0
     relay_cmds: int = 0
+    relay_refused: int = 0  # RELAYS that would open every source without the e-stop bit (firmware interlock)
     heartbeats: int = 0
     sensor_frames: int = 0
     watchdog_trips: int = 0
@@ -299,7 +300,8 @@ class EmulatedArduino:
                                 self._relays if relays is None else relays & 0xFF,
                                 (self._faults | faults) & 0xFFFF, self._cmd_seq, self.stats.rx_bad)
             # Per-frame flags: reported once, then cleared (over-current is cycle-by-cycle, not latched).
-            self._faults &= ~(proto.F_BOOT | proto.F_RX_ERROR | proto.F_OVERCURRENT_L | proto.F_OVERCURRENT_R)
+            self._faults &= ~(proto.F_BOOT | proto.F_RX_ERROR | proto.F_OVERCURRENT_L | proto.F_OVERCURRENT_R
+                              | proto.F_RELAY_REFUSED)
             frame = proto.encode(msg, self._tx_seq)
             self._tx_seq = (self._tx_seq + 1) & 0xFF
             self.stats.sensor_frames += 1
@@ -310,6 +312,7 @@ class EmulatedArduino:
         self._streaming = False
         self._motor: tuple[float, int, float, int] = (0.0, 1, 0.0, 1)
         self._relays = self.initial_relays
+        self._interlock = proto.RelayInterlock(self.initial_relays)  # as hpr_relay_next in the firmware
         self._faults = proto.F_BOOT
         self._watchdog_ms = 200
         self._link_timeout_ms = 1000
@@ -336,6 +339,8 @@ class EmulatedArduino:
     def _check_timers(self, now: int) -> None:
         if not self._streaming:
             return
+        if self._interlock.poll(now):  # make-before-break: the make has settled, break
+            self._apply_relays()
         if now - self._last_rx_ms > self._link_timeout_ms:
             self.stats.link_timeouts += 1
             self._streaming = False
@@ -359,6 +364,14 @@ class EmulatedArduino:
                     m = list(self._motor)
                     m[side] = 0.0
                     self._set_motor(*m, notify=True)
+
+    def _apply_relays(self) -> None:
+        self._relays = self._interlock.outputs
+        if self.on_relays is not None:
+            try:
+                self.on_relays(self._relays)
+            except Exception:
+                log.exception("on_relays callback failed")
 
     def _handle(self, seq: int, msg: proto.Payload) -> None:
         now = self._now_ms()
@@ -389,12 +402,12 @@ class EmulatedArduino:
             self._set_motor(dl, -1 if msg.left_reverse else 1, dr, -1 if msg.right_reverse else 1, notify=True)
         elif isinstance(msg, proto.Relays):
             self.stats.relay_cmds += 1
-            self._relays = msg.mask & 0x0F
-            if self.on_relays is not None:
-                try:
-                    self.on_relays(self._relays)
-                except Exception:
-                    log.exception("on_relays callback failed")
+            before = self._interlock.outputs
+            if not self._interlock.command(msg.mask, now):
+                self.stats.relay_refused += 1
+                self._faults |= proto.F_RELAY_REFUSED
+            elif self._interlock.outputs != before or self._relays != before:
+                self._apply_relays()
         elif isinstance(msg, proto.Heartbeat):
             self.stats.heartbeats += 1
             ack = proto.HeartbeatAck(msg.nonce, now & 0xFFFFFFFF)

@@ -29,6 +29,7 @@ import zenoh
 
 from common import keys
 from common.runner import ServiceContext, ServiceDef, ServiceError
+from services.io_bridge import protocol as proto
 from services.sim.bus_io import CommandLatch, MessageFactory, RelayLatch
 from services.sim.config import SimConfig, add_arguments, apply_arguments
 from services.sim.faults import parse_fault
@@ -64,6 +65,7 @@ class SimLoop:
         self.factory = MessageFactory(pc.dt_s, (pc.origin_lat_deg, pc.origin_lon_deg, pc.origin_alt_m), cfg.lockstep)
         self.commands = CommandLatch()
         self.relay_cmds = RelayLatch()
+        self.relay_guard = proto.RelayInterlock(proto.mask_from_relays(*self.plant.relay_cmd))  # as the firmware's
         self.devices = None
         self._relay_every = max(1, round(cfg.relay_period_s / pc.dt_s))
         self._last_wheel_seq = -1
@@ -154,18 +156,24 @@ class SimLoop:
 
     # --- stepping --------------------------------------------------------------------------------
     def _apply_relay_command(self) -> None:
+        now_ms = round(self.plant.t * 1000.0)
+        if self.relay_guard.poll(now_ms):  # make-before-break: the make has settled, break
+            self.plant.set_relays(*self.relay_guard.pattern())
         cmd = self.relay_cmds.take()
         if cmd is None:
             return
         before = tuple(self.plant.relays)
-        self.plant.set_relays(cmd.battery1, cmd.battery2, cmd.supercap, cmd.fuel_cell)
         self.ctx.counters["relay_cmds"] += 1
+        if not self.relay_guard.command(proto.mask_from_relays(cmd.battery1, cmd.battery2, cmd.supercap,
+                                                               cmd.fuel_cell, cmd.estop), now_ms):
+            self.ctx.counters["relay_refused"] += 1  # would leave the bus without a source (no e-stop)
+            return
+        self.plant.set_relays(*self.relay_guard.pattern())
         after = tuple(self.plant.relays)
         if after != before:
             self.ctx.event("relays", f"S1–S4 {before} → {after}" + (f" ({cmd.reason})" if cmd.reason else ""),
                            battery1=after[0], battery2=after[1], supercap=after[2], fuel_cell=after[3])
-        wanted = (cmd.battery1, cmd.battery2, cmd.supercap, cmd.fuel_cell)
-        if after != wanted:
+        if after != self.relay_guard.pattern():
             self.ctx.counters["relay_stuck"] += 1
 
     def _step(self) -> int:

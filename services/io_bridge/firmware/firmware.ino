@@ -17,6 +17,8 @@ static const int8_t QDEC[16] = {0, -1, 1, 0, 1, 0, 0, -1, -1, 0, 0, 1, 0, 1, -1,
 
 static hpr_rx_t rx;
 static uint8_t tx_seq = 0, cmd_seq = 0, relays = HPR_DEFAULT_RELAYS;
+static uint8_t relay_target = HPR_DEFAULT_RELAYS;   /* make-before-break: the pattern being switched to */
+static uint32_t relay_made_ms = 0;
 static bool streaming = false, motors_on = false;
 static uint16_t watchdog_ms = HPR_WATCHDOG_MS, link_timeout_ms = HPR_LINK_TIMEOUT_MS;
 static uint8_t period_ms = HPR_SENSOR_PERIOD_MS;
@@ -112,8 +114,18 @@ static void handle(const uint8_t *enc, size_t len, uint32_t now) {
         faults &= (uint16_t)~HPR_F_WATCHDOG;
         apply_motor();
     } else if (type == HPR_T_RELAYS) {
-        relays = p[0] & 0x0F;
-        apply_relays();
+        uint8_t refused;
+        uint8_t next = hpr_relay_next(relays, p[0], &refused);
+        if (refused) {
+            faults |= HPR_F_RELAY_REFUSED;   /* the bus is never left without a source */
+        } else {
+            relay_target = p[0] & HPR_RELAY_MASK;
+            if (next != relays) {
+                relays = next;
+                relay_made_ms = now;
+                apply_relays();
+            }
+        }
     } else if (type == HPR_T_HEARTBEAT) {
         hpr_heartbeat_ack_t ack;
         uint8_t out[HPR_LEN_HEARTBEAT_ACK];
@@ -147,7 +159,7 @@ static void send_sensors(uint32_t now) {
     send(HPR_T_SENSORS, out, hpr_pack_sensors(&s, out));
     /* Per-frame flags are reported once; the watchdog flag stays until the next MOTOR frame. */
     faults &= (uint16_t)~(HPR_F_BOOT | HPR_F_RX_ERROR | HPR_F_OVERCURRENT_L | HPR_F_OVERCURRENT_R |
-                          HPR_F_LOOP_OVERRUN);
+                          HPR_F_LOOP_OVERRUN | HPR_F_RELAY_REFUSED);
 }
 
 void setup() {
@@ -182,6 +194,11 @@ void loop() {
     while (Serial.available() > 0) {
         int n = hpr_rx_push(&rx, (uint8_t)Serial.read());
         if (n > 0) handle(rx.buf, (size_t)n, now);
+    }
+    if (relays != relay_target && now - relay_made_ms >= HPR_RELAY_SETTLE_MS) {   /* make settled: break */
+        uint8_t refused;
+        relays = hpr_relay_next(relays, relay_target, &refused);
+        apply_relays();
     }
     if (rx.oversize) {
         rx_bad = (uint16_t)(rx_bad + rx.oversize < rx_bad ? 0xFFFF : rx_bad + rx.oversize);

@@ -221,3 +221,16 @@ int hpr_rx_push(hpr_rx_t *rx, uint8_t byte) {
     rx->buf[rx->len++] = byte;
     return 0;
 }
+
+uint8_t hpr_relay_next(uint8_t current, uint8_t request, uint8_t *refused) {
+    uint8_t want = request & HPR_RELAY_MASK;
+    current &= HPR_RELAY_MASK;
+    *refused = 0;
+    if (request & HPR_RELAY_ESTOP) return want;
+    if (want == 0) {
+        *refused = 1;
+        return current;
+    }
+    if (current == 0 || (current & want)) return want;
+    return (uint8_t)(current | want);
+}

@@ -49,6 +49,13 @@ extern "C" {
 #define HPR_F_RX_ERROR 0x0008
 #define HPR_F_LOOP_OVERRUN 0x0010
 #define HPR_F_BOOT 0x0020
+#define HPR_F_RELAY_REFUSED 0x0040   /* a RELAYS command opening every source without the e-stop bit */
+
+/* RELAYS byte: bits 0-3 S1..S4, bit 7 explicit emergency stop (the only way to open every source). */
+#define HPR_RELAY_MASK 0x0F
+#define HPR_RELAY_ESTOP 0x80
+/* Make-before-break: new contacts are held closed this long before old ones open (5 sensor periods). */
+#define HPR_RELAY_SETTLE_MS 50
 
 #define HPR_DUTY_FULL 10000
 #define HPR_DIR_LEFT_REVERSE 0x01
@@ -111,6 +118,12 @@ typedef struct {
     uint8_t overflow;
     uint16_t oversize;
 } hpr_rx_t;
+
+/* Relay interlock (twin of protocol.relay_next): the outputs to drive now for `request` given the
+ * closed `current`. E-stop bit: the request at once. No source requested: *refused = 1, current kept.
+ * No currently closed source kept: current | request first (make), the request itself once the new
+ * contacts have been closed for HPR_RELAY_SETTLE_MS (call again with the same request: break). */
+uint8_t hpr_relay_next(uint8_t current, uint8_t request, uint8_t *refused);
 
 void hpr_rx_init(hpr_rx_t *rx);
 int hpr_rx_push(hpr_rx_t *rx, uint8_t byte);
