@@ -81,8 +81,8 @@ class RelayCommand(Message):
     supercap: bool
     fuel_cell: bool
     reason: str = Field(default="", max_length=200)
-    estop: bool = Field(default=False, description="explicit emergency stop: the only command that may open "
-                                                   "every source (io_bridge, firmware and simulator refuse it otherwise)")
+    estop: bool = Field(default=False, description="explicit emergency stop: the only command that may open every "
+                                                   "source (io_bridge, firmware and simulator refuse it otherwise)")
 
 
 class MotorCommand(Message):
