@@ -91,7 +91,7 @@ def main(ctx: ServiceContext) -> None:
     def health() -> None:
         c = bridge.counters
         for name in ("sessions", "sensor_frames", "lost_frames", "implausible", "host_watchdog", "firmware_watchdog",
-                     "sensor_timeouts", "hello_rejected"):
+                     "sensor_timeouts", "hello_rejected", "relay_refused"):
             ctx.counters[name] = getattr(c, name)
         ctx.counters["frames_rejected"] = reader.stats.rejected + reader.stats.oversize
         ctx.counters["port_opens"] = port.opens

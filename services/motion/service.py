@@ -17,8 +17,10 @@ from __future__ import annotations
 import argparse
 import gc
 
+import zenoh
+
 from common import keys
-from common.messages import EnuPosition, Heading, MissionPath, PowerState, WheelSpeeds
+from common.messages import EnuPosition, Heading, PowerState, WheelSpeeds
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.motion import mission as missionmod
 from services.motion import progress as progressmod
@@ -63,14 +65,30 @@ def main(ctx: ServiceContext) -> None:
     def on_power_state(msg: PowerState, _key: str) -> None:
         sup.on_power_state(msg, ctx.clock.now_ns())
 
-    def on_mission(msg: MissionPath, _key: str) -> None:
-        notify(sup.on_mission(msg))
+    intake = missionmod.MissionIntake(cfg.max_lead_m, lambda: ctrl.mission)  # prepares off the control loop
+    announced = {"msg": ctrl.mission.to_message()}
+
+    def on_mission(sample) -> None:
+        intake.submit(sample.payload.to_bytes(), str(sample.encoding))  # O(1): decoded on the intake's thread
+
+    def adopt_mission() -> None:
+        for why in intake.take_errors():
+            ctx.counters["missions_rejected"] += 1
+            ctx.event("mission_rejected", why, level="warning")
+        ready = intake.take()
+        if ready is not None:  # swapped in whole: the tracker was built on the intake's thread
+            announced["msg"] = ready.message
+            notify(sup.adopt_mission(ready.mission, ready.tracker))
 
     ctx.subscribe(keys.WHEELS, on_wheels)
     ctx.subscribe(keys.GPS_ENU, on_enu)
     ctx.subscribe(keys.GPS_HEADING, on_heading)
     ctx.subscribe(keys.POWER_STATE, on_power_state)
-    ctx.subscribe(keys.MISSION, on_mission)
+    mission_sub = ctx.session.declare_subscriber(  # raw, others' only: our own announcements never come back
+        keys.MISSION.key(ctx.robot), on_mission, allowed_origin=zenoh.Locality.REMOTE)
+    ctx.on_close(mission_sub.undeclare)
+    ctx.every(0.05, adopt_mission)
+    ctx.on_close(intake.close)
     ctx.every(cfg.wheel_timeout_s / 2.0, lambda: publish(sup.check_wheels(ctx.clock.now_ns())))
     ctx.every(cfg.power_state_timeout_s / 2.0, lambda: notify(sup.check_power_state(ctx.clock.now_ns())))
     if cfg.state_dir is not None:
@@ -84,8 +102,8 @@ def main(ctx: ServiceContext) -> None:
 
         ctx.every(cfg.progress_period_s, save_progress, sim_time=False)
         ctx.on_close(save_progress)
-    ctx.every(cfg.mission_period_s, lambda: mission_pub.put(ctrl.mission.to_message()), sim_time=False)
-    mission_pub.put(ctrl.mission.to_message())
+    ctx.every(cfg.mission_period_s, lambda: mission_pub.put(announced["msg"]), sim_time=False)
+    mission_pub.put(announced["msg"])
     notify(sup.set_mode("idle", sup.st.reason))
     gc.collect()
     gc.freeze()  # start-up objects (gains, mission, numpy) need no more GC passes: shorter pauses at 100 Hz

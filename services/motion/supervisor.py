@@ -166,10 +166,16 @@ class Supervisor:
         self.st.bus_v = msg.bus_v
 
     def on_mission(self, msg: MissionPath) -> list[Notice]:
+        """A mission message handled in place (tests, tools); the service prepares bus missions off the
+        loop with :class:`services.motion.mission.MissionIntake` and hands them to :meth:`adopt_mission`."""
         new = missionmod.Mission.from_message(msg)
         if same_mission(new, self.ctrl.mission):
             return []  # our own announcement
-        self.ctrl.set_mission(new)
+        return self.adopt_mission(new, missionmod.PathTracker(new, self.cfg.max_lead_m))
+
+    def adopt_mission(self, new: missionmod.Mission, tracker: missionmod.PathTracker) -> list[Notice]:
+        """Swap in a prepared mission and its tracker whole."""
+        self.ctrl.mission, self.ctrl.tracker = new, tracker
         self.counters["missions"] += 1
         return [Notice("mission", f"new mission {new.name!r}: {len(new.waypoints)} points, {new.speed_m_s} m/s")]
 

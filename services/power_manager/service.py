@@ -17,7 +17,7 @@ from typing import Any
 
 from common import keys
 from common.config import ConfigError, validate_section
-from common.messages import CollapseAlarm, PowerSample, RelayCommand, RelayState
+from common.messages import PACKS, CollapseAlarm, PowerSample, RelayCommand, RelayState
 from common.runner import Request, ServiceContext, ServiceDef, ServiceError
 from services.power_manager import commands
 from services.power_manager.config import PowerManagerConfig
@@ -110,7 +110,8 @@ def main(ctx: ServiceContext) -> None:
 
     ctx.subscribe(keys.POWER, on_power)
     ctx.subscribe(keys.RELAYS, on_relays)
-    ctx.subscribe(keys.COLLAPSE, on_alarm)
+    for pack in PACKS:  # the known packs only: a flood of collapse/<anything else> never reaches the manager
+        ctx.subscribe(keys.COLLAPSE, on_alarm, pack=pack)
 
     # --- outputs --------------------------------------------------------------------------
     def publish_state() -> None:

@@ -3,7 +3,8 @@
 Reads: the configured key expressions (default ``hpr/**``, every robot), raw Zenoh samples through
 ``ctx.session`` — the bytes are recorded as received, never re-encoded.
 Writes: the MCAP file(s); ``recorder/diagnostics`` counters (received, written, dropped, queued,
-seq_gaps, raw, schemaless, files, bytes) and ``recorder/events`` (start, split, stop, errors).
+seq_gaps, raw, schemaless, files, bytes, rejected, bad_stamps, overflow) and ``recorder/events``
+(start, split, stop, errors).
 """
 
 from __future__ import annotations
@@ -28,12 +29,14 @@ class RecorderConfig(StrictModel):
     exclude: list[str] = Field(default_factory=list)
     chunk_kb: int = Field(default=1024, gt=0, le=64 * 1024, description="chunk size before compression")
     flush_period_s: float = Field(default=0.5, gt=0.0, le=1.0, description="chunk close + fsync period")
-    split_size_mb: float = Field(default=0.0, ge=0.0, description="start a new file past this size (0: never)")
-    split_duration_s: float = Field(default=0.0, ge=0.0, description="start a new file after this long (0: never)")
+    split_size_mb: float = Field(default=0.0, ge=0.0, le=1e6, description="start a new file past this size (0: never)")
+    split_duration_s: float = Field(default=0.0, ge=0.0, le=1e7,
+                                    description="start a new file after this long (0: never)")
     fsync: bool = True
     foxglove: bool = True
-    max_queue: int = Field(default=200_000, gt=0, description="samples buffered before drops are counted")
-    duration_s: float = Field(default=0.0, ge=0.0, description="stop after this long (0: until SIGTERM)")
+    max_queue: int = Field(default=200_000, gt=0, le=10_000_000,
+                           description="samples buffered before drops are counted")
+    duration_s: float = Field(default=0.0, ge=0.0, le=1e9, description="stop after this long (0: until SIGTERM)")
 
     @field_validator("keys", "exclude")
     @classmethod
@@ -91,7 +94,8 @@ def main(ctx: ServiceContext) -> None:
         c = rec.counts()
         set_counters(ctx, c.as_counters())
         lost = c.dropped
-        ctx.state = "error" if rec.error else "degraded" if lost or c.seq_gaps else "ok"
+        hostile = c.rejected or c.bad_stamps or c.overflow  # recorded (or counted) but not as sent
+        ctx.state = "error" if rec.error else "degraded" if lost or c.seq_gaps or hostile else "ok"
         ctx.message = (f"{writer.path}: {c.written} written / {c.received} received, {lost} dropped, "
                        f"{c.seq_gaps} seq gaps, {c.bytes / 1e6:.1f} MB")
         if c.files != files_seen[0]:
