@@ -11,8 +11,8 @@ import json
 import os
 
 import pytest
-from services.power_manager.settings import PowerManagerConfig
 
+from services.power_manager.config import PowerManagerConfig
 from services.power_manager.manager import PowerManager
 from services.power_manager.state_store import MAX_STATE_BYTES, StateStore, StoredState
 from tests.power_helpers import sample
