@@ -8,8 +8,14 @@ links every pair of peers, so the mesh survives the rendezvous holder dying (DEV
 ``HPR_RENDEZVOUS`` overrides the rendezvous endpoint (tests use their own port).
 
 Payloads are JSON of a :mod:`common.messages` model with encoding ``application/json;<Model>``.
-A payload that fails to decode or validate is dropped and counted per key, and logged at most
-once per key per minute — it never raises into the service.
+A payload that fails to decode or validate is dropped and counted per key — it never raises into
+the service. Before pydantic sees it, a payload is bounded in size (:data:`MAX_PAYLOAD_BYTES`) and
+JSON nesting depth (:data:`MAX_JSON_DEPTH`); after, its stamp must not lead the receiver's clock by
+more than a margin (``bus.future_margin_s``, default :data:`FUTURE_MARGIN_S`), so that one forged
+future stamp is never adopted as a service's time reference (docs/security.md). Reject
+bookkeeping is bounded too: at most :data:`MAX_TRACKED_KEYS` keys are counted one by one (the
+rest under :data:`OTHER_KEYS`), each logged at most once per minute and all of them at most
+:data:`LOG_LINES_PER_S` lines per second.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import threading
 import time
 from collections import Counter
@@ -35,6 +42,20 @@ log = logging.getLogger("hpr.bus")
 DEFAULT_RENDEZVOUS = "tcp/127.0.0.1:7447"
 ENCODING_PREFIX = "application/json;"
 REJECT_LOG_PERIOD_S = 60.0
+# The largest legitimate message is a MissionPath at its schema maximum: 100 000 waypoints of at most
+# ~40 bytes each ({"e_m":-1000000.0,"n_m":-1000000.0},) is 4 MB; nothing else comes near.
+MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
+# Messages nest at most 4 levels (MissionPath → waypoints → [ ] → { }, PowerState → pack → { });
+# 32 leaves room for Event.data and stops a bracket bomb long before any parser recursion limit.
+MAX_JSON_DEPTH = 32
+# Services on one robot share one host clock, and under the simulator a sample leads a receiver's
+# SimClock by at most one sim/clock period (sim.clock_period_s, 0.1 s by default): 1 s is 10 × that.
+FUTURE_MARGIN_S = 1.0
+MAX_TRACKED_KEYS = 256      # distinct keys counted one by one; a flood of new keys lands in OTHER_KEYS
+OTHER_KEYS = "<other keys>"
+LOG_LINES_PER_S = 5         # reject log lines per second, all keys together
+_BRACKETS_ONLY = bytes(b for b in range(256) if b not in b"[]{}")
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
 
 M = TypeVar("M", bound=Message)
 
@@ -79,26 +100,99 @@ def encode(msg: Message) -> bytes:
 
 
 class RejectCounter:
-    """Per-key counts of rejected payloads, logging each key at most once per period."""
+    """Counts of rejected payloads per key, bounded in keys and in log lines.
 
-    def __init__(self, period_s: float = REJECT_LOG_PERIOD_S) -> None:
+    At most ``max_keys`` keys are counted one by one; rejects on further keys are added to
+    :data:`OTHER_KEYS`. Each counted key is logged at most once per ``period_s`` and all keys
+    together at most ``lines_per_s`` times per second, so a flood of distinct keys grows neither
+    memory nor the log. Thread-safe: Zenoh calls ``reject`` from several threads.
+    """
+
+    def __init__(self, period_s: float = REJECT_LOG_PERIOD_S, max_keys: int = MAX_TRACKED_KEYS,
+                 lines_per_s: int = LOG_LINES_PER_S) -> None:
         self.counts: Counter[str] = Counter()
+        self.logged = 0
+        self._total = 0
+        self._seen_total = 0
         self._last_log: dict[str, float] = {}
         self._period = period_s
+        self._max_keys = max_keys
+        self._lines_per_s = lines_per_s
+        self._second = 0.0
+        self._lines_this_second = 0
         self._lock = threading.Lock()
 
     def reject(self, key: str, why: str) -> None:
         with self._lock:
+            self._total += 1
+            if key not in self.counts and len(self.counts) >= self._max_keys:
+                key = OTHER_KEYS
             self.counts[key] += 1
+            n = self.counts[key]
             now = time.monotonic()
             last = self._last_log.get(key)
-            if last is None or now - last >= self._period:
-                self._last_log[key] = now
-                log.warning("rejected payload on %s (%d so far): %s", key, self.counts[key], why)
+            if last is not None and now - last < self._period:
+                return
+            if now - self._second >= 1.0:
+                self._second, self._lines_this_second = now, 0
+            if self._lines_this_second >= self._lines_per_s:
+                return
+            self._lines_this_second += 1
+            self._last_log[key] = now
+            self.logged += 1
+        log.warning("rejected payload on %s (%d so far): %s", key, n, why[:300])
 
     @property
     def total(self) -> int:
-        return sum(self.counts.values())
+        return self._total
+
+    def snapshot(self) -> dict[str, int]:
+        """A copy of the per-key counts (safe while Zenoh threads keep counting)."""
+        with self._lock:
+            return dict(self.counts)
+
+    def new_since_last_call(self) -> int:
+        """Rejects since the previous call (the runner's diagnostics: ``degraded`` while non-zero)."""
+        with self._lock:
+            n, self._seen_total = self._total - self._seen_total, self._total
+            return n
+
+
+def json_depth_exceeds(payload: bytes, limit: int = MAX_JSON_DEPTH) -> bool:
+    """True if the JSON text nests arrays/objects deeper than ``limit`` (strings skipped).
+
+    Runs in C for the common case (no more brackets than ``limit`` at all) and stops at the first
+    bracket past the limit otherwise, so a bracket bomb costs microseconds.
+    """
+    if payload.count(b"[") + payload.count(b"{") <= limit:
+        return False
+    brackets = _JSON_STRING.sub(b"", payload).translate(None, _BRACKETS_ONLY)
+    depth = 0
+    for b in brackets:
+        depth += 1 if b in b"[{" else -1
+        if depth > limit:
+            return True
+    return False
+
+
+def check_bounds(payload: bytes, max_bytes: int = MAX_PAYLOAD_BYTES, max_depth: int = MAX_JSON_DEPTH) -> None:
+    """Raise ValueError (one line) if ``payload`` is too large or nests too deep to parse safely."""
+    if len(payload) > max_bytes:
+        raise ValueError(f"payload of {len(payload)} bytes exceeds the {max_bytes}-byte limit")
+    if json_depth_exceeds(payload, max_depth):
+        raise ValueError(f"JSON nests deeper than {max_depth} levels")
+
+
+def future_stamp_error(stamp: int, now_ns: int, margin_ns: int) -> str | None:
+    """Why ``stamp`` is implausible for a receiver whose clock reads ``now_ns`` (None if it is fine).
+
+    A receiver whose clock has not started (``now_ns`` 0: a SimClock before the first tick) cannot
+    judge; the simulator's clock then bounds the first stamp itself (:class:`common.clock.SimClock`).
+    """
+    if now_ns > 0 and stamp > now_ns + margin_ns:
+        return (f"stamp {stamp} is {(stamp - now_ns) / 1e9:.3g} s ahead of this receiver's clock "
+                f"(margin {margin_ns / 1e9:g} s)")
+    return None
 
 
 def decode(model: type[M], payload: bytes, encoding: str | None) -> M:
@@ -107,8 +201,11 @@ def decode(model: type[M], payload: bytes, encoding: str | None) -> M:
         named = encoding[len(ENCODING_PREFIX):]
         if named and named != model.__name__:
             raise ValueError(f"encoding names schema {named}, expected {model.__name__}")
+    check_bounds(payload)
     try:
         return model.model_validate_json(payload)
+    except RecursionError:  # unreachable after check_bounds; kept so no payload can raise past here
+        raise ValueError(f"{model.__name__}: JSON nests too deep") from None
     except ValidationError as exc:
         first = exc.errors()[0]
         loc = ".".join(str(x) for x in first.get("loc", ())) or "<root>"
@@ -152,12 +249,16 @@ class Subscription(Generic[M]):
         model: type[M],
         handler: Callable[[M, str], Any],
         rejects: RejectCounter,
+        clock_ns: Callable[[], int] | None = None,
+        future_margin_s: float = FUTURE_MARGIN_S,
     ) -> None:
         self.key_expr = key_expr
         self.model = model
         self.received = 0
         self._handler = handler
         self._rejects = rejects
+        self._clock_ns = clock_ns
+        self._margin_ns = int(future_margin_s * 1e9)
         # direct: the callback runs in the Zenoh thread that received the sample (no extra Python thread and
         # wake-up per delivery); it only decodes and hands over (runner queue) or does O(1) inline work
         self._sub = session.declare_subscriber(key_expr, zenoh.handlers.Callback(self._on_sample, indirect=False))
@@ -166,9 +267,14 @@ class Subscription(Generic[M]):
         key = str(sample.key_expr)
         try:
             msg = decode(self.model, sample.payload.to_bytes(), str(sample.encoding))
-        except ValueError as exc:
-            self._rejects.reject(key, str(exc))
+        except Exception as exc:  # ValueError from decode; anything else must not reach Zenoh's thread either
+            self._rejects.reject(key, str(exc) or type(exc).__name__)
             return
+        if self._clock_ns is not None:
+            why = future_stamp_error(msg.stamp, self._clock_ns(), self._margin_ns)
+            if why is not None:
+                self._rejects.reject(key, why)
+                return
         self.received += 1
         try:
             self._handler(msg, key)
@@ -188,10 +294,12 @@ class Bus:
         robot: str,
         clock_ns: Callable[[], int] = time.time_ns,
         rejects: RejectCounter | None = None,
+        future_margin_s: float = FUTURE_MARGIN_S,
     ) -> None:
         self.session = session
         self.robot = keys.check_id(robot, "robot id")
         self.clock_ns = clock_ns
+        self.future_margin_s = future_margin_s
         self.rejects = rejects or RejectCounter()
         self._declared: list[Any] = []
 
@@ -209,7 +317,8 @@ class Bus:
             key_expr = topic.key(robot, **params)
         else:
             key_expr = topic.pattern(robot)
-        sub = Subscription(self.session, key_expr, topic.model, handler, self.rejects)
+        sub = Subscription(self.session, key_expr, topic.model, handler, self.rejects, self.clock_ns,
+                           self.future_margin_s)
         self._declared.append(sub)
         return sub
 

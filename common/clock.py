@@ -30,23 +30,44 @@ class WallClock:
         return time.time_ns()
 
 
+# The simulator stamps step k with k·Δ from 0 (or from a resumed snapshot's step), so a first stamp
+# beyond a year of simulated time is forged; later ticks advance by one sim/clock period (≤ 10 s,
+# services/sim/config.py clock_period_s), so a jump of more than a minute is forged too.
+MAX_FIRST_STAMP_NS = 365 * 24 * 3600 * NS_PER_S
+MAX_JUMP_NS = 60 * NS_PER_S
+
+
 class SimClock:
-    """Time as last published on ``sim/clock`` (0 before the first tick); never runs backwards."""
+    """Time as last published on ``sim/clock`` (0 before the first tick); never runs backwards.
+
+    Only the simulator may publish ``sim/clock`` (access control, docs/security.md); as a second
+    line, an implausible stamp — a first one past :data:`MAX_FIRST_STAMP_NS` or a jump of more than
+    :data:`MAX_JUMP_NS` — is counted in ``rejected`` and never adopted.
+    """
 
     simulated = True
 
-    def __init__(self) -> None:
+    def __init__(self, max_first_ns: int = MAX_FIRST_STAMP_NS, max_jump_ns: int = MAX_JUMP_NS) -> None:
         self._ns = 0
         self._step = -1
         self._lock = threading.Lock()
+        self._max_first_ns = max_first_ns
+        self._max_jump_ns = max_jump_ns
         self.ticks = 0
+        self.rejected = 0
 
-    def update(self, stamp_ns: int, step: int = -1) -> None:
+    def update(self, stamp_ns: int, step: int = -1) -> bool:
+        """Advance to ``stamp_ns``; False if it was rejected as implausible."""
         with self._lock:
+            limit = self._max_first_ns if self._ns == 0 else self._ns + self._max_jump_ns
+            if stamp_ns > limit:
+                self.rejected += 1
+                return False
             if stamp_ns >= self._ns:
                 self._ns = stamp_ns
                 self._step = step
             self.ticks += 1
+            return True
 
     def now_ns(self) -> int:
         return self._ns

@@ -36,6 +36,9 @@ class BusSection(StrictModel):
     rendezvous: str = Field(default="tcp/127.0.0.1:7447", description="endpoint every peer listens on/connects to")
     zenoh_config: Path | None = Field(default=None, description="Zenoh JSON5 config file (overrides the default)")
     clock: Literal["wall", "sim"] = "wall"
+    future_margin_s: float = Field(default=1.0, gt=0.0, le=3600.0,
+                                   description="reject samples stamped further ahead of the receiver's clock "
+                                               "(common/bus.py FUTURE_MARGIN_S; above sim.clock_period_s)")
 
 
 class RobotConfig(BaseModel):

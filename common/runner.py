@@ -212,10 +212,12 @@ def diagnostics_message(ctx: ServiceContext, started: float, period_s: float) ->
         meter._last_count = meter.count
     counters = dict(ctx.counters)
     counters["rejected"] = ctx.bus.rejects.total
-    for key, n in ctx.bus.rejects.counts.items():
+    for key, n in ctx.bus.rejects.snapshot().items():
         counters["rejected:" + key.split("/", 2)[-1]] = n
-    return Diagnostics(stamp=0, seq=0, service=ctx.name, state=ctx.state if ctx.state in (
-        "starting", "ok", "degraded", "stale", "error", "stopping") else "ok",
+    state = ctx.state if ctx.state in ("starting", "ok", "degraded", "stale", "error", "stopping") else "ok"
+    if ctx.bus.rejects.new_since_last_call() and state == "ok":  # inputs rejected in this period
+        state = "degraded"
+    return Diagnostics(stamp=0, seq=0, service=ctx.name, state=state,
         uptime_s=time.monotonic() - started, rates_hz={k: m.hz for k, m in ctx._rates.items()},
         counters=counters, message=ctx.message[:500])
 
@@ -232,7 +234,7 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         session = busmod.open_session(zconf, robot_config.bus.rendezvous)
     except (FileNotFoundError, ValueError) as exc:
         raise ServiceError(str(exc)) from None
-    bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns)
+    bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns, future_margin_s=robot_config.bus.future_margin_s)
     ctx = ServiceContext(name=defn.name, robot_config=robot_config, config=section, bus=bus, clock=clock,
                          log=logging.getLogger(f"hpr.{defn.name}"))
     token = None
