@@ -34,7 +34,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 from pydantic import ValidationError
 
-from common import keys
+from common import keys, security
 from common.messages import Message
 
 log = logging.getLogger("hpr.bus")
@@ -73,22 +73,30 @@ def default_config(rendezvous: str | None = None) -> zenoh.Config:
     return conf
 
 
-def load_config(path: str | Path | None = None, rendezvous: str | None = None) -> zenoh.Config:
-    """Zenoh config from ``path``, else ``$ZENOH_CONFIG``, else :func:`default_config`."""
+def load_config(path: str | Path | None = None, rendezvous: str | None = None,
+                identity: str = security.OPERATOR) -> zenoh.Config:
+    """Zenoh config from ``path``, else ``$ZENOH_CONFIG``, else :func:`default_config`.
+
+    A file with TLS or access control gets the credentials of ``identity`` (a service name, or the
+    operator for command-line tools); a missing certificate or key raises a one-line ValueError.
+    """
     chosen = path or os.environ.get("ZENOH_CONFIG")
     if chosen:
         p = Path(chosen)
         if not p.is_file():
             raise FileNotFoundError(f"zenoh config {p}: no such file")
         try:
-            return zenoh.Config.from_file(str(p))
+            conf = zenoh.Config.from_file(str(p))
         except Exception as exc:  # zenoh raises ZError with a multi-line text
             raise ValueError(f"zenoh config {p}: {str(exc).splitlines()[0]}") from None
+        security.apply_identity(conf, identity, str(p))
+        return conf
     return default_config(rendezvous)
 
 
-def open_session(path: str | Path | None = None, rendezvous: str | None = None) -> zenoh.Session:
-    return zenoh.open(load_config(path, rendezvous))
+def open_session(path: str | Path | None = None, rendezvous: str | None = None,
+                 identity: str = security.OPERATOR) -> zenoh.Session:
+    return zenoh.open(load_config(path, rendezvous, identity))
 
 
 def encoding_for(model: type[Message]) -> zenoh.Encoding:
@@ -329,6 +337,36 @@ class Bus:
             except Exception:  # already gone with the session
                 pass
         self._declared.clear()
+
+
+def live_tokens(session: zenoh.Session, key_expr: str, timeout_s: float) -> list[str]:
+    """Keys of live liveliness tokens matching ``key_expr``: returns at the first one seen, else after the timeout."""
+    seen: list[str] = []
+    event = threading.Event()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            seen.append(str(sample.key_expr))
+            event.set()
+
+    sub = session.liveliness().declare_subscriber(key_expr, on_token, history=True)
+    try:
+        event.wait(timeout_s)
+    finally:
+        sub.undeclare()
+    return sorted(set(seen))
+
+
+def observer_session(endpoint: str) -> zenoh.Session | None:
+    """A plain client at ``endpoint`` (no credentials, as any observer), or None if nobody listens there."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    try:
+        return zenoh.open(conf)
+    except Exception:  # zenoh.ZError: no router or peer answers at the endpoint
+        return None
 
 
 def wait_for_liveliness(session: zenoh.Session, key_expr: str, timeout_s: float) -> bool:
