@@ -32,6 +32,7 @@ from common.messages import Diagnostics, Event
 log = logging.getLogger("hpr.runner")
 
 DIAG_PERIOD_S = 1.0
+DUPLICATE_CHECK_S = 0.5  # a live twin's token reaches a new peer within ~0.1 s of linking (common/bus.py live_tokens)
 _STOP = object()
 # Under the simulator these are stamped with simulated time by the clock source itself, so each one
 # advances a SimClock as sim/clock does (sim/clock then need not tick every step).
@@ -231,7 +232,7 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
     clock: Clock = SimClock() if robot_config.bus.clock == "sim" else WallClock()
     zconf = zenoh_config or (str(robot_config.bus.zenoh_config) if robot_config.bus.zenoh_config else None)
     try:
-        session = busmod.open_session(zconf, robot_config.bus.rendezvous)
+        session = busmod.open_session(zconf, robot_config.bus.rendezvous, identity=defn.name)
     except (FileNotFoundError, ValueError) as exc:
         raise ServiceError(str(exc)) from None
     bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns, future_margin_s=robot_config.bus.future_margin_s)
@@ -249,6 +250,8 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         ctx._events_pub = bus.publisher(keys.EVENTS, service=defn.name)
         diag_pub = bus.publisher(keys.DIAGNOSTICS, service=defn.name)
         started = time.monotonic()
+        if busmod.live_tokens(session, keys.health_token(bus.robot, defn.name), DUPLICATE_CHECK_S):
+            raise ServiceError(f"{defn.name} of robot {bus.robot} is already running on this bus; not starting another")
         defn.main(ctx)
         if ctx.state == "starting":
             ctx.state = "ok"

@@ -30,7 +30,12 @@ def query(args: argparse.Namespace, request: dict[str, Any]) -> tuple[int, dict[
 
     cfg = robot_config_from_args(args)
     key = keys.query_key(cfg.robot.id, "power_manager", "cmd")
-    session = bus.open_session(None, cfg.bus.rendezvous)
+    # the operator's identity: [bus] zenoh_config of the robot TOML, else $ZENOH_CONFIG (docs/security.md)
+    try:
+        session = bus.open_session(cfg.bus.zenoh_config, cfg.bus.rendezvous)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"hpr power: error: {exc}", file=sys.stderr)
+        return 2, None
     try:
         # the service declares its queryable before its liveliness token: once the token is seen, the
         # query is routed to it (a query sent before the routes settle would find nobody)

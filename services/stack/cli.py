@@ -18,7 +18,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     o = UpOptions(sim=args.sim, sources=args.sources, mission=args.mission, controller=args.controller,
                   duration_s=args.duration, speed=args.speed, devices=args.devices, record=args.record,
                   faults=args.fault, initial_soc=args.initial_soc, config=args.config, robot=args.robot,
-                  rendezvous=args.rendezvous, seed=args.seed, json=args.json, wall_timeout_s=args.wall_timeout,
+                  **({"rendezvous": args.rendezvous} if args.rendezvous else {}), seed=args.seed, json=args.json,
+                  wall_timeout_s=args.wall_timeout,
                   run_dir=Path(args.run_dir) if args.run_dir else None, progress=not args.quiet)
     result = up(o)
     print_summary(result, args.json)
@@ -54,7 +55,7 @@ def register(registry) -> None:
     p.add_argument("--initial-soc", action="append", default=[], metavar="PACK=SOC")
     p.add_argument("--config", help="robot TOML")
     p.add_argument("--robot", default="r1")
-    p.add_argument("--rendezvous", default="tcp/127.0.0.1:7447")
+    p.add_argument("--rendezvous", help="observers' endpoint (default $HPR_RENDEZVOUS, else tcp/127.0.0.1:7447)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--wall-timeout", type=float, help="give up after this many wall seconds")

@@ -4,12 +4,21 @@ Every service runs as its own process (``hpr run <service>``) over the loopback 
 supervised (a crashed service is restarted with back-off). This process joins the same network
 as a monitor: it shows a progress line, ends the run when the mission is done or the duration
 has passed, stops every child and prints the summary.
+
+Access control is on in both modes (docs/security.md). On the robot every process loads the
+robot's Zenoh config (``[bus] zenoh_config``) with its own provisioned identity. With the simulator
+this process makes throwaway credentials in the run folder, and its own session — the operator —
+is the router that holds the rendezvous: services link to each other over mutual TLS, while a plain
+client or peer at the rendezvous sees all traffic and changes nothing. Before anything starts, a
+stack already live for the same robot id at the rendezvous is a one-line refusal.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import signal
+import socket
 import sys
 import tempfile
 import threading
@@ -18,7 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common import bus as busmod
-from common import keys
+from common import config as cfgmod
+from common import keys, security
 from common import messages as m
 from common.cli import service_names
 from common.clock import seconds
@@ -30,6 +40,9 @@ SIM_SERVICES = ("power_manager", "collapse_detector", "motion", "sim")
 DEVICE_SERVICES = ("gps", "io_bridge")
 ROBOT_SERVICES = ("gps", "io_bridge", "power_manager", "collapse_detector", "motion")
 START_TIMEOUT_S = 60.0  # imports (torch) and Zenoh start-up take a few seconds per service
+# A running stack's services are linked to the rendezvous holder within milliseconds of its tokens
+# reaching it; 2 s covers a loaded host (measured: first token seen after 20–300 ms on 2 busy cores).
+STACK_CHECK_S = 2.0
 
 
 @dataclass
@@ -46,7 +59,7 @@ class UpOptions:
     initial_soc: list[str] = field(default_factory=list)
     config: str | None = None
     robot: str = "r1"
-    rendezvous: str = busmod.DEFAULT_RENDEZVOUS
+    rendezvous: str = field(default_factory=lambda: os.environ.get("HPR_RENDEZVOUS") or busmod.DEFAULT_RENDEZVOUS)
     seed: int = 1
     json: bool = False
     wall_timeout_s: float | None = None
@@ -59,10 +72,12 @@ def hpr_argv(service: str) -> list[str]:
     return [sys.executable, "-m", "common.cli", "run", service]
 
 
-def child_specs(o: UpOptions, run_dir: Path) -> list[ChildSpec]:
+def child_specs(o: UpOptions, run_dir: Path, zenoh_config: Path | None = None) -> list[ChildSpec]:
     common_args = ["--robot", o.robot, "--rendezvous", o.rendezvous]
     if o.config:
         common_args += ["--config", o.config]
+    if zenoh_config is not None:
+        common_args += ["--zenoh-config", str(zenoh_config)]
     clock = ["--clock", "sim"] if o.sim else []
     specs: list[ChildSpec] = []
     names = list(SIM_SERVICES if o.sim else ROBOT_SERVICES)
@@ -165,11 +180,60 @@ class Monitor:
         self.bus.close()
 
 
+def refuse_second_stack(robot: str, rendezvous: str, timeout_s: float = STACK_CHECK_S) -> None:
+    """ServiceError if services of ``robot`` are already live at ``rendezvous`` (seen as any observer)."""
+    probe = busmod.observer_session(rendezvous)
+    if probe is None:  # nobody listens there: no stack on this rendezvous
+        return
+    try:
+        live = busmod.live_tokens(probe, keys.health_pattern(robot), timeout_s)
+    finally:
+        probe.close()
+    if live:
+        names = ", ".join(k.rsplit("/", 1)[-1] for k in live)
+        raise ServiceError(f"robot {robot} already has a running stack at {rendezvous} ({names} live); "
+                           "stop it first or use another --robot")
+
+
+def _free_port() -> int:
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        return sk.getsockname()[1]
+
+
+def sim_bus(run_dir: Path, rendezvous: str) -> tuple[Path, Path]:
+    """Throwaway credentials and Zenoh configs for one simulated run: (services' config, operator router's)."""
+    if not rendezvous.startswith("tcp/"):
+        raise ServiceError(f"rendezvous {rendezvous}: with --sim it is the observers' plain tcp/HOST:PORT endpoint")
+    creds = run_dir / "credentials"
+    security.provision(creds, days=security.CERT_DAYS_THROWAWAY)
+    secure = f"tls/127.0.0.1:{_free_port()}"
+    note = f"hpr up --sim: services link over mutual TLS at {secure}; observers connect to {rendezvous}"
+    services = security.write_config(run_dir / "zenoh.json5", security.secure_config(
+        creds, [secure, "tls/127.0.0.1:0"], [secure]), note)
+    router = security.write_config(run_dir / "zenoh-router.json5", security.secure_config(
+        creds, [secure], [], observer=rendezvous, mode="router"), note)
+    return services, router
+
+
 def up(o: UpOptions) -> dict:
     """Run the stack until the mission ends; returns the summary dict."""
+    refuse_second_stack(o.robot, o.rendezvous)
     run_dir = o.run_dir or Path(tempfile.mkdtemp(prefix="hpr-up-"))
-    specs = child_specs(o, run_dir)
-    session = busmod.open_session(None, o.rendezvous)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if o.sim:
+        zconf, own_conf = sim_bus(run_dir, o.rendezvous)
+    else:  # the robot: its own secure config, with the identities provisioned on it
+        zconf = cfgmod.load(o.config).bus.zenoh_config
+        if zconf is None:
+            raise ServiceError(f"{o.config or '<defaults>'}: [bus] zenoh_config is required on the robot "
+                               "(the secure deploy/zenoh/robot.json5, docs/security.md)")
+        own_conf = zconf
+    specs = child_specs(o, run_dir, zconf)
+    try:
+        session = busmod.open_session(own_conf, o.rendezvous, identity=security.OPERATOR)
+    except (FileNotFoundError, ValueError) as exc:
+        raise ServiceError(str(exc)) from None
     monitor = Monitor(session, o.robot)
     sup = Supervisor(specs, run_dir / "logs")
     stop = threading.Event()
