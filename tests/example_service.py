@@ -6,6 +6,7 @@ Run: python -m tests.example_service --rendezvous tcp/127.0.0.1:PORT [--robot ID
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 from common import config as cfgmod
@@ -40,9 +41,10 @@ if __name__ == "__main__":
     p.add_argument("--rendezvous", required=True)
     p.add_argument("--robot", default="t1")
     p.add_argument("--config")
+    p.add_argument("--name", default=SERVICE.name, help="service name (one instance per name and robot)")
     a = p.parse_args()
     try:
         cfg = cfgmod.load(a.config, [f'bus.rendezvous="{a.rendezvous}"', f'robot.id="{a.robot}"'])
-        sys.exit(run(SERVICE, cfg))
+        sys.exit(run(dataclasses.replace(SERVICE, name=a.name), cfg))
     except (cfgmod.ConfigError, ServiceError) as exc:
         sys.exit(fail("example", exc))

@@ -134,3 +134,18 @@ def test_runner_reports_degraded_while_rejecting_and_keeps_answering(rendezvous)
     finally:
         s.close()
         stop(svc)
+
+
+def test_a_second_instance_of_a_service_refuses_to_start(rendezvous):
+    first = spawn(["-m", "tests.example_service", "--rendezvous", rendezvous, "--robot", "bb5"])
+    s = bus.open_session(None, rendezvous)
+    try:
+        assert bus.wait_for_liveliness(s, keys.health_token("bb5", "example"), 20)
+        twin = spawn(["-m", "tests.example_service", "--rendezvous", rendezvous, "--robot", "bb5"])
+        out, _ = twin.communicate(timeout=30)
+        assert twin.returncode == 2, out
+        assert "example of robot bb5 is already running on this bus" in out.strip().splitlines()[-1]
+        assert first.poll() is None and bus.live_tokens(s, keys.health_token("bb5", "example"), 5)
+    finally:
+        s.close()
+        stop(first)

@@ -41,9 +41,11 @@ def test_rendezvous_holder_dies_mesh_survives_and_newcomer_rejoins(rendezvous):
             pub.put(wheel(i))
             time.sleep(0.01)
         assert wait_until(lambda: len(cmds) == 21, 5), f"mesh lost traffic: {len(cmds)} of 21 answered"
-        # a restarted service binds the free rendezvous again and joins the mesh
-        newcomer = spawn(["-m", "tests.example_service", "--rendezvous", rendezvous, "--robot", "t1"])
-        assert bus.wait_for_liveliness(s, keys.health_token("t1", "example"), 15)
+        # a restarted service binds the free rendezvous again and joins the mesh (under another name:
+        # a second "example" of robot t1 refuses to start while the first is alive)
+        newcomer = spawn(["-m", "tests.example_service", "--rendezvous", rendezvous, "--robot", "t1",
+                          "--name", "example_b"])
+        assert bus.wait_for_liveliness(s, keys.health_token("t1", "example_b"), 15)
         time.sleep(2.5)  # the old peers retry the rendezvous about every second
         n0 = len(cmds)
         pub.put(wheel(100))
