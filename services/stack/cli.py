@@ -29,9 +29,8 @@ def cmd_up(args: argparse.Namespace) -> int:
 def cmd_deploy_install(args: argparse.Namespace) -> int:
     from services.stack.deploy import ROBOT_SERVICES, Install, install
 
-    inst = Install(venv=Path(args.venv).resolve(), config=Path(args.config),
-                   zenoh_config=Path(args.zenoh_config) if args.zenoh_config else None, user=args.user,
-                   group=args.group)
+    inst = Install(venv=Path(args.venv).resolve(), config=Path(args.config), zenoh_config=Path(args.zenoh_config),
+                   credentials=Path(args.credentials), user=args.user, group=args.group)
     if not inst.hpr.exists():
         print(f"hpr deploy install: error: {inst.hpr}: no hpr entry point in that venv", file=sys.stderr)
         return 2
@@ -66,11 +65,30 @@ def register(registry) -> None:
     d.add_argument("--prefix", required=True, help="directory to write the units into (e.g. /etc/systemd/system)")
     d.add_argument("--venv", required=True, help="virtualenv holding the hpr entry point")
     d.add_argument("--config", default="/etc/hpr/robot.toml")
-    d.add_argument("--zenoh-config")
+    d.add_argument("--zenoh-config", default="/etc/hpr/zenoh/robot.json5", help="the secure robot config")
+    d.add_argument("--credentials", default="/etc/hpr/credentials", help="directory `hpr security provision` filled")
     d.add_argument("--user", default="hpr")
     d.add_argument("--group", default="hpr")
     d.add_argument("--services", nargs="*", help="subset of services (default: the robot's)")
+    sp = registry.subcommand("security", "provision", "create the robot's CA, one certificate per service and the "
+                             "operator's (docs/security.md)", cmd_security_provision)
+    sp.add_argument("--out", default="/etc/hpr/credentials", help="credentials directory (made 0700, keys 0600)")
+    sp.add_argument("--host", action="append", default=[], help="extra name/address peers connect to (repeatable), "
+                    "e.g. the robot's Wi-Fi address for the operator's laptop")
     register_experiments(registry)
+
+
+def cmd_security_provision(args: argparse.Namespace) -> int:
+    from common import security
+
+    out = Path(args.out)
+    if (out / security.CA_FILE).exists():
+        print(f"hpr security provision: error: {out} already holds credentials; remove it to re-provision "
+              "(every identity is re-issued together)", file=sys.stderr)
+        return 2
+    for path in security.provision(out, hosts=("127.0.0.1", "localhost", *args.host)):
+        print(path)
+    return 0
 
 
 def cmd_lifetime(args: argparse.Namespace) -> int:

@@ -4,12 +4,19 @@ One unit per service (``hpr-<service>.service``) and ``hpr.target`` grouping the
 services. Units run as a dedicated user in the ``dialout`` group (serial ports), restart on
 failure, and are hardened (read-only system, no new privileges, private /tmp, …). The power
 manager gets ``StateDirectory=hpr`` so its state of charge survives restarts and reboots.
+
+Every unit loads the robot's secure Zenoh config (:func:`zenoh_robot`, committed as
+deploy/zenoh/robot.json5) with its own identity from the credentials directory, and will not start
+without its certificate and key (``AssertPathExists=``; docs/security.md).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+from common import security
 
 # Robot services, in start order (the drivers first: the others wait for their data).
 ROBOT_SERVICES = ("gps", "io_bridge", "motion", "power_manager", "collapse_detector", "recorder")
@@ -29,7 +36,8 @@ DEVICE_SERVICES = {"gps": "hpr-midg", "io_bridge": "hpr-arduino"}  # udev symlin
 class Install:
     venv: Path                     # the virtualenv holding the `hpr` entry point
     config: Path = Path("/etc/hpr/robot.toml")
-    zenoh_config: Path | None = None
+    zenoh_config: Path = Path("/etc/hpr/zenoh/robot.json5")
+    credentials: Path = Path("/etc/hpr/credentials")
     user: str = "hpr"
     group: str = "hpr"
     record_dir: Path = Path("/var/lib/hpr/recordings")
@@ -40,9 +48,9 @@ class Install:
 
 
 def unit(service: str, inst: Install) -> str:
-    args = [str(inst.hpr), "run", service, "--config", str(inst.config)]
-    if inst.zenoh_config:
-        args += ["--zenoh-config", str(inst.zenoh_config)]
+    args = [str(inst.hpr), "run", service, "--config", str(inst.config), "--zenoh-config", str(inst.zenoh_config)]
+    cert, key = security.identity_files(inst.credentials, service)
+    asserts = [f"AssertPathExists={inst.zenoh_config}", f"AssertPathExists={cert}", f"AssertPathExists={key}"]
     extra: list[str] = []
     after = ["network-online.target"]
     if service == "power_manager":
@@ -66,6 +74,7 @@ def unit(service: str, inst: Install) -> str:
         "PartOf=hpr.target",
         "StartLimitIntervalSec=60",
         "StartLimitBurst=10",
+        *asserts,
         "",
         "[Service]",
         "Type=simple",
@@ -116,6 +125,45 @@ def target() -> str:
 
 def sysusers(inst: Install) -> str:
     return f"u {inst.user} - \"hpr robot stack\" /var/lib/hpr\nm {inst.user} dialout\n"
+
+
+# Observers on the robot's Wi-Fi connect in client mode to the plain-TCP port (read-only); the operator's
+# laptop, with its operator certificate, to the TLS one. Services link over TLS on loopback.
+ROBOT_RENDEZVOUS = "tls/127.0.0.1:7447"
+OBSERVER_ENDPOINT = "tcp/0.0.0.0:7448"
+OPERATOR_ENDPOINT = "tls/0.0.0.0:7449"
+FLEET_ROUTER = "tls/fleet.example.org:7447"
+
+
+def zenoh_robot(credentials: Path = Path("/etc/hpr/credentials"), fleet: bool = False) -> dict[str, Any]:
+    """The robot's Zenoh config: every service a TLS peer with its own identity, access control on."""
+    conf = security.secure_config(credentials, [ROBOT_RENDEZVOUS, "tls/127.0.0.1:0", OPERATOR_ENDPOINT],
+                                  [ROBOT_RENDEZVOUS, *([FLEET_ROUTER] if fleet else [])], observer=OBSERVER_ENDPOINT)
+    return conf
+
+
+ZENOH_HEADER = {
+    "robot.json5": """The robot's network (rendered by services/stack/deploy.py; docs/security.md).
+Services link over mutual TLS on loopback, each with its own certificate from /etc/hpr/credentials
+(common name = service name; `hpr security provision`). Access control: anyone may subscribe, each
+service may publish only its own keys, the operator may command. Observers connect in client mode to
+tcp/<robot>:7448 (read-only); the operator's laptop with its certificate to tls/<robot>:7449.
+A missing certificate or key stops the service at start-up with one line.""",
+    "fleet-tls.json5": """A fleet: as robot.json5, and each robot also links to the fleet router over mutual TLS.
+The fleet's CA signs every robot's credentials and the ground station's operator certificate, so the
+ground station commands as the operator and robots cannot command each other.""",
+}
+
+
+def zenoh_files(credentials: Path = Path("/etc/hpr/credentials")) -> dict[str, str]:
+    """deploy/zenoh/ file name → JSON5 text."""
+    import json
+
+    out = {}
+    for name, fleet in (("robot.json5", False), ("fleet-tls.json5", True)):
+        comment = "".join(f"// {line}\n" for line in ZENOH_HEADER[name].splitlines())
+        out[name] = comment + json.dumps(zenoh_robot(credentials, fleet), indent=2) + "\n"
+    return out
 
 
 def render(inst: Install, services: tuple[str, ...] = ROBOT_SERVICES) -> dict[str, str]:
