@@ -1,7 +1,10 @@
 """A foreign publisher for the flood test: garbage and valid-but-stale messages on the keys motion and
 power_manager read, at a target rate, until killed.
 
-Run: python -m tests.flood RENDEZVOUS ROBOT RATE
+Run: python -m tests.flood RENDEZVOUS ROBOT RATE [ZENOH_CONFIG]
+
+With a ZENOH_CONFIG (an `hpr up --sim` run folder's zenoh.json5) it floods as the operator: an
+authorised identity, so the flood passes access control and reaches the services' decoders.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import time
 
 import zenoh
 
-from common import keys
+from common import bus, keys, security
 from common import messages as m
 from tests.examples import examples
 
@@ -35,12 +38,15 @@ def payloads(robot: str) -> list[tuple[str, bytes, str | None]]:
     return out
 
 
-def main(rendezvous: str, robot: str, rate: float) -> None:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", f'["{rendezvous}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    s = zenoh.open(conf)
+def main(rendezvous: str, robot: str, rate: float, zenoh_config: str | None = None) -> None:
+    if zenoh_config:
+        s = bus.open_session(zenoh_config, identity=security.OPERATOR)
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["{rendezvous}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        s = zenoh.open(conf)
     pubs = {}
     items = []
     for key, data, enc in payloads(robot):
@@ -67,4 +73,4 @@ def main(rendezvous: str, robot: str, rate: float) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2], float(sys.argv[3]))
+    main(sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4] if len(sys.argv) > 4 else None)

@@ -112,11 +112,12 @@ def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     assert sum(1 for _ in iter_recording(rec)) > 100  # the recording survived its recorder's kill -9
 
 
-def test_flood_of_garbage_and_stale_messages(rendezvous):
+def test_flood_of_garbage_and_stale_messages(rendezvous, tmp_path):
     """10 000 msg/s of garbage and stale-but-valid messages on the keys motion and power_manager read:
-    the loop keeps answering every step, the flood is counted, nothing crashes."""
+    the loop keeps answering every step, the flood is counted, nothing crashes. The flood is sent with
+    the run's operator identity, so that it passes access control and reaches every decoder."""
     robot = f"f{os.getpid()}"
-    proc = hpr_up(rendezvous, robot, "--sources", "battery")
+    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--run-dir", str(tmp_path / "run"))
     s = bus.open_session(None, rendezvous)
     diags: dict[str, m.Diagnostics] = {}
     b = bus.Bus(s, robot)
@@ -124,8 +125,8 @@ def test_flood_of_garbage_and_stale_messages(rendezvous):
     flood = None
     try:
         assert wait_until(lambda: "sim" in diags and diags["sim"].counters.get("steps", 0) > 200, 60)
-        flood = subprocess.Popen([sys.executable, "-m", "tests.flood", rendezvous, robot, "10000"], cwd=ROOT,
-                                 stdout=subprocess.PIPE, text=True)
+        flood = subprocess.Popen([sys.executable, "-m", "tests.flood", rendezvous, robot, "10000",
+                                  str(tmp_path / "run" / "zenoh.json5")], cwd=ROOT, stdout=subprocess.PIPE, text=True)
         out, err = proc.communicate(timeout=240)
     finally:
         if flood is not None:

@@ -211,8 +211,10 @@ def sim_bus(run_dir: Path, rendezvous: str) -> tuple[Path, Path]:
     note = f"hpr up --sim: services link over mutual TLS at {secure}; observers connect to {rendezvous}"
     services = security.write_config(run_dir / "zenoh.json5", security.secure_config(
         creds, [secure, "tls/127.0.0.1:0"], [secure]), note)
+    # the router also connects to the rendezvous: if an observer bound it first, the router links to it
+    # (read-only, as any anonymous link) instead of leaving it alone with an empty bus
     router = security.write_config(run_dir / "zenoh-router.json5", security.secure_config(
-        creds, [secure], [], observer=rendezvous, mode="router"), note)
+        creds, [secure], [rendezvous], observer=rendezvous, mode="router"), note)
     return services, router
 
 
