@@ -4,7 +4,10 @@ The echo side is a real runner service (typed subscription → service loop → 
 the raw comparison echoes the same bytes with plain zenoh-python on both ends. Prints one JSON
 object as the last line: p50_us, p99_us, raw_p50_us, raw_p99_us, overhead_p50.
 
-    python benchmarks/bus_latency.py [--n 2000] [--inline]
+``--secure`` runs both ends as a robot does (docs/security.md): throwaway mutual-TLS credentials,
+access control on, the echo with the motion identity and this side with the operator's.
+
+    python benchmarks/bus_latency.py [--n 2000] [--inline] [--secure]
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -23,13 +27,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common import bus, keys  # noqa: E402
+from common import bus, keys, security  # noqa: E402
 from common import config as cfgmod  # noqa: E402
 from common.messages import MotorCommand, WheelSpeeds  # noqa: E402
 from common.runner import ServiceContext, ServiceDef, run  # noqa: E402
 
 RAW_PING = "bench/raw/ping"
-RAW_PONG = "bench/raw/pong"
+RAW_PONG = keys.MOTOR_CMD.key("benchraw")  # a key the motion identity may publish (same ACL path as typed)
+ECHO = "motion"  # the echo plays motion's part: its identity under --secure
 
 
 def echo_main(ctx: ServiceContext) -> None:
@@ -44,9 +49,16 @@ def echo_main(ctx: ServiceContext) -> None:
     ctx.session.declare_subscriber(RAW_PING, lambda s: pong.put(s.payload))
 
 
-def echo(rendezvous: str) -> int:
+def echo(rendezvous: str, zenoh_config: str | None) -> int:
     cfg = cfgmod.load(None, [f'bus.rendezvous="{rendezvous}"', 'robot.id="bench"'])
-    return run(ServiceDef(name="bench_echo", main=echo_main), cfg)
+    return run(ServiceDef(name=ECHO, main=echo_main), cfg, zenoh_config=zenoh_config)
+
+
+def secure_config(tmp: Path, rendezvous: str) -> Path:
+    creds = tmp / "credentials"
+    security.provision(creds, identities=(ECHO, security.OPERATOR), days=security.CERT_DAYS_THROWAWAY)
+    tls = rendezvous.replace("tcp/", "tls/", 1)
+    return security.write_config(tmp / "zenoh.json5", security.secure_config(creds, [tls, "tls/127.0.0.1:0"], [tls]))
 
 
 def percentile(xs: list[float], q: float) -> float:
@@ -54,13 +66,14 @@ def percentile(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, int(q * len(xs)))]
 
 
-def measure(n: int, rendezvous: str) -> dict:
+def measure(n: int, rendezvous: str, zenoh_config: Path | None = None) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    child = subprocess.Popen([sys.executable, __file__, "--echo", rendezvous], env=env,
+    extra = ["--zenoh-config", str(zenoh_config)] if zenoh_config else []
+    child = subprocess.Popen([sys.executable, __file__, "--echo", rendezvous, *extra], env=env,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    session = bus.open_session(None, rendezvous)
+    session = bus.open_session(zenoh_config, rendezvous)
     try:
-        if not bus.wait_for_liveliness(session, keys.health_token("bench", "bench_echo"), 20):
+        if not bus.wait_for_liveliness(session, keys.health_token("bench", ECHO), 20):
             raise SystemExit("echo service did not come up")
         b = bus.Bus(session, "bench")
         got = threading.Event()
@@ -100,7 +113,8 @@ def measure(n: int, rendezvous: str) -> dict:
         child.terminate()
         child.wait(10)
     p50, raw_p50 = statistics.median(typed), statistics.median(raw)
-    return {"n": n, "p50_us": round(p50, 1), "p99_us": round(percentile(typed, 0.99), 1),
+    return {"n": n, "secure": zenoh_config is not None, "p50_us": round(p50, 1),
+            "p99_us": round(percentile(typed, 0.99), 1),
             "raw_p50_us": round(raw_p50, 1), "raw_p99_us": round(percentile(raw, 0.99), 1),
             "overhead_p50": round(p50 / raw_p50, 2)}
 
@@ -110,15 +124,20 @@ def main() -> None:
     p.add_argument("--n", type=int, default=2000)
     p.add_argument("--echo", metavar="RENDEZVOUS")
     p.add_argument("--inline", action="store_true", help="echo in Zenoh's callback thread (no service-loop hop)")
+    p.add_argument("--secure", action="store_true", help="mutual TLS identities and access control, as on the robot")
+    p.add_argument("--zenoh-config", help=argparse.SUPPRESS)  # the echo child's, under --secure
     a = p.parse_args()
     if a.inline:
         os.environ["HPR_BENCH_INLINE"] = "1"
     if a.echo:
-        sys.exit(echo(a.echo))
+        sys.exit(echo(a.echo, a.zenoh_config))
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    print(json.dumps(measure(a.n, f"tcp/127.0.0.1:{port}")))
+    rendezvous = f"tcp/127.0.0.1:{port}"
+    with tempfile.TemporaryDirectory(prefix="hpr-bench-") as tmp:
+        zconf = secure_config(Path(tmp), rendezvous) if a.secure else None
+        print(json.dumps(measure(a.n, rendezvous, zconf)))
 
 
 if __name__ == "__main__":

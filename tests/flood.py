@@ -47,6 +47,8 @@ def main(rendezvous: str, robot: str, rate: float, zenoh_config: str | None = No
         conf.insert_json5("connect/endpoints", f'["{rendezvous}"]')
         conf.insert_json5("scouting/multicast/enabled", "false")
         s = zenoh.open(conf)
+    # what is put before the links are up is lost: flood once motion's health token is seen
+    bus.wait_for_liveliness(s, keys.health_token(robot, "motion"), 30)
     pubs = {}
     items = []
     for key, data, enc in payloads(robot):
