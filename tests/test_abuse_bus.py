@@ -287,3 +287,18 @@ def test_a_second_stack_for_the_same_robot_refuses(stack, tmp_path):
     assert not (tmp_path / "second" / "logs").exists(), "the second stack started services"
     assert elapsed < 30, elapsed
     stack.assert_alive()
+
+
+def test_hpr_power_commands_with_the_operator_identity_only(stack):
+    """`hpr power` as documented: with the run's config it is the operator; without, it is refused."""
+    base = [sys.executable, "-m", "common.cli", "power", "set-sources", "battery+sc", "--robot", stack.robot,
+            "--rendezvous", stack.rendezvous, "--json", "--timeout", "5"]
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_CONFIG"}
+    anon = subprocess.run(base, cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
+    assert anon.returncode == 2 and "no power_manager answered" in anon.stderr, (anon.stdout, anon.stderr)
+    with stack.lock:
+        assert stack.power[-1].configuration == "battery"
+    status = [sys.executable, "-m", "common.cli", "power", "status", *base[6:]]
+    op = subprocess.run(status, cwd=ROOT, capture_output=True, text=True, timeout=60,
+                        env=dict(env, ZENOH_CONFIG=str(stack.run_dir / "zenoh.json5")))
+    assert op.returncode == 0 and json.loads(op.stdout)["ok"] is True, (op.stdout, op.stderr)
