@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import sys
+import threading
 import time
 
 import zenoh
@@ -47,8 +48,13 @@ def main(rendezvous: str, robot: str, rate: float, zenoh_config: str | None = No
         conf.insert_json5("connect/endpoints", f'["{rendezvous}"]')
         conf.insert_json5("scouting/multicast/enabled", "false")
         s = zenoh.open(conf)
-    # what is put before the links are up is lost: flood once motion's health token is seen
-    bus.wait_for_liveliness(s, keys.health_token(robot, "motion"), 30)
+    # what is put before the links are up is lost; and stale samples are stale only once real ones
+    # came first: flood from the first motion/state that says "driving"
+    driving = threading.Event()
+    watch = bus.Bus(s, robot)
+    watch.subscribe(keys.MOTION_STATE, lambda st, _k: driving.set() if st.mode == "driving" else None)
+    driving.wait(60)
+    watch.close()
     pubs = {}
     items = []
     for key, data, enc in payloads(robot):

@@ -298,8 +298,10 @@ def test_replay_cli_drives_sim_clock_services_on_recorded_time(rendezvous, tmp_p
 
 def test_disk_full_and_bad_paths_fail_with_one_line(rendezvous, tmp_path):
     (tmp_path / "file.txt").write_text("a file, not a directory")
-    full = spawn(["-m", "common.cli", "record", "/dev/full", "--rendezvous", rendezvous])
-    bad = spawn(["-m", "common.cli", "record", str(tmp_path / "file.txt" / "x.mcap"), "--rendezvous", rendezvous])
+    # two robot ids: a second recorder of the same robot would refuse to start while the first is alive
+    full = spawn(["-m", "common.cli", "record", "/dev/full", "--rendezvous", rendezvous, "--robot", "dfull"])
+    bad = spawn(["-m", "common.cli", "record", str(tmp_path / "file.txt" / "x.mcap"), "--rendezvous", rendezvous,
+                 "--robot", "dbad"])
     try:
         assert full.wait(30) == 1
         out = full.stdout.read()

@@ -124,9 +124,11 @@ def test_flood_of_garbage_and_stale_messages(rendezvous, tmp_path):
     b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.__setitem__(msg.service, msg))
     flood = None
     try:
-        assert wait_until(lambda: "sim" in diags and diags["sim"].counters.get("steps", 0) > 200, 60)
+        # the flood starts with the stack and floods from motion's first "driving" state: a lockstep run is short
+        assert wait_until(lambda: (tmp_path / "run" / "zenoh.json5").exists(), 60)
         flood = subprocess.Popen([sys.executable, "-m", "tests.flood", rendezvous, robot, "10000",
                                   str(tmp_path / "run" / "zenoh.json5")], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        assert wait_until(lambda: "sim" in diags and diags["sim"].counters.get("steps", 0) > 200, 60)
         out, err = proc.communicate(timeout=240)
     finally:
         if flood is not None:
