@@ -45,6 +45,7 @@ log = logging.getLogger("hpr.runner")
 
 DIAG_PERIOD_S = 1.0
 READER_JOIN_S = 3.0  # a reader's read() returns within its device timeout once stop is set
+DUPLICATE_CHECK_S = 0.5  # a live twin's token reaches a new peer within ~0.1 s of linking (common/bus.py live_tokens)
 _STOP = object()
 
 
@@ -376,10 +377,12 @@ def diagnostics_message(ctx: ServiceContext, started: float, period_s: float) ->
         meter._last_count = meter.count
     counters = dict(ctx.counters)
     counters["rejected"] = ctx.bus.rejects.total
-    for key, n in ctx.bus.rejects.counts.items():
+    for key, n in ctx.bus.rejects.snapshot().items():
         counters["rejected:" + key.split("/", 2)[-1]] = n
-    return Diagnostics(stamp=0, seq=0, service=ctx.name, state=ctx.state if ctx.state in (
-        "starting", "ok", "degraded", "stale", "error", "stopping") else "ok",
+    state = ctx.state if ctx.state in ("starting", "ok", "degraded", "stale", "error", "stopping") else "ok"
+    if ctx.bus.rejects.new_since_last_call() and state == "ok":  # inputs rejected in this period
+        state = "degraded"
+    return Diagnostics(stamp=0, seq=0, service=ctx.name, state=state,
         uptime_s=time.monotonic() - started, rates_hz={k: m.hz for k, m in ctx._rates.items()},
         counters=counters, message=ctx.message[:500])
 
@@ -393,10 +396,10 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
     clock: Clock = SimClock() if robot_config.bus.clock == "sim" else WallClock()
     zconf = zenoh_config or (str(robot_config.bus.zenoh_config) if robot_config.bus.zenoh_config else None)
     try:
-        session = busmod.open_session(zconf, robot_config.bus.rendezvous)
+        session = busmod.open_session(zconf, robot_config.bus.rendezvous, identity=defn.name)
     except (FileNotFoundError, ValueError) as exc:
         raise ServiceError(str(exc)) from None
-    bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns)
+    bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns, future_margin_s=robot_config.bus.future_margin_s)
     ctx = ServiceContext(name=defn.name, robot_config=robot_config, config=section, bus=bus, clock=clock,
                          log=logging.getLogger(f"hpr.{defn.name}"), defn=defn)
     token = None
@@ -412,6 +415,8 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
                            else bus.publisher(defn.events))
         diag_pub = bus.publisher(keys.DIAGNOSTICS, service=defn.name)
         started = time.monotonic()
+        if busmod.live_tokens(session, keys.health_token(bus.robot, defn.name), DUPLICATE_CHECK_S):
+            raise ServiceError(f"{defn.name} of robot {bus.robot} is already running on this bus; not starting another")
         defn.main(ctx)
         if ctx.state == "starting":
             ctx.state = "ok"

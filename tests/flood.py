@@ -1,22 +1,25 @@
 """A foreign publisher for the flood test: garbage and valid-but-stale messages on the keys motion and
 power_manager read, at a target rate, until killed.
 
-Run: python -m tests.flood RENDEZVOUS ROBOT RATE [--hold]
+Run: python -m tests.flood RENDEZVOUS ROBOT RATE [ZENOH_CONFIG] [--hold]
 
+With a ZENOH_CONFIG (an `hpr up --sim` run folder's zenoh.json5) it floods as the operator: an
+authorised identity, so the flood passes access control and reaches the services' decoders.
 It prints ``ready`` once its session is open and its publishers are declared; with ``--hold`` it then
-waits for a line on stdin before flooding, so a test can pay the start-up (imports, Zenoh) in advance
-and release the flood at a moment of its choosing.
+waits for a line on stdin before flooding (so a test can pay the start-up in advance and release the
+flood at a moment of its choosing), else it floods from motion's first "driving" state.
 """
 
 from __future__ import annotations
 
 import itertools
 import sys
+import threading
 import time
 
 import zenoh
 
-from common import keys
+from common import bus, keys, security
 from common import messages as m
 from tests.examples import examples
 
@@ -39,12 +42,15 @@ def payloads(robot: str) -> list[tuple[str, bytes, str | None]]:
     return out
 
 
-def main(rendezvous: str, robot: str, rate: float, hold: bool = False) -> None:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", f'["{rendezvous}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    s = zenoh.open(conf)
+def main(rendezvous: str, robot: str, rate: float, zenoh_config: str | None = None, hold: bool = False) -> None:
+    if zenoh_config:
+        s = bus.open_session(zenoh_config, identity=security.OPERATOR)
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["{rendezvous}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        s = zenoh.open(conf)
     pubs = {}
     items = []
     for key, data, enc in payloads(robot):
@@ -54,6 +60,14 @@ def main(rendezvous: str, robot: str, rate: float, hold: bool = False) -> None:
     print("ready", flush=True)
     if hold:
         sys.stdin.readline()
+    else:
+        # what is put before the links are up is lost; and stale samples are stale only once real ones
+        # came first: flood from the first motion/state that says "driving"
+        driving = threading.Event()
+        watch = bus.Bus(s, robot)
+        watch.subscribe(keys.MOTION_STATE, lambda st, _k: driving.set() if st.mode == "driving" else None)
+        driving.wait(60)
+        watch.close()
     period = 1.0 / rate
     t_next = time.perf_counter()
     sent = 0
@@ -74,4 +88,6 @@ def main(rendezvous: str, robot: str, rate: float, hold: bool = False) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2], float(sys.argv[3]), hold="--hold" in sys.argv[4:])
+    rest = sys.argv[4:]
+    main(sys.argv[1], sys.argv[2], float(sys.argv[3]), next((a for a in rest if a != "--hold"), None),
+         hold="--hold" in rest)

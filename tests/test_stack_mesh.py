@@ -49,8 +49,10 @@ def test_rendezvous_holder_dies_mesh_survives_and_newcomer_rejoins(rendezvous):
             time.sleep(0.01)
         assert wait_until(lambda: answered(answers, after_kill) == 20, 5), \
             f"mesh lost traffic: {answered(answers, after_kill)} of 20 answered"
-        # a restarted service binds the free rendezvous again and joins the mesh
-        newcomer = spawn(["-m", "tests.example_service", "--rendezvous", rendezvous, "--robot", "t1"])
+        # a restarted service binds the free rendezvous again and joins the mesh (under another name:
+        # a second "example" of robot t1 refuses to start while the first is alive)
+        newcomer = spawn(["-m", "tests.example_service", "--rendezvous", rendezvous, "--robot", "t1",
+                          "--name", "example_b"])
         # the old peers retry the rendezvous about every second: wait for the newcomer's link
         assert wait_until(lambda: len(peers(s) - before_kill) == 1, 30), "newcomer never linked"
         # both the old echo and the newcomer answer the same sample

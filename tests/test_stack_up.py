@@ -119,32 +119,38 @@ def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
 
 def test_flood_of_garbage_and_stale_messages(rendezvous, tmp_path):
     """10 000 msg/s of garbage and stale-but-valid messages on the keys motion and power_manager read:
-    the loop keeps answering every step, the flood is counted, nothing crashes."""
+    the loop keeps answering every step, the flood is counted, nothing crashes. The flood is sent with
+    the run's operator identity, so that it passes access control and reaches every decoder."""
     robot = f"f{os.getpid()}"
     # A miss is a step motion did not answer: the simulator waits up to 1 s of wall time for each answer
     # (its default 50 ms is a real-time deadline, which a machine shared with other CPU-bound work cannot
     # promise while a flood is also being decoded; that latency is measured in benchmarks/stack.py).
     config = tmp_path / "robot.toml"
     config.write_text("[sim]\nanswer_timeout_s = 1.0\n")
-    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--config", str(config))
+    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--config", str(config),
+                  "--run-dir", str(tmp_path / "run"))
     s = bus.open_session(None, rendezvous)
     diags: dict[str, m.Diagnostics] = {}
     b = bus.Bus(s, robot)
     b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.__setitem__(msg.service, msg))
-    # The flood starts (imports, Zenoh session, publishers) while the stack does, and is released only
-    # once the stack has real data flowing (so its messages are stale), at most a second into a mission
-    # of ≈ 27 s: a flood that took longer to start than the rest of the mission would test nothing.
-    flood = subprocess.Popen([sys.executable, "-m", "tests.flood", rendezvous, robot, "10000", "--hold"], cwd=ROOT,
-                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    flood = None
     try:
+        # The flood starts (imports, Zenoh session, publishers) while the stack does, and is released only
+        # once the stack has real data flowing (so its messages are stale), at most a second into a mission
+        # of ≈ 27 s: a flood that took longer to start than the rest of the mission would test nothing.
+        assert wait_until(lambda: (tmp_path / "run" / "zenoh.json5").exists(), 60)
+        flood = subprocess.Popen([sys.executable, "-m", "tests.flood", rendezvous, robot, "10000",
+                                  str(tmp_path / "run" / "zenoh.json5"), "--hold"], cwd=ROOT,
+                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert flood.stdout.readline().strip() == "ready", "flood publisher did not start"
         assert wait_until(lambda: "sim" in diags and diags["sim"].counters.get("steps", 0) > 200, 60)
         flood.stdin.write("go\n")
         flood.stdin.flush()
         out, err = proc.communicate(timeout=240)
     finally:
-        flood.kill()
-        flood.wait()
+        if flood is not None:
+            flood.kill()
+            flood.wait()
         if proc.poll() is None:
             proc.kill()
         b.close()
