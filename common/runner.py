@@ -94,6 +94,8 @@ class _Timer:
     fn: Callable[[], Any]
     sim_time: bool
     next_ns: int = 0
+    once: bool = False
+    fired: bool = False
 
 
 @dataclass
@@ -264,6 +266,10 @@ class ServiceContext:
         """Run ``fn`` every ``period_s`` on the service clock (wall time if ``sim_time`` is False)."""
         self._timers.append(_Timer(int(period_s * 1e9), fn, sim_time and self.clock.simulated))
 
+    def after(self, delay_s: float, fn: Callable[[], Any]) -> None:
+        """Run ``fn`` once on the service loop after ``delay_s`` of wall time (instead of sleeping in a handler)."""
+        self._timers.append(_Timer(0, fn, False, next_ns=time.time_ns() + max(0, int(delay_s * 1e9)), once=True))
+
     def call_soon(self, fn: Callable[[], Any]) -> None:
         """Run ``fn`` in the service loop (thread-safe)."""
         self._queue.put((lambda _m, _k: fn(), None, ""))
@@ -326,6 +332,13 @@ class ServiceContext:
         sim_ns = self.clock.now_ns()
         wait = 0.05
         for t in self._timers:
+            if t.once:
+                if not t.fired and wall_ns >= t.next_ns:
+                    t.fired = True
+                    self._safe(t.fn)
+                elif not t.fired:
+                    wait = min(wait, (t.next_ns - wall_ns) / 1e9)
+                continue
             now = sim_ns if t.sim_time else wall_ns
             if t.sim_time and now == 0:
                 continue  # simulator clock not started yet
@@ -338,6 +351,8 @@ class ServiceContext:
                 self._safe(t.fn)
             if not t.sim_time:
                 wait = min(wait, max(0.0, (t.next_ns - wall_ns) / 1e9))
+        if any(t.fired for t in self._timers):
+            self._timers = [t for t in self._timers if not t.fired]
         return wait
 
     def _safe(self, fn: Callable[..., Any], *args: Any) -> None:

@@ -10,6 +10,7 @@ import json
 import os
 import select
 import threading
+import time
 
 import pytest
 import zenoh
@@ -190,3 +191,22 @@ def test_reader_errors_are_counted_and_a_fatal_one_stops_the_service(rendezvous)
     with pytest.raises(ServiceError, match="device /dev/x vanished for good"):
         run(ServiceDef(name="fatal_reader", main=main), cfg)
     assert seen == [2, 3] and ctx_box[0].counters["reader_errors"] == 1
+
+
+def test_after_runs_once_on_the_loop_after_its_delay(rendezvous):
+    cfg = cfgmod.load(None, [f'bus.rendezvous="{rendezvous}"', f'robot.id="{ROBOT}"'])
+    fired: list[tuple[float, int]] = []
+    loop: list[int] = []
+
+    def main(ctx: ServiceContext) -> None:
+        loop.append(threading.get_ident())
+        t0 = time.monotonic()
+
+        def once() -> None:
+            fired.append((time.monotonic() - t0, threading.get_ident()))
+            ctx.after(0.05, ctx.stop)  # scheduled from inside a timer
+
+        ctx.after(0.2, once)
+
+    assert run(ServiceDef(name="after_test", main=main), cfg) == 0
+    assert len(fired) == 1 and fired[0][0] >= 0.2 and fired[0][1] == loop[0]

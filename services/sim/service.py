@@ -22,7 +22,6 @@ commands the emulated Arduino receives; io_bridge and gps run against the ptys u
 
 from __future__ import annotations
 
-import threading
 import time
 
 import zenoh
@@ -73,6 +72,7 @@ class SimLoop:
         # with emulated devices sim/clock is the drivers' (gps, io_bridge) only time source: every step
         self._clock_every = 1 if cfg.devices == "emulated" else max(1, round(cfg.clock_period_s / pc.dt_s))
         self.motion_alive = False
+        self._motion_sub = None
 
     # --- wiring ----------------------------------------------------------------------------------
     def wire(self) -> None:
@@ -107,34 +107,29 @@ class SimLoop:
         if cfg.lockstep and cfg.wait_for_motion:
             ctx.state = "starting"
             ctx.message = "waiting for motion"
-            self._motion_seen = threading.Event()
 
-            def on_token(sample) -> None:
+            def on_token(sample) -> None:  # Zenoh's thread: hand over to the loop
                 if sample.kind == zenoh.SampleKind.PUT:
-                    self._motion_seen.set()
+                    ctx.call_soon(lambda: self._motion_wait_over(True))
 
             self._motion_sub = ctx.session.liveliness().declare_subscriber(
                 keys.health_token(ctx.robot, "motion"), on_token, history=True)
-            self._motion_deadline = time.monotonic() + cfg.motion_timeout_s
-            ctx.call_soon(self._poll_motion)
+            ctx.after(cfg.motion_timeout_s, lambda: self._motion_wait_over(False))
         else:
             self._begin()
 
-    def _poll_motion(self) -> None:
-        """Wait for motion's liveliness in short slices so diagnostics and SIGTERM stay responsive."""
-        ctx = self.ctx
-        if ctx.stopping:
-            self._motion_sub.undeclare()
-            return
-        seen = self._motion_seen.wait(0.02)
-        if not seen and time.monotonic() < self._motion_deadline:
-            ctx.call_soon(self._poll_motion)
+    def _motion_wait_over(self, alive: bool) -> None:
+        """Motion's liveliness token appeared, or ``motion_timeout_s`` passed: whichever comes first starts."""
+        if self.started or self._motion_sub is None:
             return
         self._motion_sub.undeclare()
-        self.motion_alive = seen
-        if not seen:
-            ctx.event("no_motion", f"motion not alive after {self.cfg.motion_timeout_s:g} s: free-running",
-                      level="warning")
+        self._motion_sub = None
+        if self.ctx.stopping:
+            return
+        self.motion_alive = alive
+        if not alive:
+            self.ctx.event("no_motion", f"motion not alive after {self.cfg.motion_timeout_s:g} s: free-running",
+                           level="warning")
         self._begin()
 
     def _begin(self) -> None:
@@ -235,7 +230,7 @@ class SimLoop:
         self.ctx.call_soon(self.tick_lockstep)
 
     def pace_realtime(self) -> None:
-        """Step k at wall time t0 + k·Δ/speed; sleep in short slices so the loop stays responsive.
+        """Step k at wall time t0 + k·Δ/speed; between steps the loop handles commands (no sleeping).
 
         Behind by more than 0.1 s (a stall), the schedule restarts from now instead of bursting.
         """
@@ -243,14 +238,13 @@ class SimLoop:
             return
         now = time.monotonic()
         wait = self._deadline - now
-        if wait > 0.0:
-            time.sleep(min(wait, 0.005))
-        else:
+        if wait <= 0.0:
             self.tick_realtime()
             self._deadline += self._period
             if now - self._deadline > 0.1:
                 self._deadline = now + self._period
-        self.ctx.call_soon(self.pace_realtime)
+            wait = self._deadline - time.monotonic()
+        self.ctx.after(wait, self.pace_realtime)
 
     def tick_realtime(self) -> None:
         if self.ctx.stopping:
