@@ -10,8 +10,9 @@ service loop, the one thread that called :func:`run`. Zenoh's threads only decod
 take a query) and put it on the loop's queue; a blocking device read (a serial port) runs on a
 reader thread the runner owns (:meth:`ServiceContext.reader`), which hands what it read to the
 loop the same way. One queue, one consumer: a service's messages are handled one at a time, in
-arrival order, and service logic needs no locks. Handlers must not block (a lockstep wait uses
-:meth:`ServiceContext.run_until`, which keeps handling messages on the loop while it waits).
+arrival order, and service logic needs no locks. Handlers must not block: wait with
+:meth:`ServiceContext.after` (a one-shot timer) or, for a lockstep answer, with
+:meth:`ServiceContext.run_until`, which keeps handling messages on the loop while it waits.
 
 SIGTERM/SIGINT stop the loop; reader threads are joined, then the close hooks run, then the
 session is closed explicitly (zenoh-python can hang at exit otherwise).
