@@ -45,6 +45,7 @@ from common.messages import Diagnostics, Event
 log = logging.getLogger("hpr.runner")
 
 DIAG_PERIOD_S = 1.0
+TIMER_CHECK_NS = 1_000_000  # busy loop: timers are checked at least every 1 ms
 READER_JOIN_S = 3.0  # a reader's read() returns within its device timeout once stop is set
 _STOP = object()
 
@@ -366,20 +367,29 @@ class ServiceContext:
             self.log.exception("handler failed")
 
     def spin(self) -> None:
-        wait = 0.0
+        """Handle queued items in order. Timers run whenever the queue is drained, and at least every
+        1 ms (``TIMER_CHECK_NS``) while it is not: a flood cannot starve them, nor pay for them per message."""
+        get, empty = self._queue.get, self._queue.empty
+        last_timers = 0
         while not self._stop.is_set():
+            now = time.time_ns()
+            wait = 0.0
+            if empty():
+                wait = self._run_timers(now)
+                last_timers = now
+                if not empty():  # a timer queued work
+                    wait = 0.0
+            elif now - last_timers >= TIMER_CHECK_NS:
+                self._run_timers(now)
+                last_timers = now
             try:
-                item = self._queue.get(timeout=wait)
+                item = get(timeout=wait)
             except queue.Empty:
-                item = None
+                continue
             if item is _STOP:
                 break
-            if item is not None:
-                handler, msg, key = item
-                self._safe(handler, msg, key)
-            wait = self._run_timers(time.time_ns())
-            if not self._queue.empty():
-                wait = 0.0
+            handler, msg, key = item
+            self._safe(handler, msg, key)
 
 
 def _reraise(exc: BaseException, _key: str) -> None:
