@@ -10,8 +10,9 @@ service loop, the one thread that called :func:`run`. Zenoh's threads only decod
 take a query) and put it on the loop's queue; a blocking device read (a serial port) runs on a
 reader thread the runner owns (:meth:`ServiceContext.reader`), which hands what it read to the
 loop the same way. One queue, one consumer: a service's messages are handled one at a time, in
-arrival order, and service logic needs no locks. Handlers must not block (a lockstep wait uses
-:meth:`ServiceContext.run_until`, which keeps handling messages on the loop while it waits).
+arrival order, and service logic needs no locks. Handlers must not block: wait with
+:meth:`ServiceContext.after` (a one-shot timer) or, for a lockstep answer, with
+:meth:`ServiceContext.run_until`, which keeps handling messages on the loop while it waits.
 
 SIGTERM/SIGINT stop the loop; reader threads are joined, then the close hooks run, then the
 session is closed explicitly (zenoh-python can hang at exit otherwise).
@@ -44,6 +45,7 @@ from common.messages import Diagnostics, Event, EventLevel, ServiceState
 log = logging.getLogger("hpr.runner")
 
 DIAG_PERIOD_S = 1.0
+TIMER_CHECK_NS = 1_000_000  # busy loop: timers are checked at least every 1 ms
 READER_JOIN_S = 3.0  # a reader's read() returns within its device timeout once stop is set
 DUPLICATE_CHECK_S = 0.5  # a live twin's token reaches a new peer within ~0.1 s of linking (common/bus.py live_tokens)
 _STOP = object()
@@ -95,6 +97,8 @@ class _Timer:
     fn: Callable[[], Any]
     sim_time: bool
     next_ns: int = 0
+    once: bool = False
+    fired: bool = False
 
 
 @dataclass
@@ -265,6 +269,10 @@ class ServiceContext:
         """Run ``fn`` every ``period_s`` on the service clock (wall time if ``sim_time`` is False)."""
         self._timers.append(_Timer(int(period_s * 1e9), fn, sim_time and self.clock.simulated))
 
+    def after(self, delay_s: float, fn: Callable[[], Any]) -> None:
+        """Run ``fn`` once on the service loop after ``delay_s`` of wall time (instead of sleeping in a handler)."""
+        self._timers.append(_Timer(0, fn, False, next_ns=time.time_ns() + max(0, int(delay_s * 1e9)), once=True))
+
     def call_soon(self, fn: Callable[[], Any]) -> None:
         """Run ``fn`` in the service loop (thread-safe)."""
         self._queue.put((lambda _m, _k: fn(), None, ""))
@@ -327,6 +335,13 @@ class ServiceContext:
         sim_ns = self.clock.now_ns()
         wait = 0.05
         for t in self._timers:
+            if t.once:
+                if not t.fired and wall_ns >= t.next_ns:
+                    t.fired = True
+                    self._safe(t.fn)
+                elif not t.fired:
+                    wait = min(wait, (t.next_ns - wall_ns) / 1e9)
+                continue
             now = sim_ns if t.sim_time else wall_ns
             if t.sim_time and now == 0:
                 continue  # simulator clock not started yet
@@ -339,6 +354,8 @@ class ServiceContext:
                 self._safe(t.fn)
             if not t.sim_time:
                 wait = min(wait, max(0.0, (t.next_ns - wall_ns) / 1e9))
+        if any(t.fired for t in self._timers):
+            self._timers = [t for t in self._timers if not t.fired]
         return wait
 
     def _safe(self, fn: Callable[..., Any], *args: Any) -> None:
@@ -351,20 +368,29 @@ class ServiceContext:
             self.log.exception("handler failed")
 
     def spin(self) -> None:
-        wait = 0.0
+        """Handle queued items in order. Timers run whenever the queue is drained, and at least every
+        1 ms (``TIMER_CHECK_NS``) while it is not: a flood cannot starve them, nor pay for them per message."""
+        get, empty = self._queue.get, self._queue.empty
+        last_timers = 0
         while not self._stop.is_set():
+            now = time.time_ns()
+            wait = 0.0
+            if empty():
+                wait = self._run_timers(now)
+                last_timers = now
+                if not empty():  # a timer queued work
+                    wait = 0.0
+            elif now - last_timers >= TIMER_CHECK_NS:
+                self._run_timers(now)
+                last_timers = now
             try:
-                item = self._queue.get(timeout=wait)
+                item = get(timeout=wait)
             except queue.Empty:
-                item = None
+                continue
             if item is _STOP:
                 break
-            if item is not None:
-                handler, msg, key = item
-                self._safe(handler, msg, key)
-            wait = self._run_timers(time.time_ns())
-            if not self._queue.empty():
-                wait = 0.0
+            handler, msg, key = item
+            self._safe(handler, msg, key)
 
 
 def _reraise(exc: BaseException, _key: str) -> None:
