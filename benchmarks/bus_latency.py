@@ -7,7 +7,7 @@ object as the last line: p50_us, p99_us, raw_p50_us, raw_p99_us, overhead_p50.
 ``--secure`` runs both ends as a robot does (docs/security.md): throwaway mutual-TLS credentials,
 access control on, the echo with the motion identity and this side with the operator's.
 
-    python benchmarks/bus_latency.py [--n 2000] [--inline] [--secure]
+    python benchmarks/bus_latency.py [--n 2000] [--secure]
 """
 
 from __future__ import annotations
@@ -124,7 +124,6 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--n", type=int, default=2000)
     p.add_argument("--echo", metavar="RENDEZVOUS")
-    p.add_argument("--inline", action="store_true", help="echo in Zenoh's callback thread (no service-loop hop)")
     p.add_argument("--secure", action="store_true", help="mutual TLS identities and access control, as on the robot")
     p.add_argument("--zenoh-config", help=argparse.SUPPRESS)  # the echo child's, under --secure
     a = p.parse_args()
