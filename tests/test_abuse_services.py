@@ -286,3 +286,79 @@ def test_power_manager_keeps_counting_under_a_collapse_key_flood(tmp_path, rende
         attacker.close()
         b.close()
         stop(proc, timeout=10)
+
+
+# --- the whole stack (hpr up --sim) -------------------------------------------------------------
+@pytest.mark.slow
+def test_the_stack_drives_on_while_the_issue_cases_are_replayed(tmp_path, rendezvous):
+    """hpr up --sim --record while a plain client replays the cases in this scope: relays all open at
+    20 Hz, hostile payloads for the recorder, a huge mission, a collapse key flood. The mission is
+    driven, nothing restarts, the bus never goes dark, the recording reads back."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    robot = f"ab{os.getpid()}"
+    rec = tmp_path / "run.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "common.cli", "up", "--sim", "--mission",
+                             str(ROOT / "tests" / "data" / "mission_short.json"), "--rendezvous", rendezvous,
+                             "--robot", robot, "--json", "--wall-timeout", "300", "--record", str(rec)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    clients: list = []
+
+    def connect() -> bool:  # the rendezvous is up once hpr up's first peer listens on it
+        try:
+            clients.append(plain_client(rendezvous))
+        except Exception:
+            return False
+        return True
+
+    assert wait_until(connect, 60, period=0.2), "the stack never opened its rendezvous"
+    attacker = clients[0]
+    watch = bus.Bus(attacker, robot)  # anyone may observe: the services' own counts of what they refused
+    seen = {name: Diags(watch, name) for name in ("sim", "motion", "recorder")}
+    stop_attack = threading.Event()
+    put = {"congestion_control": BLOCK}
+    all_open = encode(m.RelayCommand(stamp=0, seq=0, battery1=False, battery2=False, supercap=False,
+                                     fuel_cell=False, reason="attack"))
+
+    def attack() -> None:
+        big = _circle(100_000, 30, "attack")
+        k = 0
+        while not stop_attack.is_set():
+            attacker.put(keys.RELAY_CMD.key(robot), all_open, encoding="application/json;RelayCommand", **put)
+            for key, payload, encoding in HOSTILE:
+                attacker.put(key.replace("/r1/", f"/{robot}/"), payload, encoding=encoding, **put)
+            for i in range(200):
+                attacker.put(f"hpr/{robot}/collapse/k{k}-{i}", b"\x00garbage", encoding="zenoh/bytes")
+            if k % 20 == 0:
+                attacker.put(keys.MISSION.key(robot), big, encoding="application/json;MissionPath", **put)
+            k += 1
+            stop_attack.wait(0.05)
+
+    attacker_thread = threading.Thread(target=attack, daemon=True)
+    try:
+        attacker_thread.start()
+        out, err = proc.communicate(timeout=330)
+    finally:
+        stop_attack.set()
+        attacker_thread.join(10)
+        refused = {name: d.last.counters if d.last else {} for name, d in seen.items()}
+        watch.close()
+        attacker.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-3000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["goal_reached"] is True and summary["restarts"] == {}, summary
+    assert summary["brownout_s"] == 0.0 and summary["min_bus_v"] > 5.0, summary  # all-open never took effect
+    assert refused["sim"].get("relay_refused", 0) > 0, refused["sim"]  # … though it did reach the simulator
+    assert refused["motion"].get("missions_rejected", 0) > 0, refused["motion"]
+    assert refused["recorder"].get("bad_stamps", 0) > 0, refused["recorder"]
+    got = _recorded(rec)
+    hostile = {(k.replace("/r1/", f"/{robot}/"), p) for k, p, _e in HOSTILE}
+    assert hostile <= set(got)  # the recorder kept writing them, and the file reads back
