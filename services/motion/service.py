@@ -226,8 +226,11 @@ def main(ctx: ServiceContext) -> None:
         mission_id = progressmod.mission_id(active)
         ctx.every(cfg.progress_period_s, serialized(save_progress), sim_time=False)
         ctx.on_close(serialized(save_progress))
-    ctx.every(cfg.mission_period_s, lambda: mission_pub.put(announced["msg"]), sim_time=False)
-    mission_pub.put(announced["msg"])
+    def announce() -> None:  # a shallow copy (the waypoints are shared): our own stamp and seq on each
+        mission_pub.put(announced["msg"].model_copy(update={"stamp": 0, "seq": 0}))
+
+    ctx.every(cfg.mission_period_s, announce, sim_time=False)
+    announce()
     set_mode("idle", st["reason"])
     gc.collect()
     gc.freeze()  # start-up objects (gains, mission, numpy) need no more GC passes: shorter pauses at 100 Hz
