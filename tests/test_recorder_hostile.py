@@ -187,9 +187,12 @@ def test_every_cut_of_a_recording_reads_back_a_prefix_and_recovers(tmp_path, eve
 def test_a_recording_whose_writer_failed_mid_file_still_recovers(tmp_path):
     """A chunk the writer closed after an error: the summary exists, the read keeps what it can."""
     path, sent = _recording(tmp_path)
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    middle = chunks[len(chunks) // 2]
     data = bytearray(path.read_bytes())
-    middle = len(data) // 2
-    data[middle:middle + 64] = b"\x00" * 64  # damage inside a chunk, summary intact
+    start = middle.chunk_start_offset + middle.chunk_length - 64  # the end of a chunk's compressed records
+    data[start:start + 48] = b"\x00" * 48  # damage inside a chunk, summary intact
     path.write_bytes(bytes(data))
     rec = Recording(path)
     got = [(c.topic, msg.data) for _s, c, msg in iter_recording(path, rec) if not c.topic.startswith("foxglove/")]
