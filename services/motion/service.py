@@ -102,8 +102,12 @@ def main(ctx: ServiceContext) -> None:
 
         ctx.every(cfg.progress_period_s, save_progress, sim_time=False)
         ctx.on_close(save_progress)
-    ctx.every(cfg.mission_period_s, lambda: mission_pub.put(announced["msg"]), sim_time=False)
-    mission_pub.put(announced["msg"])
+
+    def announce() -> None:  # a shallow copy (the waypoints are shared): our own stamp and seq on each
+        mission_pub.put(announced["msg"].model_copy(update={"stamp": 0, "seq": 0}))
+
+    ctx.every(cfg.mission_period_s, announce, sim_time=False)
+    announce()
     notify(sup.set_mode("idle", sup.st.reason))
     gc.collect()
     gc.freeze()  # start-up objects (gains, mission, numpy) need no more GC passes: shorter pauses at 100 Hz
