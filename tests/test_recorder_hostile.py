@@ -191,8 +191,12 @@ def test_a_recording_whose_writer_failed_mid_file_still_recovers(tmp_path):
         chunks = make_reader(f).get_summary().chunk_indexes
     middle = chunks[len(chunks) // 2]
     data = bytearray(path.read_bytes())
-    start = middle.chunk_start_offset + middle.chunk_length - 64  # the end of a chunk's compressed records
-    data[start:start + 48] = b"\x00" * 48  # damage inside a chunk, summary intact
+    # the chunk record's fixed fields (opcode, length, start/end time, size, CRC, "zstd", records length)
+    # come first: the compressed records start 53 bytes in; wiping their zstd frame header is damage no
+    # decoder can step over (bytes near a frame's end sometimes decode to the same records)
+    start = middle.chunk_start_offset + 1 + 8 + 8 + 8 + 8 + 4 + 4 + len(middle.compression) + 8
+    assert data[start:start + 4] == b"\x28\xb5\x2f\xfd"  # the zstd frame magic
+    data[start:start + 16] = b"\x00" * 16  # damage inside a chunk, summary intact
     path.write_bytes(bytes(data))
     rec = Recording(path)
     got = [(c.topic, msg.data) for _s, c, msg in iter_recording(path, rec) if not c.topic.startswith("foxglove/")]
