@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,7 +14,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import bus
+from common import bus, keys
 
 ROOT = Path(__file__).resolve().parents[1]
 # The thesis tables as CSV (typed from the thesis; the independent truth the tests compare against).
@@ -107,3 +108,19 @@ def wait_matched(session: zenoh.Session, key: str, timeout: float = 10.0) -> boo
         return wait_until(lambda: pub.matching_status.matching, timeout)
     finally:
         pub.undeclare()
+
+
+def wait_linked(session: zenoh.Session, robot: str, service: str, publish_keys: list[str],
+                timeout: float = 20.0) -> bool:
+    """Until traffic flows both ways between ``session`` and a running ``service``.
+
+    Ours reaches it: a put on each of ``publish_keys`` would match its subscribers. Its reaches us: a
+    diagnostics message (1 Hz) arrives on a subscriber declared after the caller's own, so the service
+    has also taken in every subscription the caller declared before (declarations keep their order).
+    """
+    heard = threading.Event()
+    sub = session.declare_subscriber(keys.DIAGNOSTICS.key(robot, service=service), lambda _s: heard.set())
+    try:
+        return all(wait_matched(session, k, timeout) for k in publish_keys) and heard.wait(timeout)
+    finally:
+        sub.undeclare()

@@ -8,7 +8,7 @@ import time
 
 from common import bus, keys
 from common import messages as m
-from tests.conftest import plain_client, spawn, stop, wait_until
+from tests.conftest import plain_client, spawn, stop, wait_matched, wait_until
 
 ROBOT = "t1"
 
@@ -36,7 +36,7 @@ def test_service_windows_latch_and_reset(session, rendezvous):
         b.subscribe(keys.COLLAPSE, on_alarm)
         b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.append(msg), service="collapse_detector")
         pub = b.publisher(keys.POWER)
-        time.sleep(0.5)
+        assert wait_matched(session, keys.POWER.key(ROBOT)), "the detector's subscription never reached us"
         # 399 samples: 21.5 V under 1 A (below VT for the first ~100 samples only) → windows 0 and 1
         for k in range(399):
             pub.put(_sample(k, 21.5 if k < 100 else 23.5, 1.0))
@@ -62,7 +62,7 @@ def test_service_windows_latch_and_reset(session, rendezvous):
             assert bad and bad[0].err is not None
         finally:
             client.close()
-        time.sleep(0.3)
+        # the reply follows the reset being queued on the service loop: samples from now on come after it
         for k in range(399, 599):
             pub.put(_sample(k, 23.5, 1.0))
             time.sleep(0.001)

@@ -33,6 +33,8 @@ def test_port_closed_and_reopened_mid_stream(tmp_path, rendezvous, session):
             with lock:
                 fixes.append(msg)
         b.subscribe(keys.GPS_FIX, on_fix)
+        events = []
+        b.subscribe(keys.EVENTS, lambda msg, _k: events.append(msg), service="gps")
         assert bus.wait_for_liveliness(session, keys.health_token("r1", "gps"), 20)
 
         def stream(t0: int, n: int, lat: float) -> None:
@@ -47,8 +49,10 @@ def test_port_closed_and_reopened_mid_stream(tmp_path, rendezvous, session):
         assert wait_until(lambda: len(fixes) >= 15, 5), len(fixes)
         # Half a frame, then the cable goes: the reader must not carry the fragment over.
         dev.send_raw(midg.encode_nav_pv(999, midg.Position("LLA", 55.49, 25.3199, 1.0))[:12])
+        losses = lambda: sum(e.kind == "port" and e.text.startswith("lost") for e in events)  # noqa: E731
+        n_lost = losses()
         dev.unplug()
-        time.sleep(0.4)
+        assert wait_until(lambda: losses() > n_lost, 10), events  # the service saw the cable go
         dev.replug()
         with lock:
             n_before = len(fixes)

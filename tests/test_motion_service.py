@@ -9,7 +9,7 @@ import pytest
 
 from common import bus, keys
 from common import messages as m
-from tests.conftest import spawn, stop, wait_until
+from tests.conftest import spawn, stop, wait_linked, wait_until
 
 
 class Peer:
@@ -24,21 +24,26 @@ class Peer:
         self.b.subscribe(keys.MOTOR_CMD, lambda msg, _k: self._add(self.cmds, msg))
         self.b.subscribe(keys.MOTION_STATE, lambda msg, _k: self._add(self.states, msg))
         self.b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: self._add(self.diags, msg), service="motion")
+        self.events: list[m.Event] = []
+        self.b.subscribe(keys.EVENTS, lambda msg, _k: self._add(self.events, msg), service="motion")
         self.wheels = self.b.publisher(keys.WHEELS)
         self.enu = self.b.publisher(keys.GPS_ENU)
         self.mission = self.b.publisher(keys.MISSION)
         self.power = self.b.publisher(keys.POWER_STATE)
         self.raw = session.declare_publisher(keys.WHEELS.key("t1"))
         self.step = 0
+        self.power_state: m.PowerState | None = None  # sent at 10 Hz, as the power manager does
 
     def _add(self, box, msg):
         with self.lock:
             box.append(msg)
 
     def send(self, seconds: float, gps: bool = True, e: float = 0.0, n: float = 0.0) -> list[int]:
-        """100 Hz wheel samples (and 10 Hz ENU fixes); returns the seqs sent."""
+        """100 Hz wheel samples (and 10 Hz ENU fixes and power states); returns the seqs sent."""
         seqs = []
         for k in range(int(seconds * 100)):
+            if self.power_state is not None and k % 10 == 0:
+                self.power.put(self.power_state.model_copy(update={"stamp": 0, "seq": 0}))
             if gps and k % 10 == 0:
                 self.enu.put(m.EnuPosition(stamp=0, seq=0, e_m=e, n_m=n, u_m=0.0, valid=True, origin_lat_deg=25.31,
                                            origin_lon_deg=55.49, origin_alt_m=0.0))
@@ -65,7 +70,8 @@ def motion(rendezvous, session):
     try:
         assert bus.wait_for_liveliness(session, keys.health_token("t1", "motion"), 30), "motion never came up"
         peer = Peer(session)
-        time.sleep(0.3)
+        assert wait_linked(session, "t1", "motion", [t.key("t1") for t in (keys.WHEELS, keys.GPS_ENU, keys.MISSION,
+                                                                          keys.POWER_STATE)])
         yield peer, proc
         peer.b.close()
     finally:
@@ -74,12 +80,12 @@ def motion(rendezvous, session):
 
 def test_answers_every_sample_goes_stale_and_resumes(motion):
     peer, proc = motion
-    peer.power.put(m.PowerState(stamp=0, seq=0, configuration="battery", active_pack="battery1",
-                                battery1=m.SourceState(present=True, connected=True, voltage=12.0, current=1.0),
-                                battery2=m.SourceState(present=True, connected=False, voltage=24.0, current=0.0),
-                                supercap=m.SourceState(present=False, connected=False, voltage=0.0, current=0.0),
-                                fuel_cell=m.SourceState(present=False, connected=False, voltage=0.0, current=0.0),
-                                bus_v=12.0))
+    peer.power_state = m.PowerState(stamp=0, seq=0, configuration="battery", active_pack="battery1",
+                                    battery1=m.SourceState(present=True, connected=True, voltage=12.0, current=1.0),
+                                    battery2=m.SourceState(present=True, connected=False, voltage=24.0, current=0.0),
+                                    supercap=m.SourceState(present=False, connected=False, voltage=0.0, current=0.0),
+                                    fuel_cell=m.SourceState(present=False, connected=False, voltage=0.0, current=0.0),
+                                    bus_v=12.0)
     seqs = peer.send(1.0)
     assert wait_until(lambda: len(peer.cmds_for(seqs)) == len(seqs), 5)
     cmds = peer.cmds_for(seqs)
@@ -106,7 +112,7 @@ def test_answers_every_sample_goes_stale_and_resumes(motion):
 
     # No wheel samples: one zero command of its own, and the stale reason names io/wheels.
     n_before = len(peer.cmds)
-    time.sleep(0.4)
+    assert wait_until(lambda: len(peer.cmds) > n_before, 2), "no zero command of motion's own"
     with peer.lock:
         extra = peer.cmds[n_before:]
     assert extra and all(c.answers_seq == -1 and c.left_v == 0.0 and not c.enable for c in extra)
@@ -125,7 +131,7 @@ def test_new_mission_runs_to_done(motion):
     peer.send(0.2)
     peer.mission.put(m.MissionPath(stamp=0, seq=0, name="short", speed_m_s=1.0, goal_tolerance_m=0.5,
                                    waypoints=[m.Waypoint(e_m=0.0, n_m=0.0), m.Waypoint(e_m=0.3, n_m=0.0)]))
-    time.sleep(0.2)
+    assert wait_until(lambda: any(e.kind == "mission" and "'short'" in e.text for e in peer.events), 5), peer.events
     seqs = peer.send(1.0)
     assert wait_until(lambda: len(peer.cmds_for(seqs)) == len(seqs), 5)
     assert wait_until(lambda: peer.last_state().mode == "done", 2)
@@ -162,7 +168,7 @@ def test_lockstep_on_the_sim_clock(rendezvous, session):
         b.subscribe(keys.MOTOR_CMD, on_cmd)
         b.subscribe(keys.MOTION_STATE, lambda msg, _k: states.append(msg))
         clock, wheels, enu = b.publisher(keys.SIM_CLOCK), b.publisher(keys.WHEELS), b.publisher(keys.GPS_ENU)
-        time.sleep(0.3)
+        assert wait_linked(session, "t1", "motion", [clock.key, wheels.key, enu.key])
         for k in range(1, 301):
             stamp = k * 10_000_000
             ev.clear()
