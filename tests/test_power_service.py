@@ -14,7 +14,7 @@ import time
 
 from common import bus, keys
 from common import messages as m
-from tests.conftest import spawn, stop, wait_until
+from tests.conftest import spawn, stop, wait_linked, wait_until
 
 ROBOT = "t1"
 SOURCES = ("battery1", "battery2", "supercap", "fuel_cell")
@@ -257,14 +257,17 @@ def test_timeouts_and_state_follow_the_simulator_clock(session, rendezvous, tmp_
 
     try:
         up(session, proc)
-        time.sleep(0.3)
+        pubs = (clock_pub, power_pub, relay_pub, alarm_pub)
+        assert wait_linked(session, ROBOT, "power_manager", [p.key for p in pubs])
         advance(250)  # 2.5 s of sim time (past the 2 s minimum dwell after the startup transition)
         assert wait_until(lambda: len(states) >= 5, 5), len(states)
         stamps = [s.stamp for s in states]
         assert all(0 < st <= step[0] * 10 * ms for st in stamps), stamps  # stamped with sim time, not wall
         gaps = [b_ - a_ for a_, b_ in zip(stamps, stamps[1:], strict=False)]
-        # 10 Hz on the sim clock: never faster; slower only when the loaded loop skips a beat
-        assert min(gaps) >= 80 * ms and sorted(gaps)[len(gaps) // 2] == 100 * ms, gaps
+        # 10 Hz on the sim clock, phase-locked (the runner's timers): a tick that a loaded loop ran late is
+        # followed by one on time, so two states are never closer than one period to the state before them
+        assert all(c - a >= 100 * ms for a, c in zip(stamps, stamps[2:], strict=False)), gaps
+        assert min(gaps) > 0 and sorted(gaps)[len(gaps) // 2] == 100 * ms, gaps
         alarm_pub.put(m.CollapseAlarm(stamp=step[0] * 10 * ms, seq=0, pack="battery1", window=1, feature=2.0,
                                       output1=0.9, output2=0.1, gamma=0.3, alarm=True, vt_alarm=False,
                                       ct_alarm=False, soc_cc=0.08, voltage=22.0))

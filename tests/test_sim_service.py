@@ -44,9 +44,10 @@ class Motion:
 
     def __init__(self, session: zenoh.Session) -> None:
         self.pub = bus.Publisher(session, keys.MOTOR_CMD.key(ROBOT), MotorCommand, lambda: 1)
-        self.token = session.liveliness().declare_token(keys.health_token(ROBOT, "motion"))
-        self.sub = session.declare_subscriber(keys.WHEELS.key(ROBOT), self._on)
         self.answered = 0
+        self.sub = session.declare_subscriber(keys.WHEELS.key(ROBOT), self._on)
+        # the token last, as the runner does: once the sim sees it, this subscriber is already declared
+        self.token = session.liveliness().declare_token(keys.health_token(ROBOT, "motion"))
 
     def _on(self, sample: zenoh.Sample) -> None:
         w = WheelSpeeds.model_validate_json(sample.payload.to_bytes())
