@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import threading
 import time
 
@@ -10,7 +11,7 @@ import zenoh
 
 from common import bus, keys
 from common import messages as m
-from tests.conftest import plain_client, spawn, stop, wait_until
+from tests.conftest import plain_client, spawn, stop, wait_linked, wait_matched, wait_until
 from tests.examples import examples
 
 
@@ -22,6 +23,11 @@ def topic_of(msg: m.Message) -> tuple[keys.Topic, dict]:
         return keys.EVENTS, {"service": "test"}
     topic = next(t for t in keys.ALL_TOPICS if t.model is type(msg))
     return topic, ({"pack": "battery1"} if "{pack}" in topic.suffix else {})
+
+
+def listening(host: str, port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex((host, port)) == 0
 
 
 def test_two_processes_exchange_every_message_type(session, rendezvous):
@@ -40,7 +46,8 @@ def test_two_processes_exchange_every_message_type(session, rendezvous):
                     got[type(msg_in).__name__] = msg_in
             b2.subscribe(topic, on, **params)
         pubs = [(b1.publisher(*[topic_of(x)[0]], **topic_of(x)[1]), x) for x in examples()]
-        time.sleep(0.5)  # let the subscriptions propagate to the peer
+        # the peer's subscriptions have reached us; ours reached it before our first put (in order on the link)
+        assert all(wait_matched(session, pub.key) for pub, _x in pubs), "the peer's subscriptions never arrived"
         for pub, msg in pubs:
             pub.put(msg.model_copy())
         assert wait_until(lambda: len(got) == len(m.ALL_MODELS), 10), sorted(set(m.MODELS_BY_NAME) - set(got))
@@ -56,7 +63,9 @@ def test_late_subscriber_and_start_order(rendezvous):
     """A service started before any peer still finds the others (retrying the rendezvous)."""
     svc = spawn(["-m", "tests.example_service", "--rendezvous", rendezvous])
     try:
-        time.sleep(2.0)  # the service has bound the rendezvous long before we arrive
+        # the service has bound the rendezvous before we arrive
+        host, port = rendezvous.removeprefix("tcp/").rsplit(":", 1)
+        assert wait_until(lambda: listening(host, int(port)), 15), "the service never bound the rendezvous"
         s = bus.open_session(None, rendezvous)
         try:
             assert bus.wait_for_liveliness(s, keys.health_token("t1", "example"), 15)
@@ -64,7 +73,7 @@ def test_late_subscriber_and_start_order(rendezvous):
             cmds: list[m.MotorCommand] = []
             b.subscribe(keys.MOTOR_CMD, lambda msg, _k: cmds.append(msg))
             pub = b.publisher(keys.WHEELS)
-            time.sleep(0.3)
+            assert wait_matched(s, pub.key), "the service's subscription never arrived"
             for i in range(20):
                 pub.put(m.WheelSpeeds(stamp=i + 1, seq=0, left_rad_s=10.0, right_rad_s=5.0, left_counts=1,
                                       right_counts=1, dt_s=0.01, step=i))
@@ -93,7 +102,7 @@ def test_malformed_input_rejected_and_counted(rendezvous):
         b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.append(msg), service="example")
         b.subscribe(keys.MOTOR_CMD, lambda msg, _k: cmds.append(msg))
         good = examples()[0]
-        time.sleep(0.5)
+        assert wait_matched(client, key) and wait_linked(s, "t1", "example", []), "the service is not reachable"
         bad_payloads = [
             (b"{not json", None),
             (json.dumps({"hello": 1}).encode(), None),                                   # wrong schema
@@ -131,7 +140,6 @@ def test_liveliness_and_prompt_sigterm(session, rendezvous):
     svc = spawn(["-m", "tests.example_service", "--rendezvous", rendezvous])
     assert wait_until(lambda: any("PUT" in k for _, k in seen), 15), seen
     assert seen[0][0] == keys.health_token("t1", "example")
-    time.sleep(0.2)
     took = stop(svc)
     assert svc.returncode == 0, svc.stdout.read()
     assert took < 5.0, f"SIGTERM took {took:.2f} s"

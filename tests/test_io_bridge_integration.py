@@ -15,7 +15,7 @@ from common import messages as m
 from services.io_bridge import protocol as proto
 from services.io_bridge.calibration import Calibration, encoder_counts
 from services.sim.emulated_devices import EmulatedArduino, EmulatedMidg, adc_counts_from_power
-from tests.conftest import spawn, stop, wait_until
+from tests.conftest import spawn, stop, wait_matched, wait_until
 
 
 def _power(bus_v: float, b1_i: float, fc_i: float) -> m.PowerSample:
@@ -141,8 +141,11 @@ def test_io_bridge_reconnects_after_unplug(devices, rendezvous, session):
         b = bus.Bus(session, "r1")
         got = Collector()
         b.subscribe(keys.WHEELS, got)
+        events: list[m.Event] = []
+        b.subscribe(keys.EVENTS, lambda msg, _k: events.append(msg), service="io_bridge")
         relay_pub = b.publisher(keys.RELAY_CMD)
         assert wait_until(lambda: ard.streaming, 20)
+        assert wait_matched(session, relay_pub.key), "io_bridge's subscription never reached us"
         relay_pub.put(m.RelayCommand(stamp=1, seq=0, battery1=False, battery2=True, supercap=False,
                                      fuel_cell=False))
         assert wait_until(lambda: ard.relays == proto.RELAY_BITS["battery2"], 5)
@@ -152,8 +155,10 @@ def test_io_bridge_reconnects_after_unplug(devices, rendezvous, session):
             ard.send_sensors(k, k, adc)
             time.sleep(0.01)
         assert wait_until(lambda: len(got.get("WheelSpeeds")) >= 15, 5)
+        losses = lambda: sum(e.kind == "port" and e.text.startswith("lost") for e in events)  # noqa: E731
+        n_lost = losses()
         ard.unplug()
-        time.sleep(0.3)
+        assert wait_until(lambda: losses() > n_lost, 10), events  # the host saw the cable go
         ard.replug()     # the board reboots: relays back to the power-on default, no session
         assert ard.relays == 0x01 and not ard.streaming
         assert wait_until(lambda: ard.streaming, 10), "no new handshake after replug"

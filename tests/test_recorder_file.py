@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import jsonschema
@@ -21,6 +20,7 @@ from services.recorder.mcapfile import (
     recover,
     split_path,
 )
+from tests.conftest import wait_until
 from tests.examples import examples
 from tests.recorder_mission import mission
 
@@ -263,7 +263,7 @@ def test_overlapping_subscriptions_record_each_sample_once(tmp_path, session):
     base = examples()[0]
     for i, key in enumerate(["hpr/r1/io/wheels", "hpr/r2/io/wheels", "hpr/r1/motion/x", "hpr/r3/motion/x"]):
         session.put(key, encode(base.model_copy(update={"seq": i})), encoding=zenoh.Encoding(enc(base)))
-    time.sleep(0.3)
+    assert wait_until(lambda: rec.counts().written >= 3, 10), rec.counts()
     c = rec.stop()
     # two subscribers, two callbacks: no order between them, but each sample exactly once
     assert sorted(ch.topic for _s, ch, _m in iter_recording(tmp_path / "o.mcap")) == [
