@@ -65,8 +65,12 @@ def wait_until(pred, timeout: float = 10.0, period: float = 0.02) -> bool:
     return pred()
 
 
-def stop(proc: subprocess.Popen, timeout: float = 5.0) -> float:
-    """SIGTERM and wait; returns seconds to exit (kills and fails on a hang)."""
+def stop(proc: subprocess.Popen, timeout: float = 20.0) -> float:
+    """SIGTERM and wait; returns seconds to exit (kills and fails on a hang).
+
+    The timeout only catches a hang: a torch-loaded interpreter alone takes seconds to finalize on a
+    loaded machine. A test that cares how prompt the exit is asserts on the returned seconds.
+    """
     t0 = time.monotonic()
     proc.terminate()
     try:

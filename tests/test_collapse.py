@@ -73,6 +73,7 @@ def _trace(current: float, seconds: float):
     return np.arange(1, len(v) + 1) * 0.01, v, np.full(len(v), current), res.socs[0]
 
 
+@pytest.mark.slow
 def test_streaming_monitor_equals_offline_detection() -> None:
     det = load_model()
     t, v, i, _ = _trace(10.0, 2500.0)
@@ -99,6 +100,7 @@ def test_alarm_classes() -> None:
     assert [alarm_class(s) for s in (0.5, 0.1, 0.085, 0.07, 0.069, None)] == ["FA", "TA", "TA", "TA", "LA", "LA"]
 
 
+@pytest.mark.slow
 def test_shipped_model_meets_the_thesis_and_reproduces() -> None:
     """The shipped model's recorded split MSE beats the thesis (0.045); a reduced exact retrain reproduces."""
     from services.collapse_detector.train import reduced_reproduction
@@ -137,6 +139,7 @@ def _write_csv(path, t, v, i) -> None:
             fh.write(f"{row[0]:.2f},{row[1]:.5f},{row[2]:.4f}\n")
 
 
+@pytest.mark.slow
 def test_detect_cli_many_files_and_mcap(tmp_path) -> None:
     from mcap.writer import Writer
 

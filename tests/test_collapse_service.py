@@ -6,9 +6,13 @@ import json
 import threading
 import time
 
+import pytest
+
 from common import bus, keys
 from common import messages as m
 from tests.conftest import plain_client, spawn, stop, wait_matched, wait_until
+
+pytestmark = pytest.mark.slow  # long integration test (deselect with -m "not slow")
 
 ROBOT = "t1"
 

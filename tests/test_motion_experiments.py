@@ -19,6 +19,7 @@ def test_nedc_profile_matches_models_md():
     assert dist_km == pytest.approx(11.03, abs=0.01)  # models.md: "integrating these points gives ≈ 11.03 km"
 
 
+@pytest.mark.slow
 def test_controllers_experiment(tmp_path, capsys):
     assert cli.main(["experiment", "controllers", "--out", str(tmp_path), "--json"]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -44,6 +45,7 @@ def test_controllers_experiment(tmp_path, capsys):
         assert m["peak_voltage_v"] <= 24.0 + 1e-9 and m["settling_s"] < 2.0
 
 
+@pytest.mark.slow
 def test_kf_experiment_deterministic_and_kf_helps(tmp_path, capsys):
     line = tmp_path / "line.json"
     line.write_text(json.dumps({"name": "line", "waypoints": [[0, 0], [15, 0], [15, 5]], "speed_m_s": 0.6}))

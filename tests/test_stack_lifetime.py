@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from services.stack.closedloop import lifetime_h, run
 from services.stack.lifetime import THESIS_LIFETIME_H, full_discharge
 
@@ -12,6 +14,7 @@ def test_eq83_lifetime():
     assert lifetime_h(-0.5) == 2.0 and math.isinf(lifetime_h(0.0))
 
 
+@pytest.mark.slow
 def test_battery_only_lifetime_near_table10_and_fuel_cell_extends_it():
     bat = run("battery", 240.0)
     fc = run("battery+fc", 240.0)
@@ -25,6 +28,7 @@ def test_battery_only_lifetime_near_table10_and_fuel_cell_extends_it():
     assert bat.distance_m > 130.0 and bat.min_bus_v > 18.0
 
 
+@pytest.mark.slow
 def test_full_discharge_switches_to_the_backup_make_before_break():
     r = full_discharge(max_hours=1.0, initial_soc={"battery1": 0.13, "battery2": 0.13})
     assert r.switch_t_s is not None, r.notes

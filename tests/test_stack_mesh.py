@@ -6,9 +6,13 @@ import signal
 import time
 from collections import Counter
 
+import pytest
+
 from common import bus, keys
 from common import messages as m
 from tests.conftest import spawn, stop, wait_until
+
+pytestmark = pytest.mark.slow  # long integration test (deselect with -m "not slow")
 
 
 def wheel(i: int) -> m.WheelSpeeds:

@@ -17,6 +17,8 @@ from common import messages as m
 from services.recorder.mcapfile import iter_recording
 from tests.conftest import ROOT, TokenWatch, plain_client, wait_until
 
+pytestmark = pytest.mark.slow  # long integration test (deselect with -m "not slow")
+
 MISSION = ROOT / "tests" / "data" / "mission_short.json"
 
 
