@@ -133,9 +133,9 @@ def test_flood_of_garbage_and_stale_messages(rendezvous, tmp_path):
     diags: dict[str, m.Diagnostics] = {}
     b = bus.Bus(s, robot)
     b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.__setitem__(msg.service, msg))
-    # The flood starts (imports, Zenoh session, publishers) while the stack does, and is released only
-    # once the stack has real data flowing (so its messages are stale), at most a second into a mission
-    # of ≈ 27 s: a flood that took longer to start than the rest of the mission would test nothing.
+    # The flood starts (imports, Zenoh session, publishers) while the stack does and is released once the
+    # simulator reports 200 steps (real data flowing, so the flood's are stale), long before the ≈ 27 s
+    # mission ends. Started only then, it needed seconds on a loaded machine and could miss the mission.
     flood = subprocess.Popen([sys.executable, "-m", "tests.flood", rendezvous, robot, "10000", "--hold"], cwd=ROOT,
                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
