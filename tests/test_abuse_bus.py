@@ -94,7 +94,12 @@ def stack(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("abuse")
     rendezvous = f"tcp/127.0.0.1:{free_port()}"
     robot = f"ab{os.getpid()}"
-    proc = hpr_up(rendezvous, robot, run_dir)
+    # the default loop, 20 laps (about 30 min at --speed 2): the stack outlives every case of this module
+    mission = json.loads((ROOT / "services" / "motion" / "missions" / "default.json").read_text())
+    mission["laps"] = 20
+    mission_file = run_dir / "mission.json"
+    mission_file.write_text(json.dumps(mission))
+    proc = hpr_up(rendezvous, robot, run_dir / "run", "--mission", str(mission_file))
     opened: list[zenoh.Session] = []  # the operator's router holds the rendezvous once it is up
 
     def connect() -> bool:
@@ -103,7 +108,7 @@ def stack(tmp_path_factory):
         return bool(opened) or proc.poll() is not None
     assert wait_until(connect, 60, period=0.2)
     observer = opened[0] if opened else None
-    st = Stack(robot, rendezvous, run_dir, proc, observer) if observer else None
+    st = Stack(robot, rendezvous, run_dir / "run", proc, observer) if observer else None
     try:
         assert st is not None, proc.communicate()[1][-2000:]
         b = bus.Bus(observer, robot)
@@ -183,6 +188,7 @@ def test_unauthenticated_commands_take_no_effect(stack):
     # the operator's identity is answered on the same queryable (the path exists: the denial above is ACL)
     op = stack.identity("operator")
     try:
+        assert bus.wait_for_liveliness(op, keys.health_token(r, "power_manager"), 20)
         got = [json.loads(x.ok.payload.to_bytes()) for x in op.get(keys.query_key(r, "power_manager", "cmd"),
                                                                     payload=b'{"op": "status"}', timeout=5.0)
                if x.ok is not None]
@@ -256,8 +262,9 @@ def flood_distinct_keys(stack: Stack, n: int) -> None:
         enc = bus.encoding_for(m.CollapseAlarm)
         for i in range(n):
             forger.put(f"hpr/{r}/collapse/k{i}", b"{", encoding=enc)
-        assert wait_until(lambda: stack.diags["power_manager"].counters.get("rejected", 0) >= before + n * 0.99, 60), \
-            (stack.diags["power_manager"].counters.get("rejected", 0) - before, n)
+        # Zenoh may drop part of a flood (congestion control); half of it is 100 × the tracked-key cap
+        assert wait_until(lambda: stack.diags["power_manager"].counters.get("rejected", 0) >= before + n // 2,
+                          max(60.0, n / 5000)), (stack.diags["power_manager"].counters.get("rejected", 0) - before, n)
         counters = stack.diags["power_manager"].counters
         assert sum(1 for k in counters if k.startswith("rejected:")) <= bus.MAX_TRACKED_KEYS + 1
         assert rss_kb() - rss0 < 30_000, f"power_manager RSS grew by {rss_kb() - rss0} kB"
