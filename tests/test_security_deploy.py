@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +11,7 @@ import pytest
 
 from common import bus, security
 from services.stack.deploy import Install, render, zenoh_files
-from tests.conftest import ROOT
+from tests.conftest import ROOT, free_port
 
 
 def test_committed_zenoh_configs_match_the_renderer():
@@ -63,3 +64,16 @@ def test_provision_command_writes_private_keys_and_never_overwrites(tmp_path):
     assert "192.168.4.1" in {str(ip) for ip in sans.get_values_for_type(x509.IPAddress)}
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "already holds credentials" in again.stderr
+
+
+def test_hpr_up_on_the_robot_needs_its_secure_config(tmp_path):
+    env = dict(os.environ, HPR_RENDEZVOUS=f"tcp/127.0.0.1:{free_port()}")
+    env.pop("ZENOH_CONFIG", None)
+    bare = tmp_path / "robot.toml"
+    bare.write_text('[robot]\nid = "rq1"\n')
+    for config, expect in ((bare, "[bus] zenoh_config is required on the robot"),
+                           (ROOT / "deploy" / "robot.toml", "robot.json5: no such file")):
+        out = subprocess.run([sys.executable, "-m", "common.cli", "up", "--config", str(config), "--quiet"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=120, env=env)
+        lines = out.stderr.strip().splitlines()
+        assert out.returncode == 2 and len(lines) == 1 and expect in lines[0], out.stderr
