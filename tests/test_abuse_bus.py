@@ -262,9 +262,16 @@ def flood_distinct_keys(stack: Stack, n: int) -> None:
         enc = bus.encoding_for(m.CollapseAlarm)
         for i in range(n):
             forger.put(f"hpr/{r}/collapse/k{i}", b"{", encoding=enc)
-        # Zenoh may drop part of a flood (congestion control); half of it is 100 × the tracked-key cap
-        assert wait_until(lambda: stack.diags["power_manager"].counters.get("rejected", 0) >= before + n // 2,
-                          max(60.0, n / 5000)), (stack.diags["power_manager"].counters.get("rejected", 0) - before, n)
+        # Zenoh drops part of a flood from a tight loop (congestion control: measured 4–54 % of a million);
+        # a tenth of it is still ≥ 20 × the tracked-key cap. Then wait for the counts to settle.
+        def rejected() -> int:
+            return stack.diags["power_manager"].counters.get("rejected", 0) - before
+        assert wait_until(lambda: rejected() >= n // 10, max(60.0, n / 5000)), (rejected(), n)
+        def settled() -> bool:
+            now = rejected()
+            time.sleep(1.5)  # two diagnostics periods without a new reject
+            return rejected() == now
+        assert wait_until(settled, 120, period=0.0), (rejected(), n)
         counters = stack.diags["power_manager"].counters
         assert sum(1 for k in counters if k.startswith("rejected:")) <= bus.MAX_TRACKED_KEYS + 1
         assert rss_kb() - rss0 < 30_000, f"power_manager RSS grew by {rss_kb() - rss0} kB"
