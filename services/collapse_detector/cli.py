@@ -13,12 +13,16 @@ REFERENCE = Path("/work/shared/reference")
 def register(registry) -> None:
     p = registry.subcommand("collapse", "train", "generate the thesis grid data and train the collapse network",
                             cmd_train)
-    p.add_argument("--features", choices=["thesis", "rich"], default="thesis", help="feature set (thesis: 1 input)")
+    p.add_argument("--features", choices=["thesis", "rich", "robust"], default="thesis",
+                   help="feature set (thesis: 1 input; robust: the default model's, on domain-randomized data)")
     p.add_argument("--hidden", type=int, default=20, help="hidden neurons n (thesis: 10…60)")
     p.add_argument("--optimizer", default="adam", help="lbfgs, adam, rmsprop, rprop, sgd, sgd_momentum, adagrad")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--augment-seed", type=int, help="add measured copies of every window (noise, offset, ADC)")
-    p.add_argument("--collapse-soc", type=float, default=0.10, help="collapse region: SOC ≤ this (default 10 %%)")
+    p.add_argument("--collapse-soc", type=float,
+                   help="collapse region: SOC ≤ this (default 10 %%; robust: 8 %%, see features.py)")
+    p.add_argument("--iterations", type=int, help="optimiser steps (default: the optimiser's; robust: 1000)")
+    p.add_argument("--field-cases", type=int, default=400, help="robust: field-like discharges besides the grid")
     p.add_argument("--workers", type=int, default=2, help="processes for the data generation")
     p.add_argument("--out", type=Path, help="weight file to write (.pt; metadata beside it as .json)")
     p.add_argument("--table8", action="store_true", help="run the Table 8 study (optimisers × n) instead")
@@ -41,7 +45,7 @@ def register(registry) -> None:
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--model", type=Path, action="append", default=[], help="also evaluate this weight file")
     e.add_argument("--gamma", type=float, default=0.2, help="threshold on ANN output 1")
-    e.add_argument("--confirm", type=int, default=1, help="consecutive windows ≥ γ for an alarm (thesis: 1)")
+    e.add_argument("--heldout", type=int, default=100, help="held-out discharges (packs at/beyond the spread)")
     e.add_argument("--json", action="store_true")
 
 
@@ -49,9 +53,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     import time
 
     from services.collapse_detector.data import generate
-    from services.collapse_detector.features import FeatureSettings
+    from services.collapse_detector.features import COLLAPSE_SOC, ROBUST_COLLAPSE_SOC, FeatureSettings
     from services.collapse_detector.model import save_model
     from services.collapse_detector.train import (
+        GRID_RECIPE,
+        ROBUST_ITERATIONS,
         reduced_reproduction,
         table8,
         table8_markdown,
@@ -59,10 +65,34 @@ def cmd_train(args: argparse.Namespace) -> int:
         training_metadata,
     )
 
-    settings = FeatureSettings(kind=args.features, collapse_soc=args.collapse_soc)
+    robust = args.features == "robust"
+    collapse_soc = args.collapse_soc if args.collapse_soc is not None else (
+        ROBUST_COLLAPSE_SOC if robust else COLLAPSE_SOC)
+    settings = FeatureSettings(kind=args.features, collapse_soc=collapse_soc)
+    iterations = args.iterations or (ROBUST_ITERATIONS if robust else None)
     t0 = time.perf_counter()
-    print(f"generating the thesis grid ({args.workers} workers)…", file=sys.stderr)
-    ds = generate(settings=settings, workers=args.workers, augment_seed=args.augment_seed)
+    c0 = time.process_time()
+    if robust:
+        from services.collapse_detector.data import (
+            RANDOMIZED_RECIPE,
+            RECORDING_S,
+            TRAIN_MAX_HOURS,
+            TRAIN_SPREAD_SOC0,
+            generate_randomized,
+            training_cases,
+        )
+        from services.collapse_detector.loads import record_closed_loop
+
+        print(f"recording {RECORDING_S:g} s of closed-loop drive, generating the randomized set "
+              f"({args.workers} workers)…", file=sys.stderr)
+        cases = training_cases(args.seed, record_closed_loop(RECORDING_S), args.field_cases)
+        ds = generate_randomized(cases, workers=args.workers, collapse_soc=collapse_soc)
+        recipe = RANDOMIZED_RECIPE.format(field=args.field_cases, soc0=TRAIN_SPREAD_SOC0, hours=TRAIN_MAX_HOURS,
+                                          seed=args.seed)
+    else:
+        print(f"generating the thesis grid ({args.workers} workers)…", file=sys.stderr)
+        ds = generate(settings=settings, workers=args.workers, augment_seed=args.augment_seed)
+        recipe = GRID_RECIPE
     gen_s = time.perf_counter() - t0
     print(f"{len(ds.soc)} windows in {gen_s:.1f} s (data sha256 {ds.digest()[:16]}…)", file=sys.stderr)
     if args.table8:
@@ -79,17 +109,24 @@ def cmd_train(args: argparse.Namespace) -> int:
         (args.table8_dir / "collapse_table8.csv").write_text(csv_text)
         print(json.dumps({"rows": rows}) if args.json else md)
         return 0
-    res = train(ds, settings, hidden=args.hidden, optimizer=args.optimizer, seed=args.seed, progress=True)
+    res = train(ds, settings, hidden=args.hidden, optimizer=args.optimizer, seed=args.seed, progress=True,
+                iterations=iterations)
     name = args.out.stem if args.out else f"{args.features}-n{args.hidden}"
-    meta = training_metadata(ds, settings, res, gen_s, name)
+    meta = training_metadata(ds, settings, res, gen_s, name, recipe)
     meta["data"]["augment_seed"] = args.augment_seed
     total_s = time.perf_counter() - t0
+    cpu_s = time.process_time() - c0  # this process only (the generation workers are children)
+    meta["training"]["total_seconds"] = round(total_s, 2)
     print("recording the reduced reproduction run…", file=sys.stderr)
-    meta["reproduction"] = reduced_reproduction(settings, args.hidden, args.optimizer, args.seed, args.workers,
-                                                 args.augment_seed)
+    meta["reproduction"] = reduced_reproduction(settings, args.hidden, args.optimizer, args.seed, 2,
+                                                 args.augment_seed, iterations)
     out = args.out or Path(f"collapse-{name}.pt")
     save_model(out, res.net, settings, meta)
+    import resource
+
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
     summary = {"model": str(out), "train_seconds": round(total_s, 2),
+               "cpu_seconds": round(cpu_s + children.ru_utime + children.ru_stime, 2),
                "val_mse": res.metrics["val_mse"], "test_accuracy": res.metrics["test_accuracy"],
                "test_confusion": res.metrics["test_confusion"]}
     print(json.dumps(summary) if args.json else "\n".join(f"{k}: {v}" for k, v in summary.items()))
@@ -126,7 +163,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
             print(json.dumps(out), flush=True)
         else:
             print(f"{path}: ANN alarm t={out['ann']['alarm_t']} (max output {r.output_max:.3f}), "
-                  f"VT t={out['vt']['alarm_t']}, CT t={out['ct']['alarm_t']}", flush=True)
+                  f"VT t={out['vt']['alarm_t']}, CT t={out['ct']['alarm_t']}, KF t={out['kf']['alarm_t']}", flush=True)
     return 1 if failed else 0
 
 
@@ -134,7 +171,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from services.collapse_detector.experiment import print_report, run_experiment
 
     report = run_experiment(runs=args.runs, seed=args.seed, workers=args.workers, models=args.model, gamma=args.gamma,
-                            confirm=args.confirm)
+                            heldout=args.heldout)
     if args.json:
         print(json.dumps(report))
     else:

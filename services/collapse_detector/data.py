@@ -1,4 +1,8 @@
-"""Training data: the thesis grid discharged through the pack model's batch API, cut into windows.
+"""Training data: the thesis grid (and the domain-randomized field set) discharged through the pack model.
+
+``generate`` — the thesis grid on the nominal pack (the thesis and rich models).
+``generate_randomized`` — the robust model's data: the thesis grid on randomized packs plus field-like
+loads (cases.py, loads.py), every window measured through a randomized sensor chain (sensors.py).
 
 Each profile runs from SOC 1 to the pack cutoff (services/sim/battery.py) at Ts = 0.01 s.
 Windows follow Algorithm 1 (N = 200, advancing by N − 1); a window's target is 1 ("collapse")
@@ -16,11 +20,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.battery import DEFAULT_PACK, PackParams, discharge_batch
-from services.collapse_detector.features import RICH_NAMES, FeatureExtractor, FeatureSettings
+from services.collapse_detector.features import RICH_NAMES, ROBUST_NAMES, FeatureExtractor, FeatureSettings
 from services.collapse_detector.profiles import TS, Profile, grid_chunks, thesis_grid
-from services.collapse_detector.sensors import I_OFFSET_MAX_A, measure
+from services.collapse_detector.sensors import draw_chain, measure
 
 THESIS_COLUMN = RICH_NAMES.index("fft_0.78")
+COLLAPSE_SOC_DEFAULT = FeatureSettings().collapse_soc
+RANDOMIZED_RECIPE = ("domain-randomized (data.training_cases): the thesis grid plus {field} field loads (drive, "
+                     "closed-loop recording, telegraph, ramp, rest) on packs with capacity ±10 %, resistances "
+                     "×0.8–1.3, capacitances ±20 %, OCV ±1 %, SOC {soc0[0]}–{soc0[1]} (≤ {hours} h) → cutoff, "
+                     "measured through the io_bridge chain (sensors.py), seed {seed}")
 
 
 @dataclass
@@ -29,7 +38,8 @@ class Dataset:
     soc: np.ndarray  # [W] SOC at each window's last sample
     profile: np.ndarray  # [W] profile index
     collapse_soc: float
-    profiles: list[Profile]
+    profiles: list
+    names: tuple[str, ...] = RICH_NAMES
 
     @property
     def target(self) -> np.ndarray:
@@ -38,7 +48,7 @@ class Dataset:
         return np.column_stack([t1, 1.0 - t1])
 
     def inputs(self, settings: FeatureSettings) -> np.ndarray:
-        return self.features[:, [THESIS_COLUMN]] if settings.kind == "thesis" else self.features
+        return self.features[:, [self.names.index(n) for n in settings.names]]
 
     def digest(self) -> str:
         """SHA-256 of the features and SOCs rounded to 1e-6 (float64 little-endian) — the metadata's data hash.
@@ -66,11 +76,9 @@ def _generate_part(profiles: list[Profile], params: PackParams, window: int, str
     socs: list[np.ndarray] = []
     rows_out: list[np.ndarray] = []
     if augment_seed is not None:
-        # per-profile measurement chain (sensors.py): σ_v 5–50 mV, σ_i 0.02–0.3 A, offset ±0.4 A
+        # per-profile measurement chain (sensors.py: pin noise, gain errors, LEM offset ±12.5 mV)
         arng = np.random.default_rng([augment_seed, *(hash_profile(p_) for p_ in profiles)])
-        v_noise = arng.uniform(0.005, 0.05, (p, 1))
-        i_noise = arng.uniform(0.02, 0.3, (p, 1))
-        i_off = arng.uniform(-I_OFFSET_MAX_A, I_OFFSET_MAX_A, (p, 1))
+        chain = draw_chain(arng, p)
         prev_vm = np.zeros((p, stride))
         prev_im = np.zeros((p, stride))
 
@@ -85,7 +93,7 @@ def _generate_part(profiles: list[Profile], params: PackParams, window: int, str
             socs.append(soc[sel, 0].copy())
             rows_out.append(ready.copy())
         if augment_seed is not None:
-            vm, im = measure(arng, v, i, v_noise[rows], i_noise[rows], i_off[rows])
+            vm, im = measure(arng, v, i, chain.rows(rows))
             if ready.size:
                 feats.append(ext(np.concatenate([prev_vm[ready], vm[sel, :1]], axis=1),
                                  np.concatenate([prev_im[ready], im[sel, :1]], axis=1)))
@@ -166,3 +174,70 @@ def generate(
     emit = np.concatenate([w + (k << 40) for k, w in enumerate(w_all)])
     order = np.lexsort((emit, pidx))
     return Dataset(f[order], s[order], pidx[order], settings.collapse_soc, profiles)
+
+
+# --- the robust model's data: domain-randomized discharges ------------------------------------------------
+FIELD_KINDS = ("drive", "closedloop", "telegraph", "ramp", "rest")
+TRAIN_SPREAD_SOC0 = (0.12, 0.45)  # the knee is below 20 %; starts low enough to include fresh packs there
+TRAIN_MAX_HOURS = 1.0  # light loads start lower (bounds the generation time; the knee is what matters)
+FIELD_CASES = 400
+RECORDING_S = 120.0  # closed-loop drive recorded for training (the studies use a later stretch)
+
+
+def training_cases(seed: int, recording: np.ndarray, field_cases: int = FIELD_CASES,
+                   grid: list[Profile] | None = None) -> list:
+    """The thesis grid on randomized packs plus ``field_cases`` field-like loads (cases.py)."""
+    from services.collapse_detector.cases import Spread, draw_cases
+
+    spread = Spread(soc0=TRAIN_SPREAD_SOC0, max_hours=TRAIN_MAX_HOURS)
+    grid = thesis_grid() if grid is None else grid
+    return (draw_cases(0, seed, (), spread, "train_grid", grid=grid)
+            + draw_cases(field_cases, seed + 1, FIELD_KINDS, spread, "train_field", recording=recording))
+
+
+def _expected_case_steps(c) -> float:
+    mean = c.load.level_a / (1.0 if c.kind != "grid" or c.load.profile.shape == "constant" else 2.0)
+    return c.soc0 / max(mean, 0.3)
+
+
+def _randomized_part(cases: list, noise_seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    from services.collapse_detector.cases import run_windows
+    from services.collapse_detector.features import RobustState
+
+    settings = FeatureSettings(kind="robust")
+    ext = FeatureExtractor(settings)
+    state = RobustState(len(cases))
+    feats, socs, rows_out = [], [], []
+
+    def on_window(rows, wv, wi, soc, _end):
+        feats.append(ext(wv, wi, state, rows))
+        socs.append(soc)
+        rows_out.append(rows)
+
+    run_windows(cases, on_window, noise_seed=noise_seed)
+    return np.concatenate(feats), np.concatenate(socs), np.concatenate(rows_out)
+
+
+def generate_randomized(cases: list, workers: int = 1, noise_seed: int = 0,
+                        collapse_soc: float = COLLAPSE_SOC_DEFAULT) -> Dataset:
+    """Robust features of every window of ``cases`` (ordered by case, then window), in ``workers`` processes."""
+    groups: list[list[int]] = [[] for _ in range(max(1, workers))]
+    load = [0.0] * len(groups)
+    for j in sorted(range(len(cases)), key=lambda j: -_expected_case_steps(cases[j])):
+        g = int(np.argmin(load))
+        groups[g].append(j)
+        load[g] += _expected_case_steps(cases[j])
+    groups = [g for g in groups if g]
+    args = [([cases[j] for j in g], noise_seed + k) for k, g in enumerate(groups)]
+    if len(groups) == 1:
+        parts = [_randomized_part(*args[0])]
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(len(groups), mp_context=mp.get_context("fork")) as pool:
+            parts = list(pool.map(_randomized_part, *zip(*args, strict=True)))
+    f = np.concatenate([p[0] for p in parts])
+    s = np.concatenate([p[1] for p in parts])
+    idx = np.concatenate([np.asarray(g, dtype=np.int64)[p[2]] for g, p in zip(groups, parts, strict=True)])
+    order = np.argsort(idx, kind="stable")
+    return Dataset(f[order], s[order], idx[order], collapse_soc, cases, ROBUST_NAMES)

@@ -4,7 +4,11 @@ Algorithm 1: collect terminal-voltage samples; when a window of N = 200 is compl
 the feature, run the network, raise the alarm when output 1 ≥ γ (line 9), then advance the
 window by N − 1 samples (lines 14–15). Baselines (thesis §4.1, models.md): VT — alarm at the
 first voltage sample below 22 V; CT — alarm when the Coulomb-counted SOC
-soc0 − ∫ i dt / (3600 · C) falls to 10 %. All three alarms latch until :meth:`PackMonitor.reset`.
+soc0 − ∫ i dt / (3600 · C) falls to 10 %; KF — the extended Kalman filter of kalman.py (SOC and the
+RC voltages, fused with Coulomb counting) at an estimated SOC ≤ 10 %, which also gives the SOC's
+uncertainty and the time to the 18 V cutoff at the present load. All alarms latch until
+:meth:`PackMonitor.reset`. The robust feature set carries a per-pack history (features.RobustState)
+that a reset clears.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.collapse_detector.features import trace_windows, window_starts
+from services.collapse_detector.kalman import PackEKF
 from services.collapse_detector.model import Detector
 
 VT_V = 22.0  # thesis VT (models.md)
@@ -32,6 +37,19 @@ class WindowResult:
     ct_alarm: bool
     soc_cc: float
     voltage: float
+    kf_alarm: bool = False
+    soc_est: float = 1.0
+    soc_sigma: float = 0.0
+    time_to_cutoff_s: float | None = None
+
+
+ROW0 = np.zeros(1, dtype=np.int64)  # the single pack of a PackMonitor's state arrays
+
+
+def _kf_inputs(v: np.ndarray, i: np.ndarray, dts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """KF step inputs of windows [W, N]: mean voltage, mean current and duration of the samples after the
+    first (the first is the previous window's last)."""
+    return v.mean(axis=1), i[:, 1:].mean(axis=1), dts[:, 1:].sum(axis=1)
 
 
 class PackMonitor:
@@ -44,17 +62,27 @@ class PackMonitor:
         self.stride = detector.settings.stride
         self.capacity_as = 3600.0 * capacity_ah
         self.gamma, self.vt_v, self.ct_soc = gamma, vt_v, ct_soc
+        self.state = detector.new_state(1)
+        self.kf = PackEKF(1, initial_soc)
         self.reset(initial_soc)
 
     def reset(self, soc: float = 1.0) -> None:
-        """A fresh (or recharged) pack: clear the window, the latches and the Coulomb counter."""
+        """A fresh (or recharged) pack: clear the window, the latches, the feature history and both SOC baselines."""
         self.v = np.zeros(self.n)
         self.i = np.zeros(self.n)
+        self.dts = np.zeros(self.n)
         self.count = 0  # samples in the current window
         self.window = 0
-        self.soc_cc = float(soc)
-        self.alarm = self.vt_alarm = self.ct_alarm = False
+        self.alarm = self.vt_alarm = self.ct_alarm = self.kf_alarm = False
         self.last: WindowResult | None = None
+        if self.state is not None:
+            self.state.reset(ROW0)
+        self.set_soc(soc)
+
+    def set_soc(self, soc: float) -> None:
+        """Start CT's Coulomb counter and the Kalman filter from ``soc`` (the power manager's value)."""
+        self.soc_cc = float(soc)
+        self.kf.reset(ROW0, float(soc))
 
     def add(self, voltage: float, current: float, dt: float) -> WindowResult | None:
         """One sample (V, A discharging positive, s since the previous); the window result when one completes."""
@@ -65,26 +93,37 @@ class PackMonitor:
             self.ct_alarm = True
         self.v[self.count] = voltage
         self.i[self.count] = current
+        self.dts[self.count] = dt
         self.count += 1
         if self.count < self.n:
             return None
-        f, out = self.det.window_outputs(self.v[None, :], self.i[None, :])
+        v, i = self.v[None, :], self.i[None, :]
+        f, out = self.det.window_outputs(v, i, self.state, ROW0)
         o1, o2 = float(out[0, 0]), float(out[0, 1])
         if o1 >= self.gamma:
             self.alarm = True
+        self.kf.step(ROW0, *_kf_inputs(v, i, self.dts[None, :]))
+        soc_est = float(self.kf.soc(ROW0)[0])
+        if soc_est <= self.ct_soc:
+            self.kf_alarm = True
+        ttc = float(self.kf.time_to_cutoff(ROW0)[0])
         res = WindowResult(self.window, float(f[0, self.det.settings.names.index("fft_0.78")]), o1, o2,
-                           self.alarm, self.vt_alarm, self.ct_alarm, min(max(self.soc_cc, 0.0), 1.0), voltage)
+                           self.alarm, self.vt_alarm, self.ct_alarm, min(max(self.soc_cc, 0.0), 1.0), voltage,
+                           self.kf_alarm, min(max(soc_est, 0.0), 1.0), float(self.kf.soc_sigma(ROW0)[0]),
+                           ttc if np.isfinite(ttc) else None)
         # Algorithm 1 lines 14–15: the next window starts N − 1 samples later (shares the last sample)
         keep = self.n - self.stride
         if keep > 0:
             self.v[:keep] = self.v[self.stride :]
             self.i[:keep] = self.i[self.stride :]
+            self.dts[:keep] = self.dts[self.stride :]
         self.count = max(keep, 0)
         self.window += 1
         self.last = res
         return res
 
 
+RESET_SOC_JUMP = 0.2  # a pack SOC reported ≥ 20 points higher than before = recharged/swapped pack
 DT_NOMINAL_S = 0.01  # io/power at 100 Hz (DESIGN.md, lockstep protocol)
 DT_MAX_S = 0.1  # a gap longer than this counts as one nominal sample (no charge invented across outages)
 
@@ -102,11 +141,31 @@ class PowerSampleDetector:
         self.model_name = detector.name[:100]
         self.monitors = {p: PackMonitor(detector, capacity_ah, initial_soc, gamma, vt_v, ct_soc) for p in PACKS}
         self.last_stamp: dict[str, int | None] = {p: None for p in PACKS}
+        self.pm_soc: dict[str, float | None] = {p: None for p in PACKS}  # last SOC the power manager reported
         self.stale = 0
 
     def reset(self, pack: str, soc: float) -> None:
         self.monitors[pack].reset(soc)
         self.last_stamp[pack] = None
+
+    def on_power_state(self, msg) -> list[tuple[str, float, str]]:
+        """``msg``: a common.messages.PowerState. Each pack's SOC baselines (CT, KF) start from the SOC the
+        power manager holds for that pack when it is first reported, and the pack's detector restarts
+        when that SOC jumps up by ≥ RESET_SOC_JUMP (recharged or swapped pack). Returns (pack, soc, why)."""
+        done = []
+        for pack, mon in self.monitors.items():
+            soc = getattr(msg, pack).soc
+            if soc is None:
+                continue
+            prev = self.pm_soc[pack]
+            self.pm_soc[pack] = soc
+            if prev is None:
+                mon.set_soc(soc)
+                done.append((pack, soc, "SOC baseline from the power manager"))
+            elif soc - prev >= RESET_SOC_JUMP:
+                self.reset(pack, soc)
+                done.append((pack, soc, "power manager SOC reset"))
+        return done
 
     def on_power(self, msg) -> list:
         """``msg``: a common.messages.PowerSample; returns the CollapseAlarm messages it completes."""
@@ -130,7 +189,9 @@ class PowerSampleDetector:
                     stamp=msg.stamp, seq=0, pack=pack, window=res.window, feature=min(res.feature, 1e9),
                     output1=res.output1, output2=res.output2, gamma=self.gamma, alarm=res.alarm,
                     vt_alarm=res.vt_alarm, ct_alarm=res.ct_alarm, soc_cc=res.soc_cc, voltage=src.voltage,
-                    model=self.model_name))
+                    model=self.model_name, kf_alarm=res.kf_alarm, soc_est=res.soc_est,
+                    soc_sigma=min(res.soc_sigma, 1.0),
+                    time_to_cutoff_s=None if res.time_to_cutoff_s is None else min(res.time_to_cutoff_s, 1e6)))
         return out
 
 
@@ -145,10 +206,14 @@ class TraceResult:
     ct_alarm_index: int | None
     outputs: np.ndarray  # [W, 2]
     window_end: np.ndarray  # sample index of each window's last sample
+    kf_alarm_t: float | None = None
+    kf_alarm_index: int | None = None
+    soc_est: np.ndarray | None = None  # [W] Kalman SOC after each window
 
     def as_json(self) -> dict:
         return {"ann": {"alarm_t": self.ann_alarm_t, "output_max": self.output_max},
-                "vt": {"alarm_t": self.vt_alarm_t}, "ct": {"alarm_t": self.ct_alarm_t}}
+                "vt": {"alarm_t": self.vt_alarm_t}, "ct": {"alarm_t": self.ct_alarm_t},
+                "kf": {"alarm_t": self.kf_alarm_t}}
 
 
 def _first(mask: np.ndarray) -> int | None:
@@ -164,15 +229,25 @@ def detect_trace(detector: Detector, t: np.ndarray, v: np.ndarray, i: np.ndarray
     wv = trace_windows(v, s)
     wi = trace_windows(i, s)
     ends = window_starts(len(v), s) + s.window - 1
-    if len(wv):
-        _, out = detector.window_outputs(wv, wi)
-    else:
-        out = np.empty((0, 2))
-    k_ann = _first(out[:, 0] >= gamma) if len(out) else None
-    ann_idx = int(ends[k_ann]) if k_ann is not None else None
-    vt_idx = _first(v < vt_v)
     # Coulomb counting with the sample spacing: the first sample's current counts over one nominal step
     dts = np.diff(t, prepend=t[0] - (t[1] - t[0] if len(t) > 1 else s.ts))
+    out = np.empty((len(wv), 2))
+    soc_est = np.empty(len(wv))
+    state = detector.new_state(1)
+    kf = PackEKF(1, initial_soc)
+    if len(wv) and state is None:
+        _, out = detector.window_outputs(wv, wi)
+    kv, ki, kdt = _kf_inputs(wv, wi, trace_windows(dts, s)) if len(wv) else (None, None, None)
+    for k in range(len(wv)):  # the stateful parts window by window, as the streaming monitor
+        if state is not None:
+            out[k] = detector.window_outputs(wv[k : k + 1], wi[k : k + 1], state, ROW0)[1][0]
+        kf.step(ROW0, kv[k : k + 1], ki[k : k + 1], kdt[k : k + 1])
+        soc_est[k] = kf.soc(ROW0)[0]
+    k_ann = _first(out[:, 0] >= gamma) if len(out) else None
+    ann_idx = int(ends[k_ann]) if k_ann is not None else None
+    k_kf = _first(soc_est <= ct_soc) if len(out) else None
+    kf_idx = int(ends[k_kf]) if k_kf is not None else None
+    vt_idx = _first(v < vt_v)
     soc_cc = initial_soc - np.cumsum(i * dts) / (3600.0 * capacity_ah)
     ct_idx = _first(soc_cc <= ct_soc)
 
@@ -180,7 +255,7 @@ def detect_trace(detector: Detector, t: np.ndarray, v: np.ndarray, i: np.ndarray
         return None if ix is None else float(t[ix])
 
     return TraceResult(at(ann_idx), ann_idx, float(out[:, 0].max()) if len(out) else 0.0, at(vt_idx), vt_idx,
-                       at(ct_idx), ct_idx, out, ends)
+                       at(ct_idx), ct_idx, out, ends, at(kf_idx), kf_idx, soc_est)
 
 
 def alarm_class(soc_at_alarm: float | None, ta_high: float = 0.10, ta_low: float = 0.07) -> str:

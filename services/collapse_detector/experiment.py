@@ -1,145 +1,98 @@
-"""``hpr experiment collapse``: thesis Table 14 situations and a randomized study of VT / CT / ANN alarms.
+"""``hpr experiment collapse``: thesis Table 14 situations, a randomized study and a held-out set.
 
-Every discharge runs through the pack model's batch API (services/sim/battery.py) to cutoff; the
-detectors see *measured* signals and are scored on the *true* SOC at their first alarm:
-FA above 10 %, TA 10 … 7 %, LA below 7 % or never (thesis §4.1, models.md).
-
-Measurement chain: services/collapse_detector/sensors.py (10-bit ADC, LEM current transducer).
+Every discharge runs through the pack model's batch API (models.battery) to cutoff (cases.py); the
+detectors see *measured* signals (sensors.py: the io_bridge chain with LEM offset, gain errors,
+noise and the 10-bit ADC) and are scored on the *true* SOC at their first alarm: FA above 10 %,
+TA 10 … 7 %, LA below 7 % or never (thesis §4.1, models.md). Methods: VT (22 V), CT (10 % by
+Coulomb counting from an assumed initial SOC and the rated capacity), the ANN with the thesis
+feature (models/thesis.pt), the default ANN, and the Kalman filter (kalman.py, alarm at an
+estimated SOC ≤ 10 %).
 
 Table 14 situations (the thesis's own loads are not published; these follow its description):
 test 1 — a bulb switched ON/OFF: 4 A square wave, 20 s period; test 2 — continuous discharge:
-3 A constant; robot — a drive-like load (profiles.drive_like) at 2.15 A mean, the current that
-empties 6.6 Ah in the thesis's 3.07 h battery-only drive (Table 10), with the noisy current
-measurement the thesis reports (σ 0.3 A, offset +0.3 A), which is what misleads CT.
+3 A constant; robot — the robot's drive (loads.py ``drive``) at 2.15 A mean, the current that
+empties 6.6 Ah in the thesis's 3.07 h battery-only drive (Table 10), with an uncalibrated current
+sensor (+10 mV LEM offset ≈ +0.3 A, the thesis reports a noisy current), which is what misleads CT.
 
-Randomized study (none of these loads is in the training grid): drive-like (mean 1.5–8 A) and
-random ON/OFF switching (2–10 A) loads; pack spread ±10 % (uniform) in capacity, resistances,
-capacitances and ±1 % in E_o; voltage noise σ 5–50 mV, current noise σ 0.02–0.3 A and offset
-±0.4 A; ADC quantisation as above; a true initial SOC of 85–100 % while CT assumes 100 % and the
-rated 6.6 Ah.
+Randomized study: the training spread (capacity ±10 %, resistances ×0.8–1.3, capacitances ±20 %,
+OCV ±1 %) with loads of other seeds than the training (drive, closed-loop recording of a later
+stretch of the mission, random telegraph, ramps, rests; 1–8 A), a true initial SOC of 85–100 %
+while CT and the Kalman filter assume 100 %.
+
+Held-out set (never seen by the training in any form): other seeds, packs at the edges of the
+spread and beyond it (capacity ×0.85/0.9/1.1, resistances ×0.8/1.3/1.5, capacitances ×0.8/1.2,
+OCV ×0.99/1.01), starting at 20–30 % SOC (the operator's estimate, to 5 points, goes to CT and
+the Kalman filter).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from models.battery import DEFAULT_PACK, PackParams, discharge_batch
+from models.battery import DEFAULT_PACK, PackParams
+from services.collapse_detector.cases import STRIDE, Case, Spread, draw_cases, run_windows
 from services.collapse_detector.detect import CT_SOC, GAMMA, VT_V, alarm_class
+from services.collapse_detector.kalman import PackEKF
+from services.collapse_detector.loads import LoadSpec, record_closed_loop
 from services.collapse_detector.model import DEFAULT_MODEL, PACKAGE_DIR, Detector, load_model
-from services.collapse_detector.profiles import TS, drive_like, random_switching
-from services.collapse_detector.sensors import measure
+from services.collapse_detector.profiles import TS, Profile
 
-STRIDE = 199
-
-
-@dataclass
-class Case:
-    name: str
-    kind: str  # "square", "constant", "drive", "switching"
-    level_a: float
-    params: PackParams
-    soc0: float
-    v_noise: float
-    i_noise: float
-    i_offset: float
-    seed: int
-    period_s: float = 20.0
-
-
-class _Load:
-    """Endless chunked current of one case (drive-like and switching loads generated segment-wise)."""
-
-    def __init__(self, case: Case) -> None:
-        self.c = case
-        self.rng = np.random.default_rng(case.seed)
-        self.k = 0
-
-    def take(self, n: int) -> np.ndarray:
-        c, k0 = self.c, self.k
-        self.k += n
-        if c.kind == "constant":
-            return np.full(n, c.level_a)
-        if c.kind == "square":
-            t = (k0 + np.arange(n)) * TS
-            return np.where((t % c.period_s) < c.period_s / 2, c.level_a, 0.0)
-        if c.kind == "drive":
-            return drive_like(self.rng, n, c.level_a)
-        return random_switching(self.rng, n, c.level_a)
-
-
-def _measure(rng: np.random.Generator, v: np.ndarray, i: np.ndarray, cases: list[Case], rows: np.ndarray):
-    vn = np.array([cases[r].v_noise for r in rows])[:, None]
-    inn = np.array([cases[r].i_noise for r in rows])[:, None]
-    off = np.array([cases[r].i_offset for r in rows])[:, None]
-    return measure(rng, v, i, vn, inn, off)
+EVAL_KINDS = ("drive", "closedloop", "telegraph", "ramp", "rest")
+STUDY_SEED_OFFSET = 1_000  # the training draws from seeds 0 and 1 (data.py)
+HELDOUT_SEED_OFFSET = 2_000
+EVAL_RECORDING = (120.0, 120.0)  # (skip, length) s of the closed-loop drive: after the training's stretch
+HELDOUT_EDGES = {"capacity": (0.85, 0.9, 1.1), "resistance": (0.8, 1.3, 1.5), "capacitance": (0.8, 1.2),
+                 "ocv": (0.99, 1.01)}
 
 
 def run_cases(cases: list[Case], detectors: dict[str, Detector], gamma: float = GAMMA,
-              confirm: int = 1) -> list[dict[str, Any]]:
-    """Discharge every case to cutoff; first alarm of VT, CT and each detector with the true SOC there.
-
-    ``confirm``: consecutive windows with output 1 ≥ γ needed for an ANN alarm (Algorithm 1: 1).
-    """
+              assumed_soc0: np.ndarray | None = None) -> list[dict[str, Any]]:
+    """Discharge every case to cutoff; first alarm of VT, CT, the Kalman filter and each network, with the
+    true SOC there. ``assumed_soc0``: the initial SOC CT and the Kalman filter start from (default 1)."""
     n = len(cases)
-    loads = [_Load(c) for c in cases]
-    noise_rng = np.random.default_rng([c.seed for c in cases])
-    prev_v = np.zeros((n, STRIDE))
-    prev_i = np.zeros((n, STRIDE))
-    have = np.zeros(n, dtype=bool)
-    soc_cc = np.ones(n)  # CT assumes a full pack of the rated capacity
-    alarms: dict[str, np.ndarray] = {m: np.full(n, np.nan) for m in ("vt", "ct", *detectors)}
-    alarm_t: dict[str, np.ndarray] = {m: np.full(n, np.nan) for m in alarms}
+    soc_assumed = np.ones(n) if assumed_soc0 is None else np.asarray(assumed_soc0, dtype=np.float64)
+    soc_cc = soc_assumed.copy()
+    methods = ("vt", "ct", *detectors, "kf")
+    alarms = {m: np.full(n, np.nan) for m in methods}
+    alarm_t = {m: np.full(n, np.nan) for m in methods}
     cap = 3600.0 * DEFAULT_PACK.capacity_ah
-    streak = {name: np.zeros(n, dtype=np.int64) for name in detectors}
+    states = {name: det.new_state(n) for name, det in detectors.items()}
+    kf = PackEKF(n, soc_assumed)
 
-    def chunks() -> Iterator[np.ndarray]:
-        while True:
-            yield np.stack([ld.take(STRIDE * 64) for ld in loads])
-
-    def first_into(name: str, rows: np.ndarray, mask: np.ndarray, soc: np.ndarray, start: int) -> None:
+    def first_into(name: str, rows: np.ndarray, mask: np.ndarray, soc: np.ndarray, start) -> None:
         hit = mask.any(axis=1)
         for j in np.flatnonzero(hit):
             r = rows[j]
             if np.isnan(alarms[name][r]):
                 k = int(mask[j].argmax())
                 alarms[name][r] = soc[j, k]
-                alarm_t[name][r] = (start + k + 1) * TS
+                alarm_t[name][r] = (int(np.broadcast_to(start, rows.shape)[j]) + k + 1) * TS
 
-    def on_block(rows, start, i, v, soc, n_valid):
-        valid = np.arange(v.shape[1])[None, :] < n_valid[:, None]
-        vm, im = _measure(noise_rng, v, i, cases, rows)
+    def on_samples(rows, start, vm, im, soc, valid):
         first_into("vt", rows, (vm < VT_V) & valid, soc, start)
         cc = soc_cc[rows, None] - np.cumsum(im, axis=1) * (TS / cap)
         first_into("ct", rows, (cc <= CT_SOC) & valid, soc, start)
         soc_cc[rows] = cc[:, -1]
-        ready = rows[have[rows]]
-        if ready.size:
-            sel = have[rows]
-            wv = np.concatenate([prev_v[ready], vm[sel, :1]], axis=1)
-            wi = np.concatenate([prev_i[ready], im[sel, :1]], axis=1)
-            for name, det in detectors.items():
-                _, out = det.window_outputs(wv, wi)
-                above = out[:, 0] >= gamma
-                streak[name][ready] = np.where(above, streak[name][ready] + 1, 0)
-                m = (streak[name][ready] >= confirm)[:, None]
-                first_into(name, ready, m, soc[sel, :1], start)
-        full = n_valid == v.shape[1]
-        have[rows] = full
-        prev_v[rows[full]] = vm[full]
-        prev_i[rows[full]] = im[full]
 
-    res = discharge_batch(chunks(), TS, [c.params for c in cases], np.array([c.soc0 for c in cases]),
-                          record=False, on_chunk=on_block, block_steps=STRIDE)
+    def on_window(rows, wv, wi, soc, end):
+        s1 = soc[:, None]
+        for name, det in detectors.items():
+            _, out = det.window_outputs(wv, wi, states[name], rows)
+            first_into(name, rows, (out[:, 0] >= gamma)[:, None], s1, end)
+        kf.step(rows, wv.mean(axis=1), wi[:, 1:].mean(axis=1), STRIDE * TS)
+        first_into("kf", rows, (kf.soc(rows) <= CT_SOC)[:, None], s1, end)
+
+    res = run_windows(cases, on_window, on_samples)
     out = []
     for r, c in enumerate(cases):
-        row: dict[str, Any] = {"name": c.name, "runtime_h": float(res.end_step[r] * TS / 3600)}
-        for m in alarms:
+        row: dict[str, Any] = {"name": c.name, "kind": c.kind, "runtime_h": float(res.end_step[r] * TS / 3600),
+                               "soc0": c.soc0}
+        for m in methods:
             s = None if np.isnan(alarms[m][r]) else float(alarms[m][r])
             row[m] = {"class": alarm_class(s), "soc": s,
                       "t_h": None if np.isnan(alarm_t[m][r]) else float(alarm_t[m][r] / 3600)}
@@ -149,25 +102,30 @@ def run_cases(cases: list[Case], detectors: dict[str, Detector], gamma: float = 
 
 def table14_cases() -> list[Case]:
     p = DEFAULT_PACK
+    sq = Profile("square", 4.0, 1.0 / 20.0)  # 20 s period
+    calm = (1.0, 0.002, 1.0, 0.0, 0.002)
     return [
-        Case("preliminary_test1_square_load", "square", 4.0, p, 1.0, 0.01, 0.05, 0.0, 11),
-        Case("preliminary_test2_continuous", "constant", 3.0, p, 1.0, 0.01, 0.05, 0.0, 12),
-        Case("robot_battery_test", "drive", 2.15, p, 1.0, 0.02, 0.3, 0.3, 13),
+        Case("preliminary_test1_square_load", LoadSpec("grid", 4.0, 11, profile=sq), p, 1.0, calm, 11),
+        Case("preliminary_test2_continuous", LoadSpec("grid", 3.0, 12, profile=Profile("constant", 3.0)), p, 1.0,
+             calm, 12),
+        Case("robot_battery_test", LoadSpec("drive", 2.15, 13), p, 1.0, (1.0, 0.004, 1.0, 0.010, 0.008), 13),
     ]
 
 
-def random_cases(runs: int, seed: int) -> list[Case]:
-    rng = np.random.default_rng(seed)
+def random_cases(runs: int, seed: int, recording: np.ndarray) -> list[Case]:
+    return draw_cases(runs, STUDY_SEED_OFFSET + seed, EVAL_KINDS, Spread(), "random", recording=recording)
+
+
+def heldout_cases(runs: int, seed: int, recording: np.ndarray) -> list[Case]:
+    rng = np.random.default_rng(HELDOUT_SEED_OFFSET + seed)
+    base = draw_cases(runs, HELDOUT_SEED_OFFSET + seed + 1, EVAL_KINDS, Spread(soc0=(0.2, 0.3)), "heldout",
+                      recording=recording)
     out = []
-    for k in range(runs):
-        spread = lambda: float(rng.uniform(0.9, 1.1))  # noqa: E731 - ±10 % pack spread
-        params = PackParams(capacity_ah=6.6 * spread(), resistance_scale=spread(), capacitance_scale=spread(),
-                            ocv_scale=float(rng.uniform(0.99, 1.01)))
-        kind = "drive" if k % 2 == 0 else "switching"
-        level = float(rng.uniform(1.5, 8.0)) if kind == "drive" else float(rng.uniform(2.0, 10.0))
-        out.append(Case(f"random{k:03d}_{kind}", kind, level, params, float(rng.uniform(0.85, 1.0)),
-                        float(rng.uniform(0.005, 0.05)), float(rng.uniform(0.02, 0.3)),
-                        float(rng.uniform(-0.4, 0.4)), seed * 100_003 + k))
+    for c in base:
+        e = {k: float(rng.choice(v)) for k, v in HELDOUT_EDGES.items()}
+        params = PackParams(capacity_ah=DEFAULT_PACK.capacity_ah * e["capacity"], resistance_scale=e["resistance"],
+                            capacitance_scale=e["capacitance"], ocv_scale=e["ocv"])
+        out.append(replace(c, params=params))
     return out
 
 
@@ -181,48 +139,92 @@ def _detectors(extra: list[Path] | None = None) -> dict[str, Detector]:
 
 
 def summarize(rows: list[dict[str, Any]], methods: list[str]) -> dict[str, dict[str, Any]]:
-    out = {}
-    for m in methods:
-        classes = [r[m]["class"] for r in rows]
-        n = len(classes)
-        socs = [r[m]["soc"] for r in rows if r[m]["soc"] is not None]
-        out[m] = {c: round(classes.count(c) / n, 4) for c in ("TA", "FA", "LA")} | {
+    """Per method: TA/FA/LA rates and counts, SOC at alarm (median, p5, p95), and the same per load kind."""
+
+    def block(sel: list[dict[str, Any]], m: str) -> dict[str, Any]:
+        classes = [r[m]["class"] for r in sel]
+        n = max(len(classes), 1)
+        socs = np.array([r[m]["soc"] for r in sel if r[m]["soc"] is not None])
+
+        def pct(q: float) -> float | None:
+            return float(np.percentile(socs, q)) if socs.size else None
+
+        return {c: round(classes.count(c) / n, 4) for c in ("TA", "FA", "LA")} | {
             "counts": {c: classes.count(c) for c in ("TA", "FA", "LA")},
-            "median_soc_at_alarm": float(np.median(socs)) if socs else None,
-        }
-    return out
+            "median_soc_at_alarm": pct(50), "p5_soc_at_alarm": pct(5), "p95_soc_at_alarm": pct(95)}
+
+    kinds = sorted({r["kind"] for r in rows})
+    return {m: block(rows, m) | {"per_kind": {k: block([r for r in rows if r["kind"] == k], m) for k in kinds}}
+            for m in methods}
 
 
-def run_experiment(runs: int = 200, seed: int = 1, workers: int = 1, models: list[Path] | None = None,
-                   gamma: float = GAMMA, confirm: int = 1) -> dict[str, Any]:
+def _run_parallel(cases: list[Case], model_paths: dict[str, Path], gamma: float, workers: int,
+                  assumed: np.ndarray | None) -> list[dict[str, Any]]:
+    dets = {k: load_model(p) for k, p in model_paths.items()}
+    if workers <= 1 or len(cases) <= 1:
+        return run_cases(cases, dets, gamma, assumed)
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    idx = [list(range(w, len(cases), workers)) for w in range(workers)]
+    parts = [[cases[j] for j in ix] for ix in idx]
+    ass = [None if assumed is None else assumed[ix] for ix in idx]
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
+        res = list(pool.map(run_cases, parts, [dets] * workers, [gamma] * workers, ass))
+    out: list[dict[str, Any] | None] = [None] * len(cases)
+    for ix, part in zip(idx, res, strict=True):
+        for j, r in zip(ix, part, strict=True):
+            out[j] = r
+    return out  # type: ignore[return-value]
+
+
+def run_experiment(runs: int = 200, seed: int = 1, workers: int = 2, models: list[Path] | None = None,
+                   gamma: float = GAMMA, heldout: int = 100) -> dict[str, Any]:
     t0 = time.perf_counter()
-    dets = _detectors(models)
-    methods = ["vt", "ct", *dets]
-    t14 = run_cases(table14_cases(), dets, gamma, confirm)
-    cases = random_cases(runs, seed)
-    if workers > 1 and runs > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        parts = [cases[w::workers] for w in range(workers)]
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
-            res = list(pool.map(run_cases, parts, [dets] * workers, [gamma] * workers, [confirm] * workers))
-        rows = [r for part in res for r in part]
-        rows.sort(key=lambda r: r["name"])
-    else:
-        rows = run_cases(cases, dets, gamma, confirm)
+    paths = {"ann_thesis": PACKAGE_DIR / "models" / "thesis.pt", "ann_default": DEFAULT_MODEL}
+    for path in models or []:
+        paths[f"ann_{path.stem}"] = path
+    methods = ["vt", "ct", *paths, "kf"]
+    recording = record_closed_loop(EVAL_RECORDING[1], skip_s=EVAL_RECORDING[0])
+    t14 = _run_parallel(table14_cases(), paths, gamma, 1, None)
+    rows = _run_parallel(random_cases(runs, seed, recording), paths, gamma, workers, None)
+    held = heldout_cases(heldout, seed, recording)
+    assumed = np.array([round(c.soc0 * 20) / 20 for c in held])  # the operator's estimate, to 5 points
+    hrows = _run_parallel(held, paths, gamma, workers, assumed) if heldout else []
     return {
         "table14": t14,
         "thesis_table14": {"preliminary_test1_square_load": {"vt": "FA soc=12%", "ct": "TA soc=10%", "ann": "TA 7.73%"},
                            "preliminary_test2_continuous": {"vt": "FA soc=17%", "ct": "TA soc=10%", "ann": "TA 10%"},
                            "robot_battery_test": {"vt": "FA t=0.39h", "ct": "LA t=1.8h", "ann": "TA t=1.668h"}},
         "random": {"runs": runs, "seed": seed, "summary": summarize(rows, methods), "rows": rows},
+        "heldout": {"runs": heldout, "seed": seed, "summary": summarize(hrows, methods) if hrows else {},
+                    "rows": hrows},
         "methods": methods,
         "gamma": gamma,
-        "confirm": confirm,
-        "models": {k: d.name for k, d in dets.items()},
+        "models": {k: load_model(p).name for k, p in paths.items()},
         "seconds": round(time.perf_counter() - t0, 2),
     }
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.1f} %"
+
+
+def summary_markdown(title: str, block: dict[str, Any], methods: list[str]) -> list[str]:
+    lines = [title, "", "| method | TA | FA | LA | SOC at alarm: median (p5 … p95) |", "|---|---|---|---|---|"]
+    for m in methods:
+        x = block[m]
+        lines.append(f"| {m} | {x['TA']:.3f} ({x['counts']['TA']}) | {x['FA']:.3f} ({x['counts']['FA']}) | "
+                     f"{x['LA']:.3f} ({x['counts']['LA']}) | {_pct(x['median_soc_at_alarm'])} "
+                     f"({_pct(x['p5_soc_at_alarm'])} … {_pct(x['p95_soc_at_alarm'])}) |")
+    kinds = list(block[methods[0]]["per_kind"])
+    lines += ["", "Per load kind (TA / FA / LA counts):", "",
+              "| method | " + " | ".join(kinds) + " |", "|---|" + "---|" * len(kinds)]
+    for m in methods:
+        pk = block[m]["per_kind"]
+        lines.append(f"| {m} | " + " | ".join(
+            f"{pk[k]['counts']['TA']} / {pk[k]['counts']['FA']} / {pk[k]['counts']['LA']}" for k in kinds) + " |")
+    return lines
 
 
 def print_report(rep: dict[str, Any]) -> None:
@@ -238,13 +240,11 @@ def print_report(rep: dict[str, Any]) -> None:
             cells.append(f"{a['class']} " + (f"soc={100 * a['soc']:.1f}% t={a['t_h']:.2f}h" if a["soc"] is not None
                                               else "no alarm"))
         print(f"| {r['name']} | " + " | ".join(cells) + f" | {th.get('vt')} / {th.get('ct')} / {th.get('ann')} |")
-    s = rep["random"]["summary"]
-    print(f"\nRandomized study: {rep['random']['runs']} unseen discharges (rates; counts)")
-    print("| method | TA | FA | LA | median SOC at alarm |")
-    print("|---|---|---|---|---|")
-    for m in methods:
-        x = s[m]
-        med = "—" if x["median_soc_at_alarm"] is None else f"{100 * x['median_soc_at_alarm']:.1f} %"
-        print(f"| {m} | {x['TA']:.3f} ({x['counts']['TA']}) | {x['FA']:.3f} ({x['counts']['FA']}) | "
-              f"{x['LA']:.3f} ({x['counts']['LA']}) | {med} |")
+    print()
+    print("\n".join(summary_markdown(f"Randomized study: {rep['random']['runs']} unseen discharges (rate (count))",
+                                     rep["random"]["summary"], methods)))
+    if rep["heldout"]["summary"]:
+        print()
+        print("\n".join(summary_markdown(f"Held-out set: {rep['heldout']['runs']} discharges, packs at and beyond "
+                                         "the edges of the spread", rep["heldout"]["summary"], methods)))
     print(f"\n({rep['seconds']} s)")

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from services.collapse_detector.features import FeatureExtractor, FeatureSettings
+from services.collapse_detector.features import FeatureExtractor, FeatureSettings, RobustState
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 DEFAULT_MODEL = PACKAGE_DIR / "models" / "default.pt"
@@ -70,9 +70,14 @@ class Detector:
         h = np.tanh(z @ self.w1.T + self.b1)
         return 1.0 / (1.0 + np.exp(-(h @ self.w2.T + self.b2)))
 
-    def window_outputs(self, v: np.ndarray, i: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(features, outputs) of voltage (and current) windows [W, N]."""
-        f = self.extractor(v, i)
+    def new_state(self, n: int) -> RobustState | None:
+        """The per-pack feature history of ``n`` packs (None for the stateless thesis/rich sets)."""
+        return RobustState(n) if self.settings.stateful else None
+
+    def window_outputs(self, v: np.ndarray, i: np.ndarray | None = None, state: RobustState | None = None,
+                       rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(features, outputs) of voltage (and current) windows [W, N] (rows of ``state`` for the robust set)."""
+        f = self.extractor(v, i, state, rows)
         return f, self.outputs(f)
 
 

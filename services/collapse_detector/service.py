@@ -1,9 +1,12 @@
 """collapse_detector service: thesis Algorithm 1 per pack, with the VT and CT baselines.
 
 Reads   io/power      (PowerSample, 100 Hz: battery1/battery2 voltage and current)
-        power/state   (PowerState: a pack whose SOC the power manager resets — recharged or
+        power/state   (PowerState: each pack's CT and Kalman baselines start from the SOC the power
+                       manager holds for it; a pack whose SOC the power manager resets — recharged or
                        swapped, SOC up by ≥ RESET_SOC_JUMP — is reset here too)
-Writes  collapse/<pack> (CollapseAlarm, once per window of N = 200 samples, i.e. every 1.99 s)
+Writes  collapse/<pack> (CollapseAlarm, once per window of N = 200 samples, i.e. every 1.99 s: the ANN
+                       alarm and outputs, the VT/CT/KF baselines, the estimated SOC, its σ and the
+                       time to the 18 V cutoff at the present load)
 Serves  collapse_detector/reset (queryable; payload "battery1", "battery2" or empty = both):
         clears the window, the latched alarms and the Coulomb counter (to the payload-less
         initial SOC of the config). Latching: every alarm stays raised until such a reset.
@@ -24,8 +27,6 @@ from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.collapse_detector.detect import CT_SOC, GAMMA, VT_V, PowerSampleDetector
 from services.collapse_detector.model import ModelError, load_model
 
-RESET_SOC_JUMP = 0.2  # a pack SOC reported ≥ 20 points higher than before = recharged/swapped pack
-
 
 class CollapseConfig(StrictModel):
     model: Path | None = Field(default=None, description="weight file (.pt); default: the shipped model")
@@ -45,7 +46,6 @@ def main(ctx: ServiceContext) -> None:
     det_all = PowerSampleDetector(det, cfg.capacity_ah, cfg.initial_soc, cfg.gamma, cfg.vt_v, cfg.ct_soc)
     monitors = det_all.monitors
     pubs = {p: ctx.publisher(keys.COLLAPSE, pack=p) for p in PACKS}
-    last_soc: dict[str, float | None] = {p: None for p in PACKS}
     model_name = det_all.model_name
 
     def reset(pack: str, soc: float, why: str) -> None:
@@ -70,14 +70,9 @@ def main(ctx: ServiceContext) -> None:
         ctx.message = " ".join(f"{p}:{'ALARM' if monitors[p].alarm else 'ok'}" for p in PACKS)
 
     def on_power_state(msg: PowerState, _key: str) -> None:
-        for pack in PACKS:
-            soc = getattr(msg, pack).soc
-            if soc is None:
-                continue
-            prev = last_soc[pack]
-            last_soc[pack] = soc
-            if prev is not None and soc - prev >= RESET_SOC_JUMP:
-                reset(pack, soc, "power manager SOC reset")
+        for pack, soc, why in det_all.on_power_state(msg):
+            ctx.counters["resets"] += 1
+            ctx.event("reset", f"{pack}: {why}, SOC {soc:.2f}", pack=pack)
 
     def on_reset_query(query) -> None:  # Zenoh's thread: hand the work to the service loop
         payload = query.payload.to_bytes().decode(errors="replace").strip() if query.payload is not None else ""

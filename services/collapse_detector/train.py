@@ -28,6 +28,7 @@ SPLIT = (0.70, 0.15, 0.15)  # thesis §4.1.4
 # full-batch training of a small tanh/sigmoid MLP on z-scored inputs.
 OPTIMIZERS: dict[str, tuple[Callable[[Any], Any], int, int]] = {}  # name → (factory, steps, batch)
 EVAL_EVERY = 20
+ROBUST_ITERATIONS = 1000  # Adam steps of the robust model (its data is larger and harder than the grid's)
 
 
 def _register_optimizers() -> None:
@@ -156,8 +157,11 @@ def train(
     return TrainResult(net, metrics, seconds, history)
 
 
+GRID_RECIPE = "thesis grid (services/collapse_detector/profiles.py), SOC 1 → cutoff, Ts 0.01 s"
+
+
 def training_metadata(ds: Dataset, settings: FeatureSettings, result: TrainResult, gen_seconds: float,
-                      name: str) -> dict[str, Any]:
+                      name: str, recipe: str = GRID_RECIPE) -> dict[str, Any]:
     """Everything needed to reproduce a model: data recipe and hash, seed, optimiser, metrics."""
     import torch
 
@@ -167,7 +171,7 @@ def training_metadata(ds: Dataset, settings: FeatureSettings, result: TrainResul
         "name": name,
         "seed": result.metrics["seed"],
         "data": {
-            "recipe": "thesis grid (services/collapse_detector/profiles.py), SOC 1 → cutoff, Ts 0.01 s",
+            "recipe": recipe,
             "profiles": len(ds.profiles),
             "windows": int(len(ds.soc)),
             "collapse_fraction": float(ds.target[:, 0].mean()),
@@ -220,20 +224,30 @@ REDUCED_MIN_AMPLITUDE_A = 8.0  # the reduced recipe: thesis-grid profiles of 8, 
 PROBE_POINTS = 16
 
 
+REDUCED_FIELD_CASES = 12  # the robust recipe's reduced run: these field cases plus the 8–10 A grid
+REDUCED_RECORDING_S = 20.0
+
+
 def reduced_reproduction(settings: FeatureSettings, hidden: int, optimizer: str, seed: int,
-                         workers: int = 2, augment_seed: int | None = None) -> dict[str, Any]:
+                         workers: int = 2, augment_seed: int | None = None,
+                         iterations: int | None = None) -> dict[str, Any]:
     """A cheap exact re-run of the pipeline (data generation + training) recorded in the metadata.
 
     The full grid takes ~40 s to regenerate; the same code on the 8–10 A profiles takes a few
     seconds, so a test can re-run it and compare the data hash and the network outputs on fixed
     probe inputs with what was recorded when the shipped model was trained.
     """
-    from services.collapse_detector.data import generate
+    from services.collapse_detector.data import generate, generate_randomized, training_cases
+    from services.collapse_detector.loads import record_closed_loop
     from services.collapse_detector.profiles import thesis_grid
 
     profiles = [p for p in thesis_grid() if p.amplitude_a >= REDUCED_MIN_AMPLITUDE_A]
-    ds = generate(profiles, settings=settings, workers=workers, augment_seed=augment_seed)
-    res = train(ds, settings, hidden=hidden, optimizer=optimizer, seed=seed)
+    if settings.kind == "robust":
+        cases = training_cases(seed, record_closed_loop(REDUCED_RECORDING_S), REDUCED_FIELD_CASES, profiles)
+        ds = generate_randomized(cases, workers=workers, collapse_soc=settings.collapse_soc)
+    else:
+        ds = generate(profiles, settings=settings, workers=workers, augment_seed=augment_seed)
+    res = train(ds, settings, hidden=hidden, optimizer=optimizer, seed=seed, iterations=iterations)
     probe = probe_inputs(ds, settings)
     import torch
 
