@@ -1,12 +1,16 @@
-"""Collapse-detector benchmark (issue 7 targets): prints ONE JSON object as the last stdout line.
+"""Collapse-detector benchmark: prints ONE JSON object as the last stdout line.
 
-train_seconds            data generation (thesis grid, 2 processes) + training of the n = 20 thesis
-                         model (target ≤ 60 s, with val_mse ≤ 0.045)
-val_mse                  its validation-split MSE
-inference_ms_per_window  one window through the shipped default model (feature + network), as the
-                         service runs it (target ≤ 1 ms)
+train_seconds            the default (robust) model's recipe: closed-loop recording + domain-randomized
+                         data generation (2 processes) + training (target ≤ 120 s); wall clock
+cpu_seconds              the same in CPU time of this process and its workers (the machine is shared)
+generation_seconds       the data-generation part of train_seconds
+val_mse                  the validation-split MSE of that training
+inference_ms_per_window  one window through the shipped default model as the service runs it: the 199
+                         sample appends, the robust features, the network and the Kalman step (≤ 1 ms)
 detect_seconds_per_hour  ``hpr collapse detect``'s work on a one-hour 100 Hz CSV trace: parse + detect
                          (model loaded once; target ≤ 2 s)
+ta_rate, fa_rate, la_rate  the default model in the randomized study of ``hpr experiment collapse``
+                         (``--runs``, default 200; targets ≥ 0.95, ≤ 0.02, ≤ 0.01)
 """
 
 from __future__ import annotations
@@ -22,23 +26,33 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from models.battery import discharge_batch  # noqa: E402
-from services.collapse_detector.data import generate  # noqa: E402
+from services.collapse_detector.data import robust_dataset  # noqa: E402
 from services.collapse_detector.detect import PackMonitor, detect_trace  # noqa: E402
-from services.collapse_detector.features import FeatureSettings  # noqa: E402
+from services.collapse_detector.features import ROBUST_COLLAPSE_SOC, FeatureSettings  # noqa: E402
 from services.collapse_detector.model import load_model  # noqa: E402
 from services.collapse_detector.traces import read_csv  # noqa: E402
-from services.collapse_detector.train import train  # noqa: E402
+from services.collapse_detector.train import ROBUST_ITERATIONS, train  # noqa: E402
 
 
 def main() -> None:
-    settings = FeatureSettings(kind="thesis")
-    t0 = time.perf_counter()
-    ds = generate(settings=settings, workers=2)
-    gen_s = time.perf_counter() - t0
-    res = train(ds, settings, hidden=20, optimizer="adam", seed=0)
-    train_s = time.perf_counter() - t0
+    import argparse
+    import resource
 
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=200, help="randomized discharges of the study")
+    args = ap.parse_args()
     det = load_model()
+    settings = FeatureSettings(kind="robust", collapse_soc=ROBUST_COLLAPSE_SOC)
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    ds, _ = robust_dataset(0, workers=2, collapse_soc=settings.collapse_soc)
+    gen_s = time.perf_counter() - t0
+    res = train(ds, settings, hidden=det.meta["training"]["hidden"], optimizer="adam", seed=0,
+                iterations=ROBUST_ITERATIONS)
+    train_s = time.perf_counter() - t0
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_s = time.process_time() - c0 + ch.ru_utime + ch.ru_stime
+
     mon = PackMonitor(det)
     rng = np.random.default_rng(0)
     v = 23.0 + 0.01 * rng.standard_normal(200 * 500)
@@ -63,14 +77,21 @@ def main() -> None:
         detect_trace(det, tt, vv, ii)
         detect_s = (time.perf_counter() - t2) * 3600.0 / (len(volts) * 0.01)
 
+    from services.collapse_detector.experiment import run_experiment
+
+    study = run_experiment(runs=args.runs, workers=2, heldout=0)["random"]["summary"]["ann_default"]
     print(json.dumps({
         "train_seconds": round(train_s, 2),
+        "cpu_seconds": round(cpu_s, 2),
         "generation_seconds": round(gen_s, 2),
         "val_mse": round(res.metrics["val_mse"], 5),
         "test_accuracy": round(res.metrics["test_accuracy"], 4),
         "windows": int(len(ds.soc)),
         "inference_ms_per_window": round(per_window_ms, 4),
         "detect_seconds_per_hour": round(detect_s, 3),
+        "ta_rate": study["TA"],
+        "fa_rate": study["FA"],
+        "la_rate": study["LA"],
     }))
 
 

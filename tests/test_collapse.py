@@ -109,7 +109,8 @@ def test_shipped_model_meets_the_thesis_and_reproduces() -> None:
     assert len(meta["data"]["sha256"]) == 64 and meta["seed"] == meta["training"]["seed"]
     rep = meta["reproduction"]
     again = reduced_reproduction(det.settings, meta["training"]["hidden"], meta["training"]["optimizer"],
-                                 meta["seed"], augment_seed=meta["data"].get("augment_seed"))
+                                 meta["seed"], augment_seed=meta["data"].get("augment_seed"),
+                                 iterations=meta["training"]["iterations"])
     assert again["data_sha256"] == rep["data_sha256"]
     np.testing.assert_allclose(again["probe_outputs"], rep["probe_outputs"], atol=2e-4)
     assert again["val_mse"] == pytest.approx(rep["val_mse"], abs=1e-5)

@@ -6,6 +6,8 @@ import json
 import threading
 import time
 
+import pytest
+
 from common import bus, keys
 from common import messages as m
 from tests.conftest import plain_client, spawn, stop, wait_until
@@ -72,6 +74,50 @@ def test_service_windows_latch_and_reset(session, rendezvous):
         assert got["battery2"][-1].window == 2  # battery2 was not reset
         assert wait_until(lambda: diags and diags[-1].counters.get("rejected", 0) >= 1, 5), diags[-1:]
         assert svc.poll() is None
+        b.close()
+    finally:
+        stop(svc)
+
+
+def test_service_pack_baselines_follow_the_power_manager(session, rendezvous):
+    """Each pack's CT/KF baseline starts from the SOC power/state holds for it (primary 14 %, backup 88 %),
+    not from the one configured initial SOC: the whole-stack false CT alarm on the backup pack."""
+    robot = "t2"
+    svc = spawn(["-m", "common.cli", "run", "collapse_detector", "--rendezvous", rendezvous, "--robot", robot,
+                 "--set", "collapse_detector.initial_soc=0.14"])
+    try:
+        assert bus.wait_for_liveliness(session, keys.health_token(robot, "collapse_detector"), 30), svc
+        b = bus.Bus(session, robot)
+        got: list[m.CollapseAlarm] = []
+        diags: list[m.Diagnostics] = []
+        b.subscribe(keys.COLLAPSE, lambda msg, _k: got.append(msg))
+        b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.append(msg), service="collapse_detector")
+        state_pub = b.publisher(keys.POWER_STATE)
+        pub = b.publisher(keys.POWER)
+
+        def src(soc):
+            return m.SourceState(present=True, connected=True, voltage=23.0, current=0.0, soc=soc)
+
+        off = m.SourceState(present=False, connected=False, voltage=0.0, current=0.0)
+        state = m.PowerState(stamp=1, seq=0, configuration="battery", active_pack="battery2", battery1=src(0.14),
+                             battery2=src(0.88), supercap=off, fuel_cell=off, bus_v=23.0)
+
+        def adopted() -> bool:
+            state_pub.put(state)
+            return bool(diags) and diags[-1].counters.get("resets", 0) >= 2
+
+        assert wait_until(adopted, 20, period=0.2), diags[-1:]
+        z = m.SourceReading(voltage=0.0, current=0.0)
+        for k in range(399):
+            pub.put(m.PowerSample(stamp=(k + 1) * 10_000_000, seq=0, bus_v=24.0, load_a=2.2,
+                                  battery1=m.SourceReading(voltage=22.0, current=0.0),
+                                  battery2=m.SourceReading(voltage=24.0, current=2.2), supercap=z, fuel_cell=z))
+            time.sleep(0.001)
+        assert wait_until(lambda: len([a for a in got if a.pack == "battery2"]) == 2, 10), got
+        last = {a.pack: a for a in got}
+        assert last["battery2"].soc_cc == pytest.approx(0.88 - 2.2 * 3.99 / (3600 * 6.6), abs=1e-6)
+        assert last["battery1"].soc_cc == pytest.approx(0.14)
+        assert not last["battery2"].ct_alarm and last["battery2"].soc_est is not None
         b.close()
     finally:
         stop(svc)

@@ -73,22 +73,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     c0 = time.process_time()
     if robust:
-        from services.collapse_detector.data import (
-            RANDOMIZED_RECIPE,
-            RECORDING_S,
-            TRAIN_MAX_HOURS,
-            TRAIN_SPREAD_SOC0,
-            generate_randomized,
-            training_cases,
-        )
-        from services.collapse_detector.loads import record_closed_loop
+        from services.collapse_detector.data import robust_dataset
 
-        print(f"recording {RECORDING_S:g} s of closed-loop drive, generating the randomized set "
-              f"({args.workers} workers)…", file=sys.stderr)
-        cases = training_cases(args.seed, record_closed_loop(RECORDING_S), args.field_cases)
-        ds = generate_randomized(cases, workers=args.workers, collapse_soc=collapse_soc)
-        recipe = RANDOMIZED_RECIPE.format(field=args.field_cases, soc0=TRAIN_SPREAD_SOC0, hours=TRAIN_MAX_HOURS,
-                                          seed=args.seed)
+        print(f"recording the closed-loop drive, generating the randomized set ({args.workers} workers)…",
+              file=sys.stderr)
+        ds, recipe = robust_dataset(args.seed, args.field_cases, args.workers, collapse_soc)
     else:
         print(f"generating the thesis grid ({args.workers} workers)…", file=sys.stderr)
         ds = generate(settings=settings, workers=args.workers, augment_seed=args.augment_seed)

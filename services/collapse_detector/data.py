@@ -241,3 +241,13 @@ def generate_randomized(cases: list, workers: int = 1, noise_seed: int = 0,
     idx = np.concatenate([np.asarray(g, dtype=np.int64)[p[2]] for g, p in zip(groups, parts, strict=True)])
     order = np.argsort(idx, kind="stable")
     return Dataset(f[order], s[order], idx[order], collapse_soc, cases, ROBUST_NAMES)
+
+
+def robust_dataset(seed: int, field_cases: int = FIELD_CASES, workers: int = 2,
+                   collapse_soc: float = COLLAPSE_SOC_DEFAULT) -> tuple[Dataset, str]:
+    """The default model's training data: record the closed-loop drive, draw the cases, generate."""
+    from services.collapse_detector.loads import record_closed_loop
+
+    cases = training_cases(seed, record_closed_loop(RECORDING_S), field_cases)
+    ds = generate_randomized(cases, workers=workers, collapse_soc=collapse_soc)
+    return ds, RANDOMIZED_RECIPE.format(field=field_cases, soc0=TRAIN_SPREAD_SOC0, hours=TRAIN_MAX_HOURS, seed=seed)
