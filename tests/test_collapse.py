@@ -174,11 +174,14 @@ def test_detect_cli_many_files_and_mcap(tmp_path) -> None:
     ref = detect_trace(det, t - t[0], v, i)
     assert lines[0]["ann"]["alarm_t"] == pytest.approx(ref.ann_alarm_t)
     assert lines[0]["ct"]["alarm_t"] == pytest.approx(ref.ct_alarm_t, abs=0.011)
-    assert lines[1]["ann"]["alarm_t"] == pytest.approx(lines[0]["ann"]["alarm_t"] + t[0], abs=1e-6)
+    assert lines[0]["kf"]["alarm_t"] == pytest.approx(ref.kf_alarm_t)
+    # the recording holds only the last ~200 windows: the robust features start with no history there,
+    # so its alarm may come a few windows later than in the full trace, never earlier than the knee
+    assert 0.0 <= lines[1]["ann"]["alarm_t"] - (lines[0]["ann"]["alarm_t"] + t[0]) <= 10 * 1.99
     assert lines[1]["vt"]["alarm_t"] <= lines[1]["ann"]["alarm_t"]
     # the alarm falls in the knee: the true SOC at the ANN alarm is below the stable region
     k = int(round(lines[0]["ann"]["alarm_t"] / 0.01))
-    assert soc[k] < 0.2
+    assert 0.07 <= soc[k] <= 0.10
     assert lines[2]["ann"]["output_max"] <= lines[1]["ann"]["output_max"]
 
 
