@@ -24,7 +24,6 @@ from services.collapse_detector.features import RICH_NAMES, ROBUST_NAMES, Featur
 from services.collapse_detector.profiles import TS, Profile, grid_chunks, thesis_grid
 from services.collapse_detector.sensors import draw_chain, measure
 
-THESIS_COLUMN = RICH_NAMES.index("fft_0.78")
 COLLAPSE_SOC_DEFAULT = FeatureSettings().collapse_soc
 RANDOMIZED_RECIPE = ("domain-randomized (data.training_cases): the thesis grid plus {field} field loads (drive, "
                      "closed-loop recording, telegraph, ramp, rest) on packs with capacity ±10 %, resistances "

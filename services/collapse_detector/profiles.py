@@ -1,4 +1,4 @@
-"""Load-current profiles for the training grid (thesis §4.1.1) and for the randomized evaluation.
+"""Load-current profiles of the training grid (thesis §4.1.1); the field-like loads are in loads.py.
 
 Thesis grid: constant, square, sine and triangle currents of magnitude I = 1…10 A at oscillation
 frequencies 0.01, 0.1, 1, 10, 100, 1000 Hz, sampled at Ts = 0.01 s. The waves are discharge-only
@@ -83,39 +83,3 @@ def grid_chunks(profiles: list[Profile], chunk_steps: int, ts: float = TS) -> It
     while True:
         yield sampled_currents(profiles, k0, chunk_steps, ts)
         k0 += chunk_steps
-
-
-# --- randomized evaluation loads (not in the training grid) ----------------------------------------------
-def drive_like(rng: np.random.Generator, n: int, mean_a: float, ts: float = TS) -> np.ndarray:
-    """Robot-drive-like current: a slowly varying cruise current, start-up spikes, stops and PWM ripple.
-
-    Segments of 5–60 s at a cruise level around ``mean_a``; each segment starts with an
-    acceleration spike (2–3.5× for 0.3–1 s, as the motors' inrush at standstill), 10 % of the
-    segments are stops (electronics draw only); a 2–10 % ripple rides on top.
-    """
-    out = np.empty(n)
-    k = 0
-    while k < n:
-        seg = int(rng.uniform(5.0, 60.0) / ts)
-        level = 0.4 if rng.random() < 0.1 else max(0.3, rng.normal(mean_a, 0.25 * mean_a))
-        out[k : k + seg] = level
-        spike = int(rng.uniform(0.3, 1.0) / ts)
-        out[k : k + spike] = level * rng.uniform(2.0, 3.5)
-        k += seg
-    t = np.arange(n) * ts
-    ripple = rng.uniform(0.02, 0.10) * mean_a * np.sin(2 * np.pi * rng.uniform(0.5, 3.0) * t + rng.uniform(0, 6.3))
-    return np.clip(out + ripple, 0.0, None)
-
-
-def random_switching(rng: np.random.Generator, n: int, high_a: float, ts: float = TS) -> np.ndarray:
-    """Random ON/OFF load: dwell times exponential (mean 2–30 s), ON level ``high_a``, OFF level 0–20 % of it."""
-    out = np.empty(n)
-    k, on = 0, bool(rng.integers(2))
-    mean_dwell = rng.uniform(2.0, 30.0)
-    low = rng.uniform(0.0, 0.2) * high_a
-    while k < n:
-        seg = max(1, int(rng.exponential(mean_dwell) / ts))
-        out[k : k + seg] = high_a if on else low
-        on = not on
-        k += seg
-    return out
