@@ -36,10 +36,10 @@ from services.motion.config import MotionSection
 from services.motion.controller import baseline_gains, gpc_gains
 
 DT = CONTROL_PERIOD_S  # controller period Δ (docs/models.md "Robot")
-V_BUS = 24.0  # nominal bus for the comparisons (MegaMoto supply; packs ≈ 22–25 V, models.md)
+V_BUS = 24.0  # nominal bus for the comparisons (MegaMoto supply; packs ≈ 22–25 V, docs/models.md)
 CONTROLLERS = ("gpc", "pi_cc", "pid_zn")
 
-# models.md "NEDC": (time s, speed km/h); ECE-15 run 4 times then EUDC.
+# docs/models.md "NEDC": (time s, speed km/h); ECE-15 run 4 times then EUDC.
 ECE15 = [(0, 0), (11, 0), (15, 15), (23, 15), (25, 10), (28, 0), (49, 0), (54, 15), (56, 15), (61, 32), (85, 32),
          (93, 10), (96, 0), (117, 0), (122, 15), (124, 15), (133, 35), (135, 35), (143, 50), (155, 50), (163, 35),
          (176, 35), (178, 35), (185, 10), (188, 0), (195, 0)]

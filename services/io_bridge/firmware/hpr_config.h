@@ -15,7 +15,7 @@
 /* Defaults until the host's HELLO_REQ says otherwise. */
 #define HPR_WATCHDOG_MS 200          /* no fresh MOTOR frame => motors to zero (safety stop) */
 #define HPR_LINK_TIMEOUT_MS 1000     /* host silent => stop streaming, motors to zero */
-#define HPR_SENSOR_PERIOD_MS 10      /* 100 Hz, controller period 0.01 s (thesis Table 1 / models.md) */
+#define HPR_SENSOR_PERIOD_MS 10      /* 100 Hz, controller period 0.01 s (thesis Table 1 / docs/models.md) */
 
 /* Power-on relay pattern: S1 (primary battery) closed so the bus electronics are powered. */
 #define HPR_DEFAULT_RELAYS 0x01
