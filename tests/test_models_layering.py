@@ -42,6 +42,18 @@ def test_no_service_but_sim_and_stack_imports_the_simulator():
     assert not offenders, offenders
 
 
+def test_no_robot_service_imports_the_experiments():
+    """experiments/ runs the simulator; the robot's services (everything but the stack's launcher) must not
+    reach it, not even lazily (the collapse detector's drive cycle ships as a recorded file instead)."""
+    offenders = []
+    for f in sorted((ROOT / "services").rglob("*.py")):
+        rel = f.relative_to(ROOT).as_posix()
+        if rel.startswith(("services/sim/", "services/stack/")):
+            continue
+        offenders += [f"{rel}: {n}" for n in _imports(f) if n == "experiments" or n.startswith("experiments.")]
+    assert not offenders, offenders
+
+
 def test_the_checker_sees_a_forbidden_import(tmp_path):
     f = tmp_path / "x.py"
     f.write_text("import zenoh\nfrom services.sim import plant\nfrom numpy import linalg\n")

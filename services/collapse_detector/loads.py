@@ -7,7 +7,7 @@ Kinds:
 - ``grid``: a thesis-grid profile (profiles.py: constant / square / sine / triangle, 1…10 A,
   0.01…1000 Hz).
 - ``drive``: a model of the robot's drive, shaped on the closed-loop current of the whole robot
-  (services/stack/closedloop.py: ≈ 2.2 A mean, σ ≈ 0.35 A of coloured fluctuation, turns up to
+  (experiments/drive_cycle.py: ≈ 2.2 A mean, σ ≈ 0.35 A of coloured fluctuation, turns up to
   ≈ 1.8× for a few seconds, stops at the end of a lap with a start spike): a cruise level with an
   Ornstein–Uhlenbeck fluctuation (σ 10–25 % of the level, τ 0.3–3 s), turns (1.2–1.8× for 1–6 s),
   stops (electronics only, 0.2–0.6 A for 2–40 s) each followed by a motor-start spike (1.5–3× the
@@ -23,6 +23,7 @@ Kinds:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.signal import lfilter
@@ -127,11 +128,18 @@ class LoadStream:
         return np.clip(seg, 0.0, None)
 
 
+DRIVE_CYCLE = Path(__file__).resolve().parent / "models" / "drive_cycle.npz"
+
+
 def record_closed_loop(seconds: float, skip_s: float = 0.0) -> np.ndarray:
     """The battery current of the whole robot (simulated plant + motion controller, battery only)
-    over ``seconds`` after ``skip_s``: a real drive cycle of the mission (≈ 75× real time)."""
-    from services.stack.closedloop import run
-
-    res = run("battery", skip_s + seconds, record_every_s=TS)
-    i = np.asarray(res.trace.pack_i["battery1"])
-    return i[int(round(skip_s / TS)):]
+    over ``seconds`` after ``skip_s``: the robot's drive cycle, recorded by experiments/drive_cycle.py
+    and shipped beside the models (the detector never runs the simulator itself)."""
+    with np.load(DRIVE_CYCLE) as f:
+        i, ts = f["current_a"], float(f["ts_s"])
+    if abs(ts - TS) > 1e-12:
+        raise ValueError(f"{DRIVE_CYCLE}: recorded at {ts} s, the detector samples at {TS} s")
+    a, b = int(round(skip_s / TS)), int(round((skip_s + seconds) / TS))
+    if b > len(i):
+        raise ValueError(f"{DRIVE_CYCLE}: {len(i) * TS:.0f} s recorded, {skip_s + seconds:.0f} s asked for")
+    return np.array(i[a:b])
