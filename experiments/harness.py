@@ -27,11 +27,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
-from common.messages import CollapseAlarm, PowerSample
+from common.messages import CollapseAlarm, PowerSample, PowerState
 from models.motor import MotorParams, PMDCMotor
 from models.robot import CONTROL_PERIOD_S
 from models.robot import ENCODER_COUNTS_PER_REV as COUNTS_PER_REV
@@ -164,7 +164,12 @@ class MotionDriver:
 
 
 # A detector: PowerSample → CollapseAlarm messages (zero or more per sample).
-Detector = Callable[[PowerSample], list[CollapseAlarm]]
+class Detector(Protocol):
+    """What the collapse detector service does with its inputs (services.collapse_detector.detect)."""
+
+    def on_power(self, msg: PowerSample) -> list[CollapseAlarm]: ...
+
+    def on_power_state(self, msg: PowerState) -> Any: ...
 
 
 class PowerStack:
@@ -217,8 +222,10 @@ class PowerStack:
                 self._apply(pm.on_relays(rs, now), t)
         if out.step % STATE_TICK_STEPS == 0:
             self._apply(pm.tick(now), t)
+            if self.detector is not None:  # power/state: each pack's SOC baselines, as in the stack
+                self.detector.on_power_state(pm.state(now))
         if self.detector is not None:
-            for alarm in self.detector(sample):
+            for alarm in self.detector.on_power(sample):
                 for method, raised in (("ann", alarm.alarm), ("vt", alarm.vt_alarm), ("ct", alarm.ct_alarm)):
                     if raised and (alarm.pack, method) not in self._alarmed:
                         self._alarmed.add((alarm.pack, method))

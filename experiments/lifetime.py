@@ -85,7 +85,7 @@ def collapse_detector_factory(gamma: float | None = None) -> Detector:
     from services.collapse_detector.detect import GAMMA, PowerSampleDetector
     from services.collapse_detector.model import load_model
 
-    return PowerSampleDetector(load_model(None), gamma=GAMMA if gamma is None else gamma).on_power
+    return PowerSampleDetector(load_model(None), gamma=GAMMA if gamma is None else gamma)
 
 
 def configurations(duration_s: float, progress=None) -> dict[str, DriveRun]:
