@@ -218,7 +218,9 @@ def test_one_future_stamp_from_an_authorised_source_changes_nothing(stack, topic
         forger.put(topic.key(r), bus.encode(msg), encoding=bus.encoding_for(topic.model))
         assert wait_until(lambda: stack.diags[reader].counters.get("rejected", 0) > before, 10), \
             f"{reader} did not count the forged {topic.suffix}"
-        assert "degraded" in stack.diag_states[reader][n_states:]
+        # degraded while it rejects (or worse: a service already stale for its own reasons stays stale)
+        assert wait_until(lambda: {"degraded", "stale"} & set(stack.diag_states[reader][n_states:]), 10), \
+            stack.diag_states[reader][n_states:]
         stack.assert_alive()
         # the stack's time did not jump: power/state stamps are still sim time, not 2^62
         with stack.lock:
@@ -273,7 +275,10 @@ def flood_distinct_keys(stack: Stack, n: int) -> None:
         assert log.stat().st_size - log0 < 200_000, "the reject log is not rate-limited"
         stack.assert_alive()
     finally:
-        forger.close()
+        try:
+            forger.close()
+        except zenoh.ZError:  # zenoh may time out closing a session that just queued a million puts
+            pass
 
 
 def test_distinct_key_flood_stays_bounded(stack):

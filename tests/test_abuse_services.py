@@ -18,7 +18,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from common import bus, keys
+from common import bus, keys, security
 from common import messages as m
 from common.bus import encode
 from services.motion import mission as mm
@@ -291,9 +291,12 @@ def test_power_manager_keeps_counting_under_a_collapse_key_flood(tmp_path, rende
 # --- the whole stack (hpr up --sim) -------------------------------------------------------------
 @pytest.mark.slow
 def test_the_stack_drives_on_while_the_issue_cases_are_replayed(tmp_path, rendezvous):
-    """hpr up --sim --record while a plain client replays the cases in this scope: relays all open at
-    20 Hz, hostile payloads for the recorder, a huge mission, a collapse key flood. The mission is
-    driven, nothing restarts, the bus never goes dark, the recording reads back."""
+    """hpr up --sim --record while an insider replays the cases in this scope: relays all open at 20 Hz,
+    hostile payloads for the recorder, a huge mission, a collapse key flood. The insider holds the run's
+    operator identity, so access control lets everything through (an outsider's puts never arrive:
+    tests/test_abuse_bus.py) and what is tested is the next layer: the simulator's relay interlock, the
+    mission bounds, the recorder. The mission is driven, nothing restarts, the bus never goes dark, the
+    recording reads back."""
     import os
     import subprocess
     import sys
@@ -304,7 +307,8 @@ def test_the_stack_drives_on_while_the_issue_cases_are_replayed(tmp_path, rendez
     rec = tmp_path / "run.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "common.cli", "up", "--sim", "--mission",
                              str(ROOT / "tests" / "data" / "mission_short.json"), "--rendezvous", rendezvous,
-                             "--robot", robot, "--json", "--wall-timeout", "300", "--record", str(rec)],
+                             "--robot", robot, "--json", "--wall-timeout", "300", "--record", str(rec),
+                             "--run-dir", str(tmp_path / "run")],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
     clients: list = []
@@ -317,8 +321,10 @@ def test_the_stack_drives_on_while_the_issue_cases_are_replayed(tmp_path, rendez
         return True
 
     assert wait_until(connect, 60, period=0.2), "the stack never opened its rendezvous"
-    attacker = clients[0]
-    watch = bus.Bus(attacker, robot)  # anyone may observe: the services' own counts of what they refused
+    observer = clients[0]
+    watch = bus.Bus(observer, robot)  # anyone may observe: the services' own counts of what they refused
+    assert wait_until(lambda: (tmp_path / "run" / "zenoh.json5").exists(), 60)
+    attacker = bus.open_session(tmp_path / "run" / "zenoh.json5", identity=security.OPERATOR)
     seen = {name: Diags(watch, name) for name in ("sim", "motion", "recorder")}
     stop_attack = threading.Event()
     put = {"congestion_control": BLOCK}
@@ -349,6 +355,7 @@ def test_the_stack_drives_on_while_the_issue_cases_are_replayed(tmp_path, rendez
         refused = {name: d.last.counters if d.last else {} for name, d in seen.items()}
         watch.close()
         attacker.close()
+        observer.close()
         if proc.poll() is None:
             proc.kill()
             proc.wait()
