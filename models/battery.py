@@ -387,7 +387,7 @@ def discharge_batch(
     vectorised, and each RC branch's time-varying linear recursion x_{k+1} = a_k x_k + u_k in
     closed form x_k = G_k (x_0 + Σ_{j≤k} u_j / G_j), G_k = Π_{j≤k} a_j = exp(Σ −Δ/τ_j). Blocks are
     short enough (τ ≥ ~20 s ≫ block length · Δ / 700) that G never under/overflows; 256 samples
-    keep the temporaries in cache (≈ 70 ns per profile-step on this machine, measured).
+    keep the temporaries in cache (benchmarks/sim_batch.py measures the cost per profile-step).
 
     ``on_chunk(rows, start_step, i, v, soc, n_valid)`` is called for every processed block with the
     profile indices still running, the block's first step index, the currents, voltages and SOCs

@@ -12,16 +12,16 @@ The thesis discretises eq. 13 by Euler to get eq. 14; here the simulator uses th
 discretisation A_d = e^{A_c·Δ}, B_d = A_c⁻¹(A_d − I)·B_c (inputs held over the step), which is stable
 for any Δ, and exposes the Euler form too (``euler_matrices``) for controllers that follow the thesis.
 
-Transfer function ω_m/v_a (eq. 78–79) with eq. 79's typo corrected (models.md, "Eq. 79 has a
-typo")::
+Transfer function ω_m/v_a (eq. 78–79) with eq. 79's typo corrected (docs/models.md,
+"Bench (dSPACE) motor")::
 
     G(s) = K_t / (L_a·J_eq·s² + (R_a·J_eq + L_a·B_m)·s + R_a·B_m + K_b·K_t)
 
 ``tustin_tf(Δ)`` is MATLAB's ``c2d(G, Δ, 'tustin')``. Eq. 80 itself cannot be reproduced from
-Table 9 (models.md); the modified Table 9 motor gives num ≈ [0.03829, 0.07657, 0.03829],
+Table 9 (docs/models.md); the modified Table 9 motor gives num ≈ [0.03829, 0.07657, 0.03829],
 den ≈ [1, −0.88098, −0.10372].
 
-Parameter sets (models.md, "PMDC motors"):
+Parameter sets (docs/models.md, "PMDC motors"):
 - ``MotorParams.robot()``: thesis Table 13, identified on the robot and referred to the wheel
   (DC gain ≈ 0.81 rad/s/V, so 24 V ≈ 19.5 rad/s ≈ Table 1's 20 rad/s). K_b ≠ K_t (1.0146 vs
   0.07358) is what the thesis identified: kept as is. One consequence: with K_b ≠ K_t the motor
@@ -57,12 +57,12 @@ class MotorParams:
 
     @classmethod
     def robot(cls) -> MotorParams:
-        """Thesis Table 13 (models.md "Robot motor"): the robot's motors, referred to the wheel."""
+        """Thesis Table 13 (docs/models.md "Robot motor"): the robot's motors, referred to the wheel."""
         return cls(R_a=1.13091922, K_b=1.0146, K_t=0.07358, L_a=0.0345, B_m=0.014, J_eq=0.0031)
 
     @classmethod
     def bench(cls) -> MotorParams:
-        """Thesis Table 9 with the modified R_a = 9 Ω (models.md "Bench (dSPACE) motor")."""
+        """Thesis Table 9 with the modified R_a = 9 Ω (docs/models.md "Bench (dSPACE) motor")."""
         return cls(R_a=9.0, K_b=0.06578, K_t=0.06578, L_a=0.0363, B_m=2.4945e-4, J_eq=5.2574e-4)
 
     # ----------------------------------------------------------------------------- continuous model
