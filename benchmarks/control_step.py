@@ -23,6 +23,7 @@ import numpy as np  # noqa: E402
 from common.bus import encode  # noqa: E402
 from common.messages import MotorCommand  # noqa: E402
 from models.motor import MotorParams  # noqa: E402
+from models.robot import CONTROL_PERIOD_S  # noqa: E402
 from services.motion import kalman, mission  # noqa: E402
 from services.motion.config import MotionSection  # noqa: E402
 from services.motion.controller import MotionController  # noqa: E402
@@ -48,7 +49,7 @@ def main() -> int:
             ctrl.on_position(ctrl.odo.x, ctrl.odo.y)
         c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
-        res = ctrl.step(w + noise[k, 0], w + noise[k, 1], 0.01, 24.0)
+        res = ctrl.step(w + noise[k, 0], w + noise[k, 1], CONTROL_PERIOD_S, 24.0)
         t1 = time.perf_counter_ns()
         encode(MotorCommand(stamp=k + 1, seq=k, left_v=res.left_v, right_v=res.right_v, answers_seq=k,
                             answers_step=k))
@@ -57,7 +58,7 @@ def main() -> int:
         total.append(t2 - t0)
         enc.append(t2 - t1)
         w = 0.9 * w + 0.1 * res.left_ref
-    A, B = kalman.model_matrices(MotorParams.robot(), 0.01)
+    A, B = kalman.model_matrices(MotorParams.robot(), CONTROL_PERIOD_S)
     ref = kalman.FilterpyWheelKF(A, B)
     fp = []
     for k in range(5000):

@@ -1,8 +1,8 @@
 """Thesis grid of full discharges (collapse detector training data, thesis §4.1 / Table 8), vectorised.
 
 4 shapes (constant, square, sine, triangle) × 1…10 A × 0.01, 0.1, 1, 10, 100, 1000 Hz = 240 profiles,
-each from SOC 1 to the pack cutoff at Δ = 0.01 s, through ``battery.discharge_batch`` (the collapse
-engineer's batch API) fed with step-average currents from ``loads.GridSampler`` (one period per
+each from SOC 1 to the pack cutoff at Δ = 0.01 s, through ``models.battery.discharge_batch`` (the
+batch API) fed with step-average currents from ``loads.GridSampler`` (one period per
 profile, tiled).
 Prints one JSON object (last line): profiles, seconds (wall), plus cpu_seconds (this process's CPU time:
 the machine is shared, so wall time depends on the others' load), profile_steps, ns_per_profile_step.
@@ -18,9 +18,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from models.battery import discharge_batch  # noqa: E402
+from models.robot import CONTROL_PERIOD_S  # noqa: E402
 from services.sim.loads import GridSampler, thesis_grid  # noqa: E402
 
-DT = 0.01
+DT = CONTROL_PERIOD_S
 CHUNK = 16384
 
 

@@ -55,8 +55,8 @@ def main() -> None:
 
     def packs(n: int) -> None:
         for _ in range(n):
-            p1.step(2.0, 0.01)
-            p2.step(0.0, 0.01)
+            p1.step(2.0, plant.dt)
+            p2.step(0.0, plant.dt)
 
     def motors(n: int) -> None:
         m1, m2 = plant.motors
@@ -66,7 +66,7 @@ def main() -> None:
 
     split = {"bus_solve_us": best(bus, 5000), "packs_us": best(packs, 5000), "motors_us": best(motors, 5000)}
     print(f"# full plant step {us:.1f} µs; " + ", ".join(f"{k} {v:.2f}" for k, v in split.items()), file=sys.stderr)
-    print(json.dumps({"us_per_step": round(us, 2), "real_time_factor": round(0.01 / (us * 1e-6), 1),
+    print(json.dumps({"us_per_step": round(us, 2), "real_time_factor": round(plant.dt / (us * 1e-6), 1),
                       "pack_stepped": pack_delivering,
                       **{k: round(v, 2) for k, v in split.items()}}))
 

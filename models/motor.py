@@ -37,6 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from models.robot import CONTROL_PERIOD_S
+
 
 @dataclass(frozen=True)
 class MotorParams:
@@ -148,7 +150,8 @@ class PMDCMotor:
         "_m21", "_m22", "_n21", "_n22",
     )
 
-    def __init__(self, params: MotorParams, dt: float = 0.01, omega0: float = 0.0, current0: float = 0.0) -> None:
+    def __init__(self, params: MotorParams, dt: float = CONTROL_PERIOD_S, omega0: float = 0.0,
+                 current0: float = 0.0) -> None:
         self.params = params
         self.dt = dt
         self.omega = float(omega0)

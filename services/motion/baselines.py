@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from models.robot import CONTROL_PERIOD_S
+
 
 @dataclass(frozen=True)
 class Fopdt:
@@ -104,7 +106,8 @@ class Pid:
 
     __slots__ = ("g", "dt", "u_max", "_i", "_d", "_y_prev", "_tt", "_n", "u", "saturated")
 
-    def __init__(self, gains: PidGains, dt: float = 0.01, u_max: float = math.inf, n_filter: float = 10.0) -> None:
+    def __init__(self, gains: PidGains, dt: float = CONTROL_PERIOD_S, u_max: float = math.inf,
+                 n_filter: float = 10.0) -> None:
         self.g = gains
         self.dt = dt
         self.u_max = u_max

@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from models.robot import CONTROL_PERIOD_S
+
 
 def cmd_discharge(args: argparse.Namespace) -> int:
     from services.sim.discharge import discharge, write_trace
@@ -46,7 +48,7 @@ def register(registry) -> None:
                    help="constant:A | square:A,F | sine:A,F | triangle:A,F (mean A, F Hz, optional swing) | csv:FILE")
     p.add_argument("--sources", default="battery", choices=["battery", "battery+sc", "battery+fc", "battery+sc+fc"])
     p.add_argument("--soc", type=float, default=1.0, help="initial SOC (default 1)")
-    p.add_argument("--dt", type=float, default=0.01, help="step Δ [s] (default 0.01)")
+    p.add_argument("--dt", type=float, default=CONTROL_PERIOD_S, help=f"step Δ [s] (default {CONTROL_PERIOD_S})")
     p.add_argument("--max-hours", type=float, default=200.0, help="give up after this long")
     p.add_argument("--json", action="store_true", help="print one JSON object: runtime_s, energy_wh, end_voltage_v")
     p.add_argument("--csv", metavar="OUT", help="write the trace t_s,voltage_v,current_a,soc")

@@ -20,6 +20,7 @@ from pathlib import Path
 from models.battery import LiIonPack, PackParams
 from models.bus import solve_bus
 from models.fuel_cell import FuelCell, FuelCellParams
+from models.robot import CONTROL_PERIOD_S
 from models.supercap import Supercap, SupercapParams
 from services.sim.loads import LoadProfile
 
@@ -41,7 +42,7 @@ class DischargeResult:
                 "end_voltage_v": round(self.end_voltage_v, 6)}
 
 
-def discharge(profile: LoadProfile, sources: str = "battery", dt: float = 0.01, soc0: float = 1.0,
+def discharge(profile: LoadProfile, sources: str = "battery", dt: float = CONTROL_PERIOD_S, soc0: float = 1.0,
               params: PackParams | None = None, max_hours: float = 200.0, trace_period_s: float | None = None,
               ) -> DischargeResult:
     """Run to cutoff; ``trace_period_s`` records (t, V, I, SOC) every that many seconds (None: no trace)."""
