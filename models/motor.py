@@ -12,8 +12,8 @@ The thesis discretises eq. 13 by Euler to get eq. 14; here the simulator uses th
 discretisation A_d = e^{A_c·Δ}, B_d = A_c⁻¹(A_d − I)·B_c (inputs held over the step), which is stable
 for any Δ, and exposes the Euler form too (``euler_matrices``) for controllers that follow the thesis.
 
-Transfer function ω_m/v_a (eq. 78–79) with eq. 79's typo corrected (docs/models.md, "Eq. 79 has a
-typo")::
+Transfer function ω_m/v_a (eq. 78–79) with eq. 79's typo corrected (docs/models.md,
+"Bench (dSPACE) motor")::
 
     G(s) = K_t / (L_a·J_eq·s² + (R_a·J_eq + L_a·B_m)·s + R_a·B_m + K_b·K_t)
 
@@ -36,6 +36,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from models.robot import CONTROL_PERIOD_S
 
 
 @dataclass(frozen=True)
@@ -148,7 +150,8 @@ class PMDCMotor:
         "_m21", "_m22", "_n21", "_n22",
     )
 
-    def __init__(self, params: MotorParams, dt: float = 0.01, omega0: float = 0.0, current0: float = 0.0) -> None:
+    def __init__(self, params: MotorParams, dt: float = CONTROL_PERIOD_S, omega0: float = 0.0,
+                 current0: float = 0.0) -> None:
         self.params = params
         self.dt = dt
         self.omega = float(omega0)
