@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import math
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
@@ -53,6 +53,7 @@ def test_fault_specs_parse_or_fail_in_one_line(kind, params):
     "laps": st.one_of(st.integers(-5, 20_000), st.floats(), st.text(max_size=3)),
     "speed_m_s": numbers, "goal_tolerance_m": numbers, "frame": st.sampled_from(["enu", "lla", "x"]),
     "origin": json_values, "name": json_values, "extra": json_values}))
+@example(data={"waypoints": [[0.0, 0.0], [0.0, 2.3034059617449148e-272]]})  # found here: a path of repeated points
 def test_missions_parse_or_fail_in_one_line(data):
     try:
         mission = mm.parse(data, "fuzz.json")

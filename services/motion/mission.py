@@ -48,6 +48,7 @@ MAX_WAYPOINTS = 20_000
 # a few hours on all its sources (thesis §5.2): 100 km and 1000 laps are beyond any mission it can finish.
 MAX_LAPS = 1000
 MAX_PATH_M = 100_000.0
+MIN_SEGMENT_M = 1e-9  # shorter segments are repeated points: the tracker drops them, the length check ignores them
 # Points the tracker holds once laps are laid end to end: ≈ 60 MB of per-segment lists at most
 # (≈ 300 B per point, measured), so a mission can never exhaust the controller's memory.
 MAX_TRACK_POINTS = 200_000
@@ -91,7 +92,8 @@ class Mission:
         if w.shape[0] * self.laps > MAX_TRACK_POINTS:
             raise MissionError(f"{where}: {w.shape[0]} waypoints × {self.laps} laps = {w.shape[0] * self.laps} "
                                f"track points, more than {MAX_TRACK_POINTS}")
-        lap_m = float(np.sum(np.hypot(*np.diff(w, axis=0).T)))
+        seg_m = np.hypot(*np.diff(w, axis=0).T)
+        lap_m = float(np.sum(seg_m[seg_m > MIN_SEGMENT_M]))  # what the PathTracker will follow
         if lap_m <= 0.0:
             raise MissionError(f"{where}: the path has zero length")
         if lap_m * self.laps > MAX_PATH_M:
@@ -238,7 +240,7 @@ class PathTracker:
             pts = np.vstack([pts] + [pts[1:] if np.allclose(pts[0], pts[-1]) else pts] * (mission.laps - 1))
         seg = np.diff(pts, axis=0)
         seg_len = np.hypot(seg[:, 0], seg[:, 1])
-        keep = seg_len > 1e-9
+        keep = seg_len > MIN_SEGMENT_M
         self._p0 = pts[:-1][keep]
         self._d = seg[keep]
         self._len = seg_len[keep]
