@@ -118,6 +118,18 @@ def hash_profile(p: Profile) -> int:
     return int(hashlib.sha256(p.name.encode()).hexdigest()[:8], 16)
 
 
+def balanced_groups(costs: list[float], workers: int) -> list[list[int]]:
+    """Indices split into at most ``workers`` non-empty groups of similar total cost (largest first, each
+    to the least loaded group), so the worker processes finish together."""
+    groups: list[list[int]] = [[] for _ in range(max(1, workers))]
+    load = [0.0] * len(groups)
+    for j in sorted(range(len(costs)), key=lambda j: -costs[j]):
+        g = int(np.argmin(load))
+        groups[g].append(j)
+        load[g] += costs[j]
+    return [g for g in groups if g]
+
+
 def _expected_steps(p: Profile) -> float:
     mean = p.amplitude_a if p.shape == "constant" else p.amplitude_a / 2.0
     return 1.0 / mean
@@ -142,13 +154,7 @@ def generate(
     """
     profiles = thesis_grid() if profiles is None else profiles
     settings = settings or FeatureSettings()
-    groups: list[list[int]] = [[] for _ in range(max(1, workers))]
-    load = [0.0] * len(groups)
-    for j in sorted(range(len(profiles)), key=lambda j: -_expected_steps(profiles[j])):
-        g = int(np.argmin(load))
-        groups[g].append(j)
-        load[g] += _expected_steps(profiles[j])
-    groups = [g for g in groups if g]
+    groups = balanced_groups([_expected_steps(p) for p in profiles], workers)
     args = [([profiles[j] for j in g], params, settings.window, settings.stride, augment_seed) for g in groups]
     if len(groups) == 1:
         parts = [_generate_part(*args[0])]
@@ -220,13 +226,7 @@ def _randomized_part(cases: list, noise_seed: int) -> tuple[np.ndarray, np.ndarr
 def generate_randomized(cases: list, workers: int = 1, noise_seed: int = 0,
                         collapse_soc: float = COLLAPSE_SOC_DEFAULT) -> Dataset:
     """Robust features of every window of ``cases`` (ordered by case, then window), in ``workers`` processes."""
-    groups: list[list[int]] = [[] for _ in range(max(1, workers))]
-    load = [0.0] * len(groups)
-    for j in sorted(range(len(cases)), key=lambda j: -_expected_case_steps(cases[j])):
-        g = int(np.argmin(load))
-        groups[g].append(j)
-        load[g] += _expected_case_steps(cases[j])
-    groups = [g for g in groups if g]
+    groups = balanced_groups([_expected_case_steps(c) for c in cases], workers)
     args = [([cases[j] for j in g], noise_seed + k) for k, g in enumerate(groups)]
     if len(groups) == 1:
         parts = [_randomized_part(*args[0])]
