@@ -131,7 +131,7 @@ DT_MAX_S = 0.1  # a gap longer than this counts as one nominal sample (no charge
 class PowerSampleDetector:
     """Both packs' :class:`PackMonitor` fed from bus power samples: Δt from the stamps, samples not
     newer than the last one rejected (``stale``), a ``CollapseAlarm`` per completed window.
-    The collapse_detector service and the whole-robot harness (services/stack/closedloop.py) share it."""
+    The collapse_detector service and the whole-robot harness (experiments/harness.py) share it."""
 
     def __init__(self, detector: Detector, capacity_ah: float = 6.6, initial_soc: float = 1.0,
                  gamma: float = GAMMA, vt_v: float = VT_V, ct_soc: float = CT_SOC) -> None:
