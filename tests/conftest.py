@@ -128,3 +128,13 @@ def wait_linked(session: zenoh.Session, robot: str, service: str, publish_keys: 
         return all(wait_matched(session, k, timeout) for k in publish_keys) and heard.wait(timeout)
     finally:
         sub.undeclare()
+
+
+@pytest.fixture(scope="module")
+def ccodec(tmp_path_factory):
+    """The firmware codec compiled for the host (tests/ccodec.py), one process per test module."""
+    from tests.ccodec import CCodec
+
+    c = CCodec(tmp_path_factory.mktemp("codec"))
+    yield c
+    c.close()

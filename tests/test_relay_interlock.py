@@ -12,7 +12,6 @@ from __future__ import annotations
 import threading
 import time
 
-import pytest
 import serial
 
 from common import bus, keys
@@ -21,16 +20,8 @@ from services.io_bridge import protocol as proto
 from services.io_bridge.calibration import Calibration
 from services.sim.emulated_devices import EmulatedArduino, adc_counts_from_power
 from tests.conftest import spawn, stop, wait_until
-from tests.test_io_bridge_firmware import CCodec
 
 B1, B2, SC, FC = (proto.RELAY_BITS[n] for n in ("battery1", "battery2", "supercap", "fuel_cell"))
-
-
-@pytest.fixture(scope="module")
-def ccodec(tmp_path_factory):
-    c = CCodec(tmp_path_factory.mktemp("codec_relay"))
-    yield c
-    c.close()
 
 
 def test_interlock_invariants_hold_for_every_state_and_command_in_c_and_python(ccodec):
