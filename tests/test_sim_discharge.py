@@ -82,8 +82,9 @@ def test_cli_json_csv_and_csv_load(tmp_path):
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert set(res) == {"runtime_s", "energy_wh", "end_voltage_v"}
     rows = list(csv.DictReader(out.open()))
-    assert list(rows[0]) == ["t_s", "voltage_v", "current_a", "soc"]
-    assert float(rows[-1]["t_s"]) == pytest.approx(res["runtime_s"], abs=0.05)
+    assert list(rows[0]) == ["t", "voltage", "current", "soc"]  # the tools' trace format (common/traces.py)
+    assert float(rows[-1]["t"]) == pytest.approx(res["runtime_s"], abs=0.05)
+    assert float(rows[2]["t"]) - float(rows[1]["t"]) == pytest.approx(0.05)  # every step by default
     # mean of the held CSV profile (4, 8 A for 10 s each) = 6 A → about 6.4 Ah / 6 A
     assert res["runtime_s"] == pytest.approx(6.4 / 6 * 3600, rel=0.06)
     bad = subprocess.run([sys.executable, "-m", "common.cli", "sim", "discharge", "--load", "csv:/no/such"],

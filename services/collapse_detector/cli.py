@@ -6,24 +6,40 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from services.collapse_detector.train import Recipe
 
 # Thesis Table 8 (ANN training results) as CSV, package data: the reference rows of `--table8`.
 THESIS_TABLE8_CSV = Path(__file__).resolve().parent / "thesis-table08-ann-training.csv"
 
 
 def register(registry) -> None:
-    p = registry.subcommand("collapse", "train", "generate the thesis grid data and train the collapse network",
-                            cmd_train)
-    p.add_argument("--features", choices=["thesis", "rich", "robust"], default="thesis",
-                   help="feature set (thesis: 1 input; robust: the default model's, on domain-randomized data)")
-    p.add_argument("--hidden", type=int, default=20, help="hidden neurons n (thesis: 10…60)")
-    p.add_argument("--optimizer", default="adam", help="lbfgs, adam, rmsprop, rprop, sgd, sgd_momentum, adagrad")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--augment-seed", type=int, help="add measured copies of every window (noise, offset, ADC)")
-    p.add_argument("--collapse-soc", type=float,
-                   help="collapse region: SOC ≤ this (default 10 %%; robust: 8 %%, see features.py)")
-    p.add_argument("--iterations", type=int, help="optimiser steps (default: the optimiser's; robust: 1000)")
-    p.add_argument("--field-cases", type=int, default=400, help="robust: field-like discharges besides the grid")
+    from services.collapse_detector.train import DEFAULT_FEATURES, OPTIMIZER_STEPS, RECIPES
+
+    def per_set(field: str, unit: str = "") -> str:
+        return ", ".join(f"{k} {getattr(r, field)}{unit}" for k, r in RECIPES.items())
+
+    p = registry.subcommand("collapse", "train", "generate the training data and train the collapse network "
+                            "(no options: the shipped default model's recipe)", cmd_train)
+    p.add_argument("--features", choices=list(RECIPES),
+                   help=f"feature set (default {DEFAULT_FEATURES}, with --table8 thesis): {DEFAULT_FEATURES} is "
+                   "the shipped default model's, on domain-randomized data; thesis: the thesis's 1 input on the "
+                   "thesis grid; rich: load-compensated features on the grid")
+    p.add_argument("--hidden", type=int, help=f"hidden neurons n, thesis 10…60 (default: {per_set('hidden')})")
+    p.add_argument("--optimizer", help="lbfgs, adam, rmsprop, rprop, sgd, sgd_momentum, adagrad "
+                   f"(default: {per_set('optimizer')})")
+    p.add_argument("--seed", type=int, help=f"data and training seed (default: {per_set('seed')})")
+    p.add_argument("--augment-seed", type=int, help="grid data: add measured copies of every window (noise, offset, "
+                   "ADC) drawn with this seed (default: none)")
+    p.add_argument("--collapse-soc", type=float, help="collapse region: SOC ≤ this "
+                   f"(default: {per_set('collapse_soc')}, see features.py)")
+    steps = ", ".join(f"{k} {n}" for k, (n, _) in OPTIMIZER_STEPS.items())
+    p.add_argument("--iterations", type=int, help="optimiser steps (default: robust "
+                   f"{RECIPES['robust'].iterations}, otherwise the optimiser's own: {steps})")
+    p.add_argument("--field-cases", type=int, help="robust: field-like discharges besides the grid "
+                   f"(default {RECIPES['robust'].field_cases})")
     p.add_argument("--workers", type=int, default=2, help="processes for the data generation")
     p.add_argument("--out", type=Path, help="weight file to write (.pt; metadata beside it as .json)")
     p.add_argument("--table8", action="store_true", help="run the Table 8 study (optimisers × n) instead")
@@ -50,15 +66,47 @@ def register(registry) -> None:
     e.add_argument("--json", action="store_true")
 
 
+def train_recipe(args: argparse.Namespace) -> Recipe:
+    """The feature set's :class:`~services.collapse_detector.train.Recipe` with the options given on top."""
+    import dataclasses
+
+    from services.collapse_detector.train import DEFAULT_FEATURES, RECIPES
+
+    if args.features is None:  # Table 8 is the thesis feature's study; otherwise the shipped default
+        args.features = "thesis" if getattr(args, "table8", False) else DEFAULT_FEATURES
+    base = RECIPES[args.features]
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(base) if getattr(args, f.name, None) is not None}
+    return dataclasses.replace(base, **given)
+
+
+def recipe_error(r: Recipe) -> str | None:
+    """One line naming the first option out of range, or None."""
+    from services.collapse_detector.train import OPTIMIZER_NAMES
+
+    if r.optimizer not in OPTIMIZER_NAMES:
+        return f"--optimizer {r.optimizer!r}: one of {', '.join(OPTIMIZER_NAMES)}"
+    if not 1 <= r.hidden <= 1000:
+        return f"--hidden {r.hidden}: must be in [1, 1000]"
+    if not 0.0 < r.collapse_soc < 1.0:
+        return f"--collapse-soc {r.collapse_soc:g}: must be in (0, 1)"
+    if r.iterations is not None and r.iterations < 1:
+        return f"--iterations {r.iterations}: must be ≥ 1"
+    if r.field_cases < 0:
+        return f"--field-cases {r.field_cases}: must be ≥ 0"
+    if r.seed < 0 or (r.augment_seed is not None and r.augment_seed < 0):
+        return "--seed and --augment-seed must be ≥ 0"
+    return None
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     import time
 
     from services.collapse_detector.data import generate
-    from services.collapse_detector.features import COLLAPSE_SOC, ROBUST_COLLAPSE_SOC, FeatureSettings
+    from services.collapse_detector.features import FeatureSettings
     from services.collapse_detector.model import save_model
     from services.collapse_detector.train import (
         GRID_RECIPE,
-        ROBUST_ITERATIONS,
+        OPTIMIZER_NAMES,
         reduced_reproduction,
         table8,
         table8_markdown,
@@ -66,11 +114,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         training_metadata,
     )
 
+    r = train_recipe(args)
     robust = args.features == "robust"
-    collapse_soc = args.collapse_soc if args.collapse_soc is not None else (
-        ROBUST_COLLAPSE_SOC if robust else COLLAPSE_SOC)
+    if (err := recipe_error(r)) is not None:
+        print(f"hpr collapse train: error: {err}", file=sys.stderr)
+        return 2
+    args.hidden, args.optimizer, args.seed, args.augment_seed = r.hidden, r.optimizer, r.seed, r.augment_seed
+    collapse_soc, iterations, args.field_cases = r.collapse_soc, r.iterations, r.field_cases
     settings = FeatureSettings(kind=args.features, collapse_soc=collapse_soc)
-    iterations = args.iterations or (ROBUST_ITERATIONS if robust else None)
     t0 = time.perf_counter()
     c0 = time.process_time()
     if robust:
@@ -87,7 +138,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"{len(ds.soc)} windows in {gen_s:.1f} s (data sha256 {ds.digest()[:16]}…)", file=sys.stderr)
     if args.table8:
         hiddens = [10, 20, 30, 40, 50, 60]
-        opts = ["lbfgs", "adam", "rmsprop", "rprop", "sgd", "sgd_momentum", "adagrad"]
+        opts = list(OPTIMIZER_NAMES)
         rows = table8(ds, settings, opts, hiddens, args.seed)
         ref = THESIS_TABLE8_CSV
         thesis = ref.read_text() if ref.exists() else None

@@ -80,9 +80,14 @@ class PackMonitor:
         self.set_soc(soc)
 
     def set_soc(self, soc: float) -> None:
-        """Start CT's Coulomb counter and the Kalman filter from ``soc`` (the power manager's value)."""
+        """Start CT's Coulomb counter and the Kalman filter from ``soc`` (the power manager's value).
+
+        Their latches go with the old baseline: an alarm raised on a start value that was wrong (the
+        configured initial SOC before the power manager's first report) does not stand."""
         self.soc_cc = float(soc)
         self.kf.reset(ROW0, float(soc))
+        self.ct_alarm = self.soc_cc <= self.ct_soc
+        self.kf_alarm = False
 
     def add(self, voltage: float, current: float, dt: float) -> WindowResult | None:
         """One sample (V, A discharging positive, s since the previous); the window result when one completes."""

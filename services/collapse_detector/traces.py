@@ -1,8 +1,10 @@
 """Trace readers for ``hpr collapse detect``: CSV (t, voltage, current) and recorder MCAP files.
 
-CSV: header ``t,voltage,current`` (any column order, extra columns ignored), seconds, volts,
-amperes discharging positive, sampled at 100 Hz (Ts = 0.01 s, ±10 % per interval). Every problem is
-a :class:`TraceError` with one line naming the file and line.
+CSV: the tools' one trace format (common/traces.py, what ``hpr sim discharge --csv`` writes):
+header ``t,voltage,current`` (any column order, extra columns such as ``soc`` ignored), seconds,
+volts, amperes discharging positive, sampled at 100 Hz (Ts = 0.01 s, ±10 % per interval); a name
+ending in ``.gz`` is read through gzip. Every problem is a :class:`TraceError` with one line naming
+the file and line.
 
 MCAP (the recorder's format): channel topic = Zenoh key, message encoding json, payload = the
 PowerSample JSON; the pack's voltage and current are taken from ``<pack>.voltage/current`` and
@@ -16,14 +18,16 @@ import csv
 import json
 import math
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
 from common import keys
 from common.messages import PowerSample
+from common.traces import COLUMNS, SAMPLE_PERIOD_S, open_text
 
-REQUIRED = ("t", "voltage", "current")
-TS = 0.01
+REQUIRED = COLUMNS
+TS = SAMPLE_PERIOD_S
 TS_TOL = 0.1  # relative tolerance on each sample interval
 
 
@@ -34,7 +38,7 @@ class TraceError(Exception):
 def read_csv(path: Path, ts: float = TS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fast path: numpy's C parser and vectorised checks; any problem → the line-by-line reader names the line."""
     try:
-        with open(path, newline="") as fh:
+        with open_text(path) as fh:
             header = fh.readline()
             names = [h.strip().lower() for h in header.strip().split(",")]
             if all(c in names for c in REQUIRED):
@@ -44,46 +48,54 @@ def read_csv(path: Path, ts: float = TS) -> tuple[np.ndarray, np.ndarray, np.nda
                     d = np.diff(a[:, 0])
                     if ((d > 0) & (np.abs(d - ts) <= TS_TOL * ts)).all():
                         return a[:, 0].copy(), a[:, 1].copy(), a[:, 2].copy()
-    except (OSError, ValueError, UnicodeDecodeError):
+    except (OSError, ValueError, UnicodeDecodeError, EOFError):  # gzip.BadGzipFile is an OSError
         pass
     return _read_csv_checked(path, ts)
 
 
 def _read_csv_checked(path: Path, ts: float = TS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     try:
-        fh = open(path, newline="")  # noqa: SIM115
+        fh = open_text(path)  # noqa: SIM115
     except OSError as exc:
         raise TraceError(f"{path}: cannot open ({exc.strerror})") from None
-    with fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None:
-            raise TraceError(f"{path}:1: empty file (expected header t,voltage,current)")
-        names = [h.strip().lower() for h in header]
-        missing = [c for c in REQUIRED if c not in names]
-        if missing:
-            raise TraceError(f"{path}:1: missing column(s) {', '.join(missing)} (header {','.join(header)})")
-        cols = [names.index(c) for c in REQUIRED]
-        rows: list[tuple[float, float, float]] = []
-        prev_t = None
-        for lineno, row in enumerate(reader, start=2):
-            if not row or all(not c.strip() for c in row):
-                continue
-            try:
-                vals = tuple(float(row[c]) for c in cols)
-            except (ValueError, IndexError):
-                raise TraceError(f"{path}:{lineno}: non-numeric or missing value in {','.join(row)[:80]!r}") from None
-            if not all(math.isfinite(x) for x in vals):
-                raise TraceError(f"{path}:{lineno}: non-finite value")
-            t = vals[0]
-            if prev_t is not None:
-                d = t - prev_t
-                if d <= 0:
-                    raise TraceError(f"{path}:{lineno}: time not increasing ({prev_t:g} → {t:g})")
-                if abs(d - ts) > TS_TOL * ts:
-                    raise TraceError(f"{path}:{lineno}: sample interval {d:g} s, expected {ts:g} s (100 Hz)")
-            prev_t = t
-            rows.append(vals)
+    try:
+        return _parse_csv(path, fh, ts)
+    except (OSError, EOFError, UnicodeDecodeError) as exc:  # a damaged gzip stream or binary junk
+        raise TraceError(f"{path}: not a readable CSV trace ({type(exc).__name__})") from None
+    finally:
+        fh.close()
+
+
+def _parse_csv(path: Path, fh: IO[str], ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    reader = csv.reader(fh)
+    header = next(reader, None)
+    if header is None:
+        raise TraceError(f"{path}:1: empty file (expected header t,voltage,current)")
+    names = [h.strip().lower() for h in header]
+    missing = [c for c in REQUIRED if c not in names]
+    if missing:
+        raise TraceError(f"{path}:1: missing column(s) {', '.join(missing)} (header {','.join(header)})")
+    cols = [names.index(c) for c in REQUIRED]
+    rows: list[tuple[float, float, float]] = []
+    prev_t = None
+    for lineno, row in enumerate(reader, start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        try:
+            vals = tuple(float(row[c]) for c in cols)
+        except (ValueError, IndexError):
+            raise TraceError(f"{path}:{lineno}: non-numeric or missing value in {','.join(row)[:80]!r}") from None
+        if not all(math.isfinite(x) for x in vals):
+            raise TraceError(f"{path}:{lineno}: non-finite value")
+        t = vals[0]
+        if prev_t is not None:
+            d = t - prev_t
+            if d <= 0:
+                raise TraceError(f"{path}:{lineno}: time not increasing ({prev_t:g} → {t:g})")
+            if abs(d - ts) > TS_TOL * ts:
+                raise TraceError(f"{path}:{lineno}: sample interval {d:g} s, expected {ts:g} s (100 Hz)")
+        prev_t = t
+        rows.append(vals)
     if not rows:
         raise TraceError(f"{path}:2: no samples")
     a = np.asarray(rows)

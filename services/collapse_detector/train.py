@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from services.collapse_detector.data import Dataset
-from services.collapse_detector.features import FeatureSettings
+from services.collapse_detector.data import FIELD_CASES, Dataset
+from services.collapse_detector.features import COLLAPSE_SOC, ROBUST_COLLAPSE_SOC, FeatureSettings
 
 SPLIT = (0.70, 0.15, 0.15)  # thesis §4.1.4
 
@@ -31,19 +31,57 @@ EVAL_EVERY = 20
 ROBUST_ITERATIONS = 1000  # Adam steps of the robust model (its data is larger and harder than the grid's)
 
 
+@dataclass(frozen=True)
+class Recipe:
+    """How a feature set's model is trained when no option says otherwise (``hpr collapse train``).
+
+    The one place the defaults live: each recipe reproduces the shipped model of that feature set
+    (models/default.json for ``robust``, models/rich.json, models/thesis.json; a test compares
+    them with the metadata recorded when the model was trained)."""
+
+    hidden: int  # hidden neurons n (thesis Table 8: 10…60)
+    optimizer: str = "adam"
+    seed: int = 0
+    collapse_soc: float = COLLAPSE_SOC  # features.py: the collapse region SOC ≤ this
+    iterations: int | None = None  # None: the optimiser's own step count (OPTIMIZERS)
+    field_cases: int = FIELD_CASES  # robust only: field-like discharges besides the grid (data.py)
+    augment_seed: int | None = None  # grid data only: measured copies of every window
+
+
+DEFAULT_FEATURES = "robust"  # the shipped default model's feature set (models/default.json, chosen_by)
+RECIPES: dict[str, Recipe] = {
+    "robust": Recipe(hidden=30, collapse_soc=ROBUST_COLLAPSE_SOC, iterations=ROBUST_ITERATIONS),
+    "rich": Recipe(hidden=20),
+    "thesis": Recipe(hidden=20),
+}
+
+
+# name → (default steps, minibatch): the step counts and batches of the module docstring
+OPTIMIZER_STEPS: dict[str, tuple[int, int]] = {
+    "lbfgs": (60, 65536), "adam": (600, 8192), "rmsprop": (600, 8192), "rprop": (200, 65536),
+    "sgd": (600, 8192), "sgd_momentum": (600, 8192), "adagrad": (600, 8192),
+}
+OPTIMIZER_NAMES = tuple(OPTIMIZER_STEPS)
+
+
 def _register_optimizers() -> None:
     import torch
 
-    OPTIMIZERS.update({
-        "lbfgs": (lambda p: torch.optim.LBFGS(p, lr=1.0, max_iter=1, history_size=20,
-                                              line_search_fn="strong_wolfe"), 60, 65536),
-        "adam": (lambda p: torch.optim.Adam(p, lr=0.02), 600, 8192),
-        "rmsprop": (lambda p: torch.optim.RMSprop(p, lr=0.005), 600, 8192),
-        "rprop": (lambda p: torch.optim.Rprop(p, lr=0.01), 200, 65536),
-        "sgd": (lambda p: torch.optim.SGD(p, lr=2.0), 600, 8192),
-        "sgd_momentum": (lambda p: torch.optim.SGD(p, lr=0.5, momentum=0.9), 600, 8192),
-        "adagrad": (lambda p: torch.optim.Adagrad(p, lr=0.1), 600, 8192),
-    })
+    factories: dict[str, Callable[[Any], Any]] = {
+        "lbfgs": lambda p: torch.optim.LBFGS(p, lr=1.0, max_iter=1, history_size=20, line_search_fn="strong_wolfe"),
+        "adam": lambda p: torch.optim.Adam(p, lr=0.02),
+        "rmsprop": lambda p: torch.optim.RMSprop(p, lr=0.005),
+        "rprop": lambda p: torch.optim.Rprop(p, lr=0.01),
+        "sgd": lambda p: torch.optim.SGD(p, lr=2.0),
+        "sgd_momentum": lambda p: torch.optim.SGD(p, lr=0.5, momentum=0.9),
+        "adagrad": lambda p: torch.optim.Adagrad(p, lr=0.1),
+    }
+    OPTIMIZERS.update({k: (f, *OPTIMIZER_STEPS[k]) for k, f in factories.items()})
+
+
+def recipe_iterations(r: Recipe) -> int:
+    """The optimiser steps a recipe trains for (its own, else the optimiser's default)."""
+    return r.iterations if r.iterations is not None else OPTIMIZER_STEPS[r.optimizer][0]
 
 
 def split_indices(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

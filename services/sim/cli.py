@@ -10,7 +10,8 @@ from models.robot import CONTROL_PERIOD_S
 
 
 def cmd_discharge(args: argparse.Namespace) -> int:
-    from services.sim.discharge import discharge, write_trace
+    from common.traces import TraceWriter
+    from services.sim.discharge import discharge
     from services.sim.loads import LoadError, parse_load
 
     try:
@@ -19,18 +20,30 @@ def cmd_discharge(args: argparse.Namespace) -> int:
             raise LoadError(f"--soc {args.soc}: must be in [0, 1]")
         if not (0.0 < args.dt <= 1.0):
             raise LoadError(f"--dt {args.dt}: must be in (0, 1] s")
+        period = args.dt if args.csv_period is None else args.csv_period
+        if not (0.0 < period <= 3600.0):
+            raise LoadError(f"--csv-period {period:g}: must be in (0, 3600] s")
+        every = round(period / args.dt)
+        if every < 1 or abs(every * args.dt - period) > 1e-9 * period:
+            raise LoadError(f"--csv-period {period:g}: must be a whole multiple of --dt {args.dt:g} s")
     except LoadError as exc:
         print(f"hpr sim discharge: error: {exc}", file=sys.stderr)
         return 2
-    period = args.csv_period if args.csv else None
-    res = discharge(profile, args.sources, dt=args.dt, soc0=args.soc, max_hours=args.max_hours,
-                    trace_period_s=period)
+    writer = None
     if args.csv:
         try:
-            write_trace(args.csv, res.trace)
+            writer = TraceWriter(args.csv, period, extra=("soc",))
         except OSError as exc:
             print(f"hpr sim discharge: error: {args.csv}: {exc.strerror}", file=sys.stderr)
             return 2
+    try:
+        res = discharge(profile, args.sources, dt=args.dt, soc0=args.soc, max_hours=args.max_hours,
+                        trace_period_s=period if writer else None, on_sample=writer.add if writer else None)
+        if writer is not None:
+            writer.close()
+    except OSError as exc:  # the trace file (disk full, …)
+        print(f"hpr sim discharge: error: {args.csv}: {exc.strerror}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(res.summary()))
     else:
@@ -51,5 +64,8 @@ def register(registry) -> None:
     p.add_argument("--dt", type=float, default=CONTROL_PERIOD_S, help=f"step Δ [s] (default {CONTROL_PERIOD_S})")
     p.add_argument("--max-hours", type=float, default=200.0, help="give up after this long")
     p.add_argument("--json", action="store_true", help="print one JSON object: runtime_s, energy_wh, end_voltage_v")
-    p.add_argument("--csv", metavar="OUT", help="write the trace t_s,voltage_v,current_a,soc")
-    p.add_argument("--csv-period", type=float, default=1.0, help="trace sample period [s] (default 1)")
+    p.add_argument("--csv", metavar="OUT", help="write the pack trace t,voltage,current,soc (s, V, A discharging "
+                   "positive, true SOC): what `hpr collapse detect` reads; OUT ending in .gz is gzip-compressed")
+    p.add_argument("--csv-period", type=float, metavar="S",
+                   help="trace sample period [s], a multiple of --dt (default: every step, --dt; the collapse "
+                   f"detector needs {CONTROL_PERIOD_S} s)")

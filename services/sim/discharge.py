@@ -7,15 +7,15 @@ the robot's bus (``models.bus``) and draw the load from the bus; the run ends wh
 pack's terminal voltage reaches its cutoff (the fuel cell and supercapacitor only delay it).
 
 Result: runtime, energy delivered to the load, the pack's end voltage, and optionally the trace
-(t, voltage, current, soc) — voltage and current are the pack's.
+(t, voltage, current, soc) — voltage and current are the pack's — kept in memory or streamed to a
+sink (``hpr sim discharge --csv``: the tools' one trace format, common/traces.py).
 """
 
 from __future__ import annotations
 
-import csv
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from models.battery import LiIonPack, PackParams
 from models.bus import solve_bus
@@ -25,6 +25,7 @@ from models.supercap import Supercap, SupercapParams
 from services.sim.loads import LoadProfile
 
 BLOCK = 4096
+Sample = Callable[[float, float, float, float], None]  # (t s, pack V, pack A, true SOC)
 
 
 @dataclass
@@ -44,12 +45,15 @@ class DischargeResult:
 
 def discharge(profile: LoadProfile, sources: str = "battery", dt: float = CONTROL_PERIOD_S, soc0: float = 1.0,
               params: PackParams | None = None, max_hours: float = 200.0, trace_period_s: float | None = None,
-              ) -> DischargeResult:
-    """Run to cutoff; ``trace_period_s`` records (t, V, I, SOC) every that many seconds (None: no trace)."""
+              on_sample: Sample | None = None) -> DischargeResult:
+    """Run to cutoff; ``trace_period_s`` records (t, V, I, SOC) every that many seconds (None: no trace),
+    into ``result.trace`` or, given ``on_sample``, to that callable only (a long trace at 100 Hz streams)."""
     pp = params or PackParams()
     pack = LiIonPack(pp, soc0)
     cutoff = pp.cutoff_v
     trace: list[tuple[float, float, float, float]] = []
+    record: Sample = on_sample or (lambda *row: trace.append(row))
+    last_t = -1.0
     every = None if trace_period_s is None else max(1, round(trace_period_s / dt))
     max_steps = int(max_hours * 3600.0 / dt)
     use_sc = "sc" in sources.split("+")
@@ -67,7 +71,8 @@ def discharge(profile: LoadProfile, sources: str = "battery", dt: float = CONTRO
     i_pack = 0.0
     done = False
     if every is not None:
-        trace.append((0.0, v, 0.0, pack.soc))
+        record(0.0, v, 0.0, pack.soc)
+        last_t = 0.0
     while not done and k < max_steps:
         block = profile.samples(min(BLOCK, max_steps - k), dt, k).tolist()
         for i_load in block:
@@ -96,18 +101,11 @@ def discharge(profile: LoadProfile, sources: str = "battery", dt: float = CONTRO
             pack_c += i_pack * dt
             k += 1
             if every is not None and k % every == 0:
-                trace.append((k * dt, v, i_pack, pack.soc))
+                last_t = k * dt
+                record(last_t, v, i_pack, pack.soc)
             if v < cutoff or pack.soc_raw <= 0.0 or not math.isfinite(v):
                 done = True
                 break
-    if every is not None and (not trace or trace[-1][0] != k * dt):
-        trace.append((k * dt, v, i_pack, pack.soc))
+    if every is not None and last_t != k * dt:
+        record(k * dt, v, i_pack, pack.soc)
     return DischargeResult(k * dt, energy_j / 3600.0, v, done, pack_j / 3600.0, pack_c / 3600.0, trace)
-
-
-def write_trace(path: str | Path, trace: list[tuple[float, float, float, float]]) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["t_s", "voltage_v", "current_a", "soc"])
-        for t, v, i, s in trace:
-            w.writerow([f"{t:.2f}", f"{v:.6f}", f"{i:.6f}", f"{s:.6f}"])

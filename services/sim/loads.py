@@ -8,8 +8,9 @@ Spec strings (``hpr sim discharge --load …``):
   (w(0) = 0 for sine and triangle, +1 for square), so every shape removes charge at the same mean
   rate as ``constant:A`` (the thesis grid's "1…10 A"). An optional third value sets the swing:
   ``sine:A,F,S`` gives A + S·w (S ≤ A keeps the current ≥ 0).
-- ``csv:FILE`` — a two-column CSV (t [s], current [A]) with a header line, held (zero-order) between
-  samples and repeated with its own period after its last sample.
+- ``csv:FILE`` — a two-column CSV (t [s], current [A]) with a header line, or a trace of the tools'
+  format (columns ``t`` and ``current`` by name, common/traces.py; ``.gz`` read through gzip), held
+  (zero-order) between samples and repeated with its own period after its last sample.
 
 Stepped at Δ the current of each step is its average over the step (``profile.samples(n, dt)``),
 so the charge is exact whatever the frequency; ``current(t)`` is the instantaneous value.
@@ -23,6 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from common.traces import open_text
 
 SHAPES = ("constant", "square", "sine", "triangle", "csv")
 
@@ -131,18 +134,22 @@ def parse_load(spec: str) -> LoadProfile:
 def _load_csv(spec: str, path_s: str) -> LoadProfile:
     path = Path(path_s)
     try:
-        rows = list(csv.reader(path.read_text().splitlines()))
+        with open_text(path) as fh:
+            rows = list(csv.reader(fh))
     except FileNotFoundError:
         raise LoadError(f"--load {spec!r}: {path}: no such file") from None
-    except OSError as exc:
-        raise LoadError(f"--load {spec!r}: {path}: {exc.strerror}") from None
+    except (OSError, EOFError, UnicodeDecodeError) as exc:
+        raise LoadError(f"--load {spec!r}: {path}: {getattr(exc, 'strerror', None) or 'unreadable'}") from None
     t: list[float] = []
     i: list[float] = []
+    names = [c.strip().lower() for c in rows[0]] if rows else []
+    # a trace of the tools' format (common/traces.py) by its column names; otherwise (t, current) positionally
+    ct, ci = (names.index("t"), names.index("current")) if {"t", "current"} <= set(names) else (0, 1)
     for n, row in enumerate(rows, start=1):
         if not row or not "".join(row).strip():
             continue
         try:
-            tv, iv = float(row[0]), float(row[1])
+            tv, iv = float(row[ct]), float(row[ci])
         except (ValueError, IndexError):
             if n == 1:
                 continue  # header

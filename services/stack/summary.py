@@ -7,17 +7,54 @@ motion/state; alarms from collapse/<pack>; switch-overs from power/events.
 ``min_bus_v`` is the true minimum of the bus voltage — 0 V when every source was cut — over the
 power states that carry a measurement (before the first io/power sample the power manager reports
 all zeros); ``brownout_s`` is the mission time the bus spent below :data:`BROWNOUT_V`.
+
+From io/power (100 Hz): which source carried the load when (``carriers``: the source that delivered
+most of the charge in each :data:`CARRIER_BLOCK_S` block, runs of equal blocks merged), and the bus
+voltage around each switch-over: its mean over the :data:`SWITCH_WINDOW_S` before the power manager
+began the make-before-break sequence, the minimum from then until :data:`SWITCH_WINDOW_S` after
+the switch completed, and the mean over that last second (``bus_before_v``, ``bus_min_v``,
+``bus_after_v``; ``dip_v`` = before − min). Each alarm carries the power manager's SOC of the pack
+when it arrived (the Coulomb count the robot itself holds, eq. 1).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 from common import messages as m
 from common.clock import seconds
 
 BROWNOUT_V = 5.0  # MegaMoto minimum supply voltage (thesis Table 3): below it the motor drivers drop out
+# Around a switch-over: 1 s is ≥ 100 power samples (100 Hz, docs/bus.md) on either side, far longer than
+# the relay sequence (relay feedback within 200 ms, services/power_manager/switchover.py)
+SWITCH_WINDOW_S = 1.0
+CARRIER_BLOCK_S = 1.0  # who carried the load, decided per second of mission time
+CARRIER_MIN_A = 0.05  # a block in which no source delivered this much on average: the robot stood still
+NAMES = {"battery1": "battery 1", "battery2": "battery 2", "supercap": "the supercapacitor",
+         "fuel_cell": "the fuel cell"}
+FAULT_WORDS = {"fc_h2_out": "the fuel cell's hydrogen supply ran out (the stack shuts down)"}
+METHODS = {"ann": "ANN (FFT + neural network, Algorithm 1)", "vt": "VT baseline (terminal voltage < 22 V)",
+           "ct": "CT baseline (Coulomb-counted SOC ≤ 10 %)"}
+
+
+def _shares(q: dict[str, float]) -> dict[str, float]:
+    """Each source's share of the charge delivered in a carrier segment, in %."""
+    total = sum(q.values())
+    return {k: round(100.0 * v / total, 1) if total > 0 else 0.0 for k, v in q.items()}
+
+
+@dataclass
+class _Switch:
+    """Bus voltage around one switch-over while it is being observed."""
+
+    start_ns: int
+    before_v: float | None
+    min_v: float | None
+    end_ns: int | None = None
+    after: list[float] = field(default_factory=list)
+    record: dict | None = None
 
 
 @dataclass
@@ -39,6 +76,11 @@ class MissionSummary:
     first_stamp_ns: int | None = None
     last_stamp_ns: int = 0
     _alarmed: set[tuple[str, str]] = field(default_factory=set)
+    carriers: list[dict] = field(default_factory=list)
+    _block: int | None = None
+    _block_q: dict[str, float] = field(default_factory=dict)
+    _recent: deque = field(default_factory=deque)  # (stamp ns, bus V) of the last 2·SWITCH_WINDOW_S
+    _switch: _Switch | None = None
 
     # --- feeding ----------------------------------------------------------------------
     def _stamp(self, ns: int) -> None:
@@ -76,16 +118,85 @@ class MissionSummary:
         if s.lifetime_h is not None:
             self.lifetime_h = s.lifetime_h
 
+    def on_power_sample(self, s: m.PowerSample) -> None:
+        """io/power at 100 Hz: who carries the load, and the bus voltage around a switch-over."""
+        self._stamp(s.stamp)
+        block = int(self.mission_time(s.stamp) // CARRIER_BLOCK_S)
+        if block != self._block:
+            self._close_block()
+            self._block = block
+        for name in m.SOURCES:
+            self._block_q[name] = self._block_q.get(name, 0.0) + max(getattr(s, name).current, 0.0)
+        self._block_q["_n"] = self._block_q.get("_n", 0.0) + 1.0
+        self._recent.append((s.stamp, s.bus_v))
+        while self._recent and s.stamp - self._recent[0][0] > 2 * SWITCH_WINDOW_S * 1e9:
+            self._recent.popleft()
+        sw = self._switch
+        if sw is not None and s.stamp >= sw.start_ns:
+            sw.min_v = s.bus_v if sw.min_v is None else min(sw.min_v, s.bus_v)
+            if sw.end_ns is not None and s.stamp > sw.end_ns:
+                sw.after.append(s.bus_v)
+                if s.stamp - sw.end_ns >= SWITCH_WINDOW_S * 1e9:
+                    self._close_switch()
+
+    def _close_block(self) -> None:
+        n = self._block_q.pop("_n", 0.0)
+        if self._block is None or n == 0.0:
+            self._block_q.clear()
+            return
+        total = sum(self._block_q.values())
+        name = max(self._block_q, key=lambda k: self._block_q[k]) if total / n >= CARRIER_MIN_A else "none"
+        t0, t1 = self._block * CARRIER_BLOCK_S, (self._block + 1) * CARRIER_BLOCK_S
+        last = self.carriers[-1] if self.carriers else None
+        if last is None or last["source"] != name:
+            last = {"source": name, "from_s": t0, "to_s": t1, "_q": dict.fromkeys(m.SOURCES, 0.0)}
+            self.carriers.append(last)
+        last["to_s"] = t1
+        for k in m.SOURCES:
+            last["_q"][k] += self._block_q.get(k, 0.0)
+        self._block_q.clear()
+
     def on_collapse(self, a: m.CollapseAlarm) -> None:
         for method, raised in (("ann", a.alarm), ("vt", a.vt_alarm), ("ct", a.ct_alarm)):
             if raised and (a.pack, method) not in self._alarmed:
                 self._alarmed.add((a.pack, method))
+                soc = self.soc.get(a.pack)
                 self.alarms.append({"pack": a.pack, "method": method, "t_s": round(self.mission_time(a.stamp), 2),
-                                    "soc_cc": round(a.soc_cc, 4)})
+                                    "soc_cc": round(a.soc_cc, 4), "soc": None if soc is None else round(soc, 4),
+                                    "voltage": round(a.voltage, 3)})
 
     def on_event(self, e: m.Event) -> None:
-        if e.kind == "switched":  # power manager: make-before-break switch to the backup pack completed
-            self.switchovers.append({"t_s": round(self.mission_time(e.stamp), 2), "text": e.text})
+        if e.kind == "transition" and e.data.get("kind") == "switch":  # make-before-break begins
+            self._close_switch()
+            before = [v for t, v in self._recent if e.stamp - SWITCH_WINDOW_S * 1e9 <= t < e.stamp]
+            during = [v for t, v in self._recent if t >= e.stamp]
+            self._switch = _Switch(e.stamp, sum(before) / len(before) if before else None,
+                                   min(during) if during else None)
+        elif e.kind == "switched":  # power manager: make-before-break switch to the backup pack completed
+            rec = {"t_s": round(self.mission_time(e.stamp), 2), "text": e.text,
+                   "from": str(e.data.get("from", "")), "to": str(e.data.get("to", "")),
+                   "bus_before_v": None, "bus_min_v": None, "bus_after_v": None, "dip_v": None, "duration_s": None}
+            self.switchovers.append(rec)
+            sw = self._switch
+            if sw is None or sw.end_ns is not None:  # the beginning went unseen: watch from here
+                sw = self._switch = _Switch(e.stamp, None, None)
+            sw.end_ns, sw.record = e.stamp, rec
+            sw.after = [v for t, v in self._recent if t > e.stamp]
+            for t, v in self._recent:
+                if t >= sw.start_ns:
+                    sw.min_v = v if sw.min_v is None else min(sw.min_v, v)
+
+    def _close_switch(self) -> None:
+        sw, self._switch = self._switch, None
+        if sw is None or sw.record is None:
+            return
+        r = sw.record
+        r["duration_s"] = round(seconds(sw.end_ns - sw.start_ns), 3) if sw.end_ns is not None else None
+        r["bus_before_v"] = None if sw.before_v is None else round(sw.before_v, 3)
+        r["bus_min_v"] = None if sw.min_v is None else round(sw.min_v, 3)
+        r["bus_after_v"] = round(sum(sw.after) / len(sw.after), 3) if sw.after else None
+        if sw.before_v is not None and sw.min_v is not None:
+            r["dip_v"] = round(max(sw.before_v - sw.min_v, 0.0), 3)
 
     # --- results ----------------------------------------------------------------------
     def mission_time(self, stamp_ns: int | None = None) -> float:
@@ -97,14 +208,31 @@ class MissionSummary:
     def cross_track_rms_m(self) -> float:
         return math.sqrt(self.cross_track_sq_sum / self.cross_track_n) if self.cross_track_n else 0.0
 
+    def finish(self) -> None:
+        """Fold what is still open (the last carrier block, a switch-over seen less than a window ago)."""
+        self._close_block()
+        self._block = None
+        self._close_switch()
+
+    def energy_share(self) -> dict[str, float]:
+        """Each source's share of the energy delivered to the bus (net of what it absorbed), in %."""
+        out = {k: max(v, 0.0) for k, v in self.energy_wh.items()}
+        total = sum(out.values())
+        return {k: (100.0 * v / total if total > 0 else 0.0) for k, v in out.items()}
+
     def as_dict(self, *, real_time_factor: float, restarts: dict[str, int]) -> dict:
+        self.finish()
         return {
             "mission_time_s": round(self.mission_time(), 2),
             "distance_m": round(self.distance_m, 2),
             "cross_track_rms_m": round(self.cross_track_rms_m, 4),
             "cross_track_max_m": round(self.cross_track_max_m, 4),
             "energy_wh": {k: round(v, 3) for k, v in self.energy_wh.items()},
+            "energy_share_pct": {k: round(v, 1) for k, v in self.energy_share().items()},
             "soc": {k: (round(v, 4) if v is not None else None) for k, v in self.soc.items()},
+            "soc_start": {k: (round(v, 4) if v is not None else None) for k, v in self.soc_start.items()},
+            "carriers": [{"source": c["source"], "from_s": round(c["from_s"], 1), "to_s": round(c["to_s"], 1),
+                          "share_pct": _shares(c["_q"])} for c in self.carriers],
             "lifetime_h": round(self.lifetime_h, 3) if self.lifetime_h is not None else None,
             "alarms": self.alarms,
             "switchovers": self.switchovers,
@@ -116,28 +244,152 @@ class MissionSummary:
         }
 
 
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{100.0 * x:.1f} %"
+
+
+def _span(a: float, b: float) -> str:
+    return f"{a:.0f}–{b:.0f} s"
+
+
+def _at(a: dict) -> str:
+    return f"at {a['t_s']:.0f} s" + (f" (SOC {_pct(a['soc'])})" if a.get("soc") is not None else "")
+
+
+def _verdict(a: dict) -> str:
+    """The thesis's verdict on an alarm by the SOC it came at: true (10 % down to 7 %), false, late."""
+    if a.get("soc") is None:
+        return ""
+    from services.collapse_detector.detect import alarm_class  # thesis §4.1 bands, docs/models.md
+
+    return {"TA": "a true alarm, in the 10–7 % band", "FA": "a false alarm, above 10 %",
+            "LA": "a late alarm, below 7 %"}[alarm_class(a["soc"])]
+
+
+def _alarm_text(d: dict) -> str:
+    by_pack: dict[str, list[dict]] = {}
+    for a in d["alarms"]:
+        by_pack.setdefault(a["pack"], []).append(a)
+    parts = []
+    for pack, items in by_pack.items():
+        cells = [f"{a['method'].upper()} {_at(a)}" for a in items]
+        parts.append(f"{pack}: " + ", ".join(cells))
+    return "; ".join(parts) or "none"
+
+
+def _switch_text(w: dict) -> str:
+    where = f"{w.get('from') or '?'} → {w.get('to') or '?'} at {w['t_s']:.0f} s"
+    if w.get("bus_before_v") is None or w.get("bus_min_v") is None:
+        return where
+    dip = w.get("dip_v") or 0.0
+    return (f"{where}, bus {w['bus_before_v']:.2f} V before, minimum {w['bus_min_v']:.2f} V, "
+            f"{w['bus_after_v']:.2f} V after" if w.get("bus_after_v") is not None else
+            f"{where}, bus {w['bus_before_v']:.2f} V before, minimum {w['bus_min_v']:.2f} V") + (
+            f" (dip {dip:.2f} V)" if dip >= 0.01 else " (no dip)")
+
+
+def story(d: dict) -> list[str]:
+    """What happened, in plain words and in time order, from the summary dict."""
+    timed: list[tuple[float, str]] = []
+    start = d.get("soc_start", {})
+    alarms = d["alarms"]
+    for spec in d.get("faults", []):
+        kind, _, params = spec.partition(":")
+        at = next((p.split("=", 1)[1] for p in params.split(",") if p.startswith("start=")), "0")
+        try:
+            t = float(at)
+        except ValueError:
+            t = 0.0
+        timed.append((t, f"{t:.0f} s: injected: {FAULT_WORDS.get(kind, 'fault ' + spec)}."))
+    seen: set[str] = set()
+    for c in d.get("carriers", []):
+        name = c["source"]
+        span = _span(c["from_s"], c["to_s"])
+        if name == "none":
+            timed.append((c["from_s"], f"{span}: no source delivered current (the robot stood still)."))
+            continue
+        share = c.get("share_pct", {})
+        rest = [f"{NAMES.get(k, k)} {v:.0f} %" for k, v in sorted(share.items(), key=lambda kv: -kv[1])
+                if k != name and v >= 5.0]
+        text = (f"{span}: {NAMES.get(name, name)} carried the load ({share.get(name, 0.0):.0f} % of the current"
+                + (", " + ", ".join(rest) if rest else "") + ")")
+        if start.get(name) is not None and name not in seen:
+            text += f", starting at {_pct(start[name])} SOC"
+        seen.add(name)
+        timed.append((c["from_s"], text + "."))
+    for pack in dict.fromkeys(a["pack"] for a in alarms):
+        own = {a["method"]: a for a in alarms if a["pack"] == pack}
+        ann = own.get("ann")
+        others = [f"{METHODS[k]} {_at(a)}" + (f" — {_verdict(a)}" if _verdict(a) else "")
+                  for k, a in own.items() if k != "ann"]
+        if ann is not None:
+            who = NAMES.get(pack, pack)
+            verdict = f": {_verdict(ann)}" if _verdict(ann) else ""
+            timed.append((ann["t_s"], f"{ann['t_s']:.0f} s: the collapse detector's ANN saw {who}'s terminal voltage "
+                          f"start to collapse ({ann['voltage']:.2f} V, SOC {_pct(ann.get('soc'))}) and raised the "
+                          f"alarm{verdict}" + (f"; for comparison the {', '.join(others)}." if others else ".")))
+        elif others:
+            first = min(a["t_s"] for a in own.values())
+            timed.append((first, f"{NAMES.get(pack, pack)}: no ANN alarm; the {', '.join(others)} (baselines only: "
+                          "the power manager switches on the ANN's alarm)."))
+    for w in d["switchovers"]:
+        line = (f"{w['t_s']:.0f} s: the power manager switched from {NAMES.get(w.get('from', ''), w.get('from'))} to "
+                f"{NAMES.get(w.get('to', ''), w.get('to'))} make-before-break (the backup's relay closed before the "
+                "primary's opened")
+        if w.get("duration_s") is not None:
+            line += f", {1000 * w['duration_s']:.0f} ms from the first relay command to done"
+        line += ")"
+        if w.get("bus_before_v") is not None and w.get("bus_min_v") is not None:
+            dip = w.get("dip_v") or 0.0
+            line += (f"; the bus went from {w['bus_before_v']:.2f} V to a minimum of {w['bus_min_v']:.2f} V"
+                     + (f" and {w['bus_after_v']:.2f} V after" if w.get("bus_after_v") is not None else "")
+                     + (f": a {dip:.2f} V dip" if dip >= 0.01 else ": no dip"))
+            if w["bus_min_v"] >= BROWNOUT_V:
+                line += ", the wheels never lost power"
+        timed.append((w["t_s"], line + "."))
+    lines = [text for _, text in sorted(timed, key=lambda x: x[0])]
+    share = d.get("energy_share_pct", {})
+    used = [(k, v) for k, v in d["energy_wh"].items() if abs(v) >= 0.005]
+    if used:
+        total = sum(max(v, 0.0) for v in d["energy_wh"].values())
+        lines.append("Energy delivered to the bus: " + ", ".join(
+            f"{NAMES.get(k, k)} {v:.2f} Wh ({share.get(k, 0.0):.0f} %)" for k, v in used) + f"; {total:.2f} Wh in all.")
+    if d["lifetime_h"] is not None:
+        lines.append(f"Lifetime estimate {d['lifetime_h']:.2f} h: what is left in the pack in use and in the backup, "
+                     "at the rate the pack in use has been losing SOC since it took over (eq. 83)."
+                     if d["lifetime_h"] < 1000 else "Lifetime estimate > 1000 h: the packs were barely used.")
+    return lines
+
+
 def format_text(d: dict) -> str:
-    """The human-readable summary `hpr up` prints."""
+    """The human-readable summary `hpr up` prints: a table, then what happened in plain words."""
     soc = ", ".join(f"{k} {v * 100:.1f} %" if v is not None else f"{k} –" for k, v in d["soc"].items())
-    energy = ", ".join(f"{k} {round(v, 2) + 0.0:.2f} Wh" for k, v in d["energy_wh"].items())
-    alarms = ", ".join(f"{a['pack']}/{a['method']} at {a['t_s']:.0f} s" for a in d["alarms"]) or "none"
+    share = d.get("energy_share_pct", {})
+    energy = ", ".join(f"{k} {round(v, 2) + 0.0:.2f} Wh" + (f" ({share[k]:.0f} %)" if k in share else "")
+                       for k, v in d["energy_wh"].items())
     life = "–" if d["lifetime_h"] is None else (f"{d['lifetime_h']:.2f} h (active + backup pack, eq. 83)"
                                                 if d["lifetime_h"] < 1000 else "> 1000 h (the packs are barely used)")
     minv = f"{d['min_bus_v']:.2f} V" if d["min_bus_v"] is not None else "–"
+    stopped = {"duration": " (stopped at --duration)", "wall-timeout": " (stopped at --wall-timeout)",
+               "interrupted": " (interrupted)"}.get(d.get("stopped", ""), "")
+    switches = "; ".join(_switch_text(w) for w in d["switchovers"])
     rows = [
-        ("goal reached", "yes" if d["goal_reached"] else "NO"),
-        ("mission time", f"{d['mission_time_s']:.1f} s"),
+        ("goal reached", "yes" if d["goal_reached"] else
+         "not yet (the run ended at --duration)" if d.get("stopped") == "duration" else "NO"),
+        ("mission time", f"{d['mission_time_s']:.1f} s{stopped}"),
         ("distance", f"{d['distance_m']:.1f} m"),
         ("cross-track error", f"RMS {d['cross_track_rms_m']:.3f} m, max {d['cross_track_max_m']:.3f} m"),
         ("energy per source", energy),
         ("state of charge", soc),
         ("lifetime estimate", life),
-        ("alarms", alarms),
-        ("switch-overs", str(len(d["switchovers"]))),
+        ("alarms", _alarm_text(d)),
+        ("switch-overs", f"{len(d['switchovers'])}" + (f": {switches}" if switches else "")),
         ("minimum bus voltage", minv),
         ("bus below 5 V", f"{d.get('brownout_s', 0.0):.1f} s"),
         ("real-time factor", f"{d['real_time_factor']:.1f}x"),
         ("restarts", ", ".join(f"{k} {v}" for k, v in d["restarts"].items() if v) or "none"),
     ]
     width = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+    table = "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+    told = story(d)
+    return table + ("\n\nwhat happened\n" + "\n".join(f"  - {x}" for x in told) if told else "")

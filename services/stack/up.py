@@ -23,7 +23,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from common import bus as busmod
@@ -33,6 +33,7 @@ from common import messages as m
 from common.cli import service_names
 from common.clock import seconds
 from common.runner import ServiceError
+from services.stack.laps import extend_for_duration
 from services.stack.summary import MissionSummary, format_text
 from services.stack.supervisor import ChildSpec, Supervisor
 
@@ -146,6 +147,7 @@ class Monitor:
         s = self.summary
         self.bus.subscribe(keys.MOTION_STATE, guarded(self._on_motion))
         self.bus.subscribe(keys.POWER_STATE, guarded(s.on_power_state))
+        self.bus.subscribe(keys.POWER, guarded(s.on_power_sample))
         self.bus.subscribe(keys.COLLAPSE, guarded(s.on_collapse))
         self.bus.subscribe(keys.POWER_EVENTS, guarded(s.on_event))
         self.bus.subscribe(keys.SIM_CLOCK, guarded(self._on_clock))
@@ -223,6 +225,9 @@ def up(o: UpOptions) -> dict:
     refuse_second_stack(o.robot, o.rendezvous)
     run_dir = o.run_dir or Path(tempfile.mkdtemp(prefix="hpr-up-"))
     run_dir.mkdir(parents=True, exist_ok=True)
+    if o.sim and (ext := extend_for_duration(o.mission, o.duration_s, run_dir)) is not None:
+        print(ext.note, file=sys.stderr)  # --duration longer than the mission: drive it again
+        o = replace(o, mission=str(ext.path))
     if o.sim:
         zconf, own_conf = sim_bus(run_dir, o.rendezvous)
     else:  # the robot: its own secure config, with the identities provisioned on it
@@ -242,6 +247,7 @@ def up(o: UpOptions) -> dict:
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
     wall_start = time.monotonic()
     last_progress = 0.0
+    stopped = "goal"
     try:
         # everything but the simulator first; the world starts once every service listens (else the
         # first seconds of a lockstep run, faster than real time, would go unseen by the slow starters).
@@ -264,9 +270,11 @@ def up(o: UpOptions) -> dict:
         while not stop.is_set() and not monitor.done.is_set():
             sup.poll()
             if o.duration_s is not None and monitor.sim_time_s() >= o.duration_s:
+                stopped = "duration"
                 break
             if o.wall_timeout_s is not None and time.monotonic() - wall_start > o.wall_timeout_s:
                 print(f"hpr up: wall-clock timeout after {o.wall_timeout_s:.0f} s", file=sys.stderr)
+                stopped = "wall-timeout"
                 break
             now = time.monotonic()
             if o.progress and now - last_progress >= 1.0:
@@ -274,6 +282,8 @@ def up(o: UpOptions) -> dict:
                 end = "\r" if sys.stderr.isatty() else "\n"
                 print(monitor.progress_line(), end=end, file=sys.stderr, flush=True)
             stop.wait(0.1)
+        if stop.is_set():
+            stopped = "interrupted"
         rtf = monitor.real_time_factor()
     finally:
         sup.stop_all(order=[s.name for s in reversed(specs)])
@@ -286,6 +296,8 @@ def up(o: UpOptions) -> dict:
     with monitor.lock:
         result = monitor.summary.as_dict(real_time_factor=rtf, restarts=dict(sup.restarts))
     result["run_dir"] = str(run_dir)
+    result["stopped"] = stopped
+    result["faults"] = list(o.faults)
     return result
 
 
