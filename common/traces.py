@@ -6,8 +6,8 @@ seconds, ``voltage`` the pack's terminal voltage in volts, ``current`` the pack 
 (discharging positive). The sampling rate is the io_bridge's 100 Hz (Ts = 0.01 s, the detector's
 window of 200 samples, thesis §4.1.4). Readers look columns up by name, in any order, and ignore
 extra columns (the simulator adds ``soc``, the true state of charge). A name ending in ``.gz`` is
-gzip-compressed on both sides (a three-hour discharge at 100 Hz is ≈ 40 MB of text, ≈ 12 MB
-compressed).
+gzip-compressed on both sides (measured: 36 bytes a row as text, 8 gzipped; a three-hour discharge
+at 100 Hz is ≈ 39 MB of text, ≈ 9 MB gzipped).
 """
 
 from __future__ import annotations

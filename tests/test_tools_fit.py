@@ -9,6 +9,7 @@ import json
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from common.cli import build_parser, main
 from common.traces import COLUMNS, SAMPLE_PERIOD_S, TraceWriter, time_decimals
@@ -115,3 +116,85 @@ def test_a_trace_is_also_a_load(tmp_path) -> None:
             w.add(float(k), 24.0, amps)
     prof = parse_load(f"csv:{tmp_path / 'tr.csv.gz'}")
     np.testing.assert_allclose(prof.samples(4, 0.5), [4.0, 4.0, 8.0, 8.0])
+
+
+def test_report_picks_the_missions_robot_not_the_recorders(rendezvous, tmp_path) -> None:
+    """A recorder started on its own (robot id r1, its own diagnostics and events under hpr/r1/recorder/…)
+    records a mission driven by robot r7: `hpr report` with no --robot reports r7's mission."""
+    from common import bus, keys
+    from services.recorder.replay import publish_on_zenoh
+    from tests.conftest import spawn, stop, wait_matched, wait_until
+    from tests.recorder_mission import Truth, mission
+
+    out = tmp_path / "run.mcap"
+    proc = spawn(["-m", "common.cli", "record", str(out), "--rendezvous", rendezvous])
+    s = bus.open_session(None, rendezvous)
+    try:
+        assert bus.wait_for_liveliness(s, keys.health_token("r1", "recorder"), 20), "recorder never came up"
+        publish, close = publish_on_zenoh(s)
+        assert wait_matched(s, keys.MOTION_STATE.key("r7")), "the recorder's subscription never reached us"
+        truth = Truth()
+        sent = 0
+        for key, msg in mission(duration_s=3.0, robot="r7", t0_ns=10**9, truth=truth):
+            publish(key, bus.encode(msg), "application/json;" + type(msg).__name__)
+            sent += 1
+        diags: list = []
+        b = bus.Bus(s, "r1")
+        b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.append(msg), service="recorder")
+        # every mission message is in the file once the recorder's own count of written ones passes it
+        assert wait_until(lambda: bool(diags) and diags[-1].counters.get("written", 0) >= sent, 30)
+        close()
+        b.close()
+    finally:
+        s.close()
+        stop(proc, 10)
+    with open(out, "rb") as fh:
+        robots = {c.topic.split("/")[1] for c in make_reader(fh).get_summary().channels.values()
+                  if c.topic.startswith("hpr/")}
+    assert robots == {"r1", "r7"}  # the recorder's own keys and the mission's
+    report = tmp_path / "report"
+    assert main(["report", str(out), "--out", str(report)]) == 0
+    summary = json.loads((report / "summary.json").read_text())
+    assert summary["robot"] == "r7"
+    assert summary["distance_m"] == pytest.approx(truth.distance_m, rel=1e-3)
+    assert summary["energy_wh"]["battery1"] == pytest.approx(truth.energy_wh["battery1"], rel=0.01)
+
+
+def test_gps_decode_without_json_is_a_readable_summary(tmp_path, capsys) -> None:
+    """Counts per message type, the origin, first and last fix with the time between them, and positions as
+    lat/lon/h and ENU that agree with pymap3d (an independent geodesy library)."""
+    import pymap3d
+
+    from services.gps import midg
+
+    origin = (25.31, 55.49, 0.0)
+    cap = bytearray(b"\x00\x81\xa1junk")
+    pts = []
+    for k in range(50):
+        lat, lon, h = 25.31 + k * 1e-5, 55.49 - k * 2e-5, 3.0
+        if k % 10 == 0:
+            cap += midg.encode_gps_pv(1000 + k * 20, midg.Position("LLA", lon, lat, h))
+            pts.append((lat, lon, h))
+        cap += midg.encode_nav_pv(1000 + k * 20, midg.Position("ECEF", *pymap3d.geodetic2ecef(lat, lon, h)))
+        pts.append((lat, lon, h))
+        cap += midg.encode_nav_sensor(1000 + k * 20, 45.0)
+    f = tmp_path / "capture.bin"
+    f.write_bytes(bytes(cap))
+    assert main(["gps", "decode", str(f), "--origin", "25.31,55.49,0"]) == 0
+    out, err = capsys.readouterr()
+    assert err == ""
+    lines = out.splitlines()
+    assert lines[1] == "messages: GPS_PV 5, NAV_PV 50, NAV_SENSOR 50"
+    assert lines[2] == "positions: 55 (55 valid)"
+    assert "(--origin)" in lines[3]
+    assert lines[4].startswith("first fix: GPS time 1.000 s") and lines[5].startswith("last fix: GPS time 1.980 s")
+    assert lines[6] == "duration: 0.980 s between the first and last fix"
+    e, n, u = pymap3d.geodetic2enu(*pts[-1], *origin)
+    assert f"E {e:.2f} N {n:.2f} U {u:.2f} m" in lines[5]
+    table = lines[lines.index("") + 2:]
+    rows = [r.split() for r in table if r and r[0] != "("]
+    assert 10 <= len(rows) <= 21 and rows[-1][0] == "0.980"  # spread over the capture, the last one included
+    for r in rows:
+        lat, lon, h, e_, n_, u_ = map(float, r[2:8])
+        assert (lat, lon, h) in [pytest.approx(p, abs=1e-6) for p in pts]
+        assert (e_, n_, u_) == pytest.approx(pymap3d.geodetic2enu(lat, lon, h, *origin), abs=0.02)

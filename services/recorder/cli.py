@@ -42,7 +42,8 @@ def register(registry) -> None:
     rep = registry.command("report", "plots like the thesis figures + summary.md from a recording", cmd_report)
     rep.add_argument("file", help="MCAP recording")
     rep.add_argument("--out", "-o", required=True, help="output directory")
-    rep.add_argument("--robot", help="robot id to report on (default: the first one recorded)")
+    rep.add_argument("--robot", help="robot id to report on (default: the one whose keys carry the mission: the "
+                     "most motion and power messages)")
 
 
 def cmd_record(args: argparse.Namespace) -> int:

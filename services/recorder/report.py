@@ -46,6 +46,7 @@ CONFIG_SOURCES = {
     "battery+sc+fc": ("battery", "supercap", "fuel_cell"),
 }
 LABEL = {"battery1": "battery 1", "battery2": "battery 2", "supercap": "supercapacitor", "fuel_cell": "fuel cell"}
+MISSION_TOPICS = ("motion/state", "io/power", "power/state")  # a robot that drove: its motion and power
 WANTED = ("motion/state", "motion/mission", "gps/enu", "gps/fix", "io/power", "power/state", "power/events",
           "collapse/battery1", "collapse/battery2", "recorder/diagnostics")
 
@@ -102,30 +103,43 @@ class ReportResult:
     error: str
 
 
+def choose_robot(counts: dict[str, Counter]) -> str:
+    """The robot whose keys carry the mission: the most motion/power messages, else the most messages.
+
+    A recorder started on its own (``hpr record``) records its own ``recorder/diagnostics`` under its
+    robot id, which need not be the mission's; that robot id alone is never the one reported on."""
+    def weight(robot: str) -> tuple[int, int]:
+        c = counts[robot]
+        return sum(c[t] for t in MISSION_TOPICS), sum(c.values())
+
+    return max(counts, key=weight)  # ties: the first recorded (dicts keep insertion order)
+
+
 def load(path: str | Path, robot: str | None = None) -> ReportData:
-    """Decode the topics the report uses (one robot), stamps relative to the first one."""
+    """Decode the topics the report uses (one robot: ``robot``, else :func:`choose_robot`), stamps relative
+    to the first one."""
     rec = Recording(Path(path))
-    raw: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
-    counts: Counter = Counter()
-    chosen = robot
+    raw_by: dict[str, dict[str, list[tuple[int, bytes]]]] = defaultdict(lambda: defaultdict(list))
+    counts_by: dict[str, Counter] = defaultdict(Counter)
     try:
         for _schema, channel, msg in iter_recording(path, rec):  # file order; sorted by stamp below
             parts = channel.topic.split("/", 2)
             if channel.metadata.get("derived") == "true" or len(parts) != 3 or parts[0] != "hpr":
                 continue
-            if chosen is None:
-                chosen = parts[1]
-            if parts[1] != chosen:
+            if robot is not None and parts[1] != robot:
                 continue
-            counts[parts[2]] += 1
+            counts_by[parts[1]][parts[2]] += 1
             if parts[2] in WANTED and channel.message_encoding == "json":
-                raw[parts[2]].append((msg.publish_time, msg.data))
+                raw_by[parts[1]][parts[2]].append((msg.publish_time, msg.data))
     except ValueError as exc:
         raise ReportError(str(exc)) from None
     except Exception as exc:
         raise ReportError(f"{path}: not an MCAP recording ({type(exc).__name__}: {exc})") from None
-    if chosen is None or not counts:
+    if not counts_by:
         raise ReportError(f"{path}: no hpr/<robot>/… messages" + (f" for robot {robot}" if robot else ""))
+    chosen = robot if robot is not None else choose_robot(counts_by)
+    counts = counts_by[chosen]
+    raw = raw_by[chosen]
     stamps = [s for rows in raw.values() for s, _ in rows]
     t0 = min(stamps) if stamps else 0
     t1 = max(stamps) if stamps else 0
