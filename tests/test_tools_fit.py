@@ -198,3 +198,31 @@ def test_gps_decode_without_json_is_a_readable_summary(tmp_path, capsys) -> None
         lat, lon, h, e_, n_, u_ = map(float, r[2:8])
         assert (lat, lon, h) in [pytest.approx(p, abs=1e-6) for p in pts]
         assert (e_, n_, u_) == pytest.approx(pymap3d.geodetic2enu(lat, lon, h, *origin), abs=0.02)
+
+
+def test_duration_longer_than_the_mission_repeats_it(tmp_path) -> None:
+    """`hpr up --duration` past the mission's end drives it again: laps × ⌈duration / mission time⌉, the
+    mission time being the path length at the cruise speed (the robot is never faster)."""
+    import math
+
+    from common.runner import ServiceError
+    from services.motion import mission as missions
+    from services.stack.laps import extend_for_duration, mission_seconds
+
+    short = ROOT / "tests" / "data" / "mission_short.json"
+    m = missions.load(short)
+    t = mission_seconds(m)
+    seg = np.hypot(*np.diff(m.waypoints, axis=0).T)
+    assert t == pytest.approx(seg.sum() * m.laps / m.speed_m_s)
+    assert extend_for_duration(str(short), 0.9 * t, tmp_path) is None  # the mission covers it: unchanged
+    assert extend_for_duration(str(short), None, tmp_path) is None
+    ext = extend_for_duration(str(short), 100.0, tmp_path)
+    assert ext is not None and ext.laps == m.laps * math.ceil(100.0 / t)
+    longer = missions.load(ext.path)
+    assert longer.laps == ext.laps and np.array_equal(longer.waypoints, m.waypoints)
+    assert mission_seconds(longer) >= 100.0 and "--duration 100 s drives it" in ext.note
+    default = extend_for_duration(None, 420.0, tmp_path)  # the package's loop (≈ 189 s) three times
+    assert default is not None and default.laps == 3
+    (tmp_path / "bad.json").write_text('{"waypoints": [[0, 0]]}')
+    with pytest.raises(ServiceError, match="--mission: .*bad.json"):
+        extend_for_duration(str(tmp_path / "bad.json"), 60.0, tmp_path)

@@ -290,7 +290,7 @@ def _switch_text(w: dict) -> str:
 
 def story(d: dict) -> list[str]:
     """What happened, in plain words and in time order, from the summary dict."""
-    timed: list[tuple[float, str]] = []
+    timed: list[tuple[float, int, str]] = []  # (mission time, order among equal whole seconds, text)
     start = d.get("soc_start", {})
     alarms = d["alarms"]
     for spec in d.get("faults", []):
@@ -300,13 +300,13 @@ def story(d: dict) -> list[str]:
             t = float(at)
         except ValueError:
             t = 0.0
-        timed.append((t, f"{t:.0f} s: injected: {FAULT_WORDS.get(kind, 'fault ' + spec)}."))
+        timed.append((t, 0, f"{t:.0f} s: injected: {FAULT_WORDS.get(kind, 'fault ' + spec)}."))
     seen: set[str] = set()
     for c in d.get("carriers", []):
         name = c["source"]
         span = _span(c["from_s"], c["to_s"])
         if name == "none":
-            timed.append((c["from_s"], f"{span}: no source delivered current (the robot stood still)."))
+            timed.append((c["from_s"], 3, f"{span}: no source delivered current (the robot stood still)."))
             continue
         share = c.get("share_pct", {})
         rest = [f"{NAMES.get(k, k)} {v:.0f} %" for k, v in sorted(share.items(), key=lambda kv: -kv[1])
@@ -316,21 +316,21 @@ def story(d: dict) -> list[str]:
         if start.get(name) is not None and name not in seen:
             text += f", starting at {_pct(start[name])} SOC"
         seen.add(name)
-        timed.append((c["from_s"], text + "."))
+        timed.append((c["from_s"], 3, text + "."))
     for pack in dict.fromkeys(a["pack"] for a in alarms):
         own = {a["method"]: a for a in alarms if a["pack"] == pack}
         ann = own.get("ann")
-        others = [f"{METHODS[k]} {_at(a)}" + (f" — {_verdict(a)}" if _verdict(a) else "")
+        others = [f"the {METHODS[k]} alarmed {_at(a)}" + (f": {_verdict(a)}" if _verdict(a) else "")
                   for k, a in own.items() if k != "ann"]
         if ann is not None:
             who = NAMES.get(pack, pack)
             verdict = f": {_verdict(ann)}" if _verdict(ann) else ""
-            timed.append((ann["t_s"], f"{ann['t_s']:.0f} s: the collapse detector's ANN saw {who}'s terminal voltage "
-                          f"start to collapse ({ann['voltage']:.2f} V, SOC {_pct(ann.get('soc'))}) and raised the "
-                          f"alarm{verdict}" + (f"; for comparison the {', '.join(others)}." if others else ".")))
+            timed.append((ann["t_s"], 1, f"{ann['t_s']:.0f} s: the collapse detector's ANN saw {who}'s terminal "
+                          f"voltage start to collapse ({ann['voltage']:.2f} V, SOC {_pct(ann.get('soc'))}) and "
+                          f"raised the alarm{verdict}." + (f" For comparison, {'; '.join(others)}." if others else "")))
         elif others:
             first = min(a["t_s"] for a in own.values())
-            timed.append((first, f"{NAMES.get(pack, pack)}: no ANN alarm; the {', '.join(others)} (baselines only: "
+            timed.append((first, 1, f"{NAMES.get(pack, pack)}: no ANN alarm; {'; '.join(others)} (baselines only: "
                           "the power manager switches on the ANN's alarm)."))
     for w in d["switchovers"]:
         line = (f"{w['t_s']:.0f} s: the power manager switched from {NAMES.get(w.get('from', ''), w.get('from'))} to "
@@ -346,8 +346,8 @@ def story(d: dict) -> list[str]:
                      + (f": a {dip:.2f} V dip" if dip >= 0.01 else ": no dip"))
             if w["bus_min_v"] >= BROWNOUT_V:
                 line += ", the wheels never lost power"
-        timed.append((w["t_s"], line + "."))
-    lines = [text for _, text in sorted(timed, key=lambda x: x[0])]
+        timed.append((w["t_s"], 2, line + "."))
+    lines = [text for _, _, text in sorted(timed, key=lambda x: (math.floor(x[0]), x[1]))]
     share = d.get("energy_share_pct", {})
     used = [(k, v) for k, v in d["energy_wh"].items() if abs(v) >= 0.005]
     if used:
