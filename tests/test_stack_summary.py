@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from common import messages as m
 from services.stack.summary import MissionSummary, format_text
 from tests.examples import SOURCE_STATE, examples
@@ -50,3 +52,58 @@ def test_min_bus_v_is_the_true_minimum_and_brownout_time_is_counted():
     assert d["min_bus_v"] == 0.0
     assert d["brownout_s"] == 3.0 + 1.0  # 0.0 V at 4 s until 23.0 V at 7 s, 4.9 V at 8 s until 24 V at 9 s
     assert "bus below 5 V" in format_text(d) and "4.0 s" in format_text(d)
+
+
+def _sample(t_s: float, bus_v: float, **currents: float) -> m.PowerSample:
+    r = {s: m.SourceReading(voltage=bus_v, current=currents.get(s, 0.0)) for s in m.SOURCES}
+    return m.PowerSample(stamp=int(round(t_s * 1e9)), seq=0, bus_v=bus_v, load_a=sum(currents.values()), **r)
+
+
+def test_carriers_switch_over_dip_and_the_story():
+    """Who carried the load per second, the bus around a make-before-break switch, the plain-words story."""
+    ex = {type(x): x for x in examples()}
+    s = MissionSummary()
+    ps = ex[m.PowerState]
+    s.on_power_state(ps.model_copy(update={"stamp": 10**7, "battery1": SOURCE_STATE.model_copy(update={"soc": 0.11}),
+                                           "battery2": SOURCE_STATE.model_copy(update={"soc": 1.0})}))
+    k = 1
+    for _ in range(300):  # 0.01–3 s: the fuel cell, with the primary delivering a little
+        s.on_power_sample(_sample(k / 100, 28.0, fuel_cell=2.0, battery1=0.2))
+        k += 1
+    for _ in range(300):  # 3–6 s: the primary alone
+        s.on_power_sample(_sample(k / 100, 21.4, battery1=2.2))
+        k += 1
+    t_begin = k / 100
+    s.on_power_state(ps.model_copy(update={"stamp": int(t_begin * 1e9),
+                                           "battery1": SOURCE_STATE.model_copy(update={"soc": 0.076})}))
+    s.on_collapse(ex[m.CollapseAlarm].model_copy(update={"stamp": int(t_begin * 1e9), "pack": "battery1",
+                                                         "alarm": True, "vt_alarm": False, "ct_alarm": False,
+                                                         "voltage": 21.37}))
+    s.on_event(ex[m.Event].model_copy(update={"stamp": int(t_begin * 1e9), "kind": "transition",
+                                              "data": {"kind": "switch"}}))
+    for v in (21.4, 19.0, 21.0, 24.0):  # during the make-before-break: a dip to 19 V
+        s.on_power_sample(_sample(k / 100, v, battery1=1.1, battery2=1.1))
+        k += 1
+    s.on_event(ex[m.Event].model_copy(update={"stamp": int(k / 100 * 1e9), "kind": "switched",
+                                              "data": {"from": "battery1", "to": "battery2"}}))
+    for _ in range(300):  # the backup alone, 24.5 V
+        s.on_power_sample(_sample(k / 100, 24.5, battery2=2.2))
+        k += 1
+    d = s.as_dict(real_time_factor=1.0, restarts={})
+    assert [c["source"] for c in d["carriers"]] == ["fuel_cell", "battery1", "battery2"]
+    fc = d["carriers"][0]
+    assert (fc["from_s"], fc["to_s"]) == (0.0, 3.0)
+    assert fc["share_pct"]["fuel_cell"] == pytest.approx(100 * 2 / 2.2, abs=0.05)
+    w = d["switchovers"][0]
+    assert (w["from"], w["to"]) == ("battery1", "battery2")
+    assert w["bus_before_v"] == pytest.approx(21.4) and w["bus_min_v"] == 19.0 and w["dip_v"] == pytest.approx(2.4)
+    assert w["bus_after_v"] == pytest.approx(24.5) and w["duration_s"] == pytest.approx(0.04)
+    assert d["alarms"][0]["soc"] == 0.076
+    text = format_text(d)
+    lines = text.split("what happened\n", 1)[1].splitlines()
+    assert lines[0].startswith("  - 0–3 s: the fuel cell carried the load (91 % of the current, battery 1 9 %)")
+    assert "starting at 11.0 % SOC" in lines[1]
+    assert "ANN saw battery 1's terminal voltage start to collapse (21.37 V, SOC 7.6 %)" in lines[2]
+    assert "a true alarm, in the 10–7 % band" in lines[2]
+    assert "switched from battery 1 to battery 2 make-before-break" in lines[3] and "a 2.40 V dip" in lines[3]
+    assert "battery 2 carried the load" in lines[4]
