@@ -40,14 +40,17 @@ def register(registry) -> None:
                    f"{RECIPES['robust'].iterations}, otherwise the optimiser's own: {steps})")
     p.add_argument("--field-cases", type=int, help="robust: field-like discharges besides the grid "
                    f"(default {RECIPES['robust'].field_cases})")
-    p.add_argument("--workers", type=int, default=2, help="processes for the data generation")
-    p.add_argument("--out", type=Path, help="weight file to write (.pt; metadata beside it as .json)")
+    p.add_argument("--workers", type=int, default=2, help="processes for the data generation (default 2; the data "
+                   "do not depend on it)")
+    p.add_argument("--out", type=Path, help="weight file to write (.pt; metadata beside it as .json; default "
+                   "collapse-FEATURES-nHIDDEN.pt here)")
     p.add_argument("--table8", action="store_true", help="run the Table 8 study (optimisers × n) instead")
     p.add_argument("--table8-dir", type=Path, default=Path("."), help="where the Table 8 Markdown/CSV go")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
     d = registry.subcommand("collapse", "detect", "run Algorithm 1 and the VT/CT baselines on traces", cmd_detect)
-    d.add_argument("files", nargs="+", type=Path, help="CSV (t,voltage,current at 100 Hz) or MCAP recordings")
+    d.add_argument("files", nargs="+", type=Path, help="traces: CSV t,voltage,current at 100 Hz (what `hpr sim "
+                   "discharge --csv` writes; .gz read through gzip) or MCAP recordings")
     d.add_argument("--capacity-ah", type=float, default=6.6)
     d.add_argument("--initial-soc", type=float, default=1.0)
     d.add_argument("--gamma", type=float, default=0.2)
