@@ -40,8 +40,7 @@ def register(registry) -> None:
                    f"{RECIPES['robust'].iterations}, otherwise the optimiser's own: {steps})")
     p.add_argument("--field-cases", type=int, help="robust: field-like discharges besides the grid "
                    f"(default {RECIPES['robust'].field_cases})")
-    p.add_argument("--workers", type=int, default=2, help="processes for the data generation (default 2; the data "
-                   "do not depend on it)")
+    p.add_argument("--workers", type=int, default=2, help="processes for the data generation (default 2)")
     p.add_argument("--out", type=Path, help="weight file to write (.pt; metadata beside it as .json; default "
                    "collapse-FEATURES-nHIDDEN.pt here)")
     p.add_argument("--table8", action="store_true", help="run the Table 8 study (optimisers × n) instead")
