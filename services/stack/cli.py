@@ -54,8 +54,9 @@ def register(registry) -> None:
     p.add_argument("--sources", choices=CONFIGURATIONS, default="battery+sc+fc")
     p.add_argument("--mission", help="mission file (JSON: ENU waypoints or lat/lon points; default: the loop)")
     p.add_argument("--controller", choices=["gpc", "pi-cc", "pid-zn"], default="gpc")
-    p.add_argument("--duration", type=float, help="stop after this much mission time [s]; longer than the mission, "
-                   "the mission is driven again (its laps repeated) until then (default: until the mission ends)")
+    p.add_argument("--duration", type=float, help="stop after this much mission time [s]; with --sim, longer than "
+                   "the mission, the mission is driven again (its laps repeated) until then (default: until the "
+                   "mission ends)")
     p.add_argument("--speed", default="max", help="simulation pace: a real-time factor (1.0) or 'max' (lockstep)")
     p.add_argument("--devices", choices=["emulated"], help="run gps and io_bridge against emulated serial devices")
     p.add_argument("--record", metavar="FILE.mcap", help="record every bus message")
