@@ -67,11 +67,12 @@ def test_carriers_switch_over_dip_and_the_story():
     s.on_power_state(ps.model_copy(update={"stamp": 10**7, "battery1": SOURCE_STATE.model_copy(update={"soc": 0.11}),
                                            "battery2": SOURCE_STATE.model_copy(update={"soc": 1.0})}))
     k = 1
-    for _ in range(300):  # 0.01–3 s: the fuel cell, with the primary delivering a little
+    for _ in range(600):  # 0.01–6 s: the fuel cell, with the primary delivering a little
         s.on_power_sample(_sample(k / 100, 28.0, fuel_cell=2.0, battery1=0.2))
         k += 1
-    for _ in range(300):  # 3–6 s: the primary alone
-        s.on_power_sample(_sample(k / 100, 21.4, battery1=2.2))
+    for j in range(800):  # 6–14 s: the primary, with a 1 s burst from the supercapacitor (folded into its run)
+        burst = 300 <= j < 400
+        s.on_power_sample(_sample(k / 100, 21.4, battery1=0.5 if burst else 2.2, supercap=3.0 if burst else 0.0))
         k += 1
     t_begin = k / 100
     s.on_power_state(ps.model_copy(update={"stamp": int(t_begin * 1e9),
@@ -86,13 +87,13 @@ def test_carriers_switch_over_dip_and_the_story():
         k += 1
     s.on_event(ex[m.Event].model_copy(update={"stamp": int(k / 100 * 1e9), "kind": "switched",
                                               "data": {"from": "battery1", "to": "battery2"}}))
-    for _ in range(300):  # the backup alone, 24.5 V
+    for _ in range(600):  # the backup alone, 24.5 V
         s.on_power_sample(_sample(k / 100, 24.5, battery2=2.2))
         k += 1
     d = s.as_dict(real_time_factor=1.0, restarts={})
     assert [c["source"] for c in d["carriers"]] == ["fuel_cell", "battery1", "battery2"]
     fc = d["carriers"][0]
-    assert (fc["from_s"], fc["to_s"]) == (0.0, 3.0)
+    assert (fc["from_s"], fc["to_s"]) == (0.0, 6.0) and d["carriers"][1]["share_pct"]["supercap"] > 0
     assert fc["share_pct"]["fuel_cell"] == pytest.approx(100 * 2 / 2.2, abs=0.05)
     w = d["switchovers"][0]
     assert (w["from"], w["to"]) == ("battery1", "battery2")
@@ -101,7 +102,7 @@ def test_carriers_switch_over_dip_and_the_story():
     assert d["alarms"][0]["soc"] == 0.076
     text = format_text(d)
     lines = text.split("what happened\n", 1)[1].splitlines()
-    assert lines[0].startswith("  - 0–3 s: the fuel cell carried the load (91 % of the current, battery 1 9 %)")
+    assert lines[0].startswith("  - 0–6 s: the fuel cell carried the load (91 % of the current, battery 1 9 %)")
     assert "starting at 11.0 % SOC" in lines[1]
     assert "ANN saw battery 1's terminal voltage start to collapse (21.37 V, SOC 7.6 %)" in lines[2]
     assert "a true alarm, in the 10–7 % band" in lines[2]

@@ -32,6 +32,7 @@ BROWNOUT_V = 5.0  # MegaMoto minimum supply voltage (thesis Table 3): below it t
 SWITCH_WINDOW_S = 1.0
 CARRIER_BLOCK_S = 1.0  # who carried the load, decided per second of mission time
 CARRIER_MIN_A = 0.05  # a block in which no source delivered this much on average: the robot stood still
+CARRIER_MIN_S = 5.0  # a shorter run (a supercapacitor's acceleration burst, a pause) joins the run before it
 NAMES = {"battery1": "battery 1", "battery2": "battery 2", "supercap": "the supercapacitor",
          "fuel_cell": "the fuel cell"}
 FAULT_WORDS = {"fc_h2_out": "the fuel cell's hydrogen supply ran out (the stack shuts down)"}
@@ -214,6 +215,43 @@ class MissionSummary:
         self._block = None
         self._close_switch()
 
+    def carrier_runs(self) -> list[dict]:
+        """The carrier segments with runs shorter than :data:`CARRIER_MIN_S` folded into a neighbour, the
+        shortest first: into both neighbours when they are the same source (a burst inside a run), else into
+        the longer one; then equal neighbours merged."""
+        runs = [{**c, "_q": dict(c["_q"])} for c in self.carriers]
+
+        def dur(r: dict) -> float:
+            return r["to_s"] - r["from_s"]
+
+        def fold(into: int, lo: int, hi: int) -> None:
+            keep = runs[into]
+            keep["from_s"], keep["to_s"] = runs[lo]["from_s"], runs[hi]["to_s"]
+            for r in runs[lo : hi + 1]:
+                if r is not keep:
+                    for k, v in r["_q"].items():
+                        keep["_q"][k] += v
+            runs[lo : hi + 1] = [keep]
+
+        while len(runs) > 1:
+            k = min(range(len(runs)), key=lambda n: dur(runs[n]))
+            if dur(runs[k]) >= CARRIER_MIN_S:
+                break
+            left, right = k - 1, k + 1
+            if left >= 0 and right < len(runs) and runs[left]["source"] == runs[right]["source"]:
+                fold(left, left, right)
+            elif right >= len(runs) or (left >= 0 and dur(runs[left]) >= dur(runs[right])):
+                fold(left, left, k)
+            else:
+                fold(right, k, right)
+        k = 1
+        while k < len(runs):
+            if runs[k]["source"] == runs[k - 1]["source"]:
+                fold(k - 1, k - 1, k)
+            else:
+                k += 1
+        return runs
+
     def energy_share(self) -> dict[str, float]:
         """Each source's share of the energy delivered to the bus (net of what it absorbed), in %."""
         out = {k: max(v, 0.0) for k, v in self.energy_wh.items()}
@@ -232,7 +270,7 @@ class MissionSummary:
             "soc": {k: (round(v, 4) if v is not None else None) for k, v in self.soc.items()},
             "soc_start": {k: (round(v, 4) if v is not None else None) for k, v in self.soc_start.items()},
             "carriers": [{"source": c["source"], "from_s": round(c["from_s"], 1), "to_s": round(c["to_s"], 1),
-                          "share_pct": _shares(c["_q"])} for c in self.carriers],
+                          "share_pct": _shares(c["_q"])} for c in self.carrier_runs()],
             "lifetime_h": round(self.lifetime_h, 3) if self.lifetime_h is not None else None,
             "alarms": self.alarms,
             "switchovers": self.switchovers,
