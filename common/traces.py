@@ -18,8 +18,10 @@ import io
 from pathlib import Path
 from typing import IO
 
+from models.robot import CONTROL_PERIOD_S
+
 COLUMNS = ("t", "voltage", "current")  # the canonical three: every reader needs exactly these
-SAMPLE_PERIOD_S = 0.01  # the io_bridge's 100 Hz power samples (docs/bus.md), the detector's Ts
+SAMPLE_PERIOD_S = CONTROL_PERIOD_S  # the io_bridge's 100 Hz power samples (thesis §4.1.5), the detector's Ts
 
 
 def is_gzip(path: str | Path) -> bool:
