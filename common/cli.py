@@ -15,8 +15,10 @@ import importlib
 import pkgutil
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
+from typing import Any, NoReturn
 
 import services
 from common import config as cfgmod
@@ -119,25 +121,71 @@ def robot_config_from_args(args: argparse.Namespace) -> cfgmod.RobotConfig:
     return cfgmod.load(getattr(args, "config", None), overrides)
 
 
+class HprParser(argparse.ArgumentParser):
+    """Usage errors in one line (``hpr up: error: argument --controller: invalid choice …``), exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        from common.process import EXIT_CONFIG
+
+        self.exit(EXIT_CONFIG, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class _RaisingParser(argparse.ArgumentParser):
+    """A parser whose errors are a ConfigError (for checks: no usage text, no exit)."""
+
+    def error(self, message: str) -> NoReturn:
+        raise cfgmod.ConfigError(f"{self.prog}: {message}")
+
+
+@dataclass(frozen=True)
+class PreparedRun:
+    """A service's definition, config and section from its ``hpr run NAME ARGS`` command line."""
+
+    defn: ServiceDef
+    robot_config: cfgmod.RobotConfig
+    section: Any
+    zenoh_config: str | None
+
+
+def prepare_run(service: str, argv: list[str], *, raising: bool = False) -> PreparedRun:
+    """Parse ``hpr run SERVICE ARGV`` and validate its config exactly as the service will.
+
+    ``raising``: a bad flag is a ConfigError instead of argparse's usage message and exit.
+    """
+    defn = load_service(service)
+    cls = _RaisingParser if raising else HprParser
+    p = cls(prog=f"hpr run {defn.name}", description=defn.description)
+    add_common_run_arguments(p)
+    if defn.add_arguments:
+        defn.add_arguments(p)
+    sargs = p.parse_args(argv)
+    robot_config = robot_config_from_args(sargs)
+    section = robot_config.section(defn.name, defn.config_model) if defn.config_model else None
+    if defn.apply_arguments and section is not None:
+        section = defn.apply_arguments(section, sargs)
+    return PreparedRun(defn, robot_config, section, sargs.zenoh_config)
+
+
+def check_run(service: str, argv: list[str], *, with_check: bool = True) -> None:
+    """Everything ``hpr run SERVICE ARGV`` would refuse at start, without starting it (`hpr up`'s preflight):
+    flags, the robot TOML and the service's section, then (unless ``with_check`` is False: devices that
+    do not exist yet) its ServiceDef ``check``. Raises ConfigError or ServiceError with one line."""
+    run = prepare_run(service, argv, raising=True)
+    if with_check and run.defn.check is not None:
+        run.defn.check(run.section, run.robot_config)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    from common import runner
+    from common import process, runner
 
     try:
-        defn = load_service(args.service)
-        p = argparse.ArgumentParser(prog=f"hpr run {defn.name}", description=defn.description)
-        add_common_run_arguments(p)
-        if defn.add_arguments:
-            defn.add_arguments(p)
-        sargs = p.parse_args(args.rest)
-        robot_config = robot_config_from_args(sargs)
-        section = robot_config.section(defn.name, defn.config_model) if defn.config_model else None
-        if defn.apply_arguments and section is not None:
-            section = defn.apply_arguments(section, sargs)
-        return runner.run(defn, robot_config, section, sargs.zenoh_config)
+        process.die_with_parent()  # first thing: a supervised child never outlives its supervisor
+        run = prepare_run(args.service, args.rest)
+        return runner.run(run.defn, run.robot_config, run.section, run.zenoh_config)
     except (cfgmod.ConfigError, ServiceError) as exc:
         return fail(f"hpr run {args.service}", exc)
     except KeyboardInterrupt:
-        return 130
+        return process.EXIT_SIGINT
 
 
 def cmd_config_check(args: argparse.Namespace) -> int:
@@ -160,7 +208,7 @@ def cmd_config_check(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hpr", description="Hybrid-power ground robot stack")
+    parser = HprParser(prog="hpr", description="Hybrid-power ground robot stack")
     parser.add_argument("--version", action="version", version=f"hpr {version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     registry = Registry(sub)

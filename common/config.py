@@ -19,12 +19,27 @@ from typing import Annotated, Any, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from common.keys import check_id
+from common.messages import PACKS
 
 C = TypeVar("C", bound=BaseModel)
 
 
 class ConfigError(Exception):
     """A configuration problem, with a one-line message for the user."""
+
+
+def parse_initial_soc(item: str, flag: str = "--initial-soc") -> tuple[str, float]:
+    """``PACK=SOC`` with a known pack and 0 ≤ SOC ≤ 1: the one parser of every ``--initial-soc``."""
+    name, eq, value = item.partition("=")
+    if not eq or name not in PACKS:
+        raise ConfigError(f"{flag} {item!r}: expected {'=SOC or '.join(PACKS)}=SOC")
+    try:
+        soc = float(value)
+    except ValueError:
+        raise ConfigError(f"{flag} {item!r}: {value!r} is not a number") from None
+    if not 0.0 <= soc <= 1.0:  # NaN fails too
+        raise ConfigError(f"{flag} {item!r}: SOC must be in [0, 1]")
+    return name, soc
 
 
 # Geodetic coordinates (WGS-84, degrees) and the altitudes the MIDG II reports (as common/messages.py GpsFix).

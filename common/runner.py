@@ -41,6 +41,7 @@ from common import config as cfgmod
 from common import keys
 from common.clock import Clock, SimClock, WallClock
 from common.messages import Diagnostics, Event, EventLevel, ServiceState
+from common.process import EXIT_CONFIG, EXIT_FAILURE
 
 log = logging.getLogger("hpr.runner")
 
@@ -52,7 +53,12 @@ _STOP = object()
 
 
 class ServiceError(Exception):
-    """A fatal condition (device missing, bad input file…): one clear line, non-zero exit."""
+    """A fatal condition (device missing, bad input file…): one clear line, exit ``exit_code``
+    (:data:`common.process.EXIT_CONFIG` unless told: a supervisor does not restart it)."""
+
+    def __init__(self, message: str, exit_code: int = EXIT_CONFIG) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
 
 
 class QueryRefused(Exception):
@@ -89,6 +95,9 @@ class ServiceDef:
     serves: tuple[keys.Query, ...] = ()
     events: keys.Topic = keys.EVENTS  # where ctx.event publishes (``{service}/events`` by default)
     raw_reads: str = ""  # key expressions read as raw samples through ctx.session (the recorder)
+    # Start-up checks without side effects (files parse, devices are there): ``check(section, robot_config)``
+    # raises ServiceError/ConfigError. `hpr up` calls it for every service before it starts any.
+    check: Callable[[Any, cfgmod.RobotConfig], None] | None = None
 
 
 @dataclass
@@ -442,7 +451,8 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         diag_pub = bus.publisher(keys.DIAGNOSTICS, service=defn.name)
         started = time.monotonic()
         if busmod.live_tokens(session, keys.health_token(bus.robot, defn.name), DUPLICATE_CHECK_S):
-            raise ServiceError(f"{defn.name} of robot {bus.robot} is already running on this bus; not starting another")
+            raise ServiceError(f"{defn.name} of robot {bus.robot} is already running on this bus; not starting another",
+                               EXIT_FAILURE)  # may be a dead twin's token still leaving: worth a retry
         defn.main(ctx)
         if ctx.state == "starting":
             ctx.state = "ok"
@@ -472,6 +482,7 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
 
 
 def fail(prog: str, exc: BaseException) -> int:
-    """Print the one-line fatal error and return the exit code."""
+    """Print the one-line fatal error and return the exit code (:data:`common.process.EXIT_CONFIG` unless
+    the error names another)."""
     print(f"{prog}: error: {exc}", file=sys.stderr)
-    return 2
+    return int(getattr(exc, "exit_code", EXIT_CONFIG))

@@ -14,11 +14,12 @@ import sys
 import pytest
 
 from common import config as cfgmod
+from common.config import parse_initial_soc
 from services.motion.config import MotionSection
 from services.sim.faults import MAX_GPS_ERROR_M, MAX_TIME_S, FaultError, parse_fault
 from services.sim.plant import Plant, PlantConfig
 from services.sim.sensors import ADC_COUNTS, ADC_VREF
-from services.stack.flags import check_up_flags, parse_initial_soc
+from services.stack.flags import check_up_flags
 from tests.conftest import ROOT
 
 BUS_DIVIDER = 6.6  # the bus-voltage divider: 0.2 V at the pin reads 1.32 V (tests/test_sim_plant.py)

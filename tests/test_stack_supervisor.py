@@ -49,10 +49,13 @@ def test_restart_with_backoff_and_clean_stop(tmp_path):
 
 def test_children_die_with_a_killed_supervisor(tmp_path):
     """kill -9 of the supervisor itself leaves no orphans (PR_SET_PDEATHSIG)."""
+    # the child is what `hpr run` is: it asks for the parent-death signal itself, first thing
+    child = [sys.executable, "-c", "from common.process import die_with_parent; assert die_with_parent();"
+             + SLEEPER[2]]
     script = (
         "import sys, time; from pathlib import Path;"
         "from services.stack.supervisor import ChildSpec, Supervisor;"
-        f"s = Supervisor([ChildSpec('x', {SLEEPER!r})], Path({str(tmp_path)!r}));"
+        f"s = Supervisor([ChildSpec('x', {child!r})], Path({str(tmp_path)!r}));"
         "s.start_all(); print(s.pid('x'), flush=True); time.sleep(60)"
     )
     parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)

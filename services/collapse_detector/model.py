@@ -91,12 +91,25 @@ def save_model(path: Path, net, settings: FeatureSettings, meta: dict[str, Any])
     path.with_suffix(".json").write_text(json.dumps(full, indent=2, sort_keys=True) + "\n")
 
 
+def model_files(path: Path | str | None = None) -> tuple[Path, Path]:
+    """(weights, metadata) of the model at ``path`` (default: the shipped default model)."""
+    weights = Path(path) if path is not None else DEFAULT_MODEL
+    return weights, weights.with_suffix(".json")
+
+
+def check_model_files(path: Path | str | None = None) -> None:
+    """ModelError unless the weight file and its metadata are there (what a start-up check can see
+    without loading torch)."""
+    for f in model_files(path):
+        if not f.is_file():
+            raise ModelError(f"{f}: model file not found")
+
+
 def load_model(path: Path | str | None = None) -> Detector:
     """Load ``path`` (default: the shipped default model) into a numpy :class:`Detector`."""
     import torch
 
-    path = Path(path) if path is not None else DEFAULT_MODEL
-    meta_path = path.with_suffix(".json")
+    path, meta_path = model_files(path)
     try:
         meta = json.loads(meta_path.read_text())
         settings = FeatureSettings.model_validate(meta["features"])

@@ -22,7 +22,7 @@ from common.messages import PACKS, PowerSample, PowerState
 from common.runner import QueryRefused, Request, ServiceContext, ServiceDef, ServiceError
 from services.collapse_detector.config import CollapseConfig
 from services.collapse_detector.detect import PowerSampleDetector
-from services.collapse_detector.model import ModelError, load_model
+from services.collapse_detector.model import ModelError, check_model_files, load_model
 
 
 def main(ctx: ServiceContext) -> None:
@@ -87,7 +87,14 @@ def apply_arguments(section: CollapseConfig | None, args: argparse.Namespace) ->
     return CollapseConfig.model_validate(section.model_dump() | upd) if upd else section
 
 
-SERVICE = ServiceDef(name="collapse_detector", main=main, config_model=CollapseConfig,
+def check(cfg: CollapseConfig, _robot_config: object) -> None:
+    try:
+        check_model_files(cfg.model)
+    except ModelError as exc:
+        raise ServiceError(f"[collapse_detector] model: {exc}") from None
+
+
+SERVICE = ServiceDef(name="collapse_detector", main=main, config_model=CollapseConfig, check=check,
                      description="battery terminal-voltage collapse detection (thesis Algorithm 1)",
                      add_arguments=add_arguments, apply_arguments=apply_arguments,
                      reads=(keys.POWER, keys.POWER_STATE), writes=(keys.COLLAPSE,), serves=(keys.COLLAPSE_RESET,))

@@ -20,7 +20,7 @@ from common.runner import ServiceContext, ServiceDef
 from services.gps import midg
 from services.gps.config import BAUDRATES, GpsConfig
 from services.gps.solution import GpsSolver
-from services.io_bridge.serial_port import Data, Lost, Opened, PortEvent, SerialPort
+from services.io_bridge.serial_port import Data, Lost, Opened, PortEvent, SerialPort, check_present
 
 
 def main(ctx: ServiceContext) -> None:
@@ -124,7 +124,11 @@ def apply_arguments(cfg: GpsConfig, args: argparse.Namespace) -> GpsConfig:
     return cfg.model_copy(update=updates)
 
 
+def check(cfg: GpsConfig, _robot_config: object) -> None:
+    check_present(cfg.port, "[gps] port")
+
+
 SERVICE = ServiceDef(name="gps", main=main, config_model=GpsConfig, add_arguments=add_arguments,
-                     apply_arguments=apply_arguments,
+                     apply_arguments=apply_arguments, check=check,
                      description="MIDG II INS/GPS driver: gps/fix, gps/enu, gps/heading",
                      writes=(keys.GPS_FIX, keys.GPS_ENU, keys.GPS_HEADING))

@@ -11,8 +11,10 @@ the service loop.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from dataclasses import dataclass
+from pathlib import Path
 
 import serial
 
@@ -35,6 +37,20 @@ class Lost:
 
 
 PortEvent = Opened | Data | Lost
+
+
+def check_present(url: str, where: str) -> None:
+    """A device path must exist and be readable and writable now (a pyserial URL is not checked: it names
+    a remote or virtual port). For a start-up check; :class:`SerialPort` itself waits for an unplugged one."""
+    if "://" in url:
+        return
+    from common.runner import ServiceError
+
+    path = Path(url)
+    if not path.exists():
+        raise ServiceError(f"{where} {url}: no such device (plugged in? deploy/99-hpr.rules names it)")
+    if not os.access(path, os.R_OK | os.W_OK):
+        raise ServiceError(f"{where} {url}: no read/write permission (the user needs the dialout group)")
 
 
 class SerialPort:

@@ -24,7 +24,7 @@ from common.runner import ServiceContext, ServiceDef
 from services.io_bridge import protocol as proto
 from services.io_bridge.bridge import Bridge
 from services.io_bridge.config import IoBridgeConfig
-from services.io_bridge.serial_port import Data, Lost, Opened, PortEvent, SerialPort
+from services.io_bridge.serial_port import Data, Lost, Opened, PortEvent, SerialPort, check_present
 
 TICK_S = 0.02   # wall-clock duties (watchdog resolution when no sensor frames arrive)
 
@@ -139,7 +139,11 @@ def apply_arguments(cfg: IoBridgeConfig, args: argparse.Namespace) -> IoBridgeCo
     return validate_section({**cfg.model_dump(), **updates}, IoBridgeConfig, "command line", "io_bridge")
 
 
+def check(cfg: IoBridgeConfig, _robot_config: object) -> None:
+    check_present(cfg.port, "[io_bridge] port")
+
+
 SERVICE = ServiceDef(name="io_bridge", main=main, config_model=IoBridgeConfig, add_arguments=add_arguments,
-                     apply_arguments=apply_arguments,
+                     apply_arguments=apply_arguments, check=check,
                      description="Arduino Mega link: io/wheels, io/power, io/relays; motion/cmd, power/relay_cmd",
                      reads=(keys.MOTOR_CMD, keys.RELAY_CMD), writes=(keys.WHEELS, keys.POWER, keys.RELAYS))

@@ -29,12 +29,17 @@ from services.motion.controller import MotionController
 from services.motion.supervisor import Notice, Output, Supervisor
 
 
-def main(ctx: ServiceContext) -> None:
-    cfg: MotionSection = ctx.config
+def load_mission(cfg: MotionSection, _robot_config: object = None) -> missionmod.Mission:
+    """The configured mission file (or the default loop), checked: the start-up check and main's load."""
     try:
-        active = missionmod.load(cfg.mission)
+        return missionmod.load(cfg.mission)
     except missionmod.MissionError as exc:
         raise ServiceError(str(exc)) from None
+
+
+def main(ctx: ServiceContext) -> None:
+    cfg: MotionSection = ctx.config
+    active = load_mission(cfg)
     ctrl = MotionController(cfg, active)
     sup = Supervisor(cfg, ctrl, ctx.counters)
     cmd_pub = ctx.publisher(keys.MOTOR_CMD)
@@ -136,7 +141,7 @@ def apply_arguments(section: MotionSection, args: argparse.Namespace) -> MotionS
 
 
 SERVICE = ServiceDef(name="motion", main=main, config_model=MotionSection, add_arguments=add_arguments,
-                     apply_arguments=apply_arguments,
+                     apply_arguments=apply_arguments, check=load_mission,
                      description="GPC + Kalman filter wheel control under IOSFL path following",
                      reads=(keys.WHEELS, keys.GPS_ENU, keys.GPS_HEADING, keys.POWER_STATE, keys.MISSION),
                      writes=(keys.MOTOR_CMD, keys.MOTION_STATE, keys.MISSION))

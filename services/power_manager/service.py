@@ -16,7 +16,7 @@ import time
 from typing import Any
 
 from common import keys
-from common.config import ConfigError, validate_section
+from common.config import parse_initial_soc, validate_section
 from common.messages import PACKS, CollapseAlarm, PowerSample, RelayCommand, RelayState
 from common.runner import Request, ServiceContext, ServiceDef, ServiceError
 from services.power_manager import commands
@@ -177,13 +177,8 @@ def apply_arguments(section: PowerManagerConfig, args: argparse.Namespace) -> Po
     if args.initial_soc:
         socs = dict(section.initial_socs)
         for item in args.initial_soc:
-            pack, sep, value = item.partition("=")
-            if not sep or pack not in ("battery1", "battery2"):
-                raise ConfigError(f"--initial-soc {item!r}: expected battery1=SOC or battery2=SOC")
-            try:
-                socs[pack] = float(value)
-            except ValueError:
-                raise ConfigError(f"--initial-soc {item!r}: {value!r} is not a number") from None
+            pack, soc = parse_initial_soc(item)
+            socs[pack] = soc
         update["initial_socs"] = socs
     if not update:
         return section

@@ -113,7 +113,17 @@ def apply_arguments(cfg: RecorderConfig, args: argparse.Namespace) -> RecorderCo
     return validate_section({**cfg.model_dump(), **update}, RecorderConfig, "command line", "recorder")
 
 
-SERVICE = ServiceDef(name="recorder", main=main, config_model=RecorderConfig,
+def check(cfg: RecorderConfig, robot_config) -> None:
+    """The output can be created: its nearest existing folder is a writable directory."""
+    import os
+
+    path = resolve_out(cfg.out, robot_config.robot.id)
+    folder = next(d for d in (path.absolute().parent, *path.absolute().parents) if d.exists())
+    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+        raise ServiceError(f"recorder: cannot create {path}: {folder} is not a writable directory")
+
+
+SERVICE = ServiceDef(name="recorder", main=main, config_model=RecorderConfig, check=check,
                      description="record every bus message to MCAP (Foxglove-ready)",
                      add_arguments=add_arguments, apply_arguments=apply_arguments,
                      raw_reads="every key matching [recorder] keys (default hpr/**, every robot) minus exclude")

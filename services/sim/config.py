@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from common.config import ConfigError, StrictModel
+from common.config import ConfigError, StrictModel, parse_initial_soc
 from services.sim.faults import MAX_TIME_S, FaultError, parse_fault
 from services.sim.plant import PlantConfig
 
@@ -93,13 +93,8 @@ def apply_arguments(cfg: SimConfig, args: argparse.Namespace) -> SimConfig:
     if args.seed is not None:
         plant["seed"] = args.seed
     for item in args.initial_soc:
-        name, eq, value = item.partition("=")
-        if not eq or name not in ("battery1", "battery2"):
-            raise ConfigError(f"--initial-soc {item!r}: expected battery1=SOC or battery2=SOC")
-        try:
-            plant[f"soc_{name}"] = float(value)
-        except ValueError:
-            raise ConfigError(f"--initial-soc {item!r}: {value!r} is not a number") from None
+        name, soc = parse_initial_soc(item)
+        plant[f"soc_{name}"] = soc
     if args.duration is not None:
         data["duration_s"] = args.duration
     if args.no_wait_motion:

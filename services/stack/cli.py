@@ -10,26 +10,33 @@ CONFIGURATIONS = ["battery", "battery+sc", "battery+fc", "battery+sc+fc"]
 
 
 def cmd_up(args: argparse.Namespace) -> int:
+    from common.config import ConfigError
+    from common.process import EXIT_CONFIG
+    from services.stack.flags import check_up_flags
     from services.stack.up import UpOptions, print_summary, up
 
-    if not args.sim and args.devices:
-        print("hpr up: error: --devices only applies with --sim (the robot has real devices)", file=sys.stderr)
-        return 2
-    from services.stack.flags import check_up_flags
-
     try:
+        if not args.sim and args.devices:
+            raise ValueError("--devices only applies with --sim (the robot has real devices)")
+        if args.max_restarts < 0:
+            raise ValueError(f"--max-restarts {args.max_restarts}: must be ≥ 0")
         check_up_flags(duration_s=args.duration, wall_timeout_s=args.wall_timeout, speed=args.speed,
                        initial_soc=args.initial_soc, faults=args.fault, robot=args.robot, seed=args.seed)
-    except ValueError as exc:
+    except (ValueError, ConfigError) as exc:
         print(f"hpr up: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_CONFIG
     o = UpOptions(sim=args.sim, sources=args.sources, mission=args.mission, controller=args.controller,
                   duration_s=args.duration, speed=args.speed, devices=args.devices, record=args.record,
                   faults=args.fault, initial_soc=args.initial_soc, config=args.config, robot=args.robot,
                   **({"rendezvous": args.rendezvous} if args.rendezvous else {}), seed=args.seed, json=args.json,
-                  wall_timeout_s=args.wall_timeout,
-                  run_dir=Path(args.run_dir) if args.run_dir else None, progress=not args.quiet)
+                  wall_timeout_s=args.wall_timeout, run_dir=Path(args.run_dir) if args.run_dir else None,
+                  keep=args.keep, max_restarts=args.max_restarts, progress=not args.quiet)
     result = up(o)
+    if "signal" in result:
+        if "goal_reached" in result:
+            print_summary(result, args.json)
+        print(f"hpr up: stopped by {result['signal']}", file=sys.stderr)
+        return int(result["exit_code"])
     print_summary(result, args.json)
     return 0 if result["goal_reached"] or args.duration is not None else 1
 
@@ -49,25 +56,47 @@ def cmd_deploy_install(args: argparse.Namespace) -> int:
 
 
 def register(registry) -> None:
+    from services.sim.faults import KINDS
+    from services.stack.supervisor import MAX_RESTARTS
+
     p = registry.command("up", "run the whole stack (sim or robot), a mission, and print the summary", cmd_up)
-    p.add_argument("--sim", action="store_true", help="run against the simulator on this host")
-    p.add_argument("--sources", choices=CONFIGURATIONS, default="battery+sc+fc")
-    p.add_argument("--mission", help="mission file (JSON: ENU waypoints or lat/lon points; default: the loop)")
-    p.add_argument("--controller", choices=["gpc", "pi-cc", "pid-zn"], default="gpc")
-    p.add_argument("--duration", type=float, help="stop after this much mission time [s]")
-    p.add_argument("--speed", default="max", help="simulation pace: a real-time factor (1.0) or 'max' (lockstep)")
-    p.add_argument("--devices", choices=["emulated"], help="run gps and io_bridge against emulated serial devices")
-    p.add_argument("--record", metavar="FILE.mcap", help="record every bus message")
-    p.add_argument("--fault", action="append", default=[], help="inject a fault in the simulator (repeatable)")
-    p.add_argument("--initial-soc", action="append", default=[], metavar="PACK=SOC")
-    p.add_argument("--config", help="robot TOML")
-    p.add_argument("--robot", default="r1")
-    p.add_argument("--rendezvous", help="observers' endpoint (default $HPR_RENDEZVOUS, else tcp/127.0.0.1:7447)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    p.add_argument("--wall-timeout", type=float, help="give up after this many wall seconds")
-    p.add_argument("--run-dir", help="where logs and state go (default: a new temp dir)")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.epilog = ("exit status: 0 mission done (or --duration reached), 1 mission not finished or a service "
+                "crash-looped, 2 a configuration error (nothing started, or a service refused its configuration), "
+                "130/143 stopped by SIGINT/SIGTERM")
+    p.add_argument("--sim", action="store_true",
+                   help="run against the simulator on this host (default: the robot, on its devices)")
+    p.add_argument("--sources", choices=CONFIGURATIONS, default="battery+sc+fc",
+                   help="source configuration at start, thesis Table 10 (default: %(default)s)")
+    p.add_argument("--mission", metavar="FILE",
+                   help="mission JSON: ENU waypoints or lat/lon points, docs/missions.md "
+                        "(default: the shipped loop, services/motion/missions/default.json)")
+    p.add_argument("--controller", choices=["gpc", "pi-cc", "pid-zn"], default="gpc",
+                   help="wheel speed controller, thesis §4.3 (default: %(default)s)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="stop after this much mission time [s] (default: when the mission is done)")
+    p.add_argument("--speed", default="max",
+                   help="simulation pace: a real-time factor (1.0) or 'max' (lockstep) (default: %(default)s)")
+    p.add_argument("--devices", choices=["emulated"],
+                   help="run gps and io_bridge against emulated serial devices (default: none, the "
+                        "simulator talks on the bus)")
+    p.add_argument("--record", metavar="FILE.mcap", help="record every bus message (default: no recording)")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND:start=S[,duration=D][,k=v]",
+                   help="inject a fault in the simulator (repeatable; default: none); kinds: "
+                        + ", ".join(KINDS) + " (docs/faults.md)")
+    p.add_argument("--initial-soc", action="append", default=[], metavar="PACK=SOC",
+                   help="initial state of charge of battery1 or battery2, 0…1 (repeatable; default: both full)")
+    p.add_argument("--config", metavar="TOML", help="robot TOML (default: $HPR_CONFIG or built-in defaults)")
+    p.add_argument("--robot", default="r1", help="robot id, the key prefix hpr/<id>/… (default: %(default)s)")
+    p.add_argument("--rendezvous", help="observers' endpoint (default: $HPR_RENDEZVOUS, else tcp/127.0.0.1:7447)")
+    p.add_argument("--seed", type=int, default=1, help="simulator noise seed (default: %(default)s)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object (default: text)")
+    p.add_argument("--wall-timeout", type=float, metavar="S", help="give up after this many wall seconds "
+                   "(default: no limit)")
+    p.add_argument("--run-dir", help="where logs and state go, kept (default: a temporary folder, removed at exit)")
+    p.add_argument("--keep", action="store_true", help="keep the temporary run folder (default: removed at exit)")
+    p.add_argument("--max-restarts", type=int, default=MAX_RESTARTS, metavar="N",
+                   help="restarts in a row before a crash-looping service stops the stack (default: %(default)s)")
+    p.add_argument("--quiet", action="store_true", help="no progress line (default: one a second)")
 
     d = registry.subcommand("deploy", "install", "render the systemd units for an install", cmd_deploy_install)
     d.add_argument("--prefix", required=True, help="directory to write the units into (e.g. /etc/systemd/system)")

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import math
 
+from common.config import ConfigError, parse_initial_soc
 from common.keys import check_id
-from common.messages import PACKS
 from services.sim.faults import MAX_TIME_S, parse_fault
 
 MAX_SPEED = 1000.0  # real-time factor bound of the [sim] section (services/sim/config.py)
@@ -19,20 +19,6 @@ def check_positive_time(flag: str, value: float | None) -> None:
     """A mission or wall time: finite, > 0 and at most :data:`services.sim.faults.MAX_TIME_S`."""
     if value is not None and not (math.isfinite(value) and 0.0 < value <= MAX_TIME_S):
         raise ValueError(f"{flag} {value:g}: must be a time in (0, {MAX_TIME_S:g}] s")
-
-
-def parse_initial_soc(item: str) -> tuple[str, float]:
-    """``PACK=SOC`` with a known pack and 0 ≤ SOC ≤ 1."""
-    name, eq, value = item.partition("=")
-    if not eq or name not in PACKS:
-        raise ValueError(f"--initial-soc {item!r}: expected {'=SOC or '.join(PACKS)}=SOC")
-    try:
-        soc = float(value)
-    except ValueError:
-        raise ValueError(f"--initial-soc {item!r}: {value!r} is not a number") from None
-    if not 0.0 <= soc <= 1.0:  # NaN fails too
-        raise ValueError(f"--initial-soc {item!r}: SOC must be in [0, 1]")
-    return name, soc
 
 
 def check_up_flags(*, duration_s: float | None, wall_timeout_s: float | None, speed: str, initial_soc: list[str],
@@ -48,7 +34,10 @@ def check_up_flags(*, duration_s: float | None, wall_timeout_s: float | None, sp
         if not 0.0 < factor <= MAX_SPEED:  # NaN fails too
             raise ValueError(f"--speed {speed!r}: a real-time factor must be in (0, {MAX_SPEED:g}]")
     for item in initial_soc:
-        parse_initial_soc(item)
+        try:
+            parse_initial_soc(item)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
     for spec in faults:
         parse_fault(spec)
     check_id(robot, "--robot")

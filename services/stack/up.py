@@ -5,6 +5,14 @@ supervised (a crashed service is restarted with back-off). This process joins th
 as a monitor: it shows a progress line, ends the run when the mission is done or the duration
 has passed, stops every child and prints the summary.
 
+It fails fast: before any process starts, every service's command line is checked as ``hpr run``
+would check it (:func:`common.cli.check_run`: the robot TOML, the service's section, the mission
+file, the faults, the initial SOCs, on the robot the serial devices), and the first problem is one
+line and exit 2. A service that exits with 2 later (a configuration error) is not restarted, nor is
+one in a crash loop (:data:`services.stack.supervisor.MAX_RESTARTS`): the stack stops, the
+service's last log lines are shown and `hpr up` exits non-zero. SIGINT/SIGTERM stop the stack and
+exit 130/143. A temporary run folder (no ``--run-dir``) is removed at exit unless ``--keep``.
+
 Access control is on in both modes (docs/security.md). On the robot every process loads the
 robot's Zenoh config (``[bus] zenoh_config``) with its own provisioned identity. With the simulator
 this process makes throwaway credentials in the run folder, and its own session — the operator —
@@ -17,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import sys
@@ -30,11 +39,12 @@ from common import bus as busmod
 from common import config as cfgmod
 from common import keys, security
 from common import messages as m
-from common.cli import service_names
+from common.cli import check_run, service_names
 from common.clock import seconds
+from common.process import EXIT_CONFIG, EXIT_FAILURE, signal_exit_code
 from common.runner import ServiceError
 from services.stack.summary import MissionSummary, format_text
-from services.stack.supervisor import ChildSpec, Supervisor
+from services.stack.supervisor import MAX_RESTARTS, ChildSpec, Supervisor
 
 SIM_SERVICES = ("power_manager", "collapse_detector", "motion", "sim")
 DEVICE_SERVICES = ("gps", "io_bridge")
@@ -43,6 +53,7 @@ START_TIMEOUT_S = 60.0  # imports (torch) and Zenoh start-up take a few seconds 
 # A running stack's services are linked to the rendezvous holder within milliseconds of its tokens
 # reaching it; 2 s covers a loaded host (measured: first token seen after 20–300 ms on 2 busy cores).
 STACK_CHECK_S = 2.0
+LOG_TAIL_LINES = 15  # of a failed service's log, shown on the terminal
 
 
 @dataclass
@@ -64,6 +75,8 @@ class UpOptions:
     json: bool = False
     wall_timeout_s: float | None = None
     run_dir: Path | None = None
+    keep: bool = False  # keep the temporary run folder (logs, state, credentials) at exit
+    max_restarts: int = MAX_RESTARTS
     progress: bool = True
     extra: dict[str, list[str]] = field(default_factory=dict)  # service → extra CLI args
 
@@ -218,30 +231,99 @@ def sim_bus(run_dir: Path, rendezvous: str) -> tuple[Path, Path]:
     return services, router
 
 
-def up(o: UpOptions) -> dict:
-    """Run the stack until the mission ends; returns the summary dict."""
-    refuse_second_stack(o.robot, o.rendezvous)
-    run_dir = o.run_dir or Path(tempfile.mkdtemp(prefix="hpr-up-"))
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if o.sim:
-        zconf, own_conf = sim_bus(run_dir, o.rendezvous)
-    else:  # the robot: its own secure config, with the identities provisioned on it
+class StackFailed(ServiceError):
+    """A service exited with a configuration error or crash-looped: the stack was stopped."""
+
+
+class Interrupted(BaseException):
+    """SIGINT/SIGTERM while `hpr up` was setting up (nothing to stop yet but the run folder)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class _Signals:
+    """SIGINT/SIGTERM: noted (the first one), and raised as :class:`Interrupted` while ``raising``;
+    once the stack runs, the main loop sees ``stop`` and stops it in order."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.raising = True
+        self.stop = threading.Event()
+
+    def __call__(self, signum: int, _frame: object) -> None:
+        first = self.signum is None
+        if first:
+            self.signum = signum
+        self.stop.set()
+        if first and self.raising:
+            raise Interrupted(signum)
+
+
+def preflight(o: UpOptions, specs: list[ChildSpec]) -> None:
+    """What every service would refuse at its start, checked before any starts (ConfigError/ServiceError).
+
+    Each child's own command line goes through :func:`common.cli.check_run`, the code ``hpr run`` runs;
+    the emulated devices' ports do not exist before the simulator makes them, so their check is skipped."""
+    for spec in specs:
+        argv = spec.argv[len(hpr_argv(spec.name)):]
+        check_run(spec.name, argv, with_check=not (o.devices == "emulated" and spec.name in DEVICE_SERVICES))
+    if not o.sim:
         zconf = cfgmod.load(o.config).bus.zenoh_config
         if zconf is None:
             raise ServiceError(f"{o.config or '<defaults>'}: [bus] zenoh_config is required on the robot "
                                "(the secure deploy/zenoh/robot.json5, docs/security.md)")
-        own_conf = zconf
-    specs = child_specs(o, run_dir, zconf)
+        if not Path(zconf).is_file():
+            raise ServiceError(f"{o.config}: [bus] zenoh_config {zconf}: no such file "
+                               "(install deploy/zenoh/robot.json5 there, docs/security.md)")
+
+
+def up(o: UpOptions) -> dict:
+    """Run the stack until the mission ends; returns the summary dict.
+
+    Raises ConfigError/ServiceError (exit 2) before anything starts, :class:`StackFailed` when a
+    service could not be kept running; a signal ends the run early (``result["signal"]``)."""
+    signals = _Signals()
+    previous = {s: signal.signal(s, signals) for s in (signal.SIGTERM, signal.SIGINT)}
+    temporary = o.run_dir is None
+    run_dir = o.run_dir or Path(tempfile.mkdtemp(prefix="hpr-up-"))
     try:
-        session = busmod.open_session(own_conf, o.rendezvous, identity=security.OPERATOR)
-    except (FileNotFoundError, ValueError) as exc:
-        raise ServiceError(str(exc)) from None
+        run_dir.mkdir(parents=True, exist_ok=True)
+        zconf = (run_dir / "zenoh.json5") if o.sim else cfgmod.load(o.config).bus.zenoh_config
+        specs = child_specs(o, run_dir, zconf)
+        preflight(o, specs)
+        refuse_second_stack(o.robot, o.rendezvous)
+        own_conf = sim_bus(run_dir, o.rendezvous)[1] if o.sim else zconf
+        try:
+            session = busmod.open_session(own_conf, o.rendezvous, identity=security.OPERATOR)
+        except (FileNotFoundError, ValueError) as exc:
+            raise ServiceError(str(exc)) from None
+        try:
+            result = _run(o, specs, run_dir, session, signals)
+        finally:
+            session.close()
+    except Interrupted as exc:
+        result = {"signal": signal.Signals(exc.signum).name, "exit_code": signal_exit_code(exc.signum)}
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        if temporary and not o.keep:
+            shutil.rmtree(run_dir, ignore_errors=True)
+    result["run_dir"] = str(run_dir) if not temporary or o.keep else None
+    return result
+
+
+def _run(o: UpOptions, specs: list[ChildSpec], run_dir: Path, session, signals: _Signals) -> dict:
     monitor = Monitor(session, o.robot)
-    sup = Supervisor(specs, run_dir / "logs")
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    sup = Supervisor(specs, run_dir / "logs", max_restarts=o.max_restarts)
+    stop = signals.stop
+    signals.raising = False  # from here the loops watch ``stop`` and stop the children in order
+    if signals.signum is not None:  # arrived in between
+        stop.set()
     wall_start = time.monotonic()
     last_progress = 0.0
+    rtf = 0.0
     try:
         # everything but the simulator first; the world starts once every service listens (else the
         # first seconds of a lockstep run, faster than real time, would go unseen by the slow starters).
@@ -252,16 +334,17 @@ def up(o: UpOptions) -> dict:
             sup.start(name)
         waiting = list(first)
         deadline = time.monotonic() + START_TIMEOUT_S
-        while waiting and time.monotonic() < deadline and not stop.is_set():
+        while waiting and time.monotonic() < deadline and not stop.is_set() and sup.failure is None:
             sup.poll()
             waiting = [n for n in waiting if not busmod.wait_for_liveliness(
                 session, keys.health_token(o.robot, n), 0.05)]
-        if waiting:
+        if waiting and not stop.is_set() and sup.failure is None:
             print(f"hpr up: {', '.join(waiting)} not up after {START_TIMEOUT_S:.0f} s; starting anyway "
                   f"(logs in {run_dir / 'logs'})", file=sys.stderr)
-        for name in sorted((n for n in sup.children if n not in first), key=lambda n: n != "sim"):
-            sup.start(name)  # the simulator first: it creates the emulated devices' ports
-        while not stop.is_set() and not monitor.done.is_set():
+        if not stop.is_set() and sup.failure is None:
+            for name in sorted((n for n in sup.children if n not in first), key=lambda n: n != "sim"):
+                sup.start(name)  # the simulator first: it creates the emulated devices' ports
+        while not stop.is_set() and not monitor.done.is_set() and sup.failure is None:
             sup.poll()
             if o.duration_s is not None and monitor.sim_time_s() >= o.duration_s:
                 break
@@ -277,15 +360,24 @@ def up(o: UpOptions) -> dict:
         rtf = monitor.real_time_factor()
     finally:
         sup.stop_all(order=[s.name for s in reversed(specs)])
-        for s, h in previous.items():
-            signal.signal(s, h)
         if o.progress and sys.stderr.isatty():
             print(file=sys.stderr)
         monitor.close()
-        session.close()
+    if sup.failure is not None:
+        f = sup.failure
+        tail = sup.tail(f.name, LOG_TAIL_LINES)
+        if tail:
+            print(f"hpr up: last lines of {f.name}'s log:", file=sys.stderr)
+            print("\n".join(f"  {f.name}| {line}" for line in tail.splitlines()), file=sys.stderr)
+        where = (f"its log: {sup.log_path(f.name)}" if o.run_dir or o.keep
+                 else "--keep keeps its log and the run folder")
+        raise StackFailed(f"{f.name} {f.reason}; stack stopped ({where})",
+                          EXIT_CONFIG if f.code == EXIT_CONFIG else EXIT_FAILURE)
     with monitor.lock:
         result = monitor.summary.as_dict(real_time_factor=rtf, restarts=dict(sup.restarts))
-    result["run_dir"] = str(run_dir)
+    if signals.signum is not None:
+        result["signal"] = signal.Signals(signals.signum).name
+        result["exit_code"] = signal_exit_code(signals.signum)
     return result
 
 

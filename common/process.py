@@ -1,0 +1,60 @@
+"""Exit codes and parent-death handling shared by every ``hpr`` process and its supervisor.
+
+Exit codes (what a supervisor does with them, ``services/stack/supervisor.py``):
+
+=====  =====================================================================================
+0      done (a mission ended, a service stopped on SIGTERM)
+1      failed at run time (an exception, a lost resource): restartable
+2      configuration or usage error (bad TOML, bad flag, missing file or device): **not**
+       restarted, starting again cannot help
+130    stopped by SIGINT (128 + 2)
+143    stopped by SIGTERM (128 + 15)
+=====  =====================================================================================
+
+Parent death: a supervised child must not outlive its supervisor, even after a ``kill -9`` of it.
+The supervisor starts children without ``preexec_fn`` (code run between fork and exec in a
+threaded parent can deadlock on a lock another thread held at the fork — measured: ctypes
+loading libc in the forked child of a Zenoh process hung on a futex) and names itself in
+:data:`PARENT_ENV`; the child calls :func:`die_with_parent` first thing, an ordinary call in its
+own fresh interpreter: ``PR_SET_PDEATHSIG`` (SIGTERM) on itself, then a check that the parent is
+still the one named (it may have died before the call). Linux delivers that signal when the
+*thread* that started the child ends, so a supervisor starts its children from its main thread.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+from collections.abc import Mapping
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_CONFIG = 2
+EXIT_SIGINT = 128 + signal.SIGINT
+EXIT_SIGTERM = 128 + signal.SIGTERM
+
+PARENT_ENV = "HPR_PARENT_PID"
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def signal_exit_code(signum: int) -> int:
+    """128 + the signal number: the shell's code for a process ended by that signal."""
+    return 128 + int(signum)
+
+
+def die_with_parent(env: Mapping[str, str] | None = None) -> bool:
+    """In a supervised child: get SIGTERM when the supervisor dies. Returns False when not supervised.
+
+    Raises SystemExit(143) when the supervisor named in :data:`PARENT_ENV` is already gone.
+    """
+    value = (os.environ if env is None else env).get(PARENT_ENV, "")
+    if not value.isdigit():
+        return False
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the supervisor's process groups still reach every child
+        return False
+    if os.getppid() != int(value):  # the supervisor died before the call: nobody will signal us
+        raise SystemExit(EXIT_SIGTERM)
+    return True
