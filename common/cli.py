@@ -74,7 +74,7 @@ class Registry:
 
     def command(self, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
         """A leaf command ``hpr <name> …``."""
-        p = self._sub.add_parser(name, help=help, description=help)
+        p = self._sub.add_parser(name, help=help, description=help, formatter_class=HelpFormatter)
         p.set_defaults(func=handler)
         return p
 
@@ -82,7 +82,7 @@ class Registry:
         """A command group ``hpr <name> <sub> …``; shared between packages if asked twice."""
         if name not in self._groups:
             help = help or GROUP_HELP.get(name, f"{name} commands")
-            p = self._sub.add_parser(name, help=help, description=help)
+            p = self._sub.add_parser(name, help=help, description=help, formatter_class=HelpFormatter)
             sub = p.add_subparsers(dest=f"{name}_command", metavar="COMMAND")
             p.set_defaults(func=lambda _a, p=p: (p.print_help(), 2)[1])
             self._groups[name] = sub
@@ -92,7 +92,7 @@ class Registry:
         sub = self.group(group)
         if name in sub._name_parser_map:
             raise ValueError(f"hpr {group} {name} registered twice")
-        p = sub.add_parser(name, help=help, description=help)
+        p = sub.add_parser(name, help=help, description=help, formatter_class=HelpFormatter)
         p.set_defaults(func=handler)
         return p
 
@@ -121,6 +121,24 @@ def robot_config_from_args(args: argparse.Namespace) -> cfgmod.RobotConfig:
     return cfgmod.load(getattr(args, "config", None), overrides)
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Appends ``(default: …)`` to an option's help when it has a default its text does not already name,
+    so no hand-written default can go stale (a flag's off, None and an empty list are no default)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if has_default(action) and "default" not in text.lower():
+            text += " (default: %(default)s)"
+        return text
+
+
+def has_default(action: argparse.Action) -> bool:
+    """A value the command uses when the option is not given (not None, not [], not a flag's off)."""
+    if action.nargs == 0 or action.default in (None, argparse.SUPPRESS):  # flags: store_true, help, version…
+        return False
+    return not (isinstance(action.default, list | tuple) and not action.default)
+
+
 class HprParser(argparse.ArgumentParser):
     """Usage errors in one line (``hpr up: error: argument --controller: invalid choice …``), exit 2."""
 
@@ -135,6 +153,15 @@ class _RaisingParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         raise cfgmod.ConfigError(f"{self.prog}: {message}")
+
+
+def service_parser(defn: ServiceDef, cls: type[argparse.ArgumentParser] = HprParser) -> argparse.ArgumentParser:
+    """``hpr run NAME``'s parser: the common run options and the service's own."""
+    p = cls(prog=f"hpr run {defn.name}", description=defn.description, formatter_class=HelpFormatter)
+    add_common_run_arguments(p)
+    if defn.add_arguments:
+        defn.add_arguments(p)
+    return p
 
 
 @dataclass(frozen=True)
@@ -153,12 +180,7 @@ def prepare_run(service: str, argv: list[str], *, raising: bool = False) -> Prep
     ``raising``: a bad flag is a ConfigError instead of argparse's usage message and exit.
     """
     defn = load_service(service)
-    cls = _RaisingParser if raising else HprParser
-    p = cls(prog=f"hpr run {defn.name}", description=defn.description)
-    add_common_run_arguments(p)
-    if defn.add_arguments:
-        defn.add_arguments(p)
-    sargs = p.parse_args(argv)
+    sargs = service_parser(defn, _RaisingParser if raising else HprParser).parse_args(argv)
     robot_config = robot_config_from_args(sargs)
     section = robot_config.section(defn.name, defn.config_model) if defn.config_model else None
     if defn.apply_arguments and section is not None:
@@ -208,14 +230,15 @@ def cmd_config_check(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = HprParser(prog="hpr", description="Hybrid-power ground robot stack")
+    parser = HprParser(prog="hpr", description="Hybrid-power ground robot stack", formatter_class=HelpFormatter)
     parser.add_argument("--version", action="version", version=f"hpr {version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     registry = Registry(sub)
     run = registry.command("run", "run one service in the foreground", cmd_run)
     run.add_argument("service", help="one of: " + ", ".join(service_names()))
     run.add_argument("rest", nargs=argparse.REMAINDER, help="the service's own options (see hpr run NAME --help)")
-    registry.subcommand("config", "check", "validate a robot TOML file", cmd_config_check).add_argument("file")
+    registry.subcommand("config", "check", "validate a robot TOML file", cmd_config_check).add_argument(
+        "file", help="the robot TOML, e.g. deploy/robot.toml")
     for mod in pkgutil.iter_modules(services.__path__):
         if mod.ispkg and (Path(services.__path__[0]) / mod.name / "cli.py").is_file():
             importlib.import_module(f"services.{mod.name}.cli").register(registry)

@@ -68,14 +68,14 @@ def register(registry) -> None:
     p = registry.experiment("controllers", "GPC vs PI (Cohen-Coon) vs PID (Ziegler-Nichols): step and NEDC "
                             "(thesis Fig. 23-42)", cmd_controllers)
     p.add_argument("--out", default="out/controllers", help="output folder (Markdown, CSV, PNG)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
     p = registry.experiment("kf", "default mission with and without the wheel Kalman filter under encoder noise "
                             "(thesis Fig. 49-50)", cmd_kf)
     p.add_argument("--out", default="out/kf", help="output folder (Markdown, CSV, PNG)")
     p.add_argument("--noise", type=float, default=1.0, help="encoder speed noise σ, rad/s (default 1.0)")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1, help="sensor-noise seed (runs are repeatable)")
     p.add_argument("--mission", help="mission JSON (default: the package's default mission)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
     p = registry.experiment("lifetime", "battery lifetime per source configuration (Table 10) and the backup's hours",
                             cmd_lifetime)
     p.add_argument("--duration", type=float, default=1200.0, help="simulated driving per configuration [s]")
@@ -84,4 +84,4 @@ def register(registry) -> None:
     p.add_argument("--initial-soc", action="append", default=[], metavar="PACK=SOC",
                    help="start the full discharge from this SOC (e.g. battery1=0.3 for a quick run)")
     p.add_argument("--out", default="out/lifetime", help="output folder (Markdown, CSV, PNG, JSON)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -18,7 +18,7 @@ def register(registry) -> None:
                    help="feature set (thesis: 1 input; robust: the default model's, on domain-randomized data)")
     p.add_argument("--hidden", type=int, default=20, help="hidden neurons n (thesis: 10…60)")
     p.add_argument("--optimizer", default="adam", help="lbfgs, adam, rmsprop, rprop, sgd, sgd_momentum, adagrad")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the data generation and the training")
     p.add_argument("--augment-seed", type=int, help="add measured copies of every window (noise, offset, ADC)")
     p.add_argument("--collapse-soc", type=float,
                    help="collapse region: SOC ≤ this (default 10 %%; robust: 8 %%, see features.py)")
@@ -32,9 +32,9 @@ def register(registry) -> None:
 
     d = registry.subcommand("collapse", "detect", "run Algorithm 1 and the VT/CT baselines on traces", cmd_detect)
     d.add_argument("files", nargs="+", type=Path, help="CSV (t,voltage,current at 100 Hz) or MCAP recordings")
-    d.add_argument("--capacity-ah", type=float, default=6.6)
-    d.add_argument("--initial-soc", type=float, default=1.0)
-    d.add_argument("--gamma", type=float, default=0.2)
+    d.add_argument("--capacity-ah", type=float, default=6.6, help="pack capacity for CT [Ah] (thesis Table 4)")
+    d.add_argument("--initial-soc", type=float, default=1.0, help="SOC at the start of the trace, 0…1")
+    d.add_argument("--gamma", type=float, default=0.2, help="alarm threshold γ on ANN output 1 (thesis Algorithm 1)")
     d.add_argument("--model", type=Path, help="weight file (default: the shipped model)")
     d.add_argument("--pack", default="battery1", choices=["battery1", "battery2"], help="pack in an MCAP file")
     d.add_argument("--json", action="store_true", help="one JSON line per file")
@@ -42,12 +42,12 @@ def register(registry) -> None:
     e = registry.experiment("collapse", "Table 14 situations and a randomized study of VT/CT/ANN alarms",
                             cmd_experiment)
     e.add_argument("--runs", type=int, default=200, help="randomized discharges (≥ 200 for the report)")
-    e.add_argument("--seed", type=int, default=1)
-    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--seed", type=int, default=1, help="random seed of the randomized discharges")
+    e.add_argument("--workers", type=int, default=2, help="processes for the discharges")
     e.add_argument("--model", type=Path, action="append", default=[], help="also evaluate this weight file")
     e.add_argument("--gamma", type=float, default=0.2, help="threshold on ANN output 1")
     e.add_argument("--heldout", type=int, default=100, help="held-out discharges (packs at/beyond the spread)")
-    e.add_argument("--json", action="store_true")
+    e.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def cmd_train(args: argparse.Namespace) -> int:

@@ -111,6 +111,6 @@ def register(registry) -> None:
     p.add_argument("configuration", help="battery, battery+sc, battery+fc or battery+sc+fc")
     _common(p)
     p = registry.subcommand("power", "reset-soc", "set a pack's SOC after a swap or a full charge", cmd_reset_soc)
-    p.add_argument("pack", choices=["battery1", "battery2"])
+    p.add_argument("pack", choices=["battery1", "battery2"], help="the pack recharged or swapped")
     p.add_argument("--soc", type=float, default=1.0, help="new state of charge in [0, 1] (default 1.0)")
     _common(p)

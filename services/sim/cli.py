@@ -46,7 +46,8 @@ def register(registry) -> None:
                             cmd_discharge)
     p.add_argument("--load", required=True,
                    help="constant:A | square:A,F | sine:A,F | triangle:A,F (mean A, F Hz, optional swing) | csv:FILE")
-    p.add_argument("--sources", default="battery", choices=["battery", "battery+sc", "battery+fc", "battery+sc+fc"])
+    p.add_argument("--sources", default="battery", choices=["battery", "battery+sc", "battery+fc", "battery+sc+fc"],
+                   help="source configuration (thesis Table 10)")
     p.add_argument("--soc", type=float, default=1.0, help="initial SOC (default 1)")
     p.add_argument("--dt", type=float, default=CONTROL_PERIOD_S, help=f"step Δ [s] (default {CONTROL_PERIOD_S})")
     p.add_argument("--max-hours", type=float, default=200.0, help="give up after this long")
