@@ -201,7 +201,7 @@ def test_emulated_devices_drive_io_bridge_and_gps(rendezvous, session, tmp_path)
 
 def test_bad_options_are_one_line_errors():
     for args, needle in ((["--fault", "gps_outage:start=soon"], "start='soon' is not a number"),
-                         (["--initial-soc", "battery1=1.5"], "soc_battery1"),
+                         (["--initial-soc", "battery1=1.5"], "--initial-soc 'battery1=1.5': SOC must be in [0, 1]"),
                          (["--speed", "-1"], "speed must be 'max'")):
         proc = spawn(["-m", "common.cli", "run", "sim", *args])
         out, _ = proc.communicate(timeout=60)

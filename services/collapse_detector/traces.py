@@ -1,8 +1,8 @@
 """Trace readers for ``hpr collapse detect``: CSV (t, voltage, current) and recorder MCAP files.
 
 CSV: header ``t,voltage,current`` (any column order, extra columns ignored), seconds, volts,
-amperes discharging positive, sampled at 100 Hz (Ts = 0.01 s, ±10 % per interval). Every problem is
-a :class:`TraceError` with one line naming the file and line.
+amperes discharging positive, sampled at 100 Hz (Ts = 0.01 s, ±10 % per interval); a ``.gz`` name is
+read through gzip. Every problem is a :class:`TraceError` with one line naming the file and line.
 
 MCAP (the recorder's format): channel topic = Zenoh key, message encoding json, payload = the
 PowerSample JSON; the pack's voltage and current are taken from ``<pack>.voltage/current`` and
@@ -13,6 +13,7 @@ the non-seeking sequential reader.
 from __future__ import annotations
 
 import csv
+import gzip
 import json
 import math
 from pathlib import Path
@@ -31,10 +32,20 @@ class TraceError(Exception):
     """A trace that cannot be used; the message is one line naming the file and line."""
 
 
+def _open_text(path: Path):
+    """The CSV as text: through gzip when the name ends in .gz (TraceError if it is not gzip data)."""
+    if str(path).lower().endswith(".gz"):
+        with open(path, "rb") as raw:
+            if raw.read(2) != b"\x1f\x8b":
+                raise TraceError(f"{path}: not gzip data (a .gz trace is a gzip-compressed CSV)")
+        return gzip.open(path, "rt", newline="")
+    return open(path, newline="")  # noqa: SIM115 - the caller closes it
+
+
 def read_csv(path: Path, ts: float = TS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fast path: numpy's C parser and vectorised checks; any problem → the line-by-line reader names the line."""
     try:
-        with open(path, newline="") as fh:
+        with _open_text(path) as fh:
             header = fh.readline()
             names = [h.strip().lower() for h in header.strip().split(",")]
             if all(c in names for c in REQUIRED):
@@ -44,14 +55,14 @@ def read_csv(path: Path, ts: float = TS) -> tuple[np.ndarray, np.ndarray, np.nda
                     d = np.diff(a[:, 0])
                     if ((d > 0) & (np.abs(d - ts) <= TS_TOL * ts)).all():
                         return a[:, 0].copy(), a[:, 1].copy(), a[:, 2].copy()
-    except (OSError, ValueError, UnicodeDecodeError):
+    except (OSError, ValueError, UnicodeDecodeError, EOFError, TraceError):
         pass
     return _read_csv_checked(path, ts)
 
 
 def _read_csv_checked(path: Path, ts: float = TS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     try:
-        fh = open(path, newline="")  # noqa: SIM115
+        fh = _open_text(path)
     except OSError as exc:
         raise TraceError(f"{path}: cannot open ({exc.strerror})") from None
     with fh:

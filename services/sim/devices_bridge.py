@@ -25,6 +25,28 @@ from services.sim.plant import Plant, PlantOutputs
 from services.sim.sensors import ADC_CHANNELS
 
 
+def send_midg(midg, plant: Plant, out: PlantOutputs, status_every: int) -> None:
+    """What the MIDG II sends after one plant step: NAV_PV and NAV_SENSOR at the GPS rate, GPS_PV and
+    STATUS every ``status_every`` steps (nothing in a brown-out: it is powered from the bus)."""
+    g = out.gps
+    if g is None or out.brownout:
+        return
+    t_ms = out.step * int(round(plant.dt * 1000))
+    valid = g.valid
+    th = out.theta_rad
+    v = 0.5 * plant.body.p.wheel_radius_m * (out.omega_left + out.omega_right)
+    vel = (v * math.cos(th), v * math.sin(th), 0.0)
+    lat, lon, alt = (g.lat_deg, g.lon_deg, g.alt_m)
+    midg.send_nav_pv(t_ms, lat, lon, alt, vel, pos_valid=valid, vel_valid=valid)
+    yaw_deg = (90.0 - math.degrees(out.yaw_rad)) % 360.0
+    if out.yaw_valid:
+        midg.send_nav_sensor(t_ms, yaw_deg if yaw_deg <= 180.0 else yaw_deg - 360.0)
+    if out.step % status_every == 0:
+        midg.send_gps_pv(t_ms, lat, lon, alt, vel, satellites=g.satellites if valid else 0,
+                         fix_type=g.fix_type, fix_valid=valid, pdop=g.pdop, pos_acc_m=g.accuracy_m)
+        midg.send_status(t_ms, mode=7)
+
+
 class DevicesBridge:
     def __init__(self, plant: Plant, cfg, calibration, arduino_link: str | None = None,
                  midg_link: str | None = None) -> None:
@@ -109,22 +131,7 @@ class DevicesBridge:
         r = out.relays
         mask = (1 if r[0] else 0) | (2 if r[1] else 0) | (4 if r[2] else 0) | (8 if r[3] else 0)
         self.arduino.send_sensors(self._enc[0], self._enc[1], counts[:N_ADC], relays=mask, t_ms=t_ms)
-        g = out.gps
-        if g is not None and not out.brownout:  # the MIDG II is powered from the bus
-            valid = g.valid
-            th = out.theta_rad
-            v = 0.5 * plant.body.p.wheel_radius_m * (out.omega_left + out.omega_right)
-            vel = (v * math.cos(th), v * math.sin(th), 0.0)
-            lat, lon, alt = (g.lat_deg, g.lon_deg, g.alt_m)
-            self.midg.send_nav_pv(t_ms, lat, lon, alt, vel, pos_valid=valid, vel_valid=valid)
-            yaw_deg = (90.0 - math.degrees(out.yaw_rad)) % 360.0
-            if out.yaw_valid:
-                self.midg.send_nav_sensor(t_ms, yaw_deg if yaw_deg <= 180.0 else yaw_deg - 360.0)
-            if out.step % self._status_every == 0:
-                self.midg.send_gps_pv(t_ms, lat, lon, alt, vel, satellites=g.satellites if valid else 0,
-                                      fix_type=g.fix_type, fix_valid=valid, pdop=g.pdop,
-                                      pos_acc_m=g.accuracy_m)
-                self.midg.send_status(t_ms, mode=7)
+        send_midg(self.midg, plant, out, self._status_every)
 
     def close(self) -> None:
         self.arduino.close()

@@ -194,6 +194,37 @@ class PtyPort:
             return b""
 
 
+class CaptureFile:
+    """Instead of a pty: the bytes a device sends, appended to a file (a raw serial capture, as
+    ``cat /dev/hpr-midg > capture.bin`` would record it from the real MIDG II)."""
+
+    connected = False  # nothing to read back from a host
+    dropped_bytes = 0
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.file = open(path, "wb")  # noqa: SIM115 - closed by close()
+
+    @property
+    def path(self) -> str:
+        return self.file.name
+
+    def write(self, data: bytes) -> bool:
+        self.file.write(data)
+        return True
+
+    def read(self, timeout_s: float) -> bytes:
+        return b""
+
+    def unplug(self) -> None:
+        pass
+
+    def replug(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self.file.close()
+
+
 def adc_counts_from_power(cal: Calibration, sample: PowerSample) -> list[int]:
     """The 12 raw ADC counts the Arduino reads for a :class:`PowerSample` (same calibration as io_bridge)."""
     values = {"bus_v": sample.bus_v, "load_i": sample.load_a,
@@ -461,8 +492,9 @@ class EmulatedMidg:
     discarded.
     """
 
-    def __init__(self, symlink: str | os.PathLike | None = None, enu_origin: EnuFrame | None = None) -> None:
-        self.port = PtyPort(symlink)
+    def __init__(self, symlink: str | os.PathLike | None = None, enu_origin: EnuFrame | None = None,
+                 port: PtyPort | CaptureFile | None = None) -> None:
+        self.port = port if port is not None else PtyPort(symlink)
         self.enu_origin = enu_origin
         self.frames_sent = 0
         self.bytes_from_host = 0

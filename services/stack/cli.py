@@ -42,7 +42,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_deploy_install(args: argparse.Namespace) -> int:
-    from services.stack.deploy import ROBOT_SERVICES, Install, install
+    from services.stack.deploy import ROBOT_SERVICES, Install, install, next_steps
 
     inst = Install(venv=Path(args.venv).resolve(), config=Path(args.config), zenoh_config=Path(args.zenoh_config),
                    credentials=Path(args.credentials), user=args.user, group=args.group)
@@ -52,6 +52,9 @@ def cmd_deploy_install(args: argparse.Namespace) -> int:
     services = tuple(args.services) if args.services else ROBOT_SERVICES
     for path in install(Path(args.prefix), inst, services):
         print(path)
+    print("\nnext steps on the robot, as root, from the repository checkout:", file=sys.stderr)
+    for i, step in enumerate(next_steps(Path(args.prefix).resolve(), inst), start=1):
+        print(f"  {i}. {step}", file=sys.stderr)
     return 0
 
 

@@ -174,6 +174,23 @@ def render(inst: Install, services: tuple[str, ...] = ROBOT_SERVICES) -> dict[st
     return files
 
 
+def next_steps(prefix: Path, inst: Install) -> list[str]:
+    """What is left to do after the units are written, as commands to run on the robot (as root)."""
+    sysusers_dir = "/etc/sysusers.d"
+    return [
+        f"install -D -m 0644 {prefix / 'hpr.sysusers.conf'} {sysusers_dir}/hpr.conf && systemd-sysusers"
+        f"   # the {inst.user} user, in dialout",
+        f"install -D -m 0644 deploy/robot.toml {inst.config}   # then edit it; check: hpr config check {inst.config}",
+        f"install -D -m 0644 deploy/zenoh/robot.json5 {inst.zenoh_config}",
+        f"{inst.hpr} security provision --out {inst.credentials} && chown -R {inst.user}:{inst.group} "
+        f"{inst.credentials}   # docs/security.md",
+        "install -m 0644 deploy/99-hpr.rules /etc/udev/rules.d/ && udevadm control --reload && udevadm trigger"
+        "   # /dev/hpr-midg, /dev/hpr-arduino",
+        "systemctl daemon-reload && systemctl enable --now hpr.target",
+        "systemctl status 'hpr-*'; journalctl -f -u 'hpr-*'",
+    ]
+
+
 def install(prefix: Path, inst: Install, services: tuple[str, ...] = ROBOT_SERVICES) -> list[Path]:
     prefix.mkdir(parents=True, exist_ok=True)
     written = []
