@@ -71,7 +71,8 @@ def command_path(argv: list[str]) -> list[str]:
 
 
 @pytest.mark.parametrize("argv", HELP, ids=[" ".join(a) for a in HELP])
-def test_a_command_that_needs_the_robot_parses_and_has_help(argv):
+def test_a_command_that_needs_the_robot_parses_and_has_help(argv, monkeypatch):
+    monkeypatch.chdir(ROOT)  # the paths on the line are the clone's
     if argv[0] == "make":
         assert re.search(rf"^{argv[1]}:", (ROOT / "Makefile").read_text(), re.M), argv
         return
