@@ -64,3 +64,47 @@ def test_children_die_with_a_killed_supervisor(tmp_path):
     parent.kill()
     parent.wait()
     assert wait_until(lambda: not alive(child_pid), 5), "child outlived its supervisor"
+
+
+def exiting(code: int) -> list[str]:
+    return [sys.executable, "-c", f"import sys; print('bad value in [x] y', flush=True); sys.exit({code})"]
+
+
+def test_a_configuration_error_is_not_restarted(tmp_path):
+    sup = Supervisor([ChildSpec("a", exiting(2)), ChildSpec("b", SLEEPER)], tmp_path, backoff_initial_s=0.05)
+    sup.start_all()
+    try:
+        assert wait_until(lambda: (sup.poll(), sup.failure)[1] is not None, 10)
+        assert sup.failure.name == "a" and sup.failure.code == 2 and "not restarted" in sup.failure.reason
+        time_left = time.monotonic() + 0.3
+        while time.monotonic() < time_left:  # polled on: still no restart
+            assert sup.poll() == []
+        assert sup.restarts["a"] == 0 and sup.children["a"].exits == [2]
+        assert sup.tail("a") == "bad value in [x] y"
+    finally:
+        sup.stop_all(timeout_s=5)
+
+
+def test_a_crash_loop_is_given_up_after_max_restarts(tmp_path):
+    sup = Supervisor([ChildSpec("a", exiting(1))], tmp_path, backoff_initial_s=0.02, backoff_max_s=0.05,
+                     max_restarts=3)
+    sup.start_all()
+    try:
+        assert wait_until(lambda: (sup.poll(), sup.failure)[1] is not None, 20)
+        assert sup.restarts["a"] == 3 and sup.children["a"].exits == [1, 1, 1, 1]
+        assert sup.failure.reason == "exited with 1 after 3 restart(s) in a row: crash loop, given up"
+    finally:
+        sup.stop_all(timeout_s=5)
+
+
+def test_children_are_told_who_their_supervisor_is(tmp_path):
+    """No preexec_fn: the child learns the supervisor's pid from the environment and asks for the signal itself."""
+    probe = [sys.executable, "-c", "import os, sys; from common.process import PARENT_ENV, die_with_parent;"
+             "print(os.environ[PARENT_ENV] == str(os.getppid()), die_with_parent(), flush=True)"]
+    sup = Supervisor([ChildSpec("p", probe, restart=False)], tmp_path)
+    sup.start_all()
+    try:
+        assert wait_until(lambda: sup.tail("p") != "", 20)
+    finally:
+        sup.stop_all(timeout_s=5)
+    assert sup.tail("p") == "True True"
