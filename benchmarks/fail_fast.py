@@ -56,7 +56,8 @@ def one(case: str, tmp: Path, n: int) -> tuple[float, int]:
     robot = f"b{os.getpid()}x{n}"
     mission = str(ROOT / "tests" / "data" / "mission_short.json")
     (tmp / "colour.json").write_text('{"waypoints": [[0, 0], [5, 0]], "colour": "red"}')
-    (tmp / "robot.toml").write_text(f'[gps]\nport = "{tmp}/no-midg"\n')
+    (tmp / "robot.json5").write_text("{}")
+    (tmp / "robot.toml").write_text(f'[bus]\nzenoh_config = "{tmp}/robot.json5"\n\n[gps]\nport = "{tmp}/no-midg"\n')
     (tmp / "broken.pt").write_text("not a model")
     (tmp / "broken.json").write_text("{}")
     (tmp / "model.toml").write_text(f'[collapse_detector]\nmodel = "{tmp}/broken.pt"\n')

@@ -143,7 +143,7 @@ def test_a_second_instance_of_a_service_refuses_to_start(rendezvous):
         assert bus.wait_for_liveliness(s, keys.health_token("bb5", "example"), 20)
         twin = spawn(["-m", "tests.example_service", "--rendezvous", rendezvous, "--robot", "bb5"])
         out, _ = twin.communicate(timeout=30)
-        assert twin.returncode == 2, out
+        assert twin.returncode == 1, out  # common.process.EXIT_FAILURE: a twin may be a dead one's token still leaving
         assert "example of robot bb5 is already running on this bus" in out.strip().splitlines()[-1]
         assert first.poll() is None and bus.live_tokens(s, keys.health_token("bb5", "example"), 5)
     finally:

@@ -58,7 +58,10 @@ def tmp(tmp_path: Path) -> Path:
 
 
 def robot_toml(tmp_path: Path, gps: Path, arduino: Path) -> Path:
-    return write(tmp_path / "robot.toml", f'[gps]\nport = "{gps}"\n\n[io_bridge]\nport = "{arduino}"\n')
+    """A robot TOML whose secure Zenoh config is there (checked first) and whose devices may not be."""
+    zconf = write(tmp_path / "robot.json5", "{}")
+    return write(tmp_path / "robot.toml", f'[bus]\nzenoh_config = "{zconf}"\n\n[gps]\nport = "{gps}"\n\n'
+                                          f'[io_bridge]\nport = "{arduino}"\n')
 
 
 CASES = {

@@ -264,11 +264,9 @@ class _Signals:
 def preflight(o: UpOptions, specs: list[ChildSpec]) -> None:
     """What every service would refuse at its start, checked before any starts (ConfigError/ServiceError).
 
-    Each child's own command line goes through :func:`common.cli.check_run`, the code ``hpr run`` runs;
-    the emulated devices' ports do not exist before the simulator makes them, so their check is skipped."""
-    for spec in specs:
-        argv = spec.argv[len(hpr_argv(spec.name)):]
-        check_run(spec.name, argv, with_check=not (o.devices == "emulated" and spec.name in DEVICE_SERVICES))
+    On the robot the secure Zenoh config comes first (nothing runs without it). Then each child's own
+    command line goes through :func:`common.cli.check_run`, the code ``hpr run`` runs; the emulated
+    devices' ports do not exist before the simulator makes them, so their check is skipped."""
     if not o.sim:
         zconf = cfgmod.load(o.config).bus.zenoh_config
         if zconf is None:
@@ -277,6 +275,9 @@ def preflight(o: UpOptions, specs: list[ChildSpec]) -> None:
         if not Path(zconf).is_file():
             raise ServiceError(f"{o.config}: [bus] zenoh_config {zconf}: no such file "
                                "(install deploy/zenoh/robot.json5 there, docs/security.md)")
+    for spec in specs:
+        argv = spec.argv[len(hpr_argv(spec.name)):]
+        check_run(spec.name, argv, with_check=not (o.devices == "emulated" and spec.name in DEVICE_SERVICES))
 
 
 def up(o: UpOptions) -> dict:
