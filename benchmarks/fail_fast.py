@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import socket
 import statistics
@@ -19,7 +20,10 @@ import subprocess
 import sys
 import tempfile
 import time
+import zipfile
 from pathlib import Path
+
+from services.collapse_detector.model import DEFAULT_MODEL
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,8 +62,9 @@ def one(case: str, tmp: Path, n: int) -> tuple[float, int]:
     (tmp / "colour.json").write_text('{"waypoints": [[0, 0], [5, 0]], "colour": "red"}')
     (tmp / "robot.json5").write_text("{}")
     (tmp / "robot.toml").write_text(f'[bus]\nzenoh_config = "{tmp}/robot.json5"\n\n[gps]\nport = "{tmp}/no-midg"\n')
-    (tmp / "broken.pt").write_text("not a model")
-    (tmp / "broken.json").write_text("{}")
+    with zipfile.ZipFile(tmp / "broken.pt", "w") as z:  # passes the preflight; only torch can tell
+        z.writestr("broken/data.pkl", b"not a pickle")
+    shutil.copy(DEFAULT_MODEL.with_suffix(".json"), tmp / "broken.json")
     (tmp / "model.toml").write_text(f'[collapse_detector]\nmodel = "{tmp}/broken.pt"\n')
     args = {"missing mission": ["--mission", f"{tmp}/nope.json"], "unknown mission field": ["--mission",
             f"{tmp}/colour.json"], "bogus fault": ["--fault", "bogus:start=1"],

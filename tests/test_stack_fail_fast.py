@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import pytest
 
+from services.collapse_detector.model import DEFAULT_MODEL
 from tests.conftest import ROOT, wait_until
 
 DEADLINE_S = 10.0  # the issue's bound for an input error; measured ≈ 1–2 s on the shared 2-core VM
@@ -78,6 +81,8 @@ CASES = {
     "sources": (["--sources", "battery+sc+fc+nuclear"], "argument --sources: invalid choice"),
     "missing config": (["--config", "{tmp_path}/none.toml"], "{tmp_path}/none.toml: no such file"),
     "unknown config field": (["--config", "{tmp_path}/typo.toml"], "motion.contoller"),
+    "not a model": (["--config", "{tmp_path}/model.toml"],
+                    "model: {tmp_path}/garbage.pt: not a collapse model (not a torch.save archive)"),
 }
 
 
@@ -86,6 +91,9 @@ def test_bad_input_is_one_line_and_exit_2_before_anything_starts(case, rendezvou
     write(tmp_path / "colour.json", json.dumps({"waypoints": [[0, 0], [5, 0]], "colour": "red"}))
     write(tmp_path / "fast.json", json.dumps({"waypoints": [[0, 0], [5, 0]], "speed_m_s": 50}))
     write(tmp_path / "typo.toml", '[motion]\ncontoller = "gpc"\n')
+    write(tmp_path / "garbage.pt", "not a torch file")
+    write(tmp_path / "garbage.json", "{}")
+    write(tmp_path / "model.toml", f'[collapse_detector]\nmodel = "{tmp_path}/garbage.pt"\n')
     args, message = CASES[case]
     proc = hpr_up(rendezvous, tmp, *(a.format(tmp_path=tmp_path) for a in args))
     code, out, err = finish(proc, DEADLINE_S)
@@ -111,9 +119,12 @@ def test_robot_mode_without_the_devices_is_one_line(rendezvous, tmp_path, tmp):
 
 @pytest.mark.slow  # the detector imports torch first: 8–40 s on the shared 2-core VM
 def test_a_service_refusing_its_configuration_stops_the_stack_without_restart(rendezvous, tmp_path, tmp):
-    """A model file that exists (the preflight sees it) but is not a model: only loading it tells."""
-    model = write(tmp_path / "broken.pt", "not a torch file")
-    write(tmp_path / "broken.json", "{}")
+    """A model that passes every check short of loading it (a zip archive beside valid metadata) but whose
+    weights are not a network: only the detector, once torch is imported, can tell."""
+    model = tmp_path / "broken.pt"
+    with zipfile.ZipFile(model, "w") as z:
+        z.writestr("broken/data.pkl", b"not a pickle")
+    shutil.copy(DEFAULT_MODEL.with_suffix(".json"), tmp_path / "broken.json")
     config = write(tmp_path / "robot.toml", f'[collapse_detector]\nmodel = "{model}"\n')
     proc = hpr_up(rendezvous, tmp, "--config", str(config), "--mission", str(MISSION))
     code, out, err = finish(proc, 60.0)  # the detector imports torch before it can refuse: a few seconds

@@ -98,11 +98,22 @@ def model_files(path: Path | str | None = None) -> tuple[Path, Path]:
 
 
 def check_model_files(path: Path | str | None = None) -> None:
-    """ModelError unless the weight file and its metadata are there (what a start-up check can see
-    without loading torch)."""
-    for f in model_files(path):
+    """ModelError unless the weight file and its metadata look right — what a start-up check can see
+    without importing torch: both files there, the weights a zip archive (``torch.save``'s format),
+    the metadata's feature settings valid. Only :func:`load_model` can tell the weights themselves."""
+    import zipfile
+
+    weights, meta = model_files(path)
+    for f in (weights, meta):
         if not f.is_file():
             raise ModelError(f"{f}: model file not found")
+    if not zipfile.is_zipfile(weights):
+        raise ModelError(f"{weights}: not a collapse model (not a torch.save archive)")
+    try:
+        FeatureSettings.model_validate(json.loads(meta.read_text())["features"])
+    except Exception as exc:  # noqa: BLE001 - any unreadable metadata is one line for the user
+        raise ModelError(f"{meta}: not a collapse model's metadata ({type(exc).__name__}: {exc})".splitlines()[0]) \
+            from None
 
 
 def load_model(path: Path | str | None = None) -> Detector:
