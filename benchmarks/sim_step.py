@@ -59,10 +59,9 @@ def main() -> None:
             p2.step(0.0, plant.dt)
 
     def motors(n: int) -> None:
-        m1, m2 = plant.motors
+        drive = plant.drive
         for _ in range(n):
-            m1.step(12.0, 0.1)
-            m2.step(12.0, 0.1)
+            drive.step(12.0, 12.5, 0.1, 0.1)
 
     split = {"bus_solve_us": best(bus, 5000), "packs_us": best(packs, 5000), "motors_us": best(motors, 5000)}
     print(f"# full plant step {us:.1f} µs; " + ", ".join(f"{k} {v:.2f}" for k, v in split.items()), file=sys.stderr)

@@ -85,7 +85,7 @@ class PurePursuit:
         w = 2.0 * v * math.sin(alpha) / self.lookahead  # pure-pursuit curvature
         w_r = (2 * v + w * track) / (2 * r)  # eq. 58
         w_l = (2 * v - w * track) / (2 * r)  # eq. 59
-        mp = self.plant.motors[0].params
+        mp = self.plant.drive.params
         det = mp.R_a * mp.B_m + mp.K_b * mp.K_t
         tl, tr = body.load_torques(w_l, w_r)
         v_l = (w_l * det + mp.R_a * tl) / mp.K_t + self.kp * (w_l - out.left_rad_s)

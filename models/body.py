@@ -15,9 +15,21 @@ Load torque on each wheel (referred to the wheel, like Table 13's motor paramete
 
 rolling resistance of half the robot's weight per wheel (smoothed through zero with ω_s so the ZOH
 motor step does not chatter at standstill), plus a scrub torque while turning (skid of the castor
-and tyres). The body's inertia is the identified J_eq of Table 13 (identified on the robot).
-The coefficients are calibrated so that battery-only driving of the default mission draws the
-current behind Table 10's battery-only lifetime (docs/models.md "Robot body and load").
+and tyres). The coefficients are calibrated so that battery-only driving of the default mission
+draws the current behind Table 10's battery-only lifetime (docs/models.md "Robot body and load").
+
+Body inertia reflected to the wheels (docs/equations.md "Coupled wheel dynamics"). With traction
+forces F_L, F_R at the wheels, the body obeys m·v̇ = F_R + F_L and I_z·θ̈ = (b/2)(F_R − F_L) (b the
+track L, I_z the yaw inertia about the vertical axis through the centre between the wheels), and
+each wheel J·ω̇ = K_t·i − B_m·ω − T_L − r·F. With v = r(ω_R + ω_L)/2 and θ̇ = r(ω_R − ω_L)/b::
+
+    r·F_R = M_s·ω̇_R + M_c·ω̇_L,   r·F_L = M_c·ω̇_R + M_s·ω̇_L
+    M_s = m·r²/4 + I_z·r²/b²,    M_c = m·r²/4 − I_z·r²/b²
+
+so the wheels' mass matrix is [[J + M_s, M_c], [M_c, J + M_s]]. Its eigenvectors are the common
+mode (ω_R + ω_L)/2, which drives v, with J + M_s + M_c = J + m·r²/2, and the differential mode
+(ω_R − ω_L)/2, which drives θ̇, with J + M_s − M_c = J + 2·I_z·r²/b² (``mode_inertias``).
+I_z: the robot's mass spread uniformly over Table 1's 650 × 330 mm footprint (``box_yaw_inertia``).
 """
 
 from __future__ import annotations
@@ -27,7 +39,7 @@ import math
 from pydantic import Field
 
 from common.config import StrictModel
-from models.robot import CHASSIS_MASS_KG, WHEEL_RADIUS_M, WHEEL_SEPARATION_M
+from models.robot import CHASSIS_MASS_KG, CHASSIS_SIZE_M, WHEEL_RADIUS_M, WHEEL_SEPARATION_M
 
 G = 9.80665  # standard gravity [m/s²]
 PACK_MASS_KG = 1.0  # thesis Table 4: one Li-ion pack
@@ -35,6 +47,43 @@ FUEL_CELL_MASS_KG = 0.5  # thesis Table 5: Aerostak 200 W stack
 # laptop, hydrogen cylinder, supercapacitor, MIDG II, relays and wiring: not weighed in the thesis (docs/models.md)
 ACCESSORIES_MASS_KG = 9.5
 ROBOT_MASS_KG = CHASSIS_MASS_KG + 2 * PACK_MASS_KG + FUEL_CELL_MASS_KG + ACCESSORIES_MASS_KG  # 22 kg
+
+
+def box_yaw_inertia(mass_kg: float, length_m: float, width_m: float) -> float:
+    """Yaw inertia of a uniform rectangular plate about its vertical centre axis: I_z = m·(l² + w²)/12."""
+    return mass_kg * (length_m * length_m + width_m * width_m) / 12.0
+
+
+# Table 1 footprint (650 × 330 mm) with the 22 kg: 0.974 kg·m² (docs/models.md "Robot body and load")
+ROBOT_YAW_INERTIA_KGM2 = box_yaw_inertia(ROBOT_MASS_KG, CHASSIS_SIZE_M[0], CHASSIS_SIZE_M[1])
+
+
+def wheel_mass_matrix(mass_kg: float, yaw_inertia_kgm2: float, r: float = WHEEL_RADIUS_M,
+                      b: float = WHEEL_SEPARATION_M) -> tuple[float, float]:
+    """(M_s, M_c): the body's inertia reflected to the wheels (module doc), in kg·m².
+
+    M_s = m·r²/4 + I_z·r²/b² (a wheel's own acceleration), M_c = m·r²/4 − I_z·r²/b² (the other's).
+    """
+    lin = mass_kg * r * r / 4.0
+    rot = yaw_inertia_kgm2 * r * r / (b * b)
+    return lin + rot, lin - rot
+
+
+def mode_inertias(j_wheel: float, mass_kg: float, yaw_inertia_kgm2: float, r: float = WHEEL_RADIUS_M,
+                  b: float = WHEEL_SEPARATION_M) -> tuple[float, float]:
+    """(J_v, J_θ): inertia of the common mode (driving, J + m·r²/2) and of the differential mode
+    (turning, J + 2·I_z·r²/b²) of the wheels' mass matrix, ``j_wheel`` the motor's own J_eq."""
+    m_s, m_c = wheel_mass_matrix(mass_kg, yaw_inertia_kgm2, r, b)
+    return j_wheel + m_s + m_c, j_wheel + m_s - m_c
+
+
+def kinetic_energy(j_wheel: float, mass_kg: float, yaw_inertia_kgm2: float, w_left: float, w_right: float,
+                   r: float = WHEEL_RADIUS_M, b: float = WHEEL_SEPARATION_M) -> float:
+    """½·m·v² + ½·I_z·θ̇² + ½·J·(ω_L² + ω_R²) [J], v and θ̇ from the wheel speeds (eq. 52–54)."""
+    v = r * (w_right + w_left) / 2.0
+    yaw_rate = r * (w_right - w_left) / b
+    return 0.5 * (mass_kg * v * v + yaw_inertia_kgm2 * yaw_rate * yaw_rate
+                  + j_wheel * (w_left * w_left + w_right * w_right))
 
 
 def unicycle(v_r: float, v_l: float, r: float = WHEEL_RADIUS_M, L: float = WHEEL_SEPARATION_M) -> tuple[float, float]:
@@ -73,9 +122,27 @@ class BodyParams(StrictModel):
     wheel_separation_m: float = Field(default=WHEEL_SEPARATION_M, gt=0.0, description="Table 1")
     mass_kg: float = Field(default=ROBOT_MASS_KG, gt=0.0,
                            description="chassis (Table 1) + 2 packs (Table 4) + fuel cell (Table 5) + accessories")
-    rolling_coeff: float = Field(default=0.0072, ge=0.0, description="calibrated to Table 10's current, see module doc")
+    yaw_inertia_kgm2: float = Field(default=ROBOT_YAW_INERTIA_KGM2, ge=0.0,
+                                    description="uniform 22 kg over Table 1's 650 × 330 mm footprint")
+    inertia: bool = Field(default=True, description="reflect the body's mass and yaw inertia to the wheels "
+                                                    "(False: the motor's J_eq only, the model before)")
+    rolling_coeff: float = Field(default=0.0045, ge=0.0, description="calibrated to Table 10's current (0.0072 before "
+                                 "the body's inertia was modelled), docs/sim.md")
     turn_torque_nm: float = Field(default=0.05, ge=0.0, description="scrub torque while turning, calibrated")
     smooth_rad_s: float = Field(default=0.2, gt=0.0, description="tanh smoothing of Coulomb terms at standstill")
+
+    def wheel_mass_matrix(self) -> tuple[float, float]:
+        """(M_s, M_c) reflected to the wheels (zero with ``inertia`` off)."""
+        if not self.inertia:
+            return 0.0, 0.0
+        return wheel_mass_matrix(self.mass_kg, self.yaw_inertia_kgm2, self.wheel_radius_m, self.wheel_separation_m)
+
+    def mode_inertias(self, j_wheel: float) -> tuple[float, float]:
+        """(J_v, J_θ) of the driving and turning modes for a motor of inertia ``j_wheel`` (module doc)."""
+        if not self.inertia:
+            return j_wheel, j_wheel
+        return mode_inertias(j_wheel, self.mass_kg, self.yaw_inertia_kgm2, self.wheel_radius_m,
+                             self.wheel_separation_m)
 
 
 class DiffDriveBody:

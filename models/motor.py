@@ -28,12 +28,23 @@ Parameter sets (docs/models.md, "PMDC motors"):
   is not energy-conservative as a transducer (mechanical power K_t·i·ω ≠ back-EMF power K_b·ω·i);
   the electrical side (what the bus sees) follows eq. 11 exactly, which is what matters for power.
 - ``MotorParams.bench()``: thesis Table 9 with the modified R_a = 9 Ω used for the GPC bench tests.
+
+Two wheels on the robot body (``DriveTrain``): eq. 12 per wheel with the body's inertia reflected
+through the mass matrix [[J + M_s, M_c], [M_c, J + M_s]] (``models.body.wheel_mass_matrix``,
+docs/equations.md "Coupled wheel dynamics")::
+
+    (J + M_s)·ω̇_R + M_c·ω̇_L = K_t·i_R − B_m·ω_R − T_R,   (J + M_s)·ω̇_L + M_c·ω̇_R = K_t·i_L − B_m·ω_L − T_L
+
+With both armatures driven, the common mode ((ω_R + ω_L)/2, (i_R + i_L)/2, (v_R + v_L)/2,
+(T_R + T_L)/2) and the differential mode (the half differences) are each exactly eq. 11–12 with
+J_v = J + M_s + M_c and J_θ = J + M_s − M_c, stepped with the exact ZOH of ``PMDCMotor``; with an
+armature open (driver fault, brown-out) the coupled 4-state system is stepped by its own exact ZOH.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -203,3 +214,114 @@ class PMDCMotor:
         self.omega = float(omega)
         self.current = float(current)
         self.mean_current = float(current)
+
+
+def coupled_state_matrices(params: MotorParams, m_s: float, m_c: float,
+                           driven: tuple[bool, bool] = (True, True)) -> tuple[np.ndarray, np.ndarray]:
+    """(A_c, B_c) of two motors coupled by the mass matrix (module doc), x = [ω_L, ω_R, i_L, i_R],
+    u = [v_L, v_R, T_L, T_R]; an armature that is not ``driven`` carries no current (i ≡ 0, eq. 12 alone)."""
+    j = params.J_eq
+    minv = np.linalg.inv(np.array([[j + m_s, m_c], [m_c, j + m_s]]))
+    a = np.zeros((4, 4))
+    b = np.zeros((4, 4))
+    a[:2, :2] = -params.B_m * minv
+    b[:2, 2:] = -minv
+    for w in (0, 1):
+        if driven[w]:
+            a[:2, 2 + w] = params.K_t * minv[:, w]
+            a[2 + w, w] = -params.K_b / params.L_a
+            a[2 + w, 2 + w] = -params.R_a / params.L_a
+            b[2 + w, w] = 1.0 / params.L_a
+    return a, b
+
+
+def zoh_with_mean(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Exact ZOH of dx/dt = A·x + B·u: x₁ = A_d·x₀ + B_d·u and the step mean x̄ = M·x₀ + N·u
+    (Van Loan block exponential, as ``PMDCMotor``)."""
+    from scipy.linalg import expm
+
+    n = a.shape[0]
+    block = np.zeros((3 * n, 3 * n))
+    block[:n, :n] = a * dt
+    block[:n, n:2 * n] = np.eye(n) * dt
+    block[n:2 * n, 2 * n:] = np.eye(n) * dt
+    e = expm(block)
+    gamma = e[:n, n:2 * n]  # ∫₀^dt e^{Aτ}dτ
+    return e[:n, :n].copy(), gamma @ b, gamma / dt, (e[:n, 2 * n:] / dt) @ b
+
+
+class DriveTrain:
+    """The two wheel motors on the robot body: eq. 11–12 per wheel, coupled through the body's mass
+    matrix (module doc). ``step(v_l, v_r, t_l, t_r, on_l, on_r)`` advances Δ with the inputs held;
+    a wheel whose armature is not ``on`` coasts with i_a = 0. After a step: ``omega_*`` and
+    ``current_*`` at the end of the step, ``mean_*`` the exact mean armature currents over it.
+
+    The driving mode (J_v) and the turning mode (J_θ) use the exact ZOH coefficients of a
+    ``PMDCMotor`` of that inertia, inlined here (one call per plant step instead of two)."""
+
+    __slots__ = ("params", "dt", "m_s", "m_c", "omega_left", "omega_right", "current_left", "current_right",
+                 "mean_left", "mean_right", "_wc", "_ic", "_wd", "_id", "_kc", "_kd", "_open")
+
+    def __init__(self, params: MotorParams, m_s: float = 0.0, m_c: float = 0.0, dt: float = CONTROL_PERIOD_S) -> None:
+        self.params = params
+        self.dt = dt
+        self.m_s, self.m_c = float(m_s), float(m_c)
+        self._kc = self._coefficients(PMDCMotor(replace(params, J_eq=params.J_eq + m_s + m_c), dt))  # J_v: driving
+        self._kd = self._coefficients(PMDCMotor(replace(params, J_eq=params.J_eq + m_s - m_c), dt))  # J_θ: turning
+        self._open: dict[tuple[bool, bool], tuple[np.ndarray, ...]] = {}
+        self.reset()
+
+    @staticmethod
+    def _coefficients(m: PMDCMotor) -> tuple[float, ...]:
+        return (m._a11, m._a12, m._b11, m._b12, m._a21, m._a22, m._b21, m._b22, m._m21, m._m22, m._n21, m._n22)
+
+    def reset(self, omega_left: float = 0.0, omega_right: float = 0.0) -> None:
+        self._wc, self._wd = 0.5 * (omega_right + omega_left), 0.5 * (omega_right - omega_left)
+        self._ic = self._id = 0.0
+        self.omega_left, self.omega_right = float(omega_left), float(omega_right)
+        self.current_left = self.current_right = self.mean_left = self.mean_right = 0.0
+
+    def step(self, v_l: float, v_r: float, t_l: float, t_r: float, on_l: bool = True, on_r: bool = True) -> None:
+        if not (on_l and on_r):
+            self._step_open(v_l if on_l else 0.0, v_r if on_r else 0.0, t_l, t_r, (on_l, on_r))
+            return
+        # common mode: half sums; differential mode: half differences (each eq. 11–12, exact ZOH)
+        a11, a12, b11, b12, a21, a22, b21, b22, m21, m22, n21, n22 = self._kc
+        w, i, v, t = self._wc, self._ic, 0.5 * (v_r + v_l), 0.5 * (t_r + t_l)
+        mc = m21 * w + m22 * i + n21 * v + n22 * t
+        wc = a11 * w + a12 * i + b11 * v + b12 * t
+        ic = a21 * w + a22 * i + b21 * v + b22 * t
+        a11, a12, b11, b12, a21, a22, b21, b22, m21, m22, n21, n22 = self._kd
+        w, i, v, t = self._wd, self._id, 0.5 * (v_r - v_l), 0.5 * (t_r - t_l)
+        md = m21 * w + m22 * i + n21 * v + n22 * t
+        wd = a11 * w + a12 * i + b11 * v + b12 * t
+        id_ = a21 * w + a22 * i + b21 * v + b22 * t
+        self._wc, self._ic, self._wd, self._id = wc, ic, wd, id_
+        self.omega_left, self.omega_right = wc - wd, wc + wd
+        self.current_left, self.current_right = ic - id_, ic + id_
+        self.mean_left, self.mean_right = mc - md, mc + md
+
+    def _step_open(self, v_l: float, v_r: float, t_l: float, t_r: float, driven: tuple[bool, bool]) -> None:
+        """An armature open: the coupled 4-state system's own exact ZOH (matrices built on first use)."""
+        mats = self._open.get(driven)
+        if mats is None:
+            mats = self._open[driven] = zoh_with_mean(*coupled_state_matrices(self.params, self.m_s, self.m_c,
+                                                                              driven), self.dt)
+        ad, bd, m, n = mats
+        w0l, w0r = self.omega_left, self.omega_right
+        x = np.array([w0l, w0r, self.current_left if driven[0] else 0.0, self.current_right if driven[1] else 0.0])
+        u = np.array([v_l, v_r, t_l, t_r])
+        x1 = ad @ x + bd @ u
+        mean = m @ x + n @ u
+        wl, wr = float(x1[0]), float(x1[1])
+        # a coasting wheel is stopped by the Coulomb-like load, never reversed by it (as PMDCMotor.coast)
+        if not driven[0] and w0l != 0.0 and (wl > 0.0) != (w0l > 0.0):
+            wl = 0.0
+        if not driven[1] and w0r != 0.0 and (wr > 0.0) != (w0r > 0.0):
+            wr = 0.0
+        il, ir = float(x1[2]), float(x1[3])
+        self.omega_left, self.omega_right = wl, wr
+        self.current_left, self.current_right = il, ir
+        self.mean_left, self.mean_right = float(mean[2]), float(mean[3])
+        self._wc, self._wd = 0.5 * (wr + wl), 0.5 * (wr - wl)
+        self._ic, self._id = 0.5 * (ir + il), 0.5 * (ir - il)

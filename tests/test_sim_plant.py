@@ -49,7 +49,7 @@ def test_energy_balance_over_a_mission(sources):
 def test_supercap_absorbs_regeneration_and_packs_never_charge():
     plant = Plant(PlantConfig(sources="battery+sc"))
     for _ in range(300):
-        plant.step(20.0, 20.0)  # accelerate to ≈ 16 rad/s
+        plant.step(20.0, 20.0)  # accelerate to ≈ 15 rad/s (τ ≈ 1.15 s with the body's inertia)
     emf = plant.packs[0].emf()
     regen = []
     for _ in range(100):
@@ -61,7 +61,7 @@ def test_supercap_absorbs_regeneration_and_packs_never_charge():
         assert o.pack_i[0] >= 0.0 and o.pack_i[1] == 0.0  # D1, D2: never charged
         # the supercapacitor takes all the regenerated current (plus what the pack tops it up with)
         assert o.sc_i == pytest.approx(o.load_a - o.pack_i[0], abs=1e-9)
-        assert o.sc_i <= o.load_a < 0.0
+        assert o.sc_i <= o.load_a + 1e-9 and o.load_a < 0.0  # equal (to the bus solve's 1e-9 A) with the pack idle
     assert plant.supercap.v_c > min(o.sc_v for o in regen)
     assert emf > 0
 

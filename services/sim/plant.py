@@ -6,9 +6,10 @@ One step k → k+1 (all inputs held over the step, zero-order hold):
 2. each MegaMoto H-bridge applies v_a = clip(v_cmd, ±V_bus) — limited by the bus voltage of the
    previous step (the bridge's PWM duty cannot exceed 100 %) — or leaves the armature open
    (driver fault, brown-out);
-3. each PMDC motor (eq. 11–14, exact ZOH) is advanced against the body's load torque; its mean
-   armature current ī_a over the step gives the electrical power P = v_a·ī_a the bridge draws
-   from the bus (negative when regenerating);
+3. the two PMDC motors (eq. 11–14, exact ZOH) are advanced against the body's load torque, coupled
+   through the body's mass and yaw inertia reflected to the wheels (``models.motor.DriveTrain``,
+   docs/equations.md "Coupled wheel dynamics"); each mean armature current ī_a over the step gives
+   the electrical power P = v_a·ī_a the bridge draws from the bus (negative when regenerating);
 4. the bus voltage is solved (``models.bus``) so that the source currents sum to the load
    (electronics + bridges); diodes block reverse pack current, the supercapacitor absorbs
    regeneration, the fuel cell is limited by its lagged available current;
@@ -38,7 +39,7 @@ from models.body import BodyParams, DiffDriveBody
 from models.bus import BROWNOUT_V, solve_bus, solve_bus2
 from models.coulomb import SECONDS_PER_HOUR
 from models.fuel_cell import FuelCell, FuelCellParams
-from models.motor import MotorParams, PMDCMotor
+from models.motor import DriveTrain, MotorParams
 from models.robot import CONTROL_PERIOD_S, RAD_PER_COUNT
 from models.supercap import Supercap, SupercapParams
 from services.sim.faults import Fault
@@ -184,7 +185,7 @@ class Plant:
         self.packs = [LiIonPack(self.pack_params[0], cfg.soc_battery1),
                       LiIonPack(self.pack_params[1], cfg.soc_battery2)]
         mp = MotorParams.robot() if cfg.motor == "robot" else MotorParams.bench()
-        self.motors = [PMDCMotor(mp, dt), PMDCMotor(mp, dt)]
+        self.drive = DriveTrain(mp, *cfg.body.wheel_mass_matrix(), dt)
         self.body = DiffDriveBody(cfg.body, cfg.start_x_m, cfg.start_y_m, cfg.start_theta_rad)
         self.supercap = Supercap(cfg.supercap, 0.0, dt)
         self._sc_r = self.supercap.r_eff(dt)
@@ -381,26 +382,19 @@ class Plant:
             self._update_faults()
         relays = self.relays
         packs = self.packs
-        ml, mr = self.motors
+        drive = self.drive
         body = self.body
         v_prev = self.bus_v
-        # 2–3. H-bridges and motors (eq. 11–14) against the body load torque
-        w0l, w0r = ml.omega, mr.omega
+        # 2–3. H-bridges and motors (eq. 11–14) against the body load torque, coupled by the body's inertia
+        w0l, w0r = drive.omega_left, drive.omega_right
         tl, tr = body.load_torques(w0l, w0r)
         on = not self.brownout and v_prev > BROWNOUT_V
-        if on and not self.driver_fault[0]:
-            va_l = left_v if -v_prev < left_v < v_prev else (v_prev if left_v > 0 else -v_prev)
-            ml.step(va_l, tl)
-        else:
-            va_l = 0.0
-            ml.coast(tl)
-        if on and not self.driver_fault[1]:
-            va_r = right_v if -v_prev < right_v < v_prev else (v_prev if right_v > 0 else -v_prev)
-            mr.step(va_r, tr)
-        else:
-            va_r = 0.0
-            mr.coast(tr)
-        p_motor = va_l * ml.mean_current + va_r * mr.mean_current
+        on_l = on and not self.driver_fault[0]
+        on_r = on and not self.driver_fault[1]
+        va_l = (left_v if -v_prev < left_v < v_prev else (v_prev if left_v > 0 else -v_prev)) if on_l else 0.0
+        va_r = (right_v if -v_prev < right_v < v_prev else (v_prev if right_v > 0 else -v_prev)) if on_r else 0.0
+        drive.step(va_l, va_r, tl, tr, on_l, on_r)
+        p_motor = va_l * drive.mean_left + va_r * drive.mean_right
         # 4. the bus
         p1, p2 = packs
         fc = self.fuel_cell
@@ -441,8 +435,8 @@ class Plant:
             led.motors_j += p_motor * dt
             led.clamp_j += clamp * v * dt
         # 6. body (eq. 52–54) with the step-average wheel speeds
-        wl = 0.5 * (w0l + ml.omega)
-        wr = 0.5 * (w0r + mr.omega)
+        wl = 0.5 * (w0l + drive.omega_left)
+        wr = 0.5 * (w0r + drive.omega_right)
         body.step(wl, wr, dt)
         self.k += 1
         self.t = self.k * dt
@@ -458,11 +452,11 @@ class Plant:
         cl = self.encoders[0].step(wl, dt)
         cr = self.encoders[1].step(wr, dt)
         k_enc = RAD_PER_COUNT / dt  # counts → rad/s (4096 counts/rev, Table 1)
-        ml, mr = self.motors
+        drive = self.drive
         powered = v > 0.0
         # the Arduino runs on the laptop's USB power: it keeps measuring with the bus down (brown-out)
         r = self.adc.read((volts[0], volts[1], volts[2], volts[3], amps[0], amps[1], amps[2], amps[3], v,
-                           load, abs(ml.mean_current), abs(mr.mean_current)))
+                           load, abs(drive.mean_left), abs(drive.mean_right)))
         sv = (r[0], r[1], r[2], r[3])
         si = (r[4], r[5], r[6], r[7])
         sbus = r[8]
@@ -475,7 +469,8 @@ class Plant:
         gps = self._gps() if self.k % self._gps_every == 0 else None
         return PlantOutputs(
             step=self.k, t_s=self.t,
-            omega_left=ml.omega, omega_right=mr.omega, motor_left_a=ml.mean_current, motor_right_a=mr.mean_current,
+            omega_left=drive.omega_left, omega_right=drive.omega_right, motor_left_a=drive.mean_left,
+            motor_right_a=drive.mean_right,
             v_left=self.v_applied[0], v_right=self.v_applied[1],
             x_m=body.x, y_m=body.y, theta_rad=body.theta, bus_v=v, load_a=load,
             pack_v=(volts[0], volts[1]), pack_i=(amps[0], amps[1]),
