@@ -22,13 +22,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from experiments.harness import run_mission, speed_loop
-from experiments.plotting import figure, style
+from experiments.plotting import figure, reference, style, zoom_inset
 from experiments.report import json_safe, metrics_csv, metrics_table, write_csv
+from models.body import BodyParams
 from models.motor import MotorParams
 from models.robot import CONTROL_PERIOD_S
 from services.motion import baselines, gpc, mission
@@ -124,7 +126,7 @@ def _plot_runs(path: Path, ref: np.ndarray, runs: dict[str, dict[str, np.ndarray
     ``limit_v``: the ±limit drawn on the voltage panel."""
     t = next(iter(runs.values()))["t"]
     with figure(path, len(panels), figsize=figsize, sharex=True, title=title) as ax:
-        ax[0].plot(t, ref, "k--", label="reference", **({} if ref_lw is None else {"lw": ref_lw}))
+        reference(ax[0], t, ref, **({} if ref_lw is None else {"lw": ref_lw}))
         for c, r in runs.items():
             for a_, (key, _label) in zip(ax, panels, strict=True):
                 a_.plot(r["t"], r[key], label=c)
@@ -155,14 +157,21 @@ def controllers(out_dir: str | Path) -> dict:
     _plot_runs(out / "step_bench.png", ref, runs, [("y", "ω [rad/s]"), ("u", "v_a [V]"), ("i", "i_a [A]")],
                "Bench motor step 0→100 rad/s, ±24 V, 0.01 N·m load step at 2 s (cf. thesis Fig. 28–30)", (8, 8))
 
-    # 2. Robot wheel step 0 → 10 rad/s.
-    n = 200
+    # 2. Robot wheel step 0 → 10 rad/s on both wheels: the driving mode of the coupled drive train, i.e.
+    # eq. 11–12 with J + m·r²/2 (models.body.mode_inertias). Controllers designed as motion designs them
+    # (Table 13); the motor alone (the model before the body's inertia) for comparison.
+    n = 600
     ref_r = np.full(n, 10.0)
-    runs_r = {c: speed_loop(robot, make_controller(c, robot, V_BUS), ref_r) for c in CONTROLLERS}
+    on_robot = replace(robot, J_eq=BodyParams().mode_inertias(robot.J_eq)[0])
+    runs_r = {c: speed_loop(on_robot, make_controller(c, robot, V_BUS), ref_r) for c in CONTROLLERS}
+    runs_m = {c: speed_loop(robot, make_controller(c, robot, V_BUS), ref_r) for c in CONTROLLERS}
     res["step_robot"] = {c: criteria(r) for c, r in runs_r.items()}
+    res["step_robot_motor_only"] = {c: criteria(r) for c, r in runs_m.items()}
+    res["robot_wheel_inertia_kgm2"] = on_robot.J_eq
     _runs_csv(out / "step_robot.csv", runs_r["gpc"]["t"], ref_r, runs_r)
-    _plot_runs(out / "step_robot.png", ref_r, runs_r, [("y", "wheel ω [rad/s]"), ("u", "v_a [V]")],
-               "Robot motor (Table 13) wheel-speed step 0→10 rad/s", (8, 6))
+    _plot_runs(out / "step_robot.png", ref_r, runs_r, [("y", "wheel ω [rad/s]"), ("u", "v_a [V]"), ("i", "i_a [A]")],
+               f"Robot wheel step 0→10 rad/s, Table 13 motor + body (J = {on_robot.J_eq:.4f} kg·m²), ±24 V",
+               (8, 8), limit_v=V_BUS)
 
     # 3. NEDC scaled to the bench motor (Fig. 36-42).
     w_max = 0.8 * V_BUS * bench.dc_gain()
@@ -175,7 +184,7 @@ def controllers(out_dir: str | Path) -> dict:
     _runs_csv(out / "nedc.csv", t, ref_n, runs_n, slice(None, None, 10))
     with figure(out / "nedc.png", 3, figsize=(10, 9),
                 title=f"NEDC scaled to the bench motor (120 km/h → {w_max:.0f} rad/s), cf. thesis Fig. 36–42") as ax:
-        ax[0].plot(t, ref_n, "k--", lw=1, label="NEDC reference")
+        reference(ax[0], t, ref_n, label="NEDC reference")
         zoom = slice(int(140 / DT), int(170 / DT))
         for c in CONTROLLERS:
             r = runs_n[c]
@@ -192,20 +201,42 @@ def controllers(out_dir: str | Path) -> dict:
     n = 300
     ref_s = np.full(n, 100.0)
     stab = {}
-    with figure(out / "stability.png", figsize=(8, 4.5),
-                title="GPC n_y / λ cases of thesis Fig. 23–26 (bench motor, unconstrained)") as ax:
-        for ny, lam in [(50, 1000.0), (10, 1000.0), (50, 1.0), (10, 1.0)]:
-            g = gpc.design(a, b, ny, lam)
-            rho = float(np.max(np.abs(gpc.closed_loop_poles(a, b, g))))
-            r = speed_loop(bench, gpc.Gpc(g), ref_s)
-            m = criteria(r)
-            name = f"n_y={ny}, λ={lam:g}"
-            stab[name] = {"n_y": ny, "lambda": lam, "spectral_radius": rho, "stable": rho < 1.0,
-                          "final_rad_s": float(r["y"][-1]), "settling_s": m["settling_s"], "iae": m["iae"],
-                          "peak_voltage_v": m["peak_voltage_v"]}
-            ax[0].plot(r["t"], r["y"], label=f"{name} (ρ={rho:.4f})")
-        ax[0].plot(np.arange(n) * DT, ref_s, "k--", lw=1)
-        style(ax[0], xlabel="t [s]", ylabel="ω [rad/s]", legend=True)
+    cases_s = [(50, 1000.0), (10, 1000.0), (50, 1.0), (10, 1.0)]
+    runs_s = {}
+    for ny, lam in cases_s:
+        g = gpc.design(a, b, ny, lam)
+        rho = float(np.max(np.abs(gpc.closed_loop_poles(a, b, g))))
+        r = speed_loop(bench, gpc.Gpc(g), ref_s)
+        m = criteria(r)
+        name = f"n_y={ny}, λ={lam:g}"
+        runs_s[name] = (r, rho)
+        stab[name] = {"n_y": ny, "lambda": lam, "spectral_radius": rho, "stable": rho < 1.0,
+                      "final_rad_s": float(r["y"][-1]), "settling_s": m["settling_s"], "iae": m["iae"],
+                      "peak_voltage_v": m["peak_voltage_v"]}
+    # one panel per λ (the two horizons of λ = 1 differ by < 1 % and would hide each other on one axis),
+    # distinct line styles, and the first 0.4 s of λ = 1 magnified
+    styles = {10: {"ls": "-", "lw": 1.6},
+              50: {"ls": "--", "lw": 1.4, "marker": "o", "markevery": 6, "ms": 3.5, "mfc": "none"}}
+    with figure(out / "stability.png", 1, 2, figsize=(11, 4.2), sharex=False,
+                suptitle="GPC n_y / λ cases of thesis Fig. 23–26 (bench motor, unconstrained)") as ax:
+        t_s = np.arange(n) * DT
+        for a_, lam in zip(ax, (1000.0, 1.0), strict=True):
+            reference(a_, t_s, ref_s)
+            for k, (ny, lm) in enumerate(cases_s):
+                if lm != lam:
+                    continue
+                r, rho = runs_s[f"n_y={ny}, λ={lm:g}"]
+                a_.plot(r["t"], r["y"], color=f"C{k}", label=f"n_y={ny} (ρ={rho:.4f})", **styles[ny])
+            style(a_, xlabel="t [s]", ylabel="ω [rad/s]", title=f"λ = {lam:g}", legend=True, loc="lower right")
+
+        def _zoom(ins) -> None:
+            reference(ins, t_s, ref_s, label=None)
+            for k, (ny, lm) in enumerate(cases_s):
+                if lm == 1.0:
+                    r, _ = runs_s[f"n_y={ny}, λ={lm:g}"]
+                    ins.plot(r["t"], r["y"], color=f"C{k}", **styles[ny])
+
+        zoom_inset(ax[1], 0.0, 0.4, _zoom, bounds=(0.45, 0.3, 0.5, 0.4))
     res["stability"] = stab
 
     # 5. Constrained vs unconstrained vs clipping with wind-up (a 0→200→100 rad/s profile).
@@ -229,6 +260,7 @@ def controllers(out_dir: str | Path) -> dict:
     best_nedc = {k: min(CONTROLLERS, key=lambda c, k=k: res["nedc"][c][k]) for k in ("iae", "ise", "itae")}
     res["best"] = {"step": best, "nedc": best_nedc}
     metrics_csv(out / "metrics.csv", {"step_bench": res["step"], "step_robot": res["step_robot"],
+                                      "step_robot_motor_only": res["step_robot_motor_only"],
                                       "nedc": res["nedc"], "constraint": res["constraint"]})
     keys = ["iae", "ise", "itae", "settling_s", "overshoot_pct", "peak_current_a", "energy_j", "peak_voltage_v",
             "effort_tv_v"]
@@ -240,7 +272,12 @@ def controllers(out_dir: str | Path) -> dict:
           "effort_tv_v = Σ|Δu| (the voltage activity the thesis's Fig. 42 shows as current ripple).",
           "", "## Step 0 → 100 rad/s, bench motor (load step 0.01 N·m at 2 s)", "",
           metrics_table(res["step"], keys + ["disturbance_iae"]), "",
-          "## Step 0 → 10 rad/s, robot motor", "", metrics_table(res["step_robot"], keys), "",
+          "## Step 0 → 10 rad/s, robot wheel (Table 13 motor + the body's inertia, both wheels)", "",
+          f"Wheel inertia J + m·r²/2 = {on_robot.J_eq:.4f} kg·m² (models.body); controllers designed on Table 13",
+          "alone, as the motion service designs them. 6 s shown; settling over the whole run.", "",
+          metrics_table(res["step_robot"], keys), "",
+          "Same step on the motor alone (J_eq = 0.0031 kg·m², the model before the body's inertia):", "",
+          metrics_table(res["step_robot_motor_only"], keys), "",
           f"## NEDC (120 km/h → {w_max:.0f} rad/s), bench motor", "",
           "gpc sees the known cycle n_y samples ahead (r→ of eq. 42); gpc_no_preview holds r over the horizon.", "",
           metrics_table(res["nedc"], ["iae", "ise", "itae", "peak_current_a", "energy_j", "peak_voltage_v",
@@ -281,27 +318,35 @@ def kf(out_dir: str | Path, noise_rad_s: float = 1.0, seed: int = 1, mission_fil
                   "peak_current_a": tot.peak_motor_a, "duration_s": tot.seconds, "goal_reached": r.end_reason == "done",
                   "speed_rms_error_rad_s": float(np.sqrt(np.mean(speed_err ** 2)))}
         write_csv(out / f"{k}.csv", list(KF_COLUMNS), zip(*(r.trace[c] for c in KF_COLUMNS.values()), strict=True))
-    with figure(out / "paths.png", 1, 2, figsize=(13, 4.5),
+    names = list(variants)
+    with figure(out / "paths.png", 1, 3, figsize=(16, 4.6),
                 suptitle=f"Mission {m.name!r}, encoder noise σ = {noise_rad_s} rad/s (cf. thesis Fig. 49–50)") as ax:
-        for a_, k in zip(ax, ("without_kf", "with_kf"), strict=True):
+        for a_, k in zip(ax, names, strict=True):
             r = runs[k]
-            a_.plot(m.waypoints[:, 0], m.waypoints[:, 1], "k--", lw=1, label="reference path")
-            a_.plot(r.trace["x_m"], r.trace["y_m"], lw=1, label="robot")
+            reference(a_, m.waypoints[:, 0], m.waypoints[:, 1], label="reference path")
+            a_.plot(r.trace["x_m"], r.trace["y_m"], lw=1, color="C0", label="robot")
+            a_.plot(r.trace["x_m"][0], r.trace["y_m"][0], "o", color="C2", label="start")
             a_.set_aspect("equal")
             style(a_, xlabel="E [m]", ylabel="N [m]", legend=True, loc="center",
                   title=f"{k.replace('_', ' ')}: RMS {res[k]['rms_cross_track_m']:.3f} m, max "
                         f"{res[k]['max_cross_track_m']:.3f} m")
-    with figure(out / "wheel_speed.png", 2, figsize=(10, 6), sharex=True,
+    with figure(out / "wheel_speed.png", 4, figsize=(10, 10), sharex=True, height_ratios=(1, 1, 1, 0.8),
                 suptitle="Right wheel speed, first 30 s (cf. thesis Fig. 47–48)") as ax:
-        for a_, k in zip(ax, ("without_kf", "with_kf"), strict=True):
+        for a_, k in zip(ax, names, strict=True):
             tr = runs[k].trace
             sl = slice(0, min(len(tr["t_s"]), 300))
-            a_.plot(tr["t_s"][sl], tr["right_meas"][sl], lw=0.6, label="measured")
-            if k == "with_kf":
-                a_.plot(tr["t_s"][sl], tr["right_est"][sl], lw=1, label="KF estimate")
-            a_.plot(tr["t_s"][sl], tr["right_ref"][sl], "k--", lw=1, label="reference")
-            style(a_, ylabel="right wheel ω [rad/s]", title=k.replace("_", " "), legend=True)
-        style(ax[1], xlabel="t [s]")
+            reference(a_, tr["t_s"][sl], tr["right_ref"][sl])
+            a_.plot(tr["t_s"][sl], tr["right_meas"][sl], lw=0.6, color="C7", label="measured")
+            if k != "without_kf":
+                a_.plot(tr["t_s"][sl], tr["right_est"][sl], lw=1.1, color="C1", label="KF estimate")
+            style(a_, ylabel="ω_R [rad/s]", title=k.replace("_", " "), legend=True, loc="lower right", ncol=3)
+        for j, k in enumerate(names):
+            tr = runs[k].trace
+            sl = slice(0, min(len(tr["t_s"]), 300))
+            err = np.asarray(tr["right_est"][sl]) - np.asarray(tr["right_true"][sl])
+            ax[3].plot(tr["t_s"][sl], err, lw=0.8, color=f"C{j}",
+                       label=f"{k.replace('_', ' ')} (RMS {res[k]['speed_rms_error_rad_s']:.2f})")
+        style(ax[3], xlabel="t [s]", ylabel="speed used − true [rad/s]", legend=True, loc="lower right", ncol=3)
     keys = ["rms_cross_track_m", "max_cross_track_m", "energy_wh", "regen_j", "peak_current_a", "duration_s",
             "goal_reached", "speed_rms_error_rad_s"]
     rows = {k: res[k] for k in variants}

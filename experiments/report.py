@@ -67,14 +67,49 @@ def json_safe(x):
     return x
 
 
+def text_table(header: Sequence[str], rows: Iterable[Sequence]) -> str:
+    """An aligned plain-text table: the first column left-aligned, the others right-aligned, columns
+    two spaces apart, a rule under the header (what the experiments print on a terminal)."""
+    cells = [[str(h) for h in header]] + [[c if isinstance(c, str) else fmt(c) for c in row] for row in rows]
+    widths = [max(len(r[j]) for r in cells) for j in range(len(header))]
+
+    def line(r: list[str]) -> str:
+        return "  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths, strict=True)))
+
+    return "\n".join([line(cells[0]), "  ".join("-" * w for w in widths)] + [line(r) for r in cells[1:]])
+
+
+def _scalar(v) -> bool:
+    return not isinstance(v, (dict, list, tuple))
+
+
+def _group_table(title: str, group: dict[str, dict]) -> str:
+    """One table of named metric dicts; metrics as rows when there are more metrics than names."""
+    names = list(group)
+    keys = list(dict.fromkeys(k for m in group.values() for k, v in m.items() if _scalar(v)))
+    if len(keys) > len(names):
+        body = text_table([title, *names], [[k, *(group[n].get(k, "") for n in names)] for k in keys])
+    else:
+        body = text_table([title, *keys], [[n, *(group[n].get(k, "") for k in keys)] for n in names])
+    return body
+
+
 def summary_text(res: dict) -> str:
-    """A result dict as aligned text lines (what the experiments print without --json)."""
-    lines = []
+    """A result dict as aligned tables (what the experiments print without --json): each group of
+    named metric dicts (``{"gpc": {...}, "pi_cc": {...}}``) one table, runs of top-level metric dicts
+    one table, the remaining scalars ``key: value`` lines first."""
+    scalars = [f"{k}: {fmt(v)}" for k, v in res.items() if _scalar(v)]
+    blocks: list[str] = ["\n".join(scalars)] if scalars else []
+    run: dict[str, dict] = {}
     for k, v in res.items():
-        if isinstance(v, dict) and all(isinstance(x, dict) for x in v.values()):
-            for c, m in v.items():
-                lines.append(f"{k:12s} {c:28s} " + " ".join(f"{kk}={fmt(vv)}" for kk, vv in m.items()
-                                                              if not isinstance(vv, (list, dict))))
-        else:
-            lines.append(f"{k:12s} {v}")
-    return "\n".join(lines)
+        if isinstance(v, dict) and v and all(_scalar(x) for x in v.values()):
+            run[k] = v
+            continue
+        if run:
+            blocks.append(_group_table("", run))
+            run = {}
+        if isinstance(v, dict) and v and all(isinstance(x, dict) for x in v.values()):
+            blocks.append(f"{k}\n" + _group_table("", v))
+    if run:
+        blocks.append(_group_table("", run))
+    return "\n\n".join(blocks)
