@@ -75,8 +75,8 @@ def style(ax, *, xlabel: str | None = None, ylabel: str | None = None, title: st
 
 
 def reference(ax, x, y, label: str | None = "reference", **kw):
-    """The reference as a wide grey line beneath everything else on the panel (zorder ``REFERENCE_Z``)."""
-    return ax.plot(x, y, label=label, zorder=REFERENCE_Z, **{**REFERENCE_STYLE, **kw})[0]
+    """The reference as a wide grey line beneath the measured lines (zorder ``REFERENCE_Z`` unless given)."""
+    return ax.plot(x, y, label=label, **{"zorder": REFERENCE_Z, **REFERENCE_STYLE, **kw})[0]
 
 
 def shade_spans(ax, spans: Iterable[tuple[float, float]], label: str, color: str = "tab:red", alpha: float = 0.12):

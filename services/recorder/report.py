@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from common.messages import PACKS, SOURCES
+from common.plotting import figure, reference, shade_spans, spans_where, style
 from services.recorder.mcapfile import Recording, iter_recording
 
 # Thesis figure numbers of the per-source current/voltage plots by test configuration (§5.2–5.5).
@@ -333,72 +334,113 @@ def _mark_events(ax, events: list[tuple[float, str]], color: str = "k") -> None:
         ax.axvline(t, color=color, ls="--", lw=1.0, label="switch-over" if i == 0 else None)
 
 
+def _gps_outages(enu: Series) -> list[tuple[float, float]]:
+    """Intervals without a valid gps/enu fix: invalid fixes, and gaps of more than three median periods."""
+    if len(enu) < 2:
+        return []
+    t = enu.times
+    valid = np.array([bool(r.get("valid")) for r in enu.rows])
+    spans = spans_where(t, ~valid)
+    dt = np.diff(t)
+    period = float(np.median(dt))
+    spans += [(float(t[k]), float(t[k + 1])) for k in np.nonzero(dt > 3.0 * period)[0]]
+    return sorted(spans)
+
+
 def plot_lla(d: ReportData, out: Path) -> Path | None:
     fx = d.get("gps/fix")
     rows = [(r["lon_deg"], r["lat_deg"]) for r in fx.rows if r.get("valid") and "lat_deg" in r]
     if len(rows) < 2:
         return None
-    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FormatStrFormatter, MaxNLocator
 
     lon, lat = np.array(rows).T
-    fig, ax = plt.subplots(figsize=(6.4, 5.4))
-    ax.plot(lon, lat, "b.-", ms=2, lw=0.8, label="GPS fix")
-    ax.plot(lon[0], lat[0], "go", label="start")
-    ax.plot(lon[-1], lat[-1], "rs", label="end")
-    ax.set_xlabel("longitude (°)")
-    ax.set_ylabel("latitude (°)")
-    ax.set_title("Robot path, LLA (cf. thesis Fig. 51)")
-    ax.ticklabel_format(useOffset=False)
-    ax.set_aspect(1.0 / max(math.cos(math.radians(float(np.mean(lat)))), 1e-6), adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend()
-    return _finish(fig, out / "fig51_lla_path.png")
+    path = out / "fig51_lla_path.png"
+    with figure(path, figsize=(6.6, 5.8), title="Robot path, LLA (cf. thesis Fig. 51)") as (ax,):
+        ax.plot(lon, lat, "-", color="C0", lw=0.9, zorder=2, label="GPS fix")
+        ax.plot(lon, lat, ".", color="C0", ms=2, zorder=2)
+        ax.plot(lon[0], lat[0], "o", color="C2", mfc="none", mew=2.2, ms=13, zorder=4, label="start")
+        ax.plot(lon[-1], lat[-1], "s", color="C3", ms=7, zorder=4, label="end")
+        # longitude ticks: few, at 5 decimals (≈ 1 m), slanted so they never run together
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=4))
+        ax.yaxis.set_major_locator(MaxNLocator(nbins=6))
+        ax.xaxis.set_major_formatter(FormatStrFormatter("%.5f"))
+        ax.yaxis.set_major_formatter(FormatStrFormatter("%.5f"))
+        ax.tick_params(axis="x", labelrotation=25)
+        ax.set_aspect(1.0 / max(math.cos(math.radians(float(np.mean(lat)))), 1e-6), adjustable="datalim")
+        style(ax, xlabel="longitude (°)", ylabel="latitude (°)", legend=True, loc="best")
+    return path
 
 
 def plot_path(d: ReportData, out: Path) -> Path | None:
     ms, enu, mission = d.get("motion/state"), d.get("gps/enu"), d.get("motion/mission")
     if not (len(ms) or len(enu)):
         return None
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 5.6))
-    if len(mission):
-        wp = mission.rows[-1].get("waypoints", [])
-        if wp:
-            ax.plot([w["e_m"] for w in wp], [w["n_m"] for w in wp], "k--", lw=1.0, label="mission waypoints")
-    if len(ms):
-        ax.plot(ms.col("ref_x_m"), ms.col("ref_y_m"), "r-", lw=1.6, label="reference")
-        ax.plot(ms.col("x_m"), ms.col("y_m"), "b-", lw=1.0, label="odometry / KF")
-    if len(enu):
-        valid = np.array([bool(r.get("valid")) for r in enu.rows])
-        ax.plot(enu.col("e_m")[valid], enu.col("n_m")[valid], "g.", ms=2.5, label="GPS ENU")
-    ax.set_xlabel("East (m)")
-    ax.set_ylabel("North (m)")
-    ax.set_title("Reference and robot path (cf. thesis Fig. 52)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best")
-    return _finish(fig, out / "fig52_path.png")
+    path = out / "fig52_path.png"
+    outages = _gps_outages(enu)
+    with figure(path, 2, figsize=(7.2, 9.0), height_ratios=(3.0, 1.0)) as ax:
+        a = ax[0]
+        if len(mission):
+            wp = mission.rows[-1].get("waypoints", [])
+            if wp:
+                a.plot([w["e_m"] for w in wp], [w["n_m"] for w in wp], "k:", lw=1.0, zorder=1.5,
+                       label="mission waypoints")
+        if len(enu):  # beneath the paths: small, light dots
+            valid = np.array([bool(r.get("valid")) for r in enu.rows])
+            a.plot(enu.col("e_m")[valid], enu.col("n_m")[valid], ".", color="C2", ms=1.8, alpha=0.45, zorder=1,
+                   label="GPS ENU")
+        if len(ms):
+            x, y = ms.col("x_m"), ms.col("y_m")
+            reference(a, ms.col("ref_x_m"), ms.col("ref_y_m"), zorder=2)
+            a.plot(x, y, "-", color="C0", lw=1.1, zorder=3, label="odometry / KF")
+            a.plot(x[0], y[0], "o", color="C2", mfc="none", mew=2.2, ms=13, zorder=5, label="start")
+            a.plot(x[-1], y[-1], "s", color="C3", mec="k", ms=7, zorder=5, label="end")
+            t = ms.times
+            for k, (t0, _t1) in enumerate(outages):  # where each outage began, on the path
+                j = min(int(np.searchsorted(t, t0)), len(t) - 1)
+                a.plot(x[j], y[j], "x", color="C3", ms=9, mew=2, zorder=5, label="GPS outage start" if k == 0 else None)
+        a.set_aspect("equal", adjustable="datalim")
+        style(a, xlabel="East (m)", ylabel="North (m)", title="Reference and robot path (cf. thesis Fig. 52)",
+              legend=True, loc="best")
+        b = ax[1]
+        if len(ms):
+            b.plot(ms.times, ms.col("cross_track_m"), color="C0", lw=0.9, label="cross-track error")
+        shade_spans(b, outages, "GPS outage")
+        style(b, xlabel="time (s)", ylabel="cross-track (m)", legend=bool(len(ms) or outages), loc="upper right")
+    return path
 
 
 def plot_wheels(d: ReportData, out: Path) -> Path | None:
     ms = d.get("motion/state")
     if not len(ms):
         return None
-    import matplotlib.pyplot as plt
-
     t = ms.times
-    fig, axes = plt.subplots(2, 1, figsize=(8, 6.4), sharex=True)
-    for ax, side, num in ((axes[0], "right", 53), (axes[1], "left", 54)):
-        ax.plot(t, ms.col(f"{side}_meas"), color="0.6", lw=0.8, label="measured")
-        ax.plot(t, ms.col(f"{side}_est"), "b-", lw=1.0, label="estimated (KF)")
-        ax.plot(t, ms.col(f"{side}_ref"), "r-", lw=1.4, label="reference")
-        ax.set_ylabel("ω (rad/s)")
-        ax.set_title(f"{side.capitalize()} wheel speed (cf. thesis Fig. {num})")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
-    axes[1].set_xlabel("time (s)")
-    return _finish(fig, out / "fig53_54_wheel_speeds.png")
+    zoom = (float(t[0]), float(min(t[-1], t[0] + 15.0)))  # the start: where the dynamics are
+    path = out / "fig53_54_wheel_speeds.png"
+    with figure(path, 3, 2, figsize=(12, 9.5), width_ratios=(2.2, 1.0), height_ratios=(1.0, 1.0, 0.75)) as ax:
+        for row, side, num in ((0, "right", 53), (1, "left", 54)):
+            for col, (lo, hi) in enumerate(((float(t[0]), float(t[-1])), zoom)):
+                a = ax[2 * row + col]
+                sel = (t >= lo) & (t <= hi)
+                reference(a, t[sel], ms.col(f"{side}_ref")[sel])
+                a.plot(t[sel], ms.col(f"{side}_meas")[sel], color="C7", lw=0.6, label="measured")
+                a.plot(t[sel], ms.col(f"{side}_est")[sel], color="C0", lw=1.0, label="estimated (KF)")
+                a.set_xlim(lo, hi)
+                style(a, ylabel="ω (rad/s)" if col == 0 else None, legend=col == 0, loc="lower right", ncol=3,
+                      title=f"{side.capitalize()} wheel speed (cf. thesis Fig. {num})" if col == 0
+                      else f"first {hi - lo:.0f} s")
+        for col, (lo, hi) in enumerate(((float(t[0]), float(t[-1])), zoom)):
+            a = ax[4 + col]
+            sel = (t >= lo) & (t <= hi)
+            for side, c in (("right", "C1"), ("left", "C4")):
+                err = ms.col(f"{side}_ref") - ms.col(f"{side}_est")
+                rms = float(np.sqrt(np.nanmean(err ** 2)))
+                a.plot(t[sel], err[sel], color=c, lw=0.7, label=f"{side} (RMS {rms:.2f} rad/s)")
+            a.axhline(0.0, color="0.4", lw=0.8, zorder=1)
+            a.set_xlim(lo, hi)
+            style(a, xlabel="time (s)", ylabel="reference − estimate (rad/s)" if col == 0 else None,
+                  legend=col == 0, loc="lower right", ncol=2)
+    return path
 
 
 def plot_sources(d: ReportData, out: Path, configuration: str) -> Path | None:
