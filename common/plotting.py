@@ -18,7 +18,7 @@ from pathlib import Path
 
 DPI = 130
 REFERENCE_Z = 1.0  # the reference sits beneath every measured or estimated line (zorder 2 by default)
-REFERENCE_STYLE = {"color": "0.55", "lw": 2.4, "alpha": 0.8}
+REFERENCE_STYLE = {"color": "tab:red", "lw": 2.6, "alpha": 0.45}
 
 
 def pyplot():

@@ -192,7 +192,13 @@ def controllers(out_dir: str | Path) -> dict:
             ax[1].plot(r["t"], np.cumsum(np.abs(r["r"] - r["y"])) * DT, label=f"{c} IAE")
         for c in reversed(CONTROLLERS):  # gpc drawn last, on top
             ax[2].plot(runs_n[c]["t"][zoom], runs_n[c]["i"][zoom], lw=0.7, label=c, color=f"C{CONTROLLERS.index(c)}")
-        style(ax[0], ylabel="ω [rad/s]", legend=True)
+        def _nedc_zoom(ins) -> None:
+            reference(ins, t[zoom], ref_n[zoom], label=None)
+            for c in CONTROLLERS:
+                ins.plot(runs_n[c]["t"][zoom], runs_n[c]["y"][zoom], lw=0.9, color=f"C{CONTROLLERS.index(c)}")
+
+        zoom_inset(ax[0], 140.0, 170.0, _nedc_zoom, bounds=(0.22, 0.5, 0.36, 0.46))
+        style(ax[0], ylabel="ω [rad/s]", legend=True, loc="upper left")
         style(ax[1], ylabel="∫|e|dt [rad]", legend=True)
         style(ax[2], ylabel="i_a [A] (140–170 s)", xlabel="t [s]", legend=True)
 
@@ -332,7 +338,7 @@ def kf(out_dir: str | Path, noise_rad_s: float = 1.0, seed: int = 1, mission_fil
                         f"{res[k]['max_cross_track_m']:.3f} m")
     with figure(out / "wheel_speed.png", 4, figsize=(10, 10), sharex=True, height_ratios=(1, 1, 1, 0.8),
                 suptitle="Right wheel speed, first 30 s (cf. thesis Fig. 47–48)") as ax:
-        for a_, k in zip(ax, names, strict=True):
+        for a_, k in zip(ax[:3], names, strict=True):
             tr = runs[k].trace
             sl = slice(0, min(len(tr["t_s"]), 300))
             reference(a_, tr["t_s"][sl], tr["right_ref"][sl])

@@ -70,7 +70,8 @@ def json_safe(x):
 def text_table(header: Sequence[str], rows: Iterable[Sequence]) -> str:
     """An aligned plain-text table: the first column left-aligned, the others right-aligned, columns
     two spaces apart, a rule under the header (what the experiments print on a terminal)."""
-    cells = [[str(h) for h in header]] + [[c if isinstance(c, str) else fmt(c) for c in row] for row in rows]
+    cells = [[str(h) for h in header]] + [[c if isinstance(c, str) else ("–" if c is None else fmt(c)) for c in row]
+                                         for row in rows]
     widths = [max(len(r[j]) for r in cells) for j in range(len(header))]
 
     def line(r: list[str]) -> str:
