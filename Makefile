@@ -47,8 +47,11 @@ system-deps:
 
 # Lint and type checks first (CI runs `make test`); then the suite. `pytest -m "not slow"` skips the
 # long integration tests during development.
+# Two pytest workers (pytest-xdist), one test module each at a time: module fixtures run once, and
+# every test already picks its own rendezvous port and run folder. TEST_WORKERS=0 runs them serially.
+TEST_WORKERS ?= 2
 test: install-dev system-deps firmware-toolchain lint
-	$(BIN)/python -m pytest -q -p no:cacheprovider; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadscope; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
 lint: install-dev
 	$(BIN)/ruff check common models services experiments tests benchmarks
