@@ -303,10 +303,14 @@ class Bus:
         clock_ns: Callable[[], int] = time.time_ns,
         rejects: RejectCounter | None = None,
         future_margin_s: float = FUTURE_MARGIN_S,
+        check_clock_ns: Callable[[], int] | None = None,
     ) -> None:
+        """``clock_ns`` stamps what this bus publishes; ``check_clock_ns`` (default ``clock_ns``) is the
+        receiver's clock the future-stamp check compares incoming stamps with."""
         self.session = session
         self.robot = keys.check_id(robot, "robot id")
         self.clock_ns = clock_ns
+        self.check_clock_ns = check_clock_ns or clock_ns
         self.future_margin_s = future_margin_s
         self.rejects = rejects or RejectCounter()
         self._declared: list[Any] = []
@@ -325,7 +329,7 @@ class Bus:
             key_expr = topic.key(robot, **params)
         else:
             key_expr = topic.pattern(robot)
-        sub = Subscription(self.session, key_expr, topic.model, handler, self.rejects, self.clock_ns,
+        sub = Subscription(self.session, key_expr, topic.model, handler, self.rejects, self.check_clock_ns,
                            self.future_margin_s)
         self._declared.append(sub)
         return sub

@@ -43,6 +43,12 @@ class SimClock:
     Only the simulator may publish ``sim/clock`` (access control, docs/security.md); as a second
     line, an implausible stamp — a first one past :data:`MAX_FIRST_STAMP_NS` or a jump of more than
     :data:`MAX_JUMP_NS` — is counted in ``rejected`` and never adopted.
+
+    Two readings: :meth:`now_ns`, the service's time, moves only on the service loop as it takes a
+    simulator-stamped sample (:meth:`update`), so a service's outputs depend on the order of its
+    inputs and never on when they arrived; :meth:`horizon_ns` is the newest simulated time *received*
+    (:meth:`seen`, on Zenoh's threads), the reference for the bus's future-stamp check, so a service
+    whose loop lags the simulator still accepts the samples queued for it.
     """
 
     simulated = True
@@ -50,6 +56,7 @@ class SimClock:
     def __init__(self, max_first_ns: int = MAX_FIRST_STAMP_NS, max_jump_ns: int = MAX_JUMP_NS) -> None:
         self._ns = 0
         self._step = -1
+        self._horizon = 0
         self._lock = threading.Lock()
         self._max_first_ns = max_first_ns
         self._max_jump_ns = max_jump_ns
@@ -69,8 +76,19 @@ class SimClock:
             self.ticks += 1
             return True
 
+    def seen(self, stamp_ns: int) -> None:
+        """A simulator-stamped sample (already bounded by the future-stamp check) was received."""
+        with self._lock:
+            limit = self._max_first_ns if self._horizon == 0 else self._horizon + self._max_jump_ns
+            if self._horizon < stamp_ns <= limit:
+                self._horizon = stamp_ns
+
     def now_ns(self) -> int:
         return self._ns
+
+    def horizon_ns(self) -> int:
+        h = self._horizon
+        return h if h > self._ns else self._ns
 
     @property
     def step(self) -> int:

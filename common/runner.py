@@ -49,6 +49,7 @@ TIMER_CHECK_NS = 1_000_000  # busy loop: timers are checked at least every 1 ms
 READER_JOIN_S = 3.0  # a reader's read() returns within its device timeout once stop is set
 DUPLICATE_CHECK_S = 0.5  # a live twin's token reaches a new peer within ~0.1 s of linking (common/bus.py live_tokens)
 _STOP = object()
+_NEVER = 1 << 62  # no simulated-time timer pending
 
 
 class ServiceError(Exception):
@@ -142,6 +143,7 @@ class ServiceContext:
     _queryables: list[Any] = field(default_factory=list)
     defn: ServiceDef | None = None  # its declarations are enforced when set (always, under run())
     exit_code: int = 0
+    _next_sim_ns: int = 0  # earliest simulated-time timer deadline (_NEVER: none)
 
     @property
     def robot(self) -> str:
@@ -161,21 +163,29 @@ class ServiceContext:
                   **params: str) -> busmod.Subscription:
         """Call ``handler(msg, key)`` on the service loop for every valid sample, in arrival order."""
         self._check("read", topic, self.defn.reads if self.defn else ())
+        return self._subscribe(topic, handler, robot=robot, **params)
+
+    def _subscribe(self, topic: keys.Topic, handler: Callable[[Any, str], Any], *, robot: str | None = None,
+                   **params: str) -> busmod.Subscription:
         meter = self.rate(topic.suffix)
         sim_clock = self.clock if isinstance(self.clock, SimClock) and topic.sim_stamped else None
-
-        if sim_clock is not None:  # stamped by the simulator: its time has reached this stamp
-            user_handler = handler
-
-            def handler(msg: Any, key: str) -> None:  # the clock moves as the service takes the sample
-                sim_clock.update(msg.stamp)
-                user_handler(msg, key)
-
         put = self._queue.put
 
-        def deliver(msg: Any, key: str) -> None:  # Zenoh's thread: count and hand over, nothing else
-            meter.tick()
-            put((handler, msg, key))
+        if sim_clock is None:
+            def deliver(msg: Any, key: str) -> None:  # Zenoh's thread: count and hand over, nothing else
+                meter.tick()
+                put((handler, msg, key))
+        else:  # stamped by the simulator: its time has reached this stamp
+            user_handler, seen, update = handler, sim_clock.seen, sim_clock.update
+
+            def handler(msg: Any, key: str) -> None:  # the service's time moves as the loop takes the sample
+                update(msg.stamp, msg.step) if topic is keys.SIM_CLOCK else update(msg.stamp)
+                user_handler(msg, key)
+
+            def deliver(msg: Any, key: str) -> None:
+                meter.tick()
+                seen(msg.stamp)  # the future-stamp reference moves on arrival (SimClock.horizon_ns)
+                put((handler, msg, key))
 
         return self.bus.subscribe(topic, deliver, robot=robot, **params)
 
@@ -267,7 +277,8 @@ class ServiceContext:
 
     def every(self, period_s: float, fn: Callable[[], Any], *, sim_time: bool = True) -> None:
         """Run ``fn`` every ``period_s`` on the service clock (wall time if ``sim_time`` is False)."""
-        self._timers.append(_Timer(int(period_s * 1e9), fn, sim_time and self.clock.simulated))
+        self._timers.append(_Timer(max(1, int(period_s * 1e9)), fn, sim_time and self.clock.simulated))
+        self._next_sim_ns = 0  # placed on the simulated timeline at the next handled sample
 
     def after(self, delay_s: float, fn: Callable[[], Any]) -> None:
         """Run ``fn`` once on the service loop after ``delay_s`` of wall time (instead of sleeping in a handler)."""
@@ -331,10 +342,14 @@ class ServiceContext:
 
     # --- loop ---------------------------------------------------------------------------
     def _run_timers(self, wall_ns: int) -> float:
-        """Fire due timers; return seconds until the next wall-clock deadline (≤ 0.05 s)."""
-        sim_ns = self.clock.now_ns()
+        """Fire due wall-clock timers; return seconds until the next wall-clock deadline (≤ 0.05 s).
+
+        Simulated-time timers are not fired here but by :meth:`_run_sim_timers`, right after the
+        handler that moved the service's simulated time past their deadline."""
         wait = 0.05
         for t in self._timers:
+            if t.sim_time:
+                continue
             if t.once:
                 if not t.fired and wall_ns >= t.next_ns:
                     t.fired = True
@@ -342,21 +357,40 @@ class ServiceContext:
                 elif not t.fired:
                     wait = min(wait, (t.next_ns - wall_ns) / 1e9)
                 continue
-            now = sim_ns if t.sim_time else wall_ns
-            if t.sim_time and now == 0:
-                continue  # simulator clock not started yet
             if t.next_ns == 0:
-                t.next_ns = now + t.period_ns
-            elif now >= t.next_ns:
+                t.next_ns = wall_ns + t.period_ns
+            elif wall_ns >= t.next_ns:
                 t.next_ns += t.period_ns
-                if t.next_ns <= now:  # fell behind: skip, don't burst
-                    t.next_ns = now + t.period_ns
+                if t.next_ns <= wall_ns:  # fell behind: skip, don't burst
+                    t.next_ns = wall_ns + t.period_ns
                 self._safe(t.fn)
-            if not t.sim_time:
-                wait = min(wait, max(0.0, (t.next_ns - wall_ns) / 1e9))
+            wait = min(wait, max(0.0, (t.next_ns - wall_ns) / 1e9))
         if any(t.fired for t in self._timers):
             self._timers = [t for t in self._timers if not t.fired]
         return wait
+
+    def _run_sim_timers(self) -> None:
+        """Fire the simulated-time timers due at the service's simulated time.
+
+        Called on the loop after each handler while simulated time has reached the earliest deadline.
+        A timer of period p fires at the multiples of p (from simulated time 0), each once, as the
+        first sample stamped at or past it has been handled; behind by several periods it fires once.
+        So what a timer sees and publishes depends only on the order of the service's inputs, never on
+        how fast they arrive (a lockstep run is repeatable)."""
+        now = self.clock.now_ns()
+        if now == 0:
+            return  # simulator clock not started yet
+        nxt = _NEVER
+        for t in self._timers:
+            if not t.sim_time:
+                continue
+            if t.next_ns == 0:
+                t.next_ns = (now // t.period_ns + 1) * t.period_ns
+            elif now >= t.next_ns:
+                t.next_ns = (now // t.period_ns + 1) * t.period_ns
+                self._safe(t.fn)
+            nxt = min(nxt, t.next_ns)
+        self._next_sim_ns = nxt
 
     def _safe(self, fn: Callable[..., Any], *args: Any) -> None:
         try:
@@ -368,9 +402,11 @@ class ServiceContext:
             self.log.exception("handler failed")
 
     def spin(self) -> None:
-        """Handle queued items in order. Timers run whenever the queue is drained, and at least every
-        1 ms (``TIMER_CHECK_NS``) while it is not: a flood cannot starve them, nor pay for them per message."""
+        """Handle queued items in order. Wall-clock timers run whenever the queue is drained, and at
+        least every 1 ms (``TIMER_CHECK_NS``) while it is not: a flood cannot starve them, nor pay for
+        them per message. Simulated-time timers run right after the handler that reached their time."""
         get, empty = self._queue.get, self._queue.empty
+        sim_now = self.clock.now_ns if self.clock.simulated else None
         last_timers = 0
         while not self._stop.is_set():
             now = time.time_ns()
@@ -391,6 +427,8 @@ class ServiceContext:
                 break
             handler, msg, key = item
             self._safe(handler, msg, key)
+            if sim_now is not None and sim_now() >= self._next_sim_ns:
+                self._run_sim_timers()
 
 
 def _reraise(exc: BaseException, _key: str) -> None:
@@ -425,7 +463,8 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         session = busmod.open_session(zconf, robot_config.bus.rendezvous, identity=defn.name)
     except (FileNotFoundError, ValueError) as exc:
         raise ServiceError(str(exc)) from None
-    bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns, future_margin_s=robot_config.bus.future_margin_s)
+    bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns, future_margin_s=robot_config.bus.future_margin_s,
+                     check_clock_ns=clock.horizon_ns if isinstance(clock, SimClock) else None)
     ctx = ServiceContext(name=defn.name, robot_config=robot_config, config=section, bus=bus, clock=clock,
                          log=logging.getLogger(f"hpr.{defn.name}"), defn=defn)
     token = None
@@ -434,9 +473,8 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         if threading.current_thread() is threading.main_thread():
             for s in previous:
                 signal.signal(s, lambda *_: ctx.stop())
-        if isinstance(clock, SimClock):
-            sim_clock = clock
-            bus.subscribe(keys.SIM_CLOCK, lambda msg, _k: sim_clock.update(msg.stamp, msg.step))
+        if isinstance(clock, SimClock):  # taken on the loop in order with the rest (ServiceContext._subscribe)
+            ctx._subscribe(keys.SIM_CLOCK, lambda _m, _k: None)
         ctx._events_pub = (bus.publisher(defn.events, service=defn.name) if "{service}" in defn.events.suffix
                            else bus.publisher(defn.events))
         diag_pub = bus.publisher(keys.DIAGNOSTICS, service=defn.name)

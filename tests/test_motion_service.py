@@ -29,21 +29,21 @@ class Peer:
         self.wheels = self.b.publisher(keys.WHEELS)
         self.enu = self.b.publisher(keys.GPS_ENU)
         self.mission = self.b.publisher(keys.MISSION)
-        self.power = self.b.publisher(keys.POWER_STATE)
+        self.power = self.b.publisher(keys.POWER)
         self.raw = session.declare_publisher(keys.WHEELS.key("t1"))
         self.step = 0
-        self.power_state: m.PowerState | None = None  # sent at 10 Hz, as the power manager does
+        self.power_sample: m.PowerSample | None = None  # sent with every wheel sample, as io_bridge does
 
     def _add(self, box, msg):
         with self.lock:
             box.append(msg)
 
     def send(self, seconds: float, gps: bool = True, e: float = 0.0, n: float = 0.0) -> list[int]:
-        """100 Hz wheel samples (and 10 Hz ENU fixes and power states); returns the seqs sent."""
+        """100 Hz wheel samples (and power samples, 10 Hz ENU fixes); returns the seqs sent."""
         seqs = []
         for k in range(int(seconds * 100)):
-            if self.power_state is not None and k % 10 == 0:
-                self.power.put(self.power_state.model_copy(update={"stamp": 0, "seq": 0}))
+            if self.power_sample is not None:
+                self.power.put(self.power_sample.model_copy(update={"stamp": 0, "seq": 0}))
             if gps and k % 10 == 0:
                 self.enu.put(m.EnuPosition(stamp=0, seq=0, e_m=e, n_m=n, u_m=0.0, valid=True, origin_lat_deg=25.31,
                                            origin_lon_deg=55.49, origin_alt_m=0.0))
@@ -71,7 +71,7 @@ def motion(rendezvous, session):
         assert bus.wait_for_liveliness(session, keys.health_token("t1", "motion"), 30), "motion never came up"
         peer = Peer(session)
         assert wait_linked(session, "t1", "motion", [t.key("t1") for t in (keys.WHEELS, keys.GPS_ENU, keys.MISSION,
-                                                                          keys.POWER_STATE)])
+                                                                          keys.POWER)])
         yield peer, proc
         peer.b.close()
     finally:
@@ -80,12 +80,12 @@ def motion(rendezvous, session):
 
 def test_answers_every_sample_goes_stale_and_resumes(motion):
     peer, proc = motion
-    peer.power_state = m.PowerState(stamp=0, seq=0, configuration="battery", active_pack="battery1",
-                                    battery1=m.SourceState(present=True, connected=True, voltage=12.0, current=1.0),
-                                    battery2=m.SourceState(present=True, connected=False, voltage=24.0, current=0.0),
-                                    supercap=m.SourceState(present=False, connected=False, voltage=0.0, current=0.0),
-                                    fuel_cell=m.SourceState(present=False, connected=False, voltage=0.0, current=0.0),
-                                    bus_v=12.0)
+    reading = m.SourceReading(voltage=12.0, current=1.0)
+    peer.power_sample = m.PowerSample(stamp=0, seq=0, bus_v=12.0, load_a=1.0, battery1=reading,
+                                      battery2=m.SourceReading(voltage=24.0, current=0.0),
+                                      supercap=m.SourceReading(voltage=0.0, current=0.0),
+                                      fuel_cell=m.SourceReading(voltage=0.0, current=0.0),
+                                      motor_left_a=0.5, motor_right_a=0.5)
     seqs = peer.send(1.0)
     assert wait_until(lambda: len(peer.cmds_for(seqs)) == len(seqs), 5)
     cmds = peer.cmds_for(seqs)
@@ -93,7 +93,7 @@ def test_answers_every_sample_goes_stale_and_resumes(motion):
     assert {c.answers_step for c in cmds} == set(range(len(seqs)))
     driving = cmds[-1]
     assert driving.enable and driving.left_v > 0.5 and driving.right_v > 0.5  # start moving along the loop
-    assert max(max(abs(c.left_v), abs(c.right_v)) for c in cmds) <= 12.0 + 1e-9  # limited by power/state bus_v
+    assert max(max(abs(c.left_v), abs(c.right_v)) for c in cmds) <= 12.0 + 1e-9  # limited by the io/power bus_v
     assert peer.last_state().mode == "driving"
 
     # GPS goes quiet: zero volts, "stale" with the reason, still one answer per sample.

@@ -16,7 +16,7 @@ from services.motion.controller import MotionController
 from services.motion.supervisor import MAX_PENDING_FIXES, Supervisor
 
 MS = 1_000_000
-CFG = MotionSection()  # gps_timeout_s 1 s, wheel_timeout_s 50 ms, power_state_timeout_s 1 s
+CFG = MotionSection()  # gps_timeout_s 1 s, wheel_timeout_s 50 ms, power_timeout_s 1 s
 
 
 def make(cfg: MotionSection = CFG) -> Supervisor:
@@ -118,15 +118,15 @@ def test_wheel_timeout_commands_zero_once_and_publishes_state():
     assert s.st.mode == "driving" and [n.kind for n in out.notices] == ["resumed"]
 
 
-def test_power_state_timeout_falls_back_to_the_nominal_voltage_once():
+def test_power_timeout_falls_back_to_the_nominal_voltage_once():
     s = make()
-    s.on_power_state(m.PowerState.model_construct(bus_v=18.0), 0)
+    s.on_power(m.PowerSample.model_construct(bus_v=18.0), 0)
     assert s.st.bus_v == 18.0
-    assert s.check_power_state(1000 * MS) == []                  # exactly the timeout: still fresh
-    notices = s.check_power_state(1001 * MS)
+    assert s.check_power(1000 * MS) == []                  # exactly the timeout: still fresh
+    notices = s.check_power(1001 * MS)
     assert s.st.bus_v == CFG.nominal_bus_v
-    assert [(n.kind, n.level) for n in notices] == [("power_state_stale", "warning")]
-    assert s.check_power_state(5000 * MS) == []
+    assert [(n.kind, n.level) for n in notices] == [("power_stale", "warning")]
+    assert s.check_power(5000 * MS) == []
 
 
 def test_progress_survives_a_restart(tmp_path):

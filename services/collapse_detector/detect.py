@@ -13,6 +13,7 @@ that a reset clears.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -143,10 +144,16 @@ class PowerSampleDetector:
         self.last_stamp: dict[str, int | None] = {p: None for p in PACKS}
         self.pm_soc: dict[str, float | None] = {p: None for p in PACKS}  # last SOC the power manager reported
         self.stale = 0
+        # (stamp, SOC drawn) of each pack's samples of the last window: a baseline SOC stamped t is
+        # adopted as of t, minus what the samples after t drew, so where in the stream it arrived
+        # does not matter (a lockstep run is repeatable)
+        self._drawn: dict[str, deque[tuple[int, float]]] = {
+            p: deque(maxlen=m.n) for p, m in self.monitors.items()}
 
     def reset(self, pack: str, soc: float) -> None:
         self.monitors[pack].reset(soc)
         self.last_stamp[pack] = None
+        self._drawn[pack].clear()
 
     def on_power_state(self, msg) -> list[tuple[str, float, str]]:
         """``msg``: a common.messages.PowerState. Each pack's SOC baselines (CT, KF) start from the SOC the
@@ -160,7 +167,7 @@ class PowerSampleDetector:
             prev = self.pm_soc[pack]
             self.pm_soc[pack] = soc
             if prev is None:
-                mon.set_soc(soc)
+                mon.set_soc(soc - sum(d for t, d in self._drawn[pack] if t > msg.stamp))
                 done.append((pack, soc, "SOC baseline from the power manager"))
             elif soc - prev >= RESET_SOC_JUMP:
                 self.reset(pack, soc)
@@ -183,6 +190,7 @@ class PowerSampleDetector:
             if not (0.0 < dt <= DT_MAX_S):
                 dt = DT_NOMINAL_S
             self.last_stamp[pack] = msg.stamp
+            self._drawn[pack].append((msg.stamp, src.current * dt / mon.capacity_as))
             res = mon.add(src.voltage, src.current, dt)
             if res is not None:
                 out.append(CollapseAlarm(

@@ -53,7 +53,7 @@ class MotionSection(StrictModel):
     nominal_bus_v: float = Field(default=22.4, gt=0.0, le=100.0)  # pack nominal (Table 4) until measured
     wheel_timeout_s: float = Field(default=0.05, gt=0.0, le=10.0)  # no wheel sample for 50 ms → stale
     gps_timeout_s: float = Field(default=1.0, gt=0.0, le=60.0)  # no gps/enu for 1 s → stale
-    power_state_timeout_s: float = Field(default=1.0, gt=0.0, le=60.0)  # then limit by nominal_bus_v
+    power_timeout_s: float = Field(default=1.0, gt=0.0, le=60.0)  # no io/power that long: limit by nominal_bus_v
     state_period_s: float = Field(default=0.05, gt=0.0, le=10.0)  # motion/state at 20 Hz
     mission_period_s: float = Field(default=5.0, gt=0.0, le=3600.0)  # re-announce motion/mission
     state_dir: Path | None = Field(default=None, description="mission progress kept across restarts (progress.py)")

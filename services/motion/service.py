@@ -3,7 +3,7 @@
 Reads   io/wheels (WheelSpeeds)      → one motion/cmd per sample, first thing in the handler
         gps/enu (EnuPosition)        → position for IOSFL (stale after gps_timeout_s)
         gps/heading (Heading)        → MIDG yaw, used when [motion.iosfl] heading = "midg"
-        power/state (PowerState)     → bus voltage, the command limit ±min(V_bus, driver limit)
+        io/power (PowerSample)       → bus voltage, the command limit ±min(V_bus, driver limit)
         motion/mission (MissionPath) → replaces the active mission
 Writes  motion/cmd (MotorCommand)    answers_seq/answers_step = the wheel sample's seq/step
         motion/state (MotionState)   every state_period_s of service-clock time
@@ -20,7 +20,7 @@ import gc
 import zenoh
 
 from common import keys
-from common.messages import EnuPosition, Heading, PowerState, WheelSpeeds
+from common.messages import EnuPosition, Heading, PowerSample, WheelSpeeds
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.motion import mission as missionmod
 from services.motion import progress as progressmod
@@ -62,8 +62,8 @@ def main(ctx: ServiceContext) -> None:
     def on_heading(msg: Heading, _key: str) -> None:
         notify(sup.on_heading(msg))
 
-    def on_power_state(msg: PowerState, _key: str) -> None:
-        sup.on_power_state(msg, ctx.clock.now_ns())
+    def on_power(msg: PowerSample, _key: str) -> None:
+        sup.on_power(msg, ctx.clock.now_ns())
 
     intake = missionmod.MissionIntake(cfg.max_lead_m, lambda: ctrl.mission)  # prepares off the control loop
     announced = {"msg": ctrl.mission.to_message()}
@@ -83,14 +83,14 @@ def main(ctx: ServiceContext) -> None:
     ctx.subscribe(keys.WHEELS, on_wheels)
     ctx.subscribe(keys.GPS_ENU, on_enu)
     ctx.subscribe(keys.GPS_HEADING, on_heading)
-    ctx.subscribe(keys.POWER_STATE, on_power_state)
+    ctx.subscribe(keys.POWER, on_power)
     mission_sub = ctx.session.declare_subscriber(  # raw, others' only: our own announcements never come back
         keys.MISSION.key(ctx.robot), on_mission, allowed_origin=zenoh.Locality.REMOTE)
     ctx.on_close(mission_sub.undeclare)
     ctx.every(0.05, adopt_mission)
     ctx.on_close(intake.close)
     ctx.every(cfg.wheel_timeout_s / 2.0, lambda: publish(sup.check_wheels(ctx.clock.now_ns())))
-    ctx.every(cfg.power_state_timeout_s / 2.0, lambda: notify(sup.check_power_state(ctx.clock.now_ns())))
+    ctx.every(cfg.power_timeout_s / 2.0, lambda: notify(sup.check_power(ctx.clock.now_ns())))
     if cfg.state_dir is not None:
         state_dir, mission_id = cfg.state_dir, progressmod.mission_id(active)
         restored = progressmod.load(state_dir, active)
@@ -106,7 +106,7 @@ def main(ctx: ServiceContext) -> None:
     def announce() -> None:  # a shallow copy (the waypoints are shared): our own stamp and seq on each
         mission_pub.put(announced["msg"].model_copy(update={"stamp": 0, "seq": 0}))
 
-    ctx.every(cfg.mission_period_s, announce, sim_time=False)
+    ctx.every(cfg.mission_period_s, announce)  # service clock: the same steps in every lockstep run
     announce()
     notify(sup.set_mode("idle", sup.st.reason))
     gc.collect()
@@ -138,5 +138,5 @@ def apply_arguments(section: MotionSection, args: argparse.Namespace) -> MotionS
 SERVICE = ServiceDef(name="motion", main=main, config_model=MotionSection, add_arguments=add_arguments,
                      apply_arguments=apply_arguments,
                      description="GPC + Kalman filter wheel control under IOSFL path following",
-                     reads=(keys.WHEELS, keys.GPS_ENU, keys.GPS_HEADING, keys.POWER_STATE, keys.MISSION),
+                     reads=(keys.WHEELS, keys.GPS_ENU, keys.GPS_HEADING, keys.POWER, keys.MISSION),
                      writes=(keys.MOTOR_CMD, keys.MOTION_STATE, keys.MISSION))

@@ -11,8 +11,10 @@ it was taken at and publishes what comes back. Modes:
 
 GPS fixes wait in stamp order and are applied just before the first wheel sample stamped after
 them, so a lockstep run applies the same fixes at the same step whatever order Zenoh's threads
-delivered them in. Without a power/state for ``power_state_timeout_s`` the command limit falls
-back to the nominal pack voltage.
+delivered them in. The command limit is the bus voltage of io/power, which comes from the same
+publisher as io/wheels and so arrives in order with them (power/state, from another process, would
+reach a lockstep run at a step that depends on scheduling); without io/power for ``power_timeout_s``
+it falls back to the nominal pack voltage.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-from common.messages import EnuPosition, Heading, MissionPath, MotionState, MotorCommand, PowerState, WheelSpeeds
+from common.messages import EnuPosition, Heading, MissionPath, MotionState, MotorCommand, PowerSample, WheelSpeeds
 from services.motion import mission as missionmod
 from services.motion import progress as progressmod
 from services.motion.config import MotionSection
@@ -55,7 +57,7 @@ class SupervisorState:
     gps_ns: int | None = None          # service-clock time of the last valid fix taken
     gps_stamp: int | None = None       # its stamp (older ones are rejected)
     wheel_ns: int | None = None
-    power_state_ns: int | None = None
+    power_ns: int | None = None
     state_ns: int | None = None        # last motion/state published
     bus_v: float = 0.0
     heading_known: bool = False
@@ -72,7 +74,7 @@ class Supervisor:
         self._wheel_timeout = int(cfg.wheel_timeout_s * NS)
         self._gps_timeout = int(cfg.gps_timeout_s * NS)
         self._state_period = int(cfg.state_period_s * NS)
-        self._power_state_timeout = int(cfg.power_state_timeout_s * NS)
+        self._power_timeout = int(cfg.power_timeout_s * NS)
 
     # --- health ------------------------------------------------------------------------------
     def health(self) -> tuple[str, str]:
@@ -161,8 +163,8 @@ class Supervisor:
         self.ctrl.on_heading(msg.yaw_rad)
         return notices
 
-    def on_power_state(self, msg: PowerState, now: int) -> None:
-        self.st.power_state_ns = now
+    def on_power(self, msg: PowerSample, now: int) -> None:
+        self.st.power_ns = now
         self.st.bus_v = msg.bus_v
 
     def on_mission(self, msg: MissionPath) -> list[Notice]:
@@ -195,15 +197,15 @@ class Supervisor:
             out.state = self.motion_state(st.last_wheels)
         return out
 
-    def check_power_state(self, now: int) -> list[Notice]:
-        """No power/state for power_state_timeout_s: limit commands by the nominal pack voltage (Table 4)
-        rather than a bus voltage that may no longer hold (io/power is not read: 100 Hz for a 10 Hz need)."""
+    def check_power(self, now: int) -> list[Notice]:
+        """No io/power for power_timeout_s: limit commands by the nominal pack voltage (Table 4)
+        rather than a bus voltage that may no longer hold."""
         st, cfg = self.st, self.cfg
-        if st.power_state_ns is None or now - st.power_state_ns <= self._power_state_timeout \
+        if st.power_ns is None or now - st.power_ns <= self._power_timeout \
                 or st.bus_v == cfg.nominal_bus_v:
             return []
         st.bus_v = cfg.nominal_bus_v
-        return [Notice("power_state_stale", f"no power/state for {cfg.power_state_timeout_s:g} s: limiting commands "
+        return [Notice("power_stale", f"no io/power for {cfg.power_timeout_s:g} s: limiting commands "
                        f"by the nominal {cfg.nominal_bus_v:g} V", "warning")]
 
     # --- outputs -----------------------------------------------------------------------------

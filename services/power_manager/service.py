@@ -122,7 +122,9 @@ def main(ctx: ServiceContext) -> None:
             relay_pub.put(RelayCommand(stamp=0, seq=0, **mgr.seq.commanded.as_dict(), reason="periodic re-send"))
 
     ctx.every(cfg.state_period_s, publish_state)
-    ctx.every(cfg.relay_resend_s, resend_relays, sim_time=False)  # wall: reaches a restarted sim too
+    # service clock: under the simulator a repeatable run re-sends at the same steps; a restarted simulator
+    # resumes from a snapshot at most 1 s old (sim.snapshot_steps) and gets a re-send once it is past it
+    ctx.every(cfg.relay_resend_s, resend_relays)
     ctx.every(0.02, lambda: emit(mgr.tick(ctx.clock.now_ns())))
     ctx.every(0.1, maybe_save, sim_time=False)
     ctx.every(1.0, check_health, sim_time=False)

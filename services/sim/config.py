@@ -10,6 +10,7 @@ from typing import Literal
 from pydantic import Field, field_validator
 
 from common.config import ConfigError, StrictModel
+from common.keys import check_id
 from services.sim.faults import MAX_TIME_S, FaultError, parse_fault
 from services.sim.plant import PlantConfig
 
@@ -22,6 +23,9 @@ class SimConfig(StrictModel):
     first_answer_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0,
                                           description="lockstep: longer wait until motion's first answer (its warm-up)")
     wait_for_motion: bool = Field(default=True, description="lockstep: wait for hpr/<robot>/health/motion first")
+    wait_also: list[str] = Field(default_factory=list, max_length=32, description=(
+        "lockstep: also wait for these services' health tokens (hpr up names the whole stack: each then "
+        "sees the run from its first step)"))
     motion_timeout_s: float = Field(default=10.0, ge=0.0, le=3600.0,
                                     description="how long to wait for motion's liveliness before free-running")
     duration_s: float | None = Field(default=None, gt=0.0, le=MAX_TIME_S,
@@ -70,6 +74,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="initial state of charge, e.g. battery1=0.15 (repeatable)")
     p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
     p.add_argument("--no-wait-motion", action="store_true", help="do not wait for the motion service")
+    p.add_argument("--wait-for", action="append", default=[], metavar="SERVICE",
+                   help="lockstep: also wait for this service's liveliness before the first step (repeatable)")
     p.add_argument("--answer-timeout", type=float, help="lockstep wall wait per step for motion's answer [s]")
     p.add_argument("--devices", choices=["bus", "emulated"], help="emulated: serve the Arduino/MIDG II emulators")
     p.add_argument("--state-dir", help="keep plant snapshots here; a restarted sim resumes from the last one")
@@ -106,6 +112,11 @@ def apply_arguments(cfg: SimConfig, args: argparse.Namespace) -> SimConfig:
         data["wait_for_motion"] = False
     if args.answer_timeout is not None:
         data["answer_timeout_s"] = args.answer_timeout
+    for name in getattr(args, "wait_for", []):
+        try:
+            data["wait_also"] = [*data["wait_also"], check_id(name, "--wait-for")]
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     if args.devices:
         data["devices"] = args.devices
     if getattr(args, "state_dir", None):

@@ -2,7 +2,7 @@
 
 Reads:   hpr/<robot>/motion/cmd        MotorCommand  (armature volts per wheel, answers a wheel step)
          hpr/<robot>/power/relay_cmd   RelayCommand  (S1–S4)
-         liveliness hpr/<robot>/health/motion (lockstep start)
+         liveliness hpr/<robot>/health/motion and [sim] wait_also (lockstep start)
 Writes, each 10 ms step k, in this order:
          hpr/<robot>/sim/clock         Clock         (step k, stamp k·Δ)
          hpr/<robot>/gps/fix, gps/enu, gps/heading   (at the GPS rate, 10 Hz default)
@@ -107,21 +107,30 @@ class SimLoop:
     def start(self) -> None:
         cfg, ctx = self.cfg, self.ctx
         if cfg.lockstep and cfg.wait_for_motion:
+            awaited = {"motion", *cfg.wait_also}
             ctx.state = "starting"
-            ctx.message = "waiting for motion"
+            ctx.message = "waiting for " + ", ".join(sorted(awaited))
+            live: set[str] = set()
 
             def on_token(sample) -> None:  # Zenoh's thread: hand over to the loop
                 if sample.kind == zenoh.SampleKind.PUT:
-                    ctx.call_soon(lambda: self._motion_wait_over(True))
+                    name = str(sample.key_expr).rsplit("/", 1)[-1]
+
+                    def seen() -> None:
+                        live.add(name)
+                        if awaited <= live:
+                            self._motion_wait_over(True)
+                    ctx.call_soon(seen)
 
             self._motion_sub = ctx.session.liveliness().declare_subscriber(
-                keys.health_token(ctx.robot, "motion"), on_token, history=True)
-            ctx.after(cfg.motion_timeout_s, lambda: self._motion_wait_over(False))
+                keys.health_pattern(ctx.robot), on_token, history=True)
+            ctx.after(cfg.motion_timeout_s, lambda: self._motion_wait_over("motion" in live))
         else:
             self._begin()
 
     def _motion_wait_over(self, alive: bool) -> None:
-        """Motion's liveliness token appeared, or ``motion_timeout_s`` passed: whichever comes first starts."""
+        """Motion's liveliness token (and those of ``wait_also``) appeared, or ``motion_timeout_s`` passed:
+        whichever comes first starts."""
         if self.started or self._motion_sub is None:
             return
         self._motion_sub.undeclare()

@@ -101,6 +101,9 @@ def child_specs(o: UpOptions, run_dir: Path, zenoh_config: Path | None = None) -
                 args += ["--initial-soc", s]
             if o.devices == "emulated":
                 args += ["--devices", "emulated", "--device-dir", str(run_dir / "dev")]
+            for other in names:  # lockstep starts once all of them are linked: each sees step 1 on
+                if other not in ("sim", "motion", *DEVICE_SERVICES):
+                    args += ["--wait-for", other]
         elif name == "motion":
             args += ["--controller", o.controller, "--state-dir", str(run_dir / "state")]
             if o.mission:
@@ -125,8 +128,19 @@ def child_specs(o: UpOptions, run_dir: Path, zenoh_config: Path | None = None) -
     return specs
 
 
+DRAIN_S = 5.0  # wall time the monitor waits, once the run's end is known, for what was stamped before it
+
+
 class Monitor:
-    """Listens to the stack's outputs and folds them into a :class:`MissionSummary`."""
+    """Listens to the stack's outputs and folds them into a :class:`MissionSummary`.
+
+    The summary depends only on what the services published, never on when it arrived, so two
+    lockstep runs with the same seed give the same summary: samples of the power manager and the
+    collapse detector (other processes than motion, hence no order with motion/state) wait until
+    motion/state has reached their stamp, and the run ends at a simulated time (the goal's motion/state,
+    or the duration) — everything stamped after it is left out and everything stamped up to it is
+    waited for (:meth:`drained`, at most :data:`DRAIN_S`).
+    """
 
     def __init__(self, session, robot: str) -> None:
         self.summary = MissionSummary()
@@ -134,7 +148,11 @@ class Monitor:
         self.sim_ns = 0
         self.first_clock_wall: float | None = None
         self.first_clock_ns = 0
-        self.done = threading.Event()
+        self.end_ns: int | None = None  # the run's last simulated time, once known
+        self.end_wall = 0.0
+        self._motion_ns = -1  # newest motion/state stamp folded in
+        self._pending: list[tuple[int, object, object]] = []  # (stamp, fold, msg) waiting for motion/state
+        self._latest: dict[str, int] = {}  # newest stamp per power_manager / collapse key
         self.bus = busmod.Bus(session, robot)
 
         def guarded(fn):
@@ -143,17 +161,60 @@ class Monitor:
                     fn(msg)
             return call
 
+        def after_motion(fn, latest: str | None = None):
+            def call(msg, key):
+                with self.lock:
+                    if latest is not None:
+                        self._latest[key if latest == "key" else latest] = msg.stamp
+                    if self.end_ns is not None and msg.stamp > self.end_ns:
+                        return
+                    if msg.stamp <= self._motion_ns:
+                        fn(msg)
+                    else:
+                        self._pending.append((msg.stamp, fn, msg))
+            return call
+
         s = self.summary
         self.bus.subscribe(keys.MOTION_STATE, guarded(self._on_motion))
-        self.bus.subscribe(keys.POWER_STATE, guarded(s.on_power_state))
-        self.bus.subscribe(keys.COLLAPSE, guarded(s.on_collapse))
-        self.bus.subscribe(keys.POWER_EVENTS, guarded(s.on_event))
+        self.bus.subscribe(keys.POWER_STATE, after_motion(s.on_power_state, "power"))
+        self.bus.subscribe(keys.COLLAPSE, after_motion(s.on_collapse, "key"))
+        self.bus.subscribe(keys.POWER_EVENTS, after_motion(s.on_event))
         self.bus.subscribe(keys.SIM_CLOCK, guarded(self._on_clock))
 
     def _on_motion(self, st: m.MotionState) -> None:
+        if self.end_ns is not None and st.stamp > self.end_ns:
+            return
         self.summary.on_motion(st)
+        self._motion_ns = max(self._motion_ns, st.stamp)
+        ready = [p for p in self._pending if p[0] <= self._motion_ns]
+        if ready:
+            self._pending = [p for p in self._pending if p[0] > self._motion_ns]
+            for _stamp, fold, msg in ready:  # in arrival order: each publisher's own order
+                fold(msg)  # type: ignore[operator]
         if st.goal_reached:
-            self.done.set()
+            self._end(st.stamp)
+
+    def _end(self, end_ns: int) -> None:
+        if self.end_ns is None:
+            self.end_ns, self.end_wall = end_ns, time.monotonic()
+            self._pending = [p for p in self._pending if p[0] <= end_ns]
+
+    def end_at(self, end_ns: int) -> None:
+        """The run ends at simulated time ``end_ns`` (its duration has passed)."""
+        with self.lock:
+            self._end(end_ns)
+
+    def drained(self) -> bool:
+        """True once the end is known and everything stamped up to it has been folded in (or waited for
+        :data:`DRAIN_S`): power/state and each collapse key have reached the end."""
+        with self.lock:
+            if self.end_ns is None:
+                return False
+            if time.monotonic() - self.end_wall > DRAIN_S:
+                return True
+            if self._motion_ns < self.end_ns:
+                return False
+            return all(t >= self.end_ns for t in self._latest.values()) and "power" in self._latest
 
     def _on_clock(self, c: m.Clock) -> None:
         if self.first_clock_wall is None:
@@ -261,10 +322,10 @@ def up(o: UpOptions) -> dict:
                   f"(logs in {run_dir / 'logs'})", file=sys.stderr)
         for name in sorted((n for n in sup.children if n not in first), key=lambda n: n != "sim"):
             sup.start(name)  # the simulator first: it creates the emulated devices' ports
-        while not stop.is_set() and not monitor.done.is_set():
+        while not stop.is_set() and not monitor.drained():
             sup.poll()
-            if o.duration_s is not None and monitor.sim_time_s() >= o.duration_s:
-                break
+            if o.duration_s is not None and monitor.end_ns is None and monitor.sim_time_s() >= o.duration_s:
+                monitor.end_at(monitor.first_clock_ns + round(o.duration_s * 1e9))
             if o.wall_timeout_s is not None and time.monotonic() - wall_start > o.wall_timeout_s:
                 print(f"hpr up: wall-clock timeout after {o.wall_timeout_s:.0f} s", file=sys.stderr)
                 break

@@ -1,0 +1,81 @@
+"""Bit-for-bit repeatability of the whole stack: two `hpr up --sim --speed max` runs with one seed.
+
+Each service is its own process over loopback Zenoh; the runs are compared on what the stack
+published, recorded to MCAP by the recorder service: for every key, the payload bytes in order.
+Left out are what depends on the wall clock by design: the 1 Hz diagnostics (uptime, rates) and
+the recorder's own keys (they name the output file); the summary is compared without its
+wall-clock fields (real-time factor, run folder).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+from common import keys
+from services.recorder.mcapfile import iter_recording
+from tests.conftest import ROOT
+
+pytestmark = pytest.mark.slow  # two whole-stack runs
+
+MISSION = ROOT / "tests" / "data" / "mission_short.json"
+WALL_CLOCK_FIELDS = ("real_time_factor", "run_dir")
+
+
+def run_stack(rendezvous: str, robot: str, run_dir: Path) -> tuple[dict, dict[str, list[bytes]], str]:
+    rec = run_dir.parent / "run.mcap"
+    proc = subprocess.run([sys.executable, "-m", "common.cli", "up", "--sim", "--mission", str(MISSION), "--speed",
+                           "max", "--seed", "7", "--sources", "battery+sc", "--rendezvous", rendezvous, "--robot",
+                           robot, "--json", "--quiet", "--record", str(rec), "--run-dir", str(run_dir),
+                           "--wall-timeout", "240"], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    by_key: dict[str, list[bytes]] = defaultdict(list)
+    rec = rec.rename(run_dir / "run.mcap")
+    for _schema, channel, message in iter_recording(rec):
+        if channel.metadata.get("derived") == "true":
+            continue
+        key = channel.topic
+        if key.endswith("/diagnostics") or f"/{robot}/recorder/" in key or key.endswith("/health/recorder"):
+            continue
+        by_key[key].append(message.data)
+    log = (run_dir / "logs" / "recorder.log").read_text(errors="replace")
+    return summary, dict(by_key), log
+
+
+def test_two_lockstep_runs_publish_the_same_bytes_in_the_same_order(rendezvous, tmp_path):
+    robot = f"rp{os.getpid()}"
+    runs = []
+    for name in ("a", "b"):  # the same run folder (events name it), cleared in between (state files)
+        runs.append(run_stack(rendezvous, robot, tmp_path / "run"))
+        shutil.move(tmp_path / "run", tmp_path / name)
+    (sa, ka, log_a), (sb, kb, log_b) = runs
+    assert sa["goal_reached"] and sb["goal_reached"]
+    for s in (sa, sb):
+        for f in WALL_CLOCK_FIELDS:
+            s.pop(f)
+    assert sa == sb
+    # every key the stack publishes, not just the simulator's
+    for t in (keys.WHEELS, keys.POWER, keys.MOTOR_CMD, keys.MOTION_STATE, keys.POWER_STATE, keys.RELAY_CMD):
+        assert len(ka[t.key(robot)]) > 10, t.suffix
+    assert len(ka[keys.COLLAPSE.key(robot, pack="battery1")]) > 3
+    assert sorted(ka) == sorted(kb)
+    # the runs may end a few steps apart (the stack is stopped by wall-clock signals): compare the
+    # common prefix of each key, which must be all but the last few messages
+    for key in ka:
+        a, b = ka[key], kb[key]
+        n = min(len(a), len(b))
+        assert a[:n] == b[:n], f"{key}: first difference at message {next(i for i in range(n) if a[i] != b[i])}"
+        assert n >= max(len(a), len(b)) - max(5, max(len(a), len(b)) // 10), (key, len(a), len(b))
+    for log in (log_a, log_b):  # the recorder kept up with the lockstep pace
+        m = re.search(r"recorded (\d+) of (\d+) messages \((\d+) excluded, (\d+) dropped", log)
+        assert m and m.group(4) == "0" and m.group(1) == m.group(2), log[-2000:]
