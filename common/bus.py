@@ -247,6 +247,52 @@ class Publisher(Generic[M]):
         self._pub.undeclare()
 
 
+def accept(model: type[M], sample: zenoh.Sample, rejects: RejectCounter, clock_ns: Callable[[], int] | None,
+           margin_ns: int) -> M | None:
+    """The sample decoded and checked (bounds, schema, future stamp), or None: rejected and counted."""
+    try:
+        msg = decode(model, sample.payload.to_bytes(), str(sample.encoding))
+    except Exception as exc:  # ValueError from decode; anything else must not reach Zenoh's thread either
+        rejects.reject(str(sample.key_expr), str(exc) or type(exc).__name__)
+        return None
+    if clock_ns is not None:
+        why = future_stamp_error(msg.stamp, clock_ns(), margin_ns)
+        if why is not None:
+            rejects.reject(str(sample.key_expr), why)
+            return None
+    return msg
+
+
+class Latest(Generic[M]):
+    """The newest sample of a key, kept by Zenoh (a ring of one) until :meth:`take` — no callback, no
+    Python thread and no wake-up per sample: for a value read at the reader's own pace (motion takes
+    the bus voltage of io/power at each wheel sample). Samples from one publisher arrive in its order,
+    so in a lockstep run the one taken with step k's io/wheels is always step k's."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str, model: type[M], rejects: RejectCounter,
+                 clock_ns: Callable[[], int] | None = None, future_margin_s: float = FUTURE_MARGIN_S) -> None:
+        self.key_expr = key_expr
+        self.model = model
+        self.received = 0
+        self._rejects = rejects
+        self._clock_ns = clock_ns
+        self._margin_ns = int(future_margin_s * 1e9)
+        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(1))
+
+    def take(self) -> M | None:
+        """The newest valid sample since the previous call (None if none, or it was rejected)."""
+        sample = self._sub.try_recv()
+        if sample is None:
+            return None
+        msg = accept(self.model, sample, self._rejects, self._clock_ns, self._margin_ns)
+        if msg is not None:
+            self.received += 1
+        return msg
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
 class Subscription(Generic[M]):
     """A typed subscriber; ``handler(msg, key)`` runs in the Zenoh callback thread."""
 
@@ -272,22 +318,14 @@ class Subscription(Generic[M]):
         self._sub = session.declare_subscriber(key_expr, zenoh.handlers.Callback(self._on_sample, indirect=False))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        try:
-            msg = decode(self.model, sample.payload.to_bytes(), str(sample.encoding))
-        except Exception as exc:  # ValueError from decode; anything else must not reach Zenoh's thread either
-            self._rejects.reject(key, str(exc) or type(exc).__name__)
+        msg = accept(self.model, sample, self._rejects, self._clock_ns, self._margin_ns)
+        if msg is None:
             return
-        if self._clock_ns is not None:
-            why = future_stamp_error(msg.stamp, self._clock_ns(), self._margin_ns)
-            if why is not None:
-                self._rejects.reject(key, why)
-                return
         self.received += 1
         try:
-            self._handler(msg, key)
+            self._handler(msg, str(sample.key_expr))
         except Exception:  # a handler bug must not kill the Zenoh thread silently
-            log.exception("handler for %s failed", key)
+            log.exception("handler for %s failed", sample.key_expr)
 
     def undeclare(self) -> None:
         self._sub.undeclare()
@@ -333,6 +371,14 @@ class Bus:
                            self.future_margin_s)
         self._declared.append(sub)
         return sub
+
+    def latest(self, topic: keys.Topic, *, robot: str | None = None, **params: str) -> Latest:
+        """The newest sample of ``topic`` on demand (:class:`Latest`)."""
+        robot = robot or self.robot
+        key_expr = topic.key(robot, **params) if params else topic.pattern(robot)
+        ent = Latest(self.session, key_expr, topic.model, self.rejects, self.check_clock_ns, self.future_margin_s)
+        self._declared.append(ent)
+        return ent
 
     def close(self) -> None:
         for ent in reversed(self._declared):

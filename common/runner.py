@@ -189,6 +189,13 @@ class ServiceContext:
 
         return self.bus.subscribe(topic, deliver, robot=robot, **params)
 
+    def latest(self, topic: keys.Topic, **params: str) -> busmod.Latest:
+        """The newest valid sample of ``topic``, read when the service wants it (``.take()`` on the loop):
+        no handler and no wake-up per sample. In a lockstep run the io/power taken while handling step
+        k's io/wheels is step k's (one publisher, in order)."""
+        self._check("read", topic, self.defn.reads if self.defn else ())
+        return self.bus.latest(topic, **params)
+
     def publisher(self, topic: keys.Topic, **params: str) -> busmod.Publisher:
         self._check("write", topic, self.defn.writes if self.defn else ())
         return self.bus.publisher(topic, **params)

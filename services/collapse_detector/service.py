@@ -24,6 +24,8 @@ from services.collapse_detector.config import CollapseConfig
 from services.collapse_detector.detect import PowerSampleDetector
 from services.collapse_detector.model import ModelError, load_model
 
+MAX_HELD = 100  # power states waiting for io/power (10 s at the power manager's 10 Hz): more are taken at once
+
 
 def main(ctx: ServiceContext) -> None:
     cfg: CollapseConfig = ctx.config or CollapseConfig()
@@ -41,7 +43,18 @@ def main(ctx: ServiceContext) -> None:
         ctx.counters["resets"] += 1
         ctx.event("reset", f"{pack}: collapse detector reset ({why}), SOC {soc:.2f}", pack=pack)
 
+    held: list[PowerState] = []  # power states stamped ahead of the io/power handled so far
+    newest = {"stamp": -1}
+
+    def apply_power_state(msg: PowerState) -> None:
+        for pack, soc, why in det_all.on_power_state(msg):
+            ctx.counters["resets"] += 1
+            ctx.event("reset", f"{pack}: {why}, SOC {soc:.2f}", pack=pack)
+
     def on_power(msg: PowerSample, _key: str) -> None:
+        while held and held[0].stamp < msg.stamp:  # in stamp order, before the first sample after it
+            apply_power_state(held.pop(0))
+        newest["stamp"] = max(newest["stamp"], msg.stamp)
         was = {p: m.alarm for p, m in monitors.items()}
         stale = det_all.stale
         alarms = det_all.on_power(msg)
@@ -58,9 +71,15 @@ def main(ctx: ServiceContext) -> None:
         ctx.message = " ".join(f"{p}:{'ALARM' if monitors[p].alarm else 'ok'}" for p in PACKS)
 
     def on_power_state(msg: PowerState, _key: str) -> None:
-        for pack, soc, why in det_all.on_power_state(msg):
-            ctx.counters["resets"] += 1
-            ctx.event("reset", f"{pack}: {why}, SOC {soc:.2f}", pack=pack)
+        """Under the simulator a power state (another process than io/power) is taken at its place in the
+        io/power stream (before the first sample stamped after it), not where it happened to arrive, so a
+        lockstep run is repeatable; one that arrives after that place, or on the robot, is taken at once
+        (its SOC as of its stamp)."""
+        if ctx.clock.simulated and msg.stamp >= newest["stamp"] and len(held) < MAX_HELD:
+            held.append(msg)
+            held.sort(key=lambda s: s.stamp)
+        else:
+            apply_power_state(msg)
 
     def on_reset_query(query: Request) -> dict[str, list[str]]:
         packs = list(PACKS) if query.text in ("", "all") else [query.text]

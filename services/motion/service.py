@@ -3,7 +3,8 @@
 Reads   io/wheels (WheelSpeeds)      → one motion/cmd per sample, first thing in the handler
         gps/enu (EnuPosition)        → position for IOSFL (stale after gps_timeout_s)
         gps/heading (Heading)        → MIDG yaw, used when [motion.iosfl] heading = "midg"
-        io/power (PowerSample)       → bus voltage, the command limit ±min(V_bus, driver limit)
+        io/power (PowerSample)       → bus voltage, the command limit ±min(V_bus, driver limit): the
+                                       newest sample, taken with each wheel sample (ctx.latest)
         motion/mission (MissionPath) → replaces the active mission
 Writes  motion/cmd (MotorCommand)    answers_seq/answers_step = the wheel sample's seq/step
         motion/state (MotionState)   every state_period_s of service-clock time
@@ -20,7 +21,7 @@ import gc
 import zenoh
 
 from common import keys
-from common.messages import EnuPosition, Heading, PowerSample, WheelSpeeds
+from common.messages import EnuPosition, Heading, WheelSpeeds
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.motion import mission as missionmod
 from services.motion import progress as progressmod
@@ -53,17 +54,20 @@ def main(ctx: ServiceContext) -> None:
         if out.state is not None:
             state_pub.put(out.state)
 
+    power = ctx.latest(keys.POWER)  # the bus voltage, at the wheels' pace: no wake-up per io/power sample
+
     def on_wheels(msg: WheelSpeeds, _key: str) -> None:
-        publish(sup.on_wheels(msg, ctx.clock.now_ns()))
+        now = ctx.clock.now_ns()
+        sample = power.take()
+        if sample is not None:
+            sup.on_power(sample, now)
+        publish(sup.on_wheels(msg, now))
 
     def on_enu(msg: EnuPosition, _key: str) -> None:
         sup.on_enu(msg, ctx.clock.now_ns())
 
     def on_heading(msg: Heading, _key: str) -> None:
         notify(sup.on_heading(msg))
-
-    def on_power(msg: PowerSample, _key: str) -> None:
-        sup.on_power(msg, ctx.clock.now_ns())
 
     intake = missionmod.MissionIntake(cfg.max_lead_m, lambda: ctrl.mission)  # prepares off the control loop
     announced = {"msg": ctrl.mission.to_message()}
@@ -83,7 +87,6 @@ def main(ctx: ServiceContext) -> None:
     ctx.subscribe(keys.WHEELS, on_wheels)
     ctx.subscribe(keys.GPS_ENU, on_enu)
     ctx.subscribe(keys.GPS_HEADING, on_heading)
-    ctx.subscribe(keys.POWER, on_power)
     mission_sub = ctx.session.declare_subscriber(  # raw, others' only: our own announcements never come back
         keys.MISSION.key(ctx.robot), on_mission, allowed_origin=zenoh.Locality.REMOTE)
     ctx.on_close(mission_sub.undeclare)

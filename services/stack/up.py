@@ -43,6 +43,10 @@ START_TIMEOUT_S = 60.0  # imports (torch) and Zenoh start-up take a few seconds 
 # A running stack's services are linked to the rendezvous holder within milliseconds of its tokens
 # reaching it; 2 s covers a loaded host (measured: first token seen after 20–300 ms on 2 busy cores).
 STACK_CHECK_S = 2.0
+# Lockstep with the whole stack: the sim's wait for motion's answer to a step. 50 ms (the sim's default,
+# for a lone sim) was exceeded on a 2-core host at load 10, and a miss changes the run; 1 s is 20× that
+# and still lets a run go on (slowly) while motion restarts.
+STACK_ANSWER_TIMEOUT_S = 1.0
 
 
 @dataclass
@@ -95,6 +99,8 @@ def child_specs(o: UpOptions, run_dir: Path, zenoh_config: Path | None = None) -
         if name == "sim":
             args += ["--speed", o.speed, "--sources", o.sources, "--seed", str(o.seed), "--state-dir",
                      str(run_dir / "state")]
+            if o.speed == "max":  # motion is in the stack: a step waits for it however loaded the host
+                args += ["--answer-timeout", str(STACK_ANSWER_TIMEOUT_S)]  # (a miss would change the run)
             for f in o.faults:
                 args += ["--fault", f]
             for s in o.initial_soc:
