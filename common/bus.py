@@ -267,7 +267,8 @@ class Latest(Generic[M]):
     """The newest sample of a key, kept by Zenoh (a ring of one) until :meth:`take` — no callback, no
     Python thread and no wake-up per sample: for a value read at the reader's own pace (motion takes
     the bus voltage of io/power at each wheel sample). Samples from one publisher arrive in its order,
-    so in a lockstep run the one taken with step k's io/wheels is always step k's."""
+    so in a lockstep run the one taken with step k's io/wheels is always step k's. A sample replaced
+    by a newer one before it was taken is never decoded, so never counted as rejected either."""
 
     def __init__(self, session: zenoh.Session, key_expr: str, model: type[M], rejects: RejectCounter,
                  clock_ns: Callable[[], int] | None = None, future_margin_s: float = FUTURE_MARGIN_S) -> None:

@@ -7,6 +7,7 @@ its queries come from a separate session, its reader reads a real pipe.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import select
 import threading
@@ -17,6 +18,7 @@ import zenoh
 
 from common import bus, keys
 from common import config as cfgmod
+from common.clock import SimClock
 from common.messages import EnuPosition, Event, MotorCommand, WheelSpeeds
 from common.runner import QueryRefused, Request, ServiceContext, ServiceDef, ServiceError, run
 from tests.conftest import ROOT, wait_until
@@ -210,3 +212,31 @@ def test_after_runs_once_on_the_loop_after_its_delay(rendezvous):
 
     assert run(ServiceDef(name="after_test", main=main), cfg) == 0
     assert len(fired) == 1 and fired[0][0] >= 0.2 and fired[0][1] == loop[0]
+
+
+def test_simulated_time_timers_fire_at_their_step_whatever_the_pace():
+    """A timer of period p fires at the multiples of p, right after the handler whose sample reached one
+    (once if several were skipped): what it sees depends on the order of the inputs, not their arrival."""
+    clock = SimClock()
+    ctx = ServiceContext(name="sim_timers", robot_config=cfgmod.RobotConfig(), config=None, bus=None,  # type: ignore[arg-type]
+                         clock=clock, log=logging.getLogger("test"))
+    fired: list[tuple[int, int]] = []
+    handled: list[int] = []
+    ctx.every(0.1, lambda: fired.append((clock.now_ns() // MS, len(handled))))
+    ctx.every(0.05, lambda: fired.append((-(clock.now_ns() // MS), len(handled))), sim_time=True)
+    stamps = [*range(10, 130, 10), 330, 340]  # 10 ms steps, then a jump over two 100 ms boundaries
+
+    def take(stamp: int) -> None:
+        clock.update(stamp * MS)
+        handled.append(stamp)
+
+    for stamp in stamps:
+        ctx.call_soon(lambda s=stamp: take(s))
+    ctx.call_soon(ctx.stop)
+    ctx.spin()
+    assert handled == stamps
+    # (time in ms, samples handled when it fired); the 50 ms timer is recorded negated
+    assert fired == [(-50, 5), (100, 10), (-100, 10), (330, 13), (-330, 13)]
+
+
+MS = 1_000_000
