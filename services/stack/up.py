@@ -404,14 +404,19 @@ def _run(o: UpOptions, specs: list[ChildSpec], run_dir: Path, session, signals: 
         # Emulated devices come last: their serial ports are the simulator's pseudo-terminals.
         late = {"sim", *(DEVICE_SERVICES if o.devices == "emulated" else ())}
         first = [s.name for s in specs if s.name not in late]
-        for name in first:
-            sup.start(name)
-        waiting = list(first)
         deadline = time.monotonic() + START_TIMEOUT_S
-        while waiting and time.monotonic() < deadline and not stop.is_set() and sup.failure is None:
-            sup.poll()
-            waiting = [n for n in waiting if not busmod.wait_for_liveliness(
-                session, keys.health_token(o.robot, n), 0.05)]
+        # the recorder before the others: what a service publishes at its start (the power manager's
+        # start-up events) is on the recording only if the recorder is linked by then
+        for group in (["recorder"] if "recorder" in first else [], [n for n in first if n != "recorder"]):
+            for name in group:
+                sup.start(name)
+            waiting = list(group)
+            while waiting and time.monotonic() < deadline and not stop.is_set() and sup.failure is None:
+                sup.poll()
+                waiting = [n for n in waiting if not busmod.wait_for_liveliness(
+                    session, keys.health_token(o.robot, n), 0.05)]
+            if waiting:
+                break
         if waiting and not stop.is_set() and sup.failure is None:
             print(f"hpr up: {', '.join(waiting)} not up after {START_TIMEOUT_S:.0f} s; starting anyway "
                   f"(logs in {run_dir / 'logs'})", file=sys.stderr)
