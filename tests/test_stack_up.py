@@ -22,8 +22,8 @@ pytestmark = pytest.mark.slow  # long integration test (deselect with -m "not sl
 MISSION = ROOT / "tests" / "data" / "mission_short.json"
 
 
-def hpr_up(rendezvous: str, robot: str, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "common.cli", "up", "--sim", "--mission", str(MISSION),
+def hpr_up(rendezvous: str, robot: str, *extra: str, mission=MISSION) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "common.cli", "up", "--sim", "--mission", str(mission),
                              "--rendezvous", rendezvous, "--robot", robot, "--json", "--wall-timeout", "240",
                              *extra], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
@@ -80,7 +80,12 @@ def test_short_mission_reaches_goal_and_plain_client_sees_keys(rendezvous, tmp_p
 def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     robot = f"k{os.getpid()}"
     rec = tmp_path / "run.mcap"
-    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--record", str(rec), "--speed", "1.5")
+    # five laps of the short mission (~135 s simulated, ~90 s wall at 1.5×): the five kills and restarts
+    # (the collapse detector's torch import among them) take well over one lap's 18 s on a loaded host
+    mission = json.loads(MISSION.read_text()) | {"laps": 5}
+    (tmp_path / "mission.json").write_text(json.dumps(mission))
+    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--record", str(rec), "--speed", "1.5",
+                  mission=tmp_path / "mission.json")
     s = bus.open_session(None, rendezvous)
     socs: list[tuple[int, float]] = []
     states: list[m.MotionState] = []
