@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 # the package's torch range is then already satisfied and pulls nothing more.
 TORCH  := torch==2.13.0
 
-.PHONY: run test install install-dev system-deps lint bench clean firmware firmware-toolchain
+.PHONY: run test install install-dev system-deps node-deps lint bench clean firmware firmware-toolchain
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,9 +38,17 @@ system-deps:
 	  $$sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$sudo apt-get install -y -qq $$missing; \
 	fi
 
+# The Foxglove WebSocket client the viewer tests drive (tests/foxglove_client, @foxglove/ws-protocol):
+# installed from its lock file when node is there; without node those tests skip and say why.
+FOXGLOVE_CLIENT := tests/foxglove_client
+node-deps:
+	@if command -v npm >/dev/null 2>&1; then \
+	  [ -d $(FOXGLOVE_CLIENT)/node_modules/@foxglove/ws-protocol ] || (cd $(FOXGLOVE_CLIENT) && npm ci --no-audit --no-fund); \
+	else echo "node-deps: npm not found: the Foxglove client tests will be skipped"; fi
+
 # Lint and type checks first (CI runs `make test`); then the suite. `pytest -m "not slow"` skips the
 # long integration tests during development.
-test: install-dev system-deps firmware-toolchain lint
+test: install-dev system-deps firmware-toolchain node-deps lint
 	$(BIN)/python -m pytest -q -p no:cacheprovider; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
 lint: install-dev
@@ -51,7 +59,7 @@ bench: install-dev
 	for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info $(FOXGLOVE_CLIENT)/node_modules
 
 # Arduino Mega 2560 firmware (services/io_bridge/firmware): installs Debian's toolchain if missing,
 # builds with arduino-mk and checks the image fits (flash <= 253952 B: 256 KiB minus the 8 KiB

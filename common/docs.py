@@ -125,9 +125,11 @@ def render_graph(services: list[ServiceDef] | None = None) -> str:
     out += ["", "Samples of the keys marked *sim-stamped* (`Topic.sim_stamped`) carry simulated time under",
             "the simulator; each one a service takes advances its clock: "
             + ", ".join(f"`{t.suffix}`" for t in keys.ALL_TOPICS if t.sim_stamped) + ".",
-            "", "## Queryables", "", "| key | served by | request |", "|---|---|---|"]
+            "", "## Queryables", "", "Queried by the operator (the `hpr` command line) and by the services named.", "",
+            "| key | served by | queried by | request |", "|---|---|---|---|"]
     for q in keys.ALL_QUERIES:
-        out.append(f"| `hpr/<robot>/{q.suffix}` | {names(lambda d, q=q: q in d.serves)} | {q.request} |")
+        out.append(f"| `hpr/<robot>/{q.suffix}` | {names(lambda d, q=q: q in d.serves)} | "
+                   f"{names(lambda d, q=q: q in d.calls)} | {q.request} |")
     raw = [d for d in services if d.raw_reads]
     if raw:
         out += ["", "## Raw readers", "", "These read raw samples through the session, not typed subscriptions:", ""]

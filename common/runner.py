@@ -87,6 +87,7 @@ class ServiceDef:
     reads: tuple[keys.Topic, ...] = ()
     writes: tuple[keys.Topic, ...] = ()
     serves: tuple[keys.Query, ...] = ()
+    calls: tuple[keys.Query, ...] = ()  # other services' queryables it queries (docs/graph.md; the ACL allows them)
     events: keys.Topic = keys.EVENTS  # where ctx.event publishes (``{service}/events`` by default)
     raw_reads: str = ""  # key expressions read as raw samples through ctx.session (the recorder)
 

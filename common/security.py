@@ -8,6 +8,8 @@ session applies the same access-control rules to what it *receives* (Zenoh ``ing
 - anyone, authenticated or not, may subscribe and query liveliness: the robot stays observable;
 - a service may publish only its own keys (:data:`PUBLISHES`), declare only its own health token
   and serve only its own queryables (:data:`SERVES`);
+- a service may query another's queryable only when :data:`QUERIES` says so (the viewer: the power
+  manager's commands and the collapse-detector reset, on behalf of a Foxglove user);
 - the operator may do everything (command relays, motors, missions, reset SOC, replay a recording).
 
 Mutual TLS, not user/password: Zenoh's ``usrpwd`` authenticates only the connecting side of a link,
@@ -27,7 +29,7 @@ from typing import Any
 from common import keys
 
 OPERATOR = "operator"
-SERVICES = ("gps", "io_bridge", "power_manager", "collapse_detector", "motion", "recorder", "sim")
+SERVICES = ("gps", "io_bridge", "power_manager", "collapse_detector", "motion", "recorder", "sim", "viewer")
 IDENTITIES = (*SERVICES, OPERATOR)
 
 # What each service publishes besides its own diagnostics and events; everything else it only reads.
@@ -40,9 +42,13 @@ PUBLISHES: dict[str, tuple[keys.Topic, ...]] = {
     "recorder": (),
     # the simulator stands in for io_bridge and gps on one host, and owns the simulated time
     "sim": (keys.SIM_CLOCK, keys.WHEELS, keys.POWER, keys.RELAYS, keys.GPS_FIX, keys.GPS_ENU, keys.GPS_HEADING),
+    "viewer": (),  # it operates the robot only through the queryables below, never by publishing
 }
-# Queryables (keys.query_key names) each service serves; only the operator may query them.
+# Queryables (keys.query_key names) each service serves; the operator may query them all.
 SERVES: dict[str, tuple[str, ...]] = {"power_manager": ("cmd",), "collapse_detector": ("reset",)}
+# Queryables a service may query (its ServiceDef ``calls``): the viewer forwards the Foxglove user's
+# commands as the same queries the CLI sends; the receiving service checks them as it checks the CLI's.
+QUERIES: dict[str, tuple[keys.Query, ...]] = {"viewer": (keys.POWER_CMD, keys.COLLAPSE_RESET)}
 
 READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
 ALL = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
@@ -88,6 +94,10 @@ def access_control() -> dict[str, Any]:
             own.append(f"{svc}-serve")
             rules.append({"id": f"{svc}-serve", "messages": ["declare_queryable", "reply"], "flows": ["ingress"],
                           "permission": "allow", "key_exprs": [_any_robot(f"{svc}/{q}") for q in SERVES[svc]]})
+        if svc in QUERIES:
+            own.append(f"{svc}-query")
+            rules.append({"id": f"{svc}-query", "messages": ["query"], "flows": ["ingress"], "permission": "allow",
+                          "key_exprs": [_any_robot(q.suffix) for q in QUERIES[svc]]})
         subjects.append({"id": svc, "cert_common_names": [svc]})
         policies.append({"id": svc, "rules": own, "subjects": [svc]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,

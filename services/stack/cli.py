@@ -23,8 +23,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"hpr up: error: {exc}", file=sys.stderr)
         return 2
+    if args.view is not None and not 0 <= args.view <= 65535:
+        print(f"hpr up: error: --view {args.view}: a TCP port in [0, 65535]", file=sys.stderr)
+        return 2
     o = UpOptions(sim=args.sim, sources=args.sources, mission=args.mission, controller=args.controller,
-                  duration_s=args.duration, speed=args.speed, devices=args.devices, record=args.record,
+                  duration_s=args.duration, speed=args.speed, devices=args.devices, record=args.record, view=args.view,
                   faults=args.fault, initial_soc=args.initial_soc, config=args.config, robot=args.robot,
                   **({"rendezvous": args.rendezvous} if args.rendezvous else {}), seed=args.seed, json=args.json,
                   wall_timeout_s=args.wall_timeout,
@@ -58,6 +61,8 @@ def register(registry) -> None:
     p.add_argument("--speed", default="max", help="simulation pace: a real-time factor (1.0) or 'max' (lockstep)")
     p.add_argument("--devices", choices=["emulated"], help="run gps and io_bridge against emulated serial devices")
     p.add_argument("--record", metavar="FILE.mcap", help="record every bus message")
+    p.add_argument("--view", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="also run the Foxglove viewer on ws://127.0.0.1:PORT (default 8765; docs/viewer.md)")
     p.add_argument("--fault", action="append", default=[], help="inject a fault in the simulator (repeatable)")
     p.add_argument("--initial-soc", action="append", default=[], metavar="PACK=SOC")
     p.add_argument("--config", help="robot TOML")

@@ -19,7 +19,7 @@ from typing import Any
 from common import security
 
 # Robot services, in start order (the drivers first: the others wait for their data).
-ROBOT_SERVICES = ("gps", "io_bridge", "motion", "power_manager", "collapse_detector", "recorder")
+ROBOT_SERVICES = ("gps", "io_bridge", "motion", "power_manager", "collapse_detector", "recorder", "viewer")
 DESCRIPTIONS = {
     "gps": "MIDG II INS/GPS driver (gps/fix, gps/enu, gps/heading)",
     "io_bridge": "Arduino Mega link: encoders, power sensors, relays, H-bridges",
@@ -28,6 +28,7 @@ DESCRIPTIONS = {
     "collapse_detector": "battery terminal-voltage collapse detection (FFT + ANN)",
     "recorder": "record every bus message to MCAP",
     "sim": "hardware simulator (bench hosts only)",
+    "viewer": "live Foxglove view of the bus (WebSocket on 127.0.0.1:8765; docs/viewer.md)",
 }
 DEVICE_SERVICES = {"gps": "hpr-midg", "io_bridge": "hpr-arduino"}  # udev symlinks (deploy/99-hpr.rules)
 

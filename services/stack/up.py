@@ -55,6 +55,7 @@ class UpOptions:
     speed: str = "max"
     devices: str | None = None
     record: str | None = None
+    view: int | None = None  # Foxglove WebSocket port of the viewer (None: no viewer)
     faults: list[str] = field(default_factory=list)
     initial_soc: list[str] = field(default_factory=list)
     config: str | None = None
@@ -85,6 +86,8 @@ def child_specs(o: UpOptions, run_dir: Path, zenoh_config: Path | None = None) -
         names = ["gps", "io_bridge", *names]
     if o.record:
         names.insert(0, "recorder")
+    if o.view is not None:
+        names.append("viewer")
     missing = [n for n in names if n not in service_names()]
     if missing:
         raise ServiceError(f"service(s) not available in this install: {', '.join(missing)}")
@@ -116,6 +119,8 @@ def child_specs(o: UpOptions, run_dir: Path, zenoh_config: Path | None = None) -
                     args += ["--set", f"collapse_detector.initial_soc={s.split('=', 1)[1]}"]
         elif name == "recorder":
             args += ["--out", o.record]
+        elif name == "viewer":
+            args += ["--port", str(o.view)]
         elif name in DEVICE_SERVICES and o.devices == "emulated":
             args += ["--port", str(run_dir / "dev" / ("midg" if name == "gps" else "arduino"))]
             if name == "io_bridge":  # the emulated board counts simulated time: stamps and steps from it

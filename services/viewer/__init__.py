@@ -1,0 +1,1 @@
+"""Live Foxglove view of the bus (docs/viewer.md)."""

@@ -1,0 +1,52 @@
+"""[viewer] section: where the Foxglove WebSocket server listens, its per-client backlog, TLS."""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+
+from pydantic import Field, field_validator, model_validator
+
+from common.config import StrictModel
+
+# foxglove-sdk's own default per-client backlog (foxglove.start_server, message_backlog_size): 1024
+# messages is ~1 s of the whole stack's ~1 000 msg/s (services/recorder/README.md), so a browser
+# that stalls for more than a second loses the oldest data first.
+BACKLOG = 1024
+# The viewer's own hand-off queue between Zenoh's threads and the server: 2 s of the stack's traffic.
+QUEUE = 2048
+
+
+class ViewerConfig(StrictModel):
+    """[viewer] section of the robot TOML (deploy/robot.toml); docs/viewer.md."""
+
+    host: str = Field(default="127.0.0.1", description="address to bind; another one only when asked (docs/viewer.md)")
+    port: int = Field(default=8765, ge=0, le=65535,
+                      description="WebSocket port (0: any free port; 8765 is Foxglove's default)")
+    backlog: int = Field(default=BACKLOG, ge=16, le=1_000_000,
+                         description="messages buffered per client; the oldest is dropped when it is full")
+    queue: int = Field(default=QUEUE, ge=16, le=1_000_000,
+                       description="samples buffered between the bus and the server; the oldest is dropped when full")
+    flush_period_s: float = Field(default=0.01, gt=0.0, le=1.0,
+                                  description="how often the forwarder hands queued samples to the server")
+    tls_cert: Path | None = Field(default=None, description="PEM certificate chain: serve wss:// (docs/viewer.md)")
+    tls_key: Path | None = Field(default=None, description="PEM private key of tls_cert")
+    call_timeout_s: float = Field(default=3.0, gt=0.0, le=60.0,
+                                  description="how long a Foxglove service call waits for the robot's answer")
+    name: str = Field(default="hpr", max_length=64, description="server name shown in Foxglove")
+
+    @field_validator("host")
+    @classmethod
+    def _host(cls, v: str) -> str:
+        if v != "localhost":
+            try:
+                ipaddress.ip_address(v)
+            except ValueError:
+                raise ValueError(f"{v!r} is not an IP address (or localhost)") from None
+        return v
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> ViewerConfig:
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together")
+        return self

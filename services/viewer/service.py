@@ -1,0 +1,143 @@
+"""viewer service: the bus live in Foxglove over the Foxglove WebSocket protocol (docs/viewer.md).
+
+Reads:   every key of its robot (``hpr/<robot>/**``), raw samples through ``ctx.session``, and the
+         services' health tokens (the connection graph shows the live services).
+Writes:  nothing on the bus but its diagnostics (received, forwarded, dropped, queued, channels,
+         clients, client_backlog_full, calls, rejected) and events.
+Calls:   ``power_manager/cmd`` and ``collapse_detector/reset`` when a Foxglove user calls a service:
+         the same queries as ``hpr power …`` and the collapse reset, under the ``viewer`` identity.
+Serves:  ws://<host>:<port> (foxglove-sdk): one channel per key, the derived Foxglove channels, the
+         services and the connection graph.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import foxglove
+import zenoh
+
+from common import keys
+from common.config import validate_section
+from common.runner import ServiceContext, ServiceDef, ServiceError
+from services.viewer import channels, commands
+from services.viewer.bridge import Bridge
+from services.viewer.config import ViewerConfig
+from services.viewer.server import start
+
+NAME = "viewer"
+
+
+def main(ctx: ServiceContext) -> None:
+    from common.docs import all_services
+
+    cfg: ViewerConfig = ctx.config
+    bridge = Bridge(ctx.robot, queue=cfg.queue, flush_period_s=cfg.flush_period_s)
+    defs = all_services()
+    for key in channels.known_keys(ctx.robot, [d.name for d in defs]):
+        bridge.advertise(key)  # the documented keys are there before their first sample
+
+    def query(key: str, payload: bytes) -> tuple[bool, bytes] | None:
+        for reply in ctx.session.get(key, payload=payload, timeout=cfg.call_timeout_s):
+            if reply.ok is not None:
+                return True, reply.ok.payload.to_bytes()
+            return False, reply.err.payload.to_bytes()
+        return None
+
+    def service(cmd: commands.Command) -> foxglove.Service:
+        def handler(req: foxglove.ServiceRequest) -> bytes:
+            ctx.counters["calls"] += 1
+            try:
+                reply = commands.call(cmd, ctx.robot, req.payload, query)
+            except commands.CallFailed as exc:
+                ctx.counters["call_failures"] += 1
+                why = f"{cmd.name}: {exc}"
+                ctx.call_soon(lambda: ctx.event("call_failed", why, "warning"))
+                raise
+            ctx.call_soon(lambda: ctx.event("call", f"{cmd.name} {req.payload.decode(errors='replace')[:200]}: "
+                                            f"{reply.decode(errors='replace')[:300]}", service=cmd.name))
+            return reply
+
+        schema = foxglove.ServiceSchema(cmd.name, request=_json_schema(cmd.name + ".Request", cmd.request_schema),
+                                        response=_json_schema(cmd.name + ".Response", commands.RESPONSE_SCHEMA))
+        return foxglove.Service(cmd.service_name(ctx.robot), schema=schema, handler=handler)
+
+    try:
+        server, _listener = start(cfg, bridge, ctx.counters, services=[service(c) for c in commands.COMMANDS])
+    except OSError as exc:
+        raise ServiceError(str(exc)) from None
+    bridge._on_time = server.broadcast_time
+    bridge.start()
+    alive: set[str] = set()
+
+    def publish_graph() -> None:
+        graph = foxglove.ConnectionGraph()
+        nodes = [channels.Node(d.name, d.reads, d.writes, d.serves, d.events) for d in defs if d.name in alive]
+        published, subscribed, served = channels.connection_graph(ctx.robot, nodes)
+        for topic, ids in published.items():
+            graph.set_published_topic(topic, ids)
+        for topic, ids in subscribed.items():
+            graph.set_subscribed_topic(topic, ids)
+        for name, ids in served.items():
+            graph.set_advertised_service(name, ids)
+        server.publish_connection_graph(graph)
+
+    def on_health(sample) -> None:  # Zenoh's thread: the live set changes on the loop
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        up = sample.kind == zenoh.SampleKind.PUT
+        ctx.call_soon(lambda: (alive.add(name) if up else alive.discard(name), publish_graph()))
+
+    health = ctx.session.liveliness().declare_subscriber(keys.health_pattern(ctx.robot), on_health, history=True)
+    sub = ctx.session.declare_subscriber(keys.everything(ctx.robot), bridge.on_sample)
+
+    def tick() -> None:
+        for k, v in bridge.counters.items():
+            ctx.counters[k] = v
+        ctx.counters["queued"] = bridge.queued
+        ctx.counters["rejected_input"] = bridge.rejects.total
+        lost = ctx.counters["dropped"] or ctx.counters["client_backlog_full"]
+        ctx.state = "degraded" if lost else "ok"
+        ctx.message = (f"ws://{cfg.host}:{server.port}: {bridge.counters['forwarded']} forwarded, "
+                       f"{bridge.counters['dropped']} dropped, {ctx.counters['clients']} client(s)")
+
+    def close() -> None:
+        for ent in (sub, health):
+            try:
+                ent.undeclare()
+            except Exception:  # the session may be closing already
+                pass
+        bridge.stop()
+        server.stop()
+
+    ctx.on_close(close)
+    ctx.every(1.0, tick, sim_time=False)
+    scheme = "wss" if cfg.tls_cert else "ws"
+    ctx.event("serving", f"Foxglove WebSocket at {scheme}://{cfg.host}:{server.port}", port=server.port)
+    ctx.log.info("Foxglove WebSocket server at %s://%s:%d (%d channels)", scheme, cfg.host, server.port,
+                 len(bridge.topics))
+
+
+def _json_schema(name: str, schema: dict) -> foxglove.MessageSchema:
+    return foxglove.MessageSchema(encoding="json", schema=foxglove.Schema(
+        name=name, encoding="jsonschema", data=json.dumps(schema).encode()))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", help="address to bind (default 127.0.0.1: this host only; docs/viewer.md)")
+    p.add_argument("--port", type=int, help="WebSocket port (default 8765; 0: any free port)")
+    p.add_argument("--tls-cert", help="PEM certificate chain: serve wss:// (with --tls-key)")
+    p.add_argument("--tls-key", help="PEM private key of --tls-cert")
+
+
+def apply_arguments(cfg: ViewerConfig | None, args: argparse.Namespace) -> ViewerConfig:
+    cfg = cfg or ViewerConfig()
+    upd = {f: getattr(args, f) for f in ("host", "port", "tls_cert", "tls_key") if getattr(args, f, None) is not None}
+    return validate_section({**cfg.model_dump(), **upd}, ViewerConfig, "command line", NAME) if upd else cfg
+
+
+SERVICE = ServiceDef(name=NAME, main=main, config_model=ViewerConfig,
+                     description="live Foxglove view of the bus (Foxglove WebSocket protocol)",
+                     add_arguments=add_arguments, apply_arguments=apply_arguments,
+                     calls=commands.QUERIES,
+                     raw_reads="every key of its robot (hpr/<robot>/**) and the health tokens")

@@ -1,0 +1,103 @@
+"""A real Foxglove WebSocket client for the tests: tests/foxglove_client/client.js (@foxglove/ws-protocol)
+run by Node, driven through JSON lines (see that file). ``ensure_client()`` installs its npm packages
+once (``npm ci`` from the committed lock file) and skips the calling test when Node is absent."""
+
+from __future__ import annotations
+
+import json
+import queue
+import shutil
+import subprocess
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+CLIENT_DIR = Path(__file__).resolve().parent / "foxglove_client"
+_install_lock = threading.Lock()
+
+
+def ensure_client() -> Path:
+    """The client script, its node_modules installed (skips the test without node/npm)."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        pytest.skip("node and npm are needed for the Foxglove WebSocket client (@foxglove/ws-protocol)")
+    with _install_lock:
+        if not (CLIENT_DIR / "node_modules" / "@foxglove" / "ws-protocol").is_dir():
+            res = subprocess.run([npm, "ci", "--no-audit", "--no-fund"], cwd=CLIENT_DIR, capture_output=True,
+                                 text=True, timeout=300)
+            if res.returncode != 0:
+                raise RuntimeError(f"npm ci in {CLIENT_DIR} failed: {res.stderr[-2000:]}")
+    return CLIENT_DIR / "client.js"
+
+
+class FoxgloveWsClient:
+    """One Node client process connected to ``url``; events are kept in order in ``events``."""
+
+    def __init__(self, url: str) -> None:
+        script = ensure_client()
+        self.proc = subprocess.Popen([shutil.which("node") or "node", str(script), url], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+        self.events: list[dict[str, Any]] = []
+        self._new: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            try:
+                ev = json.loads(line)
+            except ValueError:
+                continue
+            with self._lock:
+                self.events.append(ev)
+            self._new.put(ev)
+
+    def send(self, **cmd: Any) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(json.dumps(cmd) + "\n")
+        self.proc.stdin.flush()
+
+    def snapshot(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return list(self.events)
+
+    def wait_for(self, pred: Callable[[list[dict[str, Any]]], Any], timeout: float = 30.0, what: str = "") -> Any:
+        """Poll ``pred(events)`` until it returns something truthy, within ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        while True:
+            got = pred(self.snapshot())
+            if got:
+                return got
+            left = deadline - time.monotonic()
+            if left <= 0 or self.proc.poll() is not None and self._new.empty():
+                err = self.proc.stderr.read() if self.proc.poll() is not None and self.proc.stderr else ""
+                raise AssertionError(f"timed out waiting for {what or pred} ({len(self.events)} events) {err[-500:]}")
+            try:
+                self._new.get(timeout=min(left, 0.5))
+            except queue.Empty:
+                pass
+
+    def channels(self) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {}
+        for ev in self.snapshot():
+            if ev["ev"] == "advertise":
+                out.update({c["topic"]: c for c in ev["channels"]})
+        return out
+
+    def messages(self, topic: str) -> list[dict[str, Any]]:
+        return [ev for ev in self.snapshot() if ev["ev"] == "message" and ev["topic"] == topic]
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.send(op="close")
+                self.proc.wait(timeout=5)
+            except Exception:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
