@@ -63,13 +63,18 @@ def test_channels_schemas_and_times_read_back_with_the_seeking_reader(tmp_path):
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary is not None and summary.chunk_indexes, "not an indexed file"
-        got = [(c.topic, msg.data, c, s, msg) for s, c, msg in reader.iter_messages()]
+        got = [(c.topic, msg.data, c, s, msg) for s, c, msg in reader.iter_messages(log_time_order=False)]
         md = {x.name: x.metadata for x in reader.iter_metadata()}
     assert md["hpr"]["robot_id"] == "r1"
     bus = [g for g in got if not g[0].startswith("foxglove/")]
     assert [(t, d) for t, d, *_ in bus] == [(k, p) for k, p, _e, _t in sent]
-    for (key, payload, encoding, log_time), (_t, _d, ch, schema, msg) in zip(sent, bus, strict=True):
-        assert msg.log_time == log_time
+    offset = 0  # receive − stamp of the latest stamped message: where a stampless one sits in mission time
+    for (key, payload, encoding, received), (_t, _d, ch, schema, msg) in zip(sent, bus, strict=True):
+        assert msg.publish_time == received  # the receive time is kept in every record
+        header = fast_header(payload) or ((77, -1) if key.endswith("vendor/json") else None)
+        if header is not None:
+            offset = received - header[0]
+        assert msg.log_time == (header[0] if header else received - offset)  # mission time
         assert ch.metadata["zenoh_encoding"] == encoding
         model = m.MODELS_BY_NAME.get(encoding.split(";", 1)[-1]) if payload.startswith(b'{"stamp"') else None
         if model is not None:
@@ -79,14 +84,13 @@ def test_channels_schemas_and_times_read_back_with_the_seeking_reader(tmp_path):
             assert "$ref" not in schema.data.decode() and "$defs" not in stored
             assert stored["properties"].keys() == m.json_schema(model)["properties"].keys()
             assert stored["required"] == m.json_schema(model)["required"]
-            assert msg.publish_time == json.loads(payload)["stamp"]
+            assert msg.log_time == json.loads(payload)["stamp"]
             model.model_validate_json(msg.data)  # bytes unchanged, still valid
             jsonschema.Draft202012Validator(stored).validate(json.loads(msg.data))  # independent validator
         elif key.endswith("vendor/json"):
-            assert ch.message_encoding == "json" and schema is None and msg.publish_time == 77
-        else:  # not JSON (or claims JSON and is not): raw bytes channel, receive time as publish time
+            assert ch.message_encoding == "json" and schema is None and msg.log_time == 77
+        else:  # not JSON (or claims JSON and is not): raw bytes channel, at the mission time of its receipt
             assert ch.message_encoding == "application/octet-stream" and schema is None
-            assert msg.publish_time == log_time
 
 
 def test_counts_by_kind(tmp_path):
@@ -103,21 +107,32 @@ def test_foxglove_location_fix_and_log_channels(tmp_path):
     write_examples(path)
     fix = next(x for x in examples() if isinstance(x, m.GpsFix))
     event = next(x for x in examples() if isinstance(x, m.Event))
-    derived = {c.topic: (s, json.loads(msg.data)) for s, c, msg in iter_recording(path)
+    # decoded with the schema stored in the file (a protobuf FileDescriptorSet), as Foxglove reads it
+    derived = {c.topic: (s, c, proto_decode(s, msg.data), msg) for s, c, msg in iter_recording(path)
                if c.metadata.get("derived") == "true"}
-    for schema, body in derived.values():
-        jsonschema.Draft202012Validator(json.loads(schema.data)).validate(body)
-    schema, loc = derived["foxglove/hpr/r1/gps/fix"]
-    assert schema.name == "foxglove.LocationFix" and schema.encoding == "jsonschema"
-    assert (loc["latitude"], loc["longitude"], loc["altitude"]) == (fix.lat_deg, fix.lon_deg, fix.alt_m)
-    assert loc["timestamp"] == {"sec": fix.stamp // 10**9, "nsec": fix.stamp % 10**9}
-    assert len(loc["position_covariance"]) == 9
-    schema, log = derived["foxglove/hpr/r1/power/events"]
-    assert schema.name == "foxglove.Log"
-    assert log["level"] == 2 and event.text in log["message"] and log["name"] == event.service
-    # the Foxglove schemas say what the messages carry
-    props = json.loads(schema.data)["properties"]
-    assert set(log) <= set(props)
+    schema, ch, loc, rec = derived["foxglove/hpr/r1/gps/fix"]
+    assert schema.name == "foxglove.LocationFix" and schema.encoding == "protobuf" and ch.message_encoding == "protobuf"
+    assert (loc.latitude, loc.longitude, loc.altitude) == (fix.lat_deg, fix.lon_deg, fix.alt_m)
+    assert (loc.timestamp.seconds, loc.timestamp.nanos) == (fix.stamp // 10**9, fix.stamp % 10**9)
+    assert rec.log_time == fix.stamp
+    assert list(loc.position_covariance) == [fix.accuracy_m ** 2, 0, 0, 0, fix.accuracy_m ** 2, 0, 0, 0,
+                                             fix.accuracy_m ** 2]
+    schema, ch, log, rec = derived["foxglove/hpr/r1/power/events"]
+    assert schema.name == "foxglove.Log" and schema.encoding == "protobuf"
+    assert log.level == 2 and event.text in log.message and log.name == event.service  # 2: INFO
+    assert log.file == "hpr/r1/power/events" and rec.log_time == event.stamp
+
+
+def proto_decode(schema, data: bytes):
+    """A message decoded with the FileDescriptorSet of its MCAP schema (google.protobuf, no generated code)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+    return cls.FromString(data)
 
 
 def test_fast_header_agrees_with_json_on_every_model():
@@ -152,7 +167,7 @@ def test_split_by_size_and_duration(tmp_path):
     total = []
     for p in w.paths:
         rec = Recording(p)
-        part = [msg.log_time for _s, _c, msg in iter_recording(p, rec)]
+        part = [msg.publish_time for _s, _c, msg in iter_recording(p, rec)]  # the receive times
         assert rec.complete, (p, rec.error)
         assert rec.metadata["hpr"]["robot_id"] == "r1"
         total += part
@@ -193,18 +208,18 @@ def test_truncated_file_reads_up_to_the_last_flush_and_recovers(tmp_path, cut_fr
         with pytest.raises(Exception):  # noqa: B017 - the plain reader gives up on a file without a summary
             list(make_reader(f).iter_messages())
     rec = Recording(tmp_path / "cut.mcap")
-    got = [(c.topic, msg.data, msg.log_time) for _s, c, msg in iter_recording(tmp_path / "cut.mcap", rec)
+    got = [(c.topic, msg.data, msg.publish_time) for _s, c, msg in iter_recording(tmp_path / "cut.mcap", rec)
            if not c.topic.startswith("foxglove/")]
     assert not rec.complete and rec.error
     assert len(got) >= safe
-    assert got == [(k, encode(x), 10 + i) for i, (k, x) in enumerate(msgs[:len(got)])]
+    assert got == [(k, encode(x), 10 + i) for i, (k, x) in enumerate(msgs[:len(got)])]  # receive order and times
     assert rec.metadata["hpr"]["robot_id"] == "r1"
 
     count, _ = recover(tmp_path / "cut.mcap", tmp_path / "fixed.mcap")
     with open(tmp_path / "fixed.mcap", "rb") as f:
         reader = make_reader(f)
         assert reader.get_summary() is not None
-        again = [(c.topic, msg.data, msg.log_time) for _s, c, msg in reader.iter_messages()
+        again = [(c.topic, msg.data, msg.publish_time) for _s, c, msg in reader.iter_messages(log_time_order=False)
                  if not c.topic.startswith("foxglove/")]
         md = {x.name: x.metadata for x in reader.iter_metadata()}
     assert again == got

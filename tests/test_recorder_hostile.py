@@ -37,16 +37,18 @@ JSON = "application/json"
 
 
 def read_back(path: Path) -> list[tuple[str, bytes, int, int]]:
-    """(topic, data, log_time, publish_time) through the official seeking reader (raises if unreadable)."""
+    """(topic, data, log_time, publish_time) in file (receive) order through the official seeking reader
+    (raises if unreadable)."""
     with open(path, "rb") as f:
         reader = make_reader(f)
         assert reader.get_summary() is not None
-        return [(c.topic, msg.data, msg.log_time, msg.publish_time) for _s, c, msg in reader.iter_messages()]
+        return [(c.topic, msg.data, msg.log_time, msg.publish_time)
+                for _s, c, msg in reader.iter_messages(log_time_order=False)]
 
 
 @pytest.mark.parametrize("stamp", ["100000000000000000000", str(UINT64_MAX + 1), "-5", "NaN", "1e20", "-1e308",
                                    "true", '"soon"', "99999999999999999999"])
-def test_a_stamp_mcap_cannot_hold_is_recorded_at_receive_time_and_counted(tmp_path, stamp):
+def test_a_stamp_mcap_cannot_hold_is_recorded_at_the_mission_time_of_its_receipt_and_counted(tmp_path, stamp):
     path = tmp_path / "s.mcap"
     w = BusMcapWriter(path)
     w.write("hpr/r1/io/power", b'{"stamp":1000,"seq":0}', JSON, 10)
@@ -55,8 +57,9 @@ def test_a_stamp_mcap_cannot_hold_is_recorded_at_receive_time_and_counted(tmp_pa
     w.write("hpr/r1/io/power", b'{"stamp":3000,"seq":2}', JSON, 30)
     w.close()
     got = read_back(path)
-    assert [(d, lt, pt) for _t, d, lt, pt in got] == [(b'{"stamp":1000,"seq":0}', 10, 1000), (hostile, 20, 20),
-                                                      (b'{"stamp":3000,"seq":2}', 30, 3000)]
+    # log time = the stamp (mission time); the hostile one sits 10 ns (of receive time) after the first: 1010
+    assert [(d, lt, pt) for _t, d, lt, pt in got] == [(b'{"stamp":1000,"seq":0}', 1000, 10), (hostile, 1010, 20),
+                                                      (b'{"stamp":3000,"seq":2}', 3000, 30)]
     assert w.stats.bad_stamps == 1 and w.stats.written == 3
 
 
@@ -64,7 +67,7 @@ def test_a_valid_stamp_at_the_uint64_limit_is_kept(tmp_path):
     w = BusMcapWriter(tmp_path / "s.mcap")
     w.write("hpr/r1/a", f'{{"stamp":{UINT64_MAX},"seq":0}}'.encode(), JSON, 5)
     w.close()
-    assert read_back(tmp_path / "s.mcap")[0][3] == UINT64_MAX and w.stats.bad_stamps == 0
+    assert read_back(tmp_path / "s.mcap")[0][2] == UINT64_MAX and w.stats.bad_stamps == 0
 
 
 def test_deeply_nested_payload_is_recorded_raw(tmp_path):

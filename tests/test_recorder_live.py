@@ -190,15 +190,16 @@ def test_kill_9_keeps_everything_up_to_the_last_flush_and_recover(rendezvous, tm
 
 
 def write_recording(path: Path, duration_s: float = 2.0, robot: str = "r1") -> list[tuple[str, bytes, str, int, int]]:
-    """A recording as the recorder makes it (receive time = 10 ms steps from now), returned as written."""
+    """A recording as the recorder makes it of a lockstep run 10× faster than real time (receive time advances
+    1 ms per 10 ms of stamps, from now), returned as written: (key, payload, encoding, received, stamp)."""
     w = BusMcapWriter(path)
     base = time.time_ns()
     out = []
     for key, msg in mission(duration_s=duration_s, t0_ns=T0, robot=robot):
-        log_time = base + (msg.stamp - T0)
+        received = base + (msg.stamp - T0) // 10
         payload = bus.encode(msg)
-        w.write(key, payload, enc(msg), log_time)
-        out.append((key, payload, enc(msg), log_time, msg.stamp))
+        w.write(key, payload, enc(msg), received)
+        out.append((key, payload, enc(msg), received, msg.stamp))
     w.close()
     return out
 
@@ -218,9 +219,10 @@ def test_replay_max_rate_keys_remap_clock(rendezvous, tmp_path, session):
         got = col.of(lambda k: k.startswith("hpr/r1/"))
         assert [(k, p, e) for k, p, e, _t in got] == [(k, p, e) for k, p, e, _l, _s in written]
 
-        # --rate 2 with --keys and --remap-robot: only wheels, under r9, paced at twice the recorded speed
+        # --rate 2 with --keys and --remap-robot: only wheels, under r9, paced at twice mission time (the stamps,
+        # not the 10× shorter receive times)
         wheels = [x for x in written if x[0].endswith("/io/wheels")]
-        span = (wheels[-1][3] - wheels[0][3]) / 1e9
+        span = (wheels[-1][4] - wheels[0][4]) / 1e9
         t0 = time.monotonic()
         stats = replay(path, ReplayOptions(rate=2.0, keys=["hpr/*/io/wheels"], remap_robot="r9"), publish)
         took = time.monotonic() - t0

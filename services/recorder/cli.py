@@ -35,6 +35,10 @@ def register(registry) -> None:
     rp.add_argument("--clock", action="store_true", help="drive sim/clock from the recording's time")
     rp.add_argument("--wait", type=float, default=1.0, metavar="S",
                     help="seconds to let subscribers connect before the first message")
+    rp.add_argument("--view", type=int, nargs="?", const=8765, metavar="PORT",
+                    help="play into Foxglove on ws://127.0.0.1:PORT (default 8765) instead of the bus; Foxglove's "
+                         "time bar plays, pauses, seeks and sets the speed (docs/viewer.md)")
+    rp.add_argument("--host", default="127.0.0.1", help="with --view: address to bind (default 127.0.0.1)")
     rp.add_argument("--config", "-c", help="robot TOML (bus section)")
     rp.add_argument("--zenoh-config", help="Zenoh JSON5 config file")
     rp.add_argument("--rendezvous", help="rendezvous endpoint (overrides [bus] rendezvous)")
@@ -105,6 +109,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     if not Path(args.file).is_file():
         return fail("hpr replay", FileNotFoundError(f"{args.file}: no such file"))
+    if args.view is not None:
+        return _replay_view(args)
     try:
         opts = ReplayOptions(rate=None if args.max else args.rate, loop=args.loop, start_offset_s=args.start_offset,
                              keys=args.keys, remap_robot=args.remap_robot, clock=args.clock, max_loops=args.loops)
@@ -130,6 +136,33 @@ def cmd_replay(args: argparse.Namespace) -> int:
     tail = "" if stats.complete else f" (file cut short: {stats.error}; replayed what was readable)"
     print(f"replayed {stats.published} messages ({stats.clock_ticks} clock ticks, {stats.loops} pass(es)) "
           f"in {stats.wall_s:.2f} s{tail}")
+    return 0
+
+
+def _replay_view(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from common.runner import fail
+    from services.recorder.replay import ReplayOptions
+    from services.viewer.config import ViewerConfig
+    from services.viewer.playback import serve
+
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        opts = ReplayOptions(rate=None if args.max else args.rate, keys=args.keys, remap_robot=args.remap_robot)
+        cfg = ViewerConfig(host=args.host, port=args.view)
+        sent = serve(args.file, opts, cfg, stop.is_set,
+                     lambda port: print(f"hpr replay: serving {args.file} at ws://{args.host}:{port} "
+                                        "(Foxglove: open connection, Foxglove WebSocket)", flush=True))
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, OSError) as exc:
+        return fail("hpr replay", exc)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    print(f"replayed {sent} messages into the view")
     return 0
 
 

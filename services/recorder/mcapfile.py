@@ -8,10 +8,14 @@ Layout of a recording (services/recorder/README.md):
   name = model name); other JSON goes on a schemaless ``json`` channel; anything that is not JSON
   goes on a raw channel (message encoding ``application/octet-stream``, no schema). The original
   Zenoh encoding is kept in the channel metadata (``zenoh_encoding``) so replay restores it exactly.
-- log_time = receive time (wall ns), publish_time = the message ``stamp`` (sim time under the
-  simulator; the receive time when the payload has none).
+- log_time = mission time: the message ``stamp`` (simulated time under the simulator, the robot's
+  clock on the robot), so Foxglove's timeline and ``hpr replay --rate`` run on mission time;
+  publish_time = the receive time (wall ns) — kept in every record. A payload without a usable
+  stamp gets the mission time at its receipt: its receive time minus the (receive − stamp) offset
+  of the latest stamped message (its receive time before any).
 - derived channels for Foxglove (channel metadata ``derived = "true"``; replay skips them):
-  ``foxglove.LocationFix`` from every ``gps/fix`` and ``foxglove.Log`` from every ``*/events``.
+  ``foxglove.LocationFix`` from every ``gps/fix`` and ``foxglove.Log`` from every ``*/events``, the
+  schemas and protobuf encoding of foxglove-sdk (services/viewer/derive.py, shared with the live view).
 - zstd chunks; :meth:`BusMcapWriter.flush` closes the chunk in progress and fsyncs, so a file cut
   short by kill -9 is readable sequentially up to the last flush (:func:`read_recording`).
 - metadata records ``hpr`` (robot id, software version, host, start time, key filters) and
@@ -19,8 +23,8 @@ Layout of a recording (services/recorder/README.md):
 
 Hostile input (a process on the bus can publish anything): every record is checked before it is
 written, so a file never holds a record the reader cannot read back. A stamp that does not fit
-MCAP's unsigned 64-bit time (negative, ≥ 2^64, NaN, a float) is replaced by the receive time and
-counted (``bad_stamps``); JSON too deep for the parser is recorded raw. MCAP channel ids are 16-bit:
+MCAP's unsigned 64-bit time (negative, ≥ 2^64, NaN, a float) is replaced by the mission time of its
+receipt and counted (``bad_stamps``); JSON too deep for the parser is recorded raw. MCAP channel ids are 16-bit:
 past :data:`MAX_CHANNELS` channels in one file part, new keys go to the single aggregate channel
 :data:`OVERFLOW_TOPIC` (message encoding :data:`OVERFLOW_ENCODING`, each message framed by
 :func:`pack_overflow`) and are counted (``overflow``); replay unpacks them to their own keys.
@@ -43,8 +47,9 @@ from typing import Any
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
+from pydantic import ValidationError
 
-from common.messages import MODELS_BY_NAME, json_schema
+from common.messages import MODELS_BY_NAME, Event, GpsFix, json_schema
 
 JSON_PREFIX = "application/json"
 ZENOH_JSON = "application/json;"
@@ -53,42 +58,8 @@ PROFILE = ""  # no ROS profile: plain JSON + jsonschema (Foxglove reads it nativ
 LIBRARY = "hpr-recorder"
 MCAP_MAGIC = b"\x89MCAP0\r\n"  # MCAP specification, "Magic"
 
-# Foxglove well-known schemas (https://docs.foxglove.dev/docs/visualization/message-schemas), JSON flavour.
-_TIME = {"type": "object", "title": "time", "properties": {"sec": {"type": "integer", "minimum": 0},
-                                                           "nsec": {"type": "integer", "minimum": 0}}}
-LOCATION_FIX_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.LocationFix",
-    "description": "A navigation satellite fix for any Global Navigation Satellite System",
-    "type": "object",
-    "properties": {
-        "timestamp": _TIME,
-        "frame_id": {"type": "string"},
-        "latitude": {"type": "number", "description": "Latitude in degrees"},
-        "longitude": {"type": "number", "description": "Longitude in degrees"},
-        "altitude": {"type": "number", "description": "Altitude in meters"},
-        "position_covariance": {"type": "array", "items": {"type": "number"}, "minItems": 9, "maxItems": 9},
-        "position_covariance_type": {"type": "integer", "oneOf": [
-            {"title": "UNKNOWN", "const": 0}, {"title": "APPROXIMATED", "const": 1},
-            {"title": "DIAGONAL_KNOWN", "const": 2}, {"title": "KNOWN", "const": 3}]},
-    },
-}
-LOG_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.Log",
-    "description": "A log message",
-    "type": "object",
-    "properties": {
-        "timestamp": _TIME,
-        "level": {"type": "integer", "oneOf": [
-            {"title": "UNKNOWN", "const": 0}, {"title": "DEBUG", "const": 1}, {"title": "INFO", "const": 2},
-            {"title": "WARNING", "const": 3}, {"title": "ERROR", "const": 4}, {"title": "FATAL", "const": 5}]},
-        "message": {"type": "string"},
-        "name": {"type": "string"},
-        "file": {"type": "string"},
-        "line": {"type": "integer", "minimum": 0},
-    },
-}
-FOXGLOVE_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4}
-DERIVED_PREFIX = "foxglove/"
+DERIVED_PREFIX = "foxglove/"  # services/viewer/derive.py: the live view uses the same topics
+DERIVED_ENCODING = "protobuf"  # foxglove-sdk's well-known schemas (FileDescriptorSet, protobuf messages)
 
 UINT64_MAX = (1 << 64) - 1  # MCAP specification: log_time and publish_time are uint64 (ns)
 CHANNEL_ID_MAX = (1 << 16) - 1  # MCAP specification: channel ids are uint16, 0 is reserved
@@ -214,7 +185,7 @@ class WriterStats:
     bytes_closed: int = 0  # size of the files already closed (splits)
     seq_gaps: int = 0
     flushed: int = 0  # messages written out (and fsynced) at the last flush: safe from a crash
-    bad_stamps: int = 0  # stamp unusable as an MCAP time: recorded with the receive time instead
+    bad_stamps: int = 0  # stamp unusable as an MCAP time: recorded at the mission time of its receipt instead
     overflow: int = 0  # written to the aggregate channel (channel ids used up in the part)
 
 
@@ -285,6 +256,7 @@ class BusMcapWriter:
         self._overflow_id = 0
         self._opened_ns = 0
         self._last_seq: dict[str, int] = {}
+        self._offset = 0  # receive time − stamp of the latest stamped message (mission time of stampless ones)
         self._open_part()
 
     # --- files --------------------------------------------------------------------------
@@ -365,6 +337,15 @@ class BusMcapWriter:
             self._schemas[name] = sid
         return sid
 
+    def _sdk_schema_id(self, schema: Any) -> int:
+        """A foxglove-sdk schema (``foxglove.Schema``: name, encoding, data) registered once per part."""
+        sid = self._schemas.get(schema.name)
+        if sid is None:
+            assert self._writer is not None
+            sid = self._writer.register_schema(name=schema.name, encoding=schema.encoding, data=bytes(schema.data))
+            self._schemas[schema.name] = sid
+        return sid
+
     def _register(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str]) -> int:
         assert self._writer is not None
         cid = self._writer.register_channel(topic, message_encoding, schema_id, metadata)
@@ -393,33 +374,37 @@ class BusMcapWriter:
             info = ChannelInfo(self._register(key, "json", 0, meta), "json")
         else:
             info = ChannelInfo(self._register(key, RAW_ENCODING, 0, meta), "raw")
-        if self.foxglove and info.kind != "raw":
-            derived = {"derived": "true", "source_topic": key}
-            if is_gps_fix_key(key):
-                sid = self._schema_id("foxglove.LocationFix", LOCATION_FIX_SCHEMA)
-                info.derived_id = self._register(derived_topic(key), "json", sid, derived)
-            elif is_events_key(key):
-                sid = self._schema_id("foxglove.Log", LOG_SCHEMA)
-                info.derived_id = self._register(derived_topic(key), "json", sid, derived)
+        if self.foxglove and info.kind != "raw" and (is_gps_fix_key(key) or is_events_key(key)):
+            from services.viewer import derive
+
+            schema = derive.LOCATION_FIX if is_gps_fix_key(key) else derive.LOG
+            sid = self._sdk_schema_id(schema)
+            info.derived_id = self._register(derived_topic(key), DERIVED_ENCODING, sid,
+                                             {"derived": "true", "source_topic": key})
         self._channels[(key, encoding)] = info
         return info
 
     # --- messages -----------------------------------------------------------------------
-    def write(self, key: str, payload: bytes, encoding: str, log_time: int) -> None:
-        """Record one received sample exactly as received.
+    def mission_time(self, received: int) -> int:
+        """The mission time at a receive time: minus the offset of the latest stamped message (≥ 0)."""
+        return max(0, received - self._offset)
 
-        Everything is computed and checked before the first record goes into the chunk, so an
-        exception can never leave half a record in the file.
+    def write(self, key: str, payload: bytes, encoding: str, received: int) -> None:
+        """Record one sample received at ``received`` (wall ns) exactly as received.
+
+        Its log time is its stamp (mission time), its publish time ``received``. Everything is
+        computed and checked before the first record goes into the chunk, so an exception can never
+        leave half a record in the file.
         """
         writer = self._writer
         assert writer is not None
-        if not valid_time(log_time):
-            raise ValueError(f"log time {log_time!r} is not a uint64 ns time")
+        if not valid_time(received):
+            raise ValueError(f"receive time {received!r} is not a uint64 ns time")
         info = self._channels.get((key, encoding))
         if info is None:
             info = self._channel(key, encoding, payload)
             if info is None:
-                self._write_overflow(key, payload, encoding, log_time)
+                self._write_overflow(key, payload, encoding, received)
                 return
         header = fast_header(payload) if info.kind != "raw" else None
         obj: Any = None
@@ -432,7 +417,7 @@ class BusMcapWriter:
                 # Declared JSON but is not (or nests too deep): keep the bytes on a raw channel of this key.
                 raw = self._channels.get((key, "\x00raw")) or self._raw_channel(key, encoding)
                 if raw is None:
-                    self._write_overflow(key, payload, encoding, log_time)
+                    self._write_overflow(key, payload, encoding, received)
                     return
                 info = raw
                 self.stats.raw += 1
@@ -440,19 +425,21 @@ class BusMcapWriter:
                 header = parse_stamp(obj)
         if info.kind == "json":
             self.stats.schemaless += 1
-        stamp = log_time
         if header is not None and valid_time(header[0]):
             stamp = header[0]
+            self._offset = received - stamp
             self._count_gap(key, header[1])
-        elif header is not None or (isinstance(obj, dict) and "stamp" in obj):
-            self.stats.bad_stamps += 1
+        else:
+            stamp = self.mission_time(received)
+            if header is not None or (isinstance(obj, dict) and "stamp" in obj):
+                self.stats.bad_stamps += 1
         derived = None
         if info.derived_id and obj is not None:
             try:
-                derived = foxglove_location_fix(obj, stamp) if is_gps_fix_key(key) else foxglove_log(obj, key, stamp)
+                derived = foxglove_location_fix(obj) if is_gps_fix_key(key) else foxglove_log(obj, key)
             except (ValueError, TypeError, OverflowError, RecursionError):
                 derived = None  # a foreign payload the Foxglove view cannot show: the message itself is kept
-        writer.add_message(info.channel_id, log_time, payload, stamp, 0)
+        writer.add_message(info.channel_id, stamp, payload, received, 0)
         self.stats.written += 1
         if self.split_size and self._file.position >= self.split_size:  # type: ignore[union-attr]
             if self.maybe_split() and derived is not None:
@@ -461,14 +448,14 @@ class BusMcapWriter:
                 if info is None or not info.derived_id:
                     derived = None
         if derived is not None:
-            writer.add_message(info.derived_id, log_time, derived, stamp, 0)
+            writer.add_message(info.derived_id, stamp, derived, received, 0)
             self.stats.derived += 1
 
-    def _write_overflow(self, key: str, payload: bytes, encoding: str, log_time: int) -> None:
-        """A sample whose key found no channel id left: the aggregate channel, receive time as stamp."""
+    def _write_overflow(self, key: str, payload: bytes, encoding: str, received: int) -> None:
+        """A sample whose key found no channel id left: the aggregate channel, at the mission time of its receipt."""
         assert self._writer is not None
-        self._writer.add_message(self._overflow_channel(), log_time, pack_overflow(key, encoding, payload),
-                                 log_time, 0)
+        self._writer.add_message(self._overflow_channel(), self.mission_time(received),
+                                 pack_overflow(key, encoding, payload), received, 0)
         self.stats.written += 1
         self.stats.overflow += 1
         if self.split_size and self._file.position >= self.split_size:  # type: ignore[union-attr]
@@ -499,37 +486,26 @@ def _looks_like_json(payload: bytes) -> bool:
     return _loads(payload) is not NOT_JSON
 
 
-def _time(ns: int) -> dict[str, int]:
-    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+def foxglove_location_fix(obj: Any) -> bytes | None:
+    """foxglove.LocationFix (protobuf) from a GpsFix payload (None for an invalid fix or a foreign payload)."""
+    from services.viewer import derive
 
-
-def foxglove_location_fix(obj: Any, stamp: int) -> bytes | None:
-    """foxglove.LocationFix from a GpsFix payload (None for an invalid fix or a foreign payload)."""
-    if not isinstance(obj, dict) or not obj.get("valid"):
-        return None
     try:
-        lat, lon, alt = float(obj["lat_deg"]), float(obj["lon_deg"]), float(obj["alt_m"])
-    except (KeyError, TypeError, ValueError):
+        fix = GpsFix.model_validate(obj)
+    except ValidationError:
         return None
-    acc = obj.get("accuracy_m") or 0.0
-    var = float(acc) ** 2 if isinstance(acc, int | float) else 0.0
-    out = {"timestamp": _time(stamp), "frame_id": "wgs84", "latitude": lat, "longitude": lon, "altitude": alt,
-           "position_covariance": [var, 0, 0, 0, var, 0, 0, 0, var],
-           "position_covariance_type": 1 if var > 0 else 0}
-    return json.dumps(out, separators=(",", ":")).encode()
+    return derive.location_fix(fix)
 
 
-def foxglove_log(obj: Any, key: str, stamp: int) -> bytes | None:
-    """foxglove.Log from an Event payload."""
-    if not isinstance(obj, dict) or "text" not in obj:
+def foxglove_log(obj: Any, key: str) -> bytes | None:
+    """foxglove.Log (protobuf) from an Event payload (None for a foreign payload)."""
+    from services.viewer import derive
+
+    try:
+        ev = Event.model_validate(obj)
+    except ValidationError:
         return None
-    kind = obj.get("kind", "")
-    text = f"{kind}: {obj.get('text')}" if kind else str(obj.get("text"))
-    if obj.get("data"):
-        text += " " + json.dumps(obj["data"], separators=(",", ":"))
-    out = {"timestamp": _time(stamp), "level": FOXGLOVE_LEVEL.get(str(obj.get("level", "info")), 0),
-           "message": text, "name": str(obj.get("service") or key.split("/")[-2]), "file": key, "line": 0}
-    return json.dumps(out, separators=(",", ":")).encode()
+    return derive.log(ev, key)
 
 
 def default_metadata(robot: str, version: str, config_json: str, keys: list[str],

@@ -236,7 +236,7 @@ class Recorder:
                 next_flush = time.monotonic() + period
 
     def _handle(self, item: tuple[int, zenoh.Sample], writer: BusMcapWriter, excluded, put) -> None:
-        log_time, sample = item
+        received, sample = item
         self._dequeued += 1
         key = str(sample.key_expr)
         if sample.kind != put:
@@ -246,7 +246,7 @@ class Recorder:
             self._excluded += 1
             return
         try:
-            writer.write(key, sample.payload.to_bytes(), str(sample.encoding), log_time)
+            writer.write(key, sample.payload.to_bytes(), str(sample.encoding), received)
         except OSError:
             raise
         except Exception as exc:  # checked before any byte reached the file: count it and go on

@@ -1,12 +1,13 @@
 """Replay: publish a recording back onto the bus with the original keys and encodings.
 
-Pacing follows the receive times (MCAP log_time): message i goes out at
-``t_wall0 + (log_time_i − log_time_start) / rate`` (``rate=None``: as fast as possible). The Zenoh
+Pacing follows mission time (MCAP log_time, the message stamps; services/recorder/mcapfile.py):
+message i goes out at ``t_wall0 + (log_time_i − log_time_start) / rate`` (``rate=None``: as fast as
+possible), so a 189 s mission replays in about 189 s at rate 1 whatever the pace it was recorded at. The Zenoh
 encoding comes from the channel metadata ``zenoh_encoding`` the recorder stores, else from the
 schema name (``application/json;<schema name>``). Derived Foxglove channels are never replayed.
 
 ``clock=True`` publishes ``hpr/<robot>/sim/clock`` from the recording's time — the running maximum
-of the message stamps (MCAP publish_time), one tick per ``clock_dt_s`` of recorded time — so services
+of the message stamps (MCAP log_time), one tick per ``clock_dt_s`` of recorded time — so services
 with ``[bus] clock = "sim"`` run on recorded time; recorded ``sim/clock`` samples are then replaced,
 not doubled. With ``loop``, each pass shifts the clock by the recording's span so it never runs
 backwards (the replayed payloads keep their recorded stamps).
@@ -236,11 +237,11 @@ def replay(path: str | Path, opts: ReplayOptions, publish: Callable[[str, bytes,
                     sleep(wait)
             if clock is not None:
                 if pass_first_stamp is None:
-                    pass_first_stamp = item.publish_time
+                    pass_first_stamp = item.log_time
                 robot = robot_of(item.key)
                 if robot is not None and robot not in robots:
                     robots.append(robot)
-                for tick in clock.advance(item.publish_time):
+                for tick in clock.advance(item.log_time):
                     payload = tick.model_dump_json().encode()
                     for r in robots:  # every robot of the recording runs on the same recorded time
                         publish(keys.SIM_CLOCK.key(r), payload, ZENOH_JSON + "Clock")

@@ -119,7 +119,7 @@ def load(path: str | Path, robot: str | None = None) -> ReportData:
                 continue
             counts[parts[2]] += 1
             if parts[2] in WANTED and channel.message_encoding == "json":
-                raw[parts[2]].append((msg.publish_time, msg.data))
+                raw[parts[2]].append((msg.log_time, msg.data))  # log time = the stamp (mission time)
     except ValueError as exc:
         raise ReportError(str(exc)) from None
     except Exception as exc:

@@ -21,23 +21,22 @@ import foxglove
 
 from common import bus as busmod
 from common import keys
-from common import messages as m
 from services.recorder.mcapfile import fast_header
 from services.viewer import derive
 from services.viewer.channels import ChannelSpec, spec_for
 
 log = logging.getLogger("hpr.viewer")
 
-# Derived channels: bus topic → (schema, function(msg, key) → bytes | None, derived topic(robot, key)).
-_Derived = tuple[foxglove.Schema, Callable[[Any, str], bytes | None], Callable[[str, str], str]]
+# Derived channels: bus topic → (schema, function(msg, key) → bytes | None, derived topic(key)).
+_Derived = tuple[foxglove.Schema, Callable[[Any, str], bytes | None], Callable[[str], str]]
 _DERIVED: dict[keys.Topic, _Derived] = {
-    keys.GPS_FIX: (derive.LOCATION_FIX, lambda msg, _k: derive.location_fix(msg),
-                   lambda _r, k: derive.derived_topic(k)),
-    keys.EVENTS: (derive.LOG, derive.log, lambda _r, k: derive.derived_topic(k)),
-    keys.POWER_EVENTS: (derive.LOG, derive.log, lambda _r, k: derive.derived_topic(k)),
+    keys.GPS_FIX: (derive.LOCATION_FIX, lambda msg, _k: derive.location_fix(msg), derive.derived_topic),
+    keys.EVENTS: (derive.LOG, derive.log, derive.derived_topic),
+    keys.POWER_EVENTS: (derive.LOG, derive.log, derive.derived_topic),
     keys.MOTION_STATE: (derive.FRAME_TRANSFORMS, lambda msg, _k: derive.pose_transform(msg),
-                        lambda r, _k: derive.tf_topic(r)),
-    keys.MISSION: (derive.SCENE_UPDATE, lambda msg, _k: derive.mission_scene(msg), lambda r, _k: derive.scene_topic(r)),
+                        lambda k: derive.tf_topic(k.split("/")[1])),
+    keys.MISSION: (derive.SCENE_UPDATE, lambda msg, _k: derive.mission_scene(msg),
+                   lambda k: derive.scene_topic(k.split("/")[1])),
 }
 DERIVED_TOPICS = tuple(_DERIVED)
 
@@ -51,9 +50,8 @@ def _channel(topic: str, schema: foxglove.Schema | None, encoding: str, context:
 class Bridge:
     """Owns the queue, the forwarder thread and the channels; feed it with :meth:`on_sample`."""
 
-    def __init__(self, robot: str, *, queue: int, flush_period_s: float, context: foxglove.Context | None = None,
+    def __init__(self, *, queue: int, flush_period_s: float, context: foxglove.Context | None = None,
                  on_time: Callable[[int], None] | None = None) -> None:
-        self.robot = robot
         self.context = context
         self.flush_period_s = flush_period_s
         self.counters: Counter[str] = Counter()
@@ -96,7 +94,7 @@ class Bridge:
         topic = keys.topic_for_key(key)
         if topic in _DERIVED:
             dschema, _fn, dtopic = _DERIVED[topic]
-            name = dtopic(self.robot, key)
+            name = dtopic(key)
             if name not in self._derived:
                 self._derived[name] = _channel(name, dschema, "protobuf", self.context,
                                                {"derived": "true", "source_topic": key})
@@ -176,7 +174,7 @@ class Bridge:
         data = fn(msg, key)
         if data is None:
             return
-        name = dtopic(self.robot, key)
+        name = dtopic(key)
         self._derived[name].log(data, log_time=log_time)
         self._last_derived[name] = (data, log_time)
         self.counters["derived"] += 1
@@ -192,6 +190,3 @@ class Bridge:
     def queued(self) -> int:
         return len(self._q)
 
-
-def message_time(msg: m.Message) -> int:
-    return msg.stamp

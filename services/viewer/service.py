@@ -33,7 +33,7 @@ def main(ctx: ServiceContext) -> None:
     from common.docs import all_services
 
     cfg: ViewerConfig = ctx.config
-    bridge = Bridge(ctx.robot, queue=cfg.queue, flush_period_s=cfg.flush_period_s)
+    bridge = Bridge(queue=cfg.queue, flush_period_s=cfg.flush_period_s)
     defs = all_services()
     for key in channels.known_keys(ctx.robot, [d.name for d in defs]):
         bridge.advertise(key)  # the documented keys are there before their first sample

@@ -5,6 +5,10 @@
 //   {"op": "subscribe", "topics": ["hpr/r1/io/wheels", ...]}   subscribe to advertised topics (now and later)
 //   {"op": "call", "service": "NAME", "request": {...}, "id": N}  call a service (JSON request)
 //   {"op": "graph"}                                             subscribe to connection graph updates
+//   {"op": "playback", "command": "play"|"pause", "speed": 1.0, "seek": NS|null, "id": "r1"}
+//       a PlaybackControlRequest (binary opcode 0x03 of the Foxglove WebSocket protocol, which this
+//       version of @foxglove/ws-protocol does not send itself); the server's PlaybackState frames
+//       (opcode 0x05) come back as {"ev": "playback", "status", "currentTime", "speed", "didSeek", "id"}
 //   {"op": "close"}
 // stdout, one event per line: {"ev": "open"}, {"ev": "serverInfo", ...}, {"ev": "advertise", "channels": [...]},
 //   {"ev": "services", "services": [...]}, {"ev": "message", "topic", "logTime", "data" (json) or "base64"},
@@ -46,7 +50,19 @@ function trySubscribe() {
 }
 
 client.on("open", () => out({ ev: "open", protocol: ws.protocol }));
-client.on("error", (err) => out({ ev: "error", message: String(err && err.message ? err.message : err) }));
+const PLAYBACK_STATUS = ["playing", "paused", "buffering", "ended"];
+ws.on("message", (raw, isBinary) => { // PlaybackState: u8 status, u64 time, f32 speed, u8 did_seek, u32 len, id
+  if (!isBinary) return;
+  const data = Buffer.from(raw instanceof ArrayBuffer ? new Uint8Array(raw) : raw); // binaryType "arraybuffer"
+  if (data.length < 19 || data[0] !== 0x05) return;
+  const idLen = data.readUInt32LE(15);
+  out({ ev: "playback", status: PLAYBACK_STATUS[data[1]], currentTime: data.readBigUInt64LE(2).toString(),
+    speed: data.readFloatLE(10), didSeek: data[14] !== 0, id: data.subarray(19, 19 + idLen).toString() });
+});
+client.on("error", (err) => {
+  const message = String(err && err.message ? err.message : err);
+  if (!message.includes("opcode in binary message: 5")) out({ ev: "error", message }); // PlaybackState: above
+});
 client.on("close", (event) => {
   out({ ev: "close", code: event && event.code });
   process.exit(0);
@@ -101,6 +117,17 @@ readline.createInterface({ input: process.stdin }).on("line", (line) => {
     calls.set(callId, cmd.id);
     client.sendServiceCallRequest({ serviceId, callId, encoding: "json",
       data: new TextEncoder().encode(JSON.stringify(cmd.request)) });
+  } else if (cmd.op === "playback") {
+    const id = Buffer.from(cmd.id || "");
+    const frame = Buffer.alloc(1 + 1 + 4 + 1 + 8 + 4 + id.length);
+    frame.writeUInt8(0x03, 0);
+    frame.writeUInt8(cmd.command === "pause" ? 1 : 0, 1);
+    frame.writeFloatLE(cmd.speed || 1.0, 2);
+    frame.writeUInt8(cmd.seek === undefined || cmd.seek === null ? 0 : 1, 6);
+    frame.writeBigUInt64LE(BigInt(cmd.seek || 0), 7);
+    frame.writeUInt32LE(id.length, 15);
+    id.copy(frame, 19);
+    ws.send(frame);
   } else if (cmd.op === "graph") {
     client.subscribeConnectionGraph();
   } else if (cmd.op === "close") {
