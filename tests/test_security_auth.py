@@ -161,6 +161,33 @@ def test_power_manager_query_answers_the_operator_only(mesh):
     assert replies == [b'{"ok": true}'] and calls == [b'{"op": "status"}']
 
 
+def test_viewer_queries_the_commands_and_writes_nothing_else(mesh):
+    """Least privilege of the ``viewer`` identity: its queries reach the power manager and the collapse reset,
+    while its puts on command keys and its queries of anything else are dropped (motion beside it: refused)."""
+    pm, cd, sim = mesh.open("power_manager"), mesh.open("collapse_detector"), mesh.open("sim")
+    calls: list[str] = []
+    for s, q in ((pm, keys.POWER_CMD), (cd, keys.COLLAPSE_RESET)):
+        s.declare_queryable(q.key(ROBOT), lambda qy: (calls.append(str(qy.key_expr)),
+                                                      qy.reply(qy.key_expr, b'{"ok": true}')))
+    for name, s in (("power_manager", pm), ("collapse_detector", cd), ("sim", sim)):
+        wait_alive(mesh.router, s, name)
+    viewer, motion = mesh.open("viewer"), mesh.open("motion")
+    wait_alive(mesh.router, viewer, "viewer")
+    wait_alive(mesh.router, motion, "motion")
+    relays = collect(sim, keys.RELAY_CMD.key(ROBOT))
+    time.sleep(1.0)  # gossip links the peers directly and the subscriptions propagate
+    for q in (keys.POWER_CMD, keys.COLLAPSE_RESET):
+        got = [r.ok.payload.to_bytes() for r in viewer.get(q.key(ROBOT), payload=b"{}", timeout=5.0) if r.ok]
+        assert got == [b'{"ok": true}'], q.suffix
+        assert not [r for r in motion.get(q.key(ROBOT), payload=b"{}", timeout=1.0) if r.ok], q.suffix
+    assert calls == [keys.POWER_CMD.key(ROBOT), keys.COLLAPSE_RESET.key(ROBOT)]
+    viewer.put(keys.RELAY_CMD.key(ROBOT), b"viewer")  # not the viewer's key
+    pm.put(keys.RELAY_CMD.key(ROBOT), b"power_manager")
+    assert wait_until(lambda: relays, 10)
+    time.sleep(0.3)
+    assert relays == [b"power_manager"]
+
+
 def test_unauthenticated_observer_sees_telemetry(mesh):
     sim = mesh.open("sim")
     wait_alive(mesh.router, sim, "sim")

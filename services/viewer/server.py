@@ -22,6 +22,7 @@ from services.viewer.bridge import Bridge
 from services.viewer.config import ViewerConfig
 
 log = logging.getLogger("hpr.viewer")
+foxglove.set_log_level("INFO")  # the SDK's log to Python logging; only its first call counts, before any sink
 
 
 class _SdkReports(logging.Handler):
@@ -69,9 +70,13 @@ def start(cfg: ViewerConfig, bridge: Bridge, counters: Counter, *, services: lis
           ) -> tuple[foxglove.WebSocketServer, Listener]:
     """Start the server; raises OSError (one line) when the address cannot be bound or TLS files are unreadable."""
     sdk_log = logging.getLogger("foxglove")
-    if not any(isinstance(h, _SdkReports) for h in sdk_log.handlers):
+    reports = next((h for h in sdk_log.handlers if isinstance(h, _SdkReports)), None)
+    if reports is None:
         sdk_log.addHandler(_SdkReports(counters))
-    foxglove.set_log_level("INFO")
+    else:  # one server per process at a time: the latest one's counters
+        reports.counters = counters
+    if sdk_log.getEffectiveLevel() > logging.INFO:  # the reports are INFO lines
+        sdk_log.setLevel(logging.INFO)
     tls: dict[str, bytes] = {}
     if cfg.tls_cert is not None and cfg.tls_key is not None:
         try:

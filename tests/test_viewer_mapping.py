@@ -1,0 +1,147 @@
+"""The viewer's pure parts: key → channel and schema, the derived Foxglove messages (decoded with the
+independent foxglove-schemas-protobuf classes), the connection graph from the declarations, the
+Foxglove services as the power manager's own command handling sees them, and the config."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from pydantic import ValidationError
+
+from common import keys
+from common import messages as m
+from common.docs import all_services
+from services.power_manager import commands as pm_commands
+from services.recorder.mcapfile import inline_refs
+from services.viewer import channels, commands, derive
+from services.viewer.config import ViewerConfig
+from tests.examples import examples
+from tests.test_power_commands import started
+
+
+def test_every_documented_key_is_a_json_channel_with_its_models_schema():
+    names = [d.name for d in all_services()]
+    wanted = channels.known_keys("r1", names)
+    for t in keys.ALL_TOPICS:  # every topic, every pack and every service's diagnostics/events
+        assert any(keys.topic_for_key(k) is t for k in wanted), t.suffix
+    assert "hpr/r1/viewer/diagnostics" in wanted and "hpr/r1/collapse/battery2" in wanted
+    for key in wanted:
+        model = keys.topic_for_key(key).model
+        spec = channels.spec_for(key, "application/json;" + model.__name__)
+        assert spec.topic == key and spec.model is model and spec.schema_name == model.__name__
+        assert json.loads(spec.schema) == inline_refs(m.json_schema(model))
+        assert "$ref" not in spec.schema.decode()
+
+
+def test_keys_outside_the_layout_and_contradicting_encodings():
+    assert channels.spec_for("hpr/r1/vendor/x", "application/json").model is None  # schemaless JSON
+    assert channels.spec_for("hpr/r1/vendor/x", "zenoh/bytes") is None  # not shown
+    with pytest.raises(ValueError, match="carries WheelSpeeds"):
+        channels.spec_for("hpr/r1/io/wheels", "application/json;PowerSample")
+
+
+def test_location_fix_log_pose_and_scene_decode_with_the_foxglove_schemas():
+    fix = next(x for x in examples() if isinstance(x, m.GpsFix))
+    loc = LocationFix.FromString(derive.location_fix(fix))
+    assert (loc.latitude, loc.longitude, loc.altitude) == (fix.lat_deg, fix.lon_deg, fix.alt_m)
+    assert loc.timestamp.seconds * 10**9 + loc.timestamp.nanos == fix.stamp
+    assert list(loc.position_covariance)[::4] == [fix.accuracy_m ** 2] * 3
+    assert derive.location_fix(fix.model_copy(update={"valid": False})) is None
+
+    ev = m.Event(stamp=7, seq=0, service="power_manager", level="warning", kind="switch_over", text="to battery2",
+                 data={"soc": 0.08})
+    log = Log.FromString(derive.log(ev, "hpr/r1/power/events"))
+    assert log.level == Log.WARNING and log.name == "power_manager" and log.file == "hpr/r1/power/events"
+    assert "switch_over: to battery2" in log.message and "soc=0.08" in log.message
+
+    st = next(x for x in examples() if isinstance(x, m.MotionState)).model_copy(
+        update={"x_m": 3.0, "y_m": -2.0, "theta_rad": 2.5})
+    tf = FrameTransforms.FromString(derive.pose_transform(st)).transforms[0]
+    assert (tf.parent_frame_id, tf.child_frame_id) == ("enu", "base_link")
+    assert (tf.translation.x, tf.translation.y) == (3.0, -2.0)
+    q = tf.rotation  # the body x axis rotated by the quaternion points along θ (counter-clockwise from East)
+    rot = np.array([[1 - 2 * (q.y**2 + q.z**2), 2 * (q.x * q.y - q.z * q.w)],
+                    [2 * (q.x * q.y + q.z * q.w), 1 - 2 * (q.x**2 + q.z**2)]])
+    assert rot @ np.array([1.0, 0.0]) == pytest.approx([math.cos(2.5), math.sin(2.5)])
+
+    path = m.MissionPath(stamp=5, seq=0, name="L", waypoints=[m.Waypoint(e_m=0, n_m=0), m.Waypoint(e_m=10, n_m=5)],
+                         speed_m_s=0.6)
+    scene = SceneUpdate.FromString(derive.mission_scene(path))
+    line = next(e for e in scene.entities if e.id == derive.PATH_ENTITY)
+    assert line.frame_id == "enu" and [(p.x, p.y) for p in line.lines[0].points] == [(0, 0), (10, 5)]
+    body = next(e for e in scene.entities if e.id == derive.BODY_ENTITY)
+    assert body.frame_id == "base_link" and body.frame_locked
+    assert (body.cubes[0].size.x, body.cubes[0].size.y) == (0.65, 0.33)  # thesis Table 1 chassis
+
+
+def test_connection_graph_follows_the_declarations():
+    defs = all_services()
+    nodes = [channels.Node(d.name, d.reads, d.writes, d.serves, d.events) for d in defs]
+    published, subscribed, served = channels.connection_graph("r1", nodes)
+    for d in defs:
+        for t in d.writes:
+            for k in published:
+                if keys.topic_for_key(k) is t:
+                    assert d.name in published[k]
+        for t in d.reads:
+            assert any(d.name in subs for k, subs in subscribed.items() if keys.topic_for_key(k) is t), (d.name, t)
+    assert set(published["hpr/r1/io/wheels"]) == {"io_bridge", "sim"}
+    assert "motion" in subscribed["hpr/r1/io/wheels"]
+    assert published["hpr/r1/power/events"] == ["power_manager"]
+    assert served == {"hpr/r1/power_manager/cmd": ["power_manager"],
+                      "hpr/r1/collapse_detector/reset": ["collapse_detector"]}
+
+
+def pm_query(mgr):
+    """A query answered by the power manager's own command handling (services/power_manager/commands.py)."""
+    def query(key: str, payload: bytes):
+        assert key == keys.POWER_CMD.key("r1")
+        return True, json.dumps(pm_commands.handle(mgr, payload, "", 20_000_000).reply).encode()
+    return query
+
+
+def test_foxglove_services_are_the_power_managers_commands_with_its_checks():
+    by_name = {c.name: c for c in commands.COMMANDS}
+    mgr = started()
+    reply = json.loads(commands.call(by_name["power_manager/set_sources"], "r1",
+                                     b'{"configuration": "battery+sc"}', pm_query(mgr)))
+    assert reply["ok"] and reply["target"]["supercap"] is True and mgr.configuration == "battery+sc"
+    refused = json.loads(commands.call(by_name["power_manager/set_sources"], "r1",
+                                       b'{"configuration": "battery+nuclear"}', pm_query(mgr)))
+    assert refused["ok"] is False and "battery+nuclear" in refused["error"]
+    refused = json.loads(commands.call(by_name["power_manager/reset_soc"], "r1", b'{"pack": "battery1", "soc": 7}',
+                                       pm_query(mgr)))
+    assert refused["ok"] is False  # the plausibility check is the power manager's
+    ok = json.loads(commands.call(by_name["power_manager/reset_soc"], "r1", b'{"pack": "battery2", "soc": 0.5}',
+                                  pm_query(mgr)))
+    assert ok["ok"] and mgr.packs["battery2"].soc == 0.5
+    status = json.loads(commands.call(by_name["power_manager/status"], "r1", b"{}", pm_query(mgr)))
+    m.PowerState.model_validate(status["state"])
+    with pytest.raises(commands.CallFailed, match="JSON object"):
+        commands.call(by_name["power_manager/set_sources"], "r1", b"[1]", pm_query(mgr))
+    with pytest.raises(commands.CallFailed, match="no answer"):
+        commands.call(by_name["power_manager/status"], "r1", b"{}", lambda _k, _p: None)
+    # the collapse reset carries the pack as its payload, as the bus query does; an error reply is handed back
+    sent = []
+    reply = commands.call(by_name["collapse_detector/reset"], "r1", b'{"pack": "battery1"}',
+                          lambda k, p: (sent.append((k, p)), (False, b'{"error": "unknown pack"}'))[1])
+    assert sent == [(keys.COLLAPSE_RESET.key("r1"), b"battery1")] and json.loads(reply) == {"error": "unknown pack"}
+    assert set(commands.QUERIES) == {keys.POWER_CMD, keys.COLLAPSE_RESET}
+
+
+def test_config_binds_loopback_by_default_and_checks_tls_and_host():
+    cfg = ViewerConfig()
+    assert (cfg.host, cfg.port) == ("127.0.0.1", 8765)
+    with pytest.raises(ValidationError, match="go together"):
+        ViewerConfig(tls_cert="/x.pem")
+    with pytest.raises(ValidationError, match="not an IP address"):
+        ViewerConfig(host="robot.example")
+    with pytest.raises(ValidationError):
+        ViewerConfig(port=70000)
