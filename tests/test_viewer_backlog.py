@@ -1,4 +1,4 @@
-"""Under load: the viewer's hand-off queue drops its oldest samples and counts them; a stalled Foxglove client
+"""Under load: the viewer's ring (real Zenoh) drops its oldest samples and counts them; a stalled Foxglove client
 (a real one, stopped with SIGSTOP) never blocks the forwarder, loses its oldest messages in its bounded backlog,
 and the loss is counted; what reaches the server is checked through a real MCAP sink of the same context."""
 
@@ -9,6 +9,7 @@ import os
 import signal
 
 import foxglove
+import zenoh
 from mcap.reader import make_reader
 
 from services.viewer.bridge import Bridge
@@ -18,37 +19,29 @@ from tests.conftest import wait_until
 from tests.foxglove_ws import FoxgloveWsClient, ensure_client
 
 
-class Sample:
-    """What the bridge reads from a zenoh.Sample."""
-
-    class _P:
-        def __init__(self, b: bytes) -> None:
-            self.b = b
-
-        def to_bytes(self) -> bytes:
-            return self.b
-
-    def __init__(self, key: str, payload: bytes, encoding: str) -> None:
-        self.key_expr, self.payload, self.encoding = key, self._P(payload), encoding
-
-
 def power(i: int, pad: int = 0) -> bytes:
     return json.dumps({"stamp": 1_000_000 * (i + 1), "seq": i, "service": "x", "state": "ok", "uptime_s": 1.0,
                        "message": "p" * pad}, separators=(",", ":")).encode()
 
 
-def test_full_queue_drops_the_oldest_and_counts(tmp_path):
+def test_full_ring_drops_the_oldest_and_counts(tmp_path, session):
     ctx = foxglove.Context()
     sink = foxglove.open_mcap(tmp_path / "seen.mcap", context=ctx)
     bridge = Bridge(queue=100, flush_period_s=0.01, context=ctx)
-    for i in range(250):  # nobody drains: the queue keeps the newest 100
-        bridge.on_sample(Sample("hpr/r1/sim/diagnostics", power(i), "application/json;Diagnostics"))
-    assert (bridge.counters["received"], bridge.counters["dropped"], bridge.queued) == (250, 150, 100)
-    assert bridge.drain() == 100 and bridge.counters["forwarded"] == 100
+    bridge.subscribe(session, "hpr/r1/**")
+    key = "hpr/r1/sim/diagnostics"
+    pub = session.declare_publisher(key, encoding=zenoh.Encoding("application/json;Diagnostics"))
+    pub.put(power(0))
+    assert wait_until(lambda: bridge.drain() == 1, 10)  # the subscription is live; nobody drains from here
+    for i in range(1, 250):
+        pub.put(power(i))
+    assert bridge.drain() == 100 and bridge.counters["forwarded"] == 101  # the ring kept the newest 100
+    assert bridge.counters["dropped"] == 149  # seq 1..149 never reached the view: counted from the gap
+    bridge.stop()
     sink.close()
     with open(tmp_path / "seen.mcap", "rb") as f:
         got = [(c.topic, json.loads(msg.data)["seq"], msg.log_time) for _s, c, msg in make_reader(f).iter_messages()]
-    assert [s for _t, s, _l in got] == list(range(150, 250))  # the oldest went, the newest are all there
+    assert [s for _t, s, _l in got] == [0, *range(150, 250)]  # the oldest went, the newest are all there
     assert all(t == "hpr/r1/sim/diagnostics" and lt == 1_000_000 * (s + 1) for t, s, lt in got)  # log time = stamp
 
 

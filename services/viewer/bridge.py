@@ -1,23 +1,28 @@
-"""The bus → Foxglove bridge: a bounded hand-off queue, one forwarder thread, one channel per key.
+"""The bus → Foxglove bridge: a bounded ring of samples, one forwarder thread, one channel per key.
 
-Zenoh's threads only append ``(key, payload, encoding)`` to a bounded queue (oldest dropped and
-counted when full) and return; the forwarder thread drains it every ``flush_period_s`` and logs each
-payload, as received, on its key's channel (created on first sight, never closed: keys that go silent
-stay advertised), with MCAP/Foxglove log time = the message's ``stamp`` (mission time), then the
-derived Foxglove messages (:mod:`services.viewer.derive`) for the keys that have them. The server
-(foxglove-sdk) keeps a bounded backlog per client and drops that client's oldest messages when it
-falls behind, so a stalled browser never blocks the forwarder, let alone the bus.
+No Python runs on Zenoh's threads: the subscriber's handler is Zenoh's own ring channel of
+``queue`` samples, which keeps the newest and drops the oldest when the forwarder falls behind.
+The forwarder thread drains it every ``flush_period_s`` and logs each payload, as received, on its
+key's channel (created on first sight, never closed: keys that go silent stay advertised), with
+Foxglove log time = the message's ``stamp`` (mission time), then the derived Foxglove messages
+(:mod:`services.viewer.derive`) for the keys that have them. Every bus message carries its
+publisher's ``seq``: a gap is a message lost on the way to the view (in the ring or before it) and
+is counted in ``dropped``. The server (foxglove-sdk) keeps a bounded backlog per client and drops
+that client's oldest messages when it falls behind, so a stalled browser never blocks the
+forwarder, let alone the bus.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import foxglove
+import zenoh
 
 from common import bus as busmod
 from common import keys
@@ -39,66 +44,69 @@ _DERIVED: dict[keys.Topic, _Derived] = {
                    lambda k: derive.scene_topic(k.split("/")[1])),
 }
 DERIVED_TOPICS = tuple(_DERIVED)
+MAX_TRACKED_KEYS = busmod.MAX_TRACKED_KEYS  # seq bookkeeping is bounded like the bus's reject counts
 
 
-def _channel(topic: str, schema: foxglove.Schema | None, encoding: str, context: foxglove.Context | None,
-             metadata: dict[str, str] | None = None) -> foxglove.Channel:
-    return foxglove.Channel(topic, schema=schema if schema is not None else {}, message_encoding=encoding,
-                            context=context, metadata=metadata)
+@dataclass
+class _Route:
+    """Where one key's samples go (decided once per key)."""
+
+    channel: Any  # foxglove BaseChannel, None: not shown
+    topic: keys.Topic | None
+    derived: Any = None  # the derived channel's BaseChannel
+    derived_topic: str = ""
 
 
 class Bridge:
-    """Owns the queue, the forwarder thread and the channels; feed it with :meth:`on_sample`."""
+    """Owns the ring subscription, the forwarder thread and the channels."""
 
     def __init__(self, *, queue: int, flush_period_s: float, context: foxglove.Context | None = None,
                  on_time: Callable[[int], None] | None = None) -> None:
         self.context = context
+        self.queue = queue
         self.flush_period_s = flush_period_s
         self.counters: Counter[str] = Counter()
         self.rejects = busmod.RejectCounter()
-        self._q: deque[tuple[str, bytes, str]] = deque(maxlen=queue)
-        self._lock = threading.Lock()
-        self._channels: dict[str, foxglove.Channel | None] = {}
-        self._derived: dict[str, foxglove.Channel] = {}
+        self._routes: dict[str, _Route] = {}
+        self._channels: dict[str, foxglove.Channel] = {}  # every channel, bus and derived (kept alive)
         self._last_derived: dict[str, tuple[bytes, int]] = {}  # derived topic → last (message, log time)
+        self._seq: dict[str, int] = {}
+        self._sub: Any = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="viewer-forwarder", daemon=True)
         self._on_time = on_time
         self.now_ns = 0  # latest stamp forwarded (mission time)
-        self.max_queued = 0
-
-    # --- Zenoh side ----------------------------------------------------------------------
-    def on_sample(self, sample: Any) -> None:
-        """Zenoh callback: hand the sample over, drop the oldest if the queue is full."""
-        item = (str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
-        q = self._q
-        with self._lock:
-            self.counters["received"] += 1
-            if len(q) == q.maxlen:
-                self.counters["dropped"] += 1
-            q.append(item)
 
     # --- channels ------------------------------------------------------------------------
-    def advertise(self, key: str, encoding: str = "") -> foxglove.Channel | None:
-        """The channel of ``key`` (created if new; None for keys that are not shown)."""
-        ch = self._channels.get(key, False)
-        if ch is not False:
-            return ch  # type: ignore[return-value]
+    def advertise(self, key: str, encoding: str = "") -> _Route:
+        """The route of ``key``: its channel created if new (``channel`` None for keys that are not shown).
+        Raises ValueError when ``encoding`` names another model than the key carries."""
+        route = self._routes.get(key)
+        if route is not None:
+            return route
         spec: ChannelSpec | None = spec_for(key, encoding or self._default_encoding(key))
-        if spec is None:
-            self._channels[key] = None
-            return None
-        schema = foxglove.Schema(name=spec.schema_name, encoding="jsonschema", data=spec.schema) if spec.model else None
-        ch = self._channels[key] = _channel(spec.topic, schema, "json", self.context)
-        self.counters["channels"] = sum(1 for c in self._channels.values() if c is not None)
         topic = keys.topic_for_key(key)
-        if topic in _DERIVED:
-            dschema, _fn, dtopic = _DERIVED[topic]
-            name = dtopic(key)
-            if name not in self._derived:
-                self._derived[name] = _channel(name, dschema, "protobuf", self.context,
-                                               {"derived": "true", "source_topic": key})
-        return ch
+        if spec is None:
+            route = _Route(None, topic)
+        else:
+            schema = (foxglove.Schema(name=spec.schema_name, encoding="jsonschema", data=spec.schema)
+                      if spec.model else {})
+            ch = self._channels[key] = foxglove.Channel(spec.topic, schema=schema, message_encoding="json",
+                                                        context=self.context)
+            route = _Route(ch.base, topic)
+            if topic in _DERIVED:
+                dschema, _fn, dtopic = _DERIVED[topic]
+                name = dtopic(key)
+                if name not in self._channels:
+                    self._channels[name] = foxglove.Channel(name, schema=dschema, message_encoding="protobuf",
+                                                            context=self.context,
+                                                            metadata={"derived": "true", "source_topic": key})
+                route.derived, route.derived_topic = self._channels[name].base, name
+        if len(self._routes) >= MAX_TRACKED_KEYS * 16:  # a key flood: channels stay, decisions are made again
+            self._routes.clear()
+        self._routes[key] = route
+        self.counters["channels"] = len(self._channels)
+        return route
 
     @staticmethod
     def _default_encoding(key: str) -> str:
@@ -107,9 +115,13 @@ class Bridge:
 
     @property
     def topics(self) -> list[str]:
-        return [k for k, c in self._channels.items() if c is not None] + list(self._derived)
+        return list(self._channels)
 
-    # --- forwarder -----------------------------------------------------------------------
+    # --- the bus side --------------------------------------------------------------------
+    def subscribe(self, session: zenoh.Session, key_expr: str) -> None:
+        """Raw samples of ``key_expr`` into Zenoh's ring channel of ``queue`` samples (oldest dropped)."""
+        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(self.queue))
+
     def start(self) -> Bridge:
         self._thread.start()
         return self
@@ -118,75 +130,93 @@ class Bridge:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(5.0)
+        if self._sub is not None:
+            try:
+                self._sub.undeclare()
+            except Exception:  # the session may be closing already
+                pass
+            self._sub = None
 
     def _run(self) -> None:
         while not self._stop.wait(self.flush_period_s):
             self.drain()
 
     def drain(self) -> int:
-        """Forward everything queued now; returns how many samples."""
-        q = self._q
-        n = len(q)
-        self.max_queued = max(self.max_queued, n)
+        """Forward what the ring holds now (at most ``queue`` samples); returns how many."""
+        sub = self._sub
+        if sub is None:
+            return 0
         before = self.now_ns
-        for _ in range(n):
-            try:
-                key, payload, encoding = q.popleft()
-            except IndexError:
+        n = 0
+        while n < self.queue:
+            sample = sub.try_recv()
+            if sample is None:
                 break
+            n += 1
+            key = str(sample.key_expr)
             try:
-                self.forward(key, payload, encoding)
+                self.forward(key, sample.payload.to_bytes(), str(sample.encoding))
             except Exception as exc:  # a payload or SDK error must never end the forwarder
                 self.rejects.reject(key, f"{type(exc).__name__}: {exc}")
+        self.counters["received"] += n
         if self.now_ns != before and self._on_time is not None:
             self._on_time(self.now_ns)
         return n
 
     def forward(self, key: str, payload: bytes, encoding: str, log_time: int | None = None) -> None:
         """Log one bus payload on its channel (and its derived channel). ``log_time``: the stamp if known."""
-        try:
-            ch = self.advertise(key, encoding)
-        except ValueError as exc:
-            self.rejects.reject(key, str(exc))
-            return
-        if ch is None:
+        route = self._routes.get(key)
+        if route is None:
+            try:
+                route = self.advertise(key, encoding)
+            except ValueError as exc:
+                self.rejects.reject(key, str(exc))
+                return
+        if route.channel is None:
             self.counters["not_shown"] += 1
             return
-        busmod.check_bounds(payload)
+        if len(payload) > busmod.MAX_PAYLOAD_BYTES:  # passed on unparsed: only the size bound applies here
+            self.rejects.reject(key, f"payload of {len(payload)} bytes exceeds {busmod.MAX_PAYLOAD_BYTES} bytes")
+            return
+        header = fast_header(payload)
+        if header is not None:
+            self._count_gap(key, header[1])
+            if log_time is None:
+                log_time = header[0]
         if log_time is None:
-            header = fast_header(payload)
-            log_time = header[0] if header else self.now_ns
+            log_time = self.now_ns
         if log_time > self.now_ns:
             self.now_ns = log_time
-        ch.log(payload, log_time=log_time)
+        route.channel.log(payload, log_time, None)
         self.counters["forwarded"] += 1
-        topic = keys.topic_for_key(key)
-        if topic in _DERIVED:
-            self._derive(topic, key, payload, encoding, log_time)
+        if route.derived is not None:
+            self._derive(route, key, payload, encoding, log_time)
 
-    def _derive(self, topic: keys.Topic, key: str, payload: bytes, encoding: str, log_time: int) -> None:
+    def _count_gap(self, key: str, seq: int) -> None:
+        last = self._seq.get(key)
+        if last is not None and seq > last + 1:
+            self.counters["dropped"] += seq - last - 1
+        if last is None and len(self._seq) >= MAX_TRACKED_KEYS * 16:
+            self._seq.clear()
+        self._seq[key] = seq  # a restarted publisher starts again from 0: tracked from there
+
+    def _derive(self, route: _Route, key: str, payload: bytes, encoding: str, log_time: int) -> None:
+        assert route.topic is not None
         try:
-            msg = busmod.decode(topic.model, payload, encoding)
+            msg = busmod.decode(route.topic.model, payload, encoding)
         except ValueError as exc:
             self.rejects.reject(key, str(exc))
             return
-        _schema, fn, dtopic = _DERIVED[topic]
-        data = fn(msg, key)
+        data = _DERIVED[route.topic][1](msg, key)
         if data is None:
             return
-        name = dtopic(key)
-        self._derived[name].log(data, log_time=log_time)
-        self._last_derived[name] = (data, log_time)
+        route.derived.log(data, log_time, None)
+        self._last_derived[route.derived_topic] = (data, log_time)
         self.counters["derived"] += 1
 
     def resend(self, topic: str) -> None:
         """Log the last derived message of ``topic`` again (a client that subscribes late gets the scene)."""
         last = self._last_derived.get(topic)
-        ch = self._derived.get(topic)
+        ch = self._channels.get(topic)
         if last is not None and ch is not None:
-            ch.log(last[0], log_time=last[1])
-
-    @property
-    def queued(self) -> int:
-        return len(self._q)
-
+            ch.base.log(last[0], last[1], None)

@@ -13,8 +13,13 @@ from common.config import StrictModel
 # messages is ~1 s of the whole stack's ~1 000 msg/s (services/recorder/README.md), so a browser
 # that stalls for more than a second loses the oldest data first.
 BACKLOG = 1024
-# The viewer's own hand-off queue between Zenoh's threads and the server: 2 s of the stack's traffic.
+# The ring between Zenoh and the forwarder: 2048 samples, ~5 s of the stack's ~400 msg/s at 1x and
+# ~0.6 s of lockstep at 8x (benchmarks/viewer.py, benchmarks/stack.py).
 QUEUE = 2048
+# Forwarder period: each drain hands a batch to the server, whose sender then wakes once per batch
+# (measured: 5.8 % → 4.1 % of a core at 10 ms → 50 ms, benchmarks/viewer.py); 50 ms is the view's
+# added latency, three frames of a 60 Hz panel.
+FLUSH_PERIOD_S = 0.05
 
 
 class ViewerConfig(StrictModel):
@@ -27,7 +32,7 @@ class ViewerConfig(StrictModel):
                          description="messages buffered per client; the oldest is dropped when it is full")
     queue: int = Field(default=QUEUE, ge=16, le=1_000_000,
                        description="samples buffered between the bus and the server; the oldest is dropped when full")
-    flush_period_s: float = Field(default=0.01, gt=0.0, le=1.0,
+    flush_period_s: float = Field(default=FLUSH_PERIOD_S, gt=0.0, le=1.0,
                                   description="how often the forwarder hands queued samples to the server")
     tls_cert: Path | None = Field(default=None, description="PEM certificate chain: serve wss:// (docs/viewer.md)")
     tls_key: Path | None = Field(default=None, description="PEM private key of tls_cert")

@@ -2,8 +2,8 @@
 
 Reads:   every key of its robot (``hpr/<robot>/**``), raw samples through ``ctx.session``, and the
          services' health tokens (the connection graph shows the live services).
-Writes:  nothing on the bus but its diagnostics (received, forwarded, dropped, queued, channels,
-         clients, client_backlog_full, calls, rejected) and events.
+Writes:  nothing on the bus but its diagnostics (received, forwarded, dropped, channels, clients,
+         client_backlog_full, calls, rejected) and events.
 Calls:   ``power_manager/cmd`` and ``collapse_detector/reset`` when a Foxglove user calls a service:
          the same queries as ``hpr power …`` and the collapse reset, under the ``viewer`` identity.
 Serves:  ws://<host>:<port> (foxglove-sdk): one channel per key, the derived Foxglove channels, the
@@ -89,12 +89,11 @@ def main(ctx: ServiceContext) -> None:
         ctx.call_soon(lambda: (alive.add(name) if up else alive.discard(name), publish_graph()))
 
     health = ctx.session.liveliness().declare_subscriber(keys.health_pattern(ctx.robot), on_health, history=True)
-    sub = ctx.session.declare_subscriber(keys.everything(ctx.robot), bridge.on_sample)
+    bridge.subscribe(ctx.session, keys.everything(ctx.robot))
 
     def tick() -> None:
         for k, v in bridge.counters.items():
             ctx.counters[k] = v
-        ctx.counters["queued"] = bridge.queued
         ctx.counters["rejected_input"] = bridge.rejects.total
         lost = ctx.counters["dropped"] or ctx.counters["client_backlog_full"]
         ctx.state = "degraded" if lost else "ok"
@@ -102,11 +101,10 @@ def main(ctx: ServiceContext) -> None:
                        f"{bridge.counters['dropped']} dropped, {ctx.counters['clients']} client(s)")
 
     def close() -> None:
-        for ent in (sub, health):
-            try:
-                ent.undeclare()
-            except Exception:  # the session may be closing already
-                pass
+        try:
+            health.undeclare()
+        except Exception:  # the session may be closing already
+            pass
         bridge.stop()
         server.stop()
 

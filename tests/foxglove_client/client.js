@@ -3,6 +3,8 @@
 //
 // stdin, one command per line:
 //   {"op": "subscribe", "topics": ["hpr/r1/io/wheels", ...]}   subscribe to advertised topics (now and later)
+//   {"op": "subscribe_all", "count_only": true}                 every topic, now and later; count_only: no
+//                                                               message events, {"op": "stats"} prints the counts
 //   {"op": "call", "service": "NAME", "request": {...}, "id": N}  call a service (JSON request)
 //   {"op": "graph"}                                             subscribe to connection graph updates
 //   {"op": "playback", "command": "play"|"pause", "speed": 1.0, "seek": NS|null, "id": "r1"}
@@ -38,8 +40,13 @@ const wanted = new Set();
 const subscribed = new Set();
 const services = new Map(); // name -> service id
 const calls = new Map(); // call id -> request id
+let all = false;
+let countOnly = false;
+const counts = {}; // topic -> messages received (count_only)
+let totalBytes = 0;
 
 function trySubscribe() {
+  if (all) for (const topic of byTopic.keys()) wanted.add(topic);
   for (const topic of wanted) {
     const id = byTopic.get(topic);
     if (id !== undefined && !subscribed.has(topic)) {
@@ -85,6 +92,11 @@ client.on("advertiseServices", (list) => {
 });
 client.on("message", ({ subscriptionId, timestamp, data }) => {
   const topic = subscriptions.get(subscriptionId);
+  if (countOnly) {
+    counts[topic] = (counts[topic] || 0) + 1;
+    totalBytes += data.byteLength;
+    return;
+  }
   const channel = channels.get(byTopic.get(topic));
   const bytes = Buffer.from(data.buffer, data.byteOffset, data.byteLength);
   if (channel && channel.encoding === "json") {
@@ -107,6 +119,12 @@ readline.createInterface({ input: process.stdin }).on("line", (line) => {
   if (cmd.op === "subscribe") {
     for (const t of cmd.topics) wanted.add(t);
     trySubscribe();
+  } else if (cmd.op === "subscribe_all") {
+    all = true;
+    countOnly = !!cmd.count_only;
+    trySubscribe();
+  } else if (cmd.op === "stats") {
+    out({ ev: "stats", counts, bytes: totalBytes });
   } else if (cmd.op === "call") {
     const serviceId = services.get(cmd.service);
     if (serviceId === undefined) {
