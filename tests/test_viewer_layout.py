@@ -28,7 +28,7 @@ def walk(node: Any) -> Iterator[dict]:
 
 
 def test_committed_layout_matches_the_generator():
-    assert FILE.read_text() == layout.render("r1"), "re-run: python -m services.viewer.layout > deploy/foxglove/hpr.json"
+    assert FILE.read_text() == layout.render("r1"), "python -m services.viewer.layout > deploy/foxglove/hpr.json"
 
 
 def test_every_path_topic_and_service_in_the_layout_is_served():
