@@ -7,10 +7,13 @@
    (utime + stime from /proc over the window, % of one core), the messages it forwarded per second and
    what was dropped (its hand-off queue and the per-client backlog reports), from its diagnostics.
 
+With ``--pairs N`` the two runs alternate N times (a shared machine's load drifts; interleaving puts the
+drift on both sides) and the figures are medians over the runs, every run listed in ``runs``.
+
 Prints one JSON object as the last line: cpu_percent, messages_per_s, client_messages_per_s, dropped,
 latency_p99_us_with_viewer, latency_p99_us_without (and the p50s).
 
-    python benchmarks/viewer.py [--window 20]
+    python benchmarks/viewer.py [--window 20] [--pairs 1]
 """
 
 from __future__ import annotations
@@ -128,16 +131,26 @@ def run(window_s: float, view: bool) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--window", type=float, default=20.0, help="seconds of 1x running to measure over")
+    p.add_argument("--pairs", type=int, default=1, help="alternate without/with this many times (medians)")
     a = p.parse_args()
-    without = run(a.window, view=False)
-    with_view = run(a.window, view=True)
-    result = {"cpu_percent": with_view["cpu_percent"], "messages_per_s": with_view["messages_per_s"],
-              "client_messages_per_s": with_view["client_messages_per_s"],
-              "client_channels": with_view["client_channels"], "dropped": with_view["dropped"],
-              "latency_p99_us_with_viewer": with_view["latency_p99_us"],
-              "latency_p99_us_without": without["latency_p99_us"],
-              "latency_p50_us_with_viewer": with_view["latency_p50_us"],
-              "latency_p50_us_without": without["latency_p50_us"]}
+    runs: list[dict] = []
+    for _ in range(a.pairs):
+        runs.append({"view": False, **run(a.window, view=False)})
+        runs.append({"view": True, **run(a.window, view=True)})
+    w = [r for r in runs if r["view"]]
+    wo = [r for r in runs if not r["view"]]
+
+    def med(rs: list[dict], k: str) -> float:
+        return round(statistics.median(r[k] for r in rs), 2)
+
+    result = {"cpu_percent": med(w, "cpu_percent"), "messages_per_s": med(w, "messages_per_s"),
+              "client_messages_per_s": med(w, "client_messages_per_s"),
+              "client_channels": w[-1]["client_channels"], "dropped": sum(r["dropped"] for r in w),
+              "latency_p99_us_with_viewer": med(w, "latency_p99_us"),
+              "latency_p99_us_without": med(wo, "latency_p99_us"),
+              "latency_p50_us_with_viewer": med(w, "latency_p50_us"),
+              "latency_p50_us_without": med(wo, "latency_p50_us"),
+              "load_average": round(os.getloadavg()[0], 1), "runs": runs}
     print(json.dumps(result))
 
 

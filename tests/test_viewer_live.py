@@ -70,6 +70,22 @@ def test_live_view_of_the_simulator(rendezvous, tmp_path):
             ch = chans[key]
             assert ch["encoding"] == "json" and ch["schemaEncoding"] == "jsonschema", key
             assert ch["schemaName"] == model.__name__ and json.loads(ch["schema"]) == json.loads(schema_text(model))
+        # the connection graph: who publishes and subscribes what, for the services alive
+        client.send(op="graph")
+
+        def graph(evs):  # the updates are differences: fold them
+            pub: dict[str, set[str]] = {}
+            sub: dict[str, set[str]] = {}
+            served: set[str] = set()
+            for e in (e for e in evs if e["ev"] == "graph"):
+                pub.update({t["name"]: set(t["publisherIds"]) for t in e["publishedTopics"]})
+                sub.update({t["name"]: set(t["subscriberIds"]) for t in e["subscribedTopics"]})
+                served |= {s["name"] for s in e["advertisedServices"]}
+            wheels = keys.WHEELS.key(robot)
+            done = pub.get(wheels) == {"sim"} and "motion" in sub.get(wheels, set()) and \
+                pub.get(keys.RELAY_CMD.key(robot)) == {"power_manager"} and keys.POWER_CMD.key(robot) in served
+            return done
+        client.wait_for(graph, 20, "the connection graph of the live services")
         wheels, fix_topic, tf_topic = keys.WHEELS.key(robot), derive.derived_topic(keys.GPS_FIX.key(robot)), \
             derive.tf_topic(robot)
         relays = keys.RELAYS.key(robot)

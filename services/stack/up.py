@@ -43,6 +43,7 @@ START_TIMEOUT_S = 60.0  # imports (torch) and Zenoh start-up take a few seconds 
 # A running stack's services are linked to the rendezvous holder within milliseconds of its tokens
 # reaching it; 2 s covers a loaded host (measured: first token seen after 20–300 ms on 2 busy cores).
 STACK_CHECK_S = 2.0
+VIEWER_ZENOH = "zenoh-viewer.json5"  # the viewer's config under --sim: a TLS client of the router
 
 
 @dataclass
@@ -121,6 +122,9 @@ def child_specs(o: UpOptions, run_dir: Path, zenoh_config: Path | None = None) -
             args += ["--out", o.record]
         elif name == "viewer":
             args += ["--port", str(o.view)]
+            viewer_conf = run_dir / VIEWER_ZENOH
+            if o.sim and viewer_conf.is_file():  # a client of hpr up's router: the router fans out to it,
+                args[args.index("--zenoh-config") + 1] = str(viewer_conf)  # not every publisher
         elif name in DEVICE_SERVICES and o.devices == "emulated":
             args += ["--port", str(run_dir / "dev" / ("midg" if name == "gps" else "arduino"))]
             if name == "io_bridge":  # the emulated board counts simulated time: stamps and steps from it
@@ -220,6 +224,7 @@ def sim_bus(run_dir: Path, rendezvous: str) -> tuple[Path, Path]:
     # (read-only, as any anonymous link) instead of leaving it alone with an empty bus
     router = security.write_config(run_dir / "zenoh-router.json5", security.secure_config(
         creds, [secure], [rendezvous], observer=rendezvous, mode="router"), note)
+    security.write_config(run_dir / VIEWER_ZENOH, security.secure_config(creds, [], [secure], mode="client"), note)
     return services, router
 
 

@@ -10,8 +10,8 @@ from pydantic import Field, field_validator, model_validator
 from common.config import StrictModel
 
 # foxglove-sdk's own default per-client backlog (foxglove.start_server, message_backlog_size): 1024
-# messages is ~1 s of the whole stack's ~1 000 msg/s (services/recorder/README.md), so a browser
-# that stalls for more than a second loses the oldest data first.
+# messages is ~2.5 s of the simulated stack's ~400 msg/s at 1x (benchmarks/viewer.py), so a browser
+# that stalls for longer loses the oldest data first.
 BACKLOG = 1024
 # The ring between Zenoh and the forwarder: 2048 samples, ~5 s of the stack's ~400 msg/s at 1x and
 # ~0.6 s of lockstep at 8x (benchmarks/viewer.py, benchmarks/stack.py).
@@ -36,6 +36,8 @@ class ViewerConfig(StrictModel):
                                   description="how often the forwarder hands queued samples to the server")
     tls_cert: Path | None = Field(default=None, description="PEM certificate chain: serve wss:// (docs/viewer.md)")
     tls_key: Path | None = Field(default=None, description="PEM private key of tls_cert")
+    commands: bool = Field(default=True, description="offer the robot's commands as Foxglove services "
+                                                      "(false: a view that changes nothing)")
     call_timeout_s: float = Field(default=3.0, gt=0.0, le=60.0,
                                   description="how long a Foxglove service call waits for the robot's answer")
     name: str = Field(default="hpr", max_length=64, description="server name shown in Foxglove")

@@ -85,7 +85,7 @@ def start(cfg: ViewerConfig, bridge: Bridge, counters: Counter, *, services: lis
             raise OSError(f"viewer TLS: {exc.filename}: {exc.strerror}") from None
     caps = [Capability.Time]
     if live:
-        caps += [Capability.Services, Capability.ConnectionGraph]
+        caps += [Capability.ConnectionGraph, *([Capability.Services] if services else [])]
     listener = Listener(bridge, counters, on_playback)
     try:
         server = foxglove.start_server(name=cfg.name, host=cfg.host, port=cfg.port, capabilities=caps,

@@ -64,7 +64,8 @@ def main(ctx: ServiceContext) -> None:
         return foxglove.Service(cmd.service_name(ctx.robot), schema=schema, handler=handler)
 
     try:
-        server, _listener = start(cfg, bridge, ctx.counters, services=[service(c) for c in commands.COMMANDS])
+        server, _listener = start(cfg, bridge, ctx.counters,
+                                  services=[service(c) for c in commands.COMMANDS] if cfg.commands else [])
     except OSError as exc:
         raise ServiceError(str(exc)) from None
     bridge._on_time = server.broadcast_time
@@ -126,11 +127,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, help="WebSocket port (default 8765; 0: any free port)")
     p.add_argument("--tls-cert", help="PEM certificate chain: serve wss:// (with --tls-key)")
     p.add_argument("--tls-key", help="PEM private key of --tls-cert")
+    p.add_argument("--read-only", action="store_true", help="no Foxglove services: a view that commands nothing")
 
 
 def apply_arguments(cfg: ViewerConfig | None, args: argparse.Namespace) -> ViewerConfig:
     cfg = cfg or ViewerConfig()
     upd = {f: getattr(args, f) for f in ("host", "port", "tls_cert", "tls_key") if getattr(args, f, None) is not None}
+    if getattr(args, "read_only", False):
+        upd["commands"] = False
     return validate_section({**cfg.model_dump(), **upd}, ViewerConfig, "command line", NAME) if upd else cfg
 
 
