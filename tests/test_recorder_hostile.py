@@ -7,6 +7,7 @@ exactly a prefix of what was written.
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -110,8 +111,12 @@ def test_more_keys_than_channel_ids_go_to_the_aggregate_channel_and_replay_to_th
     assert max(channels) <= 0xFFFF
     assert {c.message_encoding for c in channels.values() if c.topic == OVERFLOW_TOPIC} == {OVERFLOW_ENCODING}
     replayed = [(it.key, it.payload, it.encoding, it.log_time) for it in iter_items(path, ReplayOptions(rate=None))]
-    assert replayed == [(k, p, e, t) for k, p, e, t in sent] + [("hpr/r1/collapse/k0", b'{"stamp":9,"seq":1}',
-                                                                 JSON, 100 + n)]
+    # in mission time: each message at its stamp; the overflowed ones (never parsed) at the mission time of
+    # their receipt, the receive time less the (receive − stamp) offset of the last stamped one: 99 ns here
+    expected = [(k, p, e, json.loads(p)["stamp"]) for k, p, e, _r in sent]
+    expected.append(("hpr/r1/collapse/k0", b'{"stamp":9,"seq":1}', JSON, 9))
+    assert [t for *_x, t in replayed] == sorted(t for *_x, t in expected)
+    assert sorted(replayed) == sorted(expected)
 
 
 class FakeSample:
