@@ -94,6 +94,7 @@ class ServiceDef:
     reads: tuple[keys.Topic, ...] = ()
     writes: tuple[keys.Topic, ...] = ()
     serves: tuple[keys.Query, ...] = ()
+    calls: tuple[keys.Query, ...] = ()  # other services' queryables it queries (docs/graph.md; the ACL allows them)
     events: keys.Topic = keys.EVENTS  # where ctx.event publishes (``{service}/events`` by default)
     raw_reads: str = ""  # key expressions read as raw samples through ctx.session (the recorder)
     # Start-up checks without side effects (files parse, devices are there): ``check(section, robot_config)``

@@ -7,6 +7,7 @@ exactly a prefix of what was written.
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -37,16 +38,18 @@ JSON = "application/json"
 
 
 def read_back(path: Path) -> list[tuple[str, bytes, int, int]]:
-    """(topic, data, log_time, publish_time) through the official seeking reader (raises if unreadable)."""
+    """(topic, data, log_time, publish_time) in file (receive) order through the official seeking reader
+    (raises if unreadable)."""
     with open(path, "rb") as f:
         reader = make_reader(f)
         assert reader.get_summary() is not None
-        return [(c.topic, msg.data, msg.log_time, msg.publish_time) for _s, c, msg in reader.iter_messages()]
+        return [(c.topic, msg.data, msg.log_time, msg.publish_time)
+                for _s, c, msg in reader.iter_messages(log_time_order=False)]
 
 
 @pytest.mark.parametrize("stamp", ["100000000000000000000", str(UINT64_MAX + 1), "-5", "NaN", "1e20", "-1e308",
                                    "true", '"soon"', "99999999999999999999"])
-def test_a_stamp_mcap_cannot_hold_is_recorded_at_receive_time_and_counted(tmp_path, stamp):
+def test_a_stamp_mcap_cannot_hold_is_recorded_at_the_mission_time_of_its_receipt_and_counted(tmp_path, stamp):
     path = tmp_path / "s.mcap"
     w = BusMcapWriter(path)
     w.write("hpr/r1/io/power", b'{"stamp":1000,"seq":0}', JSON, 10)
@@ -55,8 +58,9 @@ def test_a_stamp_mcap_cannot_hold_is_recorded_at_receive_time_and_counted(tmp_pa
     w.write("hpr/r1/io/power", b'{"stamp":3000,"seq":2}', JSON, 30)
     w.close()
     got = read_back(path)
-    assert [(d, lt, pt) for _t, d, lt, pt in got] == [(b'{"stamp":1000,"seq":0}', 10, 1000), (hostile, 20, 20),
-                                                      (b'{"stamp":3000,"seq":2}', 30, 3000)]
+    # log time = the stamp (mission time); the hostile one sits 10 ns (of receive time) after the first: 1010
+    assert [(d, lt, pt) for _t, d, lt, pt in got] == [(b'{"stamp":1000,"seq":0}', 1000, 10), (hostile, 1010, 20),
+                                                      (b'{"stamp":3000,"seq":2}', 3000, 30)]
     assert w.stats.bad_stamps == 1 and w.stats.written == 3
 
 
@@ -64,7 +68,7 @@ def test_a_valid_stamp_at_the_uint64_limit_is_kept(tmp_path):
     w = BusMcapWriter(tmp_path / "s.mcap")
     w.write("hpr/r1/a", f'{{"stamp":{UINT64_MAX},"seq":0}}'.encode(), JSON, 5)
     w.close()
-    assert read_back(tmp_path / "s.mcap")[0][3] == UINT64_MAX and w.stats.bad_stamps == 0
+    assert read_back(tmp_path / "s.mcap")[0][2] == UINT64_MAX and w.stats.bad_stamps == 0
 
 
 def test_deeply_nested_payload_is_recorded_raw(tmp_path):
@@ -107,8 +111,12 @@ def test_more_keys_than_channel_ids_go_to_the_aggregate_channel_and_replay_to_th
     assert max(channels) <= 0xFFFF
     assert {c.message_encoding for c in channels.values() if c.topic == OVERFLOW_TOPIC} == {OVERFLOW_ENCODING}
     replayed = [(it.key, it.payload, it.encoding, it.log_time) for it in iter_items(path, ReplayOptions(rate=None))]
-    assert replayed == [(k, p, e, t) for k, p, e, t in sent] + [("hpr/r1/collapse/k0", b'{"stamp":9,"seq":1}',
-                                                                 JSON, 100 + n)]
+    # in mission time: each message at its stamp; the overflowed ones (never parsed) at the mission time of
+    # their receipt, the receive time less the (receive − stamp) offset of the last stamped one: 99 ns here
+    expected = [(k, p, e, json.loads(p)["stamp"]) for k, p, e, _r in sent]
+    expected.append(("hpr/r1/collapse/k0", b'{"stamp":9,"seq":1}', JSON, 9))
+    assert [t for *_x, t in replayed] == sorted(t for *_x, t in expected)
+    assert sorted(replayed) == sorted(expected)
 
 
 class FakeSample:

@@ -131,7 +131,7 @@ def load(path: str | Path, robot: str | None = None) -> ReportData:
                 continue
             counts_by[parts[1]][parts[2]] += 1
             if parts[2] in WANTED and channel.message_encoding == "json":
-                raw_by[parts[1]][parts[2]].append((msg.publish_time, msg.data))
+                raw_by[parts[1]][parts[2]].append((msg.log_time, msg.data))  # log time = the stamp (mission time)
     except ValueError as exc:
         raise ReportError(str(exc)) from None
     except Exception as exc:

@@ -25,8 +25,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     except (ValueError, ConfigError) as exc:
         print(f"hpr up: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    if args.view is not None and not 0 <= args.view <= 65535:
+        print(f"hpr up: error: --view {args.view}: a TCP port in [0, 65535]", file=sys.stderr)
+        return EXIT_CONFIG
     o = UpOptions(sim=args.sim, sources=args.sources, mission=args.mission, controller=args.controller,
-                  duration_s=args.duration, speed=args.speed, devices=args.devices, record=args.record,
+                  duration_s=args.duration, speed=args.speed, devices=args.devices, record=args.record, view=args.view,
                   faults=args.fault, initial_soc=args.initial_soc, config=args.config, robot=args.robot,
                   **({"rendezvous": args.rendezvous} if args.rendezvous else {}), seed=args.seed, json=args.json,
                   wall_timeout_s=args.wall_timeout, run_dir=Path(args.run_dir) if args.run_dir else None,
@@ -84,6 +87,9 @@ def register(registry) -> None:
                    help="run gps and io_bridge against emulated serial devices (default: none, the "
                         "simulator talks on the bus)")
     p.add_argument("--record", metavar="FILE.mcap", help="record every bus message (default: no recording)")
+    p.add_argument("--view", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="also run the Foxglove viewer on ws://127.0.0.1:PORT (default: no viewer; PORT 8765 "
+                        "when not given; docs/viewer.md)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:start=S[,duration=D][,k=v]",
                    help="inject a fault in the simulator (repeatable; default: none); kinds: "
                         + ", ".join(KINDS) + " (docs/faults.md)")

@@ -59,6 +59,7 @@ LOG_TAIL_LINES = 15  # of a failed service's log, shown on the terminal
 # for a lone sim) was exceeded on a 2-core host at load 10, and a miss changes the run; 1 s is 20× that
 # and still lets a run go on (slowly) while motion restarts.
 STACK_ANSWER_TIMEOUT_S = 1.0
+VIEWER_ZENOH = "zenoh-viewer.json5"  # the viewer's config under --sim: a TLS client of the router
 
 
 @dataclass
@@ -71,6 +72,7 @@ class UpOptions:
     speed: str = "max"
     devices: str | None = None
     record: str | None = None
+    view: int | None = None  # Foxglove WebSocket port of the viewer (None: no viewer)
     faults: list[str] = field(default_factory=list)
     initial_soc: list[str] = field(default_factory=list)
     config: str | None = None
@@ -103,6 +105,8 @@ def child_specs(o: UpOptions, run_dir: Path, zenoh_config: Path | None = None) -
         names = ["gps", "io_bridge", *names]
     if o.record:
         names.insert(0, "recorder")
+    if o.view is not None:
+        names.append("viewer")
     missing = [n for n in names if n not in service_names()]
     if missing:
         raise ServiceError(f"service(s) not available in this install: {', '.join(missing)}")
@@ -139,6 +143,11 @@ def child_specs(o: UpOptions, run_dir: Path, zenoh_config: Path | None = None) -
                     args += ["--set", f"collapse_detector.initial_soc={s.split('=', 1)[1]}"]
         elif name == "recorder":
             args += ["--out", o.record]
+        elif name == "viewer":
+            args += ["--port", str(o.view)]
+            viewer_conf = run_dir / VIEWER_ZENOH
+            if o.sim and viewer_conf.is_file():  # a client of hpr up's router: the router fans out to it,
+                args[args.index("--zenoh-config") + 1] = str(viewer_conf)  # not every publisher
         elif name in DEVICE_SERVICES and o.devices == "emulated":
             args += ["--port", str(run_dir / "dev" / ("midg" if name == "gps" else "arduino"))]
             if name == "io_bridge":  # the emulated board counts simulated time: stamps and steps from it
@@ -297,6 +306,7 @@ def sim_bus(run_dir: Path, rendezvous: str) -> tuple[Path, Path]:
     # (read-only, as any anonymous link) instead of leaving it alone with an empty bus
     router = security.write_config(run_dir / "zenoh-router.json5", security.secure_config(
         creds, [secure], [rendezvous], observer=rendezvous, mode="router"), note)
+    security.write_config(run_dir / VIEWER_ZENOH, security.secure_config(creds, [], [secure], mode="client"), note)
     return services, router
 
 
