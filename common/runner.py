@@ -339,13 +339,14 @@ class ServiceContext:
     def rate(self, name: str) -> RateMeter:
         return self._rates.setdefault(name, RateMeter())
 
-    def event(self, kind: str, text: str, /, level: EventLevel = "info", **data: Any) -> None:
+    def event(self, kind: str, text: str, /, level: EventLevel = "info", stamp: int = 0, **data: Any) -> None:
         """Log and publish an Event on the service's events topic (``<service>/events`` unless its
-        ServiceDef names another). ``data`` values that are not a number, bool or str (None) are left out."""
+        ServiceDef names another). ``data`` values that are not a number, bool or str (None) are left out.
+        ``stamp`` (ns) dates an event that follows from a message at that message's stamp (0: now)."""
         getattr(self.log, "warning" if level == "warning" else "error" if level == "error" else "info")(
             "%s: %s", kind, text)
         if self._events_pub is not None:
-            self._events_pub.put(Event(stamp=0, seq=0, service=self.name, level=level, kind=kind, text=text[:1000],
+            self._events_pub.put(Event(stamp=stamp, seq=0, service=self.name, level=level, kind=kind, text=text[:1000],
                                        data={k: v for k, v in data.items() if isinstance(v, float | int | bool | str)}))
 
     def stop(self, exit_code: int = 0) -> None:

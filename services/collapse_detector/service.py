@@ -24,6 +24,11 @@ from services.collapse_detector.config import CollapseConfig
 from services.collapse_detector.detect import PowerSampleDetector
 from services.collapse_detector.model import ModelError, check_model_files, load_model
 
+# Under the simulator a power state is applied where the io/power stream passes its stamp + this lag:
+# a fixed place in the stream, whichever process ran ahead (the power manager answers a lockstep step a
+# few steps behind the simulator on a loaded host); its SOC is taken as of its stamp (detect.py), so the
+# lag costs no accuracy.
+APPLY_LAG_NS = 500_000_000
 MAX_HELD = 100  # power states waiting for io/power (10 s at the power manager's 10 Hz): more are taken at once
 
 
@@ -49,10 +54,10 @@ def main(ctx: ServiceContext) -> None:
     def apply_power_state(msg: PowerState) -> None:
         for pack, soc, why in det_all.on_power_state(msg):
             ctx.counters["resets"] += 1
-            ctx.event("reset", f"{pack}: {why}, SOC {soc:.2f}", pack=pack)
+            ctx.event("reset", f"{pack}: {why}, SOC {soc:.2f}", stamp=msg.stamp, pack=pack)
 
     def on_power(msg: PowerSample, _key: str) -> None:
-        while held and held[0].stamp < msg.stamp:  # in stamp order, before the first sample after it
+        while held and held[0].stamp + APPLY_LAG_NS < msg.stamp:  # in stamp order, at a fixed place
             apply_power_state(held.pop(0))
         newest["stamp"] = max(newest["stamp"], msg.stamp)
         was = {p: m.alarm for p, m in monitors.items()}
@@ -71,11 +76,11 @@ def main(ctx: ServiceContext) -> None:
         ctx.message = " ".join(f"{p}:{'ALARM' if monitors[p].alarm else 'ok'}" for p in PACKS)
 
     def on_power_state(msg: PowerState, _key: str) -> None:
-        """Under the simulator a power state (another process than io/power) is taken at its place in the
-        io/power stream (before the first sample stamped after it), not where it happened to arrive, so a
-        lockstep run is repeatable; one that arrives after that place, or on the robot, is taken at once
-        (its SOC as of its stamp)."""
-        if ctx.clock.simulated and msg.stamp >= newest["stamp"] and len(held) < MAX_HELD:
+        """Under the simulator a power state (another process than io/power) is taken at a fixed place in
+        the io/power stream (before the first sample stamped APPLY_LAG_NS after it), not where it happened
+        to arrive, so a lockstep run is repeatable; one that arrives after that place, or on the robot, is
+        taken at once (its SOC as of its stamp)."""
+        if ctx.clock.simulated and msg.stamp + APPLY_LAG_NS >= newest["stamp"] and len(held) < MAX_HELD:
             held.append(msg)
             held.sort(key=lambda s: s.stamp)
         else:
