@@ -51,7 +51,7 @@ def main() -> None:
     def bus(n: int) -> None:
         for _ in range(n):
             solve_bus2(p1.emf(), p1.internal_resistance(), True, p2.emf(), p2.internal_resistance(), False,
-                       sc.v_c, 0.05, True, fc, True, 0.45, 60.0, plant.bus_v)
+                       sc.v_c, 0.05, True, fc, True, 0.45, 60.0, plant.bus_v, plant.diodes)
 
     def packs(n: int) -> None:
         for _ in range(n):

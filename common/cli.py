@@ -144,11 +144,15 @@ def cmd_config_check(args: argparse.Namespace) -> int:
     try:
         cfg = cfgmod.load(args.file)
         checked = []
+        warnings: list[str] = []
         for name in service_names():
             defn = load_service(name)
             if defn.config_model is not None:
-                cfg.section(name, defn.config_model)
+                section = cfg.section(name, defn.config_model)
                 checked.append(name)
+                hook = getattr(section, "config_warnings", None)  # optional: physically doubtful settings
+                if callable(hook):
+                    warnings += [f"{args.file}: {name}.{w}" for w in hook()]
         unknown = sorted(set(cfg.model_extra or {}) - set(service_names()))
         if unknown:
             raise cfgmod.ConfigError(f"{args.file}: unknown section(s) {', '.join(unknown)}"
@@ -156,6 +160,8 @@ def cmd_config_check(args: argparse.Namespace) -> int:
     except (cfgmod.ConfigError, ServiceError) as exc:
         return fail("hpr config check", exc)
     print(f"{args.file}: ok (robot {cfg.robot.id}; sections: {', '.join(['robot', 'bus', *checked])})")
+    for w in warnings:
+        print(f"hpr config check: warning: {w}", file=sys.stderr)
     return 0
 
 

@@ -8,11 +8,13 @@ step the bus voltage V is the root of
 
 with every source current i_k(V) non-increasing in V:
 
-- pack j (through its diode): i = max(0, (E_j − V)/R_j), E_j = E_o(SOC) − v_ts − v_tl with the RC
-  voltages held over the step and R_j = R_s(SOC) (``models.battery``, eq. 4);
+- pack j through its Schottky diode D_j: the i ≥ 0 with E_j − R_j·i − V_F(i) = V, E_j = E_o(SOC) −
+  v_ts − v_tl with the RC voltages held over the step, R_j = R_s(SOC) (``models.battery``, eq. 4)
+  and V_F the diode's forward voltage (``models.diode``; with ideal diodes i = max(0, (E_j − V)/R_j));
 - supercapacitor: i = (v_C − V)/R_eff, either sign (it absorbs regeneration; ``models.supercap``);
-- fuel cell: i = min(i_pol(V), i_avail) ≥ 0 — the inverse polarization curve limited by the slowly
-  responding available current (``models.fuel_cell``);
+- fuel cell: i = min(i_pol(V), i_avail) − i_aux ≥ 0 — the inverse polarization curve limited by
+  the slowly responding available current, less what its controller and fan take
+  (``models.fuel_cell``), and only while the system is on the bus (started, not shorted);
 - an over-voltage clamp (TVS, 34 V: above the fuel cell's 32 V no-load voltage, Table 5) that only
   conducts when regeneration has nowhere else to go (no SC connected, packs blocked by their diodes).
 
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from models.diode import DiodePair, pack_current
 from models.fuel_cell import FuelCell
 
 TVS_CLAMP_V = 34.0  # above the fuel cell's 32 V no-load (Table 5): only regeneration with no absorber reaches it
@@ -50,12 +53,12 @@ def solve_bus(
     pack_e: list[float], pack_r: list[float], pack_on: list[bool],
     sc_vc: float, sc_r: float, sc_on: bool,
     fc: FuelCell | None, fc_on: bool,
-    load_a: float, motor_power_w: float, v_guess: float,
+    load_a: float, motor_power_w: float, v_guess: float, diodes: DiodePair | None = None,
 ) -> BusSolution:
     """Bus voltage where the source currents sum to the load (see the module docstring).
 
     One or two packs (the robot has two). ``sc_r`` is the supercapacitor's series resistance as
-    the solver sees it (``Supercap.r_eff``).
+    the solver sees it (``Supercap.r_eff``); ``diodes`` None: ideal D1/D2.
     """
     n = len(pack_e)
     if not 1 <= n <= 2 or len(pack_r) != n or len(pack_on) != n:
@@ -63,22 +66,35 @@ def solve_bus(
     e2, r2, on2 = (pack_e[1], pack_r[1], pack_on[1]) if n == 2 else (0.0, 1.0, False)
     v, i1, i2, sc_i, fc_i, clamp_i, load_i, it, brownout = solve_bus2(
         pack_e[0], pack_r[0], pack_on[0], e2, r2, on2, sc_vc, sc_r, sc_on, fc, fc_on, load_a, motor_power_w,
-        v_guess)
+        v_guess, diodes)
     return BusSolution(v, [i1, i2][:n], sc_i, fc_i, clamp_i, load_i, it, brownout)
 
 
 def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
                sc_vc: float, sc_r: float, sc_on: bool, fc: FuelCell | None, fc_on: bool,
-               load_a: float, pm: float, v_guess: float
+               load_a: float, pm: float, v_guess: float, diodes: DiodePair | None = None
                ) -> tuple[float, float, float, float, float, float, float, int, bool]:
     """Two-pack bus solve; returns (V, i_pack1, i_pack2, i_sc, i_fc, i_clamp, i_load, iterations, brownout).
 
     Safeguarded Newton on f(V) = Σ i_k(V) − i_e − P_m/V inside a shrinking bracket [lo, hi] with
     lo = the brown-out voltage; if the bracket collapses onto lo, the sources cannot hold the bus.
+    With Schottky ``diodes`` each conducting pack's current comes from ``models.diode.pack_current``
+    (Newton on the junction voltage, warm-started from the previous step, kept in ``diodes.w``).
     """
-    fcr = fc if fc is not None and fc_on and fc.running else None  # the stack, if it takes part
+    fcr = fc if fc is not None and fc_on and fc.on_bus else None  # the stack, if it takes part
     fc_use = fcr is not None
     fc_cap = fcr.i_avail if fcr is not None else 0.0
+    fc_aux = fcr.aux_a if fcr is not None else 0.0
+    schottky = diodes is not None and not diodes.ideal
+    da = dis = 0.0
+    w1 = w2 = 0.0
+    rd1 = r1
+    rd2 = r2
+    if schottky and diodes is not None:
+        da, dis = diodes.a, diodes.i_s
+        w1, w2 = diodes.w1, diodes.w2
+        rd1 = r1 + diodes.r_d
+        rd2 = r2 + diodes.r_d
     v_hi = 0.0
     if on1 and e1 > v_hi:
         v_hi = e1
@@ -107,11 +123,21 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
         total = -load_a - pm / v
         slope = pm / (v * v)
         if on1 and e1 > v:
-            total += (e1 - v) * g1
-            slope -= g1
+            if schottky:
+                ik, dk, w1 = pack_current(e1 - v, rd1, da, dis, w1)
+                total += ik
+                slope += dk
+            else:
+                total += (e1 - v) * g1
+                slope -= g1
         if on2 and e2 > v:
-            total += (e2 - v) * g2
-            slope -= g2
+            if schottky:
+                ik, dk, w2 = pack_current(e2 - v, rd2, da, dis, w2)
+                total += ik
+                slope += dk
+            else:
+                total += (e2 - v) * g2
+                slope -= g2
         if sc_on:
             total += (sc_vc - v) * gsc
             slope -= gsc
@@ -128,10 +154,11 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
                     d = table[k + 1] - i0
                     ipol, dipol = i0 + (x - k) * d, d / dv
             if ipol < fc_cap:
-                total += ipol
-                slope += dipol
-            else:
-                total += fc_cap
+                if ipol > fc_aux:
+                    total += ipol - fc_aux
+                    slope += dipol
+            elif fc_cap > fc_aux:
+                total += fc_cap - fc_aux
         if v > TVS_CLAMP_V:
             total -= (v - TVS_CLAMP_V) / TVS_R_OHM
             slope -= 1.0 / TVS_R_OHM
@@ -150,13 +177,20 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
         v = v_new
     if hi - BROWNOUT_V < 1e-6:  # f < 0 down to the brown-out voltage: the bus collapses
         return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, it, True
-    i1 = (e1 - v) * g1 if on1 and e1 > v else 0.0
-    i2 = (e2 - v) * g2 if on2 and e2 > v else 0.0
+    if schottky and diodes is not None:
+        i1 = i2 = 0.0
+        if on1 and e1 > v:
+            i1, _d, w1 = pack_current(e1 - v, rd1, da, dis, w1)
+            diodes.w1 = w1
+        if on2 and e2 > v:
+            i2, _d, w2 = pack_current(e2 - v, rd2, da, dis, w2)
+            diodes.w2 = w2
+    else:
+        i1 = (e1 - v) * g1 if on1 and e1 > v else 0.0
+        i2 = (e2 - v) * g2 if on2 and e2 > v else 0.0
     sc_i = (sc_vc - v) * gsc if sc_on else 0.0
     fc_i = 0.0
     if fcr is not None:
-        fc_i = fcr.current_at(v)[0]
-        if fc_i > fc_cap:
-            fc_i = fc_cap
+        fc_i = fcr.bus_current_at(v)
     clamp_i = (v - TVS_CLAMP_V) / TVS_R_OHM if v > TVS_CLAMP_V else 0.0
     return v, i1, i2, sc_i, fc_i, clamp_i, load_a + pm / v, it, False

@@ -7,7 +7,9 @@ Per cell, j = i / area in A/cm² (docs/models.md "PEM fuel cell")::
 activation (Tafel), ohmic and mass-transport losses, with j_n the internal current density that
 sets the no-load voltage. The stack is diode-isolated (it cannot absorb current), its available
 current follows a first-order lag of a few seconds, and it consumes hydrogen by Faraday's law
-(``models.coulomb.hydrogen_g_per_coulomb``).
+(``models.coulomb.hydrogen_g_per_coulomb``). Around the stack, :class:`FuelCell` runs the system
+of ``models.fuel_cell_system``: start-up, the controller's short-circuit and purge cycles, its
+parasitic load, the 20 V and 0.55 bar shutdowns and the hydrogen supply.
 """
 
 from __future__ import annotations
@@ -19,6 +21,12 @@ from pydantic import Field
 
 from common.config import StrictModel
 from models.coulomb import hydrogen_g_per_coulomb
+from models.fuel_cell_system import (
+    FuelCellSystemParams,
+    HydrogenSupplyParams,
+    purge_loss_g,
+    supply_pressure_bar,
+)
 
 STACK_CELLS = 35  # thesis Table 5: Aerostak 200 W, 35 cells
 LOW_VOLTAGE_SHUTDOWN_V = 20.0  # thesis Table 5
@@ -49,8 +57,10 @@ class FuelCellParams(StrictModel):
                          description="end of the tabulated curve: 1.4 × rated, where the mass-transport term dominates")
     shutdown_v: float = Field(default=LOW_VOLTAGE_SHUTDOWN_V, description="Table 5: low-voltage shutdown 20 V")
     tau_s: float = Field(default=3.0, gt=0.0, description="docs/models.md: first-order lag of a few seconds")
-    h2_tank_g: float = Field(default=50.0, gt=0.0, description="not in the thesis: a small composite cylinder")
-    h2_initial_g: float | None = Field(default=None, description="None: full tank")
+    system: FuelCellSystemParams = Field(default_factory=FuelCellSystemParams,
+                                         description="controller: start-up, short circuits, purges, parasitic load")
+    hydrogen: HydrogenSupplyParams = Field(default_factory=HydrogenSupplyParams,
+                                           description="cylinder or hydride canister (docs/models.md)")
 
     def calibrated(self) -> tuple[float, float]:
         """(j_n, R) such that V(0) = no_load_v and V(rated_a) = rated_v."""
@@ -76,10 +86,14 @@ def stack_voltage(current_a: float | np.ndarray, p: FuelCellParams, jn: float, r
 
 
 class FuelCell:
-    """Stack voltage from the polarization curve; current lagged, diode-isolated, H2 consumed ∝ charge.
+    """The fuel-cell system: stack voltage from the polarization curve, current lagged, diode-isolated,
+    controller cycles and hydrogen supply (module docstring, ``models.fuel_cell_system``).
 
-    The stack shuts down (latched until its relay S4 is opened) below the 20 V low-voltage
-    threshold (Table 5) or when the tank is empty (or on an injected hydrogen-out fault).
+    ``on_bus``: the stack takes part in the next bus solve (running, connected, started, not shorted);
+    ``aux_a``: the controller's and fan's current, carried by the stack on top of what it gives the
+    bus. The stack shuts down (latched until its relay S4 is opened and re-closed) below the 20 V
+    low-voltage threshold (Table 5), or for good when the supply pressure falls below the 0.55 bar
+    minimum (Table 5; an empty supply) or on an injected hydrogen-out fault.
     For the bus solver the inverse curve i_pol(V) is tabulated on a 1 mV grid once (monotone,
     piecewise linear: < 1 mA interpolation error) so each step costs one table look-up.
     """
@@ -87,21 +101,36 @@ class FuelCell:
     GRID_DV = 0.001  # 1 mV table step: < 1 mA interpolation error on a curve of ≈ −1 A/V
 
     __slots__ = ("p", "jn", "r", "i_avail", "current", "h2_g", "running", "shutdown_reason",
-                 "_alpha", "table", "v_lo", "_g_per_c", "ocv")
+                 "_alpha", "table", "v_lo", "_g_per_c", "ocv", "sys", "on_bus", "aux_a", "start_left_s",
+                 "_k_run", "_n_period", "_n_short", "_n_purge", "_since_purge_g", "purges", "short_circuits",
+                 "h2_start_g", "h2_faraday_g", "h2_purge_g", "pressure_bar", "stack_current", "_shorted")
 
     def __init__(self, params: FuelCellParams, dt: float) -> None:
         self.p = params
+        self.sys = sp = params.system
         self.jn, self.r = params.calibrated()
         if self.r <= 0:
             raise ValueError("fuel_cell: calibrated ohmic term R ≤ 0: datasheet points inconsistent with the fit")
         self.i_avail = 0.0
         self.current = 0.0
-        self.h2_g = params.h2_tank_g if params.h2_initial_g is None else params.h2_initial_g
-        self.running = self.h2_g > 0.0
+        self.stack_current = 0.0
+        self.h2_start_g = self.h2_g = params.hydrogen.grams * params.hydrogen.initial_fraction
+        self.h2_faraday_g = self.h2_purge_g = self._since_purge_g = 0.0
+        self.pressure_bar = supply_pressure_bar(self.h2_g, params.hydrogen)
+        self.running = self.pressure_bar >= sp.min_h2_bar
         self.shutdown_reason = "" if self.running else "hydrogen"
         self._alpha = 1.0 - math.exp(-dt / params.tau_s)
         self._g_per_c = hydrogen_g_per_coulomb(params.cells)
         self.ocv = self.voltage(0.0)
+        self.aux_a = sp.aux_w / self.ocv
+        self.start_left_s = sp.startup_s
+        self.on_bus = self.running and sp.startup_s <= 0.0
+        self._k_run = 0
+        self._n_period = max(1, round(sp.short_circuit_period_s / dt))
+        self._n_short = round(sp.short_circuit_s / dt)
+        self._n_purge = max(1, round(sp.purge_period_s / dt))
+        self._shorted = False
+        self.purges = self.short_circuits = 0
         self.v_lo = self.voltage(params.max_a)  # the stack voltage at max_a: the table starts there
         n = int((self.ocv - self.v_lo) / self.GRID_DV) + 2
         # invert on a dense current grid (build time only; V(i) is strictly decreasing)
@@ -128,34 +157,96 @@ class FuelCell:
         slope = (t[k + 1] - i0) / self.GRID_DV
         return i0 + (x - k) * (t[k + 1] - i0), slope
 
+    def bus_current_at(self, v: float) -> float:
+        """What the system gives the bus at V: min(i_pol(V), i_avail) − aux_a, ≥ 0 (0 when not on the bus)."""
+        if not self.on_bus:
+            return 0.0
+        i = self.current_at(v)[0]
+        if i > self.i_avail:
+            i = self.i_avail
+        i -= self.aux_a
+        return i if i > 0.0 else 0.0
+
     @property
     def hydrogen_used_g(self) -> float:
-        start = self.p.h2_tank_g if self.p.h2_initial_g is None else self.p.h2_initial_g
-        return start - self.h2_g
+        return self.h2_start_g - self.h2_g
+
+    def warm(self) -> None:
+        """Skip the start-up (a stack already running when the simulation begins)."""
+        self.start_left_s = 0.0
+        self.i_avail = self.p.max_a
+        self.on_bus = self.running
 
     def step(self, current: float, bus_v: float, connected: bool, dt: float) -> None:
-        """Advance the lag toward what the stack would deliver at the bus voltage; consume H2."""
+        """Advance the system one step: ``current`` is what the stack gave the bus at ``bus_v``.
+
+        Consumes H2 for the stack current (bus + auxiliaries, or the short-circuit current),
+        vents the purges, advances the start-up, the short-circuit cycle and the current lag,
+        and applies the 20 V and minimum-pressure shutdowns; sets ``on_bus`` for the next step.
+        """
+        sp = self.sys
         self.current = current
-        if current > 0.0:
-            self.h2_g -= self._g_per_c * current * dt
-            if self.h2_g <= 0.0:
-                self.h2_g = 0.0
-                self.shut_down("hydrogen")
         if not self.running or not connected:
+            # off, or S4 open: the system is stopped; the next connection starts it again
             self.i_avail += self._alpha * (0.0 - self.i_avail)
+            self.start_left_s = sp.startup_s
+            self.stack_current = 0.0
+            self._k_run = 0
+            self.on_bus = False
+            return
+        if self._shorted:
+            i_stack = sp.short_circuit_a
+        else:
+            i_stack = current + self.aux_a
+        self.stack_current = i_stack
+        used = self._g_per_c * i_stack * dt
+        self.h2_faraday_g += used
+        self._since_purge_g += used
+        self.h2_g -= used
+        if self.start_left_s > 0.0:
+            self.start_left_s -= dt
+            if self.start_left_s < 1e-9:
+                self.start_left_s = 0.0
+        else:
+            self._k_run += 1
+            if self._k_run % self._n_purge == 0:
+                loss = purge_loss_g(self._since_purge_g, sp)
+                self.h2_purge_g += loss
+                self.h2_g -= loss
+                self._since_purge_g = 0.0
+                self.purges += 1
+        if self.h2_g < 0.0:
+            self.h2_g = 0.0
+        self.pressure_bar = supply_pressure_bar(self.h2_g, self.p.hydrogen)
+        if self.pressure_bar < sp.min_h2_bar:
+            self.shut_down("hydrogen")
             return
         if current > 0.0 and bus_v < self.p.shutdown_v:
             self.shut_down("low_voltage")
             return
-        target, _ = self.current_at(bus_v)
-        self.i_avail += self._alpha * (target - self.i_avail)
+        if not self._shorted:
+            target, _ = self.current_at(bus_v)
+            self.i_avail += self._alpha * (target - self.i_avail)
+        if bus_v > 0.0 and current > 0.0:
+            self.aux_a = sp.aux_w / bus_v
+        started = self.start_left_s <= 0.0
+        shorted = started and self._n_short > 0 and \
+            (self._k_run % self._n_period) >= self._n_period - self._n_short
+        if shorted and not self._shorted:
+            self.short_circuits += 1
+        self._shorted = shorted
+        self.on_bus = started and not shorted
 
     def shut_down(self, reason: str) -> None:
         self.running = False
+        self.on_bus = False
+        self._shorted = False
+        self.stack_current = 0.0
         self.shutdown_reason = reason
 
     def restart(self) -> None:
-        """Relay S4 re-closed after a low-voltage shutdown (an empty tank stays off)."""
+        """Relay S4 re-closed after a low-voltage shutdown (an empty supply stays off); a new start-up."""
         if not self.running and self.shutdown_reason == "low_voltage":
             self.running = True
             self.shutdown_reason = ""
+            self.start_left_s = self.sys.startup_s

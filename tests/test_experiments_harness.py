@@ -50,7 +50,7 @@ def test_closed_loop_energy_agrees_with_the_plants_ledger():
     assert tot.motor_drawn_j - tot.motor_regen_j == pytest.approx(led.motors_j, rel=1e-9)
     # bus energy = electronics + bridges + clamp, and the sources delivered it
     assert tot.bus_j == pytest.approx(led.loads_j, rel=1e-3)
-    assert sum(tot.energy_wh.values()) * 3600.0 == pytest.approx(led.loads_j, rel=0.01)
+    assert sum(tot.energy_wh.values()) * 3600.0 == pytest.approx(led.loads_j + led.diode_j, rel=0.01)
     assert tot.distance_m == pytest.approx(6.0, abs=0.6)
     assert res.trace["t_s"][-1] == pytest.approx(tot.seconds)
 

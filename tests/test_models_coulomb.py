@@ -61,7 +61,8 @@ def test_soc_after_is_eq82_summed_and_works_on_arrays():
 def test_fuel_cell_and_power_manager_use_the_same_faraday_rate():
     # 96485.33212 C/mol (CODATA 2018), 2 electrons per H2, 2.01588 g/mol: 10.446 µg per coulomb per cell
     assert coulomb.hydrogen_g_per_coulomb(1) == pytest.approx(2.01588 / (2 * 96485.33212), rel=1e-12)
-    fc = FuelCell(FuelCellParams(), 0.01)
+    fc = FuelCell(FuelCellParams(system={"startup_s": 0.0, "short_circuit_s": 0.0, "purge_loss_fraction": 0.0,
+                                         "controller_w": 0.0, "fan_w": 0.0}), 0.01)
     fc.i_avail = 5.0
     start = fc.h2_g
     for _ in range(100):

@@ -12,9 +12,13 @@ from models.fuel_cell import FuelCell, FuelCellParams
 from models.supercap import Supercap, SupercapParams
 
 
+# the stack alone: no controller cycles, no parasitic load (the system is tested in test_models_fuel_cell_system.py)
+BARE = {"startup_s": 0.0, "short_circuit_s": 0.0, "purge_loss_fraction": 0.0, "controller_w": 0.0, "fan_w": 0.0}
+
+
 @pytest.fixture(scope="module")
 def fc() -> FuelCell:
-    return FuelCell(FuelCellParams(), 0.01)
+    return FuelCell(FuelCellParams(system=BARE), 0.01)
 
 
 def test_fuel_cell_curve_passes_through_datasheet_points(fc):
@@ -38,7 +42,7 @@ def test_published_fit_would_give_24_v_at_10_a():
 
 
 def test_fuel_cell_hydrogen_follows_faraday_and_tank_runs_out():
-    cell = FuelCell(FuelCellParams(h2_initial_g=0.01), 0.01)
+    cell = FuelCell(FuelCellParams(hydrogen={"capacity_g": 0.01}, system=BARE), 0.01)
     cell.i_avail = 5.0
     for _ in range(100):
         cell.step(5.0, 25.0, True, 0.01)  # 5 A for 1 s
@@ -46,11 +50,13 @@ def test_fuel_cell_hydrogen_follows_faraday_and_tank_runs_out():
     assert cell.hydrogen_used_g == pytest.approx(expected, rel=1e-9)
     while cell.running:
         cell.step(5.0, 25.0, True, 0.01)
-    assert cell.shutdown_reason == "hydrogen" and cell.h2_g == 0.0
+    # the supply stops the stack at its 0.55 bar minimum (Table 5): 300 bar full, so 0.55/300 of it is left
+    assert cell.shutdown_reason == "hydrogen" and cell.pressure_bar < 0.55
+    assert cell.h2_g == pytest.approx(0.01 * 0.55 / 300.0, abs=35 * 5.0 * 0.01 / (2 * FARADAY) * 2.01588)
 
 
 def test_fuel_cell_low_voltage_shutdown_and_lag():
-    cell = FuelCell(FuelCellParams(), 0.01)
+    cell = FuelCell(FuelCellParams(system=BARE), 0.01)
     cell.i_avail = 0.0
     for _ in range(300):  # 3 s = one time constant toward i_pol(25 V)
         cell.step(0.0, 25.0, True, 0.01)

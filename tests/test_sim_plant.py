@@ -22,19 +22,30 @@ def mission_commands(n: int):
         yield base - turn, base + turn
 
 
-@pytest.mark.parametrize("sources", ["battery", "battery+sc", "battery+sc+fc"])
-def test_energy_balance_over_a_mission(sources):
-    plant = Plant(PlantConfig(sources=sources))
+@pytest.mark.parametrize(("sources", "diode"), [("battery", "schottky"), ("battery", "ideal"),
+                                               ("battery+sc", "schottky"), ("battery+sc+fc", "schottky")])
+def test_energy_balance_over_a_mission(sources, diode):
+    plant = Plant(PlantConfig(sources=sources, diodes={"model": diode}))
     sc0 = plant.supercap.stored_energy_j
     soc0 = plant.packs[0].soc
     esr_loss = 0.0
+    diode_loss = 0.0
     for left, right in mission_commands(4000):
         out = plant.step(left, right)
         esr_loss += out.sc_i ** 2 * plant.supercap.p.esr_ohm * plant.dt
         assert out.pack_i[0] >= 0.0 and out.pack_i[1] >= 0.0  # D1, D2
+        # the pack's terminal voltage less the bus is the diode's forward voltage at its current
+        if out.pack_i[0] > 0.0:
+            assert out.pack_v[0] - out.bus_v == pytest.approx(plant.diodes.drop(out.pack_i[0]), abs=1e-6)
+        diode_loss += plant.diodes.drop(out.pack_i[0]) * out.pack_i[0] * plant.dt
     led = plant.ledger
-    # sources deliver exactly what the electronics, bridges and clamp take
-    assert led.sources_j == pytest.approx(led.loads_j, rel=0.01)
+    # the sources deliver exactly what the electronics, bridges and clamp take plus the D1/D2 loss
+    assert led.sources_j == pytest.approx(led.loads_j + led.diode_j, rel=1e-6)
+    assert led.diode_j == pytest.approx(diode_loss, rel=1e-3, abs=1e-6)
+    if diode == "ideal":
+        assert led.diode_j == 0.0
+    elif "fc" not in sources:  # a Schottky part drops 0.3–0.6 V at these currents: 1–3 % of the pack's energy
+        assert 0.01 < led.diode_j / led.pack_j[0] < 0.03
     assert led.loads_j > 1000.0
     # the pack's charge agrees with its SOC (Coulomb counting, eq. 1)
     assert led.pack_ah[0] * 3600.0 == pytest.approx((soc0 - plant.packs[0].soc) * plant.packs[0].capacity_as,

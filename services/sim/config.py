@@ -10,6 +10,7 @@ from typing import Literal
 from pydantic import Field, field_validator
 
 from common.config import ConfigError, StrictModel
+from models.supercap import rating_warning
 from services.sim.faults import MAX_TIME_S, FaultError, parse_fault
 from services.sim.plant import PlantConfig
 
@@ -57,6 +58,18 @@ class SimConfig(StrictModel):
     @property
     def lockstep(self) -> bool:
         return self.speed == "max"
+
+    def config_warnings(self) -> list[str]:
+        """Settings that validate but are physically doubtful (``hpr config check`` prints them)."""
+        plant = self.plant
+        parts = plant.sources.split("+")
+        out = []
+        if "sc" in parts and "fc" in parts:
+            w = rating_warning(plant.supercap, plant.fuel_cell.no_load_v,
+                               f"sources = {plant.sources!r} with the fuel cell's {plant.fuel_cell.no_load_v:g} V no-load")
+            if w is not None:
+                out.append(f"plant.{w}")
+        return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

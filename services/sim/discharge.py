@@ -57,7 +57,7 @@ def discharge(profile: LoadProfile, sources: str = "battery", dt: float = CONTRO
     sc = Supercap(SupercapParams(), pack.emf(), dt) if use_sc else None
     fc = FuelCell(FuelCellParams(), dt) if use_fc else None
     if fc is not None:
-        fc.i_avail = fc.p.max_a  # a warm stack
+        fc.warm()  # a stack already running
     bus_v = pack.emf()
     energy_j = 0.0
     pack_j = 0.0

@@ -17,7 +17,7 @@ One step k → k+1 (all inputs held over the step, zero-order hold):
 6. the body pose is advanced along the arc of the step-average wheel speeds (eq. 52–54);
 7. the sensors produce what io_bridge/gps would report: encoder counts, ADC readings, GPS.
 
-Energy bookkeeping (per step, exact for the solved currents): Σ source terminal energy =
+Energy bookkeeping (per step, exact for the solved currents): Σ source terminal energy = D1/D2 forward loss +
 electronics + bridges + over-voltage clamp; the tests check it and the supercapacitor's own balance.
 
 Speed: all scalar ``math`` on floats (numpy on 2-element arrays is ~10× slower per operation);
@@ -36,6 +36,7 @@ from common.geodesy import DEFAULT_ORIGIN, ENU_EXTENT_M, EnuFrame
 from models.battery import LiIonPack, PackParams
 from models.body import BodyParams, DiffDriveBody
 from models.bus import BROWNOUT_V, solve_bus, solve_bus2
+from models.diode import DiodePair, DiodeParams
 from models.coulomb import SECONDS_PER_HOUR
 from models.fuel_cell import FuelCell, FuelCellParams
 from models.motor import MotorParams, PMDCMotor
@@ -74,6 +75,7 @@ class PlantConfig(StrictModel):
     body: BodyParams = BodyParams()
     supercap: SupercapParams = SupercapParams()
     fuel_cell: FuelCellParams = FuelCellParams()
+    diodes: DiodeParams = Field(default_factory=DiodeParams, description="D1/D2 (docs/models.md Power topology)")
     sensors: SensorParams = SensorParams()
     origin_lat_deg: float = Field(default=DEFAULT_ORIGIN.lat0_deg, ge=-90.0, le=90.0)
     origin_lon_deg: float = Field(default=DEFAULT_ORIGIN.lon0_deg, ge=-180.0, le=180.0)
@@ -158,14 +160,17 @@ class EnergyLedger:
     electronics_j: float = 0.0
     motors_j: float = 0.0  # electrical energy into the bridges (regeneration negative)
     clamp_j: float = 0.0
+    diode_j: float = 0.0  # forward-voltage loss in D1/D2
     pack_ah: list[float] = field(default_factory=lambda: [0.0, 0.0])
 
     @property
     def sources_j(self) -> float:
+        """Terminal energy of the sources (packs on the source side of their diodes)."""
         return self.pack_j[0] + self.pack_j[1] + self.supercap_j + self.fuel_cell_j
 
     @property
     def loads_j(self) -> float:
+        """Energy the bus delivered: electronics + bridges + clamp (= sources − diode losses)."""
         return self.electronics_j + self.motors_j + self.clamp_j
 
 
@@ -190,6 +195,7 @@ class Plant:
         self._sc_r = self.supercap.r_eff(dt)
         self._electronics_a = cfg.electronics_a
         self.fuel_cell = FuelCell(cfg.fuel_cell, dt)
+        self.diodes = DiodePair(cfg.diodes)
         self.noise = NoiseBank(cfg.seed)
         self.adc = Adc(cfg.sensors, self.noise, calibration)
         self.encoders = [Encoder(), Encoder()]
@@ -232,13 +238,14 @@ class Plant:
         sitting on the bus.
         """
         fc = self.fuel_cell
-        fc.i_avail = fc.p.max_a
+        fc.i_avail = fc.p.max_a  # whatever the stack can deliver once it is on the bus
         p1, p2 = self.packs
         sol = solve_bus([p1.emf(), p2.emf()], [p1.internal_resistance(), p2.internal_resistance()],
                         [self.relays[0], self.relays[1]], 0.0, 1.0, False, fc, self.relays[3],
-                        self.cfg.electronics_a, 0.0, max(self._open_voltages()))
+                        self.cfg.electronics_a, 0.0, max(self._open_voltages()), self.diodes)
         v0 = 0.0 if sol.brownout else sol.v
-        fc.i_avail = sol.fc_i
+        if fc.on_bus:
+            fc.i_avail = sol.fc_i + fc.aux_a
         self.supercap.v_c = v0 if supercap_v0 is None else supercap_v0
         self.bus_v = max(v0, self.supercap.v_c if self.relays[2] else 0.0)
 
@@ -261,7 +268,7 @@ class Plant:
                 v.append(self.packs[j].emf())
         if self.relays[2]:
             v.append(self.supercap.v_c)
-        if self.relays[3] and self.fuel_cell.running:
+        if self.relays[3] and self.fuel_cell.on_bus:
             v.append(self.fuel_cell.ocv)
         return v
 
@@ -409,7 +416,7 @@ class Plant:
         r1, r2 = p1.internal_resistance(), p2.internal_resistance()
         v, i1, i2, i_sc, i_fc, clamp, load, _it, brownout = solve_bus2(
             e1, r1, relays[0], e2, r2, relays[1], sc.v_c, self._sc_r, relays[2], fc, relays[3],
-            self._electronics_a, p_motor, v_prev)
+            self._electronics_a, p_motor, v_prev, self.diodes)
         self.brownout = brownout
         if brownout and on:
             p_motor = 0.0  # nothing can hold the bus up: bridges and electronics are off this step
@@ -431,9 +438,11 @@ class Plant:
         if i1 != 0.0:
             led.pack_j[0] += v1 * i1 * dt
             led.pack_ah[0] += i1 * dt / SECONDS_PER_HOUR
+            led.diode_j += (v1 - v) * i1 * dt
         if i2 != 0.0:
             led.pack_j[1] += v2 * i2 * dt
             led.pack_ah[1] += i2 * dt / SECONDS_PER_HOUR
+            led.diode_j += (v2 - v) * i2 * dt
         led.supercap_j += sc_v * i_sc * dt
         led.fuel_cell_j += v * i_fc * dt
         if v > 0.0:

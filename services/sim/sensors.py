@@ -34,11 +34,37 @@ ADC_COUNTS = 1024  # 10-bit Arduino Mega 2560 ADC
 ADC_VREF = 5.0
 
 
-class SensorParams(StrictModel):
-    """Noise and the sensors' true offset; the transfer functions are the io_bridge calibration's."""
+LEM_OFFSET_V = 0.0125  # LEM LA-25 NP / HXS 20-NP: offset within ±12.5 mV at the output (docs/models.md "Sensors")
 
-    current_offset_v: float = Field(default=0.0, ge=-0.0125, le=0.0125,
-                                    description="true sensor offset at the pin, within ±12.5 mV (docs/models.md)")
+
+class CurrentSensorError(StrictModel):
+    """One Hall current sensor's true error, referred to the measured current: reading = (1 + gain)·I + offset.
+
+    The LEM datasheet bound ±12.5 mV at 0.625 V per I_PN is ±0.4 A on a 20 A channel; larger values
+    are allowed (a faulty or mis-trimmed sensor), up to ±5 A and ±50 % gain.
+    """
+
+    offset_a: float = Field(default=0.0, ge=-5.0, le=5.0, description="A, at zero current")
+    gain_error: float = Field(default=0.0, ge=-0.5, le=0.5, description="relative, e.g. 0.01 = reads 1 % high")
+
+
+class CurrentSensorErrors(StrictModel):
+    """Per-channel current-sensor errors (the Hall channels of the io_bridge calibration)."""
+
+    battery1_i: CurrentSensorError = CurrentSensorError()
+    battery2_i: CurrentSensorError = CurrentSensorError()
+    supercap_i: CurrentSensorError = CurrentSensorError()
+    fuel_cell_i: CurrentSensorError = CurrentSensorError()
+    load_i: CurrentSensorError = CurrentSensorError()
+
+
+class SensorParams(StrictModel):
+    """Noise and the sensors' true errors; the transfer functions are the io_bridge calibration's."""
+
+    current_offset_v: float = Field(default=0.0, ge=-LEM_OFFSET_V, le=LEM_OFFSET_V,
+                                    description="true offset at the pin of every Hall sensor, within ±12.5 mV")
+    current_errors: CurrentSensorErrors = Field(default_factory=CurrentSensorErrors,
+                                                description="per-channel offset [A] and gain error")
     # σ bounds: the ADC span (V_ref 5 V), the GPS error bound of faults.py (10 km), half a turn for yaw.
     current_noise_v: float = Field(default=0.003, ge=0.0, le=5.0, description="σ at the ADC input (≈ 0.6 LSB)")
     voltage_noise_v: float = Field(default=0.003, ge=0.0, le=5.0, description="σ at the ADC input")
@@ -173,15 +199,20 @@ class Adc:
             ch = getattr(cal.channels, name)
             if isinstance(ch, Divider):
                 gain, off_nom, sigma = ch.to_volts(1.0), 0.0, params.voltage_noise_v
-                off = 0.0
+                off, true_gain = 0.0, gain
             elif isinstance(ch, HallCurrent):
                 off_nom = ch.to_volts(0.0)
                 gain, sigma = ch.to_volts(1.0) - off_nom, params.current_noise_v
-                off = off_nom + params.current_offset_v
+                err: CurrentSensorError = getattr(params.current_errors, name)
+                # pin = v_zero + offset + gain·((1 + gain_error)·I + offset_a)
+                off = off_nom + params.current_offset_v + gain * err.offset_a
+                true_gain = gain * (1.0 + err.gain_error)
             else:  # MegaMoto sense (magnitude)
                 gain, off_nom, off, sigma = ch.to_volts(1.0), 0.0, 0.0, params.current_noise_v
-            back = self.vref / ADC_COUNTS / gain  # x = c·V_ref/1024/gain − off_nom/gain
-            self._chan.append((gain, off, sigma, self.faults[name], back, off_nom / gain))
+                true_gain = gain
+            # io_bridge inverts with the nominal gain: x = c·V_ref/1024/gain − off_nom/gain
+            back = self.vref / ADC_COUNTS / gain
+            self._chan.append((true_gain, off, sigma, self.faults[name], back, off_nom / gain))
         self._chan_faults = [c[3] for c in self._chan]
         self._fast = [(off, gain, sigma, back, -back_off) for gain, off, sigma, _f, back, back_off in self._chan]
         self._scale = ADC_COUNTS / self.vref

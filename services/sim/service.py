@@ -69,6 +69,7 @@ class SimLoop:
         self._relay_every = max(1, round(cfg.relay_period_s / pc.dt_s))
         self._last_wheel_seq = -1
         self._last_faults = 0
+        self._sc_events = 0
         self.started = False
         self._dt_ms = pc.dt_s * 1000.0
         # with emulated devices sim/clock is the drivers' (gps, io_bridge) only time source: every step
@@ -191,6 +192,13 @@ class SimLoop:
         if out.faults != self._last_faults:
             ctx.event("faults", f"fault bits 0x{self._last_faults:02x} → 0x{out.faults:02x}", bits=out.faults)
             self._last_faults = out.faults
+        sc = self.plant.supercap
+        if sc.over_voltage_events != self._sc_events:  # the supercapacitor rose above its rating
+            self._sc_events = sc.over_voltage_events
+            ctx.counters["supercap_overvoltage"] += 1
+            ctx.event("supercap_overvoltage", f"supercap {sc.v_c:.2f} V above its {sc.rated_v:g} V rating "
+                      f"(event {sc.over_voltage_events}; damage so far {sc.damage:.2e} of its rated life)",
+                      level="warning", damage=sc.damage)
         f = self.factory
         if out.step % self._clock_every == 0:  # consumers also follow the stamps of io/* (Topic.sim_stamped)
             self.pub_clock.put(f.clock(out))
@@ -213,7 +221,9 @@ class SimLoop:
                            f"pose ({out.x_m:.1f}, {out.y_m:.1f}) m" + (" BROWN-OUT" if out.brownout else ""))
         dur = self.cfg.duration_s
         if dur is not None and out.t_s >= dur - 1e-9:
-            ctx.event("done", f"simulated {out.t_s:.2f} s", steps=out.step)
+            sc = self.plant.supercap
+            ctx.event("done", f"simulated {out.t_s:.2f} s; supercap above its rating {sc.over_voltage_s:.1f} s, "
+                      f"damage {sc.damage:.2e}", steps=out.step, supercap_damage=sc.damage)
             ctx.stop(0)
         return seq
 
