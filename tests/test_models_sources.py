@@ -11,7 +11,6 @@ from models.coulomb import FARADAY_C_PER_MOL as FARADAY
 from models.fuel_cell import FuelCell, FuelCellParams
 from models.supercap import Supercap, SupercapParams
 
-
 # the stack alone: no controller cycles, no parasitic load (the system is tested in test_models_fuel_cell_system.py)
 BARE = {"startup_s": 0.0, "short_circuit_s": 0.0, "purge_loss_fraction": 0.0, "controller_w": 0.0, "fan_w": 0.0}
 

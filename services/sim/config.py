@@ -65,8 +65,9 @@ class SimConfig(StrictModel):
         parts = plant.sources.split("+")
         out = []
         if "sc" in parts and "fc" in parts:
-            w = rating_warning(plant.supercap, plant.fuel_cell.no_load_v,
-                               f"sources = {plant.sources!r} with the fuel cell's {plant.fuel_cell.no_load_v:g} V no-load")
+            fc_v = plant.fuel_cell.no_load_v
+            w = rating_warning(plant.supercap, fc_v,
+                               f"sources = {plant.sources!r} with the fuel cell's {fc_v:g} V no-load")
             if w is not None:
                 out.append(f"plant.{w}")
         return out

@@ -36,8 +36,8 @@ from common.geodesy import DEFAULT_ORIGIN, ENU_EXTENT_M, EnuFrame
 from models.battery import LiIonPack, PackParams
 from models.body import BodyParams, DiffDriveBody
 from models.bus import BROWNOUT_V, solve_bus, solve_bus2
-from models.diode import DiodePair, DiodeParams
 from models.coulomb import SECONDS_PER_HOUR
+from models.diode import DiodePair, DiodeParams
 from models.fuel_cell import FuelCell, FuelCellParams
 from models.motor import MotorParams, PMDCMotor
 from models.robot import CONTROL_PERIOD_S, RAD_PER_COUNT
