@@ -42,25 +42,67 @@ def parse_socs(items: list[str]) -> dict[str, float]:
     return socs
 
 
+class LifetimeProgress:
+    """One status line on stderr per running part: a bar for each configuration's fixed drive, hours and
+    SOC for the full discharge (which ends when the packs are spent). Redrawn in place on a terminal;
+    otherwise a line when a part starts and every tenth of its run."""
+
+    WIDTH = 20
+
+    def __init__(self, stream=None) -> None:
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self.state: dict[str, str] = {}
+        self._last_decile: dict[str, int] = {}
+
+    def __call__(self, label: str, t_s: float, total_s: float, soc: float) -> None:
+        frac = min(1.0, t_s / total_s) if total_s > 0 else 0.0
+        if label == "full discharge":
+            text = f"{label}: {t_s / 3600:5.2f} h simulated, battery1 SOC {soc:5.3f}"
+        else:
+            n = int(frac * self.WIDTH)
+            text = f"{label:13s} [{'#' * n}{'.' * (self.WIDTH - n)}] {100 * frac:3.0f} %"
+        self.state[label] = text
+        if self.tty:
+            self.stream.write("\r" + " | ".join(self.state.values())[:200] + "\033[K")
+            self.stream.flush()
+            return
+        decile = int(frac * 10)
+        if self._last_decile.get(label) != decile:
+            self._last_decile[label] = decile
+            print("  " + text, file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.tty and self.state:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
 def cmd_lifetime(args: argparse.Namespace) -> int:
-    from experiments.lifetime import experiment
+    from experiments.lifetime import experiment, summary
 
     try:
         socs = parse_socs(args.initial_soc)
     except argparse.ArgumentTypeError as exc:
         print(f"hpr experiment lifetime: error: {exc}", file=sys.stderr)
         return 2
-
-    def progress(t: float) -> None:
-        if not args.json:
-            print(f"  … {t / 60:6.1f} min simulated", file=sys.stderr, flush=True)
-
-    result = experiment(args.duration, full=not args.no_full, max_hours=args.max_hours, initial_soc=socs or None,
-                        out=Path(args.out), progress=progress)
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print((Path(args.out) / "lifetime.md").read_text())
+    if not -5.0 <= args.battery_current_offset <= 5.0:
+        print(f"hpr experiment lifetime: error: --battery-current-offset {args.battery_current_offset:g}: "
+              "expected amperes in [-5, 5]", file=sys.stderr)
+        return 2
+    if args.load_scale is not None and not 0.0 < args.load_scale <= 5.0:
+        print(f"hpr experiment lifetime: error: --load-scale {args.load_scale:g}: expected a factor in (0, 5]",
+              file=sys.stderr)
+        return 2
+    bar = None if args.json else LifetimeProgress()
+    try:
+        result = experiment(args.duration, full=not args.no_full, max_hours=args.max_hours, initial_soc=socs or None,
+                            out=Path(args.out), progress=bar, battery_current_offset_a=args.battery_current_offset,
+                            load_scale=args.load_scale, jobs=args.jobs)
+    finally:
+        if bar is not None:
+            bar.close()
+    print(json.dumps(result) if args.json else summary(result))
     return 0
 
 
@@ -83,5 +125,13 @@ def register(registry) -> None:
     p.add_argument("--max-hours", type=float, default=12.0, help="cap of the full discharge [h]")
     p.add_argument("--initial-soc", action="append", default=[], metavar="PACK=SOC",
                    help="start the full discharge from this SOC (e.g. battery1=0.3 for a quick run)")
+    p.add_argument("--battery-current-offset", type=float, default=0.0, metavar="A",
+                   help="true offset of battery 1's current sensor, the one feeding the Coulomb counter "
+                        "(amperes, default 0; the LEM datasheet allows ±0.4 A on a 20 A channel)")
+    p.add_argument("--load-scale", type=float, default=None, metavar="F",
+                   help="scale of the calibrated mission load (rolling resistance, turn scrub, electronics); "
+                        "default 1, or 0.65 with an offset (docs/sim.md, the thesis's fuel-cell rows)")
+    p.add_argument("--jobs", type=int, default=2, choices=[1, 2],
+                   help="2 (default): the full discharge in a second process beside the configurations")
     p.add_argument("--out", default="out/lifetime", help="output folder (Markdown, CSV, PNG, JSON)")
     p.add_argument("--json", action="store_true")

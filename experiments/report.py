@@ -36,6 +36,18 @@ def md_table(header: Sequence[str], rows: Iterable[Sequence]) -> str:
     return "\n".join(lines)
 
 
+def text_table(header: Sequence[str], rows: Iterable[Sequence]) -> str:
+    """An aligned plain-text table for the terminal (cells text, or formatted by :func:`fmt`); numbers right-aligned."""
+    cells = [[c if isinstance(c, str) else fmt(c) for c in row] for row in rows]
+    widths = [max(len(h), *(len(r[j]) for r in cells)) if cells else len(h) for j, h in enumerate(header)]
+
+    def line(row: Sequence[str], first_left: bool = True) -> str:
+        return "  ".join(c.ljust(w) if j == 0 and first_left else c.rjust(w)
+                         for j, (c, w) in enumerate(zip(row, widths, strict=True)))
+
+    return "\n".join([line(header), "  ".join("-" * w for w in widths), *(line(r) for r in cells)])
+
+
 def metrics_table(rows: dict[str, dict[str, float]], keys: list[str], first: str = "controller") -> str:
     """Markdown table of named metric dicts: one row per name, one column per key."""
     return md_table([first, *keys], [[name, *(m.get(k, float("nan")) for k in keys)] for name, m in rows.items()])
