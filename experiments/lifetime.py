@@ -201,7 +201,7 @@ def _hours(t_s: float | None) -> float | None:
 
 
 def endurance_h(run: DriveRun, packs_only: DriveRun, budget_soc: float, rate_factor: float) -> tuple[float, str]:
-    """Hours the configuration drives until nothing can hold the bus, and what ran out (module docstring, 3).
+    """M9: hours the configuration drives until nothing can hold the bus, and what ran out (module docstring, 3).
 
     ``budget_soc``: true SOC the two packs can give (from the full discharge); ``rate_factor``: the full
     discharge's average drain over the short run's early drain, applied to every configuration's

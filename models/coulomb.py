@@ -47,7 +47,7 @@ def soc_step(soc: float, current_a: float, dt_s: float, capacity_c: float) -> fl
 
 
 def hydrogen_g_per_coulomb(cells: int) -> float:
-    """H2 a stack of ``cells`` cells consumes per coulomb through it: N · M_H2 / (2F) [g/C] (Faraday)."""
+    """M1 (Faraday): H2 a stack of ``cells`` cells consumes per coulomb through it: N · M_H2 / (2F) [g/C]."""
     return cells * H2_G_PER_MOL / (2.0 * FARADAY_C_PER_MOL)
 
 

@@ -51,14 +51,14 @@ class DiodeParams(StrictModel):
 
 
 def forward_voltage(current_a: float, a: float, i_s: float, r_d: float) -> float:
-    """Shockley law with series resistance: V_F = a·ln(1 + i/I_s) + R_d·i [V] (0 for i ≤ 0)."""
+    """M3, Shockley law with series resistance: V_F = a·ln(1 + i/I_s) + R_d·i [V] (0 for i ≤ 0)."""
     if current_a <= 0.0:
         return 0.0
     return a * math.log1p(current_a / i_s) + r_d * current_a
 
 
 def pack_current(u: float, r: float, a: float, i_s: float, w: float) -> tuple[float, float, float]:
-    """Current through a pack and its diode for u = E − V: solves E − r·i − V_F(i) = V (module docstring).
+    """M4: current through a pack and its diode for u = E − V: solves E − r·i − V_F(i) = V (module docstring).
 
     ``r`` is the pack's resistance plus the diode's series resistance, ``w`` the junction voltage to
     start Newton from (the previous solution). Returns (i, di/dV, w); i = 0 for u ≤ 0 (blocking).

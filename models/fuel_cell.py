@@ -76,7 +76,7 @@ class FuelCellParams(StrictModel):
 
 
 def stack_voltage(current_a: float | np.ndarray, p: FuelCellParams, jn: float, r: float) -> float | np.ndarray:
-    """Larminie–Dicks stack voltage: cells · (V0 − B·ln(j + j_n) − R·j − m·e^(n·j)), j = i/area [V].
+    """M2, Larminie–Dicks stack voltage: cells · (V0 − B·ln(j + j_n) − R·j − m·e^(n·j)), j = i/area [V].
 
     Floats and numpy arrays; negative currents are taken as 0 (the stack is diode-isolated).
     """

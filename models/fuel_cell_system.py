@@ -32,7 +32,7 @@ STP_LITRES_PER_MOL = 22.414  # ideal-gas molar volume at 0 °C, 1.01325 bar ("st
 
 
 def grams_from_standard_litres(litres: float) -> float:
-    """Mass of H2 in ``litres`` standard litres (0 °C, 1 atm): L / 22.414 L/mol · 2.01588 g/mol [g]."""
+    """M7: mass of H2 in ``litres`` standard litres (0 °C, 1 atm): L / 22.414 L/mol · 2.01588 g/mol [g]."""
     return litres / STP_LITRES_PER_MOL * H2_G_PER_MOL
 
 
@@ -67,7 +67,7 @@ class HydrogenSupplyParams(StrictModel):
 
 
 def supply_pressure_bar(remaining_g: float, p: HydrogenSupplyParams) -> float:
-    """Supply pressure at ``remaining_g`` of hydrogen left [bar].
+    """M5: supply pressure at ``remaining_g`` of hydrogen left [bar].
 
     Cylinder: ideal gas at constant temperature, p = p_full·m/m_full. Hydride: the plateau pressure
     down to ``knee_fraction`` of the capacity, then linear to 0 at empty.
@@ -116,6 +116,6 @@ class FuelCellSystemParams(StrictModel):
 
 
 def purge_loss_g(consumed_since_purge_g: float, p: FuelCellSystemParams) -> float:
-    """Hydrogen vented by one purge: purge_loss_fraction × the H2 consumed since the previous purge [g]."""
+    """M6: hydrogen vented by one purge: purge_loss_fraction × the H2 consumed since the previous purge [g]."""
     return p.purge_loss_fraction * consumed_since_purge_g
 

@@ -51,7 +51,7 @@ def test_table_parses_and_covers_every_equation_once():
     assert len(ROWS) >= 35, f"only {len(ROWS)} rows parsed from {DOC}"
     seen: dict[int, str] = {}
     for eqs, target in ROWS:
-        if eqs.startswith("Algorithm"):
+        if eqs.startswith(("Algorithm", "M")):
             continue
         for n in _numbers(eqs):
             assert n not in seen, f"eq. {n} is mapped twice: {seen[n]} and {target}"
@@ -59,6 +59,8 @@ def test_table_parses_and_covers_every_equation_once():
     missing = sorted(REQUIRED - seen.keys())
     assert not missing, f"docs/equations.md maps no function to eq. {missing}"
     assert any(eqs == "Algorithm 1" for eqs, _ in ROWS)
+    labels = [eqs for eqs, _ in ROWS if eqs.startswith("M")]
+    assert len(labels) == len(set(labels)), f"a model equation is mapped twice: {labels}"
 
 
 @pytest.mark.parametrize(("eqs", "target"), ROWS, ids=[f"{e}:{t}" for e, t in ROWS])
@@ -66,8 +68,8 @@ def test_entry_resolves_to_a_callable_whose_docstring_names_the_equation(eqs: st
     obj = _resolve(target)
     assert callable(obj), f"{target} is not callable"
     doc = obj.__doc__ or ""
-    if eqs.startswith("Algorithm"):
-        assert eqs in doc, f"{target}: docstring does not name {eqs}"
+    if eqs.startswith(("Algorithm", "M")):  # Algorithm 1, and the model equations M1… beyond the thesis
+        assert re.search(rf"\b{re.escape(eqs)}\b", doc), f"{target}: docstring does not name {eqs}"
         return
     missing = sorted(_numbers(eqs) - _docstring_equations(doc))
     assert not missing, f"{target}: docstring does not name eq. {missing} ({doc.splitlines()[0] if doc else 'none'})"
