@@ -104,6 +104,8 @@ class DriveRun:
     sc_over_voltage_s: float = 0.0
     sc_damage: float = 0.0
     sc_max_v: float = 0.0
+    clamp_wh: float = 0.0  # regeneration the TVS clamp burnt (nothing could absorb it)
+    diode_wh: float = 0.0  # D1/D2 forward loss
     soc0: tuple[float, float] = (1.0, 1.0)
     steady_from_s: float = 0.0  # the stack's start-up: rates are fitted after it
     to_spent: bool = False  # driven until the packs were spent (the full discharge)
@@ -176,6 +178,7 @@ def drive(sources: str, duration_s: float, *, initial_soc: dict[str, float] | No
     return DriveRun(sources, res, power, h2_used_g=fc.hydrogen_used_g, h2_usable_g=usable_grams(fc.p.hydrogen),
                     fc_purges=fc.purges, fc_short_circuits=fc.short_circuits, fc_shutdown=fc.shutdown_reason,
                     sc_over_voltage_s=sc.over_voltage_s, sc_damage=sc.damage, sc_max_v=sc.max_v,
+                    clamp_wh=plant.ledger.clamp_j / 3600.0, diode_wh=plant.ledger.diode_j / 3600.0,
                     soc0=(socs["battery1"], socs["battery2"]), switch_t_s=power.switch_t_s,
                     steady_from_s=fc.sys.startup_s if "fc" in sources.split("+") else 0.0, to_spent=stop_when_spent,
                     switch_soc=power.switch_soc, alarms=list(power.alarms), notes=list(power.notes))
@@ -270,7 +273,8 @@ def experiment(duration_s: float = 1200.0, *, full: bool = True, max_hours: floa
                         "distance_to_empty_m": round(endurance * SECONDS_PER_HOUR * speed, 0),
                         "endurance_limit": limit,
                         "true_soc_slope_per_h": round(-r.drain_per_h, 6),
-                        "regen_wh": round(tot.motor_regen_j / 3600.0, 3),
+                        "regen_wh": round(tot.motor_regen_j / 3600.0, 3), "clamp_wh": round(r.clamp_wh, 3),
+                        "diode_wh": round(r.diode_wh, 3),
                         "h2_usable_g": round(r.h2_usable_g, 2) if "fc" in name else 0.0,
                         "fc_purges": r.fc_purges, "fc_short_circuits": r.fc_short_circuits,
                         "supercap_over_voltage_s": round(r.sc_over_voltage_s, 1),

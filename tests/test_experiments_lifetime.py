@@ -76,6 +76,14 @@ def test_lifetime_cli_json_reports_the_true_soc_at_the_switch_and_the_end(tmp_pa
                      "battery1=0.13", "--initial-soc", "battery2=0.13", "--out", str(tmp_path), "--json"]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {"battery", "battery+sc", "battery+fc", "battery+sc+fc", "backup_extra_h", "duration_s"} <= set(res)
+    for name in ("battery", "battery+sc", "battery+fc", "battery+sc+fc"):  # today's keys and the endurance ones
+        r = res[name]
+        assert {"lifetime_h", "soc_slope_per_h", "thesis_lifetime_h", "distance_m", "energy_wh", "min_bus_v",
+                "endurance_h", "h2_g_per_h", "distance_to_empty_m"} <= set(r), name
+        assert r["endurance_h"] is not None and 0.0 < r["endurance_h"] < 1e4 and r["distance_to_empty_m"] > 0.0
+        assert (r["h2_g_per_h"] > 0.0) == ("fc" in name)
+    # the stack outlasts the packs: with the hydrogen the robot drives far longer
+    assert res["battery+fc"]["endurance_h"] > 5 * res["battery"]["endurance_h"]
     fd = res["full_discharge"]
     assert {"switch_h", "switch_soc", "end_h", "end_soc", "end_reason", "alarms", "min_bus_v", "distance_m"} <= set(fd)
     assert 0.0 < fd["switch_soc"] < 0.13
