@@ -277,8 +277,7 @@ def experiment(duration_s: float = 1200.0, *, full: bool = True, max_hours: floa
                         "diode_wh": round(r.diode_wh, 3),
                         "h2_usable_g": round(r.h2_usable_g, 2) if "fc" in name else 0.0,
                         "fc_purges": r.fc_purges, "fc_short_circuits": r.fc_short_circuits,
-                        "supercap_over_voltage_s": round(r.sc_over_voltage_s, 1),
-                        "supercap_damage": float(f"{r.sc_damage:.3g}"), "supercap_max_v": round(r.sc_max_v, 2)}
+                        **_supercap_rating(r)}
     if discharge is not None:
         tot = discharge.result.totals
         switch = discharge.switch_t_s
@@ -301,6 +300,14 @@ def experiment(duration_s: float = 1200.0, *, full: bool = True, max_hours: floa
     if out is not None:
         write_outputs(out, result, runs, discharge)
     return result
+
+
+def _supercap_rating(r: DriveRun) -> dict:
+    """Time above the rating, damage fraction and peak voltage of the supercapacitor, when it is on the bus."""
+    if "sc" not in r.sources.split("+"):
+        return {"supercap_over_voltage_s": None, "supercap_damage": None, "supercap_max_v": None}
+    return {"supercap_over_voltage_s": round(r.sc_over_voltage_s, 1), "supercap_damage": float(f"{r.sc_damage:.3g}"),
+            "supercap_max_v": round(r.sc_max_v, 2)}
 
 
 def _pack_budget(runs: dict[str, DriveRun], discharge: DriveRun | None) -> tuple[float, float]:
