@@ -94,11 +94,15 @@ def cmd_lifetime(args: argparse.Namespace) -> int:
         print(f"hpr experiment lifetime: error: --load-scale {args.load_scale:g}: expected a factor in (0, 5]",
               file=sys.stderr)
         return 2
+    if args.fc_current_limit is not None and not 0.5 <= args.fc_current_limit <= 14.0:
+        print(f"hpr experiment lifetime: error: --fc-current-limit {args.fc_current_limit:g}: expected amperes in "
+              "[0.5, 14]", file=sys.stderr)
+        return 2
     bar = None if args.json else LifetimeProgress()
     try:
         result = experiment(args.duration, full=not args.no_full, max_hours=args.max_hours, initial_soc=socs or None,
                             out=Path(args.out), progress=bar, battery_current_offset_a=args.battery_current_offset,
-                            load_scale=args.load_scale, jobs=args.jobs)
+                            load_scale=args.load_scale, jobs=args.jobs, fc_current_limit_a=args.fc_current_limit)
     finally:
         if bar is not None:
             bar.close()
@@ -131,6 +135,9 @@ def register(registry) -> None:
     p.add_argument("--load-scale", type=float, default=None, metavar="F",
                    help="scale of the calibrated mission load (rolling resistance, turn scrub, electronics); "
                         "default 1, or 0.65 with an offset (docs/sim.md, the thesis's fuel-cell rows)")
+    p.add_argument("--fc-current-limit", type=float, default=None, metavar="A",
+                   help="cap the stack current, as a flow-limited hydrogen supply would (amperes; default: the "
+                        "curve's end, 14 A); 2.0 explains Table 10's fuel-cell rows (docs/sim.md)")
     p.add_argument("--jobs", type=int, default=2, choices=[1, 2],
                    help="2 (default): the full discharge in a second process beside the configurations")
     p.add_argument("--out", default="out/lifetime", help="output folder (Markdown, CSV, PNG, JSON)")

@@ -60,9 +60,12 @@ PROGRESS_STEPS = 6000  # progress report every 60 s of simulated time
 
 
 def plant_config(battery_current_offset_a: float = 0.0, load_scale: float = 1.0,
-                 base: PlantConfig | None = None) -> PlantConfig:
-    """The plant with a true offset on battery 1's current sensor [A] and the mission load scaled."""
+                 base: PlantConfig | None = None, fc_current_limit_a: float | None = None) -> PlantConfig:
+    """The plant with a true offset on battery 1's current sensor [A], the mission load scaled and
+    (``fc_current_limit_a``) the stack's current capped, as by a flow-limited hydrogen supply."""
     pc = base or PlantConfig()
+    if fc_current_limit_a is not None:
+        pc = pc.model_copy(update={"fuel_cell": pc.fuel_cell.model_copy(update={"max_a": fc_current_limit_a})})
     errors = pc.sensors.current_errors.model_copy(update={
         "battery1_i": pc.sensors.current_errors.battery1_i.model_copy(update={"offset_a": battery_current_offset_a})})
     body = pc.body.model_copy(update={"rolling_coeff": pc.body.rolling_coeff * load_scale,
@@ -246,14 +249,15 @@ def configurations(duration_s: float, progress=None, plant_config: PlantConfig |
 
 def experiment(duration_s: float = 1200.0, *, full: bool = True, max_hours: float = 12.0,
                initial_soc: dict[str, float] | None = None, out: Path | None = None, progress=None,
-               battery_current_offset_a: float = 0.0, load_scale: float | None = None, jobs: int = 2) -> dict:
+               battery_current_offset_a: float = 0.0, load_scale: float | None = None, jobs: int = 2,
+               fc_current_limit_a: float | None = None) -> dict:
     """The four configurations and (``full``) the full discharge; ``jobs`` 2 runs the full discharge in
     a second process beside the configurations. ``progress(label, t_s, total_s, soc)`` is called
     every minute of simulated time of each run. ``load_scale`` None: 1, or the study's 0.65 with an offset."""
     t0 = time.monotonic()
     if load_scale is None:
         load_scale = OFFSET_STUDY_LOAD_SCALE if battery_current_offset_a else 1.0
-    pc = plant_config(battery_current_offset_a, load_scale)
+    pc = plant_config(battery_current_offset_a, load_scale, fc_current_limit_a=fc_current_limit_a)
     runs, discharge = _run_all(duration_s, full, max_hours, initial_soc, pc, progress, jobs)
     result: dict = {}
     budget, factor = _pack_budget(runs, discharge)
@@ -295,6 +299,7 @@ def experiment(duration_s: float = 1200.0, *, full: bool = True, max_hours: floa
     result["pack_budget_soc"] = round(budget, 4)
     result["battery_current_offset_a"] = battery_current_offset_a
     result["load_scale"] = load_scale
+    result["fc_current_limit_a"] = pc.fuel_cell.max_a
     result["duration_s"] = duration_s
     result["wall_s"] = round(time.monotonic() - t0, 1)
     if out is not None:
@@ -373,7 +378,8 @@ def summary(result: dict) -> str:
     head, rows = _rows(result)
     lines = [f"Lifetime (eq. 83), endurance and hydrogen per configuration, {result['duration_s']:.0f} s each "
              f"(battery-1 current-sensor offset {result['battery_current_offset_a']:g} A, "
-             f"load × {result['load_scale']:g})", "", text_table(head, rows)]
+             f"load × {result['load_scale']:g}, stack current limit {result['fc_current_limit_a']:g} A)", "",
+             text_table(head, rows)]
     if "full_discharge" in result:
         lines += ["", "Full discharge with collapse detection and the switch to the backup:", *_discharge_lines(result)]
     lines += ["", f"wall time {result['wall_s']:.0f} s"]

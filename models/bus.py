@@ -190,7 +190,12 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
         i2 = (e2 - v) * g2 if on2 and e2 > v else 0.0
     sc_i = (sc_vc - v) * gsc if sc_on else 0.0
     fc_i = 0.0
-    if fcr is not None:
-        fc_i = fcr.bus_current_at(v)
+    if fcr is not None:  # as FuelCell.bus_current_at, without a second call
+        fc_i = fcr.current_at(v)[0]
+        if fc_i > fc_cap:
+            fc_i = fc_cap
+        fc_i -= fc_aux
+        if fc_i < 0.0:
+            fc_i = 0.0
     clamp_i = (v - TVS_CLAMP_V) / TVS_R_OHM if v > TVS_CLAMP_V else 0.0
     return v, i1, i2, sc_i, fc_i, clamp_i, load_a + pm / v, it, False

@@ -25,6 +25,7 @@ from models.fuel_cell_system import (
     FuelCellSystemParams,
     HydrogenSupplyParams,
     purge_loss_g,
+    residual_grams,
     supply_pressure_bar,
 )
 
@@ -103,7 +104,8 @@ class FuelCell:
     __slots__ = ("p", "jn", "r", "i_avail", "current", "h2_g", "running", "shutdown_reason",
                  "_alpha", "table", "v_lo", "_g_per_c", "ocv", "sys", "on_bus", "aux_a", "start_left_s",
                  "_k_run", "_n_period", "_n_short", "_n_purge", "_since_purge_g", "purges", "short_circuits",
-                 "h2_start_g", "h2_faraday_g", "h2_purge_g", "pressure_bar", "stack_current", "_shorted")
+                 "h2_start_g", "h2_faraday_g", "h2_purge_g", "stack_current", "_shorted", "_h2_min_g",
+                 "_aux_w", "_shutdown_v")
 
     def __init__(self, params: FuelCellParams, dt: float) -> None:
         self.p = params
@@ -116,13 +118,16 @@ class FuelCell:
         self.stack_current = 0.0
         self.h2_start_g = self.h2_g = params.hydrogen.grams * params.hydrogen.initial_fraction
         self.h2_faraday_g = self.h2_purge_g = self._since_purge_g = 0.0
-        self.pressure_bar = supply_pressure_bar(self.h2_g, params.hydrogen)
-        self.running = self.pressure_bar >= sp.min_h2_bar
+        # the supply's pressure reaches the stack's minimum at this mass left (eq. M5 inverted)
+        self._h2_min_g = residual_grams(params.hydrogen, sp.min_h2_bar)
+        self._aux_w = sp.aux_w
+        self._shutdown_v = params.shutdown_v
+        self.running = self.h2_g > self._h2_min_g
         self.shutdown_reason = "" if self.running else "hydrogen"
         self._alpha = 1.0 - math.exp(-dt / params.tau_s)
         self._g_per_c = hydrogen_g_per_coulomb(params.cells)
         self.ocv = self.voltage(0.0)
-        self.aux_a = sp.aux_w / self.ocv
+        self.aux_a = self._aux_w / self.ocv
         self.start_left_s = sp.startup_s
         self.on_bus = self.running and sp.startup_s <= 0.0
         self._k_run = 0
@@ -171,6 +176,11 @@ class FuelCell:
     def hydrogen_used_g(self) -> float:
         return self.h2_start_g - self.h2_g
 
+    @property
+    def pressure_bar(self) -> float:
+        """Supply pressure now (eq. M5)."""
+        return supply_pressure_bar(self.h2_g, self.p.hydrogen)
+
     def warm(self) -> None:
         """Skip the start-up (a stack already running when the simulation begins)."""
         self.start_left_s = 0.0
@@ -215,20 +225,19 @@ class FuelCell:
                 self.h2_g -= loss
                 self._since_purge_g = 0.0
                 self.purges += 1
-        if self.h2_g < 0.0:
-            self.h2_g = 0.0
-        self.pressure_bar = supply_pressure_bar(self.h2_g, self.p.hydrogen)
-        if self.pressure_bar < sp.min_h2_bar:
+        if self.h2_g <= self._h2_min_g:  # the supply pressure is below the stack's minimum
+            if self.h2_g < 0.0:
+                self.h2_g = 0.0
             self.shut_down("hydrogen")
             return
-        if current > 0.0 and bus_v < self.p.shutdown_v:
+        if current > 0.0 and bus_v < self._shutdown_v:
             self.shut_down("low_voltage")
             return
         if not self._shorted:
             target, _ = self.current_at(bus_v)
             self.i_avail += self._alpha * (target - self.i_avail)
         if bus_v > 0.0 and current > 0.0:
-            self.aux_a = sp.aux_w / bus_v
+            self.aux_a = self._aux_w / bus_v
         started = self.start_left_s <= 0.0
         shorted = started and self._n_short > 0 and \
             (self._k_run % self._n_period) >= self._n_period - self._n_short

@@ -78,13 +78,16 @@ def supply_pressure_bar(remaining_g: float, p: HydrogenSupplyParams) -> float:
     return p.plateau_bar if f >= p.knee_fraction else p.plateau_bar * f / p.knee_fraction
 
 
+def residual_grams(p: HydrogenSupplyParams, min_bar: float = MIN_H2_BAR) -> float:
+    """Hydrogen left in the supply when its pressure reaches ``min_bar`` (eq. M5 inverted) [g]."""
+    if p.kind == "cylinder":
+        return p.grams * min_bar / p.full_pressure_bar
+    return p.grams * p.knee_fraction * min(1.0, min_bar / p.plateau_bar)
+
+
 def usable_grams(p: HydrogenSupplyParams, min_bar: float = MIN_H2_BAR) -> float:
     """Hydrogen that can be drawn before the supply pressure falls below ``min_bar`` [g]."""
-    if p.kind == "cylinder":
-        residual = p.grams * min_bar / p.full_pressure_bar
-    else:
-        residual = p.grams * p.knee_fraction * min(1.0, min_bar / p.plateau_bar)
-    return max(0.0, p.grams * p.initial_fraction - residual)
+    return max(0.0, p.grams * p.initial_fraction - residual_grams(p, min_bar))
 
 
 class FuelCellSystemParams(StrictModel):

@@ -91,12 +91,15 @@ class Supercap:
     """
 
     __slots__ = ("p", "v_c", "_decay", "_gain", "leak_energy_j", "c", "rated_v", "esr", "r_leak",
-                 "over_voltage_events", "over_voltage_s", "damage", "max_v", "_over", "_cells")
+                 "over_voltage_events", "over_voltage_s", "damage", "max_v", "_over", "_cells", "_halving",
+                 "_per_life_s")
 
     def __init__(self, params: SupercapParams, v0: float, dt: float) -> None:
         self.p = params
         self.c, self.rated_v, self.esr, self.r_leak = params.bank()
         self._cells = params.cells_per_module * params.modules
+        self._halving = params.life_halving_v_per_cell
+        self._per_life_s = 1.0 / (params.rated_life_h * 3600.0)
         self.v_c = float(v0)
         tau = self.r_leak * self.c
         self._decay = math.exp(-dt / tau)
@@ -127,18 +130,13 @@ class Supercap:
         # leakage energy: v_C²/R_leak over the step (trapezoid; ≪ 1 mW anyway)
         self.leak_energy_j += 0.5 * (v0 * v0 + v1 * v1) / self.r_leak * dt
         self.v_c = v1
-        if v1 > self.rated_v:
-            self._rating(v1, dt)
+        if v1 > self.rated_v:  # above the rating: an event on the way up, time, peak and damage (eq. M8)
+            if not self._over:
+                self._over = True
+                self.over_voltage_events += 1
+            if v1 > self.max_v:
+                self.max_v = v1
+            self.over_voltage_s += dt
+            self.damage += ageing_factor(v1, self.rated_v, self._cells, self._halving) * dt * self._per_life_s
         elif self._over and v1 < self.rated_v - 0.1:  # 0.1 V hysteresis: one event per excursion
             self._over = False
-
-    def _rating(self, v: float, dt: float) -> None:
-        if not self._over:
-            self._over = True
-            self.over_voltage_events += 1
-        if v > self.max_v:
-            self.max_v = v
-        self.over_voltage_s += dt
-        p = self.p
-        self.damage += ageing_factor(v, self.rated_v, self._cells, p.life_halving_v_per_cell) * dt \
-            / (p.rated_life_h * 3600.0)
