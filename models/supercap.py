@@ -57,7 +57,7 @@ class SupercapParams(StrictModel):
 
 
 def ageing_factor(v_c: float, rated_v: float, cells: int, halving_v_per_cell: float) -> float:
-    """M8: life-consumption rate relative to the rated voltage: 2^((V − V_rated)/(cells·ΔV_½)) above the rating, else 0."""
+    """M8: ageing rate relative to the rated voltage: 2^((V − V_rated)/(cells·ΔV_½)) above the rating, else 0."""
     if v_c <= rated_v:
         return 0.0
     return 2.0 ** ((v_c - rated_v) / (cells * halving_v_per_cell))
