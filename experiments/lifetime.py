@@ -436,17 +436,21 @@ def _fig84(out: Path, result: dict) -> None:
 
 
 def _full_discharge_figure(out: Path, discharge: DriveRun) -> None:
-    """SOC and terminal voltage of both packs, the VT/CT/ANN alarms and the switch-over."""
+    """SOC and terminal voltage of both packs, the VT/CT/ANN alarms and the switch-over, and a zoom on
+    the primary's voltage collapse around the switch."""
     tr = discharge.result.trace
     t = [x / SECONDS_PER_HOUR for x in tr["t_s"]]
     markers = {"ann": ("tab:red", "-"), "vt": ("tab:purple", ":"), "ct": ("tab:brown", "-.")}
-    with figure(out / "full_discharge.png", 2, figsize=(8, 6), sharex=True,
+    switch_h = None if discharge.switch_t_s is None else discharge.switch_t_s / SECONDS_PER_HOUR
+    with figure(out / "full_discharge.png", 3, figsize=(8, 8.5),
                 title="Full discharge: primary, collapse alarms, switch-over, backup") as ax:
         for pack, color in (("battery1", "tab:blue"), ("battery2", "tab:green")):
             ax[0].plot(t, tr[f"soc_{pack}"], color=color, label=f"{pack} SOC (true)")
             ax[0].plot(t, tr[f"soc_cc_{pack}"], color=color, ls="--", lw=0.8, label=f"{pack} SOC (eq. 82)")
-            ax[1].plot(t, tr[f"pack_v_{pack}"], color=color, lw=0.8, label=f"{pack} terminal voltage")
-        ax[1].plot(t, tr["bus_v"], color="0.5", lw=0.6, label="bus")
+            for a in ax[1:]:
+                a.plot(t, tr[f"pack_v_{pack}"], color=color, lw=0.9, label=f"{pack} terminal voltage")
+        for a in ax[1:]:
+            a.plot(t, tr["bus_v"], color="0.5", lw=0.6, label="bus")
         seen = set()
         for t_s, pack, method in discharge.alarms:
             color, ls = markers.get(method, ("k", "-"))
@@ -456,10 +460,13 @@ def _full_discharge_figure(out: Path, discharge: DriveRun) -> None:
                 a.axvline(t_s / SECONDS_PER_HOUR, color=color, ls=ls, lw=1.0, label=label if a is ax[1] else None)
             ax[1].annotate(f"{method.upper()} {pack[-1]}", (t_s / SECONDS_PER_HOUR, 17.0), fontsize=7, rotation=90,
                            color=color, va="bottom", ha="right")
-        if discharge.switch_t_s is not None:
+        if switch_h is not None:
             for a in ax:
-                a.axvline(discharge.switch_t_s / SECONDS_PER_HOUR, color="k", ls="--", lw=1.2,
-                          label="switch-over" if a is ax[0] else None)
+                a.axvline(switch_h, color="k", ls="--", lw=1.2, label="switch-over" if a is ax[0] else None)
+            ax[2].set_xlim(max(0.0, switch_h - 0.25), switch_h + 0.05)  # the knee below ≈ 10 % SOC, the switch
         ax[1].set_ylim(16.0, max(26.0, max(tr["bus_v"]) + 0.5))
+        ax[2].set_ylim(20.5, 24.5)
         style(ax[0], ylabel="SOC", grid=True, legend=True, fontsize=7)
         style(ax[1], xlabel="time [h]", ylabel="voltage [V]", grid=True, legend=True, fontsize=7, ncol=2)
+        style(ax[2], xlabel="time [h]", ylabel="voltage [V]", title="zoom: the primary's collapse and the switch",
+              grid=True)
