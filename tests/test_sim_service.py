@@ -236,3 +236,17 @@ def test_command_latch_applies_the_boards_watchdog_on_simulated_time():
     latch.put(MotorCommand(stamp=0, seq=0, left_v=3.0, right_v=3.0, answers_step=2))
     assert latch.applied(510) == (3.0, 3.0, False)       # a fresh command feeds it
     assert latch.answered(2, -1) and not latch.answered(3, -1)
+
+
+def test_supercap_over_voltage_is_an_event_only_when_it_is_on_the_bus(rendezvous):
+    """A full pack (24.35 V on the bus) already puts the 24 V module above its rating: the sim logs and
+    publishes a supercap_overvoltage warning, and reports the damage when done; not with S3 open."""
+    outs = {}
+    for sources in ("battery+sc", "battery"):
+        proc = spawn(sim_args(rendezvous, "--no-wait-motion", "--answer-timeout", "0.002", "--duration", "0.5",
+                              "--sources", sources))
+        outs[sources], _ = proc.communicate(timeout=60)
+        assert proc.returncode == 0, outs[sources]
+    assert re.search(r"supercap_overvoltage: supercap 24\.\d\d V above its 24 V rating", outs["battery+sc"])
+    assert re.search(r"supercap above its rating 0\.5 s, damage \d\.\d\de-\d\d", outs["battery+sc"])
+    assert "supercap_overvoltage" not in outs["battery"]

@@ -69,7 +69,7 @@ class SimLoop:
         self._relay_every = max(1, round(cfg.relay_period_s / pc.dt_s))
         self._last_wheel_seq = -1
         self._last_faults = 0
-        self._sc_events = 0
+        self._sc_reported = 0
         self.started = False
         self._dt_ms = pc.dt_s * 1000.0
         # with emulated devices sim/clock is the drivers' (gps, io_bridge) only time source: every step
@@ -193,8 +193,8 @@ class SimLoop:
             ctx.event("faults", f"fault bits 0x{self._last_faults:02x} → 0x{out.faults:02x}", bits=out.faults)
             self._last_faults = out.faults
         sc = self.plant.supercap
-        if sc.over_voltage_events != self._sc_events:  # the supercapacitor rose above its rating
-            self._sc_events = sc.over_voltage_events
+        if sc.over_voltage_events != self._sc_reported and self.plant.relays[2]:  # above its rating, on the bus
+            self._sc_reported = sc.over_voltage_events
             ctx.counters["supercap_overvoltage"] += 1
             ctx.event("supercap_overvoltage", f"supercap {sc.v_c:.2f} V above its {sc.rated_v:g} V rating "
                       f"(event {sc.over_voltage_events}; damage so far {sc.damage:.2e} of its rated life)",
