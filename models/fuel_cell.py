@@ -103,9 +103,9 @@ class FuelCell:
 
     __slots__ = ("p", "jn", "r", "i_avail", "current", "h2_g", "running", "shutdown_reason",
                  "_alpha", "table", "v_lo", "_g_per_c", "ocv", "sys", "on_bus", "aux_a", "start_left_s",
-                 "_k_run", "_n_period", "_n_short", "_n_purge", "_since_purge_g", "purges", "short_circuits",
-                 "h2_start_g", "h2_faraday_g", "h2_purge_g", "stack_current", "_shorted", "_h2_min_g",
-                 "_aux_w", "_shutdown_v")
+                 "_k_run", "_n_period", "_n_short", "_n_purge", "purges", "short_circuits",
+                 "h2_start_g", "h2_purge_g", "stack_current", "_shorted", "_h2_min_g",
+                 "_aux_w", "_shutdown_v", "_short_a", "_short_from", "_h2_at_purge")
 
     def __init__(self, params: FuelCellParams, dt: float) -> None:
         self.p = params
@@ -117,7 +117,8 @@ class FuelCell:
         self.current = 0.0
         self.stack_current = 0.0
         self.h2_start_g = self.h2_g = params.hydrogen.grams * params.hydrogen.initial_fraction
-        self.h2_faraday_g = self.h2_purge_g = self._since_purge_g = 0.0
+        self.h2_purge_g = 0.0
+        self._h2_at_purge = self.h2_g
         # the supply's pressure reaches the stack's minimum at this mass left (eq. M5 inverted)
         self._h2_min_g = residual_grams(params.hydrogen, sp.min_h2_bar)
         self._aux_w = sp.aux_w
@@ -134,6 +135,9 @@ class FuelCell:
         self._n_period = max(1, round(sp.short_circuit_period_s / dt))
         self._n_short = round(sp.short_circuit_s / dt)
         self._n_purge = max(1, round(sp.purge_period_s / dt))
+        self._short_a = sp.short_circuit_a
+        # shorted in the last n_short steps of every period (never when there are none)
+        self._short_from = self._n_period - self._n_short if self._n_short > 0 else self._n_period + 1
         self._shorted = False
         self.purges = self.short_circuits = 0
         self.v_lo = self.voltage(params.max_a)  # the stack voltage at max_a: the table starts there
@@ -194,57 +198,60 @@ class FuelCell:
         vents the purges, advances the start-up, the short-circuit cycle and the current lag,
         and applies the 20 V and minimum-pressure shutdowns; sets ``on_bus`` for the next step.
         """
-        sp = self.sys
         self.current = current
         if not self.running or not connected:
             # off, or S4 open: the system is stopped; the next connection starts it again
             self.i_avail += self._alpha * (0.0 - self.i_avail)
-            self.start_left_s = sp.startup_s
+            self.start_left_s = self.sys.startup_s
             self.stack_current = 0.0
             self._k_run = 0
             self.on_bus = False
             return
-        if self._shorted:
-            i_stack = sp.short_circuit_a
-        else:
-            i_stack = current + self.aux_a
+        shorted = self._shorted
+        i_stack = self._short_a if shorted else current + self.aux_a
         self.stack_current = i_stack
-        used = self._g_per_c * i_stack * dt
-        self.h2_faraday_g += used
-        self._since_purge_g += used
-        self.h2_g -= used
+        h2 = self.h2_g - self._g_per_c * i_stack * dt  # Faraday (eq. M1) on the stack current
         if self.start_left_s > 0.0:
             self.start_left_s -= dt
             if self.start_left_s < 1e-9:
                 self.start_left_s = 0.0
+            k = 0
         else:
-            self._k_run += 1
-            if self._k_run % self._n_purge == 0:
-                loss = purge_loss_g(self._since_purge_g, sp)
+            k = self._k_run + 1
+            self._k_run = k
+            if k % self._n_purge == 0:  # vent a share of what was consumed since the last purge (eq. M6)
+                loss = purge_loss_g(self._h2_at_purge - h2, self.sys)
                 self.h2_purge_g += loss
-                self.h2_g -= loss
-                self._since_purge_g = 0.0
+                h2 -= loss
+                self._h2_at_purge = h2
                 self.purges += 1
-        if self.h2_g <= self._h2_min_g:  # the supply pressure is below the stack's minimum
-            if self.h2_g < 0.0:
+        self.h2_g = h2
+        if h2 <= self._h2_min_g:  # the supply pressure is below the stack's minimum
+            if h2 < 0.0:
                 self.h2_g = 0.0
             self.shut_down("hydrogen")
             return
-        if current > 0.0 and bus_v < self._shutdown_v:
-            self.shut_down("low_voltage")
-            return
-        if not self._shorted:
+        if current > 0.0:
+            if bus_v < self._shutdown_v:
+                self.shut_down("low_voltage")
+                return
+            self.aux_a = self._aux_w / bus_v
+        if not shorted:
             target, _ = self.current_at(bus_v)
             self.i_avail += self._alpha * (target - self.i_avail)
-        if bus_v > 0.0 and current > 0.0:
-            self.aux_a = self._aux_w / bus_v
-        started = self.start_left_s <= 0.0
-        shorted = started and self._n_short > 0 and \
-            (self._k_run % self._n_period) >= self._n_period - self._n_short
+        if k == 0:  # starting: not on the bus yet (on at the step that ends the start-up)
+            self.on_bus = self.start_left_s <= 0.0
+            return
+        shorted = k % self._n_period >= self._short_from
         if shorted and not self._shorted:
             self.short_circuits += 1
         self._shorted = shorted
-        self.on_bus = started and not shorted
+        self.on_bus = not shorted
+
+    @property
+    def h2_faraday_g(self) -> float:
+        """Hydrogen consumed by the stack current (eq. M1), without the purges [g]."""
+        return self.h2_start_g - self.h2_g - self.h2_purge_g
 
     def shut_down(self, reason: str) -> None:
         self.running = False
