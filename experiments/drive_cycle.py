@@ -9,7 +9,7 @@ file is what this module records.
 
 The shipped file, and the detector trained on it, were recorded before the body's mass and yaw
 inertia entered the wheel dynamics (docs/sim.md "Body inertia"): ``TRAINED_ON`` pins that plant
-(the motor's J_eq alone, rolling coefficient 0.0072) so the detector's training stays reproducible.
+(the motor's J_eq alone, rolling coefficient 0.0072, ideal diodes) so the detector's training stays reproducible.
 Recording the current plant (``--current-plant``) means retraining the shipped model with it.
 """
 
@@ -22,12 +22,13 @@ import numpy as np
 
 from experiments.lifetime import drive
 from models.body import BodyParams
+from models.diode import DiodeParams
 from models.robot import CONTROL_PERIOD_S
 from services.sim.plant import PlantConfig
 
 DRIVE_CYCLE_S = 240.0  # the training stretch (0–120 s) and the evaluation stretch after it (120–240 s)
 # the plant the shipped drive cycle was recorded on: no body inertia, its calibration then (docs/sim.md)
-TRAINED_ON = PlantConfig(body=BodyParams(inertia=False, rolling_coeff=0.0072))
+TRAINED_ON = PlantConfig(body=BodyParams(inertia=False, rolling_coeff=0.0072), diodes=DiodeParams(model="ideal"))
 OUT = Path(__file__).resolve().parents[1] / "services" / "collapse_detector" / "models" / "drive_cycle.npz"
 
 
