@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,12 +29,11 @@ import numpy as np
 from experiments.harness import run_mission, speed_loop
 from experiments.plotting import figure, reference, style, zoom_inset
 from experiments.report import json_safe, metrics_csv, metrics_table, write_csv
-from models.body import BodyParams
 from models.motor import MotorParams
 from models.robot import CONTROL_PERIOD_S
 from services.motion import baselines, gpc, mission
 from services.motion.config import MotionSection
-from services.motion.controller import baseline_gains, gpc_gains
+from services.motion.controller import baseline_gains, design_params, gpc_gains
 
 DT = CONTROL_PERIOD_S  # controller period Δ (docs/models.md "Robot")
 V_BUS = 24.0  # nominal bus for the comparisons (MegaMoto supply; packs ≈ 22–25 V, docs/models.md)
@@ -70,9 +68,10 @@ def nedc_speed(t: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------- controllers
-def make_controller(name: str, params: MotorParams, u_max: float, n_y: int = 10, lam: float = 1.0):
+def make_controller(name: str, params: MotorParams, u_max: float, n_y: int = 10, lam: float = 1.0,
+                    n_u: int | None = None):
     if name == "gpc":
-        return gpc.Gpc(gpc_gains(params, DT, n_y, lam), u_max)
+        return gpc.Gpc(gpc_gains(params, DT, n_y, lam, n_u), u_max)
     return baselines.Pid(baseline_gains(params, DT, "pi-cc" if name == "pi_cc" else "pid-zn"), DT, u_max)
 
 
@@ -158,15 +157,25 @@ def controllers(out_dir: str | Path) -> dict:
                "Bench motor step 0→100 rad/s, ±24 V, 0.01 N·m load step at 2 s (cf. thesis Fig. 28–30)", (8, 8))
 
     # 2. Robot wheel step 0 → 10 rad/s on both wheels: the driving mode of the coupled drive train, i.e.
-    # eq. 11–12 with J + m·r²/2 (models.body.mode_inertias). Controllers designed as motion designs them
-    # (Table 13); the motor alone (the model before the body's inertia) for comparison.
+    # eq. 11–12 with J + m·r²/2 (models.motor.mode_params, as the plant). Controllers designed as motion
+    # designs them (on that driving mode, GPC with the [motion.gpc] defaults; the baselines' rules fed the
+    # driving mode's reaction curve); for comparison the Table 13 design (n_y 10, λ 1) on the same plant,
+    # and on the motor alone (the model before the body's inertia).
     n = 600
     ref_r = np.full(n, 10.0)
-    on_robot = replace(robot, J_eq=BodyParams().mode_inertias(robot.J_eq)[0])
-    runs_r = {c: speed_loop(on_robot, make_controller(c, robot, V_BUS), ref_r) for c in CONTROLLERS}
+    on_robot = design_params(MotionSection())[0]
+    gcfg = MotionSection().gpc
+    robot_ctrl = {c: (make_controller(c, on_robot, V_BUS, gcfg.n_y, gcfg.lam, gcfg.n_u) if c == "gpc"
+                      else make_controller(c, on_robot, V_BUS)) for c in CONTROLLERS}
+    runs_r = {c: speed_loop(on_robot, robot_ctrl[c], ref_r) for c in CONTROLLERS}
+    runs_t = {c: speed_loop(on_robot, make_controller(c, robot, V_BUS), ref_r) for c in CONTROLLERS}
     runs_m = {c: speed_loop(robot, make_controller(c, robot, V_BUS), ref_r) for c in CONTROLLERS}
     res["step_robot"] = {c: criteria(r) for c, r in runs_r.items()}
+    res["step_robot_table13_design"] = {c: criteria(r) for c, r in runs_t.items()}
     res["step_robot_motor_only"] = {c: criteria(r) for c, r in runs_m.items()}
+    res["tuning_robot"] = {"gpc": {"n_y": gcfg.n_y, "n_u": gcfg.n_u, "lambda": gcfg.lam},
+                           "pi_cc": baseline_gains(on_robot, DT, "pi-cc").as_dict(),
+                           "pid_zn": baseline_gains(on_robot, DT, "pid-zn").as_dict()}
     res["robot_wheel_inertia_kgm2"] = on_robot.J_eq
     _runs_csv(out / "step_robot.csv", runs_r["gpc"]["t"], ref_r, runs_r)
     _plot_runs(out / "step_robot.png", ref_r, runs_r, [("y", "wheel ω [rad/s]"), ("u", "v_a [V]"), ("i", "i_a [A]")],
@@ -279,9 +288,12 @@ def controllers(out_dir: str | Path) -> dict:
           "", "## Step 0 → 100 rad/s, bench motor (load step 0.01 N·m at 2 s)", "",
           metrics_table(res["step"], keys + ["disturbance_iae"]), "",
           "## Step 0 → 10 rad/s, robot wheel (Table 13 motor + the body's inertia, both wheels)", "",
-          f"Wheel inertia J + m·r²/2 = {on_robot.J_eq:.4f} kg·m² (models.body); controllers designed on Table 13",
-          "alone, as the motion service designs them. 6 s shown; settling over the whole run.", "",
+          f"Wheel inertia J + m·r²/2 = {on_robot.J_eq:.4f} kg·m² (models.motor.mode_params); controllers designed",
+          f"on it, as the motion service designs them (GPC n_y {gcfg.n_y}, n_u {gcfg.n_u}, λ {gcfg.lam:g}; PI/PID on its",
+          "reaction curve). 6 s shown; settling over the whole run.", "",
           metrics_table(res["step_robot"], keys), "",
+          "Same plant, controllers designed on Table 13 alone (GPC n_y 10, λ 1; the design before):", "",
+          metrics_table(res["step_robot_table13_design"], keys), "",
           "Same step on the motor alone (J_eq = 0.0031 kg·m², the model before the body's inertia):", "",
           metrics_table(res["step_robot_motor_only"], keys), "",
           f"## NEDC (120 km/h → {w_max:.0f} rad/s), bench motor", "",
@@ -359,7 +371,7 @@ def kf(out_dir: str | Path, noise_rad_s: float = 1.0, seed: int = 1, mission_fil
     md = ["# KF effect on GPC path following (thesis §5.1)", "",
           f"Mission {m.name!r} ({m.speed_m_s} m/s) on the simulator's whole plant (battery only; robot motors,",
           "Table 13; body load torques; the MIDG's Gauss–Markov GPS error at 10 Hz), encoder 4096 counts/rev plus",
-          f"Gaussian speed noise σ = {noise_rad_s} rad/s, GPC n_y = 10, λ = 1, seed {seed}. Energy: drawn by the",
+          f"Gaussian speed noise σ = {noise_rad_s} rad/s, GPC on the driving/turning modes with the [motion] defaults, seed {seed}. Energy: drawn by the",
           "two armatures (regenerated energy apart).", "",
           metrics_table(rows, keys, first="variant"), ""]
     (out / "results.md").write_text("\n".join(md))

@@ -216,6 +216,13 @@ class PMDCMotor:
         self.mean_current = float(current)
 
 
+def mode_params(params: MotorParams, m_s: float, m_c: float) -> tuple[MotorParams, MotorParams]:
+    """(driving, turning): eq. 11–12 of the common mode (J_v = J + M_s + M_c) and of the differential
+    mode (J_θ = J + M_s − M_c) of two wheels coupled by the mass matrix (module doc). The plant
+    (``DriveTrain``) and the motion controller's design (services/motion/controller.py) both use it."""
+    return replace(params, J_eq=params.J_eq + m_s + m_c), replace(params, J_eq=params.J_eq + m_s - m_c)
+
+
 def coupled_state_matrices(params: MotorParams, m_s: float, m_c: float,
                            driven: tuple[bool, bool] = (True, True)) -> tuple[np.ndarray, np.ndarray]:
     """(A_c, B_c) of two motors coupled by the mass matrix (module doc), x = [ω_L, ω_R, i_L, i_R],
@@ -266,8 +273,9 @@ class DriveTrain:
         self.params = params
         self.dt = dt
         self.m_s, self.m_c = float(m_s), float(m_c)
-        self._kc = self._coefficients(PMDCMotor(replace(params, J_eq=params.J_eq + m_s + m_c), dt))  # J_v: driving
-        self._kd = self._coefficients(PMDCMotor(replace(params, J_eq=params.J_eq + m_s - m_c), dt))  # J_θ: turning
+        driving, turning = mode_params(params, m_s, m_c)
+        self._kc = self._coefficients(PMDCMotor(driving, dt))  # J_v: driving
+        self._kd = self._coefficients(PMDCMotor(turning, dt))  # J_θ: turning
         self._open: dict[tuple[bool, bool], tuple[np.ndarray, ...]] = {}
         self.reset()
 

@@ -12,16 +12,26 @@ from models.robot import CONTROL_PERIOD_S, MAX_WHEEL_RAD_S, WHEEL_RADIUS_M, WHEE
 
 
 class GpcSection(StrictModel):
-    # Thesis §4.3.3: the bench tests used n_y = 10, λ = 1 (docs/models.md "Control").
-    n_y: int = Field(default=10, ge=1, le=500, description="prediction horizon, samples")
-    n_u: int | None = Field(default=None, ge=1, le=500, description="control horizon (default n_y, as the thesis)")
-    lam: float = Field(default=1.0, ge=0.0, le=1e9, description="λ, weight on Δu (eq. 36)")
+    # Thesis §4.3.3: the bench tests used n_y = 10, λ = 1 (docs/models.md "Control"), on a 39 ms motor.
+    # On the robot (J_v = 0.0922 kg·m², 1.15 s) n_y = 50 (0.5 s, about half the time constant), n_u = 3
+    # and λ = 10 V²/(rad/s)²: wheel step 0 → 10 rad/s settles in 1.37 s with 0.1 % overshoot, and the
+    # controller's gain on the newest speed sample is 57 V/(rad/s) instead of 108 with n_u = n_y
+    # (encoder quantisation 0.15 rad/s per count stays a few volts); docs/sim.md "Speed loop redesign".
+    n_y: int = Field(default=50, ge=1, le=500, description="prediction horizon, samples")
+    n_u: int | None = Field(default=3, ge=1, le=500, description="control horizon (None: n_y, as the thesis)")
+    lam: float = Field(default=10.0, ge=0.0, le=1e9, description="λ, weight on Δu (eq. 36)")
 
 
 class KalmanSection(StrictModel):
     enabled: bool = True  # the thesis's final design: GPC on the filtered speed (eq. 81)
-    q: tuple[Variance, Variance] = (0.03, 0.03)  # thesis §5.1; finite, positive (common/config.py)
-    r: Variance = 0.1  # thesis §5.1
+    # per wheel; the driving/turning filters use half of each (controller.wheel_filter). Thesis §5.1 had
+    # Q = diag(0.03, 0.03), R = 0.1 by trial and error on the light plant. R = σ² of the encoder speed
+    # (1 rad/s, the kf experiment's noise); Q_ω = 1e-3 (rad/s)²: the unmodelled load (≈ 0.1 N·m of rolling
+    # and scrub, models/body.py) moves ω by T·Δ/J_θ ≈ 0.02–0.03 rad/s a step (the mission's pack current
+    # is the same within 0.01 A for Q_ω from 1e-3 to 3e-2, docs/sim.md);
+    # Q_i = 0.02 A²: ≈ 0.5 V of unmodelled armature voltage moves i by 0.5·Δ/L_a ≈ 0.14 A a step (Table 13).
+    q: tuple[Variance, Variance] = (1e-3, 0.02)  # finite, positive (common/config.py)
+    r: Variance = 1.0
     discretisation: Literal["zoh", "euler"] = "zoh"  # euler = thesis eq. 14 (see kalman.py)
     adaptive: bool = False  # online Q/R estimation (innovation-based), the thesis's suggestion
     adaptive_window: int = Field(default=100, ge=10, le=100_000)
@@ -29,8 +39,10 @@ class KalmanSection(StrictModel):
 
 class IosflSection(StrictModel):
     b: float = Field(default=0.2, gt=0.0, le=5.0, description="point B ahead of the axle, m (eq. 60)")
-    k_x: float = Field(default=1.0, gt=0.0, le=100.0)  # eq. 68
-    k_y: float = Field(default=1.0, gt=0.0, le=100.0)  # eq. 69
+    # eq. 68-69; 0.5 /s (was 1): an outer loop about twice as slow as the 22 kg body's wheel loops
+    # (settling ≈ 1.4 s), docs/sim.md "Speed loop redesign"
+    k_x: float = Field(default=0.5, gt=0.0, le=100.0)  # eq. 68
+    k_y: float = Field(default=0.5, gt=0.0, le=100.0)  # eq. 69
     feedforward: bool = True  # add the reference velocity to eq. 68-69 (False: the thesis as printed)
     heading: Literal["odometry", "midg"] = "odometry"  # θ from eq. 54 (thesis §4.4) or MIDG II yaw
     max_wheel_rad_s: float = Field(default=MAX_WHEEL_RAD_S, gt=0.0, le=200.0)  # thesis Table 1
@@ -41,6 +53,9 @@ class IosflSection(StrictModel):
 class MotionSection(StrictModel):
     controller: Literal["gpc", "pi-cc", "pid-zn"] = "gpc"
     motor: Literal["robot", "bench"] = "robot"  # robot: Table 13; bench: Table 9 modified (docs/models.md)
+    # design the driving/turning loops on Table 13 + the body's reflected inertia (models/body.py, the
+    # plant's mass matrix); false: on Table 13's J_eq alone (the thesis's per-wheel design)
+    body_inertia: bool = True
     dt_s: float = Field(default=CONTROL_PERIOD_S, gt=0.0, le=1.0)  # controller period Δ
     mission: Path | None = Field(default=None, description="mission JSON (default: the package's default.json)")
     max_lead_m: float = Field(default=2.0, gt=0.0, le=100.0, description="reference waits this far ahead")
@@ -48,7 +63,9 @@ class MotionSection(StrictModel):
     # thesis); 0.3 at 10 Hz is a ≈ 0.3 s complementary filter (0.3 m white GPS noise → ≈ 0.13 m). Measured on
     # the default mission (σ_GPS 0.3 m, encoder noise 1 rad/s, KF on): g = 1 → RMS cross-track 0.12 m but
     # 4.2 Wh (the controller chases every fix); g = 0.3 → 0.13 m, 1.44 Wh; g = 0.1 → 0.17 m, 1.20 Wh.
-    gps_gain: float = Field(default=0.3, gt=0.0, le=1.0)
+    # With the 22 kg body every chased GPS wander costs kinetic energy: 0.1 (a ≈ 1 s filter) is the default
+    # since the loops were designed on the body (docs/sim.md "Speed loop redesign").
+    gps_gain: float = Field(default=0.1, gt=0.0, le=1.0)
     driver_limit_v: float = Field(default=28.0, gt=0.0, le=100.0)  # MegaMoto 5-28 V (thesis Table 3)
     nominal_bus_v: float = Field(default=22.4, gt=0.0, le=100.0)  # pack nominal (Table 4) until measured
     wheel_timeout_s: float = Field(default=0.05, gt=0.0, le=10.0)  # no wheel sample for 50 ms → stale

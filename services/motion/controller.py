@@ -3,13 +3,19 @@
 
 One :meth:`MotionController.step` per wheel sample (100 Hz):
 
-1. each wheel's KF predicts with the voltage applied over the last period and corrects with the
-   measured speed (eq. 47–51) — or passes the measurement through when the KF is off;
+1. the two wheels are handled in the coordinates the robot's body decouples them into (models/motor.py
+   ``DriveTrain``): the driving mode (half sum of the wheel speeds and voltages) and the turning mode
+   (half difference), each eq. 11–12 with its own inertia J_v = J + m·r²/2 and J_θ = J + 2·I_z·r²/b²
+   (``design_params``; ``[motion] body_inertia = false`` designs both on Table 13's J_eq alone, which
+   is the per-wheel design of the thesis). Each mode's KF predicts with the voltage applied over the
+   last period and corrects with the measured speed (eq. 47–51) — or passes it through when the KF is off;
 2. odometry (eq. 52–54) integrates the estimated wheel speeds; each ``gps/enu`` fix pulls the
    position towards it (:meth:`on_position`); the heading comes from odometry (default) or MIDG yaw;
 3. the mission's moving reference point and IOSFL (eq. 60–69) give (v, ω), saturated to the wheels'
    20 rad/s, and the wheel references (eq. 58–59);
-4. each wheel controller computes its voltage, limited to ±min(V_bus, driver limit) without wind-up.
+4. each mode's controller (GPC or PI/PID) computes its voltage; the wheel voltages u_R,L = u_v ± u_θ are
+   limited to ±min(V_bus, driver limit) without wind-up, the turning mode served first (it keeps the
+   robot on the path) and the driving mode given what is left.
 
 Stale inputs and a finished mission command zero volts; the controllers' memories record that zero
 was applied, so control resumes without a bump.
@@ -22,7 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.motor import MotorParams, PMDCMotor
+from models.body import BodyParams
+from models.motor import MotorParams, PMDCMotor, mode_params
 from services.motion import baselines, gpc, iosfl, kalman
 from services.motion.config import MotionSection
 from services.motion.mission import Mission, PathTracker
@@ -30,6 +37,16 @@ from services.motion.mission import Mission, PathTracker
 
 def motor_params(name: str) -> MotorParams:
     return MotorParams.robot() if name == "robot" else MotorParams.bench()
+
+
+def design_params(cfg: MotionSection) -> tuple[MotorParams, MotorParams]:
+    """(driving, turning) motor models the loops are designed on: Table 13 with the body's inertia
+    reflected (``models.motor.mode_params`` on ``models.body.BodyParams``' mass matrix, the plant's own
+    function) for the robot; the motor alone for the bench motor or with ``body_inertia`` off."""
+    p = motor_params(cfg.motor)
+    if cfg.motor == "robot" and cfg.body_inertia:
+        return mode_params(p, *BodyParams().wheel_mass_matrix())
+    return p, p
 
 
 def gpc_gains(params: MotorParams, dt: float, n_y: int, lam: float, n_u: int | None = None) -> gpc.GpcGains:
@@ -59,11 +76,14 @@ def wheel_controller(cfg: MotionSection, params: MotorParams) -> gpc.Gpc | basel
 
 
 def wheel_filter(cfg: MotionSection, params: MotorParams) -> kalman.WheelKF | None:
+    """KF of one mode. The mode's speed is the mean of two encoders (half sum or half difference),
+    so its measurement noise is R/2, and the process noise of a half sum of two wheels' is Q/2."""
     if not cfg.kalman.enabled:
         return None
     A, B = kalman.model_matrices(params, cfg.dt_s, cfg.kalman.discretisation)
     ad = kalman.AdaptiveConfig(window=cfg.kalman.adaptive_window) if cfg.kalman.adaptive else None
-    return kalman.WheelKF(A, B, tuple(cfg.kalman.q), cfg.kalman.r, adaptive=ad)
+    q1, q2 = cfg.kalman.q
+    return kalman.WheelKF(A, B, (q1 / 2.0, q2 / 2.0), cfg.kalman.r / 2.0, adaptive=ad)
 
 
 @dataclass
@@ -84,6 +104,7 @@ class MotionController:
     def __init__(self, cfg: MotionSection, mission: Mission) -> None:
         self.cfg = cfg
         self.params = motor_params(cfg.motor)
+        self.driving, self.turning = design_params(cfg)
         c = cfg.iosfl
         self.iosfl = iosfl.IosflParams(b=c.b, k_x=c.k_x, k_y=c.k_y, wheel_radius=c.wheel_radius_m,
                                        wheel_separation=c.wheel_separation_m, max_wheel_rad_s=c.max_wheel_rad_s,
@@ -91,10 +112,10 @@ class MotionController:
                                        max_omega=2 * c.max_wheel_rad_s * c.wheel_radius_m / c.wheel_separation_m,
                                        feedforward=c.feedforward)
         self.odo = iosfl.Odometry(r=c.wheel_radius_m, L=c.wheel_separation_m)
-        self.left = wheel_controller(cfg, self.params)
-        self.right = wheel_controller(cfg, self.params)
-        self.kf_left = wheel_filter(cfg, self.params)
-        self.kf_right = wheel_filter(cfg, self.params)
+        self.drive = wheel_controller(cfg, self.driving)  # driving mode: (ω_R + ω_L)/2
+        self.turn = wheel_controller(cfg, self.turning)  # turning mode: (ω_R − ω_L)/2
+        self.kf_drive = wheel_filter(cfg, self.driving)
+        self.kf_turn = wheel_filter(cfg, self.turning)
         self.set_mission(mission)
         self.have_position = False
         self.last = StepResult(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -126,42 +147,49 @@ class MotionController:
             self.odo.theta = yaw
 
     def _filter(self, w_l: float, w_r: float) -> tuple[float, float]:
-        if self.kf_left is None or self.kf_right is None:
-            return w_l, w_r
-        return self.kf_left.step(self.left.u, w_l), self.kf_right.step(self.right.u, w_r)
+        """(driving, turning) speed estimates from the measured wheel speeds."""
+        w_c, w_d = 0.5 * (w_r + w_l), 0.5 * (w_r - w_l)
+        if self.kf_drive is None or self.kf_turn is None:
+            return w_c, w_d
+        return self.kf_drive.step(self.drive.u, w_c), self.kf_turn.step(self.turn.u, w_d)
 
     def step(self, w_l: float, w_r: float, dt: float, bus_v: float) -> StepResult:
         """One control period with the measured wheel speeds (rad/s); returns the voltages to apply.
 
         The wheel GPCs are fed the Kalman estimates (eq. 81) when the KF is on.
         """
-        est_l, est_r = self._filter(w_l, w_r)  # eq. 47-51 (eq. 81: the GPC uses the estimate)
+        est_c, est_d = self._filter(w_l, w_r)  # eq. 47-51 (eq. 81: the GPC uses the estimate)
+        est_l, est_r = est_c - est_d, est_c + est_d
         self.odo.step(est_r, est_l, dt)  # eq. 52-54
         xd, yd, vxd, vyd = self.tracker.update(self.odo.x, self.odo.y, dt)
         self.ref_xy = (xd, yd)
         if self.tracker.done:
-            return self.hold(est_l, est_r, estimated=True)
+            return self._hold(est_c, est_d)
         v, omega, _sat = iosfl.control(self.odo.x, self.odo.y, self.odo.theta, xd, yd, self.iosfl, vxd, vyd)
         ref_r, ref_l = iosfl.wheel_refs(v, omega, self.iosfl.wheel_radius, self.iosfl.wheel_separation)  # eq. 58-59
         u_max = min(bus_v, self.cfg.driver_limit_v) if bus_v > 0.0 else 0.0
-        u_l = self.left.step(ref_l, est_l, u_max)
-        u_r = self.right.step(ref_r, est_r, u_max)
+        u_d = self.turn.step(0.5 * (ref_r - ref_l), est_d, u_max)  # |u_d| ≤ u_max
+        u_c = self.drive.step(0.5 * (ref_r + ref_l), est_c, u_max - abs(u_d))  # so |u_c ± u_d| ≤ u_max
+        u_l, u_r = u_c - u_d, u_c + u_d
         self.last = StepResult(u_l, u_r, ref_l, ref_r, est_l, est_r, v, omega)
         return self.last
 
     def hold(self, w_l: float, w_r: float, dt: float = 0.0, estimated: bool = False) -> StepResult:
         """A period with zero volts commanded (stale inputs, mission done): filters and odometry keep
-        running, the reference point does not move, the controllers record that zero was applied."""
+        running, the reference point does not move, the controllers record that zero was applied.
+        ``estimated``: w_l, w_r are already the estimates (no filter step, no odometry)."""
         if estimated:
-            est_l, est_r = w_l, w_r
-        else:
-            est_l, est_r = self._filter(w_l, w_r)
-            if dt > 0.0:
-                self.odo.step(est_r, est_l, dt)
-                self.tracker.update(self.odo.x, self.odo.y, dt, advance=False)
-        self.left.hold(est_l, 0.0)
-        self.right.hold(est_r, 0.0)
-        self.last = StepResult(0.0, 0.0, 0.0, 0.0, est_l, est_r, 0.0, 0.0)
+            return self._hold(0.5 * (w_r + w_l), 0.5 * (w_r - w_l))
+        est_c, est_d = self._filter(w_l, w_r)
+        if dt > 0.0:
+            self.odo.step(est_c + est_d, est_c - est_d, dt)
+            self.tracker.update(self.odo.x, self.odo.y, dt, advance=False)
+        return self._hold(est_c, est_d)
+
+    def _hold(self, est_c: float, est_d: float) -> StepResult:
+        self.drive.hold(est_c, 0.0)
+        self.turn.hold(est_d, 0.0)
+        self.last = StepResult(0.0, 0.0, 0.0, 0.0, est_c - est_d, est_c + est_d, 0.0, 0.0)
         return self.last
 
 
