@@ -19,9 +19,9 @@ Calibrated numbers (models/body.py and services/sim/plant.py defaults), with the
 - electronics 0.45 A (≈ 10.5 W at 23 V): Arduino Mega (~0.1 A), MIDG II (~2.5 W), four current
   sensors on ±15 V, relay coils and the H-bridge logic; the laptop runs on its own battery.
 - mass 22 kg (10 kg chassis, Table 1; 2 × 1 kg packs, 0.5 kg fuel cell, cylinder, supercapacitor,
-  electronics), rolling-resistance coefficient (0.0045 with the body's inertia in the wheel
-  dynamics; 0.0072 before) and turn scrub torque tuned so that the average pack current of one
-  lap is within 2.15 A ± 15 % under both drivers (they differ by ≈ 0.6 A: docs/sim.md).
+  electronics), rolling-resistance coefficient 0.0072 and turn scrub torque tuned so that the
+  average pack current of one lap is within 2.15 A ± 15 % under both drivers (they differ by
+  ≈ 0.07 A since the wheel loops are designed on the body's inertia: docs/sim.md).
 ``python -m experiments.calibration`` prints one JSON line per driver; docs/sim.md has the numbers.
 """
 

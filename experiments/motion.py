@@ -288,9 +288,9 @@ def controllers(out_dir: str | Path) -> dict:
           "", "## Step 0 → 100 rad/s, bench motor (load step 0.01 N·m at 2 s)", "",
           metrics_table(res["step"], keys + ["disturbance_iae"]), "",
           "## Step 0 → 10 rad/s, robot wheel (Table 13 motor + the body's inertia, both wheels)", "",
-          f"Wheel inertia J + m·r²/2 = {on_robot.J_eq:.4f} kg·m² (models.motor.mode_params); controllers designed",
-          f"on it, as the motion service designs them (GPC n_y {gcfg.n_y}, n_u {gcfg.n_u}, λ {gcfg.lam:g}; PI/PID on its",
-          "reaction curve). 6 s shown; settling over the whole run.", "",
+          f"Wheel inertia J + m·r²/2 = {on_robot.J_eq:.4f} kg·m² (models.motor.mode_params); controllers",
+          f"designed on it, as the motion service designs them (GPC n_y {gcfg.n_y}, n_u {gcfg.n_u}, λ {gcfg.lam:g};",
+          "PI/PID rules on its reaction curve). 6 s shown; settling over the whole run.", "",
           metrics_table(res["step_robot"], keys), "",
           "Same plant, controllers designed on Table 13 alone (GPC n_y 10, λ 1; the design before):", "",
           metrics_table(res["step_robot_table13_design"], keys), "",
@@ -371,7 +371,8 @@ def kf(out_dir: str | Path, noise_rad_s: float = 1.0, seed: int = 1, mission_fil
     md = ["# KF effect on GPC path following (thesis §5.1)", "",
           f"Mission {m.name!r} ({m.speed_m_s} m/s) on the simulator's whole plant (battery only; robot motors,",
           "Table 13; body load torques; the MIDG's Gauss–Markov GPS error at 10 Hz), encoder 4096 counts/rev plus",
-          f"Gaussian speed noise σ = {noise_rad_s} rad/s, GPC on the driving/turning modes with the [motion] defaults, seed {seed}. Energy: drawn by the",
+          f"Gaussian speed noise σ = {noise_rad_s} rad/s, GPC per mode ([motion] defaults), seed {seed}.",
+          "Energy: drawn by the",
           "two armatures (regenerated energy apart).", "",
           metrics_table(rows, keys, first="variant"), ""]
     (out / "results.md").write_text("\n".join(md))

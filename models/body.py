@@ -126,8 +126,8 @@ class BodyParams(StrictModel):
                                     description="uniform 22 kg over Table 1's 650 × 330 mm footprint")
     inertia: bool = Field(default=True, description="reflect the body's mass and yaw inertia to the wheels "
                                                     "(False: the motor's J_eq only, the model before)")
-    rolling_coeff: float = Field(default=0.0045, ge=0.0, description="calibrated to Table 10's current (0.0072 before "
-                                 "the body's inertia was modelled), docs/sim.md")
+    rolling_coeff: float = Field(default=0.0072, ge=0.0, description="calibrated to Table 10's current with both "
+                                 "drivers (0.0045 while the wheel loops ignored the body's inertia), docs/sim.md")
     turn_torque_nm: float = Field(default=0.05, ge=0.0, description="scrub torque while turning, calibrated")
     smooth_rad_s: float = Field(default=0.2, gt=0.0, description="tanh smoothing of Coulomb terms at standstill")
 
