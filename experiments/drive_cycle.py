@@ -9,8 +9,9 @@ file is what this module records.
 
 The shipped file, and the detector trained on it, were recorded before the body's mass and yaw
 inertia entered the wheel dynamics (docs/sim.md "Body inertia"): ``TRAINED_ON`` pins that plant
-(the motor's J_eq alone, rolling coefficient 0.0072) so the detector's training stays reproducible.
-Recording the current plant (``--current-plant``) means retraining the shipped model with it.
+(the motor's J_eq alone, rolling coefficient 0.0072), and ``RECORDED_WITH`` the controller of then
+(per-wheel design on J_eq), so the detector's training stays reproducible. Recording the current
+plant and controller (``--current-plant``) means retraining the shipped model with it.
 """
 
 from __future__ import annotations
@@ -23,17 +24,24 @@ import numpy as np
 from experiments.lifetime import drive
 from models.body import BodyParams
 from models.robot import CONTROL_PERIOD_S
+from services.motion.config import MotionSection
 from services.sim.plant import PlantConfig
 
 DRIVE_CYCLE_S = 240.0  # the training stretch (0–120 s) and the evaluation stretch after it (120–240 s)
 # the plant the shipped drive cycle was recorded on: no body inertia, its calibration then (docs/sim.md)
 TRAINED_ON = PlantConfig(body=BodyParams(inertia=False, rolling_coeff=0.0072))
+# the controller it was recorded under: the per-wheel design on the motor's J_eq with the tuning of then
+# (GPC n_y 10, λ 1; KF Q 0.03, R 0.1 of thesis §5.1; GPS gain 0.3; IOSFL k 1), docs/sim.md "Speed loop redesign"
+RECORDED_WITH = MotionSection.model_validate({
+    "body_inertia": False, "gpc": {"n_y": 10, "n_u": None, "lam": 1.0},
+    "kalman": {"q": (0.03, 0.03), "r": 0.1}, "gps_gain": 0.3, "iosfl": {"k_x": 1.0, "k_y": 1.0}})
 OUT = Path(__file__).resolve().parents[1] / "services" / "collapse_detector" / "models" / "drive_cycle.npz"
 
 
-def record(seconds: float, plant_config: PlantConfig = TRAINED_ON) -> np.ndarray:
+def record(seconds: float, plant_config: PlantConfig = TRAINED_ON,
+           motion: MotionSection = RECORDED_WITH) -> np.ndarray:
     """Pack current (A, discharging positive), one sample per control period Δ, over ``seconds``."""
-    res = drive("battery", seconds, record_every_s=CONTROL_PERIOD_S, plant_config=plant_config).result
+    res = drive("battery", seconds, record_every_s=CONTROL_PERIOD_S, motion=motion, plant_config=plant_config).result
     return np.asarray(res.trace["pack_i_battery1"], dtype=float)
 
 
@@ -44,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--current-plant", action="store_true",
                    help="record on today's plant defaults instead of the one the shipped detector was trained on")
     args = p.parse_args(argv)
-    current = record(args.seconds, PlantConfig() if args.current_plant else TRAINED_ON)
+    current = record(args.seconds, *((PlantConfig(), MotionSection()) if args.current_plant
+                                     else (TRAINED_ON, RECORDED_WITH)))
     np.savez_compressed(args.out, current_a=current, ts_s=np.float64(CONTROL_PERIOD_S))
     print(f"{args.out}: {len(current)} samples, mean {current.mean():.3f} A")
     return 0

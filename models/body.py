@@ -69,12 +69,18 @@ def wheel_mass_matrix(mass_kg: float, yaw_inertia_kgm2: float, r: float = WHEEL_
     return lin + rot, lin - rot
 
 
+def modal_inertias(j_wheel: float, m_s: float, m_c: float) -> tuple[float, float]:
+    """(J_v, J_θ) = (J + M_s + M_c, J + M_s − M_c): the eigenvalues of the wheels' mass matrix
+    [[J + M_s, M_c], [M_c, J + M_s]] (module doc). The plant (``models.motor.DriveTrain``) and the
+    motion controller's design both get their inertias here (through ``models.motor.mode_params``)."""
+    return j_wheel + m_s + m_c, j_wheel + m_s - m_c
+
+
 def mode_inertias(j_wheel: float, mass_kg: float, yaw_inertia_kgm2: float, r: float = WHEEL_RADIUS_M,
                   b: float = WHEEL_SEPARATION_M) -> tuple[float, float]:
     """(J_v, J_θ): inertia of the common mode (driving, J + m·r²/2) and of the differential mode
     (turning, J + 2·I_z·r²/b²) of the wheels' mass matrix, ``j_wheel`` the motor's own J_eq."""
-    m_s, m_c = wheel_mass_matrix(mass_kg, yaw_inertia_kgm2, r, b)
-    return j_wheel + m_s + m_c, j_wheel + m_s - m_c
+    return modal_inertias(j_wheel, *wheel_mass_matrix(mass_kg, yaw_inertia_kgm2, r, b))
 
 
 def kinetic_energy(j_wheel: float, mass_kg: float, yaw_inertia_kgm2: float, w_left: float, w_right: float,

@@ -48,6 +48,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from models.body import modal_inertias
 from models.robot import CONTROL_PERIOD_S
 
 
@@ -220,7 +221,8 @@ def mode_params(params: MotorParams, m_s: float, m_c: float) -> tuple[MotorParam
     """(driving, turning): eq. 11–12 of the common mode (J_v = J + M_s + M_c) and of the differential
     mode (J_θ = J + M_s − M_c) of two wheels coupled by the mass matrix (module doc). The plant
     (``DriveTrain``) and the motion controller's design (services/motion/controller.py) both use it."""
-    return replace(params, J_eq=params.J_eq + m_s + m_c), replace(params, J_eq=params.J_eq + m_s - m_c)
+    j_v, j_theta = modal_inertias(params.J_eq, m_s, m_c)
+    return replace(params, J_eq=j_v), replace(params, J_eq=j_theta)
 
 
 def coupled_state_matrices(params: MotorParams, m_s: float, m_c: float,

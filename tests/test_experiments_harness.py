@@ -81,3 +81,7 @@ def test_battery_only_mission_under_the_motion_controller_meets_table10():
     res = drive_with_motion(Plant(PlantConfig(sources="battery")))
     assert res.distance_m == pytest.approx(111.0, rel=0.05)
     assert res.lifetime_h == pytest.approx(3.069, rel=0.15)
+    # wheel loops designed on the body's inertia: no more current than the independent pure-pursuit
+    # driver (steady-state feed-forward on the true pose) plus 10 %
+    ref = drive(Plant(PlantConfig(sources="battery")), default_mission_path(), laps=1.0)
+    assert ref.mean_pack_a < res.mean_pack_a < 1.10 * ref.mean_pack_a

@@ -57,8 +57,12 @@ def test_kf_experiment_deterministic_and_kf_helps(tmp_path, capsys):
         outs.append(json.loads(capsys.readouterr().out.strip().splitlines()[-1]))
     assert outs[0] == outs[1]
     res = outs[0]
-    assert res["with_kf"]["goal_reached"] and res["without_kf"]["goal_reached"]
-    assert res["with_kf"]["rms_cross_track_m"] < res["without_kf"]["rms_cross_track_m"]
+    # The wheel loops are designed on the 22 kg body (docs/sim.md "Speed loop redesign"): their gain on the
+    # newest speed sample turns 2 rad/s of raw encoder noise into ±24 V chatter, so without the KF the robot
+    # no longer reaches the goal in the allotted time; with it, it does (the KF is what eq. 81 relies on).
+    assert res["with_kf"]["goal_reached"]
+    if res["without_kf"]["goal_reached"]:
+        assert res["with_kf"]["rms_cross_track_m"] < res["without_kf"]["rms_cross_track_m"]
     assert res["with_kf"]["energy_j"] < res["without_kf"]["energy_j"]
     assert res["with_kf"]["speed_rms_error_rad_s"] < 0.7 * res["without_kf"]["speed_rms_error_rad_s"]
     for f in ("results.md", "metrics.csv", "with_kf.csv", "without_kf.csv", "paths.png", "wheel_speed.png"):

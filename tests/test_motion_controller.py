@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from experiments.harness import run_mission
-from services.motion import mission
+from experiments.harness import run_mission, speed_loop
+from experiments.motion import criteria
+from models.body import BodyParams
+from services.motion import gpc, mission
 from services.motion.config import MotionSection
-from services.motion.controller import MotionController
+from services.motion.controller import MotionController, design_params, gpc_gains
 
 L_PATH = mission.Mission("L", np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 4.0]]), 0.6)
 
@@ -53,3 +55,27 @@ def test_hold_keeps_reference_and_resumes_without_bump():
     assert ctrl.tracker.s_ref == s_ref  # the reference waited
     r = ctrl.step(3.0, 3.0, 0.01, 24.0)
     assert abs(r.left_v) < 5.0  # first command after the hold starts from the applied zero
+
+
+def test_loops_are_designed_on_the_eigen_inertias_of_the_plants_mass_matrix():
+    cfg = MotionSection()
+    driving, turning = design_params(cfg)
+    j = MotionController(cfg, L_PATH).params.J_eq
+    m_s, m_c = BodyParams().wheel_mass_matrix()
+    eig = np.linalg.eigvalsh(np.array([[j + m_s, m_c], [m_c, j + m_s]]))  # independent of models.motor
+    assert sorted([driving.J_eq, turning.J_eq]) == pytest.approx(list(eig), rel=1e-12)
+    assert driving.J_eq == pytest.approx(j + BodyParams().mass_kg * 0.09 ** 2 / 2, rel=1e-12)  # J + m·r²/2, r Table 1
+    off = design_params(MotionSection.model_validate({"body_inertia": False}))
+    assert off[0].J_eq == off[1].J_eq == j
+    bench = design_params(MotionSection.model_validate({"motor": "bench"}))
+    assert bench[0] == bench[1]  # the bench motor carries no body
+
+
+def test_gpc_step_on_the_robot_plant_settles_fast_without_overshoot():
+    # 0 → 10 rad/s on the driving mode (the robot's two wheels together), ±24 V, encoder quantisation
+    cfg = MotionSection()
+    plant = design_params(cfg)[0]
+    g = gpc_gains(plant, cfg.dt_s, cfg.gpc.n_y, cfg.gpc.lam, cfg.gpc.n_u)
+    c = criteria(speed_loop(plant, gpc.Gpc(g, 24.0), np.full(600, 10.0)))
+    assert c["settling_s"] < 1.5
+    assert c["overshoot_pct"] < 10.0

@@ -126,6 +126,13 @@ class Pid:
         """A sample where the output was forced to u: restart bumplessly from there."""
         self.reset(y, u)
 
+    def correct(self, u: float) -> None:
+        """The last command was limited further downstream to ``u``: back-calculate that too."""
+        if math.isfinite(self.g.ti):
+            self._i += self.dt / self._tt * (u - self.u)
+        self.saturated = self.saturated or u != self.u
+        self.u = float(u)
+
     def step(self, r: float, y: float, u_max: float | None = None) -> float:
         g, dt = self.g, self.dt
         e = r - y

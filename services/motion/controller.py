@@ -13,9 +13,9 @@ One :meth:`MotionController.step` per wheel sample (100 Hz):
    position towards it (:meth:`on_position`); the heading comes from odometry (default) or MIDG yaw;
 3. the mission's moving reference point and IOSFL (eq. 60–69) give (v, ω), saturated to the wheels'
    20 rad/s, and the wheel references (eq. 58–59);
-4. each mode's controller (GPC or PI/PID) computes its voltage; the wheel voltages u_R,L = u_v ± u_θ are
-   limited to ±min(V_bus, driver limit) without wind-up, the turning mode served first (it keeps the
-   robot on the path) and the driving mode given what is left.
+4. each mode's controller (GPC or PI/PID) computes its voltage; each wheel voltage u_R,L = u_v ± u_θ is
+   limited to ±min(V_bus, driver limit) and the modes' memories take the half sum and half difference
+   of what the wheels were given (no wind-up).
 
 Stale inputs and a finished mission command zero volts; the controllers' memories record that zero
 was applied, so control resumes without a bump.
@@ -77,13 +77,13 @@ def wheel_controller(cfg: MotionSection, params: MotorParams) -> gpc.Gpc | basel
 
 def wheel_filter(cfg: MotionSection, params: MotorParams) -> kalman.WheelKF | None:
     """KF of one mode. The mode's speed is the mean of two encoders (half sum or half difference),
-    so its measurement noise is R/2, and the process noise of a half sum of two wheels' is Q/2."""
+    so its measurement noise is R/2, its process noise Q/2 and its initial covariance P₀/2."""
     if not cfg.kalman.enabled:
         return None
     A, B = kalman.model_matrices(params, cfg.dt_s, cfg.kalman.discretisation)
     ad = kalman.AdaptiveConfig(window=cfg.kalman.adaptive_window) if cfg.kalman.adaptive else None
     q1, q2 = cfg.kalman.q
-    return kalman.WheelKF(A, B, (q1 / 2.0, q2 / 2.0), cfg.kalman.r / 2.0, adaptive=ad)
+    return kalman.WheelKF(A, B, (q1 / 2.0, q2 / 2.0), cfg.kalman.r / 2.0, p0=0.5, adaptive=ad)  # P₀ = 1 per wheel
 
 
 @dataclass
@@ -168,9 +168,12 @@ class MotionController:
         v, omega, _sat = iosfl.control(self.odo.x, self.odo.y, self.odo.theta, xd, yd, self.iosfl, vxd, vyd)
         ref_r, ref_l = iosfl.wheel_refs(v, omega, self.iosfl.wheel_radius, self.iosfl.wheel_separation)  # eq. 58-59
         u_max = min(bus_v, self.cfg.driver_limit_v) if bus_v > 0.0 else 0.0
-        u_d = self.turn.step(0.5 * (ref_r - ref_l), est_d, u_max)  # |u_d| ≤ u_max
-        u_c = self.drive.step(0.5 * (ref_r + ref_l), est_c, u_max - abs(u_d))  # so |u_c ± u_d| ≤ u_max
-        u_l, u_r = u_c - u_d, u_c + u_d
+        u_c = self.drive.step(0.5 * (ref_r + ref_l), est_c, u_max)
+        u_d = self.turn.step(0.5 * (ref_r - ref_l), est_d, u_max)
+        u_l, u_r = min(max(u_c - u_d, -u_max), u_max), min(max(u_c + u_d, -u_max), u_max)  # each wheel's limit
+        if u_l != u_c - u_d or u_r != u_c + u_d:  # the modes remember what the wheels were given
+            self.drive.correct(0.5 * (u_r + u_l))
+            self.turn.correct(0.5 * (u_r - u_l))
         self.last = StepResult(u_l, u_r, ref_l, ref_r, est_l, est_r, v, omega)
         return self.last
 

@@ -187,6 +187,13 @@ class Gpc:
         self.u = float(u)
         self.saturated = False
 
+    def correct(self, u: float) -> None:
+        """The last command was limited further downstream to ``u``: remember that as applied (anti-wind-up)."""
+        if self._du:
+            self._du[0] += u - self.u
+        self.saturated = self.saturated or u != self.u
+        self.u = float(u)
+
     def step(self, r: float, y: float, u_max: float | None = None, r_future: Sequence[float] | None = None) -> float:
         """New measurement y_k and reference r → applied u_k (eq. 44 + clipping; eq. 81 when y_k is the KF estimate).
 
