@@ -161,7 +161,8 @@ def test_a_crash_loop_gives_up_after_max_restarts(rendezvous, tmp_path, tmp):
             proc.kill()
     lines = err.strip().splitlines()
     assert code == 1, err
-    assert "motion exited with SIGKILL; restarting in 0.5 s" in lines
+    # (a logging handler installed by a library may prefix the line with a time and level)
+    assert any(ln.endswith("motion exited with SIGKILL; restarting in 0.5 s") for ln in lines), err
     assert lines[-1].startswith("hpr up: error: motion exited with SIGKILL after 1 restart(s) in a row: crash loop, "
                                 "given up; stack stopped (its log: "), lines[-1]
     kept = run_dirs(tmp)

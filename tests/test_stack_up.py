@@ -75,8 +75,11 @@ def test_short_mission_reaches_goal_and_plain_client_sees_keys(rendezvous, tmp_p
     assert keys.WHEELS.key(robot) in topics and keys.POWER_STATE.key(robot) in topics
     # the recording's time base is the mission's: wheel log times span the mission time (lockstep, faster than
     # real time: the receive times kept as publish times span less)
+    # up to the goal: the simulator steps on while the stack drains what was stamped before it
+    goal_ns = min(msg.log_time for _s, c, msg in iter_recording(rec)
+                  if c.topic == keys.MOTION_STATE.key(robot) and json.loads(msg.data)["goal_reached"])
     wheels = [msg for _s, c, msg in iter_recording(rec) if c.topic == keys.WHEELS.key(robot)]
-    log_span = (max(x.log_time for x in wheels) - min(x.log_time for x in wheels)) / 1e9
+    log_span = (max(x.log_time for x in wheels if x.log_time <= goal_ns) - min(x.log_time for x in wheels)) / 1e9
     assert log_span == pytest.approx(summary["mission_time_s"], abs=1.0), (log_span, summary["mission_time_s"])
     assert all(json.loads(x.data)["stamp"] == x.log_time for x in wheels)
     assert not pids_of(robot, "sim") and not pids_of(robot, "motion"), "children left behind"

@@ -174,6 +174,7 @@ class SimLoop:
         after = tuple(self.plant.relays)
         if after != before:
             self.ctx.event("relays", f"S1–S4 {before} → {after}" + (f" ({cmd.reason})" if cmd.reason else ""),
+                           stamp=max(1, self.plant.k * round(self.plant.dt * 1e9)),  # 0 would be "now"
                            battery1=after[0], battery2=after[1], supercap=after[2], fuel_cell=after[3])
         if after != self.relay_guard.pattern():
             self.ctx.counters["relay_stuck"] += 1
@@ -198,8 +199,10 @@ class SimLoop:
             self.snapshots.after_step(self.plant)
         ctx = self.ctx
         ctx.counters["steps"] += 1
+        sim_ns = self.factory.stamp(out)  # what the step's events are stamped with, like its samples
         if out.faults != self._last_faults:
-            ctx.event("faults", f"fault bits 0x{self._last_faults:02x} → 0x{out.faults:02x}", bits=out.faults)
+            ctx.event("faults", f"fault bits 0x{self._last_faults:02x} → 0x{out.faults:02x}", stamp=sim_ns,
+                      bits=out.faults)
             self._last_faults = out.faults
         sc = self.plant.supercap
         if sc.over_voltage_events != self._sc_reported and self.plant.relays[2]:  # above its rating, on the bus
@@ -207,7 +210,7 @@ class SimLoop:
             ctx.counters["supercap_overvoltage"] += 1
             ctx.event("supercap_overvoltage", f"supercap {sc.v_c:.2f} V above its {sc.rated_v:g} V rating "
                       f"(event {sc.over_voltage_events}; damage so far {sc.damage:.2e} of its rated life)",
-                      level="warning", damage=sc.damage)
+                      level="warning", stamp=sim_ns, damage=sc.damage)
         f = self.factory
         if out.step % self._clock_every == 0:  # consumers also follow the stamps of io/* (Topic.sim_stamped)
             self.pub_clock.put(f.clock(out))
@@ -232,7 +235,7 @@ class SimLoop:
         if dur is not None and out.t_s >= dur - 1e-9:
             sc = self.plant.supercap
             ctx.event("done", f"simulated {out.t_s:.2f} s; supercap above its rating {sc.over_voltage_s:.1f} s, "
-                      f"damage {sc.damage:.2e}", steps=out.step, supercap_damage=sc.damage)
+                      f"damage {sc.damage:.2e}", stamp=sim_ns, steps=out.step, supercap_damage=sc.damage)
             ctx.stop(0)
         return seq
 
