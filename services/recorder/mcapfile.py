@@ -185,7 +185,8 @@ class WriterStats:
     bytes_closed: int = 0  # size of the files already closed (splits)
     seq_gaps: int = 0
     flushed: int = 0  # messages written out (and fsynced) at the last flush: safe from a crash
-    bad_stamps: int = 0  # stamp unusable as an MCAP time: recorded at the mission time of its receipt instead
+    bad_stamps: int = 0  # stamp unusable as an MCAP time (or off the mission's time base): recorded at the
+    # mission time of its receipt instead
     overflow: int = 0  # written to the aggregate channel (channel ids used up in the part)
 
 
@@ -236,8 +237,12 @@ class BusMcapWriter:
     def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
                  chunk_size: int = 1 << 20, split_size: int = 0, split_duration_ns: int = 0,
                  fsync: bool = True, foxglove: bool = True,
-                 clock_ns: Callable[[], int] = time.time_ns) -> None:
+                 clock_ns: Callable[[], int] = time.time_ns,
+                 stamp_limit_ns: Callable[[], int] | None = None) -> None:
         self.base = Path(path)
+        # under the simulator: stamps past this are on another time base (the simulator's own diagnostics
+        # are stamped with the host's wall clock) and are recorded at the mission time of their receipt
+        self.stamp_limit_ns = stamp_limit_ns
         self.metadata = metadata or {}
         self.chunk_size = chunk_size
         self.split_size = split_size
@@ -425,7 +430,8 @@ class BusMcapWriter:
                 header = parse_stamp(obj)
         if info.kind == "json":
             self.stats.schemaless += 1
-        if header is not None and valid_time(header[0]):
+        if header is not None and valid_time(header[0]) and (
+                self.stamp_limit_ns is None or header[0] <= self.stamp_limit_ns()):
             stamp = header[0]
             self._offset = received - stamp
             self._count_gap(key, header[1])

@@ -17,6 +17,8 @@ from common.keys import check_id
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.recorder.config import RecorderConfig
 
+SIM_STAMP_SLACK_NS = 3600 * 10**9  # an hour past the newest simulated time: far more than any skew in a stack
+
 
 def resolve_out(template: str, robot: str) -> Path:
     """The output path; never an existing file (a restarted recorder must not truncate what its
@@ -49,7 +51,10 @@ def main(ctx: ServiceContext) -> None:
         writer = BusMcapWriter(path, metadata=metadata, chunk_size=cfg.chunk_kb * 1024,
                                split_size=int(cfg.split_size_mb * 1e6),
                                split_duration_ns=int(cfg.split_duration_s * 1e9),
-                               fsync=cfg.fsync, foxglove=cfg.foxglove)
+                               fsync=cfg.fsync, foxglove=cfg.foxglove,
+                               # simulated time: a stamp over an hour past the newest simulator stamp is not one
+                               stamp_limit_ns=(lambda: ctx.clock.horizon_ns() + SIM_STAMP_SLACK_NS)
+                               if ctx.clock.simulated else None)
     except OSError as exc:
         raise ServiceError(f"recorder: cannot create {path}: {exc.strerror or exc}") from None
     rec = Recorder(writer, exclude=cfg.exclude, flush_period_s=cfg.flush_period_s, max_queue=cfg.max_queue).start()
