@@ -64,30 +64,42 @@ def lockstep_rtf() -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
+class LatencyProbe:
+    """Sensor-to-command latency: io/wheels seq k → motion/cmd answering k, while ``measuring`` is set."""
+
+    def __init__(self, b: bus.Bus) -> None:
+        self.sent: dict[int, int] = {}
+        self.lat: list[float] = []
+        self.lock = threading.Lock()
+        self.measuring = threading.Event()
+        b.subscribe(keys.WHEELS, self._on_wheels)
+        b.subscribe(keys.MOTOR_CMD, self._on_cmd)
+
+    def _on_wheels(self, msg, _k) -> None:
+        with self.lock:
+            self.sent[msg.seq] = time.perf_counter_ns()
+
+    def _on_cmd(self, msg, _k) -> None:
+        t = time.perf_counter_ns()
+        with self.lock:
+            t0 = self.sent.pop(msg.answers_seq, None)
+            if t0 is not None and self.measuring.is_set():
+                self.lat.append((t - t0) / 1000)
+
+    def figures(self) -> dict:
+        lat = sorted(self.lat)
+        return {"latency_p50_us": round(statistics.median(lat), 1) if lat else None,
+                "latency_p99_us": round(lat[int(0.99 * (len(lat) - 1))], 1) if lat else None,
+                "latency_n": len(lat)}
+
+
 def realtime_cpu_and_latency(window_s: float) -> dict:
     rendezvous = free_rendezvous()
     robot = f"br{os.getpid()}"
     proc = up(rendezvous, robot, "--speed", "1.0", "--duration", str(window_s + 30))
     s = bus.open_session(None, rendezvous)
     b = bus.Bus(s, robot)
-    sent: dict[int, int] = {}
-    lat: list[float] = []
-    lock = threading.Lock()
-
-    def on_wheels(msg, _k):
-        with lock:
-            sent[msg.seq] = time.perf_counter_ns()
-
-    def on_cmd(msg, _k):
-        t = time.perf_counter_ns()
-        with lock:
-            t0 = sent.pop(msg.answers_seq, None)
-            if t0 is not None and measuring.is_set():
-                lat.append((t - t0) / 1000)
-
-    measuring = threading.Event()
-    b.subscribe(keys.WHEELS, on_wheels)
-    b.subscribe(keys.MOTOR_CMD, on_cmd)
+    probe = LatencyProbe(b)
     try:
         deadline = time.monotonic() + 60
         pids = {}
@@ -97,9 +109,9 @@ def realtime_cpu_and_latency(window_s: float) -> dict:
         time.sleep(8.0)  # past start-up (imports, model load, lockstep wait)
         c0 = {n: cpu_seconds(p) for n, p in pids.items()}
         w0 = time.monotonic()
-        measuring.set()
+        probe.measuring.set()
         time.sleep(window_s)
-        measuring.clear()
+        probe.measuring.clear()
         wall = time.monotonic() - w0
         cpu = {n: round(100 * (cpu_seconds(p) - c0[n]) / wall, 2) for n, p in pids.items()}
     finally:
@@ -107,10 +119,7 @@ def realtime_cpu_and_latency(window_s: float) -> dict:
         proc.communicate(timeout=60)
         b.close()
         s.close()
-    lat.sort()
-    return {"cpu_percent": cpu, "cpu_percent_total": round(sum(cpu.values()), 2),
-            "latency_p50_us": round(statistics.median(lat), 1) if lat else None,
-            "latency_p99_us": round(lat[int(0.99 * (len(lat) - 1))], 1) if lat else None, "latency_n": len(lat)}
+    return {"cpu_percent": cpu, "cpu_percent_total": round(sum(cpu.values()), 2), **probe.figures()}
 
 
 def main() -> None:

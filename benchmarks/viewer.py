@@ -23,7 +23,6 @@ import json
 import os
 import statistics
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -31,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from stack import cpu_seconds, free_rendezvous, pid_of, up  # noqa: E402
+from stack import LatencyProbe, cpu_seconds, free_rendezvous, pid_of, up  # noqa: E402
 
 from common import bus, keys  # noqa: E402
 from common import messages as m  # noqa: E402
@@ -49,25 +48,8 @@ def run(window_s: float, view: bool) -> dict:
               *(["--view", str(port)] if view else []))
     s = bus.open_session(None, rendezvous)
     b = bus.Bus(s, robot)
-    sent: dict[int, int] = {}
-    lat: list[float] = []
+    probe = LatencyProbe(b)
     diags: list[m.Diagnostics] = []
-    lock = threading.Lock()
-    measuring = threading.Event()
-
-    def on_wheels(msg, _k):
-        with lock:
-            sent[msg.seq] = time.perf_counter_ns()
-
-    def on_cmd(msg, _k):
-        t = time.perf_counter_ns()
-        with lock:
-            t0 = sent.pop(msg.answers_seq, None)
-            if t0 is not None and measuring.is_set():
-                lat.append((t - t0) / 1000)
-
-    b.subscribe(keys.WHEELS, on_wheels)
-    b.subscribe(keys.MOTOR_CMD, on_cmd)
     b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.append(msg), service="viewer")
     client = None
     out: dict = {}
@@ -97,9 +79,9 @@ def run(window_s: float, view: bool) -> dict:
             client.send(op="stats")
             stats0 = client.wait_for(lambda evs: [e for e in evs if e["ev"] == "stats"], 10, "stats")[-1]
         w0 = time.monotonic()
-        measuring.set()
+        probe.measuring.set()
         time.sleep(window_s)
-        measuring.clear()
+        probe.measuring.clear()
         wall = time.monotonic() - w0
         if view:
             assert pid is not None and d0 is not None
@@ -121,10 +103,7 @@ def run(window_s: float, view: bool) -> dict:
         proc.communicate(timeout=60)
         b.close()
         s.close()
-    lat.sort()
-    out["latency_p50_us"] = round(statistics.median(lat), 1) if lat else None
-    out["latency_p99_us"] = round(lat[int(0.99 * (len(lat) - 1))], 1) if lat else None
-    out["latency_n"] = len(lat)
+    out.update(probe.figures())
     return out
 
 
