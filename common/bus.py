@@ -20,6 +20,7 @@ rest under :data:`OTHER_KEYS`), each logged at most once per minute and all of t
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import os
@@ -58,6 +59,27 @@ _BRACKETS_ONLY = bytes(b for b in range(256) if b not in b"[]{}")
 _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
 
 M = TypeVar("M", bound=Message)
+
+
+# zenoh's receive runtime runs on one worker thread: with the default two, each delivery also woke the
+# second worker (work stealing) — 30–45 µs of CPU per sample here (docs/performance.md, "Where the time goes").
+ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
+os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # zenoh reads it when its runtime first starts
+_thread = threading.local()
+
+
+def keep_python_thread_state() -> None:
+    """Let the calling Zenoh thread keep its Python thread state from one callback to the next.
+
+    zenoh-python enters Python from its Rust threads with ``PyGILState_Ensure`` and leaves with
+    ``PyGILState_Release``; on a thread Python did not create, that builds and tears down a thread
+    state around every callback (≈ 30–40 µs per sample here, docs/performance.md). One unmatched
+    ``PyGILState_Ensure`` (documented as nestable) keeps the count above zero, so later callbacks on
+    this thread only take and release the GIL. Call it first thing in a callback; cheap after the first.
+    """
+    if not getattr(_thread, "kept", False):
+        _thread.kept = True
+        ctypes.pythonapi.PyGILState_Ensure()
 
 
 def default_config(rendezvous: str | None = None) -> zenoh.Config:
@@ -211,7 +233,7 @@ def decode(model: type[M], payload: bytes, encoding: str | None) -> M:
             raise ValueError(f"encoding names schema {named}, expected {model.__name__}")
     check_bounds(payload)
     try:
-        return model.model_validate_json(payload)
+        return model.__pydantic_validator__.validate_json(payload)  # model_validate_json without its wrapper
     except RecursionError:  # unreachable after check_bounds; kept so no payload can raise past here
         raise ValueError(f"{model.__name__}: JSON nests too deep") from None
     except ValidationError as exc:
@@ -319,6 +341,7 @@ class Subscription(Generic[M]):
         self._sub = session.declare_subscriber(key_expr, zenoh.handlers.Callback(self._on_sample, indirect=False))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        keep_python_thread_state()
         msg = accept(self.model, sample, self._rejects, self._clock_ns, self._margin_ns)
         if msg is None:
             return

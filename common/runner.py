@@ -5,14 +5,16 @@ A service is a :class:`ServiceDef` whose ``main(ctx)`` wires handlers and timers
 every queryable it serves (``docs/graph.md`` is generated from those declarations, and the runner
 refuses a subscription, publisher or queryable that is not declared).
 
-Threading model — one rule: every subscription, queryable, timer and reader handler runs on the
-service loop, the one thread that called :func:`run`. Zenoh's threads only decode a sample (or
-take a query) and put it on the loop's queue; a blocking device read (a serial port) runs on a
-reader thread the runner owns (:meth:`ServiceContext.reader`), which hands what it read to the
-loop the same way. One queue, one consumer: a service's messages are handled one at a time, in
-arrival order, and service logic needs no locks. Handlers must not block: wait with
-:meth:`ServiceContext.after` (a one-shot timer) or, for a lockstep answer, with
-:meth:`ServiceContext.run_until`, which keeps handling messages on the loop while it waits.
+Threading model — one rule: a service's handlers run one at a time, each under the service lock,
+and the samples of one Zenoh link (one publishing process) in the order they arrived, across keys
+too; service logic needs no locks. A sample is handled on the Zenoh thread that received it when
+nothing is queued and no handler is running — no hand-over and no wake-up of another thread, which
+is most of what a delivery costs (docs/performance.md); otherwise it is queued for the service loop
+(the thread that called :func:`run`), which handles the queue in order and fires the timers.
+Queryables go the same way; a blocking device read (a serial port) runs on a reader thread the
+runner owns (:meth:`ServiceContext.reader`), which hands each result over the same way. Handlers
+must not block: wait with :meth:`ServiceContext.after` (a one-shot timer), or act when the awaited
+message's own handler runs (the lockstep simulator steps when the motor command arrives).
 
 SIGTERM/SIGINT stop the loop; reader threads are joined, then the close hooks run, then the
 session is closed explicitly (zenoh-python can hang at exit otherwise).
@@ -50,6 +52,7 @@ TIMER_CHECK_NS = 1_000_000  # busy loop: timers are checked at least every 1 ms
 READER_JOIN_S = 3.0  # a reader's read() returns within its device timeout once stop is set
 DUPLICATE_CHECK_S = 0.5  # a live twin's token reaches a new peer within ~0.1 s of linking (common/bus.py live_tokens)
 _STOP = object()
+_WAKE = object()  # a timer was added off the loop thread: recompute the wait
 _NEVER = 1 << 62  # no simulated-time timer pending
 
 
@@ -154,6 +157,11 @@ class ServiceContext:
     defn: ServiceDef | None = None  # its declarations are enforced when set (always, under run())
     exit_code: int = 0
     _next_sim_ns: int = 0  # earliest simulated-time timer deadline (_NEVER: none)
+    _lock: threading.Lock = field(default_factory=threading.Lock)  # held while any handler or timer runs
+    _qlock: threading.Lock = field(default_factory=threading.Lock)
+    _pending: int = 0  # items queued for the loop, not yet handled: a sample arriving meanwhile queues behind them
+    _loop_ident: int = 0
+    _fatal: BaseException | None = None
 
     @property
     def robot(self) -> str:
@@ -179,23 +187,27 @@ class ServiceContext:
                    **params: str) -> busmod.Subscription:
         meter = self.rate(topic.suffix)
         sim_clock = self.clock if isinstance(self.clock, SimClock) and topic.sim_stamped else None
-        put = self._queue.put
+        deliver_item = self._deliver
+        tick = meter.tick
 
         if sim_clock is None:
-            def deliver(msg: Any, key: str) -> None:  # Zenoh's thread: count and hand over, nothing else
-                meter.tick()
-                put((handler, msg, key))
-        else:  # stamped by the simulator: its time has reached this stamp
-            user_handler, seen, update = handler, sim_clock.seen, sim_clock.update
+            def counted(msg: Any, key: str) -> None:
+                tick()
+                handler(msg, key)
 
-            def handler(msg: Any, key: str) -> None:  # the service's time moves as the loop takes the sample
+            def deliver(msg: Any, key: str) -> None:  # Zenoh's thread
+                deliver_item(counted, msg, key)
+        else:  # stamped by the simulator: its time has reached this stamp
+            seen, update = sim_clock.seen, sim_clock.update
+
+            def counted(msg: Any, key: str) -> None:  # the service's time moves as the sample is handled
+                tick()
                 update(msg.stamp, msg.step) if topic is keys.SIM_CLOCK else update(msg.stamp)
-                user_handler(msg, key)
+                handler(msg, key)
 
             def deliver(msg: Any, key: str) -> None:
-                meter.tick()
                 seen(msg.stamp)  # the future-stamp reference moves on arrival (SimClock.horizon_ns)
-                put((handler, msg, key))
+                deliver_item(counted, msg, key)
 
         return self.bus.subscribe(topic, deliver, robot=robot, **params)
 
@@ -219,10 +231,11 @@ class ServiceContext:
         """
         self._check("serve", query, self.defn.serves if self.defn else ())
         key = query.key(self.robot)
-        put = self._queue.put
+        deliver, keep = self._deliver, busmod.keep_python_thread_state
 
-        def on_query(q: zenoh.Query) -> None:  # Zenoh's thread: hand the query to the loop
-            put((self._answer, (q, handler), key))
+        def on_query(q: zenoh.Query) -> None:  # Zenoh's thread
+            keep()
+            deliver(self._answer, (q, handler), key)
 
         self._queryables.append(self.session.declare_queryable(key, zenoh.handlers.Callback(on_query, indirect=False)))
 
@@ -256,8 +269,9 @@ class ServiceContext:
         """A blocking device reader on a runner-owned thread ``<service>-<name>``.
 
         ``read(stop)`` is called over and over; each result that is not None goes to
-        ``handler(result)`` on the service loop, in order. ``read`` must return soon after ``stop``
-        is set (a read timeout on the device, ``stop.wait`` for pauses). The thread starts once
+        ``handler(result)``, in order, like a sample (on this thread when nothing else is running).
+        ``read`` must return soon after ``stop`` is set (a read timeout on the device, ``stop.wait``
+        for pauses). The thread starts once
         ``main`` has returned and is joined before the close hooks run. An exception in ``read`` is
         logged and counted (``reader_errors``) and the reader carries on after a second; a
         :class:`ServiceError` stops the service with that error.
@@ -269,7 +283,7 @@ class ServiceContext:
             try:
                 item = r.read(self._stop)
             except ServiceError as exc:
-                self._queue.put((_reraise, exc, r.name))
+                self._deliver(_reraise, exc, r.name)
                 return
             except Exception:
                 self.counters["reader_errors"] += 1
@@ -277,7 +291,7 @@ class ServiceContext:
                 self._stop.wait(1.0)
                 continue
             if item is not None:
-                self._queue.put((r.handler, item, r.name))
+                self._deliver(r.handler, item, r.name)
 
     def _start_readers(self) -> None:
         for r in self._readers:
@@ -296,42 +310,48 @@ class ServiceContext:
         """Run ``fn`` every ``period_s`` on the service clock (wall time if ``sim_time`` is False)."""
         self._timers.append(_Timer(max(1, int(period_s * 1e9)), fn, sim_time and self.clock.simulated))
         self._next_sim_ns = 0  # placed on the simulated timeline at the next handled sample
+        self._wake_loop()
 
     def after(self, delay_s: float, fn: Callable[[], Any]) -> None:
         """Run ``fn`` once on the service loop after ``delay_s`` of wall time (instead of sleeping in a handler)."""
         self._timers.append(_Timer(0, fn, False, next_ns=time.time_ns() + max(0, int(delay_s * 1e9)), once=True))
+        self._wake_loop()
+
+    def _wake_loop(self) -> None:
+        if self._loop_ident and threading.get_ident() != self._loop_ident:
+            self._queue.put(_WAKE)  # the loop may be asleep until an older deadline
 
     def call_soon(self, fn: Callable[[], Any]) -> None:
-        """Run ``fn`` in the service loop (thread-safe)."""
-        self._queue.put((lambda _m, _k: fn(), None, ""))
+        """Run ``fn`` on the service loop after what is queued (thread-safe)."""
+        self._enqueue((lambda _m, _k: fn(), None, ""))
 
-    def run_until(self, done: Callable[[], bool], timeout_s: float) -> bool:
-        """Handle queued messages on the loop until ``done()`` or ``timeout_s`` of wall time passes.
+    # --- delivery ---------------------------------------------------------------------------
+    def _deliver(self, handler: Callable[[Any, str], Any], msg: Any, key: str) -> None:
+        """Handle ``msg`` now on this thread if nothing is running or queued, else queue it (any thread).
 
-        For a handler that must wait for an answer (the lockstep simulator waits for the motor
-        command answering its step): the answer's handler still runs on this thread. Timers do not
-        fire meanwhile; a stop requested meanwhile takes effect when the wait ends. Returns ``done()``.
-        """
-        deadline = time.monotonic() + timeout_s
-        stop_seen = False
-        try:
-            while not done():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0.0:
-                    return False
-                try:
-                    item = self._queue.get(timeout=remaining)
-                except queue.Empty:
-                    return done()
-                if item is _STOP:
-                    stop_seen = True
-                    continue
-                handler, msg, key = item
-                self._safe(handler, msg, key)
-            return True
-        finally:
-            if stop_seen:
-                self._queue.put(_STOP)  # for the outer loop
+        Non-blocking: a Zenoh thread never waits for a busy handler. Not re-entrant: a handler's own
+        publication that comes back to this service is queued, never handled inside it."""
+        lock = self._lock
+        if lock.acquire(False):
+            try:
+                if self._pending == 0:  # nothing queued before it: handling it here keeps the order
+                    if not self._stop.is_set():
+                        self._handle(handler, msg, key)
+                    return
+            finally:
+                lock.release()
+        self._enqueue((handler, msg, key))
+
+    def _enqueue(self, item: tuple) -> None:
+        with self._qlock:
+            self._pending += 1
+            self._queue.put(item)
+
+    def _handle(self, handler: Callable[[Any, str], Any], msg: Any, key: str) -> None:
+        """One handler, then the simulated-time timers it made due (caller holds the service lock)."""
+        self._safe(handler, msg, key)
+        if self.clock.simulated and self.clock.now_ns() >= self._next_sim_ns:
+            self._run_sim_timers()
 
     def on_close(self, fn: Callable[[], Any]) -> None:
         self._on_close.append(fn)
@@ -411,31 +431,37 @@ class ServiceContext:
         self._next_sim_ns = nxt
 
     def _safe(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run a handler or timer; a bug is logged and counted, a ServiceError stops the service with it."""
         try:
             fn(*args)
-        except ServiceError:
-            raise
+        except ServiceError as exc:
+            if self._fatal is None:
+                self._fatal = exc
+            self.stop(exc.exit_code)
         except Exception:
             self.counters["handler_errors"] += 1
             self.log.exception("handler failed")
 
     def spin(self) -> None:
-        """Handle queued items in order. Wall-clock timers run whenever the queue is drained, and at
-        least every 1 ms (``TIMER_CHECK_NS``) while it is not: a flood cannot starve them, nor pay for
-        them per message. Simulated-time timers run right after the handler that reached their time."""
-        get, empty = self._queue.get, self._queue.empty
-        sim_now = self.clock.now_ns if self.clock.simulated else None
+        """The service loop: handle the queue in order, under the service lock. Wall-clock timers run
+        whenever the queue is drained, and at least every 1 ms (``TIMER_CHECK_NS``) while it is not: a
+        flood cannot starve them, nor pay for them per message. Simulated-time timers run right after
+        the handler that reached their time. Returns once stopped (a fatal handler error is raised)."""
+        self._loop_ident = threading.get_ident()
+        get, empty, lock, qlock = self._queue.get, self._queue.empty, self._lock, self._qlock
         last_timers = 0
         while not self._stop.is_set():
             now = time.time_ns()
             wait = 0.0
             if empty():
-                wait = self._run_timers(now)
+                with lock:
+                    wait = self._run_timers(now)
                 last_timers = now
                 if not empty():  # a timer queued work
                     wait = 0.0
             elif now - last_timers >= TIMER_CHECK_NS:
-                self._run_timers(now)
+                with lock:
+                    self._run_timers(now)
                 last_timers = now
             try:
                 item = get(timeout=wait)
@@ -443,10 +469,18 @@ class ServiceContext:
                 continue
             if item is _STOP:
                 break
+            if item is _WAKE:
+                continue
             handler, msg, key = item
-            self._safe(handler, msg, key)
-            if sim_now is not None and sim_now() >= self._next_sim_ns:
-                self._run_sim_timers()
+            with lock:
+                try:
+                    if not self._stop.is_set():
+                        self._handle(handler, msg, key)
+                finally:
+                    with qlock:
+                        self._pending -= 1
+        if self._fatal is not None:
+            raise self._fatal
 
 
 def _reraise(exc: BaseException, _key: str) -> None:
@@ -500,7 +534,8 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         if busmod.live_tokens(session, keys.health_token(bus.robot, defn.name), DUPLICATE_CHECK_S):
             raise ServiceError(f"{defn.name} of robot {bus.robot} is already running on this bus; not starting another",
                                EXIT_FAILURE)  # may be a dead twin's token still leaving: worth a retry
-        defn.main(ctx)
+        with ctx._lock:  # samples arriving while main wires the service wait in the queue
+            defn.main(ctx)
         if ctx.state == "starting":
             ctx.state = "ok"
         token = session.liveliness().declare_token(keys.health_token(bus.robot, defn.name))
@@ -510,12 +545,14 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         ctx.spin()
         ctx.state = "stopping"
     finally:
+        ctx._stop.set()  # from here on, samples are dropped (ServiceContext._deliver)
         ctx._join_readers()
-        for fn in reversed(ctx._on_close):
-            try:
-                fn()
-            except Exception:
-                log.exception("close hook failed")
+        with ctx._lock:  # wait for a handler still running on a Zenoh thread; none starts after
+            for fn in reversed(ctx._on_close):
+                try:
+                    fn()
+                except Exception:
+                    log.exception("close hook failed")
         if token is not None:
             token.undeclare()
         for qy in ctx._queryables:

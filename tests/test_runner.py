@@ -28,10 +28,13 @@ ECHO = keys.Query("runner_test", "echo", '{"n": <int>} or "refuse" or "crash"')
 
 
 class Probe:
-    """A service that records on which thread each of its handlers ran, and what it saw."""
+    """A service that records on which thread each of its handlers ran, whether two ever overlapped,
+    and what it saw."""
 
     def __init__(self) -> None:
         self.threads: dict[str, set[int]] = {}
+        self.active = 0
+        self.overlaps = 0
         self.seqs: list[int] = []
         self.order: list[tuple[str, int]] = []
         self.read: list[bytes] = []
@@ -40,7 +43,13 @@ class Probe:
         self.rfd, self.wfd = os.pipe()
 
     def saw(self, what: str) -> None:
+        """Called first in every handler: notes the thread, and lets any other thread run meanwhile."""
         self.threads.setdefault(what, set()).add(threading.get_ident())
+        if self.active:
+            self.overlaps += 1
+        self.active += 1
+        time.sleep(0)  # gives up the GIL: a handler on another thread would run now if it could
+        self.active -= 1
 
     def read_pipe(self, stop: threading.Event) -> bytes | None:
         ready, _, _ = select.select([self.rfd], [], [], 0.05)
@@ -63,7 +72,7 @@ class Probe:
                 raise QueryRefused("refused on purpose")
             if q.text == "crash":
                 raise RuntimeError("handler bug")
-            return {"n": json.loads(q.payload)["n"] + 1, "loop": threading.get_ident() == self.loop_thread}
+            return {"n": json.loads(q.payload)["n"] + 1}
 
         def on_read(data: bytes) -> None:
             self.saw("reader")
@@ -109,7 +118,7 @@ def ask(s: zenoh.Session, payload: str) -> tuple[bool, dict]:
     return False, json.loads(r.err.payload.to_bytes())
 
 
-def test_every_handler_runs_on_the_loop_thread_in_arrival_order(probe):
+def test_handlers_run_one_at_a_time_in_arrival_order(probe):
     p, s = probe
     b = bus.Bus(s, ROBOT)
     answers: list[int] = []
@@ -122,12 +131,15 @@ def test_every_handler_runs_on_the_loop_thread_in_arrival_order(probe):
                                dt_s=0.01))
     os.write(p.wfd, b"abc")
     assert wait_until(lambda: len(p.seqs) == 300 and p.read, 10), (len(p.seqs), p.read)
-    assert ask(s, '{"n": 1}') == (True, {"n": 2, "loop": True})
+    assert ask(s, '{"n": 1}') == (True, {"n": 2})
     assert p.seqs == list(range(1, 301)), "one publisher's messages handled out of order"
     assert p.order == [(k, i) for i in range(1, 301) for k in ("enu", "wheels")], "order across keys lost"
     assert wait_until(lambda: len(answers) == 300, 10)
-    assert {k: v == {p.loop_thread} for k, v in p.threads.items()} == {
-        "subscription": True, "queryable": True, "reader": True, "timer": True}
+    assert p.overlaps == 0, "two handlers ran at once"
+    assert set(p.threads) == {"subscription", "queryable", "reader", "timer"}
+    assert p.threads["timer"] == {p.loop_thread}
+    # samples are handled where they arrive when nothing else runs: no hand-over to the loop for most
+    assert p.threads["subscription"] - {p.loop_thread}, "every sample went through the loop's queue"
     assert p.read == [b"abc"]
 
 
@@ -138,7 +150,7 @@ def test_query_errors_are_replies_and_the_loop_carries_on(probe):
     assert not ok and "RuntimeError: handler bug" in err["error"] and err["error"].startswith("runner_test:")
     ok, err = ask(s, "not json")  # a JSONDecodeError inside the handler
     assert not ok and "JSONDecodeError" in err["error"]
-    assert ask(s, '{"n": 41}') == (True, {"n": 42, "loop": True})
+    assert ask(s, '{"n": 41}') == (True, {"n": 42})
     assert p.ctx.counters["query_errors"] == 2 and p.ctx.counters["queries"] == 4
 
 

@@ -120,7 +120,7 @@ def test_lone_sim_free_runs_and_counts_misses(rendezvous, session):
     out, _ = proc.communicate(timeout=60)
     sub.undeclare()
     assert proc.returncode == 0, out
-    assert "stopped after 50 steps, 50 misses" in out
+    assert "stopped after 50 steps, 49 misses" in out  # the run ends with step 50: its answer is not awaited
     assert wait_until(lambda: len(got) == 50, timeout=3)
     assert got[-1].left_counts == 0  # no command: the robot stays put
 

@@ -12,7 +12,9 @@ Writes, each 10 ms step k, in this order:
 
 Lockstep (``speed = "max"``): after publishing step k the sim waits at most ``answer_timeout_s``
 of wall time for the MotorCommand answering step k, applies it for step k → k+1, or holds the last
-command and counts a miss. Real time (``speed`` = factor): steps are paced at Δ/factor of wall time
+command and counts a miss. The answer's own handler takes the next step (no hand-over to another
+thread on the loop's critical path); a 10 ms wall-clock check counts the misses.
+Real time (``speed`` = factor): steps are paced at Δ/factor of wall time
 and the latest command is used. Every message is stamped with simulated time.
 With ``devices = "emulated"`` only sim/clock is published and motion/cmd, power/relay_cmd are not
 read: the plant feeds the serial emulators of services/sim/emulated_devices.py (an Arduino and a
@@ -76,6 +78,7 @@ class SimLoop:
         self._clock_every = 1 if cfg.devices == "emulated" else max(1, round(cfg.clock_period_s / pc.dt_s))
         self.motion_alive = False
         self._motion_sub = None
+        self._awaiting: tuple[int, int, float] | None = None  # lockstep: (step, wheel seq, wall deadline) unanswered
 
     # --- wiring ----------------------------------------------------------------------------------
     def wire(self) -> None:
@@ -94,7 +97,7 @@ class SimLoop:
             ctx.log.info("emulated devices: Arduino on %s, MIDG II on %s",
                          self.devices.arduino_path, self.devices.midg_path)
         else:
-            ctx.subscribe(keys.MOTOR_CMD, lambda msg, _k: self.commands.put(msg))
+            ctx.subscribe(keys.MOTOR_CMD, self.on_motor_cmd)
             ctx.subscribe(keys.RELAY_CMD, lambda msg, _k: self.relay_cmds.put(msg))
             self.pub_clock = ctx.publisher(keys.SIM_CLOCK)
             self.pub_fix = ctx.publisher(keys.GPS_FIX)
@@ -150,6 +153,8 @@ class SimLoop:
         ctx.message = ""
         self.started = True
         if cfg.lockstep:
+            if self.devices is None:  # misses are noticed within a tenth of the timeout, 1–10 ms
+                ctx.every(min(0.01, max(0.001, cfg.answer_timeout_s / 10)), self._check_answer, sim_time=False)
             ctx.call_soon(self.tick_lockstep)
         else:
             self._period = cfg.plant.dt_s / float(cfg.speed)
@@ -248,16 +253,30 @@ class SimLoop:
             self._step()
             if not self.devices.wait_motor(before, self.cfg.answer_timeout_s):
                 self.ctx.counters["misses"] += 1
-        else:
-            seq = self._step()
-            # until motion has answered once (its first step may be slow: imports, matrix set-up) wait longer
-            timeout = self.cfg.answer_timeout_s
-            if self.motion_alive and self.commands.received == 0:
-                timeout = max(timeout, self.cfg.first_answer_timeout_s)
-            # the answer is handled on this loop while it waits (runner threading model)
-            if not self.ctx.run_until(lambda: self.commands.answered(k, seq), timeout):
-                self.ctx.counters["misses"] += 1
-        self.ctx.call_soon(self.tick_lockstep)
+            self.ctx.call_soon(self.tick_lockstep)
+            return
+        seq = self._step()
+        # until motion has answered once (its first step may be slow: imports, matrix set-up) wait longer
+        timeout = self.cfg.answer_timeout_s
+        if self.motion_alive and self.commands.received == 0:
+            timeout = max(timeout, self.cfg.first_answer_timeout_s)
+        self._awaiting = (k, seq, time.monotonic() + timeout)
+
+    def on_motor_cmd(self, msg, _key: str) -> None:
+        """Latch the command; in lockstep, the one answering the awaited step takes the next step."""
+        self.commands.put(msg)
+        a = self._awaiting
+        if a is not None and self.commands.answered(a[0], a[1]):
+            self._awaiting = None
+            self.tick_lockstep()
+
+    def _check_answer(self) -> None:
+        """Lockstep: no answer within the timeout — count a miss and step with the last command."""
+        a = self._awaiting
+        if a is not None and time.monotonic() >= a[2]:
+            self._awaiting = None
+            self.ctx.counters["misses"] += 1
+            self.tick_lockstep()
 
     def pace_realtime(self) -> None:
         """Step k at wall time t0 + k·Δ/speed; between steps the loop handles commands (no sleeping).
