@@ -126,7 +126,7 @@ def encoding_for(model: type[Message]) -> zenoh.Encoding:
 
 
 def encode(msg: Message) -> bytes:
-    return msg.model_dump_json().encode()
+    return msg.__pydantic_serializer__.to_json(msg)  # the bytes of model_dump_json(), without the str round trip
 
 
 class RejectCounter:
@@ -336,8 +336,9 @@ class Subscription(Generic[M]):
         self._rejects = rejects
         self._clock_ns = clock_ns
         self._margin_ns = int(future_margin_s * 1e9)
+        self._key = key_expr if "*" not in key_expr else ""  # one key: no string built per sample
         # direct: the callback runs in the Zenoh thread that received the sample (no extra Python thread and
-        # wake-up per delivery); it only decodes and hands over (runner queue) or does O(1) inline work
+        # wake-up per delivery); it decodes and hands over to the runner, which handles it here when idle
         self._sub = session.declare_subscriber(key_expr, zenoh.handlers.Callback(self._on_sample, indirect=False))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -347,7 +348,7 @@ class Subscription(Generic[M]):
             return
         self.received += 1
         try:
-            self._handler(msg, str(sample.key_expr))
+            self._handler(msg, self._key or str(sample.key_expr))
         except Exception:  # a handler bug must not kill the Zenoh thread silently
             log.exception("handler for %s failed", sample.key_expr)
 

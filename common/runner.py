@@ -162,6 +162,7 @@ class ServiceContext:
     _pending: int = 0  # items queued for the loop, not yet handled: a sample arriving meanwhile queues behind them
     _loop_ident: int = 0
     _fatal: BaseException | None = None
+    _stopping: bool = False  # _stop.is_set(), read without a call on every delivery
 
     @property
     def robot(self) -> str:
@@ -188,11 +189,10 @@ class ServiceContext:
         meter = self.rate(topic.suffix)
         sim_clock = self.clock if isinstance(self.clock, SimClock) and topic.sim_stamped else None
         deliver_item = self._deliver
-        tick = meter.tick
 
         if sim_clock is None:
             def counted(msg: Any, key: str) -> None:
-                tick()
+                meter.count += 1
                 handler(msg, key)
 
             def deliver(msg: Any, key: str) -> None:  # Zenoh's thread
@@ -201,7 +201,7 @@ class ServiceContext:
             seen, update = sim_clock.seen, sim_clock.update
 
             def counted(msg: Any, key: str) -> None:  # the service's time moves as the sample is handled
-                tick()
+                meter.count += 1
                 update(msg.stamp, msg.step) if topic is keys.SIM_CLOCK else update(msg.stamp)
                 handler(msg, key)
 
@@ -335,7 +335,7 @@ class ServiceContext:
         if lock.acquire(False):
             try:
                 if self._pending == 0:  # nothing queued before it: handling it here keeps the order
-                    if not self._stop.is_set():
+                    if not self._stopping:
                         self._handle(handler, msg, key)
                     return
             finally:
@@ -349,7 +349,10 @@ class ServiceContext:
 
     def _handle(self, handler: Callable[[Any, str], Any], msg: Any, key: str) -> None:
         """One handler, then the simulated-time timers it made due (caller holds the service lock)."""
-        self._safe(handler, msg, key)
+        try:
+            handler(msg, key)
+        except Exception as exc:
+            self._failed(exc)
         if self.clock.simulated and self.clock.now_ns() >= self._next_sim_ns:
             self._run_sim_timers()
 
@@ -371,12 +374,13 @@ class ServiceContext:
 
     def stop(self, exit_code: int = 0) -> None:
         self.exit_code = exit_code
+        self._stopping = True
         self._stop.set()
         self._queue.put(_STOP)
 
     @property
     def stopping(self) -> bool:
-        return self._stop.is_set()
+        return self._stopping
 
     # --- loop ---------------------------------------------------------------------------
     def _run_timers(self, wall_ns: int) -> float:
@@ -434,13 +438,17 @@ class ServiceContext:
         """Run a handler or timer; a bug is logged and counted, a ServiceError stops the service with it."""
         try:
             fn(*args)
-        except ServiceError as exc:
+        except Exception as exc:
+            self._failed(exc)
+
+    def _failed(self, exc: Exception) -> None:
+        if isinstance(exc, ServiceError):
             if self._fatal is None:
                 self._fatal = exc
             self.stop(exc.exit_code)
-        except Exception:
-            self.counters["handler_errors"] += 1
-            self.log.exception("handler failed")
+            return
+        self.counters["handler_errors"] += 1
+        self.log.error("handler failed", exc_info=exc)
 
     def spin(self) -> None:
         """The service loop: handle the queue in order, under the service lock. Wall-clock timers run
@@ -545,7 +553,8 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         ctx.spin()
         ctx.state = "stopping"
     finally:
-        ctx._stop.set()  # from here on, samples are dropped (ServiceContext._deliver)
+        ctx._stopping = True  # from here on, samples are dropped (ServiceContext._deliver)
+        ctx._stop.set()
         ctx._join_readers()
         with ctx._lock:  # wait for a handler still running on a Zenoh thread; none starts after
             for fn in reversed(ctx._on_close):
