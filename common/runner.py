@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import queue
 import signal
 import sys
@@ -100,6 +101,9 @@ class ServiceDef:
     calls: tuple[keys.Query, ...] = ()  # other services' queryables it queries (docs/graph.md; the ACL allows them)
     events: keys.Topic = keys.EVENTS  # where ctx.event publishes (``{service}/events`` by default)
     raw_reads: str = ""  # key expressions read as raw samples through ctx.session (the recorder)
+    # Once started, runs on the CPU time the other services leave (SCHED_IDLE, every thread): an observer
+    # such as the viewer, which must never delay the control loop (docs/performance.md, "The viewer")
+    background: bool = False
     # Start-up checks without side effects (files parse, devices are there): ``check(section, robot_config)``
     # raises ServiceError/ConfigError. `hpr up` calls it for every service before it starts any.
     check: Callable[[Any, cfgmod.RobotConfig], None] | None = None
@@ -550,6 +554,8 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         ctx.every(DIAG_PERIOD_S, lambda: diag_pub.put(diagnostics_message(ctx, started, DIAG_PERIOD_S)),
                   sim_time=False)
         ctx._start_readers()
+        if defn.background:  # after start-up (imports, binding), which runs at normal priority
+            run_in_background()
         ctx.spin()
         ctx.state = "stopping"
     finally:
@@ -572,6 +578,18 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
             for s, h in previous.items():
                 signal.signal(s, h)
     return ctx.exit_code
+
+
+def run_in_background() -> None:
+    """SCHED_IDLE for this process's threads, and so for every thread it starts later (Zenoh's, a server's):
+    a waking service thread always preempts them. Measured against nice 19 (docs/performance.md): the
+    stack's latency p99 moved −0.5 % with the viewer under SCHED_IDLE, +13 % under nice 19."""
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_IDLE, os.sched_param(0))
+        except OSError as exc:  # not permitted, or no such policy: run at normal priority
+            log.warning("could not run in the background (SCHED_IDLE): %s", exc)
+            return
 
 
 def fail(prog: str, exc: BaseException) -> int:

@@ -141,5 +141,5 @@ def apply_arguments(cfg: ViewerConfig | None, args: argparse.Namespace) -> Viewe
 SERVICE = ServiceDef(name=NAME, main=main, config_model=ViewerConfig,
                      description="live Foxglove view of the bus (Foxglove WebSocket protocol)",
                      add_arguments=add_arguments, apply_arguments=apply_arguments,
-                     calls=commands.QUERIES,
+                     calls=commands.QUERIES, background=True,
                      raw_reads="every key of its robot (hpr/<robot>/**) and the health tokens")
