@@ -110,7 +110,11 @@ class Recorder:
 
     # --- Zenoh side ------------------------------------------------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh callback: receive time + enqueue, nothing else."""
+        """Zenoh callback: receive time + enqueue, nothing else. A sample still delivered after
+        :meth:`stop` (zenoh-python's callback thread may hold one past the undeclare) came after the
+        recording ended: not counted, not written."""
+        if self._stopped:
+            return
         if self._q.qsize() >= self.max_queue:
             with self._drop_lock:
                 self._dropped += 1
@@ -172,7 +176,8 @@ class Recorder:
 
     def counts(self) -> Counts:
         """Counters (exact once stopped; while running the writer thread may be one sample ahead)."""
-        queued = self._q.qsize()
+        # once stopped and drained, what is left arrived after the recording ended (on_sample)
+        queued = 0 if self._stopped and not self._thread.is_alive() else self._q.qsize()
         st = self.writer.stats
         return Counts(received=self._dequeued + self._dropped + queued, written=st.written, flushed=st.flushed,
                       dropped=self._dropped,
