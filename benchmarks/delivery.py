@@ -98,12 +98,12 @@ def subscribe(creds: Path, endpoint: str, way: str, window: float) -> float:
             taken[0] += 1
 
     try:
-        if way == "ring":
-            s.declare_subscriber(KEY, zenoh.handlers.RingChannel(1))
+        if way == "ring":  # kept referenced: a channel subscriber is undeclared when dropped
+            sub = s.declare_subscriber(KEY, zenoh.handlers.RingChannel(1))
         else:
             fn = {"callback": count, "callback_kept": kept_count, "indirect": count,
                   "callback_queue": hand_over, "callback_kept_queue": kept_hand_over}[way]
-            s.declare_subscriber(KEY, zenoh.handlers.Callback(fn, indirect=way == "indirect"))
+            sub = s.declare_subscriber(KEY, zenoh.handlers.Callback(fn, indirect=way == "indirect"))
             if way.endswith("_queue"):
                 threading.Thread(target=loop, daemon=True).start()
         time.sleep(2.0)  # linked and warm
@@ -111,6 +111,8 @@ def subscribe(creds: Path, endpoint: str, way: str, window: float) -> float:
         time.sleep(window)
         c1, n1, t1 = time.process_time(), taken[0], time.monotonic()
         n = RATE_HZ * (t1 - t0) if way == "ring" else n1 - n0
+        if way == "ring" and sub.try_recv() is None:
+            raise SystemExit("ring: no sample arrived")
         return 1e6 * (c1 - c0) / max(n, 1)
     finally:
         s.close()
