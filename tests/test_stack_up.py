@@ -29,6 +29,12 @@ def hpr_up(rendezvous: str, robot: str, *extra: str, mission=MISSION) -> subproc
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
 
+def log_tails(run_dir, lines: int = 15) -> str:
+    """The last lines of every service's log in an `hpr up --run-dir` folder (for a failure message)."""
+    return "\n".join(f"--- {f.name}\n" + "\n".join(f.read_text(errors="replace").splitlines()[-lines:])
+                     for f in sorted((run_dir / "logs").glob("*.log")))
+
+
 def pids_of(robot: str, service: str) -> list[int]:
     out = subprocess.run(["pgrep", "-f", f"common.cli run {service} --robot {robot} "], capture_output=True,
                          text=True).stdout
@@ -85,10 +91,11 @@ def test_short_mission_reaches_goal_and_plain_client_sees_keys(rendezvous, tmp_p
     assert not pids_of(robot, "sim") and not pids_of(robot, "motion"), "children left behind"
 
 
-# Known defect, not yet root-caused: in about one fresh-clone run in three since the lockstep became
-# repeatable, the run stalls after the five restarts (simulated time stops advancing) and hits the wall
-# timeout. Kept running so every pass still checks the recovery; a stall is reported as xfail.
-@pytest.mark.xfail(reason="a lockstep run sometimes stalls after the five kill -9 restarts", strict=False)
+# Known defect, not yet root-caused: in about one full-suite run in three (never yet when run alone:
+# 0 of 4), the run at 1.5x stalls after the five restarts (simulated time stops advancing) and hits the
+# wall timeout. Kept running so every pass still checks the recovery; a stall is reported as xfail, with
+# the tail of every service's log in the failure message for the diagnosis.
+@pytest.mark.xfail(reason="the run sometimes stalls after the five kill -9 restarts", strict=False)
 @pytest.mark.parametrize("victims", [("motion", "power_manager", "collapse_detector", "recorder", "sim")])
 def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     robot = f"k{os.getpid()}"
@@ -97,8 +104,9 @@ def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     # (the collapse detector's torch import among them) take well over one lap's 18 s on a loaded host
     mission = json.loads(MISSION.read_text()) | {"laps": 5}
     (tmp_path / "mission.json").write_text(json.dumps(mission))
+    run_dir = tmp_path / "run"
     proc = hpr_up(rendezvous, robot, "--sources", "battery", "--record", str(rec), "--speed", "1.5",
-                  mission=tmp_path / "mission.json")
+                  "--run-dir", str(run_dir), mission=tmp_path / "mission.json")
     s = bus.open_session(None, rendezvous)
     socs: list[tuple[int, float]] = []
     states: list[m.MotionState] = []
@@ -118,14 +126,17 @@ def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
             # the restarted process is back on the bus (its token comes after its set-up) before the next kill
             assert wait_until(lambda n=name, t=killed_at: tokens.since(keys.health_token(robot, n), t), 60), \
                 f"{name} restarted but never came back on the bus"
-        out, err = proc.communicate(timeout=240)
+        try:
+            out, err = proc.communicate(timeout=250)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the run did not end within 250 s; last log lines:\n{log_tails(run_dir)}")
     finally:
         if proc.poll() is None:
             proc.kill()
         tokens.close()
         b.close()
         s.close()
-    assert proc.returncode == 0, err[-3000:]
+    assert proc.returncode == 0, err[-3000:] + "\n" + log_tails(run_dir)
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["goal_reached"] is True
     for name in victims:
