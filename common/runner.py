@@ -13,7 +13,8 @@ is most of what a delivery costs (docs/performance.md); otherwise it is queued f
 (the thread that called :func:`run`), which handles the queue in order and fires the timers.
 Queryables go the same way; a blocking device read (a serial port) runs on a reader thread the
 runner owns (:meth:`ServiceContext.reader`), which hands each result over the same way. Handlers
-must not block: wait with :meth:`ServiceContext.after` (a one-shot timer), or act when the awaited
+must not block — nor wait for a query's reply, which may have to come in on the very thread the
+handler runs on: wait with :meth:`ServiceContext.after` (a one-shot timer), or act when the awaited
 message's own handler runs (the lockstep simulator steps when the motor command arrives).
 
 SIGTERM/SIGINT stop the loop; reader threads are joined, then the close hooks run, then the

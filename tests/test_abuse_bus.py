@@ -238,8 +238,12 @@ def test_bracket_bomb_and_oversize_payloads_are_counted(stack):
         time.sleep(0.5)
         before = stack.diags["power_manager"].counters.get("rejected", 0)
         enc = bus.encoding_for(m.PowerSample)
-        forger.put(keys.POWER.key(r), b"[" * 200_000, encoding=enc)
-        forger.put(keys.POWER.key(r), b"{" + b" " * (bus.MAX_PAYLOAD_BYTES + 10) + b"}", encoding=enc)
+        # BLOCK: a 4 MB message travels as ~64 fragments, and under the default DROP a loaded host's full
+        # transmit queue drops some, so the message never arrives — this test is about the receiver's bounds
+        block = zenoh.CongestionControl.BLOCK
+        forger.put(keys.POWER.key(r), b"[" * 200_000, encoding=enc, congestion_control=block)
+        forger.put(keys.POWER.key(r), b"{" + b" " * (bus.MAX_PAYLOAD_BYTES + 10) + b"}", encoding=enc,
+                   congestion_control=block)
         assert wait_until(lambda: stack.diags["power_manager"].counters.get("rejected", 0) >= before + 2, 15)
         stack.assert_alive()
     finally:
