@@ -134,9 +134,6 @@ class RateMeter:
     _last_count: int = 0
     hz: float = 0.0
 
-    def tick(self, n: int = 1) -> None:
-        self.count += n
-
 
 @dataclass
 class ServiceContext:
