@@ -62,7 +62,7 @@ M = TypeVar("M", bound=Message)
 
 
 # zenoh's receive runtime runs on one worker thread: with the default two, each delivery also woke the
-# second worker (work stealing) — 30–45 µs of CPU per sample here (docs/performance.md, "Where the time goes").
+# second worker (work stealing) — 15–20 µs of CPU per sample here (docs/performance.md, "Latest round").
 ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # zenoh reads it when its runtime first starts
 _thread = threading.local()
@@ -73,7 +73,7 @@ def keep_python_thread_state() -> None:
 
     zenoh-python enters Python from its Rust threads with ``PyGILState_Ensure`` and leaves with
     ``PyGILState_Release``; on a thread Python did not create, that builds and tears down a thread
-    state around every callback (≈ 30–40 µs per sample here, docs/performance.md). One unmatched
+    state around every callback (20–30 µs per sample here, docs/performance.md). One unmatched
     ``PyGILState_Ensure`` (documented as nestable) keeps the count above zero, so later callbacks on
     this thread only take and release the GIL. Call it first thing in a callback; cheap after the first.
     """
