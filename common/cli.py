@@ -197,15 +197,50 @@ def check_run(service: str, argv: list[str], *, with_check: bool = True) -> None
         run.defn.check(run.section, run.robot_config)
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    from common import process, runner
+AND = "--and"  # `hpr run A ARGS --and B ARGS`: A and B in one process (common.runner.run_together)
 
+
+def split_members(service: str, rest: list[str]) -> list[tuple[str, list[str]]]:
+    """``hpr run``'s SERVICE and the rest of its command line → (service, its own args) per member."""
+    members: list[tuple[str, list[str]]] = [(service, [])]
+    it = iter(rest)
+    for arg in it:
+        if arg == AND:
+            name = next(it, None)
+            if name is None:
+                raise ServiceError(f"{AND} must be followed by a service name")
+            members.append((name, []))
+        else:
+            members[-1][1].append(arg)
+    names = [n for n, _ in members]
+    if len(set(names)) != len(names):
+        raise ServiceError(f"{' + '.join(names)}: a service appears twice")
+    return members
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from common import process, runner, security
+
+    label = args.service
     try:
         process.die_with_parent()  # first thing: a supervised child never outlives its supervisor
-        run = prepare_run(args.service, args.rest)
-        return runner.run(run.defn, run.robot_config, run.section, run.zenoh_config)
+        members = split_members(args.service, args.rest)
+        label = " + ".join(n for n, _ in members)
+        for name, _ in members:
+            if name not in service_names():
+                raise ServiceError(f"unknown service {name!r} (one of: {', '.join(service_names())})")
+        runs = [prepare_run(name, argv) for name, argv in members]
+        if len(runs) == 1:
+            run = runs[0]
+            return runner.run(run.defn, run.robot_config, run.section, run.zenoh_config)
+        try:
+            identity = security.group_identity([r.defn.name for r in runs])
+        except ValueError as exc:
+            raise ServiceError(str(exc)) from None
+        return runner.run_together([runner.Member(r.defn, r.robot_config, r.section) for r in runs],
+                                   runs[0].zenoh_config, identity)
     except (cfgmod.ConfigError, ServiceError) as exc:
-        return fail(f"hpr run {args.service}", exc)
+        return fail(f"hpr run {label}", exc)
     except KeyboardInterrupt:
         return process.EXIT_SIGINT
 
@@ -240,9 +275,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"hpr {version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     registry = Registry(sub)
-    run = registry.command("run", "run one service in the foreground", cmd_run)
+    run = registry.command("run", "run one service in the foreground (or several in one process: --and)", cmd_run)
     run.add_argument("service", help="one of: " + ", ".join(service_names()))
-    run.add_argument("rest", nargs=argparse.REMAINDER, help="the service's own options (see hpr run NAME --help)")
+    run.add_argument("rest", nargs=argparse.REMAINDER,
+                     help=f"the service's own options (see hpr run NAME --help); `{AND} NAME OPTIONS` adds another "
+                          "service to the same process, on the same Zenoh session (a group of common.security GROUPS)")
     registry.subcommand("config", "check", "validate a robot TOML file", cmd_config_check).add_argument(
         "file", help="the robot TOML, e.g. deploy/robot.toml")
     for mod in pkgutil.iter_modules(services.__path__):

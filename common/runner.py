@@ -165,6 +165,7 @@ class ServiceContext:
     _loop_ident: int = 0
     _fatal: BaseException | None = None
     _stopping: bool = False  # _stop.is_set(), read without a call on every delivery
+    _token: Any = None  # the health token, once main has wired the service
 
     @property
     def robot(self) -> str:
@@ -513,28 +514,87 @@ def diagnostics_message(ctx: ServiceContext, started: float, period_s: float) ->
         counters=counters, message=ctx.message[:500])
 
 
+@dataclass
+class Member:
+    """One service of a process: its definition, robot config and validated config section."""
+
+    defn: ServiceDef
+    robot_config: cfgmod.RobotConfig
+    section: Any = None
+
+
 def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
         zenoh_config: str | None = None) -> int:
     """Run a service until SIGTERM/SIGINT or ``ctx.stop()``; returns the exit code."""
-    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {defn.name} %(levelname)s %(message)s")
-    if section is None and defn.config_model is not None:
-        section = robot_config.section(defn.name, defn.config_model)
-    clock: Clock = SimClock() if robot_config.bus.clock == "sim" else WallClock()
-    zconf = zenoh_config or (str(robot_config.bus.zenoh_config) if robot_config.bus.zenoh_config else None)
+    return run_together([Member(defn, robot_config, section)], zenoh_config, identity=defn.name)
+
+
+def run_together(members: list[Member], zenoh_config: str | None = None, identity: str | None = None) -> int:
+    """Run ``members`` in this process on one Zenoh session, until SIGTERM/SIGINT or one of them stops.
+
+    Each member keeps everything a service has on its own — its context, lock, loop thread, timers,
+    health token and diagnostics — so service code cannot tell; what changes is the bus between them:
+    a sample one member publishes reaches another in the same call (a local delivery, about 12 µs,
+    against about 70 µs of receive and 25 µs of send per link between processes, docs/performance.md).
+    Members start in the order given (``main`` and the health token of each before the next: the
+    simulator goes last, as `hpr up` starts it last); one stopping or failing stops them all, and the
+    process exits with the first non-zero code. ``identity`` is whose credentials the session presents
+    (the group's certificate, common.security ``GROUPS``). Returns the exit code."""
+    if not members:
+        raise ServiceError("no service to run")
+    fmt = f"%(asctime)s {members[0].defn.name}" if len(members) == 1 else "%(asctime)s %(name)s"
+    logging.basicConfig(level=logging.INFO, format=fmt + " %(levelname)s %(message)s")
+    first = members[0].robot_config
+    zconf = zenoh_config or (str(first.bus.zenoh_config) if first.bus.zenoh_config else None)
     try:
-        session = busmod.open_session(zconf, robot_config.bus.rendezvous, identity=defn.name)
+        session = busmod.open_session(zconf, first.bus.rendezvous, identity=identity or members[0].defn.name)
     except (FileNotFoundError, ValueError) as exc:
         raise ServiceError(str(exc)) from None
-    bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns, future_margin_s=robot_config.bus.future_margin_s,
-                     check_clock_ns=clock.horizon_ns if isinstance(clock, SimClock) else None)
-    ctx = ServiceContext(name=defn.name, robot_config=robot_config, config=section, bus=bus, clock=clock,
-                         log=logging.getLogger(f"hpr.{defn.name}"), defn=defn)
-    token = None
+    contexts: list[ServiceContext] = []
+
+    def stop_all() -> None:
+        for c in contexts:
+            if not c.stopping:
+                c.stop(c.exit_code)
+
     previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         if threading.current_thread() is threading.main_thread():
             for s in previous:
-                signal.signal(s, lambda *_: ctx.stop())
+                signal.signal(s, lambda *_: stop_all())
+        for m in members:
+            contexts.append(_start(m, session))
+        if all(m.defn.background for m in members):  # after start-up (imports, binding), at normal priority
+            run_in_background()
+        if len(contexts) == 1:
+            contexts[0].spin()
+        else:
+            _spin_together(contexts, stop_all)
+    finally:
+        for c in contexts:  # from here on, samples are dropped (ServiceContext._deliver)
+            c._stopping = True
+            c._stop.set()
+        for c in reversed(contexts):
+            _finish(c)
+        session.close()
+        if threading.current_thread() is threading.main_thread():
+            for s, h in previous.items():
+                signal.signal(s, h)
+    return next((c.exit_code for c in contexts if c.exit_code), 0)
+
+
+def _start(m: Member, session: zenoh.Session) -> ServiceContext:
+    """Wire one service onto ``session``: its context, ``main``, health token and diagnostics."""
+    defn, robot_config = m.defn, m.robot_config
+    section = m.section
+    if section is None and defn.config_model is not None:
+        section = robot_config.section(defn.name, defn.config_model)
+    clock: Clock = SimClock() if robot_config.bus.clock == "sim" else WallClock()
+    bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns, future_margin_s=robot_config.bus.future_margin_s,
+                     check_clock_ns=clock.horizon_ns if isinstance(clock, SimClock) else None)
+    ctx = ServiceContext(name=defn.name, robot_config=robot_config, config=section, bus=bus, clock=clock,
+                         log=logging.getLogger(f"hpr.{defn.name}"), defn=defn)
+    try:
         if isinstance(clock, SimClock):  # taken on the loop in order with the rest (ServiceContext._subscribe)
             ctx._subscribe(keys.SIM_CLOCK, lambda _m, _k: None)
         ctx._events_pub = (bus.publisher(defn.events, service=defn.name) if "{service}" in defn.events.suffix
@@ -548,34 +608,60 @@ def run(defn: ServiceDef, robot_config: cfgmod.RobotConfig, section: Any = None,
             defn.main(ctx)
         if ctx.state == "starting":
             ctx.state = "ok"
-        token = session.liveliness().declare_token(keys.health_token(bus.robot, defn.name))
+        ctx._token = session.liveliness().declare_token(keys.health_token(bus.robot, defn.name))
         ctx.every(DIAG_PERIOD_S, lambda: diag_pub.put(diagnostics_message(ctx, started, DIAG_PERIOD_S)),
                   sim_time=False)
         ctx._start_readers()
-        if defn.background:  # after start-up (imports, binding), which runs at normal priority
-            run_in_background()
-        ctx.spin()
-        ctx.state = "stopping"
-    finally:
-        ctx._stopping = True  # from here on, samples are dropped (ServiceContext._deliver)
+    except BaseException:
+        ctx._stopping = True
         ctx._stop.set()
-        ctx._join_readers()
-        with ctx._lock:  # wait for a handler still running on a Zenoh thread; none starts after
-            for fn in reversed(ctx._on_close):
-                try:
-                    fn()
-                except Exception:
-                    log.exception("close hook failed")
-        if token is not None:
-            token.undeclare()
-        for qy in ctx._queryables:
-            qy.undeclare()
-        bus.close()
-        session.close()
-        if threading.current_thread() is threading.main_thread():
-            for s, h in previous.items():
-                signal.signal(s, h)
-    return ctx.exit_code
+        _finish(ctx)
+        raise
+    return ctx
+
+
+def _spin_together(contexts: list[ServiceContext], stop_all: Callable[[], None]) -> None:
+    """Each member's loop on its own thread; the first to end (stopped, or failed) stops the others.
+    The calling (main) thread waits, so signals reach their handler; a member's fatal error is raised."""
+    errors: list[BaseException] = []
+
+    def spin(c: ServiceContext) -> None:
+        try:
+            c.spin()
+        except BaseException as exc:
+            errors.append(exc)
+        finally:
+            stop_all()
+
+    threads = [threading.Thread(target=spin, args=(c,), name=c.name, daemon=True) for c in contexts]
+    for t in threads:
+        t.start()
+    for t in threads:
+        while t.is_alive():
+            t.join(0.5)
+    if errors:
+        raise errors[0]
+
+
+def _finish(ctx: ServiceContext) -> None:
+    """Readers joined, close hooks run (under the service lock: no handler runs meanwhile), token and
+    queryables undeclared, the service's bus closed. The session is closed by the caller."""
+    ctx._stopping = True
+    ctx._stop.set()
+    ctx._join_readers()
+    with ctx._lock:  # wait for a handler still running on a Zenoh thread; none starts after
+        for fn in reversed(ctx._on_close):
+            try:
+                fn()
+            except Exception:
+                log.exception("close hook failed")
+    if ctx._token is not None:
+        ctx._token.undeclare()
+        ctx._token = None
+    for qy in ctx._queryables:
+        qy.undeclare()
+    ctx._queryables.clear()
+    ctx.bus.close()
 
 
 def run_in_background() -> None:

@@ -31,6 +31,10 @@ from common import keys
 OPERATOR = "operator"
 SERVICES = ("gps", "io_bridge", "power_manager", "collapse_detector", "motion", "recorder", "sim", "viewer")
 IDENTITIES = (*SERVICES, OPERATOR)
+# Services that may run in one process on one session (`hpr run A --and B`, `hpr up --sim --together`),
+# presenting one certificate whose common name is in each member's ACL subject. Only the simulator's
+# throwaway credentials and configs carry a group (`hpr up --sim`); a robot's have none.
+GROUPS: dict[str, tuple[str, ...]] = {"lockstep": ("motion", "power_manager", "collapse_detector", "sim")}
 
 # What each service publishes besides its own diagnostics and events; everything else it only reads.
 PUBLISHES: dict[str, tuple[keys.Topic, ...]] = {
@@ -73,8 +77,21 @@ def publish_keys(service: str) -> list[str]:
     return [t.pattern("*") for t in PUBLISHES[service]] + own
 
 
-def access_control() -> dict[str, Any]:
-    """The ``access_control`` section every session of the robot loads (Zenoh 1.x schema)."""
+def group_identity(services: list[str]) -> str:
+    """The identity a process running ``services`` together presents: the service itself when alone,
+    else the smallest of :data:`GROUPS` holding them all (ValueError naming the groups if none does)."""
+    if len(services) == 1:
+        return services[0]
+    holding = sorted((len(ms), g) for g, ms in GROUPS.items() if set(services) <= set(ms))
+    if not holding:
+        known = "; ".join(f"{g} = {', '.join(ms)}" for g, ms in GROUPS.items())
+        raise ValueError(f"{' + '.join(services)}: no group may run these together (groups: {known})")
+    return holding[0][1]
+
+
+def access_control(groups: dict[str, tuple[str, ...]] | None = None) -> dict[str, Any]:
+    """The ``access_control`` section every session of the robot loads (Zenoh 1.x schema); ``groups``
+    (the simulator's) let a group's certificate act as each of its members."""
     rules: list[dict[str, Any]] = [
         {"id": "observe", "messages": READ, "flows": ["ingress"], "permission": "allow", "key_exprs": ["**"]},
         # each session filters what it receives; what it sends is the receiver's business
@@ -98,7 +115,8 @@ def access_control() -> dict[str, Any]:
             own.append(f"{svc}-query")
             rules.append({"id": f"{svc}-query", "messages": ["query"], "flows": ["ingress"], "permission": "allow",
                           "key_exprs": [_any_robot(q.suffix) for q in QUERIES[svc]]})
-        subjects.append({"id": svc, "cert_common_names": [svc]})
+        names = [svc, *(g for g, members in (groups or {}).items() if svc in members)]
+        subjects.append({"id": svc, "cert_common_names": names})
         policies.append({"id": svc, "rules": own, "subjects": [svc]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
@@ -111,7 +129,7 @@ def tls_section(credentials: Path | str) -> dict[str, Any]:
 
 
 def secure_config(credentials: Path | str, listen: list[str], connect: list[str], *, observer: str | None = None,
-                  mode: str = "peer") -> dict[str, Any]:
+                  mode: str = "peer", groups: dict[str, tuple[str, ...]] | None = None) -> dict[str, Any]:
     """A whole Zenoh config: TLS links between identities, plus a plain-TCP read-only ``observer`` endpoint."""
     endpoints = [*listen, *([observer] if observer else [])]
     return {
@@ -120,7 +138,7 @@ def secure_config(credentials: Path | str, listen: list[str], connect: list[str]
         "connect": {"endpoints": connect},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
         "transport": {"link": {"tls": tls_section(credentials)}},
-        "access_control": access_control(),
+        "access_control": access_control(groups),
     }
 
 

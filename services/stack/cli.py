@@ -18,6 +18,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     try:
         if not args.sim and args.devices:
             raise ValueError("--devices only applies with --sim (the robot has real devices)")
+        if not args.sim and args.together:
+            raise ValueError("--together only applies with --sim (on the robot each service is its own unit)")
         if args.max_restarts < 0:
             raise ValueError(f"--max-restarts {args.max_restarts}: must be ≥ 0")
         check_up_flags(duration_s=args.duration, wall_timeout_s=args.wall_timeout, speed=args.speed,
@@ -33,7 +35,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                   faults=args.fault, initial_soc=args.initial_soc, config=args.config, robot=args.robot,
                   **({"rendezvous": args.rendezvous} if args.rendezvous else {}), seed=args.seed, json=args.json,
                   wall_timeout_s=args.wall_timeout, run_dir=Path(args.run_dir) if args.run_dir else None,
-                  keep=args.keep, max_restarts=args.max_restarts, progress=not args.quiet)
+                  keep=args.keep, max_restarts=args.max_restarts, progress=not args.quiet, together=args.together)
     result = up(o)
     if "signal" in result:
         if "goal_reached" in result:
@@ -86,6 +88,10 @@ def register(registry) -> None:
     p.add_argument("--devices", choices=["emulated"],
                    help="run gps and io_bridge against emulated serial devices (default: none, the "
                         "simulator talks on the bus)")
+    p.add_argument("--together", action="store_true",
+                   help="with --sim: run motion, power_manager, collapse_detector and sim in one process on one "
+                        "Zenoh session (same results, about twice the lockstep pace; a crash restarts all four) "
+                        "(default: each service its own process, as on the robot)")
     p.add_argument("--record", metavar="FILE.mcap", help="record every bus message (default: no recording)")
     p.add_argument("--view", type=int, nargs="?", const=8765, metavar="PORT",
                    help="also run the Foxglove viewer on ws://127.0.0.1:PORT (default: no viewer; PORT 8765 "

@@ -52,6 +52,11 @@ class ChildSpec:
     argv: list[str]
     env: dict[str, str] = field(default_factory=dict)
     restart: bool = True
+    together: tuple[str, ...] = ()  # the services this child runs in one process (empty: just ``name``)
+
+    @property
+    def services(self) -> tuple[str, ...]:
+        return self.together or (self.name,)
 
 
 @dataclass

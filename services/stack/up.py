@@ -39,7 +39,7 @@ from common import bus as busmod
 from common import config as cfgmod
 from common import keys, security
 from common import messages as m
-from common.cli import check_run, service_names
+from common.cli import AND, check_run, service_names, split_members
 from common.clock import seconds
 from common.process import EXIT_CONFIG, EXIT_FAILURE, signal_exit_code
 from common.runner import ServiceError
@@ -48,6 +48,7 @@ from services.stack.summary import MissionSummary, format_text
 from services.stack.supervisor import MAX_RESTARTS, ChildSpec, Supervisor
 
 SIM_SERVICES = ("power_manager", "collapse_detector", "motion", "sim")
+TOGETHER_GROUP = "lockstep"  # what `hpr up --sim --together` runs in one process (common.security GROUPS)
 DEVICE_SERVICES = ("gps", "io_bridge")
 ROBOT_SERVICES = ("gps", "io_bridge", "power_manager", "collapse_detector", "motion")
 START_TIMEOUT_S = 60.0  # imports (torch) and Zenoh start-up take a few seconds per service
@@ -86,6 +87,7 @@ class UpOptions:
     max_restarts: int = MAX_RESTARTS
     progress: bool = True
     extra: dict[str, list[str]] = field(default_factory=dict)  # service → extra CLI args
+    together: bool = False  # --sim: the lockstep group (TOGETHER_GROUP) in one process, docs/performance.md
 
 
 def hpr_argv(service: str) -> list[str]:
@@ -154,7 +156,21 @@ def child_specs(o: UpOptions, run_dir: Path, zenoh_config: Path | None = None) -
                 args += ["--set", "io_bridge.sim_steps=true"]
         args += o.extra.get(name, [])
         specs.append(ChildSpec(name=name, argv=args))
-    return specs
+    return together(specs, TOGETHER_GROUP) if o.sim and o.together else specs
+
+
+def together(specs: list[ChildSpec], group: str) -> list[ChildSpec]:
+    """The members of ``group`` (common.security ``GROUPS``) as one child, `hpr run A ARGS --and B ARGS`,
+    in their start order (the simulator last), where the last of them was."""
+    members = [s for s in specs if s.name in security.GROUPS[group]]
+    if len(members) < 2:
+        return specs
+    argv = list(members[0].argv)
+    for mem in members[1:]:
+        argv += [AND, mem.name, *mem.argv[len(hpr_argv(mem.name)):]]
+    at = specs.index(members[-1])
+    child = ChildSpec(name=group, argv=argv, together=tuple(m.name for m in members))
+    return [s for s in specs[:at] if s not in members] + [child] + specs[at + 1:]
 
 
 DRAIN_S = 5.0  # wall time the monitor waits, once the run's end is known, for what was stamped before it
@@ -297,16 +313,18 @@ def sim_bus(run_dir: Path, rendezvous: str) -> tuple[Path, Path]:
     if not rendezvous.startswith("tcp/"):
         raise ServiceError(f"rendezvous {rendezvous}: with --sim it is the observers' plain tcp/HOST:PORT endpoint")
     creds = run_dir / "credentials"
-    security.provision(creds, days=security.CERT_DAYS_THROWAWAY)
+    groups = security.GROUPS  # `--together` runs one of them in one process, under the group's certificate
+    security.provision(creds, identities=(*security.IDENTITIES, *groups), days=security.CERT_DAYS_THROWAWAY)
     secure = f"tls/127.0.0.1:{_free_port()}"
     note = f"hpr up --sim: services link over mutual TLS at {secure}; observers connect to {rendezvous}"
     services = security.write_config(run_dir / "zenoh.json5", security.secure_config(
-        creds, [secure, "tls/127.0.0.1:0"], [secure]), note)
+        creds, [secure, "tls/127.0.0.1:0"], [secure], groups=groups), note)
     # the router also connects to the rendezvous: if an observer bound it first, the router links to it
     # (read-only, as any anonymous link) instead of leaving it alone with an empty bus
     router = security.write_config(run_dir / "zenoh-router.json5", security.secure_config(
-        creds, [secure], [rendezvous], observer=rendezvous, mode="router"), note)
-    security.write_config(run_dir / VIEWER_ZENOH, security.secure_config(creds, [], [secure], mode="client"), note)
+        creds, [secure], [rendezvous], observer=rendezvous, mode="router", groups=groups), note)
+    security.write_config(run_dir / VIEWER_ZENOH, security.secure_config(creds, [], [secure], mode="client",
+                                                                         groups=groups), note)
     return services, router
 
 
@@ -355,8 +373,9 @@ def preflight(o: UpOptions, specs: list[ChildSpec]) -> None:
             raise ServiceError(f"{o.config}: [bus] zenoh_config {zconf}: no such file "
                                "(install deploy/zenoh/robot.json5 there, docs/security.md)")
     for spec in specs:
-        argv = spec.argv[len(hpr_argv(spec.name)):]
-        check_run(spec.name, argv, with_check=not (o.devices == "emulated" and spec.name in DEVICE_SERVICES))
+        first = spec.services[0]
+        for name, argv in split_members(first, spec.argv[len(hpr_argv(first)):]):
+            check_run(name, argv, with_check=not (o.devices == "emulated" and name in DEVICE_SERVICES))
 
 
 def up(o: UpOptions) -> dict:
@@ -413,7 +432,8 @@ def _run(o: UpOptions, specs: list[ChildSpec], run_dir: Path, session, signals: 
         # first seconds of a lockstep run, faster than real time, would go unseen by the slow starters).
         # Emulated devices come last: their serial ports are the simulator's pseudo-terminals.
         late = {"sim", *(DEVICE_SERVICES if o.devices == "emulated" else ())}
-        first = [s.name for s in specs if s.name not in late]
+        first = [s.name for s in specs if not late & set(s.services)]
+        has_sim = {s.name for s in specs if "sim" in s.services}
         deadline = time.monotonic() + START_TIMEOUT_S
         # the recorder before the others: what a service publishes at its start (the power manager's
         # start-up events) is on the recording only if the recorder is linked by then
@@ -431,7 +451,7 @@ def _run(o: UpOptions, specs: list[ChildSpec], run_dir: Path, session, signals: 
             print(f"hpr up: {', '.join(waiting)} not up after {START_TIMEOUT_S:.0f} s; starting anyway "
                   f"(logs in {run_dir / 'logs'})", file=sys.stderr)
         if not stop.is_set() and sup.failure is None:
-            for name in sorted((n for n in sup.children if n not in first), key=lambda n: n != "sim"):
+            for name in sorted((n for n in sup.children if n not in first), key=lambda n: n not in has_sim):
                 sup.start(name)  # the simulator first: it creates the emulated devices' ports
         while not stop.is_set() and not monitor.drained() and sup.failure is None:
             sup.poll()
