@@ -1,7 +1,8 @@
 """Bit-for-bit repeatability of the whole stack: two `hpr up --sim --speed max` runs with one seed.
 
-Each service is its own process over loopback Zenoh; the runs are compared on what the stack
-published, recorded to MCAP by the recorder service: for every key, the payload bytes in order.
+In the first run each service is its own process over loopback Zenoh; in the second the lockstep
+group runs in one process (`--together`), which must change nothing the stack publishes. The runs
+are compared on what the stack published, recorded to MCAP by the recorder service: for every key, the payload bytes in order.
 Left out are what depends on the wall clock by design: the 1 Hz diagnostics (uptime, rates) and
 the recorder's own keys (they name the output file); the summary is compared without its
 wall-clock fields (real-time factor, run folder).
@@ -30,12 +31,12 @@ MISSION = ROOT / "tests" / "data" / "mission_short.json"
 WALL_CLOCK_FIELDS = ("real_time_factor", "run_dir")
 
 
-def run_stack(rendezvous: str, robot: str, run_dir: Path) -> tuple[dict, dict[str, list[bytes]], str]:
+def run_stack(rendezvous: str, robot: str, run_dir: Path, *extra: str) -> tuple[dict, dict[str, list[bytes]], str]:
     rec = run_dir.parent / "run.mcap"
     proc = subprocess.run([sys.executable, "-m", "common.cli", "up", "--sim", "--mission", str(MISSION), "--speed",
                            "max", "--seed", "7", "--sources", "battery+sc", "--rendezvous", rendezvous, "--robot",
                            robot, "--json", "--quiet", "--record", str(rec), "--run-dir", str(run_dir),
-                           "--wall-timeout", "240"], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                           "--wall-timeout", "240", *extra], cwd=ROOT, capture_output=True, text=True, timeout=300,
                           env=dict(os.environ, PYTHONUNBUFFERED="1"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -55,8 +56,8 @@ def run_stack(rendezvous: str, robot: str, run_dir: Path) -> tuple[dict, dict[st
 def test_two_lockstep_runs_publish_the_same_bytes_in_the_same_order(rendezvous, tmp_path):
     robot = f"rp{os.getpid()}"
     runs = []
-    for name in ("a", "b"):  # the same run folder (events name it), cleared in between (state files)
-        runs.append(run_stack(rendezvous, robot, tmp_path / "run"))
+    for name, extra in (("a", ()), ("b", ("--together",))):  # the same run folder (events name it), cleared
+        runs.append(run_stack(rendezvous, robot, tmp_path / "run", *extra))  # in between (state files)
         shutil.move(tmp_path / "run", tmp_path / name)
     (sa, ka, log_a), (sb, kb, log_b) = runs
     assert sa["goal_reached"] and sb["goal_reached"]
