@@ -20,7 +20,7 @@ from common import bus, keys
 from common import config as cfgmod
 from common.clock import SimClock
 from common.messages import EnuPosition, Event, MotorCommand, WheelSpeeds
-from common.runner import QueryRefused, Request, ServiceContext, ServiceDef, ServiceError, run
+from common.runner import Member, QueryRefused, Request, ServiceContext, ServiceDef, ServiceError, run, run_together
 from tests.conftest import ROOT, wait_until
 
 ROBOT = "rt1"
@@ -252,3 +252,63 @@ def test_simulated_time_timers_fire_at_their_step_whatever_the_pace():
 
 
 MS = 1_000_000
+
+
+def test_services_together_share_one_session_and_stop_together(rendezvous):
+    """Two services in one process (``run_together``): a sample one publishes is handled by the other
+    inside the publishing call (no thread hand-over), the other's answers still reach the network, and
+    one failing stops both, its error raised out of the group (``hpr run`` prints it, exits with its code)."""
+    cfg = cfgmod.load(None, [f'bus.rendezvous="{rendezvous}"', f'robot.id="{ROBOT}"'])
+    talker_threads: set[int] = set()
+    listener_threads: set[int] = set()
+    seqs: list[int] = []
+
+    def talker(ctx: ServiceContext) -> None:
+        wheels = ctx.publisher(keys.WHEELS)
+
+        def tick() -> None:
+            talker_threads.add(threading.get_ident())
+            n = len(seqs) + 1
+            wheels.put(WheelSpeeds(stamp=n, seq=n, left_rad_s=0, right_rad_s=0, left_counts=0, right_counts=0,
+                                   dt_s=0.01))
+        ctx.every(0.01, tick, sim_time=False)
+
+    def listener(ctx: ServiceContext) -> None:
+        cmd = ctx.publisher(keys.MOTOR_CMD)
+
+        def on_wheels(msg: WheelSpeeds, _key: str) -> None:
+            listener_threads.add(threading.get_ident())
+            seqs.append(msg.seq)
+            cmd.put(MotorCommand(stamp=msg.stamp, seq=0, left_v=0.0, right_v=0.0, answers_seq=msg.seq))
+            if len(seqs) == 200:
+                raise ServiceError("enough samples", exit_code=3)
+        ctx.subscribe(keys.WHEELS, on_wheels)
+
+    members = [Member(ServiceDef(name="listener_test", main=listener, reads=(keys.WHEELS,),
+                                 writes=(keys.MOTOR_CMD,)), cfg),
+               Member(ServiceDef(name="talker_test", main=talker, writes=(keys.WHEELS,)), cfg)]
+    s = bus.open_session(None, rendezvous)
+    answers: list[int] = []
+    bus.Bus(s, ROBOT).subscribe(keys.MOTOR_CMD, lambda m, _k: answers.append(m.answers_seq))
+    result: list[BaseException] = []
+
+    def group() -> None:
+        try:
+            run_together(members)
+        except ServiceError as exc:
+            result.append(exc)
+    th = threading.Thread(target=group, daemon=True)
+    th.start()
+    try:
+        for name in ("listener_test", "talker_test"):
+            assert bus.wait_for_liveliness(s, keys.health_token(ROBOT, name), 10), name
+        th.join(30)
+        assert not th.is_alive(), "the group did not stop when one member failed"
+        assert [(str(e), e.exit_code) for e in result] == [("enough samples", 3)]
+        assert seqs == list(range(1, 201)), "the one publisher's samples out of order or lost"
+        assert listener_threads == talker_threads, "a local sample was handed over to another thread"
+        assert wait_until(lambda: len(answers) >= 100, 5), len(answers)  # linked late: the first may be missed
+        assert answers == list(range(answers[0], answers[0] + len(answers)))
+        assert not bus.live_tokens(s, keys.health_token(ROBOT, "talker_test"), 0.5), "token left behind"
+    finally:
+        s.close()

@@ -2,10 +2,10 @@
 
 In the first run each service is its own process over loopback Zenoh; in the second the lockstep
 group runs in one process (`--together`), which must change nothing the stack publishes. The runs
-are compared on what the stack published, recorded to MCAP by the recorder service: for every key, the payload bytes in order.
-Left out are what depends on the wall clock by design: the 1 Hz diagnostics (uptime, rates) and
-the recorder's own keys (they name the output file); the summary is compared without its
-wall-clock fields (real-time factor, run folder).
+are compared on what the stack published, recorded to MCAP by the recorder service: for every key,
+the payload bytes in order. Left out are what depends on the wall clock by design: the 1 Hz
+diagnostics (uptime, rates) and the recorder's own keys (they name the output file); the summary
+is compared without its wall-clock fields (real-time factor, run folder).
 """
 
 from __future__ import annotations

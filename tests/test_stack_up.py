@@ -148,6 +148,50 @@ def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     assert sum(1 for _ in iter_recording(rec)) > 100  # the recording survived its recorder's kill -9
 
 
+def test_kill_9_of_the_together_group_restarts_all_four_and_the_mission_completes(rendezvous, tmp_path):
+    """`hpr up --sim --together`: the lockstep group is one process; kill -9 of it restarts all four
+    services from their saved state (the simulator's snapshot, the power manager's SOC, motion's
+    progress), and the mission still reaches its goal."""
+    robot = f"kt{os.getpid()}"
+    run_dir = tmp_path / "run"
+    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--speed", "2", "--together", "--run-dir", str(run_dir))
+    s = bus.open_session(None, rendezvous)
+    socs: list[tuple[int, float]] = []
+    states: list[m.MotionState] = []
+    b = bus.Bus(s, robot)
+    b.subscribe(keys.POWER_STATE, lambda msg, _k: socs.append((msg.stamp, msg.battery1.soc)))
+    b.subscribe(keys.MOTION_STATE, lambda msg, _k: states.append(msg))
+    tokens = TokenWatch(s, keys.health_pattern(robot))
+    group = "power_manager"  # the group's command line starts with its first member's
+    try:
+        assert wait_until(lambda: any(st.mode == "driving" for st in states), 60), "never started driving"
+        old = pids_of(robot, group)
+        assert len(old) == 1, f"the group is not one process: {old}"
+        killed_at = time.monotonic()
+        os.kill(old[0], signal.SIGKILL)
+        assert wait_until(lambda: pids_of(robot, group) and pids_of(robot, group) != old, 20), "not restarted"
+        for name in ("power_manager", "collapse_detector", "motion", "sim"):
+            assert wait_until(lambda n=name: tokens.since(keys.health_token(robot, n), killed_at), 60), \
+                f"{name} never came back on the bus"
+        try:
+            out, err = proc.communicate(timeout=200)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the run did not end within 200 s; last log lines:\n{log_tails(run_dir)}")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        tokens.close()
+        b.close()
+        s.close()
+    assert proc.returncode == 0, err[-3000:] + "\n" + log_tails(run_dir)
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["goal_reached"] is True
+    assert summary["restarts"] == {"lockstep": 1}, summary["restarts"]
+    vals = [v for _t, v in sorted(socs) if v is not None]  # SOC continuity across the restart
+    assert vals and max(abs(a - b2) for a, b2 in zip(vals, vals[1:], strict=False)) < 0.01
+    assert vals[-1] < 1.0
+
+
 def test_flood_of_garbage_and_stale_messages(rendezvous, tmp_path):
     """10 000 msg/s of garbage and stale-but-valid messages on the keys motion and power_manager read:
     the loop keeps answering every step, the flood is counted, nothing crashes. The flood is sent with

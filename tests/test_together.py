@@ -1,0 +1,79 @@
+"""Services together in one process: `hpr run A ARGS --and B ARGS` and `hpr up --sim --together`.
+
+What is checked here without a bus: the command line splits into each member's own arguments, the
+group's identity and access rules (a group's certificate may act as its members, and only as them),
+and the child `hpr up` starts. The bus side is tests/test_runner.py (``run_together``),
+tests/test_stack_repeat.py (the same bytes as separate processes) and tests/test_stack_up.py (kill -9).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common import security
+from common.cli import split_members
+from common.runner import ServiceError
+from services.stack.up import TOGETHER_GROUP, UpOptions, child_specs, hpr_argv
+from tests.conftest import ROOT
+
+
+def test_split_members_gives_each_service_its_own_arguments():
+    assert split_members("motion", ["--robot", "r1", "--and", "sim", "--speed", "max", "--robot", "r1"]) == [
+        ("motion", ["--robot", "r1"]), ("sim", ["--speed", "max", "--robot", "r1"])]
+    assert split_members("gps", []) == [("gps", [])]
+    with pytest.raises(ServiceError, match="--and must be followed by a service name"):
+        split_members("motion", ["--and"])
+    with pytest.raises(ServiceError, match="motion \\+ motion: a service appears twice"):
+        split_members("motion", ["--and", "motion"])
+
+
+def test_group_identity_is_the_smallest_group_holding_every_member():
+    assert security.group_identity(["gps"]) == "gps"
+    assert security.group_identity(["motion", "sim"]) == TOGETHER_GROUP
+    assert security.group_identity(list(security.GROUPS[TOGETHER_GROUP])) == TOGETHER_GROUP
+    with pytest.raises(ValueError, match="motion \\+ gps: no group may run these together \\(groups: lockstep = "):
+        security.group_identity(["motion", "gps"])
+
+
+def test_a_group_certificate_acts_as_its_members_only_and_only_in_the_simulator_configs():
+    def subjects(acl: dict) -> dict[str, list[str]]:
+        return {s["id"]: s.get("cert_common_names", []) for s in acl["subjects"]}
+
+    sim = subjects(security.access_control(security.GROUPS))
+    members = security.GROUPS[TOGETHER_GROUP]
+    for svc in security.SERVICES:
+        assert (TOGETHER_GROUP in sim[svc]) == (svc in members), svc
+        assert svc in sim[svc]
+    assert TOGETHER_GROUP not in sim[security.OPERATOR]
+    robot = subjects(security.access_control())  # what `hpr security provision` writes for the robot
+    assert all(names == [svc] for svc, names in robot.items() if svc != "anyone"), robot
+
+
+def test_up_together_starts_the_group_as_one_child_with_the_simulator_last(tmp_path):
+    o = UpOptions(sim=True, together=True, record=str(tmp_path / "r.mcap"), robot="t1",
+                  rendezvous="tcp/127.0.0.1:7447", speed="max")
+    specs = child_specs(o, tmp_path, tmp_path / "zenoh.json5")
+    separate = child_specs(UpOptions(sim=True, record=str(tmp_path / "r.mcap"), robot="t1",
+                                     rendezvous="tcp/127.0.0.1:7447", speed="max"), tmp_path, tmp_path / "zenoh.json5")
+    assert [s.name for s in specs] == ["recorder", TOGETHER_GROUP]
+    group = specs[1]
+    assert group.services == ("power_manager", "collapse_detector", "motion", "sim")
+    first = group.services[0]
+    assert group.argv[:len(hpr_argv(first))] == hpr_argv(first)
+    members = split_members(first, group.argv[len(hpr_argv(first)):])
+    # each member gets exactly the arguments it gets as its own process
+    assert members == [(s.name, s.argv[len(hpr_argv(s.name)):]) for s in separate if s.name != "recorder"]
+    robot = child_specs(UpOptions(sim=False, together=True, robot="t1"), tmp_path)
+    assert all(not s.together for s in robot), "the robot's services are never grouped"
+
+
+def test_hpr_run_refuses_services_no_group_holds(tmp_path: Path):
+    proc = subprocess.run([sys.executable, "-m", "common.cli", "run", "motion", "--and", "gps"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hpr run motion + gps: error: motion + gps: no group"), lines
