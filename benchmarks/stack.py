@@ -1,14 +1,18 @@
-"""Whole-stack benchmark: lockstep real-time factor, CPU per service at 1x, and the
-sensor-to-command latency through the stack.
+"""Whole-stack benchmark: lockstep real-time factor, CPU at 1x, and the sensor-to-command latency
+through the stack, for both process layouts of `hpr up --sim`: each service its own process (as on
+the robot), and ``--together`` (the lockstep group in one process, one Zenoh session).
 
 1. `hpr up --sim --speed max` on the default mission: real-time factor from the summary.
-2. `hpr up --sim --speed 1.0` for a window: CPU of every service from /proc (utime + stime), and the
-   latency from each io/wheels sample to the motion/cmd answering it, both seen by this process.
+2. `hpr up --sim --speed 1.0` for a window: CPU from /proc (utime + stime) of every service process,
+   and of `hpr up` itself (its router and the summary's subscriptions: ``monitor_cpu_percent``, not in
+   the total), and the latency from each io/wheels sample to the motion/cmd answering it, both seen by
+   this process.
 
-Prints one JSON object as the last line: real_time_factor, cpu_percent_total, cpu_percent (per
-service), latency_p50_us, latency_p99_us.
+Prints one JSON object as the last line: the separate layout's real_time_factor, cpu_percent_total,
+cpu_percent (per service), latency_p50_us, latency_p99_us at the top level, and the same figures of
+the together layout under ``together``.
 
-    python benchmarks/stack.py [--window 20]
+    python benchmarks/stack.py [--window 20] [--layouts separate,together]
 """
 
 from __future__ import annotations
@@ -56,8 +60,8 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
-def lockstep_rtf() -> dict:
-    proc = up(free_rendezvous(), f"bl{os.getpid()}", "--speed", "max", "--sources", "battery+sc+fc")
+def lockstep_rtf(*layout: str) -> dict:
+    proc = up(free_rendezvous(), f"bl{os.getpid()}", "--speed", "max", "--sources", "battery+sc+fc", *layout)
     out, err = proc.communicate(timeout=600)
     if proc.returncode != 0:
         raise SystemExit(f"hpr up failed: {err[-2000:]}")
@@ -93,43 +97,60 @@ class LatencyProbe:
                 "latency_n": len(lat)}
 
 
-def realtime_cpu_and_latency(window_s: float) -> dict:
+def realtime_cpu_and_latency(window_s: float, *layout: str) -> dict:
     rendezvous = free_rendezvous()
     robot = f"br{os.getpid()}"
-    proc = up(rendezvous, robot, "--speed", "1.0", "--duration", str(window_s + 30))
+    proc = up(rendezvous, robot, "--speed", "1.0", "--duration", str(window_s + 30), *layout)
+    # together, the group's command line starts with its first member's (services/stack/up.py together)
+    services = ("power_manager",) if layout else SERVICES
     s = bus.open_session(None, rendezvous)
     b = bus.Bus(s, robot)
     probe = LatencyProbe(b)
     try:
         deadline = time.monotonic() + 60
         pids = {}
-        while time.monotonic() < deadline and len(pids) < len(SERVICES):
-            pids = {n: p for n in SERVICES if (p := pid_of(robot, n))}
+        while time.monotonic() < deadline and len(pids) < len(services):
+            pids = {n: p for n in services if (p := pid_of(robot, n))}
             time.sleep(0.2)
         time.sleep(8.0)  # past start-up (imports, model load, lockstep wait)
         c0 = {n: cpu_seconds(p) for n, p in pids.items()}
+        m0 = cpu_seconds(proc.pid)
         w0 = time.monotonic()
         probe.measuring.set()
         time.sleep(window_s)
         probe.measuring.clear()
         wall = time.monotonic() - w0
         cpu = {n: round(100 * (cpu_seconds(p) - c0[n]) / wall, 2) for n, p in pids.items()}
+        monitor = round(100 * (cpu_seconds(proc.pid) - m0) / wall, 2)
     finally:
         proc.terminate()
         proc.communicate(timeout=60)
         b.close()
         s.close()
-    return {"cpu_percent": cpu, "cpu_percent_total": round(sum(cpu.values()), 2), **probe.figures()}
+    if layout:
+        cpu = {"lockstep group": cpu["power_manager"]}
+    return {"cpu_percent": cpu, "cpu_percent_total": round(sum(cpu.values()), 2), "monitor_cpu_percent": monitor,
+            **probe.figures()}
 
 
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--window", type=float, default=20.0, help="seconds of 1x running to measure CPU over")
+    p.add_argument("--layouts", default="separate,together", help="comma-separated: separate, together")
     a = p.parse_args()
-    summary = lockstep_rtf()
-    result = {"real_time_factor": summary["real_time_factor"], "mission_time_s": summary["mission_time_s"],
-              "goal_reached": summary["goal_reached"]}
-    result.update(realtime_cpu_and_latency(a.window))
+    layouts = [x for x in a.layouts.split(",") if x]
+    if unknown := sorted(set(layouts) - {"separate", "together"}):
+        raise SystemExit(f"--layouts: unknown {', '.join(unknown)} (known: separate, together)")
+    result: dict = {}
+    for name in layouts:
+        flags = ("--together",) if name == "together" else ()
+        summary = lockstep_rtf(*flags)
+        figures = {"real_time_factor": summary["real_time_factor"], "mission_time_s": summary["mission_time_s"],
+                   "goal_reached": summary["goal_reached"], **realtime_cpu_and_latency(a.window, *flags)}
+        if name == "together":
+            result["together"] = figures
+        else:
+            result.update(figures)
     print(json.dumps(result))
 
 
