@@ -231,7 +231,9 @@ def decode(model: type[M], payload: bytes, encoding: str | None) -> M:
         named = encoding[len(ENCODING_PREFIX):]
         if named and named != model.__name__:
             raise ValueError(f"encoding names schema {named}, expected {model.__name__}")
-    check_bounds(payload)
+    # check_bounds, inline for the common case (a few µs per delivery count here): small, few brackets
+    if len(payload) > MAX_PAYLOAD_BYTES or payload.count(b"[") + payload.count(b"{") > MAX_JSON_DEPTH:
+        check_bounds(payload)
     try:
         return model.__pydantic_validator__.validate_json(payload)  # model_validate_json without its wrapper
     except RecursionError:  # unreachable after check_bounds; kept so no payload can raise past here
@@ -245,11 +247,13 @@ def decode(model: type[M], payload: bytes, encoding: str | None) -> M:
 class Publisher(Generic[M]):
     """Typed publisher: sets ``seq`` if left at 0 and ``stamp`` if left at 0."""
 
-    def __init__(self, session: zenoh.Session, key: str, model: type[M], clock_ns: Callable[[], int]) -> None:
+    def __init__(self, session: zenoh.Session, key: str, model: type[M], clock_ns: Callable[[], int],
+                 local: LocalRoute | None = None) -> None:
         self.key = key
         self.model = model
         self._pub = session.declare_publisher(key, encoding=encoding_for(model))
         self._clock_ns = clock_ns
+        self._local = local
         self.seq = 0
         self.count = 0
 
@@ -261,7 +265,10 @@ class Publisher(Generic[M]):
         if msg.stamp == 0:
             msg.stamp = self._clock_ns()
         self.seq = msg.seq + 1
-        self._pub.put(encode(msg))
+        self._pub.put(encode(msg))  # remote subscribers (a LocalRoute's own are declared REMOTE-only)
+        if self._local is not None:
+            for sub in self._local.matching(self.key):
+                sub.deliver_local(msg, self.key)
         self.count += 1
         return msg
 
@@ -272,17 +279,69 @@ class Publisher(Generic[M]):
 def accept(model: type[M], sample: zenoh.Sample, rejects: RejectCounter, clock_ns: Callable[[], int] | None,
            margin_ns: int) -> M | None:
     """The sample decoded and checked (bounds, schema, future stamp), or None: rejected and counted."""
+    return accept_payload(model, sample.payload.to_bytes(), str(sample.encoding), sample.key_expr, rejects,
+                          clock_ns, margin_ns)
+
+
+def accept_payload(model: type[M], payload: bytes, encoding: str, key: Any, rejects: RejectCounter,
+                   clock_ns: Callable[[], int] | None, margin_ns: int) -> M | None:
+    """:func:`accept` on a payload and its encoding received on ``key``."""
     try:
-        msg = decode(model, sample.payload.to_bytes(), str(sample.encoding))
+        msg = decode(model, payload, encoding)
     except Exception as exc:  # ValueError from decode; anything else must not reach Zenoh's thread either
-        rejects.reject(str(sample.key_expr), str(exc) or type(exc).__name__)
+        rejects.reject(str(key), str(exc) or type(exc).__name__)
         return None
+    return msg if check_stamp(msg, key, rejects, clock_ns, margin_ns) else None
+
+
+def check_stamp(msg: Message, key: Any, rejects: RejectCounter, clock_ns: Callable[[], int] | None,
+                margin_ns: int) -> bool:
+    """False (rejected and counted) if ``msg`` is stamped implausibly far ahead of the receiver's clock."""
     if clock_ns is not None:
         why = future_stamp_error(msg.stamp, clock_ns(), margin_ns)
         if why is not None:
-            rejects.reject(str(sample.key_expr), why)
-            return None
-    return msg
+            rejects.reject(str(key), why)
+            return False
+    return True
+
+
+class LocalRoute:
+    """Typed deliveries between services sharing one session in one process (common.runner
+    ``run_together``): a published message goes as the object it is to every matching subscription of
+    the process, in the publishing call — no encode, Zenoh hand-over and decode per local subscriber
+    (docs/performance.md) — while Zenoh carries the bytes to remote subscribers only (the route's
+    subscriptions are declared REMOTE-only, so nothing arrives twice). The future-stamp check applies
+    as on the wire. Every local subscriber gets the same object: handlers must not modify a message
+    they receive (the repeat test compares this layout with separate processes byte for byte)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._subs: list[Subscription | Latest] = []
+        self._by_key: dict[str, tuple[Subscription | Latest, ...]] = {}  # publisher key → its subscriptions
+
+    def add(self, sub: Subscription | Latest) -> None:
+        with self._lock:
+            self._subs.append(sub)
+            self._by_key = {}
+
+    def remove(self, sub: Subscription | Latest) -> None:
+        with self._lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
+            self._by_key = {}
+
+    def matching(self, key: str) -> tuple[Subscription | Latest, ...]:
+        hit = self._by_key.get(key)
+        if hit is None:
+            with self._lock:
+                ke = zenoh.KeyExpr(key)
+                hit = tuple(s for s in self._subs if zenoh.KeyExpr(s.key_expr).intersects(ke))
+                self._by_key[key] = hit
+        return hit
+
+
+def _origin(local: LocalRoute | None) -> dict[str, Any]:
+    return {"allowed_origin": zenoh.Locality.REMOTE} if local is not None else {}
 
 
 class Latest(Generic[M]):
@@ -293,27 +352,61 @@ class Latest(Generic[M]):
     by a newer one before it was taken is never decoded, so never counted as rejected either."""
 
     def __init__(self, session: zenoh.Session, key_expr: str, model: type[M], rejects: RejectCounter,
-                 clock_ns: Callable[[], int] | None = None, future_margin_s: float = FUTURE_MARGIN_S) -> None:
+                 clock_ns: Callable[[], int] | None = None, future_margin_s: float = FUTURE_MARGIN_S,
+                 local: LocalRoute | None = None) -> None:
         self.key_expr = key_expr
         self.model = model
         self.received = 0
         self._rejects = rejects
         self._clock_ns = clock_ns
         self._margin_ns = int(future_margin_s * 1e9)
-        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(1))
+        self._local = local
+        self._newest: tuple[Any, str] | None = None  # with a LocalRoute: (message or Sample, key), newest first
+        self._sub: Any
+        if local is None:
+            self._sub = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(1))
+        else:  # local objects and remote samples in one slot, so the newest of either wins
+            self._sub = session.declare_subscriber(key_expr, self._keep_remote, **_origin(local))
+            local.add(self)
+
+    def _keep_remote(self, sample: zenoh.Sample) -> None:
+        keep_python_thread_state()
+        self._newest = (sample, str(sample.key_expr))
+
+    def deliver_local(self, msg: Message, key: str) -> None:
+        self._newest = (msg, key)
 
     def take(self) -> M | None:
         """The newest valid sample since the previous call (None if none, or it was rejected)."""
-        sample = self._sub.try_recv()
-        if sample is None:
-            return None
-        msg = accept(self.model, sample, self._rejects, self._clock_ns, self._margin_ns)
+        if self._local is None:
+            sample = self._sub.try_recv()
+            msg = None if sample is None else accept(self.model, sample, self._rejects, self._clock_ns,
+                                                     self._margin_ns)
+        else:
+            newest, self._newest = self._newest, None
+            if newest is None:
+                return None
+            item, key = newest
+            msg = (accept(self.model, item, self._rejects, self._clock_ns, self._margin_ns)
+                   if isinstance(item, zenoh.Sample) else _local_message(self.model, item, key, self._rejects,
+                                                                          self._clock_ns, self._margin_ns))
         if msg is not None:
             self.received += 1
         return msg
 
     def undeclare(self) -> None:
+        if self._local is not None:
+            self._local.remove(self)
         self._sub.undeclare()
+
+
+def _local_message(model: type[M], msg: Message, key: str, rejects: RejectCounter,
+                   clock_ns: Callable[[], int] | None, margin_ns: int) -> M | None:
+    """A message published in this process, checked as a received one would be: another model than the
+    subscriber's goes through the wire's decode (and is rejected there, as it would be)."""
+    if type(msg) is not model:
+        return accept_payload(model, encode(msg), str(encoding_for(type(msg))), key, rejects, clock_ns, margin_ns)
+    return msg if check_stamp(msg, key, rejects, clock_ns, margin_ns) else None
 
 
 class Subscription(Generic[M]):
@@ -328,10 +421,12 @@ class Subscription(Generic[M]):
         rejects: RejectCounter,
         clock_ns: Callable[[], int] | None = None,
         future_margin_s: float = FUTURE_MARGIN_S,
+        local: LocalRoute | None = None,
     ) -> None:
         self.key_expr = key_expr
         self.model = model
         self.received = 0
+        self._local = local
         self._handler = handler
         self._rejects = rejects
         self._clock_ns = clock_ns
@@ -339,7 +434,21 @@ class Subscription(Generic[M]):
         self._key = key_expr if "*" not in key_expr else ""  # one key: no string built per sample
         # direct: the callback runs in the Zenoh thread that received the sample (no extra Python thread and
         # wake-up per delivery); it decodes and hands over to the runner, which handles it here when idle
-        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.Callback(self._on_sample, indirect=False))
+        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.Callback(self._on_sample, indirect=False),
+                                               **_origin(local))
+        if local is not None:
+            local.add(self)
+
+    def deliver_local(self, msg: Message, key: str) -> None:
+        """A message published in this process (:class:`LocalRoute`), on the publishing thread."""
+        checked = _local_message(self.model, msg, key, self._rejects, self._clock_ns, self._margin_ns)
+        if checked is None:
+            return
+        self.received += 1
+        try:
+            self._handler(checked, self._key or key)
+        except Exception:  # as on Zenoh's thread: a handler bug must not reach the publisher
+            log.exception("handler for %s failed", key)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         keep_python_thread_state()
@@ -353,6 +462,8 @@ class Subscription(Generic[M]):
             log.exception("handler for %s failed", sample.key_expr)
 
     def undeclare(self) -> None:
+        if self._local is not None:
+            self._local.remove(self)
         self._sub.undeclare()
 
 
@@ -367,19 +478,22 @@ class Bus:
         rejects: RejectCounter | None = None,
         future_margin_s: float = FUTURE_MARGIN_S,
         check_clock_ns: Callable[[], int] | None = None,
+        local: LocalRoute | None = None,
     ) -> None:
         """``clock_ns`` stamps what this bus publishes; ``check_clock_ns`` (default ``clock_ns``) is the
-        receiver's clock the future-stamp check compares incoming stamps with."""
+        receiver's clock the future-stamp check compares incoming stamps with; ``local`` is the route
+        this bus shares with the other services of its process (:class:`LocalRoute`), if any."""
         self.session = session
         self.robot = keys.check_id(robot, "robot id")
         self.clock_ns = clock_ns
         self.check_clock_ns = check_clock_ns or clock_ns
         self.future_margin_s = future_margin_s
         self.rejects = rejects or RejectCounter()
+        self.local = local
         self._declared: list[Any] = []
 
     def publisher(self, topic: keys.Topic, **params: str) -> Publisher:
-        pub = Publisher(self.session, topic.key(self.robot, **params), topic.model, self.clock_ns)
+        pub = Publisher(self.session, topic.key(self.robot, **params), topic.model, self.clock_ns, self.local)
         self._declared.append(pub)
         return pub
 
@@ -393,7 +507,7 @@ class Bus:
         else:
             key_expr = topic.pattern(robot)
         sub = Subscription(self.session, key_expr, topic.model, handler, self.rejects, self.check_clock_ns,
-                           self.future_margin_s)
+                           self.future_margin_s, self.local)
         self._declared.append(sub)
         return sub
 
@@ -401,7 +515,8 @@ class Bus:
         """The newest sample of ``topic`` on demand (:class:`Latest`)."""
         robot = robot or self.robot
         key_expr = topic.key(robot, **params) if params else topic.pattern(robot)
-        ent = Latest(self.session, key_expr, topic.model, self.rejects, self.check_clock_ns, self.future_margin_s)
+        ent = Latest(self.session, key_expr, topic.model, self.rejects, self.check_clock_ns, self.future_margin_s,
+                     self.local)
         self._declared.append(ent)
         return ent
 

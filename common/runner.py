@@ -562,8 +562,9 @@ def run_together(members: list[Member], zenoh_config: str | None = None, identit
         if threading.current_thread() is threading.main_thread():
             for s in previous:
                 signal.signal(s, lambda *_: stop_all())
+        local = busmod.LocalRoute() if len(members) > 1 else None  # typed samples between members as objects
         for m in members:
-            contexts.append(_start(m, session))
+            contexts.append(_start(m, session, local))
         if all(m.defn.background for m in members):  # after start-up (imports, binding), at normal priority
             run_in_background()
         if len(contexts) == 1:
@@ -583,7 +584,7 @@ def run_together(members: list[Member], zenoh_config: str | None = None, identit
     return next((c.exit_code for c in contexts if c.exit_code), 0)
 
 
-def _start(m: Member, session: zenoh.Session) -> ServiceContext:
+def _start(m: Member, session: zenoh.Session, local: busmod.LocalRoute | None = None) -> ServiceContext:
     """Wire one service onto ``session``: its context, ``main``, health token and diagnostics."""
     defn, robot_config = m.defn, m.robot_config
     section = m.section
@@ -591,7 +592,7 @@ def _start(m: Member, session: zenoh.Session) -> ServiceContext:
         section = robot_config.section(defn.name, defn.config_model)
     clock: Clock = SimClock() if robot_config.bus.clock == "sim" else WallClock()
     bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns, future_margin_s=robot_config.bus.future_margin_s,
-                     check_clock_ns=clock.horizon_ns if isinstance(clock, SimClock) else None)
+                     check_clock_ns=clock.horizon_ns if isinstance(clock, SimClock) else None, local=local)
     ctx = ServiceContext(name=defn.name, robot_config=robot_config, config=section, bus=bus, clock=clock,
                          log=logging.getLogger(f"hpr.{defn.name}"), defn=defn)
     try:
