@@ -251,11 +251,30 @@ class Publisher(Generic[M]):
                  local: LocalRoute | None = None) -> None:
         self.key = key
         self.model = model
-        self._pub = session.declare_publisher(key, encoding=encoding_for(model))
         self._clock_ns = clock_ns
         self._local = local
         self.seq = 0
         self.count = 0
+        self._remote = True  # whether Zenoh carries a put (always, without a LocalRoute)
+        self._matching: Any = None
+        if local is None:
+            self._pub = session.declare_publisher(key, encoding=encoding_for(model))
+        else:  # the route delivers in this process; Zenoh only to remote subscribers, and only when there are
+            # some (a put nobody receives still costs Zenoh's routing: 30 µs after an idle 10 ms here)
+            self._pub = session.declare_publisher(key, encoding=encoding_for(model),
+                                                  allowed_destination=zenoh.Locality.REMOTE)
+            self._matching = self._pub.declare_matching_listener(self._on_matching)
+            status: Any = self._pub.matching_status  # a MatchingStatus, whatever the type stub says
+            self._remote = status.matching
+
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        keep_python_thread_state()
+        self._remote = status.matching
+
+    @property
+    def sends(self) -> bool:
+        """Whether a put now goes out through Zenoh (with a LocalRoute: only while a remote subscriber matches)."""
+        return self._remote
 
     def put(self, msg: M) -> M:
         if type(msg) is not self.model:
@@ -265,7 +284,8 @@ class Publisher(Generic[M]):
         if msg.stamp == 0:
             msg.stamp = self._clock_ns()
         self.seq = msg.seq + 1
-        self._pub.put(encode(msg))  # remote subscribers (a LocalRoute's own are declared REMOTE-only)
+        if self._remote:
+            self._pub.put(encode(msg))  # remote subscribers (a LocalRoute's own are declared REMOTE-only)
         if self._local is not None:
             for sub in self._local.matching(self.key):
                 sub.deliver_local(msg, self.key)
@@ -273,6 +293,8 @@ class Publisher(Generic[M]):
         return msg
 
     def undeclare(self) -> None:
+        if self._matching is not None:
+            self._matching.undeclare()
         self._pub.undeclare()
 
 

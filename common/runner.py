@@ -542,6 +542,9 @@ def run_together(members: list[Member], zenoh_config: str | None = None, identit
     (the group's certificate, common.security ``GROUPS``). Returns the exit code."""
     if not members:
         raise ServiceError("no service to run")
+    if len(members) > 1 and (raw := [m.defn.name for m in members if m.defn.raw_reads]):
+        # their raw subscriptions would not see what the others publish (busmod.LocalRoute: objects, not bytes)
+        raise ServiceError(f"{', '.join(raw)} reads raw samples and cannot run together with other services")
     fmt = f"%(asctime)s {members[0].defn.name}" if len(members) == 1 else "%(asctime)s %(name)s"
     logging.basicConfig(level=logging.INFO, format=fmt + " %(levelname)s %(message)s")
     first = members[0].robot_config

@@ -110,3 +110,23 @@ def test_latest_takes_the_newest_of_local_and_remote(two_sessions):
     local_pub.put(power(5, 21.0))
     taken = latest.take()
     assert taken is not None and taken.bus_v == 21.0 and latest.take() is None
+
+
+def test_a_put_goes_through_zenoh_only_while_a_remote_subscriber_matches(two_sessions):
+    here, there = two_sessions
+    route = bus.LocalRoute()
+    local: list[WheelSpeeds] = []
+    bus.Bus(here, ROBOT, local=route).subscribe(keys.WHEELS, lambda m, _k: local.append(m))
+    pub = bus.Bus(here, ROBOT, local=route).publisher(keys.WHEELS)
+    assert not pub.sends, "only a local subscriber: nothing to send"
+    pub.put(wheels(1))
+    assert [m.seq for m in local] == [1]
+    remote: list[WheelSpeeds] = []
+    far = bus.Bus(there, ROBOT)
+    sub = far.subscribe(keys.WHEELS, lambda m, _k: remote.append(m))
+    assert wait_until(lambda: pub.sends, 10), "the remote subscriber was never matched"
+    pub.put(wheels(2))
+    assert wait_until(lambda: remote, 10) and remote[0].seq == 2
+    sub.undeclare()
+    assert wait_until(lambda: not pub.sends, 10)
+    assert [m.seq for m in local] == [1, 2]
