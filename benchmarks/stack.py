@@ -3,10 +3,11 @@ through the stack, for both process layouts of `hpr up --sim`: each service its 
 the robot), and ``--together`` (the lockstep group in one process, one Zenoh session).
 
 1. `hpr up --sim --speed max` on the default mission: real-time factor from the summary.
-2. `hpr up --sim --speed 1.0` for a window: CPU from /proc (utime + stime) of every service process,
-   and of `hpr up` itself (its router and the summary's subscriptions: ``monitor_cpu_percent``, not in
-   the total), and the latency from each io/wheels sample to the motion/cmd answering it, both seen by
-   this process.
+2. `hpr up --sim --speed 1.0`: CPU from /proc (utime + stime) of every service process over a window
+   with nothing outside the stack subscribed (``cpu_percent_total_unobserved``), then over a window
+   with this process subscribed to io/wheels and motion/cmd, timing each sample to the command
+   answering it (the latency, and the CPU figures of record); and of `hpr up` itself (its router and
+   the summary's subscriptions: ``monitor_cpu_percent``, not in the total).
 
 Prints one JSON object as the last line: the separate layout's real_time_factor, cpu_percent_total,
 cpu_percent (per service), latency_p50_us, latency_p99_us at the top level, and the same figures of
@@ -98,38 +99,48 @@ class LatencyProbe:
 
 
 def realtime_cpu_and_latency(window_s: float, *layout: str) -> dict:
+    """At 1x: CPU over a window with nobody outside the stack subscribed (``unobserved``: what the stack
+    costs by itself), then over a window with the latency probe subscribed to io/wheels and motion/cmd
+    (the figures of record: the probe's two 100 Hz subscriptions are sends the stack makes for it)."""
     rendezvous = free_rendezvous()
     robot = f"br{os.getpid()}"
-    proc = up(rendezvous, robot, "--speed", "1.0", "--duration", str(window_s + 30), *layout)
+    proc = up(rendezvous, robot, "--speed", "1.0", "--duration", str(2 * window_s + 40), *layout)
     # together, the group's command line starts with its first member's (services/stack/up.py together)
     services = ("power_manager",) if layout else SERVICES
     s = bus.open_session(None, rendezvous)
     b = bus.Bus(s, robot)
-    probe = LatencyProbe(b)
+    probe: LatencyProbe | None = None
+
+    def window() -> tuple[dict[str, float], float]:
+        c0 = {n: cpu_seconds(p) for n, p in pids.items()}
+        m0, w0 = cpu_seconds(proc.pid), time.monotonic()
+        time.sleep(window_s)
+        wall = time.monotonic() - w0
+        cpu = {n: round(100 * (cpu_seconds(p) - c0[n]) / wall, 2) for n, p in pids.items()}
+        return cpu, round(100 * (cpu_seconds(proc.pid) - m0) / wall, 2)
+
     try:
         deadline = time.monotonic() + 60
-        pids = {}
+        pids: dict[str, int] = {}
         while time.monotonic() < deadline and len(pids) < len(services):
             pids = {n: p for n in services if (p := pid_of(robot, n))}
             time.sleep(0.2)
         time.sleep(8.0)  # past start-up (imports, model load, lockstep wait)
-        c0 = {n: cpu_seconds(p) for n, p in pids.items()}
-        m0 = cpu_seconds(proc.pid)
-        w0 = time.monotonic()
+        alone, _ = window()
+        probe = LatencyProbe(b)
+        time.sleep(2.0)  # its subscriptions reach the publishers
         probe.measuring.set()
-        time.sleep(window_s)
+        cpu, monitor = window()
         probe.measuring.clear()
-        wall = time.monotonic() - w0
-        cpu = {n: round(100 * (cpu_seconds(p) - c0[n]) / wall, 2) for n, p in pids.items()}
-        monitor = round(100 * (cpu_seconds(proc.pid) - m0) / wall, 2)
     finally:
         proc.terminate()
         proc.communicate(timeout=60)
         b.close()
         s.close()
     if layout:
-        cpu = {"lockstep group": cpu["power_manager"]}
-    return {"cpu_percent": cpu, "cpu_percent_total": round(sum(cpu.values()), 2), "monitor_cpu_percent": monitor,
+        cpu, alone = {"lockstep group": cpu["power_manager"]}, {"lockstep group": alone["power_manager"]}
+    return {"cpu_percent": cpu, "cpu_percent_total": round(sum(cpu.values()), 2),
+            "cpu_percent_total_unobserved": round(sum(alone.values()), 2), "monitor_cpu_percent": monitor,
             **probe.figures()}
 
 

@@ -51,6 +51,9 @@ log = logging.getLogger("hpr.runner")
 
 DIAG_PERIOD_S = 1.0
 TIMER_CHECK_NS = 1_000_000  # busy loop: timers are checked at least every 1 ms
+# an idle loop sleeps until its next timer: whatever needs it sooner wakes it (a sample, stop, a timer added
+# off the loop); a wake-up costs 30–100 µs after an idle stretch here (benchmarks/wake.py)
+IDLE_WAIT_S = 1.0
 READER_JOIN_S = 3.0  # a reader's read() returns within its device timeout once stop is set
 DUPLICATE_CHECK_S = 0.5  # a live twin's token reaches a new peer within ~0.1 s of linking (common/bus.py live_tokens)
 _STOP = object()
@@ -387,11 +390,11 @@ class ServiceContext:
 
     # --- loop ---------------------------------------------------------------------------
     def _run_timers(self, wall_ns: int) -> float:
-        """Fire due wall-clock timers; return seconds until the next wall-clock deadline (≤ 0.05 s).
+        """Fire due wall-clock timers; return seconds until the next wall-clock deadline (≤ IDLE_WAIT_S).
 
         Simulated-time timers are not fired here but by :meth:`_run_sim_timers`, right after the
         handler that moved the service's simulated time past their deadline."""
-        wait = 0.05
+        wait = IDLE_WAIT_S
         for t in self._timers:
             if t.sim_time:
                 continue
