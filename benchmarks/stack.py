@@ -9,6 +9,9 @@ the robot), and ``--together`` (the lockstep group in one process, one Zenoh ses
    answering it (the latency, and the CPU figures of record); and of `hpr up` itself (its router and
    the summary's subscriptions: ``monitor_cpu_percent``, not in the total).
 
+``cpu_ms_per_step_lockstep`` is the CPU of the service processes per step in the lockstep run (steps back
+to back, a warm CPU); at 1x the same step costs several times more (benchmarks/wake.py).
+
 Prints one JSON object as the last line: the separate layout's real_time_factor, cpu_percent_total,
 cpu_percent (per service), latency_p50_us, latency_p99_us at the top level, and the same figures of
 the together layout under ``together``.
@@ -35,6 +38,8 @@ sys.path.insert(0, str(ROOT))
 from common import bus, keys  # noqa: E402
 
 SERVICES = ("sim", "motion", "power_manager", "collapse_detector")
+STEP_NS = 10_000_000  # the simulator's step (thesis §4.3: 10 ms sample time)
+WARM_FROM_NS, WARM_WINDOW_S = 20 * 1_000_000_000, 3.0  # past start-up; short of the default mission's end
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -62,11 +67,31 @@ def cpu_seconds(pid: int) -> float:
 
 
 def lockstep_rtf(*layout: str) -> dict:
-    proc = up(free_rendezvous(), f"bl{os.getpid()}", "--speed", "max", "--sources", "battery+sc+fc", *layout)
-    out, err = proc.communicate(timeout=600)
+    """The lockstep run's summary, plus ``cpu_ms_per_step``: CPU of the service processes per simulated
+    step over a few seconds mid-run (steps back to back: what a step costs on a warm CPU)."""
+    rendezvous, robot = free_rendezvous(), f"bl{os.getpid()}"
+    proc = up(rendezvous, robot, "--speed", "max", "--sources", "battery+sc+fc", *layout)
+    services = ("power_manager",) if layout else SERVICES
+    s = bus.open_session(None, rendezvous)
+    clock = [0]
+    bus.Bus(s, robot).subscribe(keys.SIM_CLOCK, lambda msg, _k: clock.__setitem__(0, msg.stamp))
+    per_step = None
+    try:
+        deadline = time.monotonic() + 120
+        while clock[0] < WARM_FROM_NS and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        pids = [p for n in services if (p := pid_of(robot, n))]
+        if len(pids) == len(services) and proc.poll() is None:
+            c0, k0 = sum(map(cpu_seconds, pids)), clock[0]
+            time.sleep(WARM_WINDOW_S)
+            c1, k1 = sum(map(cpu_seconds, pids)), clock[0]
+            per_step = round(1000 * (c1 - c0) / max(1, (k1 - k0) // STEP_NS), 3)
+        out, err = proc.communicate(timeout=600)
+    finally:
+        s.close()
     if proc.returncode != 0:
         raise SystemExit(f"hpr up failed: {err[-2000:]}")
-    return json.loads(out.strip().splitlines()[-1])
+    return json.loads(out.strip().splitlines()[-1]) | {"cpu_ms_per_step": per_step}
 
 
 class LatencyProbe:
@@ -157,7 +182,8 @@ def main() -> None:
         flags = ("--together",) if name == "together" else ()
         summary = lockstep_rtf(*flags)
         figures = {"real_time_factor": summary["real_time_factor"], "mission_time_s": summary["mission_time_s"],
-                   "goal_reached": summary["goal_reached"], **realtime_cpu_and_latency(a.window, *flags)}
+                   "goal_reached": summary["goal_reached"], "cpu_ms_per_step_lockstep": summary["cpu_ms_per_step"],
+                   **realtime_cpu_and_latency(a.window, *flags)}
         if name == "together":
             result["together"] = figures
         else:

@@ -62,7 +62,7 @@ M = TypeVar("M", bound=Message)
 
 
 # zenoh's receive runtime runs on one worker thread: with the default two, each delivery also woke the
-# second worker (work stealing) — 15–20 µs of CPU per sample here (docs/performance.md, "Latest round").
+# second worker (work stealing) — 15–20 µs of CPU per sample here (docs/performance.md, "what a delivery costs").
 ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # zenoh reads it when its runtime first starts
 _thread = threading.local()
