@@ -24,12 +24,13 @@ $(VENV)/.installed-dev: $(VENV)/.installed
 install: $(VENV)/.installed
 install-dev: $(VENV)/.installed-dev
 
-# The first run (about a minute): the fuel cell carries the bus until its hydrogen runs out at 60 s (room
-# for a stack start-up); the primary pack, started above its knee (11 % SOC: the ANN needs ≈ 0.2 Ah of
-# discharge to see the knee coming), takes over until the collapse detector's ANN alarms and the power
-# manager switches make-before-break to the full backup; the summary explains each step. Three laps of
-# the default loop (--duration repeats the mission). RUN_ARGS adds flags (e.g. --robot ID).
-FIRST_RUN := --sim --sources battery+fc --initial-soc battery1=0.11 --fault fc_h2_out:start=60 --duration 450 --speed max
+# The first run (about 20 s: the lockstep services in one process, --together): the fuel cell carries
+# the bus until its hydrogen runs out at 60 s (room for a stack start-up); the primary pack, started
+# above its knee (11 % SOC: the ANN needs ≈ 0.2 Ah of discharge to see the knee coming), takes over
+# until the collapse detector's ANN alarms and the power manager switches make-before-break to the
+# full backup; the summary explains each step. Three laps of the default loop (--duration repeats the
+# mission). RUN_ARGS adds flags (e.g. --robot ID).
+FIRST_RUN := --sim --together --sources battery+fc --initial-soc battery1=0.11 --fault fc_h2_out:start=60 --duration 450 --speed max
 RUN_ARGS ?=
 run: install
 	$(BIN)/hpr up $(FIRST_RUN) $(RUN_ARGS)
