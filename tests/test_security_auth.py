@@ -255,3 +255,37 @@ def test_provisioned_files_and_permissions(creds):
         cert, key = security.identity_files(creds, ident)
         assert cert.is_file() and (key.stat().st_mode & 0o777) == 0o600
     assert not list(creds.glob("ca-key*")), "the CA key must not be kept"
+
+
+def test_a_group_certificate_acts_as_its_members_and_as_nobody_else(tmp_path):
+    """The simulator's `lockstep` group (services together in one process): its one certificate may
+    publish each member's keys, and is refused on another service's, as that service's own peers are."""
+    creds = tmp_path / "credentials"
+    security.provision(creds, identities=(*security.IDENTITIES, *security.GROUPS), days=security.CERT_DAYS_THROWAWAY)
+    secure = f"tls/127.0.0.1:{free_port()}"
+    groups = security.GROUPS
+    services = security.write_config(tmp_path / "zenoh.json5", security.secure_config(
+        creds, [secure, "tls/127.0.0.1:0"], [secure], groups=groups))
+    router_file = security.write_config(tmp_path / "router.json5", security.secure_config(
+        creds, [secure], [], mode="router", groups=groups))
+    sessions = [bus.open_session(router_file, identity=security.OPERATOR)]
+    try:
+        receiver = bus.open_session(services, identity="recorder")  # any peer: it checks what it receives
+        group = bus.open_session(services, identity="lockstep")
+        sessions += [receiver, group]
+        wait_alive(sessions[0], receiver, "recorder")
+        wait_alive(sessions[0], group, "motion")  # a member's health token: allowed
+        own = [keys.MOTOR_CMD.key(ROBOT), keys.RELAY_CMD.key(ROBOT), keys.POWER.key(ROBOT),
+               keys.DIAGNOSTICS.key(ROBOT, service="collapse_detector")]
+        foreign = [keys.DIAGNOSTICS.key(ROBOT, service="recorder"), keys.DIAGNOSTICS.key(ROBOT, service="gps")]
+        got = {k: collect(receiver, k) for k in own + foreign}
+        time.sleep(1.0)  # gossip links the peers directly and the subscriptions propagate
+        for k in foreign + own:
+            group.put(k, b"group")
+        assert wait_until(lambda: all(got[k] for k in own), 10), {k: v for k, v in got.items() if not v}
+        time.sleep(0.3)
+        assert {k: got[k] for k in foreign} == {k: [] for k in foreign}
+    finally:
+        TOKENS.clear()
+        for s in reversed(sessions):
+            s.close()
