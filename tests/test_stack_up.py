@@ -91,60 +91,85 @@ def test_short_mission_reaches_goal_and_plain_client_sees_keys(rendezvous, tmp_p
     assert not pids_of(robot, "sim") and not pids_of(robot, "motion"), "children left behind"
 
 
+class KillRun:
+    """An `hpr up --sim` run to kill processes of: it watches power/state (SOC), motion/state and the
+    health tokens, and ends with the summary (the run's exit 0 asserted, every log's tail on failure)."""
+
+    def __init__(self, rendezvous: str, robot: str, run_dir, *flags: str, **kw) -> None:
+        self.robot, self.run_dir = robot, run_dir
+        self.proc = hpr_up(rendezvous, robot, "--sources", "battery", "--run-dir", str(run_dir), *flags, **kw)
+        self.session = bus.open_session(None, rendezvous)
+        self.socs: list[tuple[int, float]] = []
+        self.states: list[m.MotionState] = []
+        self.bus = bus.Bus(self.session, robot)
+        self.bus.subscribe(keys.POWER_STATE, lambda msg, _k: self.socs.append((msg.stamp, msg.battery1.soc)))
+        self.bus.subscribe(keys.MOTION_STATE, lambda msg, _k: self.states.append(msg))
+        self.tokens = TokenWatch(self.session, keys.health_pattern(robot))
+
+    def driving(self) -> None:
+        assert wait_until(lambda: any(st.mode == "driving" for st in self.states), 60), "never started driving"
+
+    def kill(self, process: str, services: tuple[str, ...]) -> None:
+        """kill -9 the process whose command line names ``process``; wait until it is restarted and each
+        of ``services`` is back on the bus (a token comes after the set-up) before going on."""
+        old = pids_of(self.robot, process)
+        assert len(old) == 1, f"{process}: {old}"
+        killed_at = time.monotonic()
+        os.kill(old[0], signal.SIGKILL)
+        assert wait_until(lambda: pids_of(self.robot, process) and pids_of(self.robot, process) != old, 20), \
+            f"{process} not restarted"
+        for name in services:
+            assert wait_until(lambda n=name: self.tokens.since(keys.health_token(self.robot, n), killed_at), 60), \
+                f"{name} restarted but never came back on the bus"
+
+    def summary(self, timeout_s: float) -> dict:
+        try:
+            out, err = self.proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the run did not end within {timeout_s:.0f} s; last log lines:\n{log_tails(self.run_dir)}")
+        assert self.proc.returncode == 0, err[-3000:] + "\n" + log_tails(self.run_dir)
+        result = json.loads(out.strip().splitlines()[-1])
+        assert result["goal_reached"] is True
+        return result
+
+    def assert_soc_continuous(self) -> None:
+        """power/state never jumps by more than 1 % between consecutive messages, restarts included."""
+        vals = [v for _t, v in sorted(self.socs) if v is not None]
+        assert vals and max(abs(a - b2) for a, b2 in zip(vals, vals[1:], strict=False)) < 0.01
+        assert vals[-1] < 1.0
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.tokens.close()
+        self.bus.close()
+        self.session.close()
+
+
 # Known defect, not yet root-caused: in about one full-suite run in three (never yet when run alone:
-# 0 of 4), the run at 1.5x stalls after the five restarts (simulated time stops advancing) and hits the
+# 0 of 7), the run at 1.5x stalls after the five restarts (simulated time stops advancing) and hits the
 # wall timeout. Kept running so every pass still checks the recovery; a stall is reported as xfail, with
 # the tail of every service's log in the failure message for the diagnosis.
 @pytest.mark.xfail(reason="the run sometimes stalls after the five kill -9 restarts", strict=False)
 @pytest.mark.parametrize("victims", [("motion", "power_manager", "collapse_detector", "recorder", "sim")])
 def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
-    robot = f"k{os.getpid()}"
     rec = tmp_path / "run.mcap"
     # five laps of the short mission (~135 s simulated, ~90 s wall at 1.5×): the five kills and restarts
     # (the collapse detector's torch import among them) take well over one lap's 18 s on a loaded host
     mission = json.loads(MISSION.read_text()) | {"laps": 5}
     (tmp_path / "mission.json").write_text(json.dumps(mission))
-    run_dir = tmp_path / "run"
-    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--record", str(rec), "--speed", "1.5",
-                  "--run-dir", str(run_dir), mission=tmp_path / "mission.json")
-    s = bus.open_session(None, rendezvous)
-    socs: list[tuple[int, float]] = []
-    states: list[m.MotionState] = []
-    b = bus.Bus(s, robot)
-    b.subscribe(keys.POWER_STATE, lambda msg, _k: socs.append((msg.stamp, msg.battery1.soc)))
-    b.subscribe(keys.MOTION_STATE, lambda msg, _k: states.append(msg))
-    tokens = TokenWatch(s, keys.health_pattern(robot))
+    run = KillRun(rendezvous, f"k{os.getpid()}", tmp_path / "run", "--record", str(rec), "--speed", "1.5",
+                  mission=tmp_path / "mission.json")
     try:
-        assert wait_until(lambda: any(st.mode == "driving" for st in states), 60), "never started driving"
+        run.driving()
         for name in victims:
-            old = pids_of(robot, name)
-            assert old, f"{name} not running"
-            killed_at = time.monotonic()
-            os.kill(old[0], signal.SIGKILL)
-            assert wait_until(lambda n=name, o=old: pids_of(robot, n) and pids_of(robot, n) != o, 20), \
-                f"{name} not restarted"
-            # the restarted process is back on the bus (its token comes after its set-up) before the next kill
-            assert wait_until(lambda n=name, t=killed_at: tokens.since(keys.health_token(robot, n), t), 60), \
-                f"{name} restarted but never came back on the bus"
-        try:
-            out, err = proc.communicate(timeout=250)
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"the run did not end within 250 s; last log lines:\n{log_tails(run_dir)}")
+            run.kill(name, (name,))
+        summary = run.summary(250)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        tokens.close()
-        b.close()
-        s.close()
-    assert proc.returncode == 0, err[-3000:] + "\n" + log_tails(run_dir)
-    summary = json.loads(out.strip().splitlines()[-1])
-    assert summary["goal_reached"] is True
+        run.close()
     for name in victims:
         assert summary["restarts"].get(name, 0) >= 1, summary["restarts"]
-    # SOC continuity: power/state never jumps by more than 1 % between consecutive messages
-    vals = [v for _t, v in sorted(socs) if v is not None]
-    assert vals and max(abs(a - b2) for a, b2 in zip(vals, vals[1:], strict=False)) < 0.01
-    assert vals[-1] < 1.0
+    run.assert_soc_continuous()
     assert sum(1 for _ in iter_recording(rec)) > 100  # the recording survived its recorder's kill -9
 
 
@@ -152,44 +177,16 @@ def test_kill_9_of_the_together_group_restarts_all_four_and_the_mission_complete
     """`hpr up --sim --together`: the lockstep group is one process; kill -9 of it restarts all four
     services from their saved state (the simulator's snapshot, the power manager's SOC, motion's
     progress), and the mission still reaches its goal."""
-    robot = f"kt{os.getpid()}"
-    run_dir = tmp_path / "run"
-    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--speed", "2", "--together", "--run-dir", str(run_dir))
-    s = bus.open_session(None, rendezvous)
-    socs: list[tuple[int, float]] = []
-    states: list[m.MotionState] = []
-    b = bus.Bus(s, robot)
-    b.subscribe(keys.POWER_STATE, lambda msg, _k: socs.append((msg.stamp, msg.battery1.soc)))
-    b.subscribe(keys.MOTION_STATE, lambda msg, _k: states.append(msg))
-    tokens = TokenWatch(s, keys.health_pattern(robot))
-    group = "power_manager"  # the group's command line starts with its first member's
+    run = KillRun(rendezvous, f"kt{os.getpid()}", tmp_path / "run", "--speed", "2", "--together")
     try:
-        assert wait_until(lambda: any(st.mode == "driving" for st in states), 60), "never started driving"
-        old = pids_of(robot, group)
-        assert len(old) == 1, f"the group is not one process: {old}"
-        killed_at = time.monotonic()
-        os.kill(old[0], signal.SIGKILL)
-        assert wait_until(lambda: pids_of(robot, group) and pids_of(robot, group) != old, 20), "not restarted"
-        for name in ("power_manager", "collapse_detector", "motion", "sim"):
-            assert wait_until(lambda n=name: tokens.since(keys.health_token(robot, n), killed_at), 60), \
-                f"{name} never came back on the bus"
-        try:
-            out, err = proc.communicate(timeout=200)
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"the run did not end within 200 s; last log lines:\n{log_tails(run_dir)}")
+        run.driving()
+        # the group's command line starts with its first member's (services/stack/up.py together)
+        run.kill("power_manager", ("power_manager", "collapse_detector", "motion", "sim"))
+        summary = run.summary(200)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        tokens.close()
-        b.close()
-        s.close()
-    assert proc.returncode == 0, err[-3000:] + "\n" + log_tails(run_dir)
-    summary = json.loads(out.strip().splitlines()[-1])
-    assert summary["goal_reached"] is True
+        run.close()
     assert summary["restarts"] == {"lockstep": 1}, summary["restarts"]
-    vals = [v for _t, v in sorted(socs) if v is not None]  # SOC continuity across the restart
-    assert vals and max(abs(a - b2) for a, b2 in zip(vals, vals[1:], strict=False)) < 0.01
-    assert vals[-1] < 1.0
+    run.assert_soc_continuous()
 
 
 def test_flood_of_garbage_and_stale_messages(rendezvous, tmp_path):
