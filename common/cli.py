@@ -224,6 +224,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     label = args.service
     try:
         process.die_with_parent()  # first thing: a supervised child never outlives its supervisor
+        process.install_stack_dump()  # `kill -USR1 <pid>`: where a service that looks stuck is
         members = split_members(args.service, args.rest)
         label = " + ".join(n for n, _ in members)
         for name, _ in members:

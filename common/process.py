@@ -58,3 +58,30 @@ def die_with_parent(env: Mapping[str, str] | None = None) -> bool:
     if os.getppid() != int(value):  # the supervisor died before the call: nobody will signal us
         raise SystemExit(EXIT_SIGTERM)
     return True
+
+
+def dump_threads(_signum: int = 0, _frame: object = None) -> None:
+    """Every Python thread's stack to stderr (a service's log, under `hpr up` or systemd).
+
+    Installed for SIGUSR1 by :func:`install_stack_dump`. It runs as a Python signal handler, holding
+    the GIL, so the stacks are read safely; ``faulthandler``'s all-thread dump reads them without it
+    and crashed a service here (SIGSEGV) while Zenoh's threads ran Python callbacks."""
+    import sys
+    import threading
+    import traceback
+
+    names = {t.ident: t.name for t in threading.enumerate()}
+    lines = [f"--- SIGUSR1: the stacks of {os.getpid()}'s Python threads (most recent call last)\n"]
+    for ident, frame in sys._current_frames().items():
+        lines.append(f"Thread {ident:#x} ({names.get(ident, 'a Zenoh thread in a callback')}):\n")
+        lines.extend(traceback.format_stack(frame))
+    lines.append("--- end of stacks\n")
+    sys.stderr.write("".join(lines))
+    sys.stderr.flush()
+
+
+def install_stack_dump() -> None:
+    """`kill -USR1 <pid>` dumps every thread's stack (:func:`dump_threads`) and the service runs on: where a
+    service that looks stuck is. Call from the main thread, first thing (before it, SIGUSR1 still ends
+    the process)."""
+    signal.signal(signal.SIGUSR1, dump_threads)

@@ -126,11 +126,24 @@ class KillRun:
         try:
             out, err = self.proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            pytest.fail(f"the run did not end within {timeout_s:.0f} s; last log lines:\n{log_tails(self.run_dir)}")
+            pytest.fail(f"the run did not end within {timeout_s:.0f} s; every service's threads and last log "
+                        f"lines:\n{self.stacks()}")
         assert self.proc.returncode == 0, err[-3000:] + "\n" + log_tails(self.run_dir)
         result = json.loads(out.strip().splitlines()[-1])
         assert result["goal_reached"] is True
         return result
+
+    def stacks(self) -> str:
+        """Every service's thread stacks (SIGUSR1: faulthandler, common/cli.py) written into its log, then
+        the logs' tails: where a stalled run is stuck."""
+        out = subprocess.run(["pgrep", "-f", f"common.cli run .* --robot {self.robot} "], capture_output=True,
+                             text=True).stdout
+        logs = sorted((self.run_dir / "logs").glob("*.log"))
+        before = {f: f.stat().st_size for f in logs}
+        for pid in (int(x) for x in out.split()):
+            os.kill(pid, signal.SIGUSR1)
+        wait_until(lambda: all(f.stat().st_size > before[f] for f in logs), 5)
+        return log_tails(self.run_dir, 80)
 
     def assert_soc_continuous(self) -> None:
         """power/state never jumps by more than 1 % between consecutive messages, restarts included."""

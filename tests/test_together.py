@@ -77,3 +77,35 @@ def test_hpr_run_refuses_services_no_group_holds(tmp_path: Path):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("hpr run motion + gps: error: motion + gps: no group"), lines
+
+
+def test_sigusr1_writes_every_thread_of_a_running_service_to_its_log(rendezvous, tmp_path):
+    """`kill -USR1 <pid>` (common.process.dump_threads): where a service that looks stuck is, without
+    stopping it — the stall diagnosis of the kill -9 tests uses it."""
+    import os
+    import signal
+
+    from common import bus, keys
+    from tests.conftest import wait_until
+
+    log = tmp_path / "recorder.log"
+    with log.open("wb") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "common.cli", "run", "recorder", "--robot", "us1",
+                                 "--rendezvous", rendezvous, "--out", str(tmp_path / "r.mcap")], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=err)
+    s = bus.open_session(None, rendezvous)
+    try:
+        assert bus.wait_for_liveliness(s, keys.health_token("us1", "recorder"), 60), "recorder never came up"
+        os.kill(proc.pid, signal.SIGUSR1)
+        assert wait_until(lambda: "--- end of stacks" in log.read_text(errors="replace"), 10), \
+            log.read_text(errors="replace")[-2000:]
+        text = log.read_text(errors="replace")
+        dump = text[text.index("--- SIGUSR1"):text.index("--- end of stacks")]
+        main = next((t for t in dump.split("Thread 0x") if "(MainThread)" in t), "")
+        assert "common/runner.py" in main, dump[-3000:]  # the service loop, or a handler it runs
+        assert bus.wait_for_liveliness(s, keys.health_token("us1", "recorder"), 1) and proc.poll() is None, \
+            "SIGUSR1 stopped the service"
+    finally:
+        proc.terminate()
+        proc.wait(30)
+        s.close()
