@@ -127,11 +127,25 @@ class KillRun:
             out, err = self.proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             pytest.fail(f"the run did not end within {timeout_s:.0f} s; every service's threads and last log "
-                        f"lines:\n{self.stacks()}")
-        assert self.proc.returncode == 0, err[-3000:] + "\n" + log_tails(self.run_dir)
+                        f"lines:\n{self.stacks()}\n{self.motion()}")
+        assert self.proc.returncode == 0, err[-3000:] + "\n" + log_tails(self.run_dir) + "\n" + self.motion()
         result = json.loads(out.strip().splitlines()[-1])
         assert result["goal_reached"] is True
         return result
+
+    def motion(self) -> str:
+        """What motion reported, every 10 s of simulated time and the last three states: where a run that
+        does not end went (the pose and its reference, progress, distance, mode)."""
+        picked, last_s = [], -1e9
+        for st in self.states:
+            if st.stamp / 1e9 - last_s >= 10.0:
+                picked.append(st)
+                last_s = st.stamp / 1e9
+        rows = [f"t {st.stamp / 1e9:7.1f} s {st.mode:8s} progress {st.progress:.3f} distance {st.distance_m:7.1f} m "
+                f"pose ({st.x_m:6.2f}, {st.y_m:6.2f}, {st.theta_rad:6.2f}) ref ({st.ref_x_m:6.2f}, {st.ref_y_m:6.2f}) "
+                f"cross-track {st.cross_track_m:.2f} m wheels {st.left_meas:5.1f}/{st.right_meas:5.1f} rad/s "
+                f"volts {st.left_v:5.1f}/{st.right_v:5.1f}" for st in picked + self.states[-3:]]
+        return "motion/state as received (every 10 s, then the last three):\n" + "\n".join(rows)
 
     def stacks(self) -> str:
         """Every service's thread stacks (SIGUSR1: faulthandler, common/cli.py) written into its log, then
@@ -159,11 +173,13 @@ class KillRun:
         self.session.close()
 
 
-# Known defect, not yet root-caused: in about one full-suite run in three (never yet when run alone:
-# 0 of 7), the run at 1.5x stalls after the five restarts (simulated time stops advancing) and hits the
-# wall timeout. Kept running so every pass still checks the recovery; a stall is reported as xfail, with
-# the tail of every service's log in the failure message for the diagnosis.
-@pytest.mark.xfail(reason="the run sometimes stalls after the five kill -9 restarts", strict=False)
+# Known defect, not yet root-caused: now and then (1 run of 10 alone today; about one full-suite run in
+# three before) the run does not reach its goal after the five restarts and hits the wall timeout. Seen
+# two ways: simulated time stopped advancing (an earlier round), or the robot drove on and on — today's
+# failure: 380 m at 333 s simulated, the odometer growing ≈ 1.6 m/s against the mission's 0.6 m/s.
+# Kept running so every pass still checks the recovery; a failure is reported as xfail with what is
+# needed to find the cause: every service's thread stacks (SIGUSR1) and log tail, and motion's states.
+@pytest.mark.xfail(reason="the run sometimes does not reach its goal after the five kill -9 restarts", strict=False)
 @pytest.mark.parametrize("victims", [("motion", "power_manager", "collapse_detector", "recorder", "sim")])
 def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     rec = tmp_path / "run.mcap"
