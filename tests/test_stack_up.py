@@ -173,7 +173,7 @@ class KillRun:
         self.session.close()
 
 
-# Known defect, not yet root-caused: now and then (1 run of 10 alone today; about one full-suite run in
+# Known defect, not yet root-caused: now and then (2 runs of 11 alone today; about one full-suite run in
 # three before) the run does not reach its goal after the five restarts and hits the wall timeout. Seen
 # two ways: simulated time stopped advancing (an earlier round), or the robot drove on and on — today's
 # failure: 380 m at 333 s simulated, the odometer growing ≈ 1.6 m/s against the mission's 0.6 m/s.
