@@ -390,6 +390,7 @@ class Latest(Generic[M]):
         self._margin_ns = int(future_margin_s * 1e9)
         self._local = local
         self._newest: tuple[Any, str] | None = None  # with a LocalRoute: (message or Sample, key), newest first
+        self._slot = threading.Lock()  # a sample arriving while take() empties the slot is kept, not lost
         self._sub: Any
         if local is None:
             self._sub = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(1))
@@ -399,10 +400,13 @@ class Latest(Generic[M]):
 
     def _keep_remote(self, sample: zenoh.Sample) -> None:
         keep_python_thread_state()
-        self._newest = (sample, str(sample.key_expr))
+        item = (sample, str(sample.key_expr))
+        with self._slot:
+            self._newest = item
 
     def deliver_local(self, msg: Message, key: str) -> None:
-        self._newest = (msg, key)
+        with self._slot:
+            self._newest = (msg, key)
 
     def take(self) -> M | None:
         """The newest valid sample since the previous call (None if none, or it was rejected)."""
@@ -411,7 +415,8 @@ class Latest(Generic[M]):
             msg = None if sample is None else accept(self.model, sample, self._rejects, self._clock_ns,
                                                      self._margin_ns)
         else:
-            newest, self._newest = self._newest, None
+            with self._slot:
+                newest, self._newest = self._newest, None
             if newest is None:
                 return None
             item, key = newest
