@@ -301,14 +301,8 @@ class Publisher(Generic[M]):
 def accept(model: type[M], sample: zenoh.Sample, rejects: RejectCounter, clock_ns: Callable[[], int] | None,
            margin_ns: int) -> M | None:
     """The sample decoded and checked (bounds, schema, future stamp), or None: rejected and counted."""
-    try:  # (accept_payload's body, one call less on every delivery)
-        msg = decode(model, sample.payload.to_bytes(), str(sample.encoding))
-    except Exception as exc:  # ValueError from decode; anything else must not reach Zenoh's thread either
-        rejects.reject(str(sample.key_expr), str(exc) or type(exc).__name__)
-        return None
-    if clock_ns is not None and not check_stamp(msg, sample.key_expr, rejects, clock_ns, margin_ns):
-        return None
-    return msg
+    return accept_payload(model, sample.payload.to_bytes(), str(sample.encoding), sample.key_expr, rejects,
+                          clock_ns, margin_ns)
 
 
 def accept_payload(model: type[M], payload: bytes, encoding: str, key: Any, rejects: RejectCounter,

@@ -10,7 +10,8 @@ and the samples of one Zenoh link (one publishing process) in the order they arr
 too; service logic needs no locks. A sample is handled on the Zenoh thread that received it when
 nothing is queued and no handler is running — no hand-over and no wake-up of another thread, which
 is most of what a delivery costs (docs/performance.md); otherwise it is queued for the service loop
-(the thread that called :func:`run`), which handles the queue in order and fires the timers.
+(the thread that called :func:`run`; one thread per service under :func:`run_together`), which
+handles the queue in order and fires the timers.
 Queryables go the same way; a blocking device read (a serial port) runs on a reader thread the
 runner owns (:meth:`ServiceContext.reader`), which hands each result over the same way. Handlers
 must not block — nor wait for a query's reply, which may have to come in on the very thread the

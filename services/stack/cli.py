@@ -90,7 +90,7 @@ def register(registry) -> None:
                         "simulator talks on the bus)")
     p.add_argument("--together", action="store_true",
                    help="with --sim: run motion, power_manager, collapse_detector and sim in one process on one "
-                        "Zenoh session (same results, about twice the lockstep pace; a crash restarts all four) "
+                        "Zenoh session (same results, about 2.5× the lockstep pace; a crash restarts all four) "
                         "(default: each service its own process, as on the robot)")
     p.add_argument("--record", metavar="FILE.mcap", help="record every bus message (default: no recording)")
     p.add_argument("--view", type=int, nargs="?", const=8765, metavar="PORT",
