@@ -24,6 +24,7 @@ still the one named (it may have died before the call). Linux delivers that sign
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import signal
 from collections.abc import Mapping
@@ -85,3 +86,21 @@ def install_stack_dump() -> None:
     service that looks stuck is. Call from the main thread, first thing (before it, SIGUSR1 still ends
     the process)."""
     signal.signal(signal.SIGUSR1, dump_threads)
+
+
+PR_SET_NAME = 15  # linux/prctl.h
+
+
+@functools.cache
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(None, use_errno=True)
+
+
+def name_os_thread(name: str) -> None:
+    """Give the calling thread ``name`` in the kernel too (its first 15 bytes: TASK_COMM_LEN), so that
+    ``top -H``, ``ps -L`` and /proc/<pid>/task/<tid>/comm tell a service's threads apart (Python 3.11
+    names its threads for itself only). Best effort: a failure leaves the name as it was."""
+    try:
+        _libc().prctl(PR_SET_NAME, name.encode()[:15], 0, 0, 0)
+    except (OSError, AttributeError):
+        pass

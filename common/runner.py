@@ -46,7 +46,7 @@ from common import config as cfgmod
 from common import keys
 from common.clock import Clock, SimClock, WallClock
 from common.messages import Diagnostics, Event, EventLevel, ServiceState
-from common.process import EXIT_CONFIG, EXIT_FAILURE
+from common.process import EXIT_CONFIG, EXIT_FAILURE, name_os_thread
 
 log = logging.getLogger("hpr.runner")
 
@@ -286,6 +286,7 @@ class ServiceContext:
         self._readers.append(_Reader(name, read, lambda item, _key: handler(item)))
 
     def _run_reader(self, r: _Reader) -> None:
+        name_os_thread(f"{self.name}-{r.name}")
         while not self._stop.is_set():
             try:
                 item = r.read(self._stop)
@@ -634,6 +635,7 @@ def _spin_together(contexts: list[ServiceContext], stop_all: Callable[[], None])
     errors: list[BaseException] = []
 
     def spin(c: ServiceContext) -> None:
+        name_os_thread(c.name)
         try:
             c.spin()
         except BaseException as exc:

@@ -141,13 +141,25 @@ class FuelCell:
         self._shorted = False
         self.purges = self.short_circuits = 0
         self.v_lo = self.voltage(params.max_a)  # the stack voltage at max_a: the table starts there
+        self.table = self._inverse_table()
+
+    def _inverse_table(self) -> list[float]:
+        """i_pol at v_lo + k·GRID_DV, k = 0… past the OCV (a list: scalar look-ups in the bus solver are
+        faster than on an array). A function of the parameters only: rebuilt on unpickling, not stored."""
         n = int((self.ocv - self.v_lo) / self.GRID_DV) + 2
-        # invert on a dense current grid (build time only; V(i) is strictly decreasing)
-        cur = np.linspace(0.0, params.max_a, 200_001)
-        volt = np.asarray(stack_voltage(cur, params, self.jn, self.r))
+        # invert on a dense current grid (V(i) is strictly decreasing)
+        cur = np.linspace(0.0, self.p.max_a, 200_001)
+        volt = np.asarray(stack_voltage(cur, self.p, self.jn, self.r))
         grid = self.v_lo + np.arange(n) * self.GRID_DV
-        # i_pol at v_lo + k·GRID_DV (a list: scalar look-ups in the bus solver are faster than on an array)
-        self.table: list[float] = np.interp(grid, volt[::-1], cur[::-1]).tolist()
+        return np.interp(grid, volt[::-1], cur[::-1]).tolist()
+
+    def __getstate__(self) -> dict:
+        return {name: getattr(self, name) for name in self.__slots__ if name != "table" and hasattr(self, name)}
+
+    def __setstate__(self, state: dict) -> None:
+        for name, value in state.items():
+            setattr(self, name, value)
+        self.table = self._inverse_table()
 
     def voltage(self, current: float) -> float:
         """Stack terminal voltage at ``current`` A (Larminie–Dicks, per cell × cells)."""

@@ -33,3 +33,24 @@ def test_corrupt_snapshot_is_set_aside(tmp_path):
         snaps.load()
     assert (tmp_path / "sim-plant.corrupt").exists() and snaps.load() is None
     snaps.close()
+
+
+def test_snapshot_is_the_state_only_and_resumes_exactly(tmp_path):
+    """The snapshot holds no derived tables nor prefetched noise (it was 314 KB, pickled every second of
+    simulated time): the fuel cell's inverse curve is rebuilt from its parameters and the noise blocks are
+    drawn again from the generator's saved state, so a restored plant's next steps equal the original's."""
+    snaps = Snapshotter(tmp_path, period_steps=500)
+    plant = Plant(PlantConfig(sources="battery+sc+fc", seed=11))
+    for k in range(1000):
+        plant.step(8.0 + (k % 7) * 0.1, 7.0)
+        snaps.after_step(plant)
+    size = (tmp_path / SNAPSHOT).stat().st_size
+    assert size < 30_000, f"snapshot {size} bytes"
+    restored = snaps.load()
+    assert restored is not None and restored.k == plant.k
+    assert restored.fuel_cell.table == plant.fuel_cell.table
+    for k in range(9000):  # past the next refill of every noise block (8192 samples)
+        a, b = plant.step(6.0, 6.5), restored.step(6.0, 6.5)
+        assert (a.sensed_v, a.sensed_i, a.sensed_bus_v, a.gps, a.yaw_rad) == (b.sensed_v, b.sensed_i, b.sensed_bus_v,
+                                                                             b.gps, b.yaw_rad), f"step {k}"
+    snaps.close()

@@ -80,9 +80,14 @@ class SensorParams(StrictModel):
 
 
 class NoiseBank:
-    """Standard normal samples from a seeded generator, served from a list refilled in blocks."""
+    """Standard normal samples from a seeded generator, served from a list refilled in blocks.
 
-    __slots__ = ("_rng", "_buf", "_k", "_block", "_rows", "_rk", "_rw")
+    Pickled compactly (the simulator's crash snapshot, services/sim/snapshot.py): instead of the
+    unconsumed samples (up to 2 × 8192 floats, 150 KB), the generator's state before each block was
+    drawn, so that unpickling draws the same blocks again and the stream continues exactly.
+    """
+
+    __slots__ = ("_rng", "_buf", "_k", "_block", "_rows", "_rk", "_rw", "_buf_from", "_rows_from")
 
     def __init__(self, seed: int, block: int = 8192) -> None:
         self._rng = np.random.default_rng(seed)
@@ -92,6 +97,9 @@ class NoiseBank:
         self._rows: list[list[float]] = []
         self._rk = 0
         self._rw = 0
+        # how the current buffers were made: (generator state before the draw, samples carried over)
+        self._buf_from: tuple[dict, list[float]] | None = None
+        self._rows_from: dict | None = None
 
     def row(self, n: int) -> list[float]:
         """``n`` samples as one pre-built row (rows of width ``n`` come from a block [B, n]: no slicing).
@@ -101,6 +109,7 @@ class NoiseBank:
         """
         rows = self._rows
         if self._rk >= len(rows) or self._rw != n:
+            self._rows_from = self._rng.bit_generator.state
             self._rows = rows = self._rng.standard_normal((max(1, self._block // n), n)).tolist()
             self._rk = 0
             self._rw = n
@@ -112,7 +121,7 @@ class NoiseBank:
         """``n`` consecutive samples (same stream as ``normal``)."""
         k = self._k
         if k + n > len(self._buf):
-            self._buf = self._buf[k:] + self._rng.standard_normal(self._block).tolist()
+            self._refill(self._buf[k:])
             k = 0
         self._k = k + n
         return self._buf[k:k + n]
@@ -120,10 +129,32 @@ class NoiseBank:
     def normal(self) -> float:
         k = self._k
         if k >= len(self._buf):
-            self._buf = self._rng.standard_normal(self._block).tolist()
+            self._refill([])
             k = 0
         self._k = k + 1
         return self._buf[k]
+
+    def _refill(self, carried: list[float]) -> None:
+        self._buf_from = (self._rng.bit_generator.state, carried)
+        self._buf = carried + self._rng.standard_normal(self._block).tolist()
+
+    def __getstate__(self) -> dict:
+        return {"rng": self._rng.bit_generator.state, "block": self._block, "k": self._k, "rk": self._rk,
+                "rw": self._rw, "buf_from": self._buf_from, "rows_from": self._rows_from}
+
+    def __setstate__(self, st: dict) -> None:
+        self._block, self._k, self._rk, self._rw = st["block"], st["k"], st["rk"], st["rw"]
+        self._buf_from, self._rows_from = st["buf_from"], st["rows_from"]
+        self._rng = np.random.default_rng()
+        self._buf, self._rows = [], []
+        if self._buf_from is not None:  # the same draw again, from the same generator state
+            state, carried = self._buf_from
+            self._rng.bit_generator.state = state
+            self._buf = carried + self._rng.standard_normal(self._block).tolist()
+        if self._rows_from is not None:
+            self._rng.bit_generator.state = self._rows_from
+            self._rows = self._rng.standard_normal((max(1, self._block // self._rw), self._rw)).tolist()
+        self._rng.bit_generator.state = st["rng"]
 
 
 def adc_quantise(volts: float, vref: float = ADC_VREF) -> int:
