@@ -104,3 +104,36 @@ def name_os_thread(name: str) -> None:
         _libc().prctl(PR_SET_NAME, name.encode()[:15], 0, 0, 0)
     except (OSError, AttributeError):
         pass
+
+
+ZENOH_SENDER_PREFIX = "tx-"  # zenoh's transmission runtime workers (tx-0, …), started with the first link
+
+
+def batch_zenoh_senders(done: set[int]) -> int:
+    """SCHED_BATCH for this process's Zenoh sender threads not in ``done`` (their ids are added); returns
+    how many were changed.
+
+    A put wakes Zenoh's sender thread, which then preempted the publishing thread on its own CPU: a
+    simulator step that publishes five samples paid five preemptions, each a context switch into and
+    out of a cold cache (measured: 4.5 sender wake-ups and 3.8 preemptions of the stepping thread per
+    10 ms step, docs/performance.md). The kernel lets a SCHED_BATCH thread preempt nobody on waking
+    (kernel/sched/fair.c: "batch and idle tasks do not preempt non-idle tasks"): it runs on an idle CPU
+    at once, or once the publisher blocks — one wake-up carrying the step's samples together. Its
+    share of the CPU is unchanged (nice 0), so a busy machine does not starve it. Threads already under
+    another policy (a background service's SCHED_IDLE) are left as they are."""
+    changed = 0
+    for name in os.listdir("/proc/self/task"):
+        tid = int(name)
+        if tid in done:
+            continue
+        try:
+            with open(f"/proc/self/task/{name}/comm") as f:
+                if not f.read().startswith(ZENOH_SENDER_PREFIX):
+                    continue
+            done.add(tid)
+            if os.sched_getscheduler(tid) == os.SCHED_OTHER:
+                os.sched_setscheduler(tid, os.SCHED_BATCH, os.sched_param(0))
+                changed += 1
+        except OSError:  # the thread ended meanwhile, or no such policy here
+            continue
+    return changed

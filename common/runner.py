@@ -46,7 +46,7 @@ from common import config as cfgmod
 from common import keys
 from common.clock import Clock, SimClock, WallClock
 from common.messages import Diagnostics, Event, EventLevel, ServiceState
-from common.process import EXIT_CONFIG, EXIT_FAILURE, name_os_thread
+from common.process import EXIT_CONFIG, EXIT_FAILURE, batch_zenoh_senders, name_os_thread
 
 log = logging.getLogger("hpr.runner")
 
@@ -56,6 +56,7 @@ TIMER_CHECK_NS = 1_000_000  # busy loop: timers are checked at least every 1 ms
 # off the loop); a wake-up costs 30–100 µs after an idle stretch here (benchmarks/wake.py)
 IDLE_WAIT_S = 1.0
 READER_JOIN_S = 3.0  # a reader's read() returns within its device timeout once stop is set
+SENDER_CHECK_S = 1.0  # Zenoh's sender threads start with the first link: looked for this often until found
 DUPLICATE_CHECK_S = 0.5  # a live twin's token reaches a new peer within ~0.1 s of linking (common/bus.py live_tokens)
 _STOP = object()
 _WAKE = object()  # a timer was added off the loop thread: recompute the wait
@@ -575,6 +576,8 @@ def run_together(members: list[Member], zenoh_config: str | None = None, identit
             contexts.append(_start(m, session, local))
         if all(m.defn.background for m in members):  # after start-up (imports, binding), at normal priority
             run_in_background()
+        if local is not None:  # in a group only: its Zenoh traffic goes to observers, never round a control loop
+            _batch_senders(contexts[0])
         if len(contexts) == 1:
             contexts[0].spin()
         else:
@@ -627,6 +630,19 @@ def _start(m: Member, session: zenoh.Session, local: busmod.LocalRoute | None = 
         _finish(ctx)
         raise
     return ctx
+
+
+def _batch_senders(ctx: ServiceContext) -> None:
+    """Zenoh's sender threads under SCHED_BATCH (:func:`common.process.batch_zenoh_senders`), checked for
+    every second: they start with the session's first link."""
+    done: set[int] = set()
+
+    def check() -> None:
+        if not done:
+            batch_zenoh_senders(done)
+
+    check()
+    ctx.every(SENDER_CHECK_S, check, sim_time=False)
 
 
 def _spin_together(contexts: list[ServiceContext], stop_all: Callable[[], None]) -> None:

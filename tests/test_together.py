@@ -109,3 +109,45 @@ def test_sigusr1_writes_every_thread_of_a_running_service_to_its_log(rendezvous,
         proc.terminate()
         proc.wait(30)
         s.close()
+
+
+SENDERS_SCRIPT = r"""
+import json, os, sys, threading
+from common import bus, process
+a, b = bus.open_session(None, sys.argv[1]), bus.open_session(None, sys.argv[1])
+got = threading.Event()
+sub = b.declare_subscriber("t/senders", lambda _s: got.set())
+pub = a.declare_publisher("t/senders")
+for _ in range(200):  # until the link is up and a sample went through it: the sender thread exists
+    pub.put(b"x")
+    if got.wait(0.05):
+        break
+done = set()
+changed = process.batch_zenoh_senders(done)
+again = process.batch_zenoh_senders(done)
+policy = {}
+for t in os.listdir("/proc/self/task"):
+    policy.setdefault(open(f"/proc/self/task/{t}/comm").read().strip(), []).append(os.sched_getscheduler(int(t)))
+print(json.dumps({"received": got.is_set(), "changed": changed, "again": again, "policy": policy}))
+sub.undeclare(); pub.undeclare(); a.close(); b.close()
+"""
+
+
+def test_a_groups_zenoh_senders_run_as_batch_threads_and_nothing_else_does(rendezvous):
+    """common.process.batch_zenoh_senders: Zenoh's sender threads (tx-*) become SCHED_BATCH, so that a put
+    no longer preempts the publishing thread (one sender wake-up per step instead of one per sample,
+    docs/performance.md); the receive threads and Python's own keep their policy, and a second call
+    changes nothing."""
+    import json
+    import os
+
+    out = subprocess.run([sys.executable, "-c", SENDERS_SCRIPT, rendezvous], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["received"], r
+    senders = {name: p for name, p in r["policy"].items() if name.startswith("tx-")}
+    assert senders and r["changed"] == sum(len(p) for p in senders.values()) and r["again"] == 0, r
+    assert all(p == os.SCHED_BATCH for ps in senders.values() for p in ps), r
+    others = [p for name, ps in r["policy"].items() if not name.startswith("tx-") for p in ps]
+    assert others and all(p == os.SCHED_OTHER for p in others), r

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import os
+import select
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +38,19 @@ class Lost:
 
 
 PortEvent = Opened | Data | Lost
+READ_MAX = 65536  # bytes taken per read: far more than arrives in a read timeout at 115 200 baud
+
+
+def _device_fd(port: serial.SerialBase) -> int | None:
+    """The file descriptor of a POSIX device port, read and written directly: pyserial's read(1), then
+    in_waiting, then read(n) cost three system calls and 80 µs of Python per frame here, where one
+    select and one read do (docs/performance.md). None for a URL port (socket://, loop://…)."""
+    if not isinstance(port, serial.Serial):  # serial.serialposix.Serial on Linux; URL handlers are not
+        return None
+    try:
+        return port.fileno()
+    except (AttributeError, OSError, serial.SerialException, ValueError):
+        return None
 
 
 def check_present(url: str, where: str) -> None:
@@ -75,6 +89,7 @@ class SerialPort:
         self.write_errors = 0
         self.last_error = ""
         self._port: serial.SerialBase | None = None
+        self._fd: int | None = None  # the open device's file descriptor (None for a pyserial URL)
         self._wlock = threading.Lock()  # the loop writes while the reader thread may drop the port
         self._failing = False
         self._just_lost = False
@@ -92,12 +107,20 @@ class SerialPort:
         if port is None:
             return self._try_open(stop)
         try:
-            data = port.read(1)                   # blocks until a byte arrives (or the read timeout)
-            if data:
-                waiting = port.in_waiting         # ...then take whatever else is already there
-                if waiting:
-                    data += port.read(min(waiting, 65536))
-        except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+            fd = self._fd
+            if fd is not None:  # a device: one select and one read take whatever has arrived
+                if not select.select((fd,), (), (), self.read_timeout_s)[0]:
+                    return None
+                data = os.read(fd, READ_MAX)
+                if not data:  # readable yet empty: the device hung up (unplugged)
+                    raise serial.SerialException("device reports readiness to read but returned no data")
+            else:  # a pyserial URL: block until a byte arrives (or the timeout), then take the rest
+                data = port.read(1)
+                if data:
+                    waiting = port.in_waiting
+                    if waiting:
+                        data += port.read(min(waiting, READ_MAX))
+        except (serial.SerialException, OSError, TypeError, AttributeError, ValueError) as exc:
             if stop.is_set():
                 return None
             reason = str(exc) or type(exc).__name__
@@ -138,6 +161,7 @@ class SerialPort:
             pass
         with self._wlock:
             self._port = port
+            self._fd = _device_fd(port)
         self.opens += 1
         return Opened()
 
@@ -148,7 +172,14 @@ class SerialPort:
             if port is None:
                 return False
             try:
-                port.write(data)
+                done = 0
+                if self._fd is not None:  # the kernel takes a frame at once (pyserial's write polls first)
+                    try:
+                        done = os.write(self._fd, data)
+                    except BlockingIOError:  # the output buffer is full: pyserial waits, up to its write timeout
+                        done = 0
+                if done < len(data):
+                    port.write(data[done:])
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 self.write_errors += 1
                 self.last_error = f"write: {exc}"
@@ -170,7 +201,7 @@ class SerialPort:
 
     def _drop(self) -> None:
         with self._wlock:
-            port, self._port = self._port, None
+            port, self._port, self._fd = self._port, None, None
         if port is not None:
             try:
                 port.close()
