@@ -27,6 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.wake import reference_loop_us  # noqa: E402
 from common import bus, keys, security  # noqa: E402
 from common import config as cfgmod  # noqa: E402
 from common.messages import MotorCommand, WheelSpeeds  # noqa: E402
@@ -117,7 +118,7 @@ def measure(n: int, rendezvous: str, zenoh_config: Path | None = None) -> dict:
     return {"n": n, "secure": zenoh_config is not None, "p50_us": round(p50, 1),
             "p99_us": round(percentile(typed, 0.99), 1),
             "raw_p50_us": round(raw_p50, 1), "raw_p99_us": round(percentile(raw, 0.99), 1),
-            "overhead_p50": round(p50 / raw_p50, 2)}
+            "overhead_p50": round(p50 / raw_p50, 2), "reference_loop_us": reference_loop_us()}
 
 
 def main() -> None:

@@ -15,6 +15,11 @@ load on a shared machine does not distort them.
   they publish. Target ≤ 5 %.
 - bus_floor_cpu_percent: the foundation's example service doing only 1 subscription + 1 publish
   per 10 ms, measured the same way: the share of the figures above that is the bus layer itself.
+- io_floor_cpu_percent: the least io_bridge's own traffic costs, measured the same way against the
+  same emulated board: plain zenoh-python with no validation and no runner — one select and one read
+  of the port, two puts of ready-made io/power and io/wheels payloads per SENSORS frame, and one
+  serial write per motor command — what any Python service doing io_bridge's job pays here.
+- reference_loop_us: this machine's speed at the time (benchmarks/wake.py ``reference_loop_us``).
 
 Prints one JSON object as the last stdout line.
 """
@@ -34,6 +39,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.wake import reference_loop_us  # noqa: E402
 from common import bus, keys  # noqa: E402
 from common.messages import MotorCommand, PowerSample, SourceReading, WheelSpeeds  # noqa: E402
 from services.gps import midg  # noqa: E402
@@ -138,10 +144,47 @@ def gps_cpu(rendezvous: str, session) -> tuple[float, int]:
         dev.close()
 
 
-def io_bridge_cpu(rendezvous: str, session) -> tuple[float, int]:
+def io_floor_child(port: str, rendezvous: str) -> None:
+    """io_floor_cpu_percent's process: io_bridge's traffic and nothing else (plain zenoh-python)."""
+    import select
+    import tty
+
+    import zenoh
+
+    session = bus.open_session(None, rendezvous)
+    fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    tty.setraw(fd)
+    src = SourceReading(voltage=24.2, current=2.0)
+    power = bus.encode(PowerSample(stamp=1, seq=0, bus_v=24.0, load_a=4.0, battery1=src, battery2=src, supercap=src,
+                                   fuel_cell=src, motor_left_a=2.0, motor_right_a=2.0))
+    wheels = bus.encode(WheelSpeeds(stamp=1, seq=0, left_rad_s=5.0, right_rad_s=5.0, left_counts=33, right_counts=33,
+                                    dt_s=0.01))
+    power_pub = session.declare_publisher(keys.POWER.key("r1"))
+    wheels_pub = session.declare_publisher(keys.WHEELS.key("r1"))
+    motor = proto.encode(proto.Motor(2500, 2500, 0), 1)
+
+    def on_cmd(_sample: zenoh.Sample) -> None:
+        bus.keep_python_thread_state()
+        os.write(fd, motor)
+
+    session.declare_subscriber(keys.MOTOR_CMD.key("r1"), zenoh.handlers.Callback(on_cmd, indirect=False))
+    os.write(fd, proto.encode(proto.HelloReq(proto.PROTOCOL_VERSION, 200, 1000, 10), 0))  # the board then streams
+    session.liveliness().declare_token(keys.health_token("r1", "io_bridge"))
+    while True:  # until terminated
+        if select.select((fd,), (), (), 0.05)[0]:
+            os.read(fd, 65536)
+            power_pub.put(power)
+            wheels_pub.put(wheels)
+
+
+def io_bridge_cpu(rendezvous: str, session, floor: bool = False) -> tuple[float, int]:
     cal = Calibration()
     dev = EmulatedArduino()
-    proc = spawn(["io_bridge", "--rendezvous", rendezvous, "--port", dev.path, "--reset-wait", "0"])
+    if floor:
+        proc = subprocess.Popen([sys.executable, __file__, "--io-floor", dev.path, rendezvous], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    else:
+        proc = spawn(["io_bridge", "--rendezvous", rendezvous, "--port", dev.path, "--reset-wait", "0"])
     got = [0]
     b = bus.Bus(session, "r1")
     cmd = b.publisher(keys.MOTOR_CMD)
@@ -196,7 +239,10 @@ def framework_floor_cpu(rendezvous: str, session) -> float:
 
 
 def main() -> None:
-    result: dict[str, float | int] = {}
+    if len(sys.argv) == 4 and sys.argv[1] == "--io-floor":
+        io_floor_child(sys.argv[2], sys.argv[3])
+        return
+    result: dict[str, float | int] = {"reference_loop_us": reference_loop_us()}
     result["midg_frames_per_s"] = round(midg_throughput())
     result["arduino_frames_per_s"] = round(arduino_throughput())
     with tempfile.TemporaryDirectory():
@@ -210,6 +256,7 @@ def main() -> None:
             result["io_bridge_cpu_percent"] = round(cpu, 2)
             result["io_bridge_wheel_samples_received"] = n
             result["bus_floor_cpu_percent"] = round(framework_floor_cpu(rv, session), 2)
+            result["io_floor_cpu_percent"] = round(io_bridge_cpu(rv, session, floor=True)[0], 2)
         finally:
             session.close()
     result["midg_target_frames_per_s"] = 50 * 16 * 50

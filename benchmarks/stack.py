@@ -35,6 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.wake import reference_loop_us  # noqa: E402
 from common import bus, keys  # noqa: E402
 
 SERVICES = ("sim", "motion", "power_manager", "collapse_detector")
@@ -177,7 +178,7 @@ def main() -> None:
     layouts = [x for x in a.layouts.split(",") if x]
     if unknown := sorted(set(layouts) - {"separate", "together"}):
         raise SystemExit(f"--layouts: unknown {', '.join(unknown)} (known: separate, together)")
-    result: dict = {}
+    result: dict = {"reference_loop_us": reference_loop_us()}  # this machine's speed now (benchmarks/wake.py)
     for name in layouts:
         flags = ("--together",) if name == "together" else ()
         summary = lockstep_rtf(*flags)

@@ -57,6 +57,14 @@ def per_call_us(fn: Callable[[], object], n: int, gap: str) -> float:
     return times[len(times) // 2] / 1000
 
 
+def reference_loop_us(n: int = 300) -> float:
+    """This machine's speed now: µs of :func:`python_loop` back to back (median). The other benchmarks print
+    it as ``reference_loop_us``: a shared VM's speed varies from hour to hour (62 µs one day, 123 the next
+    here), and a CPU share measured on a slow hour is read against it."""
+    per_call_us(python_loop, 50, "none")  # warm up
+    return per_call_us(python_loop, n, "none")
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--n", type=int, default=300, help="calls per way and work")
