@@ -330,6 +330,25 @@ class ServiceContext:
         if self._loop_ident and threading.get_ident() != self._loop_ident:
             self._queue.put(_WAKE)  # the loop may be asleep until an older deadline
 
+    def batch_senders(self) -> None:
+        """In a group (:func:`run_together`): this process's Zenoh sender threads run SCHED_BATCH from now on
+        (:func:`common.process.batch_zenoh_senders`; they start with the first link, so they are looked
+        for every second until found). For a member that steps by the wall clock (the simulator at a
+        set speed): each sample it publishes woke the sender, which preempted the stepping thread; now
+        one wake-up carries the step's samples. A group's Zenoh traffic goes to observers only, never
+        round a control loop; at ``--speed max`` nothing sleeps and the sender is left to preempt (its
+        queue must keep up). Outside a group, nothing changes."""
+        if self.bus.local is None:
+            return
+        done: set[int] = set()
+
+        def check() -> None:
+            if not done:
+                batch_zenoh_senders(done)
+
+        check()
+        self.every(SENDER_CHECK_S, check, sim_time=False)
+
     def call_soon(self, fn: Callable[[], Any]) -> None:
         """Run ``fn`` on the service loop after what is queued (thread-safe)."""
         self._enqueue((lambda _m, _k: fn(), None, ""))
@@ -576,8 +595,6 @@ def run_together(members: list[Member], zenoh_config: str | None = None, identit
             contexts.append(_start(m, session, local))
         if all(m.defn.background for m in members):  # after start-up (imports, binding), at normal priority
             run_in_background()
-        if local is not None:  # in a group only: its Zenoh traffic goes to observers, never round a control loop
-            _batch_senders(contexts[0])
         if len(contexts) == 1:
             contexts[0].spin()
         else:
@@ -630,19 +647,6 @@ def _start(m: Member, session: zenoh.Session, local: busmod.LocalRoute | None = 
         _finish(ctx)
         raise
     return ctx
-
-
-def _batch_senders(ctx: ServiceContext) -> None:
-    """Zenoh's sender threads under SCHED_BATCH (:func:`common.process.batch_zenoh_senders`), checked for
-    every second: they start with the session's first link."""
-    done: set[int] = set()
-
-    def check() -> None:
-        if not done:
-            batch_zenoh_senders(done)
-
-    check()
-    ctx.every(SENDER_CHECK_S, check, sim_time=False)
 
 
 def _spin_together(contexts: list[ServiceContext], stop_all: Callable[[], None]) -> None:

@@ -151,3 +151,30 @@ def test_a_groups_zenoh_senders_run_as_batch_threads_and_nothing_else_does(rende
     assert all(p == os.SCHED_BATCH for ps in senders.values() for p in ps), r
     others = [p for name, ps in r["policy"].items() if not name.startswith("tx-") for p in ps]
     assert others and all(p == os.SCHED_OTHER for p in others), r
+
+
+def test_batch_senders_is_for_a_group_only(monkeypatch):
+    """ServiceContext.batch_senders changes nothing outside a group: a service on its own process keeps
+    Zenoh's sender preempting it, since its samples may go round a control loop (the sim's io/wheels to
+    motion); in a group it looks for the sender threads every second until found."""
+    import logging
+
+    from common import bus as busmod
+    from common import config as cfgmod
+    from common.clock import WallClock
+    from common.runner import ServiceContext
+
+    def context(local):
+        return ServiceContext(name="sim", robot_config=cfgmod.load(None, []), config=None,
+                              bus=busmod.Bus(None, "t1", local=local), clock=WallClock(), log=logging.getLogger("t"))
+
+    calls: list[set] = []  # not this test process's own threads
+    monkeypatch.setattr("common.runner.batch_zenoh_senders", lambda done: calls.append(done) or 0)
+    alone = context(None)
+    alone.batch_senders()
+    assert alone._timers == [] and calls == []
+    grouped = context(busmod.LocalRoute())
+    grouped.batch_senders()
+    assert len(calls) == 1 and len(grouped._timers) == 1 and not grouped._timers[0].sim_time
+    grouped._timers[0].fn()  # nothing found yet: looked for again
+    assert len(calls) == 2
