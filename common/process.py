@@ -117,7 +117,7 @@ def batch_zenoh_senders(done: set[int]) -> int:
     simulator step that publishes five samples paid five preemptions, each a context switch into and
     out of a cold cache (measured: 4.5 sender wake-ups and 3.8 preemptions of the stepping thread per
     10 ms step, docs/performance.md). The kernel lets a SCHED_BATCH thread preempt nobody on waking
-    (kernel/sched/fair.c: "batch and idle tasks do not preempt non-idle tasks"): it runs on an idle CPU
+    (the Linux fair scheduler: batch and idle tasks do not preempt non-idle ones): it runs on an idle CPU
     at once, or once the publisher blocks — one wake-up carrying the step's samples together. Its
     share of the CPU is unchanged (nice 0), so a busy machine does not starve it. Threads already under
     another policy (a background service's SCHED_IDLE) are left as they are."""
