@@ -227,7 +227,7 @@ def future_stamp_error(stamp: int, now_ns: int, margin_ns: int) -> str | None:
 
 def decode(model: type[M], payload: bytes, encoding: str | None) -> M:
     """Validate ``payload`` as ``model``; raises ValueError with a one-line reason."""
-    if encoding and encoding.startswith(ENCODING_PREFIX):
+    if encoding and encoding != ENCODING_PREFIX + model.__name__ and encoding.startswith(ENCODING_PREFIX):
         named = encoding[len(ENCODING_PREFIX):]
         if named and named != model.__name__:
             raise ValueError(f"encoding names schema {named}, expected {model.__name__}")
@@ -279,13 +279,14 @@ class Publisher(Generic[M]):
     def put(self, msg: M) -> M:
         if type(msg) is not self.model:
             raise TypeError(f"{self.key} carries {self.model.__name__}, not {type(msg).__name__}")
-        if msg.seq == 0:
-            msg.seq = self.seq
-        if msg.stamp == 0:
-            msg.stamp = self._clock_ns()
-        self.seq = msg.seq + 1
-        if self._remote:
-            self._pub.put(encode(msg))  # remote subscribers (a LocalRoute's own are declared REMOTE-only)
+        fields = msg.__dict__  # a model's field values: set here without pydantic's __setattr__ (1 µs each)
+        if fields["seq"] == 0:
+            fields["seq"] = self.seq
+        if fields["stamp"] == 0:
+            fields["stamp"] = self._clock_ns()
+        self.seq = fields["seq"] + 1
+        if self._remote:  # remote subscribers (a LocalRoute's own are declared REMOTE-only); encode(msg) inline
+            self._pub.put(msg.__pydantic_serializer__.to_json(msg))
         if self._local is not None:
             for sub in self._local.matching(self.key):
                 sub.deliver_local(msg, self.key)
@@ -313,7 +314,9 @@ def accept_payload(model: type[M], payload: bytes, encoding: str, key: Any, reje
     except Exception as exc:  # ValueError from decode; anything else must not reach Zenoh's thread either
         rejects.reject(str(key), str(exc) or type(exc).__name__)
         return None
-    return msg if check_stamp(msg, key, rejects, clock_ns, margin_ns) else None
+    if clock_ns is not None and msg.stamp > clock_ns() + margin_ns:  # check_stamp's test, without its calls
+        return msg if check_stamp(msg, key, rejects, clock_ns, margin_ns) else None
+    return msg
 
 
 def check_stamp(msg: Message, key: Any, rejects: RejectCounter, clock_ns: Callable[[], int] | None,
@@ -479,7 +482,8 @@ class Subscription(Generic[M]):
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         keep_python_thread_state()
-        msg = accept(self.model, sample, self._rejects, self._clock_ns, self._margin_ns)
+        msg = accept_payload(self.model, sample.payload.to_bytes(), str(sample.encoding), sample.key_expr,
+                             self._rejects, self._clock_ns, self._margin_ns)  # accept(), one call fewer
         if msg is None:
             return
         self.received += 1
