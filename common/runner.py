@@ -25,6 +25,7 @@ session is closed explicitly (zenoh-python can hang at exit otherwise).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import os
@@ -197,14 +198,14 @@ class ServiceContext:
         meter = self.rate(topic.suffix)
         sim_clock = self.clock if isinstance(self.clock, SimClock) and topic.sim_stamped else None
         deliver_item = self._deliver
+        deliver: Callable[[Any, str], None]
 
         if sim_clock is None:
             def counted(msg: Any, key: str) -> None:
                 meter.count += 1
                 handler(msg, key)
 
-            def deliver(msg: Any, key: str) -> None:  # Zenoh's thread
-                deliver_item(counted, msg, key)
+            deliver = functools.partial(deliver_item, counted)  # on Zenoh's thread; a partial: no Python frame
         else:  # stamped by the simulator: its time has reached this stamp
             seen, update = sim_clock.seen, sim_clock.update
 
@@ -213,9 +214,10 @@ class ServiceContext:
                 update(msg.stamp, msg.step) if topic is keys.SIM_CLOCK else update(msg.stamp)
                 handler(msg, key)
 
-            def deliver(msg: Any, key: str) -> None:
+            def deliver_stamped(msg: Any, key: str) -> None:
                 seen(msg.stamp)  # the future-stamp reference moves on arrival (SimClock.horizon_ns)
                 deliver_item(counted, msg, key)
+            deliver = deliver_stamped
 
         return self.bus.subscribe(topic, deliver, robot=robot, **params)
 
