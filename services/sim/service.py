@@ -159,7 +159,7 @@ class SimLoop:
         else:
             self._period = cfg.plant.dt_s / float(cfg.speed)
             self._deadline = time.monotonic()
-            ctx.batch_senders()  # in the lockstep group: one Zenoh sender wake-up per step, not one per sample
+            ctx.batch_senders()  # under --together: one Zenoh sender wake-up per step, not one per sample
             ctx.call_soon(self.pace_realtime)
 
     # --- stepping --------------------------------------------------------------------------------
