@@ -332,6 +332,12 @@ class ServiceContext:
         if self._loop_ident and threading.get_ident() != self._loop_ident:
             self._queue.put(_WAKE)  # the loop may be asleep until an older deadline
 
+    @property
+    def in_group(self) -> bool:
+        """Run with others in one process (:func:`run_together`): a local sample is handled in the
+        publishing call, and what a handler publishes to a busy member is queued behind it, in order."""
+        return self.bus.local is not None
+
     def batch_senders(self) -> None:
         """In a group (:func:`run_together`): this process's Zenoh sender threads run SCHED_BATCH from now on
         (:func:`common.process.batch_zenoh_senders`; they start with the first link, so they are looked
@@ -340,7 +346,7 @@ class ServiceContext:
         one wake-up carries the step's samples. A group's Zenoh traffic goes to observers only, never
         round a control loop; at ``--speed max`` nothing sleeps and the sender is left to preempt (its
         queue must keep up). Outside a group, nothing changes."""
-        if self.bus.local is None:
+        if not self.in_group:
             return
         done: set[int] = set()
 

@@ -216,6 +216,31 @@ def test_host_watchdog_zeroes_both_motors_once():
     assert b.counters.host_watchdog == 1
 
 
+def test_next_due_names_each_duty_at_its_time():
+    """The service sleeps until next_due_s: a bridge ticked only then (1 ms past) still retries the
+    handshake, sends heartbeats, trips the host watchdog and notices silent sensors on time."""
+    cfg = IoBridgeConfig()
+    b = Bridge(cfg)
+    assert b.next_due_s() == math.inf                       # no port: nothing to do
+    b.on_open(0.0)
+    assert b.next_due_s() == pytest.approx(cfg.handshake_retry_s)
+    b.on_frame(0, proto.Hello(1, 1, 0, 0, 12, 200, 1000, 10), 0.01, 1)
+    assert b.next_due_s() == pytest.approx(0.01 + cfg.heartbeat_period_s)   # heartbeat before the 0.5 s timeout
+    adc = tuple([512] * 12)
+    b.motor_command(MotorCommand(stamp=1, seq=0, left_v=12.0, right_v=12.0), 0.15)
+    b.on_frame(1, proto.Sensors(1000, 0, 0, adc, 1, 0, 0, 0), 0.15, 2)
+    t, sent = 0.15, []
+    while b.state == "ready" and t < 2.0:                   # commands and frames stop at 0.15 s
+        t = b.next_due_s() + 0.001
+        sent += [m for f in b.tick(t) for _, m in proto.device_reader().feed(f)]
+    beats = [m for m in sent if isinstance(m, proto.Heartbeat)]
+    assert len(beats) == 3                                  # at 0.21, 0.41, 0.61 s
+    assert sent.index(proto.Motor(0, 0, 0)) == 1            # the watchdog at 0.351 s, after the first beat
+    assert b.counters.host_watchdog == 1
+    assert b.state == "handshaking" and t == pytest.approx(0.15 + cfg.sensor_timeout_s + 0.001)
+    assert isinstance(sent[-1], proto.HelloReq)
+
+
 def test_sensor_frames_give_wheels_power_relays():
     b = _ready()
     enc = b.cfg.calibration.encoders

@@ -250,3 +250,32 @@ def test_supercap_over_voltage_is_an_event_only_when_it_is_on_the_bus(rendezvous
     assert re.search(r"supercap_overvoltage: supercap 24\.\d\d V above its 24 V rating", outs["battery+sc"])
     assert re.search(r"supercap above its rating 0\.5 s, damage \d\.\d\de-\d\d", outs["battery+sc"])
     assert "supercap_overvoltage" not in outs["battery"]
+
+
+def test_in_a_group_at_a_set_speed_steps_run_in_bursts_each_on_the_answer_to_the_one_before(rendezvous, tmp_path):
+    """`group_steps_per_wake` = 3 in a group with the real motion service, at 1x: io/wheels comes in bursts
+    of three steps (one wake-up each), yet every step is taken on motion's answer to the step before
+    (no misses) and the run keeps real time."""
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text("[sim]\ngroup_steps_per_wake = 3\n")
+    s = bus.open_session(None, rendezvous)
+    arrivals: list[tuple[float, int]] = []
+    bus.Bus(s, ROBOT).subscribe(keys.WHEELS, lambda m, _k: arrivals.append((time.monotonic(), m.step)))
+    common = ["--rendezvous", rendezvous, "--robot", ROBOT]
+    proc = spawn(["-m", "common.cli", "run", "motion", "--config", str(cfg), *common,
+                  "--and", "sim", "--config", str(cfg), *common, "--speed", "1.0", "--duration", "4"])
+    try:
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        s.close()
+    assert proc.returncode == 0, out[-3000:]
+    m = re.search(r"stopped after (\d+) steps, (\d+) misses, (\d+) run early \((\d+\.\d) s wall\)", out)
+    assert m, out[-3000:]
+    steps, misses, early, wall = int(m[1]), int(m[2]), int(m[3]), float(m[4])
+    assert steps == 400 and misses == 0, out[-3000:]
+    assert early >= 0.5 * steps, early              # two of every three steps, unless motion was not done yet
+    assert 3.9 <= wall <= 6.0, wall                 # real time, not early (the start waits for motion's token)
+    got = [(t, k) for t, k in arrivals if k >= 100]  # past the subscription's link-up
+    assert [k for _, k in got] == list(range(got[0][1], got[0][1] + len(got))), "lost or out of order"
+    gaps = [b[0] - a[0] for a, b in zip(got, got[1:], strict=False)]
+    assert sum(g < 0.004 for g in gaps) >= 0.4 * len(gaps), "not in bursts"

@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from pydantic import ValidationError
@@ -105,7 +106,8 @@ class Bridge:
                                           self.cfg.sensor_period_ms))
 
     def tick(self, now_s: float) -> list[bytes]:
-        """Periodic duties (call every ~20 ms): handshake retries, heartbeat, watchdog, timeouts."""
+        """Periodic duties, due at :meth:`next_due_s`: handshake retries, heartbeat, watchdog, timeouts.
+        Calling it early or more often is harmless: what is not due yet is left."""
         out: list[bytes] = []
         if self.state == "handshaking":
             if now_s - self._last_hello_req_s >= self.cfg.handshake_retry_s:
@@ -131,6 +133,21 @@ class Bridge:
             self._hb_sent[self._hb_nonce] = now_s
             out.append(self._frame(proto.Heartbeat(self._hb_nonce)))
         return out
+
+    def next_due_s(self) -> float:
+        """The earliest time (the ``now_s`` clock) at which :meth:`tick` has something to do: the next
+        handshake retry, sensor timeout, heartbeat or host-watchdog expiry; +inf when no session is up
+        (the port's events drive it then). The service sleeps until this, not on a fixed period: with
+        SENSORS at 100 Hz the sensor deadline keeps moving, and a 20 ms poll woke its loop 50 times a
+        second to find nothing due (docs/performance.md)."""
+        if self.state == "handshaking":
+            return self._last_hello_req_s + self.cfg.handshake_retry_s
+        if self.state != "ready":
+            return math.inf
+        due = min(self._last_sensor_s + self.cfg.sensor_timeout_s, self._last_heartbeat_s + self.cfg.heartbeat_period_s)
+        if self._driving:
+            due = min(due, self._last_motor_s + self.cfg.watchdog_ms / 1000.0)
+        return due
 
     def watchdog(self, now_s: float) -> list[bytes]:
         if self._driving and now_s - self._last_motor_s > self.cfg.watchdog_ms / 1000.0:

@@ -8,13 +8,14 @@ Writes:  ``io/wheels``  WheelSpeeds  one per SENSORS frame (100 Hz)
 
 The serial port is read on the runner's reader thread (services/io_bridge/serial_port.py); the
 pure state machine (services/io_bridge/bridge.py) is driven on the service loop by what was read,
-by the motor and relay commands, and by a 20 ms wall-clock timer (handshake retries, heartbeats,
-the sensor timeout and the host watchdog).
+by the motor and relay commands, and by a wall-clock timer armed for the bridge's next deadline
+(handshake retries, heartbeats, the sensor timeout and the host watchdog: ``Bridge.next_due_s``).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 from common import keys
@@ -26,7 +27,7 @@ from services.io_bridge.bridge import Bridge
 from services.io_bridge.config import IoBridgeConfig
 from services.io_bridge.serial_port import Data, Lost, Opened, PortEvent, SerialPort, check_present
 
-TICK_S = 0.02   # wall-clock duties (watchdog resolution when no sensor frames arrive)
+PAST_DUE_S = 0.001   # the timer fires this far past a deadline: the bridge's timeout checks are strict (>)
 
 
 def main(ctx: ServiceContext) -> None:
@@ -39,9 +40,19 @@ def main(ctx: ServiceContext) -> None:
     port = SerialPort(cfg.port, cfg.baudrate, reset_wait_s=cfg.reset_wait_s, reopen_period_s=cfg.reopen_period_s,
                       name="io_bridge")
 
+    armed = [math.inf]   # the deadline the tick timer is set for (time.monotonic)
+
     def send(frames: list[bytes]) -> None:
         for f in frames:
             port.write(f)
+
+    def arm() -> None:
+        """Set the tick timer for the bridge's next deadline if that is earlier than the one set (a later
+        deadline needs nothing: the tick finds nothing due and arms again)."""
+        due = bridge.next_due_s()
+        if due < armed[0]:
+            armed[0] = due
+            ctx.after(max(0.0, due - time.monotonic()) + PAST_DUE_S, tick)
 
     def on_bytes(data: bytes) -> None:
         now = time.monotonic()
@@ -50,6 +61,7 @@ def main(ctx: ServiceContext) -> None:
             writes, out = bridge.on_frame(seq, msg, now, ctx.clock.now_ns())
             send(writes)
             if bridge.state != was:
+                arm()
                 ctx.event("link", f"{was} → {bridge.state}" + (f": firmware {bridge.hello.firmware}"
                                                                if bridge.state == "ready" and bridge.hello else
                                                                f": {bridge.last_error}"),
@@ -69,6 +81,7 @@ def main(ctx: ServiceContext) -> None:
         elif isinstance(ev, Opened):   # open, waited and flushed
             reader.reset()
             send(bridge.on_open(time.monotonic()))
+            arm()
             ctx.event("port", f"opened {cfg.port}: handshaking")
         elif isinstance(ev, Lost):
             bridge.on_close()
@@ -76,6 +89,7 @@ def main(ctx: ServiceContext) -> None:
 
     def on_motor(msg: MotorCommand, _key: str) -> None:
         send(bridge.motor_command(msg, time.monotonic()))
+        arm()   # driving: the host watchdog's deadline
 
     def on_relay(msg: RelayCommand, _key: str) -> None:
         mask = proto.mask_from_relays(msg.battery1, msg.battery2, msg.supercap, msg.fuel_cell)
@@ -83,8 +97,10 @@ def main(ctx: ServiceContext) -> None:
         ctx.event("relays", f"relay command S4..S1 {mask:04b} ({msg.reason})", mask=mask)
 
     def tick() -> None:
+        armed[0] = math.inf
         was = bridge.state
         send(bridge.tick(time.monotonic()))
+        arm()
         if bridge.state != was:
             ctx.event("link", f"{was} → {bridge.state}: {bridge.last_error}", level="warning")
 
@@ -109,7 +125,6 @@ def main(ctx: ServiceContext) -> None:
     ctx.subscribe(keys.MOTOR_CMD, on_motor)
     ctx.subscribe(keys.RELAY_CMD, on_relay)
     ctx.reader(port.read, on_port, name="serial")
-    ctx.every(TICK_S, tick, sim_time=False)
     ctx.every(1.0, health, sim_time=False)
 
     def close() -> None:   # after the reader has stopped

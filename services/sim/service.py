@@ -159,6 +159,10 @@ class SimLoop:
         else:
             self._period = cfg.plant.dt_s / float(cfg.speed)
             self._deadline = time.monotonic()
+            # in a group the commands a step provokes are queued ahead of the next step, so steps can run
+            # back to back: every wake-up's first step pays the VM's after-sleep price, the rest run warm
+            self._per_wake = cfg.group_steps_per_wake if ctx.in_group and self.devices is None else 1
+            self._early = 0   # steps still to run in this wake-up
             ctx.batch_senders()  # under --together: one Zenoh sender wake-up per step, not one per sample
             ctx.call_soon(self.pace_realtime)
 
@@ -282,17 +286,27 @@ class SimLoop:
     def pace_realtime(self) -> None:
         """Step k at wall time t0 + k·Δ/speed; between steps the loop handles commands (no sleeping).
 
-        Behind by more than 0.1 s (a stall), the schedule restarts from now instead of bursting.
+        In a group, ``group_steps_per_wake`` steps run per wake-up: the first at its time, each next one
+        queued behind the commands the step before provoked and run early (by at most (n−1)·Δ/speed)
+        only once motion has answered that step, so it steps on the same command as it would have in
+        time. Behind by more than 0.1 s (a stall), the schedule restarts from now instead of bursting.
         """
         if self.ctx.stopping:
             return
+        if self._early and not self.commands.answered(self.plant.k, self._last_wheel_seq):
+            self._early = 0   # motion has not answered the step yet: this one waits for its time
         now = time.monotonic()
         wait = self._deadline - now
-        if wait <= 0.0:
+        if wait <= 0.0 or self._early:
+            self._early = self._early - 1 if self._early else self._per_wake - 1
             self.tick_realtime()
             self._deadline += self._period
             if now - self._deadline > 0.1:
                 self._deadline = now + self._period
+            if self._early:
+                self.ctx.counters["early_steps"] += 1
+                self.ctx.call_soon(self.pace_realtime)
+                return
             wait = self._deadline - time.monotonic()
         self.ctx.after(wait, self.pace_realtime)
 
@@ -325,10 +339,11 @@ def main(ctx: ServiceContext) -> None:
         ctx.on_close(lambda: (snaps.save(loop.plant), snaps.close()))
     ctx.state = "starting"
     ctx.message = f"{cfg.plant.sources}, speed {cfg.speed}, seed {cfg.plant.seed}"
-    ctx.counters.update(steps=0, misses=0)
+    ctx.counters.update(steps=0, misses=0, early_steps=0)
     t0 = time.monotonic()
-    ctx.on_close(lambda: ctx.log.info("stopped after %d steps, %d misses (%.1f s wall)",
-                                      ctx.counters["steps"], ctx.counters["misses"], time.monotonic() - t0))
+    ctx.on_close(lambda: ctx.log.info("stopped after %d steps, %d misses, %d run early (%.1f s wall)",
+                                      ctx.counters["steps"], ctx.counters["misses"], ctx.counters["early_steps"],
+                                      time.monotonic() - t0))
 
 SERVICE = ServiceDef(
     name="sim",
