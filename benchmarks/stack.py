@@ -6,8 +6,15 @@ the robot), and ``--together`` (the lockstep group in one process, one Zenoh ses
 2. `hpr up --sim --speed 1.0`: CPU from /proc (utime + stime) of every service process over a window
    with nothing outside the stack subscribed (``cpu_percent_total_unobserved``), then over a window
    with this process subscribed to io/wheels and motion/cmd, timing each sample to the command
-   answering it (the latency, and the CPU figures of record); and of `hpr up` itself (its router and
-   the summary's subscriptions: ``monitor_cpu_percent``, not in the total).
+   answering it (``observer_latency_*``, and the CPU figures of record); and of `hpr up` itself (its
+   router and the summary's subscriptions: ``monitor_cpu_percent``, not in the total).
+
+``latency_p50_us`` / ``latency_p99_us`` are the sensor-to-command latency as the plant waits it: the
+simulator's own wall time from publishing a step's io/wheels to handling the command answering it,
+over its last 1000 answered steps at the window's end (diagnostics counters answer_latency_p50_us,
+_p99_us; services/sim/bus_io.py ``AnswerLatency``). The observer's figure is what a subscriber on the
+bus sees of the same pair: in a group, whose sender often carries a step's io/wheels out together with
+its command, it reads far less than the loop really waits (p50 20–40 µs against ≈ 200 µs).
 
 ``cpu_ms_per_step_lockstep`` is the CPU of the service processes per step in the lockstep run (steps back
 to back, a warm CPU); at 1x the same step costs several times more (benchmarks/wake.py).
@@ -119,9 +126,9 @@ class LatencyProbe:
 
     def figures(self) -> dict:
         lat = sorted(self.lat)
-        return {"latency_p50_us": round(statistics.median(lat), 1) if lat else None,
-                "latency_p99_us": round(lat[int(0.99 * (len(lat) - 1))], 1) if lat else None,
-                "latency_n": len(lat)}
+        return {"observer_latency_p50_us": round(statistics.median(lat), 1) if lat else None,
+                "observer_latency_p99_us": round(lat[int(0.99 * (len(lat) - 1))], 1) if lat else None,
+                "observer_latency_n": len(lat)}
 
 
 def realtime_cpu_and_latency(window_s: float, *layout: str) -> dict:
@@ -136,6 +143,8 @@ def realtime_cpu_and_latency(window_s: float, *layout: str) -> dict:
     s = bus.open_session(None, rendezvous)
     b = bus.Bus(s, robot)
     probe: LatencyProbe | None = None
+    sim_counters: dict[str, int] = {}
+    b.subscribe(keys.DIAGNOSTICS, lambda m, _k: sim_counters.update(m.counters), service="sim")
 
     def window() -> tuple[dict[str, float], float]:
         c0 = {n: cpu_seconds(p) for n, p in pids.items()}
@@ -158,6 +167,7 @@ def realtime_cpu_and_latency(window_s: float, *layout: str) -> dict:
         probe.measuring.set()
         cpu, monitor = window()
         probe.measuring.clear()
+        plant = dict(sim_counters)  # the sim's last diagnostics of the window (1 Hz)
     finally:
         proc.terminate()
         proc.communicate(timeout=60)
@@ -167,6 +177,8 @@ def realtime_cpu_and_latency(window_s: float, *layout: str) -> dict:
         cpu, alone = {"lockstep group": cpu["power_manager"]}, {"lockstep group": alone["power_manager"]}
     return {"cpu_percent": cpu, "cpu_percent_total": round(sum(cpu.values()), 2),
             "cpu_percent_total_unobserved": round(sum(alone.values()), 2), "monitor_cpu_percent": monitor,
+            "latency_p50_us": plant.get("answer_latency_p50_us"), "latency_p99_us": plant.get("answer_latency_p99_us"),
+            "sim_misses": plant.get("misses"), "sim_early_steps": plant.get("early_steps"),
             **probe.figures()}
 
 

@@ -2,7 +2,7 @@
 (@foxglove/ws-protocol under Node, tests/foxglove_client) subscribed to every channel.
 
 1. `hpr up --sim --speed 1.0` alone: the sensor-to-command latency (each io/wheels sample to the motion/cmd
-   answering it, as benchmarks/stack.py measures it).
+   answering it, as benchmarks/stack.py's observer probe sees it).
 2. The same with `--view PORT` and the client subscribed to everything: the latency again, the viewer's CPU
    (utime + stime from /proc over the window, % of one core), the messages it forwarded per second and
    what was dropped (its hand-off queue and the per-client backlog reports), from its diagnostics.
@@ -125,10 +125,10 @@ def main() -> None:
     result = {"cpu_percent": med(w, "cpu_percent"), "messages_per_s": med(w, "messages_per_s"),
               "client_messages_per_s": med(w, "client_messages_per_s"),
               "client_channels": w[-1]["client_channels"], "dropped": sum(r["dropped"] for r in w),
-              "latency_p99_us_with_viewer": med(w, "latency_p99_us"),
-              "latency_p99_us_without": med(wo, "latency_p99_us"),
-              "latency_p50_us_with_viewer": med(w, "latency_p50_us"),
-              "latency_p50_us_without": med(wo, "latency_p50_us"),
+              "latency_p99_us_with_viewer": med(w, "observer_latency_p99_us"),
+              "latency_p99_us_without": med(wo, "observer_latency_p99_us"),
+              "latency_p50_us_with_viewer": med(w, "observer_latency_p50_us"),
+              "latency_p50_us_without": med(wo, "observer_latency_p50_us"),
               "load_average": round(os.getloadavg()[0], 1), "runs": runs}
     print(json.dumps(result))
 

@@ -238,6 +238,27 @@ def test_command_latch_applies_the_boards_watchdog_on_simulated_time():
     assert latch.answered(2, -1) and not latch.answered(3, -1)
 
 
+def test_answer_latency_times_the_first_command_answering_the_last_step_sent():
+    from services.sim.bus_io import AnswerLatency
+
+    lat = AnswerLatency(window=3)
+    assert lat.percentiles_us() is None
+
+    def cmd(step: int, seq: int = -1) -> MotorCommand:
+        return MotorCommand(stamp=1, seq=0, left_v=0.0, right_v=0.0, answers_step=step, answers_seq=seq)
+    lat.sent(5, 40, 1_000_000)
+    lat.on_command(cmd(4), 1_100_000)                    # answers the step before: not this one's
+    lat.on_command(cmd(5), 1_250_000)                    # 250 µs
+    lat.on_command(cmd(5), 1_900_000)                    # a repeat: timed once
+    lat.sent(6, 41, 2_000_000)
+    lat.on_command(cmd(-1, 41), 2_400_000)               # no step (the robot's motion): by the wheel seq
+    assert lat.percentiles_us() == (250, 400)             # nearest rank of two: the first, the second
+    for k, us in ((7, 100), (8, 900)):                    # the window keeps the last three
+        lat.sent(k, 40 + k, 10_000_000 * k)
+        lat.on_command(cmd(k), 10_000_000 * k + us * 1000)
+    assert lat.percentiles_us() == (400, 900)             # of 400, 100, 900 (250 has left the window)
+
+
 def test_supercap_over_voltage_is_an_event_only_when_it_is_on_the_bus(rendezvous):
     """A full pack (24.35 V on the bus) already puts the 24 V module above its rating: the sim logs and
     publishes a supercap_overvoltage warning, and reports the damage when done; not with S3 open."""
@@ -261,6 +282,8 @@ def test_in_a_group_at_a_set_speed_steps_run_in_bursts_each_on_the_answer_to_the
     s = bus.open_session(None, rendezvous)
     arrivals: list[tuple[float, int]] = []
     bus.Bus(s, ROBOT).subscribe(keys.WHEELS, lambda m, _k: arrivals.append((time.monotonic(), m.step)))
+    diag: dict[str, int] = {}
+    bus.Bus(s, ROBOT).subscribe(keys.DIAGNOSTICS, lambda m, _k: diag.update(m.counters), service="sim")
     common = ["--rendezvous", rendezvous, "--robot", ROBOT]
     proc = spawn(["-m", "common.cli", "run", "motion", "--config", str(cfg), *common,
                   "--and", "sim", "--config", str(cfg), *common, "--speed", "1.0", "--duration", "4"])
@@ -279,3 +302,5 @@ def test_in_a_group_at_a_set_speed_steps_run_in_bursts_each_on_the_answer_to_the
     assert [k for _, k in got] == list(range(got[0][1], got[0][1] + len(got))), "lost or out of order"
     gaps = [b[0] - a[0] for a, b in zip(got, got[1:], strict=False)]
     assert sum(g < 0.004 for g in gaps) >= 0.4 * len(gaps), "not in bursts"
+    p50, p99 = diag["answer_latency_p50_us"], diag["answer_latency_p99_us"]   # motion inline: well under 10 ms
+    assert 0 < p50 <= p99 < 10_000, diag

@@ -7,6 +7,9 @@ one answering a given step has arrived.
 
 from __future__ import annotations
 
+import math
+from collections import deque
+
 from common.messages import (
     Clock,
     EnuPosition,
@@ -82,6 +85,40 @@ class MessageFactory:
         return WheelSpeeds(stamp=self.stamp(out), seq=0, left_rad_s=_clip(out.left_rad_s, 999.0),
                            right_rad_s=_clip(out.right_rad_s, 999.0), left_counts=out.left_counts,
                            right_counts=out.right_counts, dt_s=self.dt, step=out.step)
+
+
+class AnswerLatency:
+    """Sensor-to-command latency as the plant sees it: wall time from publishing a step's io/wheels to
+    handling the motor command that answers it, over the last ``window`` answered steps.
+
+    What the control loop waits, in either layout: two Zenoh hops with motion in its own process; in a
+    group, motion's handling inside the publishing call. An observer on the bus (benchmarks/stack.py's
+    probe) sees the same pair through the group's sender, which often carries a step's io/wheels out
+    together with its command, so there it reads near zero."""
+
+    def __init__(self, window: int = 1000) -> None:
+        self._lat_ns: deque[int] = deque(maxlen=window)
+        self._step = self._seq = -1
+        self._t0_ns = 0
+
+    def sent(self, step: int, seq: int, t_ns: int) -> None:
+        """io/wheels of ``step`` (its publisher ``seq``) left at ``t_ns`` (time.perf_counter_ns)."""
+        self._step, self._seq, self._t0_ns = step, seq, t_ns
+
+    def on_command(self, cmd: MotorCommand, t_ns: int) -> None:
+        """A command handled at ``t_ns``; the first one answering the last step sent is timed
+        (answers_step in lockstep, answers_seq otherwise, as :meth:`CommandLatch.answered`)."""
+        if self._t0_ns and (cmd.answers_step >= self._step if cmd.answers_step >= 0 else cmd.answers_seq >= self._seq):
+            self._lat_ns.append(t_ns - self._t0_ns)
+            self._t0_ns = 0
+
+    def percentiles_us(self) -> tuple[int, int] | None:
+        """(p50, p99) in µs over the window (nearest rank), None before the first answer."""
+        if not self._lat_ns:
+            return None
+        v = sorted(self._lat_ns)
+        n = len(v)
+        return round(v[math.ceil(0.5 * n) - 1] / 1000), round(v[math.ceil(0.99 * n) - 1] / 1000)
 
 
 class CommandLatch:

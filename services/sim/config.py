@@ -19,7 +19,7 @@ from services.sim.plant import PlantConfig
 class SimConfig(StrictModel):
     speed: float | Literal["max"] = Field(
         default="max", description="'max' = lockstep as fast as possible; a float = real-time factor")
-    group_steps_per_wake: int = Field(default=3, ge=1, le=10, description=(
+    group_steps_per_wake: int = Field(default=4, ge=1, le=10, description=(
         "at a set speed under --together (devices = bus): steps run per wake-up, the later ones early by up "
         "to (n-1)·Δ/speed; a step's commands are still applied before the next (docs/performance.md)"))
     answer_timeout_s: float = Field(default=0.05, gt=0.0, le=10.0,

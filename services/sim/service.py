@@ -31,7 +31,7 @@ import zenoh
 from common import keys
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.io_bridge import protocol as proto
-from services.sim.bus_io import CommandLatch, MessageFactory, RelayLatch
+from services.sim.bus_io import AnswerLatency, CommandLatch, MessageFactory, RelayLatch
 from services.sim.config import SimConfig, add_arguments, apply_arguments
 from services.sim.faults import parse_fault
 from services.sim.plant import Plant
@@ -66,6 +66,7 @@ class SimLoop:
         self.factory = MessageFactory(pc.dt_s, (pc.origin_lat_deg, pc.origin_lon_deg, pc.origin_alt_m), cfg.lockstep)
         self.commands = CommandLatch(round(cfg.watchdog_s * 1000))  # the board's watchdog, on simulated time
         self.relay_cmds = RelayLatch()
+        self.answers = AnswerLatency()  # io/wheels → its motor command, as the plant waits it
         self.relay_guard = proto.RelayInterlock(proto.mask_from_relays(*self.plant.relay_cmd))  # as the firmware's
         self.devices = None
         self._relay_every = max(1, round(cfg.relay_period_s / pc.dt_s))
@@ -99,6 +100,7 @@ class SimLoop:
         else:
             ctx.subscribe(keys.MOTOR_CMD, self.on_motor_cmd)
             ctx.subscribe(keys.RELAY_CMD, lambda msg, _k: self.relay_cmds.put(msg))
+            ctx.every(1.0, self._report_latency, sim_time=False)
             self.pub_clock = ctx.publisher(keys.SIM_CLOCK)
             self.pub_fix = ctx.publisher(keys.GPS_FIX)
             self.pub_enu = ctx.publisher(keys.GPS_ENU)
@@ -237,7 +239,10 @@ class SimLoop:
             rel = f.relays(out, force=out.step % self._relay_every == 0)
             if rel is not None:
                 self.pub_relays.put(rel)
-            seq = self.pub_wheels.put(f.wheels(out)).seq
+            wheels = f.wheels(out)
+            t0 = time.perf_counter_ns()
+            seq = self.pub_wheels.put(wheels).seq   # in a group motion answers inside this call
+            self.answers.sent(out.step, seq, t0)
         if out.step % 100 == 0:  # 1 Hz of simulated time: what an operator wants to see in diagnostics
             ctx.message = (f"t {out.t_s:.0f} s, bus {out.bus_v:.2f} V, SOC {out.soc[0]:.3f}/{out.soc[1]:.3f}, "
                            f"pose ({out.x_m:.1f}, {out.y_m:.1f}) m" + (" BROWN-OUT" if out.brownout else ""))
@@ -270,10 +275,17 @@ class SimLoop:
     def on_motor_cmd(self, msg, _key: str) -> None:
         """Latch the command; in lockstep, the one answering the awaited step takes the next step."""
         self.commands.put(msg)
+        self.answers.on_command(msg, time.perf_counter_ns())
         a = self._awaiting
         if a is not None and self.commands.answered(a[0], a[1]):
             self._awaiting = None
             self.tick_lockstep()
+
+    def _report_latency(self) -> None:
+        """Diagnostics counters answer_latency_p50_us / _p99_us: over the last 1000 answered steps."""
+        p = self.answers.percentiles_us()
+        if p is not None:
+            self.ctx.counters["answer_latency_p50_us"], self.ctx.counters["answer_latency_p99_us"] = p
 
     def _check_answer(self) -> None:
         """Lockstep: no answer within the timeout — count a miss and step with the last command."""
