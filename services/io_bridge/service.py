@@ -99,8 +99,10 @@ def main(ctx: ServiceContext) -> None:
     def tick() -> None:
         armed[0] = math.inf
         was = bridge.state
-        send(bridge.tick(time.monotonic()))
-        arm()
+        try:
+            send(bridge.tick(time.monotonic()))
+        finally:
+            arm()   # whatever happened: the next duty keeps its timer
         if bridge.state != was:
             ctx.event("link", f"{was} → {bridge.state}: {bridge.last_error}", level="warning")
 

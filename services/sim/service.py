@@ -310,13 +310,14 @@ class SimLoop:
         now = time.monotonic()
         wait = self._deadline - now
         if wait <= 0.0 or self._early:
+            if wait > 0.0:
+                self.ctx.counters["early_steps"] += 1
             self._early = self._early - 1 if self._early else self._per_wake - 1
             self.tick_realtime()
             self._deadline += self._period
             if now - self._deadline > 0.1:
                 self._deadline = now + self._period
             if self._early:
-                self.ctx.counters["early_steps"] += 1
                 self.ctx.call_soon(self.pace_realtime)
                 return
             wait = self._deadline - time.monotonic()
