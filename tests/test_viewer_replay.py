@@ -122,4 +122,5 @@ def test_replay_view_with_a_real_foxglove_client(tmp_path):
         if client is not None:
             client.close()
         proc.send_signal(signal.SIGINT)
-        proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "replayed" in out, out   # Ctrl-C: a clean stop, its count printed

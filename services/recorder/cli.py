@@ -150,21 +150,27 @@ def _replay_view(args: argparse.Namespace) -> int:
     from services.viewer.playback import serve
 
     stop = threading.Event()
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    got: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        got.append(signum)
+        stop.set()
+    # Ctrl-C too ends the replay through the stop event: the player sees it within its state period and
+    # the server is stopped from a known place, never from wherever a KeyboardInterrupt happened to land
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         opts = ReplayOptions(rate=None if args.max else args.rate, keys=args.keys, remap_robot=args.remap_robot)
         cfg = ViewerConfig(host=args.host, port=args.view)
         sent = serve(args.file, opts, cfg, stop.is_set,
                      lambda port: print(f"hpr replay: serving {args.file} at ws://{args.host}:{port} "
                                         "(Foxglove: open connection, Foxglove WebSocket)", flush=True))
-    except KeyboardInterrupt:
-        return 130
     except (ValueError, OSError) as exc:
         return fail("hpr replay", exc)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     print(f"replayed {sent} messages into the view")
-    return 0
+    return 130 if signal.SIGINT in got else 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
