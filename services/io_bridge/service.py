@@ -48,11 +48,12 @@ def main(ctx: ServiceContext) -> None:
 
     def arm() -> None:
         """Set the tick timer for the bridge's next deadline if that is earlier than the one set (a later
-        deadline needs nothing: the tick finds nothing due and arms again)."""
+        deadline needs nothing: the tick finds nothing due and arms again). A timer set earlier still
+        fires, finds its deadline superseded and does nothing: one chain of timers, never several."""
         due = bridge.next_due_s()
         if due < armed[0]:
             armed[0] = due
-            ctx.after(max(0.0, due - time.monotonic()) + PAST_DUE_S, tick)
+            ctx.after(max(0.0, due - time.monotonic()) + PAST_DUE_S, lambda: tick(due))
 
     def on_bytes(data: bytes) -> None:
         now = time.monotonic()
@@ -96,7 +97,9 @@ def main(ctx: ServiceContext) -> None:
         send(bridge.relay_command(msg))
         ctx.event("relays", f"relay command S4..S1 {mask:04b} ({msg.reason})", mask=mask)
 
-    def tick() -> None:
+    def tick(due: float) -> None:
+        if due != armed[0]:
+            return   # superseded by an earlier deadline, whose timer has re-armed since
         armed[0] = math.inf
         was = bridge.state
         try:
