@@ -34,6 +34,7 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 from pydantic import ValidationError
+from pydantic_core import to_json as _fields_json
 
 from common import keys, security
 from common.messages import Message
@@ -292,6 +293,27 @@ class Publisher(Generic[M]):
                 sub.deliver_local(msg, self.key)
         self.count += 1
         return msg
+
+    def put_fields(self, fields: dict[str, Any]) -> None:
+        """Publish a message given as its field values — every field, in the model's order, already known
+        to be valid (the caller proves it once, e.g. io_bridge's calibration range check) — serialized
+        straight from the dict: no model is built or validated for the wire (3–5 µs instead of 10–15 for a
+        nested PowerSample here, several times that after a sleep: docs/performance.md). The bytes are
+        those :meth:`put` sends for the same message (tests/test_bus.py checks it); receivers validate
+        them as always. A subscriber in this process gets the model, validated. ``seq``/``stamp`` as
+        :meth:`put`."""
+        if fields["seq"] == 0:
+            fields["seq"] = self.seq
+        if fields["stamp"] == 0:
+            fields["stamp"] = self._clock_ns()
+        self.seq = fields["seq"] + 1
+        if self._remote:
+            self._pub.put(_fields_json(fields))
+        if self._local is not None:
+            msg = self.model.model_validate(fields)
+            for sub in self._local.matching(self.key):
+                sub.deliver_local(msg, self.key)
+        self.count += 1
 
     def undeclare(self) -> None:
         if self._matching is not None:

@@ -3,6 +3,8 @@ compiled for the host, agrees with the Python codec on the shared golden vectors
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import random
 import re
@@ -54,7 +56,7 @@ def test_crc_and_cobs_vectors_both_codecs(ccodec):
 
 def _fields(msg) -> list[int]:
     out = []
-    for v in msg.__dict__.values():
+    for v in (getattr(msg, f.name) for f in dataclasses.fields(msg)):
         out.extend(v if isinstance(v, tuple) else [v])
     return out
 

@@ -5,11 +5,14 @@ from __future__ import annotations
 import math
 import random
 
+import pydantic_core
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.messages import MotorCommand, RelayCommand
+from common import bus
+from common.messages import MotorCommand, PowerSample, RelayCommand
+from services.io_bridge import bridge
 from services.io_bridge import calibration as cal
 from services.io_bridge import protocol as proto
 from services.io_bridge.bridge import Bridge
@@ -248,7 +251,9 @@ def test_sensor_frames_give_wheels_power_relays():
     _, first = b.on_frame(0, proto.Sensors(1000, 0, 0, adc, 0b0101, 0, 0, 0), 0.02, 5)
     assert first.wheels is None                             # no delta yet
     assert first.relays.battery1 and first.relays.supercap and not first.relays.battery2
-    assert first.power.battery1.voltage == pytest.approx(24.0, abs=0.02)
+    power = PowerSample.model_validate(first.power)        # the fields of a valid sample
+    assert power.battery1.voltage == pytest.approx(24.0, abs=0.02)
+    assert power.battery1.current == pytest.approx(5.0, abs=0.1)
     d = round(10.0 * enc.counts_per_rev / (2 * math.pi) * 0.01)   # 10 rad/s for 10 ms
     _, out = b.on_frame(2, proto.Sensors(1010, d, -d, adc, 0b0101, 0, 0, 0), 0.03, 6)
     assert out.wheels.dt_s == pytest.approx(0.01)
@@ -290,3 +295,39 @@ def test_sim_steps_from_device_time():
     _, out = b.on_frame(1, proto.Sensors(1240, 5, 5, adc, 1, 0, 0, 0), 0.01, 2)
     assert out.wheels.step == 124
     assert _ready().cfg.sim_steps is False
+
+
+def _cal_with_divider(r_top: float) -> cal.Calibration:
+    channels = cal.Channels(bus_v=cal.Divider(adc=8, r_top=r_top))
+    return cal.Calibration(channels=channels)
+
+
+def test_power_is_checked_per_frame_unless_the_calibration_keeps_every_reading_in_range():
+    # Default wiring: 10-bit counts map into the schema's bounds (a 56k/10k divider reads at most 33 V).
+    assert bridge.power_always_valid(cal.compile_channels(cal.Calibration()))
+    # A 230 kΩ top resistor reads up to 120 V at 1023 counts: beyond the schema's ±100 V.
+    wide = _cal_with_divider(230_000.0)
+    assert not bridge.power_always_valid(cal.compile_channels(wide))
+    b = _ready(IoBridgeConfig(calibration=wide))
+    low = [512] * 12
+    high = list(low)
+    high[8] = 1023
+    _, ok = b.on_frame(0, proto.Sensors(1000, 0, 0, tuple(low), 1, 0, 0, 0), 0.02, 5)
+    _, bad = b.on_frame(1, proto.Sensors(1010, 0, 0, tuple(high), 1, 0, 0, 0), 0.03, 6)
+    assert ok.power is not None and PowerSample.model_validate(ok.power).bus_v == pytest.approx(60.0, abs=0.01)
+    assert bad.power is None and b.counters.implausible == 1
+    # A proven calibration still checks counts a 10-bit converter cannot give (a corrupted frame with a good CRC).
+    b = _ready()
+    _, odd = b.on_frame(0, proto.Sensors(1000, 0, 0, tuple([512] * 11 + [65535]), 1, 0, 0, 0), 0.02, 5)
+    assert odd.power is None and b.counters.implausible == 1
+
+
+def test_power_fields_are_those_of_the_validated_sample_for_any_reading():
+    rng = random.Random(3)
+    b = _ready()
+    for k in range(300):
+        adc = tuple(rng.randrange(0, 1024) for _ in range(12))
+        _, out = b.on_frame(k & 0xFF, proto.Sensors(1000 + 10 * k, 0, 0, adc, 1, 0, 0, 0), 0.02 + 0.01 * k, 5 + k)
+        sample = PowerSample.model_validate(out.power)
+        assert list(out.power) == list(PowerSample.model_fields)           # the model's order
+        assert pydantic_core.to_json(out.power) == bus.encode(sample)      # what put_fields sends is put's bytes

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -26,6 +27,28 @@ from common.messages import MotorCommand, PowerSample, RelayCommand, RelayState,
 from services.io_bridge import calibration as cal
 from services.io_bridge import protocol as proto
 from services.io_bridge.config import IoBridgeConfig
+
+
+# The schema's validators called directly: a model's __init__ adds a Python frame and a keyword dict.
+_validate_power = PowerSample.__pydantic_validator__.validate_python
+_validate_wheels = WheelSpeeds.__pydantic_validator__.validate_python
+
+
+def power_always_valid(channels: cal.CompiledChannels) -> bool:
+    """Whether every PowerSample these channels can make from 10-bit counts is valid, so that a SENSORS
+    frame's needs no check of its own. Each field is one channel's affine output and the schema bounds
+    each field by an interval, so the two corner samples — every channel at its lowest, then at its
+    highest — pass exactly when all samples do. Checked once, by the schema itself."""
+    for values in channels.extremes():
+        b1v, b1i, b2v, b2i, scv, sci, fcv, fci, bus_v, load_i, ml, mr = values
+        try:
+            PowerSample(stamp=0, seq=0, bus_v=bus_v, load_a=load_i,
+                        battery1=SourceReading(voltage=b1v, current=b1i), battery2=SourceReading(voltage=b2v, current=b2i),
+                        supercap=SourceReading(voltage=scv, current=sci), fuel_cell=SourceReading(voltage=fcv, current=fci),
+                        motor_left_a=ml, motor_right_a=mr)
+        except ValidationError:
+            return False
+    return True
 
 
 @dataclass
@@ -44,10 +67,10 @@ class BridgeCounters:
     relay_refused: int = 0  # commands that would have left the bus without a source (no e-stop)
 
 
-@dataclass
+@dataclass(slots=True)
 class SensorOutput:
     wheels: WheelSpeeds | None
-    power: PowerSample | None
+    power: dict[str, Any] | None   # a valid PowerSample's fields, in its order (bus.Publisher.put_fields)
     relays: RelayState | None
     relays_changed: bool
 
@@ -80,6 +103,7 @@ class Bridge:
 
     def __post_init__(self) -> None:
         self._channels = cal.compile_channels(self.cfg.calibration)
+        self._power_in_range = power_always_valid(self._channels)
 
     # --- framing -------------------------------------------------------------------------
     def _frame(self, msg: proto.Payload) -> bytes:
@@ -160,6 +184,11 @@ class Bridge:
     # --- device → host -------------------------------------------------------------------
     def on_frame(self, seq: int, msg: proto.Payload, now_s: float, stamp_ns: int) -> tuple[list[bytes],
                                                                                              SensorOutput | None]:
+        if type(msg) is proto.Sensors:   # nearly every frame: tested first
+            if self.state != "ready":
+                return [], None
+            out = self._on_sensors(seq, msg, now_s, stamp_ns)
+            return self.watchdog(now_s) + self._relay_break(msg.relays), out
         if isinstance(msg, proto.Hello):
             return self._on_hello(msg, now_s), None
         if isinstance(msg, proto.HeartbeatAck):
@@ -168,9 +197,6 @@ class Bridge:
                 self.counters.heartbeat_acks += 1
                 self.rtt_ms = (now_s - sent) * 1000.0
             return [], None
-        if isinstance(msg, proto.Sensors) and self.state == "ready":
-            out = self._on_sensors(seq, msg, now_s, stamp_ns)
-            return self.watchdog(now_s) + self._relay_break(msg.relays), out
         return [], None
 
     def _on_hello(self, msg: proto.Hello, now_s: float) -> list[bytes]:
@@ -212,15 +238,17 @@ class Bridge:
         # CHANNEL_NAMES order: b1 V, b1 I, b2 V, b2 I, sc V, sc I, fc V, fc I, bus V, load I, motor L, motor R.
         b1v, b1i, b2v, b2i, scv, sci, fcv, fci, bus_v, load_i, ml, mr = self._channels.apply(s.adc)
         self._bus_v = bus_v
-        power = None
-        try:
-            power = PowerSample(
-                stamp=stamp_ns, seq=0, bus_v=bus_v, load_a=load_i,
-                battery1=SourceReading(voltage=b1v, current=b1i), battery2=SourceReading(voltage=b2v, current=b2i),
-                supercap=SourceReading(voltage=scv, current=sci), fuel_cell=SourceReading(voltage=fcv, current=fci),
-                motor_left_a=ml, motor_right_a=mr)
-        except ValidationError:
-            self.counters.implausible += 1
+        power: dict[str, Any] | None = {
+            "stamp": stamp_ns, "seq": 0, "bus_v": bus_v, "load_a": load_i,
+            "battery1": {"voltage": b1v, "current": b1i}, "battery2": {"voltage": b2v, "current": b2i},
+            "supercap": {"voltage": scv, "current": sci}, "fuel_cell": {"voltage": fcv, "current": fci},
+            "motor_left_a": ml, "motor_right_a": mr}
+        if not (self._power_in_range and max(s.adc) <= cal.ADC_MAX):  # else valid by construction
+            try:
+                _validate_power(power)
+            except ValidationError:
+                self.counters.implausible += 1
+                power = None
         wheels = None
         prev, self._prev = self._prev, s
         if prev is not None:
@@ -234,8 +262,8 @@ class Bridge:
                 sr = -dr if c.encoders.invert_right else dr
                 step = s.t_ms // self.cfg.sensor_period_ms if self.cfg.sim_steps else -1
                 try:
-                    wheels = WheelSpeeds(stamp=stamp_ns, seq=0, left_rad_s=wl, right_rad_s=wr, left_counts=sl,
-                                         right_counts=sr, dt_s=dt, step=step)
+                    wheels = _validate_wheels({"stamp": stamp_ns, "seq": 0, "left_rad_s": wl, "right_rad_s": wr,
+                                               "left_counts": sl, "right_counts": sr, "dt_s": dt, "step": step})
                 except ValidationError:
                     self.counters.implausible += 1
             else:

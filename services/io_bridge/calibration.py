@@ -154,6 +154,13 @@ class CompiledChannels:
         return [g * (adc[i] if i < n else 0) + o for i, g, o in zip(self.index, self.gain, self.offset, strict=True)]
 
 
+    def extremes(self) -> tuple[list[float], list[float]]:
+        """Each channel's lowest and highest output over every count a 10-bit converter can report
+        (0…ADC_MAX): an affine map takes them at the two ends."""
+        ends = [(o, g * ADC_MAX + o) for g, o in zip(self.gain, self.offset, strict=True)]
+        return [min(e) for e in ends], [max(e) for e in ends]
+
+
 def compile_channels(cal: Calibration) -> CompiledChannels:
     index, gain, offset = [], [], []
     for name in CHANNEL_NAMES:

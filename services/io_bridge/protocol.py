@@ -13,6 +13,7 @@ gaps. No I/O here: :class:`FrameReader` is fed the bytes a port returned.
 from __future__ import annotations
 
 import binascii
+import operator
 import struct
 from dataclasses import dataclass, field
 
@@ -68,6 +69,9 @@ def crc16(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
     return binascii.crc_hqx(data, crc)
 
 
+_CODE = tuple(bytes((n + 1,)) for n in range(254))   # the code byte of a block holding n data bytes
+
+
 def cobs_encode(data: bytes | bytearray) -> bytes:
     """Consistent Overhead Byte Stuffing (Cheshire & Baker 1999); the output holds no 0x00 byte.
 
@@ -75,8 +79,10 @@ def cobs_encode(data: bytes | bytearray) -> bytes:
     same as ``hpr_cobs_encode`` in firmware/hpr_proto.c. Works per zero-delimited segment: each
     segment is sent as 0xFF blocks of 254 bytes, then a block whose code implies the zero.
     """
-    out = bytearray()
     segments = bytes(data).split(b"\x00")
+    if len(data) < 254:  # every frame of this protocol: one block per segment, its code its length + 1
+        return b"".join([_CODE[len(seg)] + seg for seg in segments])
+    out = bytearray()
     last = len(segments) - 1
     for i, seg in enumerate(segments):
         n = len(seg)
@@ -93,7 +99,31 @@ def cobs_encode(data: bytes | bytearray) -> bytes:
 
 
 def cobs_decode(data: bytes | bytearray | memoryview) -> bytes:
-    """Inverse of :func:`cobs_encode`; ValueError on a malformed block."""
+    """Inverse of :func:`cobs_encode`; ValueError on a malformed block.
+
+    Without a 0xFF block (every frame of this protocol), the decoded bytes are the encoded ones after
+    the first code byte, with each further code byte replaced by the zero it stands for: one store
+    per block instead of a copy and an append.
+    """
+    n = len(data)
+    out = bytearray(data[1:])
+    p = 0
+    while p < n:
+        code = data[p]
+        if code == 0:
+            raise ValueError("COBS: zero byte inside a frame")
+        if code == 0xFF:
+            return _cobs_decode_blocks(data)
+        p += code
+        if p < n:
+            out[p - 1] = 0
+    if p > n:
+        raise ValueError("COBS: block runs past the end of the frame")
+    return bytes(out)
+
+
+def _cobs_decode_blocks(data: bytes | bytearray | memoryview) -> bytes:
+    """:func:`cobs_decode` block by block (any block length, 0xFF blocks included)."""
     out = bytearray()
     i = 0
     n = len(data)
@@ -125,7 +155,9 @@ _RELAYS = struct.Struct("<B")
 _HB = struct.Struct("<H")
 
 
-@dataclass(frozen=True)
+# Frames are records, not frozen: a frozen dataclass's __init__ costs 1.3 µs for SENSORS' eight fields here
+# against 0.25 µs, at 100 Hz on the cold path (docs/performance.md). Nothing changes a frame once made.
+@dataclass(slots=True)
 class Hello:
     """HELLO (device → host): the firmware's identity and the settings it will run with."""
 
@@ -143,7 +175,7 @@ class Hello:
         return f"{self.fw_major}.{self.fw_minor}.{self.fw_patch}"
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Sensors:
     """SENSORS (device → host, every sensor period)."""
 
@@ -157,13 +189,13 @@ class Sensors:
     rx_bad: int                # host frames dropped (COBS/CRC/length) since reset, saturating U2
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class HeartbeatAck:
     nonce: int
     t_ms: int
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class HelloReq:
     """HELLO_REQ (host → device): start (or restart) a session with these settings."""
 
@@ -173,7 +205,7 @@ class HelloReq:
     sensor_period_ms: int
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Motor:
     """MOTOR (host → device): duty 0…DUTY_FULL per side and direction bits."""
 
@@ -190,12 +222,12 @@ class Motor:
         return bool(self.direction & DIR_RIGHT_REVERSE)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Relays:
     mask: int
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Heartbeat:
     nonce: int
 
@@ -217,6 +249,9 @@ PAYLOAD_SIZE = {t: s.size for t, (s, _c) in _LAYOUT.items()}
 assert PAYLOAD_SIZE[T_SENSORS] == 42 and PAYLOAD_SIZE[T_HELLO] == 10
 
 
+_FIELDS = {cls: operator.attrgetter(*cls.__dataclass_fields__) for _s, cls in _LAYOUT.values()}
+
+
 def pack_payload(msg: Payload) -> tuple[int, bytes]:
     t = TYPE_OF[type(msg)]
     s = _LAYOUT[t][0]
@@ -225,7 +260,8 @@ def pack_payload(msg: Payload) -> tuple[int, bytes]:
             raise ValueError(f"SENSORS: {len(msg.adc)} ADC channels, expected {N_ADC}")
         return t, s.pack(msg.t_ms & 0xFFFFFFFF, _wrap_i32(msg.enc_left), _wrap_i32(msg.enc_right), *msg.adc,
                          msg.relays & 0xFF, msg.faults & 0xFFFF, msg.cmd_seq & 0xFF, min(msg.rx_bad, 0xFFFF))
-    return t, s.pack(*(getattr(msg, f) for f in msg.__dataclass_fields__))
+    fields = _FIELDS[type(msg)](msg)  # a tuple of the fields in order (one field: the value itself)
+    return t, s.pack(*fields) if type(fields) is tuple else s.pack(fields)
 
 
 def unpack_payload(t: int, payload: bytes | memoryview) -> Payload:
@@ -237,7 +273,7 @@ def unpack_payload(t: int, payload: bytes | memoryview) -> Payload:
         raise FrameError(f"frame type 0x{t:02x}: payload {len(payload)} bytes, expected {s.size}")
     v = s.unpack(payload)
     if cls is Sensors:
-        return Sensors(v[0], v[1], v[2], tuple(v[3:3 + N_ADC]), *v[3 + N_ADC:])
+        return Sensors(v[0], v[1], v[2], v[3:3 + N_ADC], *v[3 + N_ADC:])
     return cls(*v)
 
 

@@ -27,8 +27,8 @@ class Opened:
     """The port is open, waited (``reset_wait_s``) and flushed."""
 
 
-@dataclass(frozen=True)
-class Data:
+@dataclass(slots=True)
+class Data:   # not frozen: made for every read (protocol.py's frames, the same reason)
     data: bytes
 
 

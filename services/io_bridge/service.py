@@ -70,7 +70,7 @@ def main(ctx: ServiceContext) -> None:
             if out is None:
                 continue
             if out.power is not None:
-                power_pub.put(out.power)
+                power_pub.put_fields(out.power)   # valid: Bridge checked it or proved it
             if out.relays is not None:
                 relays_pub.put(out.relays)
             if out.wheels is not None:
