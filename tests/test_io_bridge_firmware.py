@@ -4,7 +4,6 @@ compiled for the host, agrees with the Python codec on the shared golden vectors
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import random
 import re

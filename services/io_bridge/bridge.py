@@ -28,7 +28,6 @@ from services.io_bridge import calibration as cal
 from services.io_bridge import protocol as proto
 from services.io_bridge.config import IoBridgeConfig
 
-
 # The schema's validators called directly: a model's __init__ adds a Python frame and a keyword dict.
 _validate_power = PowerSample.__pydantic_validator__.validate_python
 _validate_wheels = WheelSpeeds.__pydantic_validator__.validate_python
@@ -42,10 +41,11 @@ def power_always_valid(channels: cal.CompiledChannels) -> bool:
     for values in channels.extremes():
         b1v, b1i, b2v, b2i, scv, sci, fcv, fci, bus_v, load_i, ml, mr = values
         try:
-            PowerSample(stamp=0, seq=0, bus_v=bus_v, load_a=load_i,
-                        battery1=SourceReading(voltage=b1v, current=b1i), battery2=SourceReading(voltage=b2v, current=b2i),
-                        supercap=SourceReading(voltage=scv, current=sci), fuel_cell=SourceReading(voltage=fcv, current=fci),
-                        motor_left_a=ml, motor_right_a=mr)
+            PowerSample(stamp=0, seq=0, bus_v=bus_v, load_a=load_i, motor_left_a=ml, motor_right_a=mr,
+                        battery1=SourceReading(voltage=b1v, current=b1i),
+                        battery2=SourceReading(voltage=b2v, current=b2i),
+                        supercap=SourceReading(voltage=scv, current=sci),
+                        fuel_cell=SourceReading(voltage=fcv, current=fci))
         except ValidationError:
             return False
     return True

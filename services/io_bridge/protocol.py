@@ -350,12 +350,8 @@ class FrameReader:
             return None
         return seq, msg
 
-    def _frame(self, chunk: bytes, overflowed: bool) -> tuple[int, Payload] | None:
-        if not overflowed:
-            got = self._try(chunk)
-            if got is not None:
-                self.stats.frames += 1
-                return got
+    def _resync(self, chunk: bytes, overflowed: bool) -> tuple[int, Payload] | None:
+        """A chunk that is not one intact frame: the intact frame at its end, if any (counted either way)."""
         n = len(chunk)
         for j in range(1, n):
             if n - j in _ENCODED_LENGTHS:
@@ -398,7 +394,12 @@ class FrameReader:
                 chunk = chunk[-_MAX_ENCODED:]
             if not chunk:
                 continue  # back-to-back delimiters (a sender flushing the line): not an error
-            got = self._frame(chunk, overflowed)
+            got = None if overflowed else self._try(chunk)
+            if got is not None:
+                self.stats.frames += 1
+                out.append(got)
+                continue
+            got = self._resync(chunk, overflowed)
             if got is not None:
                 out.append(got)
         return out

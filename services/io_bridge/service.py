@@ -60,7 +60,8 @@ def main(ctx: ServiceContext) -> None:
         for seq, msg in reader.feed(data):
             was = bridge.state
             writes, out = bridge.on_frame(seq, msg, now, ctx.clock.now_ns())
-            send(writes)
+            if writes:
+                send(writes)
             if bridge.state != was:
                 arm()
                 ctx.event("link", f"{was} → {bridge.state}" + (f": firmware {bridge.hello.firmware}"
