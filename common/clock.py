@@ -25,9 +25,9 @@ class WallClock:
     """System time in ns since the epoch."""
 
     simulated = False
-
-    def now_ns(self) -> int:
-        return time.time_ns()
+    # time.time_ns itself, not a method around it: every stamp and every received sample's check reads it,
+    # and a Python frame per call costs more than the call after a sleep (docs/performance.md)
+    now_ns = staticmethod(time.time_ns)
 
 
 # The simulator stamps step k with k·Δ from 0 (or from a resumed snapshot's step), so a first stamp

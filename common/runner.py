@@ -290,7 +290,7 @@ class ServiceContext:
 
     def _run_reader(self, r: _Reader) -> None:
         name_os_thread(f"{self.name}-{r.name}")
-        while not self._stop.is_set():
+        while not self._stopping:   # the flag, not _stop.is_set(): a Python call per read
             try:
                 item = r.read(self._stop)
             except ServiceError as exc:
@@ -310,6 +310,7 @@ class ServiceContext:
             r.thread.start()
 
     def _join_readers(self) -> None:
+        self._stopping = True
         self._stop.set()
         for r in self._readers:
             if r.thread is not None:

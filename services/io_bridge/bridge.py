@@ -158,6 +158,11 @@ class Bridge:
             out.append(self._frame(proto.Heartbeat(self._hb_nonce)))
         return out
 
+    @property
+    def driving(self) -> bool:
+        """A motor is commanded to turn (the host watchdog is running)."""
+        return self._driving
+
     def next_due_s(self) -> float:
         """The earliest time (the ``now_s`` clock) at which :meth:`tick` has something to do: the next
         handshake retry, sensor timeout, heartbeat or host-watchdog expiry; +inf when no session is up

@@ -90,8 +90,10 @@ def main(ctx: ServiceContext) -> None:
             ctx.event("port", f"lost {cfg.port}: {ev.reason}", level="warning")
 
     def on_motor(msg: MotorCommand, _key: str) -> None:
+        driving = bridge.driving
         send(bridge.motor_command(msg, time.monotonic()))
-        arm()   # driving: the host watchdog's deadline
+        if not driving:
+            arm()   # it may drive now: the host watchdog's deadline (while driving, each command only delays it)
 
     def on_relay(msg: RelayCommand, _key: str) -> None:
         mask = proto.mask_from_relays(msg.battery1, msg.battery2, msg.supercap, msg.fuel_cell)
