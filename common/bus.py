@@ -297,11 +297,10 @@ class Publisher(Generic[M]):
     def put_fields(self, fields: dict[str, Any]) -> None:
         """Publish a message given as its field values — every field, in the model's order, already known
         to be valid (the caller proves it once, e.g. io_bridge's calibration range check) — serialized
-        straight from the dict: no model is built or validated for the wire (3–5 µs instead of 10–15 for a
-        nested PowerSample here, several times that after a sleep: docs/performance.md). The bytes are
-        those :meth:`put` sends for the same message (tests/test_bus.py checks it); receivers validate
-        them as always. A subscriber in this process gets the model, validated. ``seq``/``stamp`` as
-        :meth:`put`."""
+        straight from the dict: no model is built or validated for the wire (a nested PowerSample: 2.6 µs
+        instead of 10.8 warm here, docs/performance.md). The bytes are those :meth:`put` sends for the
+        same message (tests/test_bus_local.py checks it); receivers validate them as always. A subscriber
+        in this process gets the model, validated. ``seq``/``stamp`` as :meth:`put`."""
         if fields["seq"] == 0:
             fields["seq"] = self.seq
         if fields["stamp"] == 0:

@@ -130,3 +130,32 @@ def test_a_put_goes_through_zenoh_only_while_a_remote_subscriber_matches(two_ses
     sub.undeclare()
     assert wait_until(lambda: not pub.sends, 10)
     assert [m.seq for m in local] == [1, 2]
+
+
+def _power_fields(seq: int, bus_v: float) -> dict:
+    src = {"voltage": bus_v, "current": -1.25}
+    return {"stamp": 0, "seq": 0, "bus_v": bus_v, "load_a": 2.5, "battery1": src, "battery2": dict(src),
+            "supercap": dict(src), "fuel_cell": dict(src), "motor_left_a": 0.5, "motor_right_a": 0.0}
+
+
+def test_put_fields_sends_what_put_sends_and_locals_get_the_validated_model(two_sessions):
+    here, there = two_sessions
+    route = bus.LocalRoute()
+    got: list[PowerSample] = []
+    bus.Bus(here, ROBOT, local=route).subscribe(keys.POWER, lambda m, _k: got.append(m))
+    raw: list[bytes] = []
+    there.declare_subscriber(keys.POWER.key(ROBOT), lambda s: raw.append(s.payload.to_bytes()))
+    pub = bus.Bus(here, ROBOT, local=route, clock_ns=lambda: 42).publisher(keys.POWER)
+    assert wait_until(lambda: raw or pub.put_fields(_power_fields(0, 24.0)) and False, 10, period=0.05), \
+        "remote never linked"
+    raw.clear()
+    got.clear()
+    first = pub.seq
+    for i, v in enumerate((24.0, 23.123456789, 1e-05, 33.0)):
+        pub.put_fields(_power_fields(i, v))
+    assert wait_until(lambda: len(raw) == 4, 10), len(raw)
+    models = [PowerSample.model_validate_json(b) for b in raw]
+    assert [m.seq for m in models] == list(range(first, first + 4)) and all(m.stamp == 42 for m in models)
+    assert [m.bus_v for m in models] == [24.0, 23.123456789, 1e-05, 33.0]
+    assert raw == [bus.encode(m) for m in models], "the bytes put would have sent for the same message"
+    assert got == models and all(type(m) is PowerSample for m in got)
