@@ -34,10 +34,9 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 from pydantic import ValidationError
-from pydantic_core import to_json as _fields_json
 
 from common import keys, security
-from common.messages import Message
+from common.messages import FlatJson, Message
 
 log = logging.getLogger("hpr.bus")
 
@@ -257,6 +256,7 @@ class Publisher(Generic[M]):
         self.seq = 0
         self.count = 0
         self._remote = True  # whether Zenoh carries a put (always, without a LocalRoute)
+        self._flat: FlatJson | None = None  # put_values' template, made on first use
         self._matching: Any = None
         if local is None:
             self._pub = session.declare_publisher(key, encoding=encoding_for(model))
@@ -294,22 +294,23 @@ class Publisher(Generic[M]):
         self.count += 1
         return msg
 
-    def put_fields(self, fields: dict[str, Any]) -> None:
-        """Publish a message given as its field values — every field, in the model's order, already known
-        to be valid (the caller proves it once, e.g. io_bridge's calibration range check) — serialized
-        straight from the dict: no model is built or validated for the wire (a nested PowerSample: 2.6 µs
-        instead of 10.8 warm here, docs/performance.md). The bytes are those :meth:`put` sends for the
-        same message (tests/test_bus_local.py checks it); receivers validate them as always. A subscriber
-        in this process gets the model, validated. ``seq``/``stamp`` as :meth:`put`."""
-        if fields["seq"] == 0:
-            fields["seq"] = self.seq
-        if fields["stamp"] == 0:
-            fields["stamp"] = self._clock_ns()
-        self.seq = fields["seq"] + 1
+    def put_values(self, stamp: int, values: tuple) -> None:
+        """Publish a message given as its leaf values after ``stamp`` and ``seq``, in field order with
+        nested models inline (:class:`FlatJson`), already known valid — the caller proves it (io_bridge:
+        its calibration's range, checked once; the schema's bounds for io/wheels). No model is built or
+        validated for the wire: one ``bytes %`` instead of the five nested models of a PowerSample and
+        their serializer (docs/performance.md). Receivers validate as always. ``seq`` is this
+        publisher's; ``stamp`` 0 means now. A subscriber in this process gets the model, validated."""
+        flat = self._flat
+        if flat is None:
+            flat = self._flat = FlatJson(self.model)
+        seq = self.seq
+        self.seq = seq + 1
+        row = (stamp or self._clock_ns(), seq) + values
         if self._remote:
-            self._pub.put(_fields_json(fields))
+            self._pub.put(flat.template % row)
         if self._local is not None:
-            msg = self.model.model_validate(fields)
+            msg = self.model.model_validate(flat.fields(row))
             for sub in self._local.matching(self.key):
                 sub.deliver_local(msg, self.key)
         self.count += 1

@@ -7,8 +7,11 @@ reaches control logic. Currents are positive when a source *delivers* current to
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import json
+import math
+from typing import Annotated, Any, Literal
 
+import annotated_types
 from pydantic import BaseModel, ConfigDict, Field
 
 # Physical plausibility bounds (not control limits): generous so that real faults stay visible.
@@ -24,6 +27,62 @@ PackName = Literal["battery1", "battery2"]
 Configuration = Literal["battery", "battery+sc", "battery+fc", "battery+sc+fc"]
 ServiceState = Literal["starting", "ok", "degraded", "stale", "error", "stopping"]
 EventLevel = Literal["debug", "info", "warning", "error"]
+
+
+def field_bounds(model: type[BaseModel], name: str) -> tuple[float, float]:
+    """The closed interval ``[ge, le]`` the schema allows a numeric field (±inf where it sets none), for a
+    sender that checks its values against the schema itself (io_bridge's io/wheels). A strict bound
+    (``gt``/``lt``) raises: a closed interval would not say the same."""
+    lo, hi = -math.inf, math.inf
+    for m in model.model_fields[name].metadata:
+        if isinstance(m, annotated_types.Ge):
+            lo = float(m.ge)  # type: ignore[arg-type]
+        elif isinstance(m, annotated_types.Le):
+            hi = float(m.le)  # type: ignore[arg-type]
+        elif isinstance(m, annotated_types.Gt | annotated_types.Lt):
+            raise ValueError(f"{model.__name__}.{name}: a strict bound is not a closed interval")
+    return lo, hi
+
+
+class FlatJson:
+    """A message's JSON from the flat tuple of its leaf values: every field in order, a nested model's
+    fields inline (PowerSample: stamp, seq, bus_v, load_a, battery1.voltage, battery1.current, …,
+    motor_right_a). One ``bytes %`` on a template made once from the schema. Numeric leaves only, as
+    Python ints and finite floats; a float prints as its ``repr``, the shortest text that reads back as
+    the same float, so a receiver decodes exactly the values sent (the text can differ from pydantic's
+    in an exponent's form, ``1e-05`` for ``1e-5``). For values known valid: nothing here checks them."""
+
+    def __init__(self, model: type[BaseModel]) -> None:
+        self.model = model
+        self.paths: list[tuple[str, ...]] = []
+        self.template = self._template(model, ())
+
+    def _template(self, model: type[BaseModel], at: tuple[str, ...]) -> bytes:
+        parts = []
+        for name, info in model.model_fields.items():
+            ann = info.annotation
+            if isinstance(ann, type) and issubclass(ann, BaseModel):
+                value = self._template(ann, (*at, name))
+            elif ann is int or ann is float:
+                self.paths.append((*at, name))
+                value = b"%d" if ann is int else b"%r"   # Python ints and floats: JSON numbers
+            else:
+                raise TypeError(f"{self.model.__name__}.{'.'.join((*at, name))}: {ann} is not a number")
+            parts.append(json.dumps(name).encode() + b":" + value)
+        return b"{" + b",".join(parts) + b"}"
+
+    def encode(self, values: tuple) -> bytes:
+        return self.template % values
+
+    def fields(self, values: tuple) -> dict[str, Any]:
+        """The nested field dict of ``values`` (for validation; not the hot path)."""
+        out: dict[str, Any] = {}
+        for path, v in zip(self.paths, values, strict=True):
+            d = out
+            for p in path[:-1]:
+                d = d.setdefault(p, {})
+            d[path[-1]] = v
+        return out
 
 
 class Message(BaseModel):

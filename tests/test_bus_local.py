@@ -11,7 +11,7 @@ from __future__ import annotations
 import pytest
 
 from common import bus, keys
-from common.messages import CollapseAlarm, PowerSample, SourceReading, WheelSpeeds
+from common.messages import CollapseAlarm, PowerSample, PowerState, SourceReading, WheelSpeeds
 from tests.conftest import wait_until
 
 ROBOT = "lr1"
@@ -132,13 +132,7 @@ def test_a_put_goes_through_zenoh_only_while_a_remote_subscriber_matches(two_ses
     assert [m.seq for m in local] == [1, 2]
 
 
-def _power_fields(seq: int, bus_v: float) -> dict:
-    src = {"voltage": bus_v, "current": -1.25}
-    return {"stamp": 0, "seq": 0, "bus_v": bus_v, "load_a": 2.5, "battery1": src, "battery2": dict(src),
-            "supercap": dict(src), "fuel_cell": dict(src), "motor_left_a": 0.5, "motor_right_a": 0.0}
-
-
-def test_put_fields_sends_what_put_sends_and_locals_get_the_validated_model(two_sessions):
+def test_put_values_sends_the_message_of_its_values_and_locals_get_the_validated_model(two_sessions):
     here, there = two_sessions
     route = bus.LocalRoute()
     got: list[PowerSample] = []
@@ -146,16 +140,31 @@ def test_put_fields_sends_what_put_sends_and_locals_get_the_validated_model(two_
     raw: list[bytes] = []
     there.declare_subscriber(keys.POWER.key(ROBOT), lambda s: raw.append(s.payload.to_bytes()))
     pub = bus.Bus(here, ROBOT, local=route, clock_ns=lambda: 42).publisher(keys.POWER)
-    assert wait_until(lambda: raw or pub.put_fields(_power_fields(0, 24.0)) and False, 10, period=0.05), \
-        "remote never linked"
+
+    def values(bus_v: float) -> tuple[float, ...]:   # bus_v, load_a, four sources' V and I, two motors
+        return (bus_v, 2.5, bus_v, -1.25, 23.9, 0.0, 24.1, 1e-05, 30.5, 0.125, 0.5, 0.0)
+
+    assert wait_until(lambda: raw or pub.put_values(7, values(24.0)) and False, 10, period=0.05), "remote never linked"
     raw.clear()
     got.clear()
     first = pub.seq
-    for i, v in enumerate((24.0, 23.123456789, 1e-05, 33.0)):
-        pub.put_fields(_power_fields(i, v))
-    assert wait_until(lambda: len(raw) == 4, 10), len(raw)
+    volts = (24.0, 23.123456789, 1e-05, 33.0, -0.0, 99.99999999999999)
+    for i, v in enumerate(volts):
+        pub.put_values(0 if i % 2 else 1000 + i, values(v))
+    assert wait_until(lambda: len(raw) == len(volts), 10), len(raw)
     models = [PowerSample.model_validate_json(b) for b in raw]
-    assert [m.seq for m in models] == list(range(first, first + 4)) and all(m.stamp == 42 for m in models)
-    assert [m.bus_v for m in models] == [24.0, 23.123456789, 1e-05, 33.0]
-    assert raw == [bus.encode(m) for m in models], "the bytes put would have sent for the same message"
+    assert [m.seq for m in models] == list(range(first, first + len(volts)))
+    assert [m.stamp for m in models] == [1000, 42, 1002, 42, 1004, 42]            # 0: the publisher's clock
+    assert [m.bus_v for m in models] == list(volts)                                # floats read back exactly
+    assert all(m.supercap.current == 1e-05 and m.fuel_cell.voltage == 30.5 for m in models)
+    assert models[0] == PowerSample(stamp=1000, seq=first, bus_v=24.0, load_a=2.5, motor_left_a=0.5,
+                                    battery1=SourceReading(voltage=24.0, current=-1.25),
+                                    battery2=SourceReading(voltage=23.9, current=0.0),
+                                    supercap=SourceReading(voltage=24.1, current=1e-05),
+                                    fuel_cell=SourceReading(voltage=30.5, current=0.125), motor_right_a=0.0)
     assert got == models and all(type(m) is PowerSample for m in got)
+
+
+def test_flat_json_takes_numbers_only():
+    with pytest.raises(TypeError, match="PowerState"):
+        bus.FlatJson(PowerState)

@@ -5,13 +5,12 @@ from __future__ import annotations
 import math
 import random
 
-import pydantic_core
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from pydantic import ValidationError
 
-from common import bus
-from common.messages import MotorCommand, PowerSample, RelayCommand
+from common.messages import MotorCommand, PowerSample, RelayCommand, WheelSpeeds
 from services.io_bridge import bridge
 from services.io_bridge import calibration as cal
 from services.io_bridge import protocol as proto
@@ -251,14 +250,16 @@ def test_sensor_frames_give_wheels_power_relays():
     _, first = b.on_frame(0, proto.Sensors(1000, 0, 0, adc, 0b0101, 0, 0, 0), 0.02, 5)
     assert first.wheels is None                             # no delta yet
     assert first.relays.battery1 and first.relays.supercap and not first.relays.battery2
-    power = PowerSample.model_validate(first.power)        # the fields of a valid sample
+    power = first.power_sample()                            # the values of a valid sample
     assert power.battery1.voltage == pytest.approx(24.0, abs=0.02)
     assert power.battery1.current == pytest.approx(5.0, abs=0.1)
     d = round(10.0 * enc.counts_per_rev / (2 * math.pi) * 0.01)   # 10 rad/s for 10 ms
     _, out = b.on_frame(2, proto.Sensors(1010, d, -d, adc, 0b0101, 0, 0, 0), 0.03, 6)
-    assert out.wheels.dt_s == pytest.approx(0.01)
-    assert out.wheels.left_rad_s == pytest.approx(10.0, rel=0.01)
-    assert out.wheels.right_rad_s == pytest.approx(-10.0, rel=0.01)
+    wheels = out.wheel_speeds()
+    assert wheels.dt_s == pytest.approx(0.01) and wheels.stamp == 6
+    assert wheels.left_rad_s == pytest.approx(10.0, rel=0.01)
+    assert wheels.right_rad_s == pytest.approx(-10.0, rel=0.01)
+    assert (wheels.left_counts, wheels.right_counts) == (d, -d)
     assert b.counters.lost_frames == 1                      # seq 1 missing
     assert out.relays is None                               # unchanged and < 100 ms later
 
@@ -293,7 +294,7 @@ def test_sim_steps_from_device_time():
     adc = tuple([512] * 12)
     b.on_frame(0, proto.Sensors(1230, 0, 0, adc, 1, 0, 0, 0), 0.0, 1)
     _, out = b.on_frame(1, proto.Sensors(1240, 5, 5, adc, 1, 0, 0, 0), 0.01, 2)
-    assert out.wheels.step == 124
+    assert out.wheel_speeds().step == 124
     assert _ready().cfg.sim_steps is False
 
 
@@ -314,7 +315,7 @@ def test_power_is_checked_per_frame_unless_the_calibration_keeps_every_reading_i
     high[8] = 1023
     _, ok = b.on_frame(0, proto.Sensors(1000, 0, 0, tuple(low), 1, 0, 0, 0), 0.02, 5)
     _, bad = b.on_frame(1, proto.Sensors(1010, 0, 0, tuple(high), 1, 0, 0, 0), 0.03, 6)
-    assert ok.power is not None and PowerSample.model_validate(ok.power).bus_v == pytest.approx(60.0, abs=0.01)
+    assert ok.power is not None and ok.power_sample().bus_v == pytest.approx(60.0, abs=0.01)
     assert bad.power is None and b.counters.implausible == 1
     # A proven calibration still checks counts a 10-bit converter cannot give (a corrupted frame with a good CRC).
     b = _ready()
@@ -322,12 +323,46 @@ def test_power_is_checked_per_frame_unless_the_calibration_keeps_every_reading_i
     assert odd.power is None and b.counters.implausible == 1
 
 
-def test_power_fields_are_those_of_the_validated_sample_for_any_reading():
+def test_power_values_are_the_calibrated_readings_of_every_field_for_any_reading():
     rng = random.Random(3)
     b = _ready()
+    c = b.cfg.calibration
     for k in range(300):
         adc = tuple(rng.randrange(0, 1024) for _ in range(12))
         _, out = b.on_frame(k & 0xFF, proto.Sensors(1000 + 10 * k, 0, 0, adc, 1, 0, 0, 0), 0.02 + 0.01 * k, 5 + k)
-        sample = PowerSample.model_validate(out.power)
-        assert list(out.power) == list(PowerSample.model_fields)           # the model's order
-        assert pydantic_core.to_json(out.power) == bus.encode(sample)      # what put_fields sends is put's bytes
+        want = cal.physical_from_adc(c, adc)          # the transfer functions one by one, by channel name
+        sent = PowerSample.model_validate_json(bridge.POWER.encode((5 + k, k, *out.power)))   # what goes out
+        assert sent == out.power_sample(k)
+        assert (sent.stamp, sent.seq) == (5 + k, k)
+        got = {"battery1_v": sent.battery1.voltage, "battery1_i": sent.battery1.current,
+               "battery2_v": sent.battery2.voltage, "battery2_i": sent.battery2.current,
+               "supercap_v": sent.supercap.voltage, "supercap_i": sent.supercap.current,
+               "fuel_cell_v": sent.fuel_cell.voltage, "fuel_cell_i": sent.fuel_cell.current, "bus_v": sent.bus_v,
+               "load_i": sent.load_a, "motor_left_i": sent.motor_left_a, "motor_right_i": sent.motor_right_a}
+        assert got == pytest.approx(want, abs=1e-9)
+
+
+def test_wheel_samples_leave_the_schema_bounds_exactly_as_validation_would():
+    b = _ready()
+    k = cal.wheel_counts_per_rad(b.cfg.calibration.encoders) * 0.01   # counts per rad/s over 10 ms
+    adc = tuple([512] * 12)
+    t, enc, seq, checked = 1000, 0, 0, 0
+    b.on_frame(seq, proto.Sensors(t, enc, 0, adc, 1, 0, 0, 0), 0.02, 1)
+    for d in [*range(round(1000 * k) - 20, round(1000 * k) + 20), 999_999, 1_000_001, -2**31, 2**31 - 1]:
+        t, seq = t + 10, seq + 1
+        enc = (enc + d + 2**31) % 2**32 - 2**31
+        before = b.counters.implausible
+        _, out = b.on_frame(seq & 0xFF, proto.Sensors(t, enc, enc, adc, 1, 0, 0, 0), 0.02 + seq * 0.01, 1 + seq)
+        try:
+            WheelSpeeds(stamp=1, seq=0, left_rad_s=d / k, right_rad_s=d / k, left_counts=d, right_counts=d,
+                        dt_s=0.01)
+            valid = True
+        except ValidationError:
+            valid = False
+        assert (out.wheels is not None) == valid, d
+        assert b.counters.implausible == before + (not valid)
+        checked += valid
+    assert 0 < checked < 44
+    t, seq, enc = t + 10, seq + 1, enc + 10
+    _, out = b.on_frame(seq & 0xFF, proto.Sensors(t, enc, enc, adc, 1, 0, 0, 0), 0.02 + seq * 0.01, 1 + seq)
+    assert out.wheels is not None and out.wheel_speeds().left_counts == 10

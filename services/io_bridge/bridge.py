@@ -19,18 +19,31 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 from pydantic import ValidationError
 
-from common.messages import MotorCommand, PowerSample, RelayCommand, RelayState, SourceReading, WheelSpeeds
+from common.messages import FlatJson, MotorCommand, PowerSample, RelayCommand, RelayState, WheelSpeeds, field_bounds
 from services.io_bridge import calibration as cal
 from services.io_bridge import protocol as proto
 from services.io_bridge.config import IoBridgeConfig
 
-# The schema's validators called directly: a model's __init__ adds a Python frame and a keyword dict.
-_validate_power = PowerSample.__pydantic_validator__.validate_python
-_validate_wheels = WheelSpeeds.__pydantic_validator__.validate_python
+# What a SENSORS frame gives, as the leaf values put_values sends (common.messages.FlatJson).
+POWER = FlatJson(PowerSample)     # bus_v, load_a, battery1 V, I, battery2 V, I, supercap V, I, fuel_cell V, I, motors
+WHEELS = FlatJson(WheelSpeeds)    # left_rad_s, right_rad_s, left_counts, right_counts, dt_s, step
+RAD_S = field_bounds(WheelSpeeds, "left_rad_s")
+COUNTS = field_bounds(WheelSpeeds, "left_counts")
+assert RAD_S == field_bounds(WheelSpeeds, "right_rad_s") and COUNTS == field_bounds(WheelSpeeds, "right_counts")
+
+
+def power_values(channels: list[float]) -> tuple[float, ...]:
+    """Calibrated channels (CHANNEL_NAMES order) → PowerSample's leaf values after stamp and seq."""
+    b1v, b1i, b2v, b2i, scv, sci, fcv, fci, bus_v, load_i, ml, mr = channels
+    return bus_v, load_i, b1v, b1i, b2v, b2i, scv, sci, fcv, fci, ml, mr
+
+
+def power_sample(stamp_ns: int, seq: int, values: tuple[float, ...]) -> PowerSample:
+    """The PowerSample of ``values`` (:func:`power_values`), validated: ValidationError if implausible."""
+    return PowerSample.model_validate(POWER.fields((stamp_ns, seq, *values)))
 
 
 def power_always_valid(channels: cal.CompiledChannels) -> bool:
@@ -39,13 +52,8 @@ def power_always_valid(channels: cal.CompiledChannels) -> bool:
     each field by an interval, so the two corner samples — every channel at its lowest, then at its
     highest — pass exactly when all samples do. Checked once, by the schema itself."""
     for values in channels.extremes():
-        b1v, b1i, b2v, b2i, scv, sci, fcv, fci, bus_v, load_i, ml, mr = values
         try:
-            PowerSample(stamp=0, seq=0, bus_v=bus_v, load_a=load_i, motor_left_a=ml, motor_right_a=mr,
-                        battery1=SourceReading(voltage=b1v, current=b1i),
-                        battery2=SourceReading(voltage=b2v, current=b2i),
-                        supercap=SourceReading(voltage=scv, current=sci),
-                        fuel_cell=SourceReading(voltage=fcv, current=fci))
+            power_sample(0, 0, power_values(values))
         except ValidationError:
             return False
     return True
@@ -69,10 +77,21 @@ class BridgeCounters:
 
 @dataclass(slots=True)
 class SensorOutput:
-    wheels: WheelSpeeds | None
-    power: dict[str, Any] | None   # a valid PowerSample's fields, in its order (bus.Publisher.put_fields)
+    """What one SENSORS frame gives. io/wheels and io/power as their valid leaf values after stamp and
+    seq (``Publisher.put_values``); :meth:`wheel_speeds` and :meth:`power_sample` make the models."""
+
+    stamp_ns: int
+    wheels: tuple[float, float, int, int, float, int] | None
+    power: tuple[float, ...] | None
     relays: RelayState | None
     relays_changed: bool
+
+    def wheel_speeds(self, seq: int = 0) -> WheelSpeeds | None:
+        return None if self.wheels is None else WheelSpeeds.model_validate(
+            WHEELS.fields((self.stamp_ns, seq, *self.wheels)))
+
+    def power_sample(self, seq: int = 0) -> PowerSample | None:
+        return None if self.power is None else power_sample(self.stamp_ns, seq, self.power)
 
 
 @dataclass
@@ -241,20 +260,15 @@ class Bridge:
             self.counters.firmware_watchdog += 1
         c = self.cfg.calibration
         # CHANNEL_NAMES order: b1 V, b1 I, b2 V, b2 I, sc V, sc I, fc V, fc I, bus V, load I, motor L, motor R.
-        b1v, b1i, b2v, b2i, scv, sci, fcv, fci, bus_v, load_i, ml, mr = self._channels.apply(s.adc)
-        self._bus_v = bus_v
-        power: dict[str, Any] | None = {
-            "stamp": stamp_ns, "seq": 0, "bus_v": bus_v, "load_a": load_i,
-            "battery1": {"voltage": b1v, "current": b1i}, "battery2": {"voltage": b2v, "current": b2i},
-            "supercap": {"voltage": scv, "current": sci}, "fuel_cell": {"voltage": fcv, "current": fci},
-            "motor_left_a": ml, "motor_right_a": mr}
+        power: tuple[float, ...] | None = power_values(self._channels.apply(s.adc))
+        self._bus_v = power[0]
         if not (self._power_in_range and max(s.adc) <= cal.ADC_MAX):  # else valid by construction
             try:
-                _validate_power(power)
+                power_sample(stamp_ns, 0, power)
             except ValidationError:
                 self.counters.implausible += 1
                 power = None
-        wheels = None
+        wheels: tuple[float, float, int, int, float, int] | None = None
         prev, self._prev = self._prev, s
         if prev is not None:
             dt_ms = (s.t_ms - prev.t_ms) & 0xFFFFFFFF
@@ -266,10 +280,11 @@ class Bridge:
                 sl = -dl if c.encoders.invert_left else dl
                 sr = -dr if c.encoders.invert_right else dr
                 step = s.t_ms // self.cfg.sensor_period_ms if self.cfg.sim_steps else -1
-                try:
-                    wheels = _validate_wheels({"stamp": stamp_ns, "seq": 0, "left_rad_s": wl, "right_rad_s": wr,
-                                               "left_counts": sl, "right_counts": sr, "dt_s": dt, "step": step})
-                except ValidationError:
+                # the schema's bounds for what can leave them; dt_s (0, 10 s] and step ≥ -1 hold above
+                if (RAD_S[0] <= wl <= RAD_S[1] and RAD_S[0] <= wr <= RAD_S[1] and COUNTS[0] <= sl <= COUNTS[1]
+                        and COUNTS[0] <= sr <= COUNTS[1]):
+                    wheels = (wl, wr, sl, sr, dt, step)
+                else:
                     self.counters.implausible += 1
             else:
                 self.counters.implausible += 1
@@ -283,7 +298,7 @@ class Bridge:
             self._last_relay_pub_s = now_s
             r = proto.relays_from_mask(s.relays)
             relays = RelayState(stamp=stamp_ns, seq=0, faults=faults & 0xFFFF, **r)
-        return SensorOutput(wheels, power, relays, changed)
+        return SensorOutput(stamp_ns, wheels, power, relays, changed)
 
     # --- host → device -------------------------------------------------------------------
     def duty(self, volts: float) -> tuple[int, bool]:

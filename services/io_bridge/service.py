@@ -70,12 +70,12 @@ def main(ctx: ServiceContext) -> None:
                           level="error" if bridge.state == "incompatible" else "info")
             if out is None:
                 continue
-            if out.power is not None:
-                power_pub.put_fields(out.power)   # valid: Bridge checked it or proved it
+            if out.power is not None:   # valid: the bridge checked or proved it
+                power_pub.put_values(out.stamp_ns, out.power)
             if out.relays is not None:
                 relays_pub.put(out.relays)
-            if out.wheels is not None:
-                wheels_pub.put(out.wheels)   # last: motion answers it (sim's order: power, relays, wheels)
+            if out.wheels is not None:   # last: motion answers it (sim's order: power, relays, wheels)
+                wheels_pub.put_values(out.stamp_ns, out.wheels)
 
     def on_port(ev: PortEvent) -> None:
         if isinstance(ev, Data):
