@@ -366,3 +366,10 @@ def test_wheel_samples_leave_the_schema_bounds_exactly_as_validation_would():
     t, seq, enc = t + 10, seq + 1, enc + 10
     _, out = b.on_frame(seq & 0xFF, proto.Sensors(t, enc, enc, adc, 1, 0, 0, 0), 0.02 + seq * 0.01, 1 + seq)
     assert out.wheels is not None and out.wheel_speeds().left_counts == 10
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 0xFFFF), st.integers(0, 0xFFFF), st.integers(0, 3), st.integers(0, 1000))
+def test_the_motor_frame_shortcut_is_the_generic_encoding(duty_left, duty_right, direction, seq):
+    assert proto.encode_motor(duty_left, duty_right, direction, seq) == \
+        proto.encode(proto.Motor(duty_left, duty_right, direction), seq)

@@ -322,7 +322,9 @@ class Bridge:
         self._last_motor_s = now_s
         self._driving = dl > 0 or dr > 0
         direction = (proto.DIR_LEFT_REVERSE if rl else 0) | (proto.DIR_RIGHT_REVERSE if rr else 0)
-        return [self._frame(proto.Motor(dl, dr, direction))]
+        seq = self._tx_seq
+        self._tx_seq = (seq + 1) & 0xFF
+        return [proto.encode_motor(dl, dr, direction, seq)]   # _frame(Motor(dl, dr, direction)), 100 Hz
 
     def relay_command(self, cmd: RelayCommand) -> list[bytes]:
         """RELAYS for a relay command, through the interlock (protocol.relay_next, as the firmware's):

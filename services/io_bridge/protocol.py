@@ -287,6 +287,17 @@ def encode_raw(t: int, seq: int, payload: bytes) -> bytes:
     return body + struct.pack("<H", crc16(body))
 
 
+_MOTOR_FRAME = struct.Struct("<BB" + _MOTOR.format[1:])   # TYPE SEQ duty_left duty_right direction
+_CRC = struct.Struct("<H")
+
+
+def encode_motor(duty_left: int, duty_right: int, direction: int, seq: int) -> bytes:
+    """:func:`encode` of ``Motor(duty_left, duty_right, direction)``, byte for byte, without building the
+    Motor: the 100 Hz command frame, on the path from a MotorCommand to the port."""
+    body = _MOTOR_FRAME.pack(T_MOTOR, seq & 0xFF, duty_left, duty_right, direction)
+    return cobs_encode(body + _CRC.pack(crc16(body))) + b"\x00"
+
+
 def encode(msg: Payload, seq: int) -> bytes:
     """A complete wire frame: COBS(TYPE|SEQ|PAYLOAD|CRC) + 0x00."""
     t, payload = pack_payload(msg)
