@@ -504,7 +504,8 @@ class Subscription(Generic[M]):
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         keep_python_thread_state()
-        msg = accept_payload(self.model, sample.payload.to_bytes(), str(sample.encoding), sample.key_expr,
+        # a one-key subscription names its rejects by that key: sample.key_expr makes a KeyExpr per sample
+        msg = accept_payload(self.model, sample.payload.to_bytes(), str(sample.encoding), self._key or sample.key_expr,
                              self._rejects, self._clock_ns, self._margin_ns)  # accept(), one call fewer
         if msg is None:
             return
