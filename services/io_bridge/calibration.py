@@ -153,7 +153,6 @@ class CompiledChannels:
         n = len(adc)
         return [g * (adc[i] if i < n else 0) + o for i, g, o in zip(self.index, self.gain, self.offset, strict=True)]
 
-
     def extremes(self) -> tuple[list[float], list[float]]:
         """Each channel's lowest and highest output over every count a 10-bit converter can report
         (0…ADC_MAX): an affine map takes them at the two ends."""
