@@ -21,6 +21,7 @@ rest under :data:`OTHER_KEYS`), each logged at most once per minute and all of t
 from __future__ import annotations
 
 import ctypes
+import functools
 import json
 import logging
 import os
@@ -121,8 +122,16 @@ def open_session(path: str | Path | None = None, rendezvous: str | None = None,
     return zenoh.open(load_config(path, rendezvous, identity))
 
 
+@functools.cache  # one per model: compared with every received sample's (encoding_text)
 def encoding_for(model: type[Message]) -> zenoh.Encoding:
     return zenoh.Encoding(ENCODING_PREFIX + model.__name__)
+
+
+def encoding_text(encoding: zenoh.Encoding, expected: zenoh.Encoding) -> str:
+    """A received sample's encoding as :func:`decode` checks it: "" when it is the model's own (nothing to
+    check), else its text. ``str()`` of a zenoh Encoding cost 0.15 % of a core per 100 Hz subscription
+    here; the comparison, nothing measurable (docs/performance.md)."""
+    return "" if encoding == expected else str(encoding)
 
 
 def encode(msg: Message) -> bytes:
@@ -324,8 +333,8 @@ class Publisher(Generic[M]):
 def accept(model: type[M], sample: zenoh.Sample, rejects: RejectCounter, clock_ns: Callable[[], int] | None,
            margin_ns: int) -> M | None:
     """The sample decoded and checked (bounds, schema, future stamp), or None: rejected and counted."""
-    return accept_payload(model, sample.payload.to_bytes(), str(sample.encoding), sample.key_expr, rejects,
-                          clock_ns, margin_ns)
+    return accept_payload(model, sample.payload.to_bytes(), encoding_text(sample.encoding, encoding_for(model)),
+                          sample.key_expr, rejects, clock_ns, margin_ns)
 
 
 def accept_payload(model: type[M], payload: bytes, encoding: str, key: Any, rejects: RejectCounter,
@@ -484,6 +493,7 @@ class Subscription(Generic[M]):
         self._clock_ns = clock_ns
         self._margin_ns = int(future_margin_s * 1e9)
         self._key = key_expr if "*" not in key_expr else ""  # one key: no string built per sample
+        self._encoding = encoding_for(model)
         # direct: the callback runs in the Zenoh thread that received the sample (no extra Python thread and
         # wake-up per delivery); it decodes and hands over to the runner, which handles it here when idle
         self._sub = session.declare_subscriber(key_expr, zenoh.handlers.Callback(self._on_sample, indirect=False),
@@ -505,8 +515,9 @@ class Subscription(Generic[M]):
     def _on_sample(self, sample: zenoh.Sample) -> None:
         keep_python_thread_state()
         # a one-key subscription names its rejects by that key: sample.key_expr makes a KeyExpr per sample
-        msg = accept_payload(self.model, sample.payload.to_bytes(), str(sample.encoding), self._key or sample.key_expr,
-                             self._rejects, self._clock_ns, self._margin_ns)  # accept(), one call fewer
+        msg = accept_payload(self.model, sample.payload.to_bytes(), encoding_text(sample.encoding, self._encoding),
+                             self._key or sample.key_expr, self._rejects, self._clock_ns,
+                             self._margin_ns)  # accept(), one call fewer
         if msg is None:
             return
         self.received += 1
