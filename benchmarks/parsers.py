@@ -18,7 +18,8 @@ load on a shared machine does not distort them.
 - io_floor_cpu_percent: the least io_bridge's own traffic costs, measured the same way against the
   same emulated board: plain zenoh-python with no validation and no runner — one select and one read
   of the port, two puts of ready-made io/power and io/wheels payloads per SENSORS frame, and one
-  serial write per motor command — what any Python service doing io_bridge's job pays here.
+  serial write per motor command — what any Python service doing io_bridge's job pays here. With one
+  more step of io_bridge's own work (``FLOOR_STEPS``) it prices that step: benchmarks/stage_cost.py.
 - reference_loop_us: this machine's speed at the time (benchmarks/wake.py ``reference_loop_us``).
 
 Prints one JSON object as the last stdout line.
@@ -144,12 +145,27 @@ def gps_cpu(rendezvous: str, session) -> tuple[float, int]:
         dev.close()
 
 
-def io_floor_child(port: str, rendezvous: str) -> None:
-    """io_floor_cpu_percent's process: io_bridge's traffic and nothing else (plain zenoh-python)."""
+# One more piece of io_bridge's own work that the floor child can do per cycle (benchmarks/stage_cost.py).
+FLOOR_STEPS = {
+    "encoding_text": "the motor command's encoding turned into text (str(sample.encoding))",
+    "validate_command": "the motor command validated as a MotorCommand (bus.decode: pydantic)",
+    "format_power": "io/power formatted from its 12 floats (FlatJson, as io_bridge sends it)",
+    "decode_frames": "what was read split and decoded (protocol.FrameReader: COBS, CRC, struct)",
+    "bridge": "what was read decoded and handled by the bridge (FrameReader + Bridge.on_frame)",
+}
+
+
+def io_floor_child(port: str, rendezvous: str, step: str = "") -> None:
+    """io_floor_cpu_percent's process: io_bridge's traffic and nothing else (plain zenoh-python), or that
+    and one more ``step`` of io_bridge's own work (:data:`FLOOR_STEPS`)."""
     import select
     import tty
 
     import zenoh
+
+    from common.messages import FlatJson
+    from services.io_bridge.bridge import POWER, Bridge
+    from services.io_bridge.config import IoBridgeConfig
 
     session = bus.open_session(None, rendezvous)
     fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
@@ -162,26 +178,43 @@ def io_floor_child(port: str, rendezvous: str) -> None:
     power_pub = session.declare_publisher(keys.POWER.key("r1"))
     wheels_pub = session.declare_publisher(keys.WHEELS.key("r1"))
     motor = proto.encode(proto.Motor(2500, 2500, 0), 1)
+    encoding_text, validate = step == "encoding_text", step == "validate_command"
 
-    def on_cmd(_sample: zenoh.Sample) -> None:
+    def on_cmd(sample: zenoh.Sample) -> None:
         bus.keep_python_thread_state()
+        if encoding_text:
+            str(sample.encoding)
+        if validate:
+            bus.decode(MotorCommand, sample.payload.to_bytes(), "")
         os.write(fd, motor)
 
     session.declare_subscriber(keys.MOTOR_CMD.key("r1"), zenoh.handlers.Callback(on_cmd, indirect=False))
     os.write(fd, proto.encode(proto.HelloReq(proto.PROTOCOL_VERSION, 200, 1000, 10), 0))  # the board then streams
     session.liveliness().declare_token(keys.health_token("r1", "io_bridge"))
+    reader = proto.host_reader() if step in ("decode_frames", "bridge") else None
+    bridge = Bridge(IoBridgeConfig()) if step == "bridge" else None
+    if bridge is not None:
+        bridge.on_open(time.monotonic())
+    template = POWER.template if step == "format_power" else None
+    values = tuple(float(24 + k) / 7 for k in range(len(FlatJson(PowerSample).paths) - 2))
+    k = 0
     while True:  # until terminated
         if select.select((fd,), (), (), 0.05)[0]:
-            os.read(fd, 65536)
-            power_pub.put(power)
+            data = os.read(fd, 65536)
+            if reader is not None:
+                for seq, msg in reader.feed(data):
+                    if bridge is not None:
+                        bridge.on_frame(seq, msg, time.monotonic(), time.time_ns())
+            k += 1
+            power_pub.put(power if template is None else template % ((time.time_ns(), k) + values))
             wheels_pub.put(wheels)
 
 
-def io_bridge_cpu(rendezvous: str, session, floor: bool = False) -> tuple[float, int]:
+def io_bridge_cpu(rendezvous: str, session, floor: bool = False, step: str = "") -> tuple[float, int]:
     cal = Calibration()
     dev = EmulatedArduino()
     if floor:
-        proc = subprocess.Popen([sys.executable, __file__, "--io-floor", dev.path, rendezvous], cwd=ROOT,
+        proc = subprocess.Popen([sys.executable, __file__, "--io-floor", dev.path, rendezvous, step], cwd=ROOT,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     else:
         proc = spawn(["io_bridge", "--rendezvous", rendezvous, "--port", dev.path, "--reset-wait", "0"])
@@ -239,8 +272,8 @@ def framework_floor_cpu(rendezvous: str, session) -> float:
 
 
 def main() -> None:
-    if len(sys.argv) == 4 and sys.argv[1] == "--io-floor":
-        io_floor_child(sys.argv[2], sys.argv[3])
+    if len(sys.argv) == 5 and sys.argv[1] == "--io-floor":
+        io_floor_child(sys.argv[2], sys.argv[3], sys.argv[4])
         return
     result: dict[str, float | int] = {"reference_loop_us": reference_loop_us()}
     result["midg_frames_per_s"] = round(midg_throughput())
