@@ -163,7 +163,6 @@ def io_floor_child(port: str, rendezvous: str, step: str = "") -> None:
 
     import zenoh
 
-    from common.messages import FlatJson
     from services.io_bridge.bridge import POWER, Bridge
     from services.io_bridge.config import IoBridgeConfig
 
@@ -196,7 +195,7 @@ def io_floor_child(port: str, rendezvous: str, step: str = "") -> None:
     if bridge is not None:
         bridge.on_open(time.monotonic())
     template = POWER.template if step == "format_power" else None
-    values = tuple(float(24 + k) / 7 for k in range(len(FlatJson(PowerSample).paths) - 2))
+    values = tuple(float(24 + k) / 7 for k in range(len(POWER.paths) - 2))   # 12 floats of many digits
     k = 0
     while True:  # until terminated
         if select.select((fd,), (), (), 0.05)[0]:

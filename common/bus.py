@@ -129,7 +129,7 @@ def encoding_for(model: type[Message]) -> zenoh.Encoding:
 
 def encoding_text(encoding: zenoh.Encoding, expected: zenoh.Encoding) -> str:
     """A received sample's encoding as :func:`decode` checks it: "" when it is the model's own (nothing to
-    check), else its text. ``str()`` of a zenoh Encoding cost 0.15 % of a core per 100 Hz subscription
+    check), else its text. ``str()`` of a zenoh Encoding cost 0.15–0.3 % of a core per 100 Hz subscription
     here; the comparison, nothing measurable (docs/performance.md)."""
     return "" if encoding == expected else str(encoding)
 
