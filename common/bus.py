@@ -53,6 +53,9 @@ MAX_JSON_DEPTH = 32
 # Services on one robot share one host clock, and under the simulator a sample leads a receiver's
 # SimClock by at most one sim/clock period (sim.clock_period_s, 0.1 s by default): 1 s is 10 × that.
 FUTURE_MARGIN_S = 1.0
+# Queries carry operator commands (docs/bus.md, "Queries"): the longest is a reset-soc of ~60 bytes; 64 KiB
+# leaves room for any request a later command needs and refuses a 30 MiB one before a byte is parsed.
+MAX_QUERY_BYTES = 64 * 1024
 MAX_TRACKED_KEYS = 256      # distinct keys counted one by one; a flood of new keys lands in OTHER_KEYS
 OTHER_KEYS = "<other keys>"
 LOG_LINES_PER_S = 5         # reject log lines per second, all keys together
@@ -118,8 +121,13 @@ def load_config(path: str | Path | None = None, rendezvous: str | None = None,
 
 
 def open_session(path: str | Path | None = None, rendezvous: str | None = None,
-                 identity: str = security.OPERATOR) -> zenoh.Session:
-    return zenoh.open(load_config(path, rendezvous, identity))
+                 identity: str = security.OPERATOR, *, wait_for_peers: bool = True) -> zenoh.Session:
+    """A session; ``wait_for_peers=False`` returns at once instead of after Zenoh's scouting delay (500 ms in
+    peer mode): for a tool that waits for what it needs itself (a liveliness token), not for every link."""
+    conf = load_config(path, rendezvous, identity)
+    if not wait_for_peers:
+        conf.insert_json5("scouting/delay", "0")
+    return zenoh.open(conf)
 
 
 @functools.cache  # one per model: compared with every received sample's (encoding_text)
@@ -220,6 +228,15 @@ def check_bounds(payload: bytes, max_bytes: int = MAX_PAYLOAD_BYTES, max_depth: 
         raise ValueError(f"payload of {len(payload)} bytes exceeds the {max_bytes}-byte limit")
     if json_depth_exceeds(payload, max_depth):
         raise ValueError(f"JSON nests deeper than {max_depth} levels")
+
+
+def parse_query_json(payload: bytes, max_bytes: int = MAX_QUERY_BYTES) -> Any:
+    """A query's JSON request, bounded like a sample before it is parsed (ValueError, one line)."""
+    check_bounds(payload, max_bytes)
+    try:
+        return json.loads(payload)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ValueError(f"request is not JSON: {str(exc).splitlines()[0]}") from None
 
 
 def future_stamp_error(stamp: int, now_ns: int, margin_ns: int) -> str | None:

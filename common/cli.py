@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 from collections.abc import Callable
@@ -22,6 +23,7 @@ from typing import Any, NoReturn
 
 import services
 from common import config as cfgmod
+from common import discovery
 from common.runner import ServiceDef, ServiceError, fail
 
 Handler = Callable[[argparse.Namespace], int]
@@ -111,14 +113,23 @@ def add_common_run_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def robot_config_from_args(args: argparse.Namespace) -> cfgmod.RobotConfig:
+    """The robot TOML with the command line's overrides; a tool without a Zenoh config of its own joins
+    the `hpr up --sim` run of its robot and rendezvous, if one is live (common/discovery.py)."""
+    return resolve_bus(args).config
+
+
+def resolve_bus(args: argparse.Namespace) -> discovery.Resolved:
+    """:func:`robot_config_from_args` and where its bus came from (for messages naming it)."""
     overrides = list(getattr(args, "set", []) or [])
     if getattr(args, "robot", None):
         overrides.append(f"robot.id={args.robot!r}".replace("'", '"'))
-    if getattr(args, "rendezvous", None):
-        overrides.append(f'bus.rendezvous="{args.rendezvous}"')
+    rendezvous = getattr(args, "rendezvous", None) or os.environ.get("HPR_RENDEZVOUS")
+    if rendezvous:
+        overrides.append(f'bus.rendezvous="{rendezvous}"')
     if getattr(args, "clock", None):
         overrides.append(f'bus.clock="{args.clock}"')
-    return cfgmod.load(getattr(args, "config", None), overrides)
+    cfg = cfgmod.load(getattr(args, "config", None), overrides)
+    return discovery.resolve(cfg, getattr(args, "zenoh_config", None), clock_given=bool(getattr(args, "clock", None)))
 
 
 class HelpFormatter(argparse.HelpFormatter):

@@ -45,7 +45,7 @@ from pydantic import BaseModel
 from common import bus as busmod
 from common import config as cfgmod
 from common import keys
-from common.clock import Clock, SimClock, WallClock
+from common.clock import NS_PER_S, Clock, SimClock, WallClock
 from common.messages import Diagnostics, Event, EventLevel, ServiceState
 from common.process import EXIT_CONFIG, EXIT_FAILURE, batch_zenoh_senders, name_os_thread
 
@@ -209,15 +209,25 @@ class ServiceContext:
         else:  # stamped by the simulator: its time has reached this stamp
             seen, update = sim_clock.seen, sim_clock.update
 
-            def counted(msg: Any, key: str) -> None:  # the service's time moves as the sample is handled
-                meter.count += 1
-                update(msg.stamp, msg.step) if topic is keys.SIM_CLOCK else update(msg.stamp)
-                handler(msg, key)
+            if topic is keys.SIM_CLOCK:  # only the simulator's own clock moves the horizon (docs/security.md)
+                tick = sim_clock.tick
 
-            def deliver_stamped(msg: Any, key: str) -> None:
-                seen(msg.stamp)  # the future-stamp reference moves on arrival (SimClock.horizon_ns)
-                deliver_item(counted, msg, key)
-            deliver = deliver_stamped
+                def counted(msg: Any, key: str) -> None:  # the service's time moves as the sample is handled
+                    meter.count += 1
+                    tick(msg.stamp, msg.step)
+                    handler(msg, key)
+
+                def deliver_stamped(msg: Any, key: str) -> None:
+                    seen(msg.stamp)  # the future-stamp reference moves on arrival (SimClock.horizon_ns)
+                    deliver_item(counted, msg, key)
+                deliver = deliver_stamped
+            else:
+                def counted(msg: Any, key: str) -> None:
+                    meter.count += 1
+                    update(msg.stamp)
+                    handler(msg, key)
+
+                deliver = functools.partial(deliver_item, counted)
 
         return self.bus.subscribe(topic, deliver, robot=robot, **params)
 
@@ -241,13 +251,33 @@ class ServiceContext:
         """
         self._check("serve", query, self.defn.serves if self.defn else ())
         key = query.key(self.robot)
-        deliver, keep = self._deliver, busmod.keep_python_thread_state
+        deliver, keep, refuse = self._deliver, busmod.keep_python_thread_state, self._refuse_oversized
 
         def on_query(q: zenoh.Query) -> None:  # Zenoh's thread
             keep()
-            deliver(self._answer, (q, handler), key)
+            if not refuse(q, key):
+                deliver(self._answer, (q, handler), key)
 
         self._queryables.append(self.session.declare_queryable(key, zenoh.handlers.Callback(on_query, indirect=False)))
+
+    def _refuse_oversized(self, q: zenoh.Query, key: str) -> bool:
+        """Answer a request too large or too deep to parse on Zenoh's thread, before it reaches the loop
+        (counted as ``queries_refused`` and ``rejected:<key>``, logged at most once a minute per key)."""
+        size = len(q.payload) if q.payload is not None else 0
+        why = None
+        if size > busmod.MAX_QUERY_BYTES or len(str(q.parameters)) > busmod.MAX_QUERY_BYTES:
+            why = f"request of {size} bytes exceeds the {busmod.MAX_QUERY_BYTES}-byte limit"
+        elif size and busmod.json_depth_exceeds(q.payload.to_bytes()):  # type: ignore[union-attr]
+            why = f"request nests deeper than {busmod.MAX_JSON_DEPTH} levels"
+        if why is None:
+            return False
+        self.counters["queries_refused"] += 1
+        self.bus.rejects.reject(key, why)
+        try:
+            q.reply_err(json.dumps({"error": f"{self.name}: {why}"}))
+        finally:
+            q.drop()
+        return True
 
     def _answer(self, item: tuple[zenoh.Query, Callable[[Request], Any]], key: str) -> None:
         q, handler = item
@@ -627,7 +657,8 @@ def _start(m: Member, session: zenoh.Session, local: busmod.LocalRoute | None = 
     section = m.section
     if section is None and defn.config_model is not None:
         section = robot_config.section(defn.name, defn.config_model)
-    clock: Clock = SimClock() if robot_config.bus.clock == "sim" else WallClock()
+    margin_ns = int(robot_config.bus.future_margin_s * NS_PER_S)  # a data sample's lead past sim/clock
+    clock: Clock = SimClock(max_lead_ns=margin_ns) if robot_config.bus.clock == "sim" else WallClock()
     bus = busmod.Bus(session, robot_config.robot.id, clock.now_ns, future_margin_s=robot_config.bus.future_margin_s,
                      check_clock_ns=clock.horizon_ns if isinstance(clock, SimClock) else None, local=local)
     ctx = ServiceContext(name=defn.name, robot_config=robot_config, config=section, bus=bus, clock=clock,

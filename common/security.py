@@ -58,6 +58,11 @@ READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query
 ALL = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
        "liveliness_query", "declare_liveliness_subscriber"]
 CA_FILE = "ca.pem"
+# The live view's operator token (docs/viewer.md, "Operating the robot"): the Foxglove WebSocket protocol
+# authenticates no client, so a call that changes the robot carries this secret; the viewer holds only its digest.
+TOKEN_FILE = "operator-token"
+TOKEN_DIGEST_FILE = "operator-token.sha256"
+TOKEN_BYTES = 32  # 256 bits: not guessable through a rate-limited service call
 CERT_DAYS_ROBOT = 3650   # a robot's credentials: re-provisioned with the robot, not on a calendar
 CERT_DAYS_THROWAWAY = 2  # `hpr up --sim`: one run
 
@@ -253,4 +258,19 @@ def provision(out: Path, identities: tuple[str, ...] = IDENTITIES, hosts: tuple[
         _write_private(key_path, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                                                    serialization.NoEncryption()))
         written += [cert_path, key_path]
+    if OPERATOR in identities:
+        written += write_operator_token(out)
     return written
+
+
+def write_operator_token(out: Path) -> list[Path]:
+    """A new operator token (0600) and its SHA-256 digest (0644: the viewer reads it, it reveals nothing)."""
+    import hashlib
+    import secrets
+
+    token = secrets.token_urlsafe(TOKEN_BYTES)
+    _write_private(out / TOKEN_FILE, (token + "\n").encode())
+    digest = out / TOKEN_DIGEST_FILE
+    digest.write_text(hashlib.sha256(token.encode()).hexdigest() + "\n")
+    os.chmod(digest, 0o644)
+    return [out / TOKEN_FILE, digest]

@@ -63,7 +63,7 @@ def test_future_margin_follows_the_receivers_clock(session):
     time.sleep(0.3)  # local subscriber: no route to wait for, only the declaration
     pub.put(wheel(5 * NS_PER_S))       # the clock has not started: nothing to judge against
     assert wait_until(lambda: got == [5 * NS_PER_S], 5)
-    clock.update(5 * NS_PER_S)
+    clock.tick(5 * NS_PER_S)
     pub.put(wheel(5 * NS_PER_S + NS_PER_S // 2))          # exactly at the margin: accepted
     pub.put(wheel(5 * NS_PER_S + NS_PER_S // 2 + 1))      # 1 ns beyond: rejected
     pub.put(wheel(FUTURE))
@@ -72,14 +72,31 @@ def test_future_margin_follows_the_receivers_clock(session):
     b.close()
 
 
-def test_sim_clock_refuses_implausible_stamps():
+def test_sim_clock_refuses_implausible_ticks():
     c = SimClock()
-    assert not c.update(FUTURE) and c.now_ns() == 0 and c.rejected == 1
-    assert c.update(10_000_000, 1) and c.now_ns() == 10_000_000
-    assert not c.update(10_000_000 + MAX_JUMP_NS + 1) and c.now_ns() == 10_000_000
-    assert c.update(10_000_000 + MAX_JUMP_NS) and c.now_ns() == 10_000_000 + MAX_JUMP_NS
-    assert c.update(0) and c.now_ns() == 10_000_000 + MAX_JUMP_NS  # never backwards
+    assert not c.tick(FUTURE) and c.now_ns() == 0 and c.rejected == 1
+    assert c.tick(10_000_000, 1) and c.now_ns() == 10_000_000
+    assert not c.tick(10_000_000 + MAX_JUMP_NS + 1) and c.now_ns() == 10_000_000
+    assert c.tick(10_000_000 + MAX_JUMP_NS) and c.now_ns() == 10_000_000 + MAX_JUMP_NS
+    assert c.tick(0) and c.now_ns() == 10_000_000 + MAX_JUMP_NS  # never backwards
     assert c.rejected == 2
+
+
+def test_data_samples_cannot_drag_the_sim_clock():
+    """Only sim/clock moves the horizon; a data stamp moves the service's time at most the lead past it."""
+    lead = NS_PER_S
+    c = SimClock(max_lead_ns=lead)
+    c.update(FUTURE)  # before the first tick: no further than the lead
+    assert c.now_ns() == lead and c.horizon_ns() == 0
+    c.seen(10 * NS_PER_S)
+    assert c.tick(10 * NS_PER_S, 1000) and c.horizon_ns() == 10 * NS_PER_S
+    stamp = 10 * NS_PER_S
+    for _ in range(100):  # a forger stamping each sample 0.9 s past its previous one
+        stamp += 9 * NS_PER_S // 10
+        c.update(stamp)
+    assert c.now_ns() == 10 * NS_PER_S + lead and c.horizon_ns() == 10 * NS_PER_S
+    c.update(10 * NS_PER_S + 5_000_000)  # a genuine sample of the next step: time never runs backwards
+    assert c.now_ns() == 10 * NS_PER_S + lead
 
 
 def test_a_million_distinct_keys_bound_memory_and_log_lines(caplog):

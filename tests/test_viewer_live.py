@@ -1,5 +1,7 @@
-"""`hpr up --sim --view`: a real Foxglove WebSocket client (@foxglove/ws-protocol under Node) sees the bus live,
-operates the power manager through a Foxglove service, and survives the viewer being killed and restarted."""
+"""`hpr up --sim --view --operate`: a real Foxglove WebSocket client (@foxglove/ws-protocol under Node) sees the
+bus live, operates the power manager through a Foxglove service with the operator's token and is refused
+without it, and survives the viewer being killed and restarted (a plain `hpr view` beside a run is read-only:
+tests/test_abuse_bus.py)."""
 
 from __future__ import annotations
 
@@ -54,8 +56,8 @@ def test_live_view_of_the_simulator(rendezvous, tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "common.cli", "up", "--sim", "--mission", str(MISSION),
                              "--rendezvous", rendezvous, "--robot", robot, "--json", "--quiet", "--speed", "1.0",
                              "--duration", "200", "--wall-timeout", "200", "--run-dir", str(tmp_path / "run"),
-                             "--view", str(port)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                             "--view", str(port), "--operate"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     clients: list[FoxgloveWsClient] = []
     try:
         client = connect(port)
@@ -104,12 +106,23 @@ def test_live_view_of_the_simulator(rendezvous, tmp_path):
         tf = FrameTransforms.FromString(base64.b64decode(client.messages(tf_topic)[-1]["base64"])).transforms[0]
         assert (tf.parent_frame_id, tf.child_frame_id) == ("enu", "base_link")
 
-        # operate: set-sources through Foxglove, the relays follow (make-before-break in the power manager)
+        # operate: set-sources through Foxglove, the relays follow (make-before-break in the power manager);
+        # without the operator's token, or with a wrong one, the call is refused and nothing changes
         name = f"hpr/{robot}/power_manager/set_sources"
         client.wait_for(lambda evs: any(s["name"] == name for e in evs if e["ev"] == "services"
                                         for s in e["services"]), 10, "services")
+        token = (tmp_path / "run" / "credentials" / "operator-token").read_text().strip()
+        n0 = len(client.messages(relays))
+        for call_id, request in ((50, {"configuration": "battery"}), (51, {"configuration": "battery", "token": "x"}),
+                                 (52, {"pack": "battery2", "soc": 0.0})):
+            service = name if call_id != 52 else f"hpr/{robot}/power_manager/reset_soc"
+            client.send(op="call", service=service, request=request, id=call_id)
+            resp = client.wait_for(lambda evs, i=call_id: next((e for e in evs if e.get("id") == i), None), 15,
+                                   "the refusal")
+            assert resp["ev"] == "failure" and "operator's token" in resp["message"], resp
+        assert all(r["data"]["supercap"] for r in client.messages(relays)[n0:]), "a refused call took effect"
         for call_id in range(1, 20):  # the power manager's minimum dwell between changes may refuse the first
-            client.send(op="call", service=name, request={"configuration": "battery"}, id=call_id)
+            client.send(op="call", service=name, request={"configuration": "battery", "token": token}, id=call_id)
             resp = client.wait_for(lambda evs, i=call_id: next((e for e in evs if e.get("id") == i), None), 15,
                                    "the reply")
             if "dwell" not in str(resp.get("data", {}).get("error", "")):
@@ -120,7 +133,7 @@ def test_live_view_of_the_simulator(rendezvous, tmp_path):
         n0 = len(client.messages(relays))
         client.wait_for(lambda _e: any(not r["data"]["supercap"] and not r["data"]["fuel_cell"]
                                        for r in client.messages(relays)[n0:]), 20, "relays S3, S4 open")
-        client.send(op="call", service=name, request={"configuration": "nonsense"}, id=100)
+        client.send(op="call", service=name, request={"configuration": "nonsense", "token": token}, id=100)
         resp = client.wait_for(lambda evs: next((e for e in evs if e.get("id") == 100), None), 15, "the refusal")
         assert resp["ev"] == "response" and resp["data"]["ok"] is False and "nonsense" in resp["data"]["error"]
 

@@ -107,33 +107,100 @@ def pm_query(mgr):
     return query
 
 
+TOKEN = "s3cret-operator-token"
+DIGEST = commands.token_digest(TOKEN)
+
+
+def with_token(request: dict) -> bytes:
+    return json.dumps({**request, "token": TOKEN}).encode()
+
+
 def test_foxglove_services_are_the_power_managers_commands_with_its_checks():
     by_name = {c.name: c for c in commands.COMMANDS}
     mgr = started()
-    reply = json.loads(commands.call(by_name["power_manager/set_sources"], "r1",
-                                     b'{"configuration": "battery+sc"}', pm_query(mgr)))
+
+    def call(name: str, payload: bytes, query=None) -> dict:
+        return json.loads(commands.call(by_name[name], "r1", payload, query or pm_query(mgr), DIGEST))
+
+    reply = call("power_manager/set_sources", with_token({"configuration": "battery+sc"}))
     assert reply["ok"] and reply["target"]["supercap"] is True and mgr.configuration == "battery+sc"
-    refused = json.loads(commands.call(by_name["power_manager/set_sources"], "r1",
-                                       b'{"configuration": "battery+nuclear"}', pm_query(mgr)))
+    refused = call("power_manager/set_sources", with_token({"configuration": "battery+nuclear"}))
     assert refused["ok"] is False and "battery+nuclear" in refused["error"]
-    refused = json.loads(commands.call(by_name["power_manager/reset_soc"], "r1", b'{"pack": "battery1", "soc": 7}',
-                                       pm_query(mgr)))
+    refused = call("power_manager/reset_soc", with_token({"pack": "battery1", "soc": 7}))
     assert refused["ok"] is False  # the plausibility check is the power manager's
-    ok = json.loads(commands.call(by_name["power_manager/reset_soc"], "r1", b'{"pack": "battery2", "soc": 0.5}',
-                                  pm_query(mgr)))
+    ok = call("power_manager/reset_soc", with_token({"pack": "battery2", "soc": 0.5}))
     assert ok["ok"] and mgr.packs["battery2"].soc == 0.5
-    status = json.loads(commands.call(by_name["power_manager/status"], "r1", b"{}", pm_query(mgr)))
+    status = call("power_manager/status", b"{}")  # changes nothing: no token needed
     m.PowerState.model_validate(status["state"])
     with pytest.raises(commands.CallFailed, match="JSON object"):
-        commands.call(by_name["power_manager/set_sources"], "r1", b"[1]", pm_query(mgr))
+        call("power_manager/set_sources", b"[1]")
     with pytest.raises(commands.CallFailed, match="no answer"):
-        commands.call(by_name["power_manager/status"], "r1", b"{}", lambda _k, _p: None)
+        call("power_manager/status", b"{}", lambda _k, _p: None)
     # the collapse reset carries the pack as its payload, as the bus query does; an error reply is handed back
     sent = []
-    reply = commands.call(by_name["collapse_detector/reset"], "r1", b'{"pack": "battery1"}',
-                          lambda k, p: (sent.append((k, p)), (False, b'{"error": "unknown pack"}'))[1])
-    assert sent == [(keys.COLLAPSE_RESET.key("r1"), b"battery1")] and json.loads(reply) == {"error": "unknown pack"}
+    reply = call("collapse_detector/reset", with_token({"pack": "battery1"}),
+                 lambda k, p: (sent.append((k, p)), (False, b'{"error": "unknown pack"}'))[1])
+    assert sent == [(keys.COLLAPSE_RESET.key("r1"), b"battery1")] and reply == {"error": "unknown pack"}
     assert set(commands.QUERIES) == {keys.POWER_CMD, keys.COLLAPSE_RESET}
+
+
+def test_calls_that_change_the_robot_need_the_operators_token():
+    """Without the token (or with a wrong one, or on a read-only view) nothing reaches the bus; the token
+    itself never does."""
+    sent: list[bytes] = []
+
+    def query(_key: str, payload: bytes):
+        sent.append(payload)
+        return True, b'{"ok": true}'
+
+    changing = [c for c in commands.COMMANDS if c.changes]
+    assert {c.name for c in changing} == {"power_manager/set_sources", "power_manager/reset_soc",
+                                          "collapse_detector/reset"}
+    for cmd in changing:
+        for payload, digest in ((b"{}", DIGEST), (b'{"token": "guess"}', DIGEST), (with_token({}), None),
+                                (b'{"token": 1}', DIGEST)):
+            with pytest.raises(commands.CallFailed, match="refused"):
+                commands.call(cmd, "r1", payload, query, digest)
+    assert sent == []
+    commands.call(changing[0], "r1", with_token({"configuration": "battery"}), query, DIGEST)
+    assert sent and TOKEN.encode() not in sent[-1] and b"token" not in sent[-1]
+    # every state-changing request schema asks for the token; status's does not
+    for cmd in commands.COMMANDS:
+        assert ("token" in cmd.request_schema["required"]) is cmd.changes
+
+
+def test_oversized_and_deep_requests_are_refused_unparsed():
+    status = next(c for c in commands.COMMANDS if not c.changes)
+    for payload in (b"{" + b" " * (1 << 20) + b"}", b"[" * 100_000):
+        with pytest.raises(commands.CallFailed, match="exceeds|deeper"):
+            commands.call(status, "r1", payload, lambda _k, _p: (True, b"{}"))
+
+
+def test_call_gate_limits_each_client_and_all_of_them():
+    now = [0.0]
+    gate = commands.CallGate(per_client_per_s=2.0, burst=5, total_per_s=10.0, in_flight=2, clock=lambda: now[0])
+    admitted = 0
+    for _ in range(20):  # one client, 20 calls at once: its burst
+        if gate.admit(1) is None:
+            admitted += 1
+            gate.done()
+    assert admitted == 5
+    assert gate.admit(1) is not None and "per client" in str(gate.admit(1))
+    now[0] += 1.0  # a second later: two more
+    assert [gate.admit(1) is None and (gate.done() or True) for _ in range(3)] == [True, True, False]
+    # thirty clients at once: the total bucket (burst 10) holds them, then 10 per second
+    results = []
+    for c in range(100, 130):
+        results.append(gate.admit(c))
+        if results[-1] is None:
+            gate.done()
+    assert 0 < sum(r is None for r in results) <= 10 and any("in all" in str(r) for r in results)
+    # at most in_flight calls at a time, whoever asks
+    now[0] += 100.0
+    assert gate.admit(200) is None and gate.admit(201) is None
+    assert "busy" in str(gate.admit(202))
+    gate.done()
+    assert gate.admit(202) is None
 
 
 def test_config_binds_loopback_by_default_and_checks_tls_and_host():

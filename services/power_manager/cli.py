@@ -4,8 +4,9 @@
     hpr power set-sources battery+fc
     hpr power reset-soc battery1 --soc 1.0      (pack swapped or charged)
 
-Each opens a plain session with :mod:`common.bus`, sends one query to
-``hpr/<robot>/power_manager/cmd``, prints the reply and exits (0 ok, 1 refused, 2 no answer).
+Each opens a session with :mod:`common.bus` as the operator (the robot's config, or the `hpr up --sim`
+run of this robot found by common/discovery.py), sends one query to ``hpr/<robot>/power_manager/cmd``,
+prints the reply and exits (0 ok, 1 refused, 2 no answer, saying what it looked for and where).
 """
 
 from __future__ import annotations
@@ -18,30 +19,42 @@ from typing import Any
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", "-c", help="robot TOML (for the robot id and rendezvous)")
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 config with the operator's credentials (default: "
+                   "$ZENOH_CONFIG, [bus] zenoh_config, else the `hpr up --sim` run of this robot, docs/security.md)")
     p.add_argument("--robot", help="robot id (default from the config, else r1)")
     p.add_argument("--rendezvous", help="rendezvous endpoint (default from the config / $HPR_RENDEZVOUS)")
     p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the answer (default 3)")
     p.add_argument("--json", action="store_true", help="print the raw JSON reply")
 
 
+# How long a tool looks for the power manager's health token before saying it sees none: a live stack's
+# token reaches a new session within 20–300 ms on 2 busy cores (services/stack/up.py STACK_CHECK_S).
+SEE_TIMEOUT_S = 1.0
+
+
 def query(args: argparse.Namespace, request: dict[str, Any]) -> tuple[int, dict[str, Any] | None]:
     from common import bus, keys
-    from common.cli import robot_config_from_args
+    from common.cli import resolve_bus
+    from common.discovery import elsewhere
 
-    cfg = robot_config_from_args(args)
-    key = keys.query_key(cfg.robot.id, "power_manager", "cmd")
-    # the operator's identity: [bus] zenoh_config of the robot TOML, else $ZENOH_CONFIG (docs/security.md)
+    # the operator's identity: --config's [bus] zenoh_config, $ZENOH_CONFIG, or the `hpr up --sim` run's
+    where = resolve_bus(args)
+    cfg = where.config
+    robot, rendezvous = cfg.robot.id, cfg.bus.rendezvous
+    key = keys.query_key(robot, "power_manager", "cmd")
     try:
-        session = bus.open_session(cfg.bus.zenoh_config, cfg.bus.rendezvous)
+        session = bus.open_session(where.zenoh_config, rendezvous, wait_for_peers=False)
     except (FileNotFoundError, ValueError) as exc:
         print(f"hpr power: error: {exc}", file=sys.stderr)
         return 2, None
     try:
         # the service declares its queryable before its liveliness token: once the token is seen, the
         # query is routed to it (a query sent before the routes settle would find nobody)
-        if not bus.wait_for_liveliness(session, keys.health_token(cfg.robot.id, "power_manager"), args.timeout):
-            print(f"hpr power: power_manager of robot {cfg.robot.id} is not running "
-                  f"(no {keys.health_token(cfg.robot.id, 'power_manager')} within {args.timeout:g} s)", file=sys.stderr)
+        token = keys.health_token(robot, "power_manager")
+        if not bus.wait_for_liveliness(session, token, min(args.timeout, SEE_TIMEOUT_S)):
+            print(f"hpr power: error: no power_manager of robot {robot} seen at {rendezvous} within "
+                  f"{min(args.timeout, SEE_TIMEOUT_S):g} s (looked for {token}; {where.describe()})"
+                  f"{elsewhere(robot, rendezvous)}", file=sys.stderr)
             return 2, None
         replies = session.get(key, payload=json.dumps(request).encode(), timeout=args.timeout)
         for reply in replies:
@@ -51,7 +64,11 @@ def query(args: argparse.Namespace, request: dict[str, Any]) -> tuple[int, dict[
             return 1, None
     finally:
         session.close()
-    print(f"hpr power: no power_manager answered on {key} within {args.timeout:g} s", file=sys.stderr)
+    why = ("; it is live, so this session is likely not the operator and access control dropped the query "
+           "(give the robot's config: -c robot.toml, --zenoh-config or ZENOH_CONFIG, docs/security.md)"
+           if where.zenoh_config is None else "")
+    print(f"hpr power: error: power_manager of robot {robot} is live at {rendezvous} but did not answer {key} "
+          f"within {args.timeout:g} s ({where.describe()}){why}", file=sys.stderr)
     return 2, None
 
 

@@ -12,11 +12,11 @@ A command that cannot be carried out is the reply ``{"ok": false, "error": "<one
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import parse_qsl
 
+from common.bus import parse_query_json
 from services.power_manager.manager import CommandError, PowerManager
 from services.power_manager.switchover import Action
 
@@ -31,7 +31,7 @@ class Outcome:
 
 def parse_request(payload: bytes, parameters: str) -> dict[str, Any]:
     """The request object; raises CommandError (or ValueError for bad JSON) with a one-line reason."""
-    req = json.loads(payload) if payload.strip() else dict(parse_qsl(parameters, separator=";"))
+    req = parse_query_json(payload) if payload.strip() else dict(parse_qsl(parameters, separator=";"))
     if not isinstance(req, dict):
         raise CommandError("request must be a JSON object")
     if "soc" in req and isinstance(req["soc"], str):

@@ -63,11 +63,14 @@ def cmd_record(args: argparse.Namespace) -> int:
         return fail("hpr record", ValueError("give the output file once, as OUT.mcap (--out is for hpr run recorder)"))
     from common import config as cfgmod
     from common import runner
-    from common.cli import robot_config_from_args
+    from common.cli import resolve_bus
     from services.recorder.service import SERVICE, apply_arguments
 
     try:
-        robot_config = robot_config_from_args(args)
+        where = resolve_bus(args)
+        robot_config = where.config
+        print(f"hpr record: robot {robot_config.robot.id} at {robot_config.bus.rendezvous} ({where.describe()})",
+              file=sys.stderr, flush=True)
         section = robot_config.section("recorder", SERVICE.config_model)
         args.out = args.target
         section = apply_arguments(section, args)
@@ -105,6 +108,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     from common import bus
     from common import config as cfgmod
+    from common.cli import resolve_bus
     from common.runner import fail
     from services.recorder.replay import ReplayOptions, publish_on_zenoh, replay
 
@@ -115,9 +119,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     try:
         opts = ReplayOptions(rate=None if args.max else args.rate, loop=args.loop, start_offset_s=args.start_offset,
                              keys=args.keys, remap_robot=args.remap_robot, clock=args.clock, max_loops=args.loops)
-        cfg = cfgmod.load(args.config, [f'bus.rendezvous="{args.rendezvous}"'] if args.rendezvous else [])
-        zconf = args.zenoh_config or (str(cfg.bus.zenoh_config) if cfg.bus.zenoh_config else None)
-        session = bus.open_session(zconf, cfg.bus.rendezvous)
+        args.robot = args.remap_robot  # the robot whose `hpr up --sim` run it joins, if no config is given
+        where = resolve_bus(args)
+        print(f"hpr replay: onto robot {where.config.robot.id}'s bus at {where.config.bus.rendezvous} "
+              f"({where.describe()})", file=sys.stderr, flush=True)
+        session = bus.open_session(where.zenoh_config, where.config.bus.rendezvous)
     except (ValueError, FileNotFoundError, cfgmod.ConfigError) as exc:
         return fail("hpr replay", exc)
     stop = threading.Event()

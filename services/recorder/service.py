@@ -13,10 +13,16 @@ import argparse
 import time
 from pathlib import Path
 
+import zenoh
+
+from common import keys
 from common.keys import check_id
 from common.runner import ServiceContext, ServiceDef, ServiceError
 from services.recorder.config import RecorderConfig
 
+# A live stack's health tokens reach a new session within 20–300 ms on 2 busy cores (services/stack/up.py
+# STACK_CHECK_S): after 2 s without one, the recorder is not on the bus it was meant for.
+ALONE_S = 2.0
 SIM_STAMP_SLACK_NS = 3600 * 10**9  # an hour past the newest simulated time: far more than any skew in a stack
 
 
@@ -89,8 +95,27 @@ def main(ctx: ServiceContext) -> None:
             ctx.log.error("%s", rec.error)
             ctx.exit_code = 1
 
-    ctx.on_close(close)
+    others: set[str] = set()  # the robot's other live services: a recorder alone on its bus says so
+
+    def on_health(sample) -> None:  # Zenoh's thread: a set add
+        if sample.kind == zenoh.SampleKind.PUT:
+            others.add(str(sample.key_expr).rsplit("/", 1)[-1])
+
+    health = ctx.session.liveliness().declare_subscriber(keys.health_pattern(ctx.robot), on_health, history=True)
+
+    def look() -> None:
+        if not others - {"recorder"}:
+            ctx.event("alone", f"no service of robot {ctx.robot} is live at {ctx.robot_config.bus.rendezvous} after "
+                      f"{ALONE_S:g} s: recording what comes (check --robot, --rendezvous and the Zenoh config)",
+                      level="warning")
+
+    def close_all() -> None:
+        health.undeclare()
+        close()
+
+    ctx.on_close(close_all)
     ctx.every(0.25, tick, sim_time=False)
+    ctx.after(ALONE_S, look)
     ctx.event("recording", f"recording {', '.join(cfg.keys)} to {path}", path=str(path))
 
 

@@ -77,6 +77,7 @@ class SimLoop:
         self._dt_ms = pc.dt_s * 1000.0
         # with emulated devices sim/clock is the drivers' (gps, io_bridge) only time source: every step
         self._clock_every = 1 if cfg.devices == "emulated" else max(1, round(cfg.clock_period_s / pc.dt_s))
+        self._clock_sent = False  # the first step ticks whatever its number (a resumed run): time starts there
         self.motion_alive = False
         self._motion_sub = None
         self._awaiting: tuple[int, int, float] | None = None  # lockstep: (step, wheel seq, wall deadline) unanswered
@@ -224,8 +225,9 @@ class SimLoop:
                       f"(event {sc.over_voltage_events}; damage so far {sc.damage:.2e} of its rated life)",
                       level="warning", stamp=sim_ns, damage=sc.damage)
         f = self.factory
-        if out.step % self._clock_every == 0:  # consumers also follow the stamps of io/* (Topic.sim_stamped)
-            self.pub_clock.put(f.clock(out))
+        if out.step % self._clock_every == 0 or not self._clock_sent:  # consumers follow io/* in between,
+            self.pub_clock.put(f.clock(out))  # at most the bus's margin past the last tick (SimClock.update)
+            self._clock_sent = True
         if self.devices is not None:
             self.devices.feed(out)
             seq = out.step

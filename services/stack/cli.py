@@ -30,12 +30,17 @@ def cmd_up(args: argparse.Namespace) -> int:
     if args.view is not None and not 0 <= args.view <= 65535:
         print(f"hpr up: error: --view {args.view}: a TCP port in [0, 65535]", file=sys.stderr)
         return EXIT_CONFIG
+    if args.operate and (args.view is None or not args.sim):
+        print("hpr up: error: --operate goes with --sim --view (on the robot: [viewer] operate, docs/viewer.md)",
+              file=sys.stderr)
+        return EXIT_CONFIG
     o = UpOptions(sim=args.sim, sources=args.sources, mission=args.mission, controller=args.controller,
                   duration_s=args.duration, speed=args.speed, devices=args.devices, record=args.record, view=args.view,
                   faults=args.fault, initial_soc=args.initial_soc, config=args.config, robot=args.robot,
                   **({"rendezvous": args.rendezvous} if args.rendezvous else {}), seed=args.seed, json=args.json,
                   wall_timeout_s=args.wall_timeout, run_dir=Path(args.run_dir) if args.run_dir else None,
-                  keep=args.keep, max_restarts=args.max_restarts, progress=not args.quiet, together=args.together)
+                  keep=args.keep, max_restarts=args.max_restarts, progress=not args.quiet, together=args.together,
+                  operate=args.operate)
     result = up(o)
     if "signal" in result:
         if "goal_reached" in result:
@@ -95,7 +100,10 @@ def register(registry) -> None:
     p.add_argument("--record", metavar="FILE.mcap", help="record every bus message (default: no recording)")
     p.add_argument("--view", type=int, nargs="?", const=8765, metavar="PORT",
                    help="also run the Foxglove viewer on ws://127.0.0.1:PORT (default: no viewer; PORT 8765 "
-                        "when not given; docs/viewer.md)")
+                        "when not given; docs/viewer.md); read-only unless --operate")
+    p.add_argument("--operate", action="store_true",
+                   help="with --view: offer the commands that change the robot in Foxglove, each call carrying the "
+                        "run's operator token (<run dir>/credentials/operator-token, docs/viewer.md)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:start=S[,duration=D][,k=v]",
                    help="inject a fault in the simulator (repeatable; default: none); kinds: "
                         + ", ".join(KINDS) + " (docs/faults.md)")

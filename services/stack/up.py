@@ -37,7 +37,7 @@ from pathlib import Path
 
 from common import bus as busmod
 from common import config as cfgmod
-from common import keys, security
+from common import discovery, keys, security
 from common import messages as m
 from common.cli import AND, check_run, service_names, split_members
 from common.clock import seconds
@@ -60,7 +60,8 @@ LOG_TAIL_LINES = 15  # of a failed service's log, shown on the terminal
 # for a lone sim) was exceeded on a 2-core host at load 10, and a miss changes the run; 1 s is 20× that
 # and still lets a run go on (slowly) while motion restarts.
 STACK_ANSWER_TIMEOUT_S = 1.0
-VIEWER_ZENOH = "zenoh-viewer.json5"  # the viewer's config under --sim: a TLS client of the router
+# Under --sim, what the viewer and the operator's tools load: a TLS client of the router (which fans out to it)
+CLIENT_ZENOH = "zenoh-client.json5"
 
 
 @dataclass
@@ -74,6 +75,7 @@ class UpOptions:
     devices: str | None = None
     record: str | None = None
     view: int | None = None  # Foxglove WebSocket port of the viewer (None: no viewer)
+    operate: bool = False  # --sim --view: the viewer offers the commands, each call with the run's operator token
     faults: list[str] = field(default_factory=list)
     initial_soc: list[str] = field(default_factory=list)
     config: str | None = None
@@ -147,9 +149,10 @@ def child_specs(o: UpOptions, run_dir: Path, zenoh_config: Path | None = None) -
             args += ["--out", o.record]
         elif name == "viewer":
             args += ["--port", str(o.view)]
-            viewer_conf = run_dir / VIEWER_ZENOH
-            if o.sim and viewer_conf.is_file():  # a client of hpr up's router: the router fans out to it,
-                args[args.index("--zenoh-config") + 1] = str(viewer_conf)  # not every publisher
+            if o.operate:
+                args += ["--operate", "--token-file", str(run_dir / "credentials" / security.TOKEN_DIGEST_FILE)]
+            if o.sim and zenoh_config is not None:  # a client of hpr up's router: the router fans out to it,
+                args[args.index("--zenoh-config") + 1] = str(run_dir / CLIENT_ZENOH)  # not every publisher
         elif name in DEVICE_SERVICES and o.devices == "emulated":
             args += ["--port", str(run_dir / "dev" / ("midg" if name == "gps" else "arduino"))]
             if name == "io_bridge":  # the emulated board counts simulated time: stamps and steps from it
@@ -287,19 +290,48 @@ class Monitor:
         self.bus.close()
 
 
-def refuse_second_stack(robot: str, rendezvous: str, timeout_s: float = STACK_CHECK_S) -> None:
-    """ServiceError if services of ``robot`` are already live at ``rendezvous`` (seen as any observer)."""
-    probe = busmod.observer_session(rendezvous)
-    if probe is None:  # nobody listens there: no stack on this rendezvous
-        return
+def refuse_second_stack(robot: str, rendezvous: str, timeout_s: float = STACK_CHECK_S,
+                        robot_zenoh: Path | None = None) -> str | None:
+    """ServiceError if a stack of ``robot`` is live at ``rendezvous``; believes only what is authenticated.
+
+    With the simulator: this user's live run record of ``robot`` at ``rendezvous`` (common/discovery.py,
+    owner-only), its live tokens read through its own operator config. On the robot (``robot_zenoh``):
+    the robot's config as the operator, whose access control drops a token no service identity declared.
+    Tokens an anonymous observer sees prove nothing: the returned note says what was seen and that it
+    was not believed (None when nothing was)."""
+    rec = discovery.find(robot, rendezvous)
+    if rec is not None or robot_zenoh is not None:
+        conf = rec.zenoh_config if rec is not None else robot_zenoh
+        try:
+            probe = busmod.open_session(conf, rendezvous, identity=security.OPERATOR)
+        except Exception:  # its config went with it, or no operator key here: nothing authenticated to see
+            probe = None
+        live: list[str] = []
+        if probe is not None:
+            try:
+                live = busmod.live_tokens(probe, keys.health_pattern(robot), timeout_s)
+            finally:
+                probe.close()
+        if rec is not None or live:
+            names = ", ".join(k.rsplit("/", 1)[-1] for k in live) or "starting"
+            run = f"; `hpr up` pid {rec.pid}, run folder {rec.run_dir}" if rec is not None else ""
+            raise ServiceError(f"robot {robot} already has a running stack at {rendezvous} ({names} live{run}); "
+                               "stop it first or use another --robot")
+        if probe is not None:
+            return None
+    observer = busmod.observer_session(rendezvous)
+    if observer is None:  # nobody listens there: no stack on this rendezvous
+        return None
     try:
-        live = busmod.live_tokens(probe, keys.health_pattern(robot), timeout_s)
+        seen = busmod.live_tokens(observer, keys.health_pattern(robot), timeout_s)
     finally:
-        probe.close()
-    if live:
-        names = ", ".join(k.rsplit("/", 1)[-1] for k in live)
-        raise ServiceError(f"robot {robot} already has a running stack at {rendezvous} ({names} live); "
-                           "stop it first or use another --robot")
+        observer.close()
+    if not seen:
+        return None
+    names = ", ".join(k.rsplit("/", 1)[-1] for k in seen)
+    return (f"hpr up: note: unauthenticated health tokens of robot {robot} at {rendezvous} ({names}): no `hpr up` "
+            f"run of this user holds them (no record at {discovery.record_path(robot, rendezvous)}), so they "
+            "are not believed; starting")
 
 
 def _free_port() -> int:
@@ -323,9 +355,24 @@ def sim_bus(run_dir: Path, rendezvous: str) -> tuple[Path, Path]:
     # (read-only, as any anonymous link) instead of leaving it alone with an empty bus
     router = security.write_config(run_dir / "zenoh-router.json5", security.secure_config(
         creds, [secure], [rendezvous], observer=rendezvous, mode="router", groups=groups), note)
-    security.write_config(run_dir / VIEWER_ZENOH, security.secure_config(creds, [], [secure], mode="client",
+    security.write_config(run_dir / CLIENT_ZENOH, security.secure_config(creds, [], [secure], mode="client",
                                                                          groups=groups), note)
     return services, router
+
+
+def run_record(o: UpOptions, run_dir: Path) -> discovery.RunRecord:
+    """What the operator's tools need to join this simulated run (common/discovery.py)."""
+    return discovery.RunRecord(
+        robot=o.robot, rendezvous=o.rendezvous, pid=os.getpid(), run_dir=str(run_dir),
+        zenoh_config=str(run_dir / CLIENT_ZENOH),
+        token_file=str(run_dir / "credentials" / security.TOKEN_FILE) if o.operate else None,
+        viewer_url=f"ws://127.0.0.1:{o.view}" if o.view is not None else None)
+
+
+def view_note(o: UpOptions, record: discovery.RunRecord) -> str:
+    how = (f"operating: each call that changes the robot carries the token in {record.token_file}"
+           if o.operate else "read-only (--operate to offer the commands)")
+    return f"hpr up: live view at {record.viewer_url}, {how} (docs/viewer.md)"
 
 
 class StackFailed(ServiceError):
@@ -395,15 +442,25 @@ def up(o: UpOptions) -> dict:
         zconf = (run_dir / "zenoh.json5") if o.sim else cfgmod.load(o.config).bus.zenoh_config
         specs = child_specs(o, run_dir, zconf)
         preflight(o, specs)
-        refuse_second_stack(o.robot, o.rendezvous)
+        note = refuse_second_stack(o.robot, o.rendezvous, robot_zenoh=Path(zconf) if zconf and not o.sim else None)
+        if note:
+            print(note, file=sys.stderr)
         own_conf = sim_bus(run_dir, o.rendezvous)[1] if o.sim else zconf
         try:
             session = busmod.open_session(own_conf, o.rendezvous, identity=security.OPERATOR)
         except (FileNotFoundError, ValueError) as exc:
             raise ServiceError(str(exc)) from None
+        record = None
         try:
+            if o.sim:  # the operator's tools beside this run find it (common/discovery.py)
+                record = run_record(o, run_dir)
+                discovery.publish(record)
+                if o.view is not None and o.progress:
+                    print(view_note(o, record), file=sys.stderr)
             result = _run(o, specs, run_dir, session, signals)
         finally:
+            if record is not None:
+                discovery.withdraw(record)
             session.close()
     except Interrupted as exc:
         result = {"signal": signal.Signals(exc.signum).name, "exit_code": signal_exit_code(exc.signum)}

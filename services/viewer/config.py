@@ -36,8 +36,14 @@ class ViewerConfig(StrictModel):
                                   description="how often the forwarder hands queued samples to the server")
     tls_cert: Path | None = Field(default=None, description="PEM certificate chain: serve wss:// (docs/viewer.md)")
     tls_key: Path | None = Field(default=None, description="PEM private key of tls_cert")
-    commands: bool = Field(default=True, description="offer the robot's commands as Foxglove services "
-                                                      "(false: a view that changes nothing)")
+    operate: bool = Field(default=False, description="offer the commands that change the robot as Foxglove "
+                          "services, each call carrying the operator's token (false: a view that changes nothing)")
+    token_file: Path | None = Field(default=None, description="file holding the SHA-256 (hex) of the operator's "
+                                    "token, needed to operate (hpr security provision writes operator-token.sha256)")
+    calls_per_s_per_client: float = Field(default=2.0, gt=0.0, le=100.0,
+                                          description="Foxglove service calls per second per client (bursts of 5)")
+    calls_per_s: float = Field(default=10.0, gt=0.0, le=1000.0, description="service calls per second, all clients")
+    calls_in_flight: int = Field(default=2, ge=1, le=64, description="service calls waiting for the robot at a time")
     call_timeout_s: float = Field(default=3.0, gt=0.0, le=60.0,
                                   description="how long a Foxglove service call waits for the robot's answer")
     name: str = Field(default="hpr", max_length=64, description="server name shown in Foxglove")
@@ -56,4 +62,13 @@ class ViewerConfig(StrictModel):
     def _tls_pair(self) -> ViewerConfig:
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("tls_cert and tls_key go together")
+        if self.operate and self.token_file is None:
+            raise ValueError("operate needs token_file (the operator token's digest, docs/viewer.md)")
+        if self.operate and self.tls_cert is None and not _loopback(self.host):
+            raise ValueError(f"operate on {self.host} needs tls_cert/tls_key: the operator's token must not "
+                             "cross a network in clear (docs/viewer.md)")
         return self
+
+
+def _loopback(host: str) -> bool:
+    return host == "localhost" or ipaddress.ip_address(host).is_loopback

@@ -3,9 +3,11 @@
 Reads:   every key of its robot (``hpr/<robot>/**``), raw samples through ``ctx.session``, and the
          services' health tokens (the connection graph shows the live services).
 Writes:  nothing on the bus but its diagnostics (received, forwarded, dropped, channels, clients,
-         client_backlog_full, calls, rejected) and events.
+         client_backlog_full, calls, calls_refused, rejected) and events.
 Calls:   ``power_manager/cmd`` and ``collapse_detector/reset`` when a Foxglove user calls a service:
-         the same queries as ``hpr power …`` and the collapse reset, under the ``viewer`` identity.
+         the same queries as ``hpr power …`` and the collapse reset, under the ``viewer`` identity;
+         read-only unless ``operate``, and then only calls that carry the operator's token
+         (services/viewer/commands.py).
 Serves:  ws://<host>:<port> (foxglove-sdk): one channel per key, the derived Foxglove channels, the
          services and the connection graph.
 """
@@ -45,17 +47,29 @@ def main(ctx: ServiceContext) -> None:
             return False, reply.err.payload.to_bytes()
         return None
 
+    digest = read_token_digest(cfg) if cfg.operate else None
+    gate = commands.CallGate(per_client_per_s=cfg.calls_per_s_per_client, total_per_s=cfg.calls_per_s,
+                             in_flight=cfg.calls_in_flight)
+
     def service(cmd: commands.Command) -> foxglove.Service:
-        def handler(req: foxglove.ServiceRequest) -> bytes:
+        def handler(req: foxglove.ServiceRequest) -> bytes:  # the SDK's thread
             ctx.counters["calls"] += 1
+            why = gate.admit(req.client_id)
             try:
-                reply = commands.call(cmd, ctx.robot, req.payload, query)
+                if why is not None:
+                    raise commands.CallFailed(why)
+                try:
+                    reply = commands.call(cmd, ctx.robot, req.payload, query, digest)
+                finally:
+                    gate.done()
             except commands.CallFailed as exc:
-                ctx.counters["call_failures"] += 1
-                why = f"{cmd.name}: {exc}"
-                ctx.call_soon(lambda: ctx.event("call_failed", why, "warning"))
+                refused = str(exc).startswith(("refused", "rate limit", "busy"))
+                ctx.counters["calls_refused" if refused else "call_failures"] += 1
+                if not why:  # a rate-limited flood is counted, not logged call by call
+                    text = f"{cmd.name} (client {req.client_id}): {exc}"
+                    ctx.call_soon(lambda: ctx.event("call_refused" if refused else "call_failed", text, "warning"))
                 raise
-            ctx.call_soon(lambda: ctx.event("call", f"{cmd.name} {req.payload.decode(errors='replace')[:200]}: "
+            ctx.call_soon(lambda: ctx.event("call", f"{cmd.name} (client {req.client_id}): "
                                             f"{reply.decode(errors='replace')[:300]}", service=cmd.name))
             return reply
 
@@ -63,9 +77,10 @@ def main(ctx: ServiceContext) -> None:
                                         response=_json_schema(cmd.name + ".Response", commands.RESPONSE_SCHEMA))
         return foxglove.Service(cmd.service_name(ctx.robot), schema=schema, handler=handler)
 
+    offered = [c for c in commands.COMMANDS if cfg.operate or not c.changes]
     try:
         server, _listener = start(cfg, bridge, ctx.counters,
-                                  services=[service(c) for c in commands.COMMANDS] if cfg.commands else [])
+                                  services=[service(c) for c in offered])
     except OSError as exc:
         raise ServiceError(str(exc)) from None
     bridge._on_time = server.broadcast_time
@@ -117,6 +132,19 @@ def main(ctx: ServiceContext) -> None:
                  len(bridge.topics))
 
 
+def read_token_digest(cfg: ViewerConfig) -> str:
+    """The operator token's digest from ``cfg.token_file`` (ServiceError, one line, when unusable)."""
+    path = cfg.token_file
+    try:
+        digest = path.read_text().strip().lower() if path is not None else ""
+    except OSError as exc:
+        raise ServiceError(f"viewer: token_file {path}: {exc.strerror or exc}") from None
+    if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+        raise ServiceError(f"viewer: token_file {path}: not a SHA-256 digest in hex "
+                           "(hpr security provision writes operator-token.sha256)")
+    return digest
+
+
 def _json_schema(name: str, schema: dict) -> foxglove.MessageSchema:
     return foxglove.MessageSchema(encoding="json", schema=foxglove.Schema(
         name=name, encoding="jsonschema", data=json.dumps(schema).encode()))
@@ -127,14 +155,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, help="WebSocket port (default 8765; 0: any free port)")
     p.add_argument("--tls-cert", help="PEM certificate chain: serve wss:// (with --tls-key)")
     p.add_argument("--tls-key", help="PEM private key of --tls-cert")
-    p.add_argument("--read-only", action="store_true", help="no Foxglove services: a view that commands nothing")
+    p.add_argument("--operate", action="store_true",
+                   help="offer the commands that change the robot; each call needs the operator's token")
+    p.add_argument("--token-file", help="with --operate: the operator token's SHA-256 digest (operator-token.sha256)")
+    p.add_argument("--read-only", action="store_true", help="a view that changes nothing (the default)")
 
 
 def apply_arguments(cfg: ViewerConfig | None, args: argparse.Namespace) -> ViewerConfig:
     cfg = cfg or ViewerConfig()
-    upd = {f: getattr(args, f) for f in ("host", "port", "tls_cert", "tls_key") if getattr(args, f, None) is not None}
+    upd = {f: getattr(args, f) for f in ("host", "port", "tls_cert", "tls_key", "token_file")
+           if getattr(args, f, None) is not None}
+    if getattr(args, "operate", False):
+        upd["operate"] = True
     if getattr(args, "read_only", False):
-        upd["commands"] = False
+        upd["operate"] = False
     return validate_section({**cfg.model_dump(), **upd}, ViewerConfig, "command line", NAME) if upd else cfg
 
 
