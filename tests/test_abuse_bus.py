@@ -307,16 +307,197 @@ def test_a_second_stack_for_the_same_robot_refuses(stack, tmp_path):
     stack.assert_alive()
 
 
-def test_hpr_power_commands_with_the_operator_identity_only(stack):
-    """`hpr power` as documented: with the run's config it is the operator; without, it is refused."""
-    base = [sys.executable, "-m", "common.cli", "power", "set-sources", "battery+sc", "--robot", stack.robot,
-            "--rendezvous", stack.rendezvous, "--json", "--timeout", "5"]
-    env = {k: v for k, v in os.environ.items() if k != "ZENOH_CONFIG"}
-    anon = subprocess.run(base, cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
-    assert anon.returncode == 2 and "no power_manager answered" in anon.stderr, (anon.stdout, anon.stderr)
+def tool(*args: str, env: dict | None = None, timeout: float = 60) -> subprocess.CompletedProcess:
+    """An `hpr` command as a user types it beside the stack: no ZENOH_CONFIG, no HPR_CONFIG."""
+    base = {k: v for k, v in os.environ.items() if k not in ("ZENOH_CONFIG", "HPR_CONFIG", "HPR_RENDEZVOUS")}
+    return subprocess.run([sys.executable, "-m", "common.cli", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, env=dict(base, **(env or {})))
+
+
+def test_hpr_power_finds_the_run_and_commands_only_as_the_operator(stack, tmp_path):
+    """`hpr power status` beside `hpr up --sim` answers with no environment variable (the run's record); a
+    session without the run's credentials (no record to find) is refused by access control and says so."""
+    where = ["--robot", stack.robot, "--rendezvous", stack.rendezvous, "--json", "--timeout", "5"]
+    anon = tool("power", "set-sources", "battery+sc", *where, env={"HPR_RUNS_DIR": str(tmp_path / "none")})
+    assert anon.returncode == 2 and "is live" in anon.stderr and "did not answer" in anon.stderr, anon.stderr
+    assert "open development mesh" in anon.stderr, anon.stderr  # it says which config it used
     with stack.lock:
         assert stack.power[-1].configuration == "battery"
-    status = [sys.executable, "-m", "common.cli", "power", "status", *base[6:]]
-    op = subprocess.run(status, cwd=ROOT, capture_output=True, text=True, timeout=60,
-                        env=dict(env, ZENOH_CONFIG=str(stack.run_dir / "zenoh.json5")))
+    op = tool("power", "status", *where)
     assert op.returncode == 0 and json.loads(op.stdout)["ok"] is True, (op.stdout, op.stderr)
+    # another robot id: it says what it looked for, and which runs there are
+    other = tool("power", "status", "--robot", "nobody", "--rendezvous", stack.rendezvous)
+    assert other.returncode == 2 and "no power_manager of robot nobody seen" in other.stderr, other.stderr
+    assert f"{stack.robot} at {stack.rendezvous}" in other.stderr, other.stderr
+
+
+def test_hpr_record_and_a_plain_view_find_the_run(stack, tmp_path):
+    """`hpr record` records the run, and a plain `hpr view` serves it read-only, neither with any config."""
+    from tests.foxglove_ws import FoxgloveWsClient, ensure_client
+
+    out = tmp_path / "beside.mcap"
+    base = {k: v for k, v in os.environ.items() if k not in ("ZENOH_CONFIG", "HPR_CONFIG", "HPR_RENDEZVOUS")}
+    rec = subprocess.Popen([sys.executable, "-m", "common.cli", "record", str(out), "--robot", stack.robot,
+                            "--rendezvous", stack.rendezvous], cwd=ROOT, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True, env=base)
+    ensure_client()
+    port = free_port()
+    view = subprocess.Popen([sys.executable, "-m", "common.cli", "view", "--robot", stack.robot, "--rendezvous",
+                             stack.rendezvous, "--port", str(port)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, env=base)
+    client = None
+    try:
+        import socket
+
+        def listening() -> bool:
+            with socket.socket() as sk:
+                sk.settimeout(0.2)
+                return sk.connect_ex(("127.0.0.1", port)) == 0
+        assert wait_until(listening, 60, 0.1), "no viewer"
+        client = FoxgloveWsClient(f"ws://127.0.0.1:{port}")
+        offered = client.wait_for(lambda evs: [x["name"] for e in evs if e["ev"] == "services"
+                                               for x in e["services"]], 20, "services")
+        assert offered == [f"hpr/{stack.robot}/power_manager/status"], offered  # read-only: nothing that changes
+        client.send(op="call", service=f"hpr/{stack.robot}/power_manager/set_sources",
+                    request={"configuration": "battery+sc"}, id=1)
+        resp = client.wait_for(lambda evs: next((e for e in evs if e.get("id") == 1), None), 15, "the refusal")
+        assert resp["ev"] == "failure" and "no service" in resp["message"], resp
+        client.send(op="call", service=offered[0], request={}, id=2)
+        resp = client.wait_for(lambda evs: next((e for e in evs if e.get("id") == 2), None), 15, "the status")
+        assert resp["ev"] == "response" and resp["data"]["ok"] is True, resp
+        wheels = keys.WHEELS.key(stack.robot)
+        client.wait_for(lambda _e: wheels in client.channels(), 20, "wheels advertised")
+        client.send(op="subscribe", topics=[wheels])
+        client.wait_for(lambda _e: len(client.messages(wheels)) >= 20, 30, "wheels in the plain view")
+    finally:
+        if client is not None:
+            client.close()
+        for proc in (view, rec):
+            proc.send_signal(signal.SIGINT)
+        _, rec_err = rec.communicate(timeout=30)
+        view.communicate(timeout=30)
+    from services.recorder.mcapfile import Recording, iter_recording
+
+    topics = {ch.topic for _s, ch, _m in iter_recording(out, Recording(out))}
+    assert keys.MOTION_STATE.key(stack.robot) in topics and keys.WHEELS.key(stack.robot) in topics, (topics, rec_err)
+    assert "zenoh config" in rec_err and "`hpr up` run" in rec_err, rec_err  # it says which bus it joined
+
+
+def default_peer(rendezvous: str) -> zenoh.Session:
+    """Zenoh's default session (a peer, multicast scouting on) told only where the rendezvous is."""
+    conf = zenoh.Config()
+    conf.insert_json5("connect/endpoints", json.dumps([rendezvous]))
+    return zenoh.open(conf)
+
+
+@pytest.mark.parametrize("kind", ["client", "peer"])
+def test_a_plain_session_sees_all_traffic(stack, kind):
+    """Observing is open: a plain client and Zenoh's default peer at the rendezvous see every key the
+    stack publishes and its health tokens (their commands go nowhere: test_unauthenticated_commands_take_no_effect)."""
+    s = plain_client(stack.rendezvous) if kind == "client" else default_peer(stack.rendezvous)
+    counts: dict[str, int] = {}
+    tokens: set[str] = set()
+    lock = threading.Lock()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        with lock:
+            counts[str(sample.key_expr)] = counts.get(str(sample.key_expr), 0) + 1
+
+    r = stack.robot
+    sub = s.declare_subscriber(f"hpr/{r}/**", on_sample)
+    tok = s.liveliness().declare_subscriber(keys.health_pattern(r), lambda x: tokens.add(str(x.key_expr)),
+                                            history=True)
+    expected = {keys.WHEELS.key(r), keys.POWER.key(r), keys.MOTION_STATE.key(r), keys.POWER_STATE.key(r),
+                keys.MOTOR_CMD.key(r), keys.RELAY_CMD.key(r), keys.GPS_ENU.key(r), keys.SIM_CLOCK.key(r),
+                *(keys.DIAGNOSTICS.key(r, service=n) for n in ("motion", "power_manager", "collapse_detector", "sim"))}
+    try:
+        assert wait_until(lambda: expected <= set(counts) and len(tokens) >= 4 and counts[keys.WHEELS.key(r)] >= 200,
+                          30), (expected - set(counts), tokens)
+    finally:
+        sub.undeclare()
+        tok.undeclare()
+        s.close()
+
+
+def test_oversized_and_deep_queries_are_refused_before_parsing(stack):
+    """A 30 MiB request and 10 000 brackets to power_manager/cmd, as the operator: refused with one line,
+    counted in the power manager's diagnostics; the stack carries on."""
+    r = stack.robot
+    op = stack.identity("operator")
+    try:
+        assert bus.wait_for_liveliness(op, keys.health_token(r, "power_manager"), 20)
+        before = stack.diags["power_manager"].counters.get("queries_refused", 0)
+        key = keys.query_key(r, "power_manager", "cmd")
+        for payload, why in ((b"{" + b" " * (30 << 20) + b"}", "exceeds"), (b"[" * 10_000, "deeper")):
+            replies = list(op.get(key, payload=payload, timeout=10.0))
+            assert replies and replies[0].err is not None, replies
+            text = replies[0].err.payload.to_bytes().decode()
+            assert why in text and "\n" not in text, text
+        assert wait_until(lambda: stack.diags["power_manager"].counters.get("queries_refused", 0) >= before + 2, 10)
+        stack.assert_alive()
+    finally:
+        op.close()
+
+
+def test_a_steady_stamp_forger_cannot_drag_time(stack):
+    """An authorised identity (io_bridge's certificate) stamps each io/power 0.9 s past its previous one, 10 per
+    second for 30 s: only sim/clock moves the horizon, so its samples run past the margin and are refused,
+    and the power manager keeps counting the real ones all along."""
+    r = stack.robot
+    forger = stack.identity("io_bridge")
+    clock: list[int] = []
+    sub = forger.declare_subscriber(keys.SIM_CLOCK.key(r),
+                                    lambda x: clock.append(json.loads(x.payload.to_bytes())["stamp"]))
+    try:
+        assert bus.wait_for_liveliness(forger, keys.health_token(r, "power_manager"), 20)
+        assert wait_until(lambda: clock, 10), "no sim/clock"
+        before = stack.diags["power_manager"].counters.get("rejected", 0)
+        stamp = clock[-1]
+        enc = bus.encoding_for(m.PowerSample)
+        charges = [stack.charge()]
+        t0 = time.monotonic()
+        next_mark = t0 + 5.0
+        while time.monotonic() - t0 < 30.0:
+            stamp += 900_000_000
+            msg = power_sample(0, b1=(24.0, 0.0))
+            msg.stamp, msg.seq = stamp, 0
+            forger.put(keys.POWER.key(r), bus.encode(msg), encoding=enc)
+            if time.monotonic() >= next_mark:
+                charges.append(stack.charge())
+                next_mark += 5.0
+            time.sleep(0.1)
+        charges.append(stack.charge())
+        # the charge counted (the real 2–3 A load) in every 5 s of the forgery
+        assert all(b > a for a, b in zip(charges, charges[1:], strict=False)), charges
+        assert stack.diags["power_manager"].counters.get("rejected", 0) > before + 100
+        with stack.lock:
+            assert stack.power[-1].stamp < stamp - 60 * 10**9  # its time is the simulator's, not the forger's
+        stack.assert_alive()
+    finally:
+        sub.undeclare()
+        forger.close()
+
+
+def test_the_second_stack_check_believes_only_authenticated_tokens(stack, tmp_path):
+    """A process that holds fake health tokens at a rendezvous makes `hpr up` say so, not refuse; the real
+    stack's tokens (through its own run record and credentials) do refuse."""
+    from common.runner import ServiceError
+    from services.stack.up import refuse_second_stack
+
+    rendezvous = f"tcp/127.0.0.1:{free_port()}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", json.dumps([rendezvous]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    squatter = zenoh.open(conf)
+    fake = f"fake{os.getpid()}"
+    tokens = [squatter.liveliness().declare_token(keys.health_token(fake, n)) for n in ("motion", "power_manager")]
+    try:
+        note = refuse_second_stack(fake, rendezvous)
+        assert note is not None and "unauthenticated" in note and "motion" in note and "not believed" in note, note
+        with pytest.raises(ServiceError, match=f"robot {stack.robot} already has a running stack"):
+            refuse_second_stack(stack.robot, stack.rendezvous)
+    finally:
+        for t in tokens:
+            t.undeclare()
+        squatter.close()
