@@ -13,7 +13,16 @@ drift on both sides) and the figures are medians over the runs, every run listed
 Prints one JSON object as the last line: cpu_percent, messages_per_s, client_messages_per_s, dropped,
 latency_p99_us_with_viewer, latency_p99_us_without (and the p50s).
 
-    python benchmarks/viewer.py [--window 20] [--pairs 1]
+``--flood``: the second run of each pair is the viewer under attack instead — ``hpr up --sim --view
+--operate`` and 30 real Foxglove clients (tests/foxglove_client/flood.js) subscribed to 40 channels each,
+firing 200 service calls of 1 MiB at once every 2 s — against the stack without a viewer. The figures
+are the simulator's own: missed lockstep answers per second (``misses``) and the plant's answer
+latency (``answer_latency_p50_us``/``_p99_us``, io/wheels out to motion/cmd in, over its last 1000
+steps), plus what the viewer did with the calls (``calls_refused``). The flood's Node process runs under
+SCHED_IDLE like the viewer: what it measures is the viewer's work, not a co-located CPU hog's (which any
+process on the host can be, with or without a viewer).
+
+    python benchmarks/viewer.py [--window 20] [--pairs 1] [--flood]
 """
 
 from __future__ import annotations
@@ -38,6 +47,92 @@ from tests.conftest import free_port  # noqa: E402
 from tests.foxglove_ws import FoxgloveWsClient  # noqa: E402
 
 WARMUP_S = 8.0  # past start-up (imports, model load), as benchmarks/stack.py
+# The flood as first reported: 30 clients × 40 subscriptions, 200 concurrent 1 MiB status calls (every 2 s here)
+FLOOD = {"clients": 30, "subscriptions": 40, "calls": 200, "call_bytes": 1 << 20, "period_ms": 2000}
+
+
+def sim_diag(diags: list[m.Diagnostics]) -> m.Diagnostics | None:
+    return next((d for d in reversed(diags) if d.service == "sim"), None)
+
+
+def flood_run(window_s: float, flood: bool) -> dict:
+    """One run at 1x: without a viewer, or with one under the flood; the simulator's misses and latency."""
+    import subprocess
+
+    rendezvous = free_rendezvous()
+    robot = f"bf{os.getpid()}{int(flood)}"
+    port = free_port()
+    proc = up(rendezvous, robot, "--speed", "1.0", "--duration", str(window_s + 60),
+              *(["--view", str(port), "--operate"] if flood else []))
+    s = bus.open_session(None, rendezvous)
+    b = bus.Bus(s, robot)
+    diags: list[m.Diagnostics] = []
+    for name in ("sim", "viewer"):
+        b.subscribe(keys.DIAGNOSTICS, lambda msg, _k: diags.append(msg), service=name)
+    attacker = None
+    out: dict = {}
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and sim_diag(diags) is None:
+            time.sleep(0.2)
+        if flood:
+            from tests.foxglove_ws import ensure_client
+
+            client_dir = ensure_client().parent
+            attacker = subprocess.Popen(
+                ["node", str(client_dir / "flood.js"), f"ws://127.0.0.1:{port}", str(FLOOD["clients"]),
+                 str(FLOOD["subscriptions"]), str(FLOOD["calls"]), str(FLOOD["call_bytes"]),
+                 f"hpr/{robot}/power_manager/status", str(FLOOD["period_ms"])],
+                stdout=subprocess.PIPE, text=True,
+                preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0)))
+            assert attacker.stdout is not None
+            while time.monotonic() < deadline:
+                st = json.loads(attacker.stdout.readline())
+                if st["clients"] == FLOOD["clients"] and (st["calls_sent"] > 0 or not FLOOD["calls"]):
+                    break
+        time.sleep(WARMUP_S)
+        d0 = sim_diag(diags)
+        w0 = time.monotonic()
+        time.sleep(window_s)
+        d1 = sim_diag(diags)
+        assert d0 is not None and d1 is not None
+        wall = d1.uptime_s - d0.uptime_s
+        out["misses_per_s"] = round((d1.counters.get("misses", 0) - d0.counters.get("misses", 0)) / wall, 2)
+        out["steps_per_s"] = round((d1.counters.get("steps", 0) - d0.counters.get("steps", 0)) / wall, 1)
+        out["answer_latency_p50_us"] = d1.counters.get("answer_latency_p50_us", 0)
+        out["answer_latency_p99_us"] = d1.counters.get("answer_latency_p99_us", 0)
+        out["window_s"] = round(time.monotonic() - w0, 1)
+        if flood:
+            v = next((d for d in reversed(diags) if d.service == "viewer"), None)
+            out["viewer_calls"] = v.counters.get("calls", 0) if v else None
+            out["viewer_calls_refused"] = v.counters.get("calls_refused", 0) if v else None
+            out["viewer_clients"] = v.counters.get("clients", 0) if v else None
+    finally:
+        if attacker is not None:
+            attacker.kill()
+            attacker.communicate()
+        proc.terminate()
+        proc.communicate(timeout=60)
+        b.close()
+        s.close()
+    return out
+
+
+def flood_main(window_s: float, pairs: int) -> None:
+    runs: list[dict] = []
+    for _ in range(pairs):
+        runs.append({"flood": False, **flood_run(window_s, False)})
+        runs.append({"flood": True, **flood_run(window_s, True)})
+    fl = [r for r in runs if r["flood"]]
+    base = [r for r in runs if not r["flood"]]
+
+    def med(rs: list[dict], k: str) -> float:
+        return round(statistics.median(r[k] for r in rs), 2)
+
+    result = {k + suffix: med(rs, k) for k in ("misses_per_s", "answer_latency_p50_us", "answer_latency_p99_us")
+              for suffix, rs in (("_without_viewer", base), ("_flooded", fl))}
+    result.update({"flood": FLOOD, "load_average": round(os.getloadavg()[0], 1), "runs": runs})
+    print(json.dumps(result))
 
 
 def run(window_s: float, view: bool) -> dict:
@@ -111,7 +206,14 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--window", type=float, default=20.0, help="seconds of 1x running to measure over")
     p.add_argument("--pairs", type=int, default=1, help="alternate without/with this many times (medians)")
+    p.add_argument("--flood", action="store_true", help="the viewer under 30 clients' flood against no viewer")
+    for k, v in FLOOD.items():
+        p.add_argument(f"--flood-{k.replace('_', '-')}", type=int, default=v, help=f"with --flood ({k})")
     a = p.parse_args()
+    FLOOD.update({k: getattr(a, f"flood_{k}") for k in FLOOD})
+    if a.flood:
+        flood_main(a.window, a.pairs)
+        return
     runs: list[dict] = []
     for _ in range(a.pairs):
         runs.append({"view": False, **run(a.window, view=False)})

@@ -10,6 +10,10 @@ topic it names is one the viewer advertises. Tabs:
   network output against γ per pack and the relay states S1–S4 (thesis Fig. 55–82);
 - Events: the event log (every ``*/events`` as ``foxglove.Log``), the operator's services
   (set sources, reset a pack's SOC, reset the collapse detector) and the topic graph.
+
+The committed layout carries no secret: its buttons are refused until the view operates and a call
+carries the operator's token. ``--token-file FILE`` (the run's or robot's ``operator-token``) writes a
+layout whose buttons carry it — a private file, written owner-only with ``--out``.
 """
 
 from __future__ import annotations
@@ -38,7 +42,13 @@ def _split(direction: str, *items: fl.BasePanel | fl.SplitContainer | fl.TabCont
     return fl.SplitContainer(direction=direction, items=[fl.SplitItem(content=c) for c in items])  # type: ignore[arg-type]
 
 
-def build(robot: str = "r1") -> fl.Layout:
+def _request(fields: dict, token: str | None) -> str:
+    import json
+
+    return json.dumps({**fields, **({commands.TOKEN_FIELD: token} if token else {})})
+
+
+def build(robot: str = "r1", token: str | None = None) -> fl.Layout:
     k = {t: t.key(robot) for t in keys.ALL_TOPICS if "{" not in t.suffix}
     power, state, relays, motion = k[keys.POWER], k[keys.POWER_STATE], k[keys.RELAYS], k[keys.MOTION_STATE]
     fix = derive.derived_topic(k[keys.GPS_FIX])
@@ -78,13 +88,13 @@ def build(robot: str = "r1") -> fl.Layout:
     )
     service = {c.name: c.service_name(robot) for c in commands.COMMANDS}
     calls = [fl.ServiceCallPanel(title=f"sources: {conf}", config=fl.ServiceCallConfig(
-        service_name=service["power_manager/set_sources"], request_payload=f'{{"configuration": "{conf}"}}',
+        service_name=service["power_manager/set_sources"], request_payload=_request({"configuration": conf}, token),
         button_text=f"set {conf}")) for conf in CONFIGURATION_BUTTONS]
     calls += [fl.ServiceCallPanel(title=f"reset {p} SOC", config=fl.ServiceCallConfig(
-        service_name=service["power_manager/reset_soc"], request_payload=f'{{"pack": "{p}", "soc": 1.0}}',
+        service_name=service["power_manager/reset_soc"], request_payload=_request({"pack": p, "soc": 1.0}, token),
         button_text=f"{p} charged (SOC 1.0)")) for p in PACKS]
     calls.append(fl.ServiceCallPanel(title="reset the collapse detector", config=fl.ServiceCallConfig(
-        service_name=service["collapse_detector/reset"], request_payload='{"pack": ""}',
+        service_name=service["collapse_detector/reset"], request_payload=_request({"pack": ""}, token),
         button_text="reset both packs")))
     events = _split("row", fl.LogPanel(title="events", config=fl.LogConfig(show_name=True)),
                     _split("column", *calls), fl.TopicGraphPanel(title="who publishes what"))
@@ -93,13 +103,25 @@ def build(robot: str = "r1") -> fl.Layout:
                                                    fl.TabItem(title="Events", content=events)]))
 
 
-def render(robot: str = "r1") -> str:
+def render(robot: str = "r1", token: str | None = None) -> str:
     import json
 
-    return json.dumps(json.loads(build(robot).to_json()), indent=1) + "\n"
+    return json.dumps(json.loads(build(robot, token).to_json()), indent=1) + "\n"
 
 
 if __name__ == "__main__":
+    import os
+    from pathlib import Path
+
     ap = argparse.ArgumentParser(description="write the Foxglove layout for a robot id")
     ap.add_argument("--robot", default="r1")
-    sys.stdout.write(render(ap.parse_args().robot))
+    ap.add_argument("--token-file", help="the operator-token file: the layout's buttons carry it (keep it private)")
+    ap.add_argument("--out", help="write here (owner-only) instead of stdout")
+    a = ap.parse_args()
+    text = render(a.robot, Path(a.token_file).read_text().strip() if a.token_file else None)
+    if a.out:
+        fd = os.open(a.out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+    else:
+        sys.stdout.write(text)

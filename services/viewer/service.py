@@ -50,6 +50,7 @@ def main(ctx: ServiceContext) -> None:
     digest = read_token_digest(cfg) if cfg.operate else None
     gate = commands.CallGate(per_client_per_s=cfg.calls_per_s_per_client, total_per_s=cfg.calls_per_s,
                              in_flight=cfg.calls_in_flight)
+    log_limit = commands.CallGate(per_client_per_s=1.0, burst=1, total_per_s=1.0, in_flight=1 << 30)
 
     def service(cmd: commands.Command) -> foxglove.Service:
         def handler(req: foxglove.ServiceRequest) -> bytes:  # the SDK's thread
@@ -63,9 +64,10 @@ def main(ctx: ServiceContext) -> None:
                 finally:
                     gate.done()
             except commands.CallFailed as exc:
-                refused = str(exc).startswith(("refused", "rate limit", "busy"))
+                refused = not str(exc).startswith("no answer")  # this view said no (the robot did not answer)
                 ctx.counters["calls_refused" if refused else "call_failures"] += 1
-                if not why:  # a rate-limited flood is counted, not logged call by call
+                if log_limit.admit(0) is None:  # a flood is counted, and logged at most once a second
+                    log_limit.done()
                     text = f"{cmd.name} (client {req.client_id}): {exc}"
                     ctx.call_soon(lambda: ctx.event("call_refused" if refused else "call_failed", text, "warning"))
                 raise
