@@ -29,7 +29,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 # How long a tool looks for the power manager's health token before saying it sees none: a live stack's
 # token reaches a new session within 20–300 ms on 2 busy cores (services/stack/up.py STACK_CHECK_S).
-SEE_TIMEOUT_S = 1.0
+SEE_TIMEOUT_S = 0.8
 
 
 def query(args: argparse.Namespace, request: dict[str, Any]) -> tuple[int, dict[str, Any] | None]:
