@@ -85,13 +85,15 @@ def _trusted(path: Path) -> bool:
 
 
 def _alive(pid: int) -> bool:
+    """``pid`` is a live `hpr up` of this user (not a reused pid: its command line says so)."""
     try:
         os.kill(pid, 0)
-    except ProcessLookupError:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except (ProcessLookupError, PermissionError):  # gone, or someone else's process: not our run
         return False
-    except PermissionError:  # someone else's process: not our run
-        return False
-    return True
+    except OSError:  # no /proc: trust the signal
+        return True
+    return b"up" in argv and any(a.endswith((b"hpr", b"common.cli")) for a in argv)
 
 
 def _read(path: Path) -> RunRecord | None:

@@ -212,3 +212,19 @@ def test_config_binds_loopback_by_default_and_checks_tls_and_host():
         ViewerConfig(host="robot.example")
     with pytest.raises(ValidationError):
         ViewerConfig(port=70000)
+
+
+def test_client_budget_thins_the_fast_channels_evenly():
+    from services.viewer.bridge import strides
+
+    rates = {"hpr/r1/io/wheels": 100.0, "hpr/r1/io/power": 100.0, "hpr/r1/power/state": 10.0,
+             "hpr/r1/power/events": 0.2}
+    one = dict.fromkeys(rates, 1)
+    assert strides(rates, one, 4000.0) == {}  # one client watching everything fits
+    thirty = dict.fromkeys(rates, 30)
+    k = strides(rates, thirty, 4000.0)
+    assert set(k) == {"hpr/r1/io/wheels", "hpr/r1/io/power"} and len(set(k.values())) == 1  # the slow go whole
+    stride = k["hpr/r1/io/wheels"]
+    sent = sum(r / k.get(t, 1) * thirty[t] for t, r in rates.items())
+    assert sent <= 4000.0 < sum(r / (stride - 1) * thirty[t] if t in k else r * thirty[t] for t, r in rates.items())
+    assert strides(rates, {}, 1.0) == {}  # nobody subscribed: nothing to thin

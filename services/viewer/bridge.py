@@ -10,12 +10,19 @@ publisher's ``seq``: a gap is a message lost on the way to the view (in the ring
 is counted in ``dropped``. The server (foxglove-sdk) keeps a bounded backlog per client and drops
 that client's oldest messages when it falls behind, so a stalled browser never blocks the
 forwarder, let alone the bus.
+
+The work done for clients is bounded too (:func:`strides`): the server sends each message once per
+subscriber, so many clients multiply it; when the messages/s to all clients together would pass
+``budget``, the fast channels are thinned evenly — every k-th message of each channel above
+:data:`THIN_ABOVE_HZ` — until they fit, and what was left out is counted in ``thinned``. Slow
+channels (state, events, alarms, diagnostics) always go whole.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -45,6 +52,22 @@ _DERIVED: dict[keys.Topic, _Derived] = {
 }
 DERIVED_TOPICS = tuple(_DERIVED)
 MAX_TRACKED_KEYS = busmod.MAX_TRACKED_KEYS  # seq bookkeeping is bounded like the bus's reject counts
+# Channels faster than this may be thinned under the client budget: the 100 Hz keys (io/wheels, io/power,
+# motion/cmd, motion/state); the 1–10 Hz ones (state, events, alarms, diagnostics, GPS) never are.
+THIN_ABOVE_HZ = 20.0
+REBALANCE_S = 1.0  # how often the per-channel rates and the strides are recomputed
+
+
+def strides(rates_hz: dict[str, float], subscribers: dict[str, int], budget: float) -> dict[str, int]:
+    """Per channel, forward every k-th message so that Σ rate/k × subscribers ≤ ``budget`` (messages/s to
+    all clients): one k for every channel above :data:`THIN_ABOVE_HZ` (the slow ones go whole), the
+    smallest that fits; 1 everywhere when it fits already."""
+    slow = sum(r * subscribers.get(t, 0) for t, r in rates_hz.items() if r <= THIN_ABOVE_HZ)
+    fast = sum(r * subscribers.get(t, 0) for t, r in rates_hz.items() if r > THIN_ABOVE_HZ)
+    if fast + slow <= budget or fast == 0:
+        return {}
+    k = max(2, -(-fast // max(1.0, budget - slow)))  # ceil: the fast ones share what the slow ones leave
+    return {t: int(k) for t, r in rates_hz.items() if r > THIN_ABOVE_HZ}
 
 
 @dataclass
@@ -55,14 +78,20 @@ class _Route:
     topic: keys.Topic | None
     derived: Any = None  # the derived channel's BaseChannel
     derived_topic: str = ""
+    stride: int = 1  # forward every stride-th sample (the client budget, :func:`strides`)
+    count: int = 0  # samples seen since the last rebalance
 
 
 class Bridge:
     """Owns the ring subscription, the forwarder thread and the channels."""
 
     def __init__(self, *, queue: int, flush_period_s: float, context: foxglove.Context | None = None,
-                 on_time: Callable[[int], None] | None = None) -> None:
+                 on_time: Callable[[int], None] | None = None, budget: float = float("inf"),
+                 subscribers: Callable[[], dict[str, int]] | None = None) -> None:
         self.context = context
+        self.budget = budget  # messages/s to all clients together
+        self._subscribers = subscribers or dict  # topic → clients subscribed to it (the server's listener)
+        self._last_rebalance = 0.0
         self.queue = queue
         self.flush_period_s = flush_period_s
         self.counters: Counter[str] = Counter()
@@ -140,6 +169,23 @@ class Bridge:
     def _run(self) -> None:
         while not self._stop.wait(self.flush_period_s):
             self.drain()
+            now = time.monotonic()
+            if now - self._last_rebalance >= REBALANCE_S:
+                self.rebalance(now - self._last_rebalance if self._last_rebalance else REBALANCE_S)
+                self._last_rebalance = now
+
+    def rebalance(self, period_s: float) -> None:
+        """The rates of the last ``period_s`` and the strides that keep the clients' messages in budget."""
+        rates = {}
+        for key, route in self._routes.items():
+            rates[key] = route.count / period_s
+            route.count = 0
+        subs = self._subscribers()
+        fan = {key: subs.get(key, 0) + subs.get(route.derived_topic, 0) for key, route in self._routes.items()}
+        k = strides(rates, fan, self.budget)
+        for key, route in self._routes.items():
+            route.stride = k.get(key, 1)
+        self.counters["thin_stride"] = max(k.values(), default=1)
 
     def drain(self) -> int:
         """Forward what the ring holds now (at most ``queue`` samples); returns how many."""
@@ -187,6 +233,10 @@ class Bridge:
             log_time = self.now_ns
         if log_time > self.now_ns:
             self.now_ns = log_time
+        route.count += 1
+        if route.stride > 1 and route.count % route.stride:  # over the client budget: thinned, counted
+            self.counters["thinned"] += 1
+            return
         route.channel.log(payload, log_time, None)
         self.counters["forwarded"] += 1
         if route.derived is not None:

@@ -16,6 +16,10 @@ BACKLOG = 1024
 # The ring between Zenoh and the forwarder: 2048 samples, ~5 s of the stack's ~400 msg/s at 1x and
 # ~0.6 s of lockstep at 8x (benchmarks/viewer.py, benchmarks/stack.py).
 QUEUE = 2048
+# Messages per second the server may send to all its clients together: the stack publishes ~400 msg/s at 1x
+# (benchmarks/viewer.py), so 4000 is ten clients watching everything; more clients thin the 100 Hz channels
+# (services/viewer/bridge.py strides) instead of multiplying the host's work without bound.
+CLIENT_BUDGET = 4000.0
 # Forwarder period: each drain hands a batch to the server, whose sender then wakes once per batch
 # (measured: 5.8 % → 4.1 % of a core at 10 ms → 50 ms, benchmarks/viewer.py); 50 ms is the view's
 # added latency, three frames of a 60 Hz panel.
@@ -34,6 +38,8 @@ class ViewerConfig(StrictModel):
                        description="samples buffered between the bus and the server; the oldest is dropped when full")
     flush_period_s: float = Field(default=FLUSH_PERIOD_S, gt=0.0, le=1.0,
                                   description="how often the forwarder hands queued samples to the server")
+    client_budget: float = Field(default=CLIENT_BUDGET, gt=0.0, description="messages/s to all clients together; "
+                                 "beyond it the 100 Hz channels are thinned evenly (counted in thinned)")
     tls_cert: Path | None = Field(default=None, description="PEM certificate chain: serve wss:// (docs/viewer.md)")
     tls_key: Path | None = Field(default=None, description="PEM private key of tls_cert")
     operate: bool = Field(default=False, description="offer the commands that change the robot as Foxglove "

@@ -46,9 +46,21 @@ class Listener(ServerListener):
         self.bridge = bridge
         self.counters = counters
         self.subscriptions: dict[int, set[int]] = {}
+        self.topics: dict[int, str] = {}  # channel id → topic
         self._on_playback = on_playback
 
+    def subscribers(self) -> dict[str, int]:
+        """Topic → how many clients are subscribed to it (the bridge's client budget)."""
+        out: dict[str, int] = {}
+        for chans in list(self.subscriptions.values()):
+            for cid in list(chans):
+                topic = self.topics.get(cid)
+                if topic is not None:
+                    out[topic] = out.get(topic, 0) + 1
+        return out
+
     def on_subscribe(self, client: Any, channel: Any) -> None:
+        self.topics[channel.id] = channel.topic
         self.subscriptions.setdefault(client.id, set()).add(channel.id)
         self.counters["subscriptions"] = sum(len(s) for s in self.subscriptions.values())
         self.counters["clients"] = sum(1 for s in self.subscriptions.values() if s)
@@ -87,6 +99,8 @@ def start(cfg: ViewerConfig, bridge: Bridge, counters: Counter, *, services: lis
     if live:
         caps += [Capability.ConnectionGraph, *([Capability.Services] if services else [])]
     listener = Listener(bridge, counters, on_playback)
+    bridge.budget = cfg.client_budget
+    bridge._subscribers = listener.subscribers
     try:
         server = foxglove.start_server(name=cfg.name, host=cfg.host, port=cfg.port, capabilities=caps,
                                        server_listener=listener, supported_encodings=["json"],
