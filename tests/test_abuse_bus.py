@@ -380,7 +380,7 @@ def test_hpr_record_and_a_plain_view_find_the_run(stack, tmp_path):
 
     topics = {ch.topic for _s, ch, _m in iter_recording(out, Recording(out))}
     assert keys.MOTION_STATE.key(stack.robot) in topics and keys.WHEELS.key(stack.robot) in topics, (topics, rec_err)
-    assert "zenoh config" in rec_err and "`hpr up` run" in rec_err, rec_err  # it says which bus it joined
+    assert "zenoh config" in rec_err and "`hpr up` run" in rec_err, rec_err  # it says which bus it recorded
 
 
 def default_peer(rendezvous: str) -> zenoh.Session:

@@ -85,8 +85,9 @@ def test_lockstep_protocol_order_answers_and_bit_for_bit_repeat(rendezvous):
     wheels = [json.loads(p) for p in a[keys.WHEELS.key(ROBOT)]]
     clocks = [json.loads(p) for p in a[keys.SIM_CLOCK.key(ROBOT)]]
     assert len(wheels) == 300 and [w["step"] for w in wheels] == list(range(1, 301))
-    # sim/clock at 10 Hz (clock_period_s): consumers also follow the stamps of io/*
-    assert [c["stamp"] for c in clocks] == [k * 10_000_000 for k in range(10, 301, 10)]
+    # sim/clock at 10 Hz (clock_period_s), and at the first step whatever its number (time starts there);
+    # consumers also follow the stamps of io/*, at most the bus's margin past the last tick
+    assert [c["stamp"] for c in clocks] == [10_000_000] + [k * 10_000_000 for k in range(10, 301, 10)]
     assert all(c["lockstep"] for c in clocks)
     assert len(a[keys.GPS_FIX.key(ROBOT)]) == 30 and len(a[keys.POWER.key(ROBOT)]) == 300
     assert 30 <= len(a[keys.RELAYS.key(ROBOT)]) <= 31
@@ -101,7 +102,7 @@ def test_lockstep_protocol_order_answers_and_bit_for_bit_repeat(rendezvous):
             steps.append(cur)
             cur = []
     assert all(s[0].endswith("/sim/clock") for s in steps if any(k.endswith("/sim/clock") for k in s))
-    assert sum(1 for s in steps if s[0].endswith("/sim/clock")) == 30
+    assert sum(1 for s in steps if s[0].endswith("/sim/clock")) == 31
     assert all(s[-1].endswith("/io/wheels") for s in steps)
     # every step was answered in time: no misses, and the robot moves under the stand-in controller
     m = re.search(r"stopped after (\d+) steps, (\d+) misses", log)

@@ -69,12 +69,14 @@ def cmd_record(args: argparse.Namespace) -> int:
     try:
         where = resolve_bus(args)
         robot_config = where.config
-        print(f"hpr record: robot {robot_config.robot.id} at {robot_config.bus.rendezvous} ({where.describe()})",
-              file=sys.stderr, flush=True)
         section = robot_config.section("recorder", SERVICE.config_model)
         args.out = args.target
         section = apply_arguments(section, args)
-        return runner.run(SERVICE, robot_config, section, args.zenoh_config)
+        rc = runner.run(SERVICE, robot_config, section, args.zenoh_config)
+        if rc == 0:  # which bus it was, once the run is over (an error stays one line)
+            print(f"hpr record: recorded robot {robot_config.robot.id} at {robot_config.bus.rendezvous} "
+                  f"({where.describe()})", file=sys.stderr)
+        return rc
     except (cfgmod.ConfigError, runner.ServiceError) as exc:
         return fail("hpr record", exc)
     except KeyboardInterrupt:
@@ -119,8 +121,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     try:
         opts = ReplayOptions(rate=None if args.max else args.rate, loop=args.loop, start_offset_s=args.start_offset,
                              keys=args.keys, remap_robot=args.remap_robot, clock=args.clock, max_loops=args.loops)
-        args.robot = args.remap_robot  # the robot whose `hpr up --sim` run it joins, if no config is given
-        where = resolve_bus(args)
+        # the robot whose `hpr up --sim` run it joins if no config is given (--clock here is replay's own flag)
+        where = resolve_bus(argparse.Namespace(config=args.config, zenoh_config=args.zenoh_config,
+                                               rendezvous=args.rendezvous, robot=args.remap_robot))
         print(f"hpr replay: onto robot {where.config.robot.id}'s bus at {where.config.bus.rendezvous} "
               f"({where.describe()})", file=sys.stderr, flush=True)
         session = bus.open_session(where.zenoh_config, where.config.bus.rendezvous)
