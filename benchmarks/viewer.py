@@ -18,7 +18,9 @@ latency_p99_us_with_viewer, latency_p99_us_without (and the p50s).
 firing 200 service calls of 1 MiB at once every 2 s — against the stack without a viewer. The figures
 are the simulator's own: missed lockstep answers per second (``misses``) and the plant's answer
 latency (``answer_latency_p50_us``/``_p99_us``, io/wheels out to motion/cmd in, over its last 1000
-steps), plus what the viewer did with the calls (``calls_refused``). The flood's Node process runs under
+steps), plus what the viewer did with the calls (``calls_refused``). ``--floor`` adds a third run per round: no
+viewer, the same call bytes sent by as many connections into a WebSocket sink that drops them
+(tests/foxglove_client/sink.js) — the cost of moving them on this host at all. The flood's Node process runs under
 SCHED_IDLE like the viewer: what it measures is the viewer's work, not a co-located CPU hog's (which any
 process on the host can be, with or without a viewer).
 
@@ -55,8 +57,14 @@ def sim_diag(diags: list[m.Diagnostics]) -> m.Diagnostics | None:
     return next((d for d in reversed(diags) if d.service == "sim"), None)
 
 
-def flood_run(window_s: float, flood: bool) -> dict:
-    """One run at 1x: without a viewer, or with one under the flood; the simulator's misses and latency."""
+def idle() -> None:
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+
+
+def flood_run(window_s: float, flood: bool, floor: bool = False) -> dict:
+    """One run at 1x: without a viewer, or with one under the flood; the simulator's misses and latency.
+    ``floor``: no viewer, but the flood's call bytes sent to a WebSocket sink that drops them
+    (tests/foxglove_client/sink.js): what moving those bytes on this host costs the loop by itself."""
     import subprocess
 
     rendezvous = free_rendezvous()
@@ -75,6 +83,16 @@ def flood_run(window_s: float, flood: bool) -> dict:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and sim_diag(diags) is None:
             time.sleep(0.2)
+        if floor:
+            from tests.foxglove_ws import ensure_client
+
+            attacker = subprocess.Popen(
+                ["node", str(ensure_client().parent / "sink.js"), str(port), str(FLOOD["clients"]),
+                 str(FLOOD["calls"]), str(FLOOD["call_bytes"]), str(FLOOD["period_ms"])],
+                stdout=subprocess.PIPE, text=True, preexec_fn=idle)
+            assert attacker.stdout is not None
+            while time.monotonic() < deadline and json.loads(attacker.stdout.readline())["frames"] == 0:
+                pass
         if flood:
             from tests.foxglove_ws import ensure_client
 
@@ -83,8 +101,7 @@ def flood_run(window_s: float, flood: bool) -> dict:
                 ["node", str(client_dir / "flood.js"), f"ws://127.0.0.1:{port}", str(FLOOD["clients"]),
                  str(FLOOD["subscriptions"]), str(FLOOD["calls"]), str(FLOOD["call_bytes"]),
                  f"hpr/{robot}/power_manager/status", str(FLOOD["period_ms"])],
-                stdout=subprocess.PIPE, text=True,
-                preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0)))
+                stdout=subprocess.PIPE, text=True, preexec_fn=idle)
             assert attacker.stdout is not None
             while time.monotonic() < deadline:
                 st = json.loads(attacker.stdout.readline())
@@ -107,6 +124,7 @@ def flood_run(window_s: float, flood: bool) -> dict:
             out["viewer_calls"] = v.counters.get("calls", 0) if v else None
             out["viewer_calls_refused"] = v.counters.get("calls_refused", 0) if v else None
             out["viewer_clients"] = v.counters.get("clients", 0) if v else None
+            out["viewer_thin_stride"] = v.counters.get("thin_stride", 1) if v else None
     finally:
         if attacker is not None:
             attacker.kill()
@@ -118,19 +136,23 @@ def flood_run(window_s: float, flood: bool) -> dict:
     return out
 
 
-def flood_main(window_s: float, pairs: int) -> None:
+def flood_main(window_s: float, pairs: int, floor: bool) -> None:
     runs: list[dict] = []
     for _ in range(pairs):
         runs.append({"flood": False, **flood_run(window_s, False)})
         runs.append({"flood": True, **flood_run(window_s, True)})
+        if floor:
+            runs.append({"flood": False, "floor": True, **flood_run(window_s, False, floor=True)})
     fl = [r for r in runs if r["flood"]]
-    base = [r for r in runs if not r["flood"]]
+    base = [r for r in runs if not r["flood"] and not r.get("floor")]
+    bytes_only = [r for r in runs if r.get("floor")]
 
     def med(rs: list[dict], k: str) -> float:
         return round(statistics.median(r[k] for r in rs), 2)
 
+    groups = (("_without_viewer", base), ("_flooded", fl), *((("_bytes_only", bytes_only),) if floor else ()))
     result = {k + suffix: med(rs, k) for k in ("misses_per_s", "answer_latency_p50_us", "answer_latency_p99_us")
-              for suffix, rs in (("_without_viewer", base), ("_flooded", fl))}
+              for suffix, rs in groups}
     result.update({"flood": FLOOD, "load_average": round(os.getloadavg()[0], 1), "runs": runs})
     print(json.dumps(result))
 
@@ -207,12 +229,13 @@ def main() -> None:
     p.add_argument("--window", type=float, default=20.0, help="seconds of 1x running to measure over")
     p.add_argument("--pairs", type=int, default=1, help="alternate without/with this many times (medians)")
     p.add_argument("--flood", action="store_true", help="the viewer under 30 clients' flood against no viewer")
+    p.add_argument("--floor", action="store_true", help="with --flood: also the flood's call bytes into a sink")
     for k, v in FLOOD.items():
         p.add_argument(f"--flood-{k.replace('_', '-')}", type=int, default=v, help=f"with --flood ({k})")
     a = p.parse_args()
     FLOOD.update({k: getattr(a, f"flood_{k}") for k in FLOOD})
     if a.flood:
-        flood_main(a.window, a.pairs)
+        flood_main(a.window, a.pairs, a.floor)
         return
     runs: list[dict] = []
     for _ in range(a.pairs):
