@@ -24,13 +24,17 @@ import numpy as np
 from experiments.lifetime import drive
 from models.body import BodyParams
 from models.diode import DiodeParams
+from models.motor import MotorParams
 from models.robot import CONTROL_PERIOD_S
 from services.motion.config import MotionSection
 from services.sim.plant import PlantConfig
 
 DRIVE_CYCLE_S = 240.0  # the training stretch (0–120 s) and the evaluation stretch after it (120–240 s)
 # the plant the shipped drive cycle was recorded on: no body inertia, its calibration then (docs/sim.md)
-TRAINED_ON = PlantConfig(body=BodyParams(inertia=False, rolling_coeff=0.0072), diodes=DiodeParams(model="ideal"))
+# (C_rr 0.0072 on Table 13's printed motor: 0.0072·N at the wheel, N = K_b/K_t, the same currents; models/body.py)
+TRAINED_ON = PlantConfig(body=BodyParams(inertia=False, rolling_coeff=0.0072 * MotorParams.table13().gear_ratio,
+                                         turn_torque_nm=0.05 * MotorParams.table13().gear_ratio),
+                         diodes=DiodeParams(model="ideal"))
 # the controller it was recorded under: the per-wheel design on the motor's J_eq with the tuning of then
 # (GPC n_y 10, λ 1; KF Q 0.03, R 0.1 of thesis §5.1; GPS gain 0.3; IOSFL k 1), docs/sim.md "Speed loop redesign"
 RECORDED_WITH = MotionSection.model_validate({

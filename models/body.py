@@ -9,7 +9,8 @@ the wheel speeds are taken as their step average, and the pose is integrated exa
 resulting arc (no Euler heading error in turns). x is East, y North, θ counter-clockwise from East,
 so the pose is directly in the ENU frame of the simulated GPS.
 
-Load torque on each wheel (referred to the wheel, like Table 13's motor parameters):
+Load torque on each wheel, at the wheel (the torque balance of ``models.motor.MotorParams.robot()``,
+Table 13 referred to the wheel with K_t' = K_b):
 
     T_L = (m·g·C_rr·r/2)·tanh(ω/ω_s) + T_turn·tanh(ω/ω_s)·|ω_R − ω_L|/(|ω_R| + |ω_L| + ε)
 
@@ -132,9 +133,14 @@ class BodyParams(StrictModel):
                                     description="uniform 22 kg over Table 1's 650 × 330 mm footprint")
     inertia: bool = Field(default=True, description="reflect the body's mass and yaw inertia to the wheels "
                                                     "(False: the motor's J_eq only, the model before)")
-    rolling_coeff: float = Field(default=0.0072, ge=0.0, description="calibrated to Table 10's current with both "
-                                 "drivers (0.0045 while the wheel loops ignored the body's inertia), docs/sim.md")
-    turn_torque_nm: float = Field(default=0.05, ge=0.0, description="scrub torque while turning, calibrated")
+    # Torques at the wheel, for the wheel-referred motor (models.motor.MotorParams.robot, K_t' = K_b). The load
+    # calibrated on Table 13's printed model (C_rr 0.0072, scrub 0.05 N·m) entered it divided by the gearbox
+    # N = K_b/K_t = 13.79; at the wheel the same current draw is N times it: C_rr 0.0993, 0.689 N·m — rolling
+    # resistance plus every drag the identified B_m leaves out (castor, tyre, gearbox under load), docs/models.md.
+    rolling_coeff: float = Field(default=0.0993, ge=0.0, description="calibrated to Table 10's current with both "
+                                 "drivers, at the wheel (docs/models.md \"Robot body and load\", docs/sim.md)")
+    turn_torque_nm: float = Field(default=0.689, ge=0.0, description="scrub torque while turning at the wheel, "
+                                  "calibrated")
     smooth_rad_s: float = Field(default=0.2, gt=0.0, description="tanh smoothing of Coulomb terms at standstill")
 
     def wheel_mass_matrix(self) -> tuple[float, float]:

@@ -22,12 +22,19 @@ Table 9 (docs/models.md); the modified Table 9 motor gives num ≈ [0.03829, 0.0
 den ≈ [1, −0.88098, −0.10372].
 
 Parameter sets (docs/models.md, "PMDC motors"):
-- ``MotorParams.robot()``: thesis Table 13, identified on the robot and referred to the wheel
-  (DC gain ≈ 0.81 rad/s/V, so 24 V ≈ 19.5 rad/s ≈ Table 1's 20 rad/s). K_b ≠ K_t (1.0146 vs
-  0.07358) is what the thesis identified: kept as is. One consequence: with K_b ≠ K_t the motor
-  is not energy-conservative as a transducer (mechanical power K_t·i·ω ≠ back-EMF power K_b·ω·i);
-  the electrical side (what the bus sees) follows eq. 11 exactly, which is what matters for power.
-- ``MotorParams.bench()``: thesis Table 9 with the modified R_a = 9 Ω used for the GPC bench tests.
+- ``MotorParams.table13()``: thesis Table 13 as printed, identified on the robot with the speed at
+  the wheel: K_b = 1.0146 V·s/rad at the wheel but K_t = 0.07358 N·m/A, the motor shaft's constant.
+  Their ratio N = K_b/K_t = 13.79 is the gearbox (the thesis's robot platform has "2 motors,
+  2 gearboxes"): eq. 12 as identified is the wheel's torque balance divided by N. Taken literally
+  with wheel-side loads it is not a transducer: it returns K_b·ω·i to the bus for K_t·ω·i of shaft
+  power (a hard stop returned 4–5× the kinetic energy it removed).
+- ``MotorParams.robot()``: the same motor with everything at the wheel (``referred_to_wheel``):
+  K_t' = K_b, J' = N·J_eq, B' = N·B_m. Eq. 79's voltage→speed and voltage→current transfer
+  functions are unchanged (numerator and denominator both × N: DC gain 0.8132 rad/s/V), so the
+  identified behaviour is kept, and the transducer conserves energy (K_t'·i·ω = K_b·ω·i). Body
+  inertia and load torques computed at the wheel (``models.body``) enter it as they are.
+- ``MotorParams.bench()``: thesis Table 9 with the modified R_a = 9 Ω used for the GPC bench tests
+  (K_b = K_t already, N = 1).
 
 Two wheels on the robot body (``DriveTrain``): eq. 12 per wheel with the body's inertia reflected
 through the mass matrix [[J + M_s, M_c], [M_c, J + M_s]] (``models.body.wheel_mass_matrix``,
@@ -70,9 +77,29 @@ class MotorParams:
                 raise ValueError(f"MotorParams.{name} must be a finite positive number, got {value!r}")
 
     @classmethod
-    def robot(cls) -> MotorParams:
-        """Thesis Table 13 (docs/models.md "Robot motor"): the robot's motors, referred to the wheel."""
+    def table13(cls) -> MotorParams:
+        """Thesis Table 13 as printed (docs/models.md "Robot motor"): speed at the wheel, K_t at the motor shaft."""
         return cls(R_a=1.13091922, K_b=1.0146, K_t=0.07358, L_a=0.0345, B_m=0.014, J_eq=0.0031)
+
+    @classmethod
+    def robot(cls) -> MotorParams:
+        """The robot's motor + gearbox referred to the wheel: Table 13 through ``referred_to_wheel`` (module doc)."""
+        return cls.table13().referred_to_wheel()
+
+    @property
+    def gear_ratio(self) -> float:
+        """N = K_b/K_t: 13.79 for Table 13 (the gearbox: K_t the motor shaft's, K_b the wheel's), 1 for Table 9."""
+        return self.K_b / self.K_t
+
+    def referred_to_wheel(self) -> MotorParams:
+        """K_t' = K_b, J' = N·J_eq, B' = N·B_m with N = K_b/K_t (docs/models.md "Robot motor").
+
+        Eq. 12 divided through by N: the torque balance at the wheel. Eq. 79's numerator K_t and every
+        denominator coefficient (L·J, R·J + L·B, R·B + K_b·K_t) scale by N, so ω/v_a and i_a/v_a are
+        the same transfer functions; the load torque that enters is N times the printed model's.
+        """
+        n = self.gear_ratio
+        return replace(self, K_t=self.K_b, J_eq=self.J_eq * n, B_m=self.B_m * n)
 
     @classmethod
     def bench(cls) -> MotorParams:
@@ -290,6 +317,13 @@ class DriveTrain:
         self._ic = self._id = 0.0
         self.omega_left, self.omega_right = float(omega_left), float(omega_right)
         self.current_left = self.current_right = self.mean_left = self.mean_right = 0.0
+
+    def restore(self, omega_left: float, omega_right: float, current_left: float, current_right: float) -> None:
+        """Put the state back to (ω_L, ω_R, i_L, i_R), e.g. to redo a step the bus could not supply."""
+        self.omega_left, self.omega_right = omega_left, omega_right
+        self.current_left, self.current_right = current_left, current_right
+        self._wc, self._wd = 0.5 * (omega_right + omega_left), 0.5 * (omega_right - omega_left)
+        self._ic, self._id = 0.5 * (current_right + current_left), 0.5 * (current_right - current_left)
 
     def step(self, v_l: float, v_r: float, t_l: float, t_r: float, on_l: bool = True, on_r: bool = True) -> None:
         if not (on_l and on_r):

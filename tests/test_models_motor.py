@@ -18,7 +18,7 @@ MOTORS = Path(__file__).resolve().parent / "data" / "reference" / "thesis-motor-
 def test_parameter_sets_are_thesis_tables_9_and_13():
     with MOTORS.open() as f:
         rows = {r["motor"]: r for r in csv.DictReader(f)}
-    for name, params in (("robot", MotorParams.robot()), ("dspace_modified", MotorParams.bench())):
+    for name, params in (("robot", MotorParams.table13()), ("dspace_modified", MotorParams.bench())):
         r = rows[name]
         assert (params.R_a, params.K_b, params.K_t, params.L_a, params.B_m, params.J_eq) == pytest.approx(
             (float(r["R_a_ohm"]), float(r["K_b"]), float(r["K_t_Nm_per_A"]), float(r["L_a_H"]), float(r["B_m"]),

@@ -253,6 +253,33 @@ def test_all_relays_open_is_a_brownout_but_the_sensors_still_read_the_sources():
     assert not back.brownout and back.bus_v > 20.0 and back.omega_left > 5.0
 
 
+def test_a_brownout_step_takes_no_energy_from_nowhere():
+    """The bus collapses (all relays open) while the motors accelerate at 12 V: that step and every
+    brown-out step after it draw nothing from the bus, so the wheels coast: the body's kinetic energy
+    (½mv² + ½I_zθ̇² + ½JΣω², models.body) only falls, and the ledger's bridge energy does not move."""
+    from models.body import kinetic_energy
+
+    plant = Plant(PlantConfig(sources="battery"))
+    for _ in range(5):
+        plant.step(12.0, 12.0)  # accelerating: each powered step adds kinetic energy
+    p, b = plant.drive.params, plant.cfg.body
+
+    def ek() -> float:
+        return kinetic_energy(p.J_eq, b.mass_kg, b.yaw_inertia_kgm2, plant.drive.omega_left, plant.drive.omega_right)
+
+    e_prev = ek()
+    plant.set_relays(False, False, False, False)
+    motors_j = plant.ledger.motors_j
+    sources_j = plant.ledger.sources_j
+    for _ in range(20):
+        out = plant.step(12.0, 12.0)
+        assert out.brownout and out.v_left == out.v_right == 0.0 and out.motor_left_a == 0.0
+        e = ek()
+        assert e <= e_prev  # no source: the wheels can only lose energy (friction, load torque)
+        e_prev = e
+    assert plant.ledger.motors_j == motors_j and plant.ledger.sources_j == sources_j
+
+
 def test_per_pack_parameters_from_config():
     from models.battery import PackParams
 

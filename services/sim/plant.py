@@ -5,7 +5,8 @@ One step k → k+1 (all inputs held over the step, zero-order hold):
 1. faults due at t_k are applied (``services.sim.faults``);
 2. each MegaMoto H-bridge applies v_a = clip(v_cmd, ±V_bus) — limited by the bus voltage of the
    previous step (the bridge's PWM duty cannot exceed 100 %) — or leaves the armature open
-   (driver fault, brown-out);
+   (driver fault, brown-out; a bus that collapses in step 4 redoes step 3 with the armatures open,
+   so a brown-out step draws nothing and the wheels coast on their own kinetic energy);
 3. the two PMDC motors (eq. 11–14, exact ZOH) are advanced against the body's load torque, coupled
    through the body's mass and yaw inertia reflected to the wheels (``models.motor.DriveTrain``,
    docs/equations.md "Coupled wheel dynamics"); each mean armature current ī_a over the step gives
@@ -394,6 +395,7 @@ class Plant:
         v_prev = self.bus_v
         # 2–3. H-bridges and motors (eq. 11–14) against the body load torque, coupled by the body's inertia
         w0l, w0r = drive.omega_left, drive.omega_right
+        i0l, i0r = drive.current_left, drive.current_right
         tl, tr = body.load_torques(w0l, w0r)
         on = not self.brownout and v_prev > BROWNOUT_V
         on_l = on and not self.driver_fault[0]
@@ -413,7 +415,12 @@ class Plant:
             self._electronics_a, p_motor, v_prev, self.diodes)
         self.brownout = brownout
         if brownout and on:
-            p_motor = 0.0  # nothing can hold the bus up: bridges and electronics are off this step
+            # nothing can hold the bus up: bridges and electronics are off this step, so the armatures were
+            # open all along; the motors' step is redone that way (the wheels coast on their kinetic energy,
+            # the armature's ½·L·i² goes into the bridge's flyback path), and the bus supplied nothing
+            drive.restore(w0l, w0r, i0l, i0r)
+            drive.step(0.0, 0.0, tl, tr, False, False)
+            va_l = va_r = p_motor = 0.0
         self.bus_v = v
         # pack terminal voltages (source side of the diodes): what the pack voltage sensors read
         v1 = e1 - i1 * r1
