@@ -32,6 +32,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from common.messages import CollapseAlarm, PowerSample, PowerState
+from models.body import BodyParams, DiffDriveBody, kinetic_energy
 from models.motor import MotorParams, PMDCMotor
 from models.robot import CONTROL_PERIOD_S
 from models.robot import ENCODER_COUNTS_PER_REV as COUNTS_PER_REV
@@ -85,6 +86,82 @@ def speed_loop(params: MotorParams, ctrl, ref: np.ndarray, load: np.ndarray | No
         cur[k] = i
         p_mean[k] = uk * motor.mean_current
     return {"t": np.arange(n) * dt, "r": ref, "y": y, "z": meas, "u": u, "i": cur, "p": p_mean}
+
+
+class _LoadStepBody(DiffDriveBody):
+    """The plant's body with an extra load torque [N·m] on each wheel, opposing the motion (smoothed through
+    zero speed as the rolling resistance, models/body.py): ``extra`` set before each step."""
+
+    __slots__ = ("extra",)
+
+    def __init__(self, params: BodyParams, x: float, y: float, theta: float) -> None:
+        super().__init__(params, x, y, theta)
+        self.extra = 0.0
+
+    def load_torques(self, w_left: float, w_right: float) -> tuple[float, float]:
+        tl, tr = super().load_torques(w_left, w_right)
+        ws = self.p.smooth_rad_s
+        return tl + self.extra * math.tanh(w_left / ws), tr + self.extra * math.tanh(w_right / ws)
+
+
+def robot_speed_loop(cfg: MotionSection, ref: np.ndarray, load_nm: np.ndarray | None = None,
+                     plant_config: PlantConfig | None = None, v0: float = 0.0,
+                     make: Callable[[MotorParams, Any], Any] | None = None,
+                     brake: bool = False, preview: bool = False) -> dict[str, np.ndarray]:
+    """The driving mode's speed loop on the whole plant (battery bus, coupled drive train, the body's load
+    torques, the encoders' counts over Δ as io_bridge reports them), closed by motion's own mode loops
+    (``MotionController.filter_modes`` and ``mode_step``: KF per mode, the controller of ``cfg``, the
+    wheels' limit |u_v ± u_θ| ≤ min(V_bus, driver limit)); the turning reference is 0.
+
+    ``load_nm``: an extra load torque on each wheel per step (a disturbance). ``v0``: the robot starts
+    at the steady state of this driving-mode speed [rad/s] (the loop run on a constant reference first,
+    unrecorded). Returns t, r, y (true mode speed), z (measured), est (the controller's input), u (mode
+    voltage), i (mean mode current), p (electrical power per wheel, v·ī averaged over the wheels),
+    ek (the body's kinetic energy at the end of each step, ek0 before the first).
+
+    ``make(mode_params, mode_kf)``: build each mode's controller instead of ``cfg``'s (the sensitivity
+    study). ``brake``: after the warm-up, hold each wheel at v_a = K_b·ω̂/2 instead of the controller's
+    command, ω̂ the mode estimate (the most a generator of resistance R_a returns: a regenerative stop).
+    ``preview``: a GPC sees the reference n_y samples ahead (r→ of eq. 42), as for a known drive cycle."""
+    from services.motion import mission as missions
+
+    plant = Plant(plant_config or PlantConfig(sources="battery"))
+    b = plant.body
+    body = _LoadStepBody(b.p, b.x, b.y, b.theta)
+    plant.body = body
+    ctrl = MotionController(cfg, missions.load())
+    if make is not None:
+        ctrl.drive = make(ctrl.driving, ctrl.kf_drive)
+        ctrl.turn = make(ctrl.turning, ctrl.kf_turn)
+    p = plant.drive.params
+    n = ref.size
+    cols = {k: np.zeros(n) for k in ("y", "z", "est", "u", "i", "p", "ek")}
+    u_l = u_r = 0.0
+    warm = int(round(4.0 / plant.dt)) if v0 else 0
+    ek0 = 0.0
+    for k in range(-warm, n):
+        if k == 0:
+            ek0 = kinetic_energy(p.J_eq, body.p.mass_kg, body.p.yaw_inertia_kgm2, plant.drive.omega_left,
+                                 plant.drive.omega_right, body.p.wheel_radius_m, body.p.wheel_separation_m)
+        body.extra = float(load_nm[k]) if load_nm is not None and k >= 0 else 0.0
+        out = plant.step(u_l, u_r)
+        z_c = 0.5 * (out.left_rad_s + out.right_rad_s)
+        est_c, est_d = ctrl.filter_modes(out.left_rad_s, out.right_rad_s)
+        rf = ref[k + 1:k + 1 + ctrl.drive.gains.pr.size] if preview and k >= 0 else None
+        u_l, u_r = ctrl.mode_step(float(ref[k]) if k >= 0 else v0, 0.0, est_c, est_d, out.sensed_bus_v, rf)
+        if brake and k >= 0:
+            u_l = u_r = max(0.5 * p.K_b * est_c, 0.0)
+            ctrl.drive.correct(u_l)
+            ctrl.turn.correct(0.0)
+        if k < 0:
+            continue
+        cols["y"][k] = 0.5 * (out.omega_left + out.omega_right)
+        cols["z"][k], cols["est"][k], cols["u"][k] = z_c, est_c, 0.5 * (u_l + u_r)
+        cols["i"][k] = 0.5 * (out.motor_left_a + out.motor_right_a)
+        cols["p"][k] = 0.5 * (out.v_left * out.motor_left_a + out.v_right * out.motor_right_a)
+        cols["ek"][k] = kinetic_energy(p.J_eq, body.p.mass_kg, body.p.yaw_inertia_kgm2, out.omega_left,
+                                       out.omega_right, body.p.wheel_radius_m, body.p.wheel_separation_m)
+    return {"t": np.arange(n) * plant.dt, "r": ref, **cols, "ek0": np.array([ek0])}
 
 
 # ------------------------------------------------------------------------------ the whole robot

@@ -22,18 +22,21 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from experiments.harness import run_mission, speed_loop
+from experiments.harness import robot_speed_loop, run_mission, speed_loop
 from experiments.plotting import figure, reference, style, zoom_inset
 from experiments.report import json_safe, metrics_csv, metrics_table, write_csv
+from models.body import ROBOT_MASS_KG, G
 from models.motor import MotorParams
-from models.robot import CONTROL_PERIOD_S
+from models.robot import CONTROL_PERIOD_S, WHEEL_RADIUS_M
 from services.motion import baselines, gpc, mission
 from services.motion.config import MotionSection
-from services.motion.controller import baseline_gains, design_params, gpc_gains
+from services.motion.controller import baseline_gains, design_params, gpc_gains, gpc_tuning, state_gpc_gains
+from services.sim.plant import PlantConfig
 
 DT = CONTROL_PERIOD_S  # controller period Δ (docs/models.md "Robot")
 V_BUS = 24.0  # nominal bus for the comparisons (MegaMoto supply; packs ≈ 22–25 V, docs/models.md)
@@ -138,6 +141,116 @@ def _plot_runs(path: Path, ref: np.ndarray, runs: dict[str, dict[str, np.ndarray
         style(ax[-1], xlabel="t [s]")
 
 
+ROBOT_CONTROLLERS = {"gpc": "gpc", "pi_cc": "pi-cc", "pid_zn": "pid-zn"}  # result key → [motion] controller
+# Load steps per wheel, m·g·sin(atan(grade))·r/2 for the 22 kg robot (models/body.py): a 20 % slope (1.90 N·m, about
+# the body's whole calibrated load again) and a 10 % one (0.97 N·m), whose closed-loop error peaks at about one
+# encoder count (0.15 rad/s): its criteria compare quantisation patterns more than controllers
+LOAD_STEP_NM = ROBOT_MASS_KG * G * math.sin(math.atan(0.2)) * WHEEL_RADIUS_M / 2.0
+SMALL_LOAD_STEP_NM = ROBOT_MASS_KG * G * math.sin(math.atan(0.1)) * WHEEL_RADIUS_M / 2.0
+ROBOT_STEP = 10.0  # rad/s: half of Table 1's 20 rad/s
+
+
+def _window(r: dict[str, np.ndarray], start: int, stop: int) -> dict[str, np.ndarray]:
+    """The run from sample ``start`` to ``stop``, its time counted from ``start``."""
+    w = {k: v[start:stop] for k, v in r.items() if k != "ek0"}
+    w["t"] = w["t"] - w["t"][0]
+    return w
+
+
+def _robot_step(cfg: MotionSection, make=None, load_nm: float = LOAD_STEP_NM) -> tuple[dict, dict]:
+    """(step 0 → 10 rad/s, load step at 10 rad/s) runs of the driving mode on the whole plant."""
+    step = robot_speed_loop(cfg, np.full(600, ROBOT_STEP), make=make)
+    load = np.where(np.arange(300) * DT >= 1.0, load_nm, 0.0)
+    dist = robot_speed_loop(cfg, np.full(300, ROBOT_STEP), load, v0=ROBOT_STEP, make=make)
+    return step, dist
+
+
+def _sensitivity(name: str) -> dict[str, dict[str, float]]:
+    """Each tuning value of controller ``name`` × 0.5 and × 1.5 (the others as designed), on the step and
+    the load step: IAE, ISE, ITAE."""
+    cfg = MotionSection.model_validate({"controller": ROBOT_CONTROLLERS[name]})
+    variants: dict[str, Callable] = {}
+    for f in (0.5, 1.5):
+        if name == "gpc":
+            def make_gpc(p, kf, f=f, which="n_y"):
+                n_y, lam, n_u = gpc_tuning(cfg, p)
+                n_y, lam = (max(1, round(n_y * f)), lam) if which == "n_y" else (n_y, lam * f)
+                return gpc.StateGpc(state_gpc_gains(p, DT, n_y, lam, None if n_u is None else min(n_u, n_y)), kf,
+                                    cfg.driver_limit_v)
+            variants[f"gpc n_y ×{f:g}"] = make_gpc
+            variants[f"gpc λ ×{f:g}"] = lambda p, kf, f=f, mk=make_gpc: mk(p, kf, f, "lam")
+        else:
+            for gain in ("kp", "ti") + (("td",) if name == "pid_zn" else ()):
+                def make_pid(p, kf, f=f, gain=gain):
+                    g = baseline_gains(p, DT, ROBOT_CONTROLLERS[name])
+                    return baselines.Pid(replace(g, **{gain: getattr(g, gain) * f}), DT, cfg.driver_limit_v)
+                variants[f"{name} {gain} ×{f:g}"] = make_pid
+    out = {}
+    for label, make in variants.items():
+        step, dist = _robot_step(cfg, make)
+        cs, cd = criteria(step), criteria(_window(dist, 100, 300), step=False)
+        out[label] = {"step_iae": cs["iae"], "step_ise": cs["ise"], "step_itae": cs["itae"],
+                      "dist_iae": cd["iae"], "dist_ise": cd["ise"], "dist_itae": cd["itae"]}
+    return out
+
+
+def robot_experiments(out: Path) -> dict:
+    """The robot's rows of ``hpr experiment controllers``: step, load step, NEDC, hard stop, sensitivity."""
+    res: dict = {"step_robot": {}, "disturbance_robot": {}, "disturbance_robot_small": {}, "nedc_robot": {},
+                 "sensitivity": {}, "load_step_nm": LOAD_STEP_NM, "small_load_step_nm": SMALL_LOAD_STEP_NM}
+    runs_step = {}
+    for c, name in ROBOT_CONTROLLERS.items():
+        cfg = MotionSection.model_validate({"controller": name})
+        step, dist = _robot_step(cfg)
+        runs_step[c] = step
+        res["step_robot"][c] = criteria(step)
+        res["disturbance_robot"][c] = criteria(_window(dist, 100, 300), step=False)
+        small = robot_speed_loop(cfg, np.full(300, ROBOT_STEP), np.where(np.arange(300) * DT >= 1.0,
+                                 SMALL_LOAD_STEP_NM, 0.0), v0=ROBOT_STEP)
+        res["disturbance_robot_small"][c] = criteria(_window(small, 100, 300), step=False)
+        res["sensitivity"][f"{c} as designed"] = {
+            "step_iae": res["step_robot"][c]["iae"], "step_ise": res["step_robot"][c]["ise"],
+            "step_itae": res["step_robot"][c]["itae"], "dist_iae": res["disturbance_robot"][c]["iae"],
+            "dist_ise": res["disturbance_robot"][c]["ise"], "dist_itae": res["disturbance_robot"][c]["itae"]}
+    for c in ROBOT_CONTROLLERS:
+        res["sensitivity"].update(_sensitivity(c))
+    driving = design_params(MotionSection())[0]
+    n_y, lam, n_u = gpc_tuning(MotionSection(), driving)
+    res["tuning_robot"] = {"gpc": {"n_y": n_y, "n_u": n_u, "lambda": lam, "predictor": MotionSection().gpc.predictor},
+                           "pi_cc": baseline_gains(driving, DT, "pi-cc").as_dict(),
+                           "pid_zn": baseline_gains(driving, DT, "pid-zn").as_dict()}
+    _runs_csv(out / "step_robot.csv", runs_step["gpc"]["t"], runs_step["gpc"]["r"], runs_step)
+    _plot_runs(out / "step_robot.png", runs_step["gpc"]["r"], runs_step,
+               [("y", "driving-mode ω [rad/s]"), ("u", "v_a [V]"), ("i", "i_a [A]")],
+               f"Robot step 0→10 rad/s on the whole plant, KF in the loop (J = {driving.J_eq:.4f} kg·m²)", (8, 8),
+               limit_v=V_BUS)
+    # NEDC scaled so that 120 km/h is 80 % of the 24 V speed (as the bench's)
+    w_max = 0.8 * V_BUS * driving.dc_gain()
+    t = np.arange(int(1180 / DT)) * DT
+    ref_n = nedc_speed(t) / 120.0 * w_max
+    for c, name in ROBOT_CONTROLLERS.items():
+        res["nedc_robot"][c] = criteria(robot_speed_loop(MotionSection.model_validate({"controller": name}), ref_n,
+                                                         preview=c == "gpc"), step=False)
+    res["nedc_robot_scale_rad_s_at_120_kmh"] = w_max
+    # Hard stop from 90 % of the 24 V speed on a battery + supercapacitor bus (the regenerated energy has
+    # somewhere to go): energy returned to the bus ∫max(−v·ī, 0)dt over the kinetic energy lost (models.body)
+    sc = PlantConfig(sources="battery+sc")
+    v_stop = 0.9 * V_BUS * driving.dc_gain()
+    stops = {c: robot_speed_loop(MotionSection.model_validate({"controller": name}), np.zeros(300), plant_config=sc,
+                                 v0=v_stop) for c, name in ROBOT_CONTROLLERS.items()}
+    stops["max_regen_brake"] = robot_speed_loop(MotionSection(), np.zeros(300), plant_config=sc, v0=v_stop, brake=True)
+    by = {}
+    for c, r in stops.items():
+        regen = float(np.sum(np.clip(-2.0 * r["p"], 0.0, None)) * DT)  # both wheels
+        lost = float(r["ek0"][0] - r["ek"][-1])
+        by[c] = {"regen_j": regen, "kinetic_lost_j": lost, "regen_over_kinetic": regen / lost if lost > 0 else 0.0}
+    res["hard_stop"] = {"from_rad_s": v_stop, "regen_over_kinetic": max(v["regen_over_kinetic"] for v in by.values()),
+                        "by_controller": by}
+    res["best"] = {k: {m: min(ROBOT_CONTROLLERS, key=lambda c, k=k, m=m: res[k][c][m]) for m in ("iae", "ise", "itae")}
+                   for k in ("step_robot", "disturbance_robot", "disturbance_robot_small", "nedc_robot")}
+    return res
+
+
 def controllers(out_dir: str | Path) -> dict:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -156,31 +269,16 @@ def controllers(out_dir: str | Path) -> dict:
     _plot_runs(out / "step_bench.png", ref, runs, [("y", "ω [rad/s]"), ("u", "v_a [V]"), ("i", "i_a [A]")],
                "Bench motor step 0→100 rad/s, ±24 V, 0.01 N·m load step at 2 s (cf. thesis Fig. 28–30)", (8, 8))
 
-    # 2. Robot wheel step 0 → 10 rad/s on both wheels: the driving mode of the coupled drive train, i.e.
-    # eq. 11–12 with J + m·r²/2 (models.motor.mode_params, as the plant). Controllers designed as motion
-    # designs them (on that driving mode, GPC with the [motion.gpc] defaults; the baselines' rules fed the
-    # driving mode's reaction curve); for comparison the Table 13 design (n_y 10, λ 1) on the same plant,
-    # and on the motor alone (the model before the body's inertia).
-    n = 600
-    ref_r = np.full(n, 10.0)
+    # 2. The robot: the driving mode of the whole plant (battery bus, coupled drive train with the body's load
+    # torques, the encoders' counts over Δ), closed by motion's own mode loops with the KF in the loop (eq. 81),
+    # each controller as motion builds it (harness.robot_speed_loop): a step, a load-torque step, the NEDC, a
+    # hard stop; then the sensitivity of each controller's criteria to ±50 % in its tuning.
     on_robot = design_params(MotionSection())[0]
-    gcfg = MotionSection().gpc
-    robot_ctrl = {c: (make_controller(c, on_robot, V_BUS, gcfg.n_y, gcfg.lam, gcfg.n_u) if c == "gpc"
-                      else make_controller(c, on_robot, V_BUS)) for c in CONTROLLERS}
-    runs_r = {c: speed_loop(on_robot, robot_ctrl[c], ref_r) for c in CONTROLLERS}
-    runs_t = {c: speed_loop(on_robot, make_controller(c, robot, V_BUS), ref_r) for c in CONTROLLERS}
-    runs_m = {c: speed_loop(robot, make_controller(c, robot, V_BUS), ref_r) for c in CONTROLLERS}
-    res["step_robot"] = {c: criteria(r) for c, r in runs_r.items()}
-    res["step_robot_table13_design"] = {c: criteria(r) for c, r in runs_t.items()}
+    robot_runs = robot_experiments(out)
+    res.update(robot_runs)
+    runs_m = {c: speed_loop(robot, make_controller(c, robot, V_BUS), np.full(600, 10.0)) for c in CONTROLLERS}
     res["step_robot_motor_only"] = {c: criteria(r) for c, r in runs_m.items()}
-    res["tuning_robot"] = {"gpc": {"n_y": gcfg.n_y, "n_u": gcfg.n_u, "lambda": gcfg.lam},
-                           "pi_cc": baseline_gains(on_robot, DT, "pi-cc").as_dict(),
-                           "pid_zn": baseline_gains(on_robot, DT, "pid-zn").as_dict()}
     res["robot_wheel_inertia_kgm2"] = on_robot.J_eq
-    _runs_csv(out / "step_robot.csv", runs_r["gpc"]["t"], ref_r, runs_r)
-    _plot_runs(out / "step_robot.png", ref_r, runs_r, [("y", "wheel ω [rad/s]"), ("u", "v_a [V]"), ("i", "i_a [A]")],
-               f"Robot wheel step 0→10 rad/s, Table 13 motor + body (J = {on_robot.J_eq:.4f} kg·m²), ±24 V",
-               (8, 8), limit_v=V_BUS)
 
     # 3. NEDC scaled to the bench motor (Fig. 36-42).
     w_max = 0.8 * V_BUS * bench.dc_gain()
@@ -273,8 +371,9 @@ def controllers(out_dir: str | Path) -> dict:
                              "tustin_den": list(bench.tustin_tf(DT)[1])}}
     best = {k: min(CONTROLLERS, key=lambda c, k=k: res["step"][c][k]) for k in ("iae", "ise", "itae")}
     best_nedc = {k: min(CONTROLLERS, key=lambda c, k=k: res["nedc"][c][k]) for k in ("iae", "ise", "itae")}
-    res["best"] = {"step": best, "nedc": best_nedc}
+    res["best"].update({"step": best, "nedc": best_nedc})
     metrics_csv(out / "metrics.csv", {"step_bench": res["step"], "step_robot": res["step_robot"],
+                                      "disturbance_robot": res["disturbance_robot"], "nedc_robot": res["nedc_robot"],
                                       "step_robot_motor_only": res["step_robot_motor_only"],
                                       "nedc": res["nedc"], "constraint": res["constraint"]})
     keys = ["iae", "ise", "itae", "settling_s", "overshoot_pct", "peak_current_a", "energy_j", "peak_voltage_v",
@@ -287,14 +386,33 @@ def controllers(out_dir: str | Path) -> dict:
           "effort_tv_v = Σ|Δu| (the voltage activity the thesis's Fig. 42 shows as current ripple).",
           "", "## Step 0 → 100 rad/s, bench motor (load step 0.01 N·m at 2 s)", "",
           metrics_table(res["step"], keys + ["disturbance_iae"]), "",
-          "## Step 0 → 10 rad/s, robot wheel (Table 13 motor + the body's inertia, both wheels)", "",
-          f"Wheel inertia J + m·r²/2 = {on_robot.J_eq:.4f} kg·m² (models.motor.mode_params); controllers",
-          f"designed on it, as the motion service designs them (GPC n_y {gcfg.n_y}, n_u {gcfg.n_u}, λ {gcfg.lam:g};",
-          "PI/PID rules on its reaction curve). 6 s shown; settling over the whole run.", "",
-          metrics_table(res["step_robot"], keys), "",
-          "Same plant, controllers designed on Table 13 alone (GPC n_y 10, λ 1; the design before):", "",
-          metrics_table(res["step_robot_table13_design"], keys), "",
-          "Same step on the motor alone (J_eq = 0.0031 kg·m², the model before the body's inertia):", "",
+          "## The robot's driving mode on the whole plant, KF in the loop", "",
+          f"Wheel inertia J' + m·r²/2 = {on_robot.J_eq:.4f} kg·m² (Table 13 at the wheel, models.motor.mode_params);",
+          "battery bus, the body's load torques, encoder counts over Δ; each mode's KF carries the load torque",
+          "(kalman.DisturbanceKF); controllers as the motion service builds them (GPC by the tuning rule of",
+          f"services/motion/config.py: {res['tuning_robot']['gpc']}; PI/PID by their rules on the mode's",
+          "reaction curve). Step 0 → 10 rad/s over 6 s; load step at 10 rad/s of a 20 % slope",
+          f"({res['load_step_nm']:.2f} N·m per wheel), criteria over the 2 s after it (t from the step); NEDC scaled",
+          "to 80 % of the 24 V speed, GPC seeing the cycle n_y samples ahead (r→ of eq. 42) as on the bench.", "",
+          "### Step 0 → 10 rad/s", "", metrics_table(res["step_robot"], keys), "",
+          "### Load-torque step (disturbance rejection)", "",
+          metrics_table(res["disturbance_robot"], ["iae", "ise", "itae", "peak_current_a", "effort_tv_v"]), "",
+          f"A 10 % slope ({res['small_load_step_nm']:.2f} N·m): its error peaks at about one encoder count, so these",
+          "compare quantisation patterns as much as controllers:", "",
+          metrics_table(res["disturbance_robot_small"], ["iae", "ise", "itae"]), "",
+          f"### NEDC (120 km/h → {res['nedc_robot_scale_rad_s_at_120_kmh']:.1f} rad/s)", "",
+          metrics_table(res["nedc_robot"], ["iae", "ise", "itae", "peak_current_a", "energy_j", "effort_tv_v"]), "",
+          "### Hard stop from 90 % of the 24 V speed (battery + supercapacitor bus)", "",
+          "Energy returned to the bus over the kinetic energy lost (≤ 1 for a drive train that conserves energy;",
+          "the printed Table 13 model gave several times it): each controller stepping its reference to 0, and",
+          "the most a generator can give back (v_a = K_b·ω/2, `max_regen_brake`).", "",
+          metrics_table(res["hard_stop"]["by_controller"], ["regen_j", "kinetic_lost_j", "regen_over_kinetic"]), "",
+          "### Sensitivity: each tuning value ×0.5 and ×1.5", "",
+          metrics_table(res["sensitivity"], ["step_iae", "step_ise", "step_itae", "dist_iae", "dist_ise",
+                                             "dist_itae"], first="variant"), "",
+          f"Lowest error on the robot — step: {res['best']['step_robot']}; load step: "
+          f"{res['best']['disturbance_robot']}; NEDC: {res['best']['nedc_robot']}.", "",
+          "Same step on the motor alone (speed_loop, J' = 0.0427 kg·m², no body, no KF):", "",
           metrics_table(res["step_robot_motor_only"], keys), "",
           f"## NEDC (120 km/h → {w_max:.0f} rad/s), bench motor", "",
           "gpc sees the known cycle n_y samples ahead (r→ of eq. 42); gpc_no_preview holds r over the horizon.", "",

@@ -10,7 +10,7 @@ from experiments.motion import criteria
 from models.body import BodyParams
 from services.motion import gpc, mission
 from services.motion.config import MotionSection
-from services.motion.controller import MotionController, design_params, gpc_gains
+from services.motion.controller import MotionController, design_params, gpc_gains, gpc_tuning
 
 L_PATH = mission.Mission("L", np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 4.0]]), 0.6)
 
@@ -43,8 +43,11 @@ def test_midg_heading_option_uses_yaw():
     assert odo_only.odo.theta == 0.0
 
 
-def test_hold_keeps_reference_and_resumes_without_bump():
-    ctrl = MotionController(MotionSection(), L_PATH)
+@pytest.mark.parametrize("predictor", ["carima", "kf"])
+def test_hold_keeps_reference_and_resumes_without_bump(predictor):
+    # carima: the design before the KF predictor (n_y 50, n_u 3, λ 10), whose Δu memory the hold must keep true
+    gcfg = {"predictor": "carima", "n_y": 50, "n_u": 3, "lam": 10.0} if predictor == "carima" else {}
+    ctrl = MotionController(MotionSection.model_validate({"gpc": gcfg}), L_PATH)
     ctrl.on_position(0.0, 0.0)
     for _ in range(50):
         ctrl.step(3.0, 3.0, 0.01, 24.0)
@@ -53,8 +56,19 @@ def test_hold_keeps_reference_and_resumes_without_bump():
         r = ctrl.hold(3.0, 3.0, 0.01)
         assert r.left_v == 0.0 and r.right_v == 0.0
     assert ctrl.tracker.s_ref == s_ref  # the reference waited
+    if predictor == "carima":
+        r = ctrl.step(3.0, 3.0, 0.01, 24.0)
+        assert abs(r.left_v) < 5.0  # first command after the hold starts from the applied zero (the Δu memory)
+        return
+    # the state-predicted law needs only u_{k−1}: after the hold it is the recorded zero, so the command is the
+    # one a fresh controller on the same filter state gives (nothing of the pre-hold commands survives)
+    assert ctrl.drive.u == 0.0 and ctrl.turn.u == 0.0
+    fresh = gpc.StateGpc(ctrl.drive.gains, ctrl.kf_drive, ctrl.cfg.driver_limit_v)
     r = ctrl.step(3.0, 3.0, 0.01, 24.0)
-    assert abs(r.left_v) < 5.0  # first command after the hold starts from the applied zero
+    kf = ctrl.kf_drive
+    expected = fresh.gains.pr_sum * 0.5 * (r.left_ref + r.right_ref) - float(
+        fresh.gains.kx @ np.array([kf.w, kf.i, kf.d]))
+    assert 0.5 * (r.left_v + r.right_v) == pytest.approx(min(expected, 24.0), rel=1e-9)
 
 
 def test_loops_are_designed_on_the_eigen_inertias_of_the_plants_mass_matrix():
@@ -75,7 +89,7 @@ def test_gpc_step_on_the_robot_plant_settles_fast_without_overshoot():
     # 0 → 10 rad/s on the driving mode (the robot's two wheels together), ±24 V, encoder quantisation
     cfg = MotionSection()
     plant = design_params(cfg)[0]
-    g = gpc_gains(plant, cfg.dt_s, cfg.gpc.n_y, cfg.gpc.lam, cfg.gpc.n_u)
+    g = gpc_gains(plant, cfg.dt_s, *gpc_tuning(cfg, plant))
     c = criteria(speed_loop(plant, gpc.Gpc(g, 24.0), np.full(600, 10.0)))
     assert c["settling_s"] < 1.5
     assert c["overshoot_pct"] < 10.0

@@ -135,3 +135,71 @@ def test_constraint_without_windup():
     assert us[200] < 24.0  # leaves the limit at once: nothing wound up
     assert abs(ys[-1] - 100.0) < 0.5
     assert ys[300:].min() > 99.0 - 5.0  # no undershoot from a wound-up memory
+
+
+def test_state_predictions_equal_forward_simulation():
+    """y→ = H·Δu→ + Φ·x + Γ·u_{k−1} of ``state_prediction_matrices`` is the model run forward (independent loop)."""
+    p = MotorParams.robot()
+    from services.motion import kalman
+
+    A, B = kalman.disturbance_model(p, 0.01)
+    C = np.array([1.0, 0.0, 0.0])
+    n_y, n_u = 12, 4
+    H, phi, gamma = gpc.state_prediction_matrices(A, B, C, n_y, n_u)
+    rng = np.random.default_rng(2)
+    x0, u_prev, du = rng.normal(size=3), 3.0, rng.normal(size=n_u)
+    x, u, ys = x0.copy(), u_prev, []
+    for j in range(n_y):
+        u = u + (du[j] if j < n_u else 0.0)
+        x = A @ x + B.ravel() * u
+        ys.append(C @ x)
+    np.testing.assert_allclose(H @ du + phi @ x0 + gamma * u_prev, ys, rtol=1e-12, atol=1e-12)
+
+
+def test_state_gpc_is_offset_free_under_load_and_follows_a_previewed_ramp():
+    """Fed the true state (with the load torque), the law tracks a step against 1 N·m without offset, and with
+    the reference known ahead (r→ of eq. 42) and n_u = n_y it follows a ramp with no lag."""
+    from services.motion.controller import state_gpc_gains
+
+    p = MotorParams.robot()
+
+    class State:
+        w = i = d = 0.0
+
+    for preview in (False, True):
+        motor, st = PMDCMotor(p), State()
+        ctrl = gpc.StateGpc(state_gpc_gains(p, 0.01, 38, 0.0165, None), st)
+        t = np.arange(500) * 0.01
+        ref = np.clip((t - 0.5) * 2.0, 0.0, 6.0) if preview else np.full(500, 6.0)
+        load = 1.0
+        err = []
+        for k in range(500):
+            st.w, st.i, st.d = motor.omega, motor.current, load
+            err.append(ref[k] - motor.omega)
+            u = ctrl.step(ref[k], motor.omega, r_future=ref[k + 1:k + 39] if preview else None)
+            motor.step(u, load)
+        if preview:
+            assert abs(np.mean(err[100:300])) < 1e-3  # on the ramp
+        assert abs(err[-1]) < 1e-6
+
+
+def test_the_tuning_rule_horizon_is_longer_than_the_settling_time():
+    """Thesis §4.3.2: n_y beyond the plant's settling time. The settling time from the closed form of eq. 11–12's
+    step response (two real or complex poles) for each mode of the robot."""
+    import cmath
+
+    from services.motion.config import MotionSection
+    from services.motion.controller import design_params, gpc_tuning
+
+    cfg = MotionSection()
+    for mode in design_params(cfg):
+        a2, a1, a0 = mode.L_a * mode.J_eq, mode.R_a * mode.J_eq + mode.L_a * mode.B_m, mode.R_a * mode.B_m + \
+            mode.K_b * mode.K_t
+        disc = cmath.sqrt(a1 * a1 - 4 * a2 * a0)
+        s1, s2 = (-a1 + disc) / (2 * a2), (-a1 - disc) / (2 * a2)
+        t = np.arange(1, 3001) * 0.01
+        y = np.real(1.0 + (s2 * np.exp(s1 * t) - s1 * np.exp(s2 * t)) / (s1 - s2))  # ω/ω∞
+        settle = t[np.nonzero(np.abs(y - 1.0) > 0.02)[0][-1]]
+        n_y, lam, n_u = gpc_tuning(cfg, mode)
+        assert settle < n_y * 0.01 <= settle + 0.02 and n_u is None
+        assert lam == pytest.approx(0.025 * (mode.K_t / a0) ** 2)  # λ = 0.025·K², K the DC gain of eq. 79

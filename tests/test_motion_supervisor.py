@@ -77,7 +77,7 @@ def test_fixes_apply_before_the_first_later_wheel_sample_whatever_the_arrival_or
             f = fix(k * 10 + 5, e=0.02 * k) if k % 10 == 0 else None  # stamped between samples k and k+1
             if f is not None and fix_first:
                 s.on_enu(f, k * 10 * MS)
-            out = s.on_wheels(wheels(k, w=1.0), k * 10 * MS)
+            out = s.on_wheels(wheels(k, w=0.1 * k), k * 10 * MS)  # the wheels speed up as driven
             cmds.append((out.command.left_v, out.command.right_v))
             if f is not None and not fix_first:
                 s.on_enu(f, k * 10 * MS)

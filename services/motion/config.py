@@ -12,14 +12,21 @@ from models.robot import CONTROL_PERIOD_S, MAX_WHEEL_RAD_S, WHEEL_RADIUS_M, WHEE
 
 
 class GpcSection(StrictModel):
-    # Thesis §4.3.3: the bench tests used n_y = 10, λ = 1 (docs/models.md "Control"), on a 39 ms motor.
-    # On the robot (J_v = 0.0922 kg·m², 1.15 s) n_y = 50 (0.5 s, about half the time constant), n_u = 3
-    # and λ = 10 V²/(rad/s)²: wheel step 0 → 10 rad/s settles in 1.37 s with 0.1 % overshoot, and the
-    # controller's gain on the newest speed sample is 57 V/(rad/s) instead of 108 with n_u = n_y
-    # (encoder quantisation 0.15 rad/s per count stays a few volts); docs/sim.md "Speed loop redesign".
-    n_y: int = Field(default=50, ge=1, le=500, description="prediction horizon, samples")
-    n_u: int | None = Field(default=3, ge=1, le=500, description="control horizon (None: n_y, as the thesis)")
-    lam: float = Field(default=10.0, ge=0.0, le=1e9, description="λ, weight on Δu (eq. 36)")
+    # The tuning rule (docs/models.md "Control"; services/motion/controller.py ``gpc_tuning``), per mode:
+    # n_y: the thesis's §4.3.2 — a prediction horizon longer than the plant's settling time: one sample past
+    #   the mode model's open-loop 2 % settling time (driving 0.37 s → 38, turning 0.21 s → 22; Table 13 at
+    #   the wheel with the body); n_u = n_y, as the thesis;
+    # λ = 0.025·K², K the mode's DC gain (0.8132 rad/s/V, eq. 79): λ in the plant's own units (V of Δu per
+    #   rad/s it buys), 0.0165; with the KF's steady gain, one encoder count on one wheel then moves the voltage
+    #   by 0.18 V, two steps of the Arduino's 8-bit duty at 24 V — small enough that the supply, not λ, sets the
+    #   rise (λ sets the transient time, §4.3.2), large enough that quantisation stays a couple of duty steps.
+    # The bench experiments keep the thesis's n_y = 10, λ = 1 (§4.3.3).
+    n_y: int | None = Field(default=None, ge=1, le=500, description="prediction horizon, samples (None: the rule)")
+    n_u: int | None = Field(default=None, ge=1, le=500, description="control horizon (None: n_y, as the thesis)")
+    lam: float | None = Field(default=None, ge=0.0, le=1e9, description="λ, weight on Δu (eq. 36; None: the rule)")
+    # kf: the free response predicted from the mode KF's state [ω, i, T_L] (eq. 81; needs [motion.kalman]
+    # disturbance); carima: eq. 44 on the past estimates (the thesis's law)
+    predictor: Literal["kf", "carima"] = "kf"
 
 
 class KalmanSection(StrictModel):
@@ -32,6 +39,15 @@ class KalmanSection(StrictModel):
     # Q_i = 0.02 A²: ≈ 0.5 V of unmodelled armature voltage moves i by 0.5·Δ/L_a ≈ 0.14 A a step (Table 13).
     q: tuple[Variance, Variance] = (1e-3, 0.02)  # finite, positive (common/config.py)
     r: Variance = 1.0
+    # The load torque as a third state (kalman.DisturbanceKF), a random walk of variance q_load per step and
+    # wheel: the body's load is ≈ 1 N·m per wheel at the wheel (rolling 0.96 N·m, scrub up to 0.69, models/body.py)
+    # and a kerb, a slope or a turn changes it by about its own size from one step to the next: σ 1 N·m per step,
+    # q_load 1 (N·m)²; the filter then re-learns a load step within ≈ 0.1 s (docs/models.md "Control").
+    disturbance: bool = True
+    q_load: Variance = 1.0
+    # what the encoder speed measures: step_mean = the counts over the last Δ, i.e. the mean of ω over the step
+    # (services/sim/sensors.py, io_bridge); end = ω at the sample (eq. 49 as printed, C = [1, 0])
+    measurement: Literal["step_mean", "end"] = "step_mean"
     discretisation: Literal["zoh", "euler"] = "zoh"  # euler = thesis eq. 14 (see kalman.py)
     adaptive: bool = False  # online Q/R estimation (innovation-based), the thesis's suggestion
     adaptive_window: int = Field(default=100, ge=10, le=100_000)

@@ -69,20 +69,65 @@ def baseline_gains(params: MotorParams, dt: float, which: str) -> baselines.PidG
     return baselines.cohen_coon_pi(fit) if which == "pi-cc" else baselines.ziegler_nichols_pid(fit)
 
 
-def wheel_controller(cfg: MotionSection, params: MotorParams) -> gpc.Gpc | baselines.Pid:
+GPC_LAMBDA_PER_GAIN2 = 0.025  # λ = 0.025·K²: the tuning rule of services/motion/config.py GpcSection
+
+
+def settling_samples(params: MotorParams, dt: float, band: float = 0.02, horizon_s: float = 20.0) -> int:
+    """Samples until the open-loop voltage step response of ``params`` (exact ZOH) stays within ``band`` of its
+    final value: the plant's settling time, which the thesis's n_y must exceed (§4.3.2)."""
+    motor = PMDCMotor(params, dt)
+    w_inf = params.dc_gain()
+    last_out = 0
+    for k in range(1, int(round(horizon_s / dt)) + 1):
+        if abs(motor.step(1.0)[0] - w_inf) > band * w_inf:
+            last_out = k
+    return last_out + 1
+
+
+def gpc_tuning(cfg: MotionSection, params: MotorParams) -> tuple[int, float, int | None]:
+    """(n_y, λ, n_u) for one mode: the configured values, or the rule where they are None — n_y one sample past
+    the settling time (thesis §4.3.2), λ = 0.025·K² with K the DC gain of eq. 79 (config.py GpcSection)."""
+    n_y = cfg.gpc.n_y if cfg.gpc.n_y is not None else settling_samples(params, cfg.dt_s)
+    lam = cfg.gpc.lam if cfg.gpc.lam is not None else GPC_LAMBDA_PER_GAIN2 * params.dc_gain() ** 2
+    n_u = None if cfg.gpc.n_u is None else min(cfg.gpc.n_u, n_y)
+    return n_y, lam, n_u
+
+
+def state_gpc_gains(params: MotorParams, dt: float, n_y: int, lam: float, n_u: int | None = None,
+                    discretisation: str = "zoh") -> gpc.StateGpcGains:
+    """GPC designed on the KF's own model of the mode (eq. 14 with the load torque as a state,
+    ``kalman.disturbance_model``): the predictions start from the filter's state (eq. 81)."""
+    A, B = kalman.disturbance_model(params, dt, discretisation)
+    return gpc.state_design(A, B, np.array([1.0, 0.0, 0.0]), n_y, lam, n_u)
+
+
+def wheel_controller(cfg: MotionSection, params: MotorParams,
+                     kf: kalman.WheelKF | kalman.DisturbanceKF | None = None) -> gpc.Gpc | gpc.StateGpc | baselines.Pid:
+    """One mode's controller. GPC: predicted from the mode's KF state when the filter carries the load torque
+    (``kalman.DisturbanceKF``, ``[motion.gpc] predictor = "kf"``), else the CARIMA law of eq. 44."""
     if cfg.controller == "gpc":
-        return gpc.Gpc(gpc_gains(params, cfg.dt_s, cfg.gpc.n_y, cfg.gpc.lam, cfg.gpc.n_u), cfg.driver_limit_v)
+        n_y, lam, n_u = gpc_tuning(cfg, params)
+        if cfg.gpc.predictor == "kf" and isinstance(kf, kalman.DisturbanceKF):
+            g = state_gpc_gains(params, cfg.dt_s, n_y, lam, n_u, cfg.kalman.discretisation)
+            return gpc.StateGpc(g, kf, cfg.driver_limit_v)
+        return gpc.Gpc(gpc_gains(params, cfg.dt_s, n_y, lam, n_u), cfg.driver_limit_v)
     return baselines.Pid(baseline_gains(params, cfg.dt_s, cfg.controller), cfg.dt_s, cfg.driver_limit_v)
 
 
-def wheel_filter(cfg: MotionSection, params: MotorParams) -> kalman.WheelKF | None:
+def wheel_filter(cfg: MotionSection, params: MotorParams) -> kalman.WheelKF | kalman.DisturbanceKF | None:
     """KF of one mode. The mode's speed is the mean of two encoders (half sum or half difference),
-    so its measurement noise is R/2, its process noise Q/2 and its initial covariance P₀/2."""
+    so its measurement noise is R/2, its process noise Q/2 and its initial covariance P₀/2. With
+    ``disturbance`` (and not ``adaptive``) the load torque is a third state (``kalman.DisturbanceKF``)."""
     if not cfg.kalman.enabled:
         return None
+    q1, q2 = cfg.kalman.q
+    if cfg.kalman.disturbance and not cfg.kalman.adaptive:
+        A3, B3 = kalman.disturbance_model(params, cfg.dt_s, cfg.kalman.discretisation)
+        meas = kalman.step_mean_measurement(params, cfg.dt_s) if cfg.kalman.measurement == "step_mean" else None
+        return kalman.DisturbanceKF(A3, B3, (q1 / 2.0, q2 / 2.0, cfg.kalman.q_load / 2.0), cfg.kalman.r / 2.0,
+                                    p0=0.5, p0_load=0.5, measurement=meas)
     A, B = kalman.model_matrices(params, cfg.dt_s, cfg.kalman.discretisation)
     ad = kalman.AdaptiveConfig(window=cfg.kalman.adaptive_window) if cfg.kalman.adaptive else None
-    q1, q2 = cfg.kalman.q
     return kalman.WheelKF(A, B, (q1 / 2.0, q2 / 2.0), cfg.kalman.r / 2.0, p0=0.5, adaptive=ad)  # P₀ = 1 per wheel
 
 
@@ -112,10 +157,10 @@ class MotionController:
                                        max_omega=2 * c.max_wheel_rad_s * c.wheel_radius_m / c.wheel_separation_m,
                                        feedforward=c.feedforward)
         self.odo = iosfl.Odometry(r=c.wheel_radius_m, L=c.wheel_separation_m)
-        self.drive = wheel_controller(cfg, self.driving)  # driving mode: (ω_R + ω_L)/2
-        self.turn = wheel_controller(cfg, self.turning)  # turning mode: (ω_R − ω_L)/2
         self.kf_drive = wheel_filter(cfg, self.driving)
         self.kf_turn = wheel_filter(cfg, self.turning)
+        self.drive = wheel_controller(cfg, self.driving, self.kf_drive)  # driving mode: (ω_R + ω_L)/2
+        self.turn = wheel_controller(cfg, self.turning, self.kf_turn)  # turning mode: (ω_R − ω_L)/2
         self.set_mission(mission)
         self.have_position = False
         self.last = StepResult(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -167,15 +212,31 @@ class MotionController:
             return self._hold(est_c, est_d)
         v, omega, _sat = iosfl.control(self.odo.x, self.odo.y, self.odo.theta, xd, yd, self.iosfl, vxd, vyd)
         ref_r, ref_l = iosfl.wheel_refs(v, omega, self.iosfl.wheel_radius, self.iosfl.wheel_separation)  # eq. 58-59
+        u_l, u_r = self.mode_step(0.5 * (ref_r + ref_l), 0.5 * (ref_r - ref_l), est_c, est_d, bus_v)
+        self.last = StepResult(u_l, u_r, ref_l, ref_r, est_l, est_r, v, omega)
+        return self.last
+
+    def mode_step(self, ref_c: float, ref_d: float, est_c: float, est_d: float, bus_v: float,
+                  r_future: np.ndarray | None = None) -> tuple[float, float]:
+        """The speed loops alone: each mode's controller on its estimate, then (u_L, u_R) = (u_v − u_θ, u_v + u_θ)
+        within the wheels' limit |u_v ± u_θ| ≤ U = min(V_bus, driver limit); when a wheel's limit binds the
+        modes remember what the wheels were given (no wind-up). ``r_future``: the driving reference known
+        ahead (a GPC's r→ of eq. 42, a known drive cycle)."""
         u_max = min(bus_v, self.cfg.driver_limit_v) if bus_v > 0.0 else 0.0
-        u_c = self.drive.step(0.5 * (ref_r + ref_l), est_c, u_max)
-        u_d = self.turn.step(0.5 * (ref_r - ref_l), est_d, u_max)
+        if r_future is not None and isinstance(self.drive, (gpc.Gpc, gpc.StateGpc)):
+            u_c = self.drive.step(ref_c, est_c, u_max, r_future=r_future)
+        else:
+            u_c = self.drive.step(ref_c, est_c, u_max)
+        u_d = self.turn.step(ref_d, est_d, u_max)
         u_l, u_r = min(max(u_c - u_d, -u_max), u_max), min(max(u_c + u_d, -u_max), u_max)  # each wheel's limit
         if u_l != u_c - u_d or u_r != u_c + u_d:  # the modes remember what the wheels were given
             self.drive.correct(0.5 * (u_r + u_l))
             self.turn.correct(0.5 * (u_r - u_l))
-        self.last = StepResult(u_l, u_r, ref_l, ref_r, est_l, est_r, v, omega)
-        return self.last
+        return u_l, u_r
+
+    def filter_modes(self, w_l: float, w_r: float) -> tuple[float, float]:
+        """(driving, turning) speed estimates from the measured wheel speeds (eq. 47–51, or the measurement)."""
+        return self._filter(w_l, w_r)
 
     def hold(self, w_l: float, w_r: float, dt: float = 0.0, estimated: bool = False) -> StepResult:
         """A period with zero volts commanded (stale inputs, mission done): filters and odometry keep

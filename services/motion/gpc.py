@@ -226,3 +226,115 @@ class Gpc:
             self._du.insert(0, u - self.u)  # anti-wind-up: remember what was applied
         self.u = u
         return u
+
+
+# ------------------------------------------------------------------------- predictions from the KF's state
+@dataclass(frozen=True)
+class StateGpcGains:
+    """The GPC law of eq. 42–44 with the free response predicted from a state estimate x̂_k (eq. 81):
+    Δu_k = P_r·(r→ − Φ·x̂_k − Γ·u_{k−1}), so Δu_k = pr_sum·r − kx·x̂_k − ku·u_{k−1} for a held r."""
+
+    pr: np.ndarray  # P_r = Eᵀ(HᵀH + λI)⁻¹Hᵀ, shape (n_y,)
+    pr_sum: float
+    kx: np.ndarray  # P_r·Φ, one gain per state
+    ku: float  # P_r·Γ
+    H: np.ndarray
+    Phi: np.ndarray
+    Gamma: np.ndarray
+
+
+def state_prediction_matrices(A: np.ndarray, B: np.ndarray, C: np.ndarray, n_y: int,
+                              n_u: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(H, Φ, Γ): the n_y-step predictions of eq. 28–35 written for x_{k+1} = A·x_k + B·u_k, y = C·x::
+
+        y→ = H·Δu→ + Φ·x̂_k + Γ·u_{k−1},   Φ_j = C·A^j,   Γ_j = s_j,   H_{j,l} = s_{j−l} (l < j)
+
+    with s_j = Σ_{m<j} C·A^m·B the model's step response and u_{k+m} = u_{k−1} + Σ_{l≤min(m, n_u−1)} Δu_{k+l}.
+    """
+    if n_y < 1:
+        raise ValueError(f"n_y must be ≥ 1, got {n_y}")
+    n_u = n_y if n_u is None else n_u
+    if not 1 <= n_u <= n_y:
+        raise ValueError(f"n_u must be in 1..n_y={n_y}, got {n_u}")
+    a, b, c = np.asarray(A, float), np.asarray(B, float).reshape(-1), np.asarray(C, float).reshape(-1)
+    phi = np.zeros((n_y, a.shape[0]))
+    h = np.zeros(n_y)
+    row = c.copy()  # C·A^(j−1)
+    for j in range(n_y):
+        h[j] = row @ b  # impulse response h_{j+1} = C·A^j·B
+        row = row @ a
+        phi[j] = row  # C·A^(j+1)
+    s = np.cumsum(h)
+    H = np.zeros((n_y, n_u))
+    for j in range(n_y):
+        for col in range(min(j + 1, n_u)):
+            H[j, col] = s[j - col]
+    return H, phi, s
+
+
+def state_design(A: np.ndarray, B: np.ndarray, C: np.ndarray, n_y: int, lam: float,
+                 n_u: int | None = None) -> StateGpcGains:
+    """Eq. 36–43 (the minimum of J = ‖r→ − y→‖² + λ‖Δu→‖² over Δu→) on ``state_prediction_matrices``."""
+    if not (math.isfinite(lam) and lam >= 0.0):
+        raise ValueError(f"λ must be a finite number ≥ 0, got {lam}")
+    H, phi, gamma = state_prediction_matrices(A, B, C, n_y, n_u)
+    K = np.linalg.solve(H.T @ H + lam * np.eye(H.shape[1]), H.T)  # (HᵀH + λI)⁻¹Hᵀ (eq. 41)
+    pr = K[0]
+    return StateGpcGains(pr=pr, pr_sum=float(pr.sum()), kx=pr @ phi, ku=float(pr @ gamma), H=H, Phi=phi,
+                         Gamma=gamma)
+
+
+class StateGpc:
+    """GPC whose free response comes from a Kalman filter's state (eq. 81: the GPC fed the KF estimate), with
+    the same interface, limits and anti-wind-up as :class:`Gpc`. ``kf`` has ``w``, ``i`` (and ``d``, the load
+    torque, for ``kalman.DisturbanceKF``) and is stepped before :meth:`step`; with the load torque as a state
+    the law is offset-free without the CARIMA integrator, and the noise it sees is the filter's, not the
+    differences of past speeds (docs/models.md "Control")."""
+
+    __slots__ = ("gains", "kf", "_kx", "_pr_sum", "_ku", "u", "u_max", "saturated")
+
+    def __init__(self, gains: StateGpcGains, kf, u_max: float = math.inf) -> None:
+        self.gains = gains
+        self.kf = kf
+        self._kx = tuple(float(v) for v in gains.kx)
+        self._pr_sum, self._ku = gains.pr_sum, gains.ku
+        self.u = 0.0
+        self.u_max = u_max
+        self.saturated = False
+
+    def reset(self, y: float = 0.0, u: float = 0.0) -> None:
+        self.u = float(u)
+        self.saturated = False
+
+    def hold(self, y: float, u: float = 0.0) -> None:
+        """A sample where the output was forced to u: the law only needs u_{k−1}."""
+        self.u = float(u)
+        self.saturated = False
+
+    def correct(self, u: float) -> None:
+        """The last command was limited further downstream to ``u``: it is the u_{k−1} of the next step."""
+        self.saturated = self.saturated or u != self.u
+        self.u = float(u)
+
+    def step(self, r: float, y: float, u_max: float | None = None, r_future: Sequence[float] | None = None) -> float:
+        """Applied u_k for reference r from the filter's state (``y``, the estimate, is the filter's ``w``)."""
+        kf = self.kf
+        kx = self._kx
+        x_dot = kx[0] * kf.w + kx[1] * kf.i + (kx[2] * kf.d if len(kx) > 2 else 0.0)
+        if r_future is None:
+            du = self._pr_sum * r
+        else:
+            pr = self.gains.pr
+            rf = np.full(pr.size, float(r_future[-1]) if len(r_future) else r)
+            rf[:min(len(r_future), pr.size)] = r_future[:pr.size]
+            du = float(pr @ rf)
+        du -= x_dot + self._ku * self.u
+        limit = self.u_max if u_max is None else min(u_max, self.u_max)
+        u = self.u + du
+        if u > limit:
+            u = limit
+        elif u < -limit:
+            u = -limit
+        self.saturated = u != self.u + du
+        self.u = u
+        return u

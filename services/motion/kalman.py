@@ -11,7 +11,11 @@ Q = diag(0.03, 0.03), R = 0.1 (thesis §5.1, docs/models.md "Control"). The disc
 the exact one (e^{A_cΔ}), because Euler is unstable for the bench motor (|1 − R_aΔ/L_a| = 1.48 with
 R_a = 9 Ω) and biased for the robot motor.
 
-Two implementations with the same numbers:
+With a load torque the model leaves out (the body's rolling resistance and scrub, a slope) the
+filter above is biased; :class:`DisturbanceKF` carries the load torque as a third state, a random
+walk (``disturbance_model``): x = [ω, i, T_L], the motion loop's default.
+
+Two implementations of the two-state filter with the same numbers:
 - :class:`FilterpyWheelKF` wraps ``filterpy.kalman.KalmanFilter`` (the reference);
 - :class:`WheelKF` is the same filter in scalar float arithmetic for the 100 Hz loop (tested equal).
 
@@ -131,6 +135,128 @@ class WheelKF:
         self.r = max(c - self._pp11, cfg.r_min)
         self.q1 = max(self.k1 * self.k1 * c, cfg.q_min)
         self.q2 = max(self.k2 * self.k2 * c, cfg.q_min)
+
+
+def disturbance_model(params, dt: float, discretisation: str = "zoh") -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) of eq. 14 with the load torque as a third state (a random walk): x = [ω, i, T_L], u = v_a.
+
+    A = [[A_d, B_d[:, T_L]], [0, 0, 1]], B = [B_d[:, v_a]; 0]: eq. 12's −T_L/J term carried by the state
+    (docs/models.md "Control"), so a load the model of eq. 47 leaves out no longer biases the estimate.
+    """
+    if discretisation == "zoh":
+        a, b = params.zoh_matrices(dt)
+    elif discretisation == "euler":
+        a, b = params.euler_matrices(dt)
+    else:
+        raise ValueError(f"discretisation must be 'zoh' or 'euler', got {discretisation!r}")
+    a3 = np.zeros((3, 3))
+    a3[:2, :2] = a
+    a3[:2, 2] = b[:, 1]
+    a3[2, 2] = 1.0
+    return a3, np.array([[b[0, 0]], [b[1, 0]], [0.0]])
+
+
+def step_mean_measurement(params, dt: float) -> tuple[np.ndarray, float]:
+    """(c, δ) with z_k = c·x_k + δ·u_{k−1}: the encoder's speed is the counts over the last step, i.e. the mean
+    of ω over [k−1, k] (services/sim/sensors.py ``Encoder``, io_bridge's counts over Δ), not ω_k. Exact for
+    the ZOH model: the mean is M·x_{k−1} + N·u_{k−1} (Van Loan, ``models.motor.zoh_with_mean``) and
+    x_{k−1} = A⁻¹(x_k − B·u_{k−1})."""
+    from models.motor import zoh_with_mean
+
+    a, b = params.state_matrices()
+    a3 = np.zeros((3, 3))
+    a3[:2, :2] = a
+    a3[:2, 2] = b[:, 1]
+    b3 = np.array([[b[0, 0]], [b[1, 0]], [0.0]])
+    ad, bd, m, n = zoh_with_mean(a3, b3, dt)
+    ainv = np.linalg.inv(ad)
+    c = (m @ ainv)[0]
+    delta = float((n - m @ ainv @ bd)[0, 0])
+    return c, delta
+
+
+class DisturbanceKF:
+    """Eq. 47–51 on x = [ω, i, T_L] (``disturbance_model``) in scalar arithmetic, the speed measured.
+
+    Q = diag(q_ω, q_i, q_T) (eq. 45 with a third entry, the load torque's random walk per step), R = r
+    (eq. 46). Same interface as :class:`WheelKF`; ``d`` is the estimated load torque [N·m].
+    """
+
+    __slots__ = ("a11", "a12", "g1", "a21", "a22", "g2", "b1", "b2", "q1", "q2", "q3", "r", "c1", "c2", "c3",
+                 "delta", "_u", "w", "i", "d", "p11", "p12", "p13", "p22", "p23", "p33", "innovation")
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, q: tuple[float, float, float], r: float,
+                 p0: float = 1.0, p0_load: float = 1.0,
+                 measurement: tuple[np.ndarray, float] | None = None) -> None:
+        """``measurement``: (c, δ) of z_k = c·x_k + δ·u_{k−1} (``step_mean_measurement``); None: z_k = ω_k."""
+        c, delta = measurement if measurement is not None else (np.array([1.0, 0.0, 0.0]), 0.0)
+        self.c1, self.c2, self.c3 = (float(v) for v in np.asarray(c, dtype=float).ravel())
+        self.delta = float(delta)
+        self._u = 0.0
+        a = np.asarray(A, dtype=float)
+        if a.shape != (3, 3) or a[2, 0] != 0.0 or a[2, 1] != 0.0 or a[2, 2] != 1.0:
+            raise ValueError("DisturbanceKF: A must be disturbance_model's 3×3 matrix (last row [0, 0, 1])")
+        self.a11, self.a12, self.g1 = (float(v) for v in a[0])
+        self.a21, self.a22, self.g2 = (float(v) for v in a[1])
+        bb = np.asarray(B, dtype=float).ravel()
+        self.b1, self.b2 = float(bb[0]), float(bb[1])
+        self.q1, self.q2, self.q3 = (float(v) for v in q)
+        self.r = float(r)
+        self.reset(p0=p0, p0_load=p0_load)
+
+    def reset(self, omega: float = 0.0, current: float = 0.0, p0: float = 1.0, p0_load: float = 1.0) -> None:
+        self.w, self.i, self.d = float(omega), float(current), 0.0
+        self.p11, self.p12, self.p13, self.p22, self.p23, self.p33 = p0, 0.0, 0.0, p0, 0.0, p0_load
+        self.innovation = 0.0
+
+    def predict(self, u: float) -> None:
+        """Eq. 47–48 with the applied voltage u (the load torque held: T_L⁻ = T_L⁺)."""
+        a11, a12, g1, a21, a22, g2 = self.a11, self.a12, self.g1, self.a21, self.a22, self.g2
+        w, i, d = self.w, self.i, self.d
+        self._u = u
+        self.w = a11 * w + a12 * i + g1 * d + self.b1 * u
+        self.i = a21 * w + a22 * i + g2 * d + self.b2 * u
+        p11, p12, p13, p22, p23, p33 = self.p11, self.p12, self.p13, self.p22, self.p23, self.p33
+        # T = A·P, then P⁻ = T·Aᵀ + Q (P symmetric)
+        t11 = a11 * p11 + a12 * p12 + g1 * p13
+        t12 = a11 * p12 + a12 * p22 + g1 * p23
+        t13 = a11 * p13 + a12 * p23 + g1 * p33
+        t21 = a21 * p11 + a22 * p12 + g2 * p13
+        t22 = a21 * p12 + a22 * p22 + g2 * p23
+        t23 = a21 * p13 + a22 * p23 + g2 * p33
+        self.p11 = t11 * a11 + t12 * a12 + t13 * g1 + self.q1
+        self.p12 = t11 * a21 + t12 * a22 + t13 * g2
+        self.p13 = t13
+        self.p22 = t21 * a21 + t22 * a22 + t23 * g2 + self.q2
+        self.p23 = t23
+        self.p33 = p33 + self.q3
+
+    def update(self, z: float) -> float:
+        """Eq. 49–51 with the measured speed z (z = c·x + δ·u_{k−1}); returns the filtered speed."""
+        c1, c2, c3 = self.c1, self.c2, self.c3
+        p11, p12, p13, p22, p23, p33 = self.p11, self.p12, self.p13, self.p22, self.p23, self.p33
+        h1 = p11 * c1 + p12 * c2 + p13 * c3  # P·cᵀ
+        h2 = p12 * c1 + p22 * c2 + p23 * c3
+        h3 = p13 * c1 + p23 * c2 + p33 * c3
+        s = c1 * h1 + c2 * h2 + c3 * h3 + self.r
+        k1, k2, k3 = h1 / s, h2 / s, h3 / s
+        e = z - (c1 * self.w + c2 * self.i + c3 * self.d + self.delta * self._u)
+        self.w += k1 * e
+        self.i += k2 * e
+        self.d += k3 * e
+        self.p11 = p11 - k1 * h1  # P⁺ = P⁻ − K·(c·P⁻)
+        self.p12 = p12 - k1 * h2
+        self.p13 = p13 - k1 * h3
+        self.p22 = p22 - k2 * h2
+        self.p23 = p23 - k2 * h3
+        self.p33 = p33 - k3 * h3
+        self.innovation = e
+        return self.w
+
+    def step(self, u_prev: float, z: float) -> float:
+        """Predict with the voltage applied over the last period, then correct with z."""
+        self.predict(u_prev)
+        return self.update(z)
 
 
 class FilterpyWheelKF:
