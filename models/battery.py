@@ -94,6 +94,16 @@ def r_s(soc: Soc, exp: Exp = np.exp) -> Soc:
     return K19 * exp(-K20 * soc) + K21
 
 
+def de_o_dsoc(soc: Soc, exp: Exp = np.exp) -> Soc:
+    """dE_o/dSOC of the cell, the derivative of eq. 9 [V per unit SOC] (the collapse EKF's Jacobian)."""
+    return K1 * K2 * exp(-K2 * soc) + K4 - 2.0 * K5 * soc + 3.0 * K6 * soc * soc
+
+
+def dr_s_dsoc(soc: Soc, exp: Exp = np.exp) -> Soc:
+    """dR_s/dSOC of the cell, the derivative of eq. 10 [Ω per unit SOC]."""
+    return -K19 * K20 * exp(-K20 * soc)
+
+
 def cell_elements(soc: Soc) -> tuple[Soc, Soc, Soc, Soc, Soc, Soc]:
     """(E_o, R_s, R_ts, C_ts, R_tl, C_tl) of the cell at ``soc`` (thesis eq. 5–10).
 

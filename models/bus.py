@@ -82,7 +82,6 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
     (Newton on the junction voltage, warm-started from the previous step, kept in ``diodes.w``).
     """
     fcr = fc if fc is not None and fc_on and fc.on_bus else None  # the stack, if it takes part
-    fc_use = fcr is not None
     fc_cap = fcr.i_avail if fcr is not None else 0.0
     fc_aux = fcr.aux_a if fcr is not None else 0.0
     schottky = diodes is not None and not diodes.ideal
@@ -109,11 +108,6 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
     lo = BROWNOUT_V
     hi = (v_hi if v_hi > TVS_CLAMP_V else TVS_CLAMP_V) + 50.0  # f < 0 there: any regen is clamped below it
     v = v_guess if lo < v_guess < hi else v_hi
-    table: list[float] = []
-    v_lo_fc = dv = max_a = 0.0
-    ntab = 0
-    if fcr is not None:  # the inverse polarization table, inlined below (the solver's hot loop)
-        table, v_lo_fc, dv, ntab, max_a = fcr.table, fcr.v_lo, fcr.GRID_DV, len(fcr.table) - 1, fcr.p.max_a
     g1 = 1.0 / r1
     g2 = 1.0 / r2
     gsc = 1.0 / sc_r
@@ -141,18 +135,8 @@ def solve_bus2(e1: float, r1: float, on1: bool, e2: float, r2: float, on2: bool,
         if sc_on:
             total += (sc_vc - v) * gsc
             slope -= gsc
-        if fc_use:
-            x = (v - v_lo_fc) / dv
-            if x <= 0.0:
-                ipol, dipol = max_a, 0.0
-            else:
-                k = int(x)
-                if k >= ntab:
-                    ipol, dipol = 0.0, 0.0
-                else:
-                    i0 = table[k]
-                    d = table[k + 1] - i0
-                    ipol, dipol = i0 + (x - k) * d, d / dv
+        if fcr is not None:
+            ipol, dipol = fcr.current_at(v)  # the inverse polarization curve (models.fuel_cell, eq. M2)
             if ipol < fc_cap:
                 if ipol > fc_aux:
                     total += ipol - fc_aux

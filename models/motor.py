@@ -92,7 +92,7 @@ class MotorParams:
         return self.K_b / self.K_t
 
     def referred_to_wheel(self) -> MotorParams:
-        """K_t' = K_b, J' = N·J_eq, B' = N·B_m with N = K_b/K_t (docs/models.md "Robot motor").
+        """M10: K_t' = K_b, J' = N·J_eq, B' = N·B_m with N = K_b/K_t (docs/models.md "Robot motor").
 
         Eq. 12 divided through by N: the torque balance at the wheel. Eq. 79's numerator K_t and every
         denominator coefficient (L·J, R·J + L·B, R·B + K_b·K_t) scale by N, so ω/v_a and i_a/v_a are

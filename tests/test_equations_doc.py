@@ -78,3 +78,33 @@ def test_entry_resolves_to_a_callable_whose_docstring_names_the_equation(eqs: st
 def test_the_parser_reads_the_forms_the_docstrings_use():
     assert _docstring_equations("(Eq. 2–4) and eq. 18/77, eq. 45, 46; eq. 1 / 82") == {1, 2, 3, 4, 18, 45, 46, 77, 82}
     assert _docstring_equations("no equation here") == set()
+
+
+ROOT = DOC.parents[1]
+# What only the one function of a mapped equation may hold: (what, pattern, the one file allowed)
+SINGLE_SOURCES = [
+    ("eq. 5–10 fit coefficients (K1…K21)", r"\b(?:mb|battery)\.K\d{1,2}\b|import[^\n]*\bK\d{1,2}\b",
+     "models/battery.py"),
+    ("eq. 5–10 fit literals",
+     r"(?<![\d.])(?:1\.031|0\.1562|0\.3208|752\.9|6\.603|6056|24\.37|29\.14|13\.51|155\.2|27\.12)(?![\d])",
+     "models/battery.py"),
+    ("Faraday's constant (M1)", r"96485", "models/coulomb.py"),
+    ("the standard molar volume (M7)", r"22\.414", "models/fuel_cell_system.py"),
+    ("the fuel cell's inverse curve (M2 inverted)", r"\.GRID_DV\b|\b(?:fc|fcr|fuel_cell)\.table\b",
+     "models/fuel_cell.py"),
+    ("the Schottky junction (M3)", r"def forward_voltage|def pack_current", "models/diode.py"),
+]
+
+
+@pytest.mark.parametrize(("what", "pattern", "home"), SINGLE_SOURCES, ids=[s[0] for s in SINGLE_SOURCES])
+def test_no_second_implementation_of_a_mapped_equation(what, pattern, home):
+    """The page's claim: every other place calls the one function. Its constants and inner workings appear in
+    the source of that function's module only (package code; tests may check values against it)."""
+    rx = re.compile(pattern)
+    found = []
+    for pkg in ("common", "models", "services", "experiments", "benchmarks"):
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            rel = path.relative_to(ROOT).as_posix()
+            if rel != home and rx.search(path.read_text(encoding="utf-8")):
+                found.append(rel)
+    assert not found, f"{what} outside {home}: {found}"

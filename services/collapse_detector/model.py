@@ -47,6 +47,16 @@ class ModelError(Exception):
     """A model file that cannot be used (one-line message naming the file)."""
 
 
+def neuron_layer(w: np.ndarray, p: np.ndarray, b: np.ndarray, f) -> np.ndarray:
+    """A layer of the thesis's artificial neurons, eq. 74–76: n = w_1·p_1 + … + w_R·p_R + b (eq. 74), as
+    n = W·p + b (eq. 75), output a = f(W·p + b) (eq. 76); rows of ``p`` are inputs, one output row each."""
+    return f(p @ w.T + b)
+
+
+def _logsig(n: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-n))
+
+
 @dataclass
 class Detector:
     """Numpy forward pass of a trained network plus its feature extractor."""
@@ -67,8 +77,8 @@ class Detector:
     def outputs(self, features: np.ndarray) -> np.ndarray:
         """[W, 2] network outputs for feature rows [W, d]."""
         z = (np.atleast_2d(features) - self.mu) / self.sd
-        h = np.tanh(z @ self.w1.T + self.b1)
-        return 1.0 / (1.0 + np.exp(-(h @ self.w2.T + self.b2)))
+        h = neuron_layer(self.w1, z, self.b1, np.tanh)  # hidden layer, eq. 76 with f = tanh
+        return neuron_layer(self.w2, h, self.b2, _logsig)  # the sigmoid output neurons (thesis §4.1.1)
 
     def new_state(self, n: int) -> RobustState | None:
         """The per-pack feature history of ``n`` packs (None for the stateless thesis/rich sets)."""

@@ -245,7 +245,7 @@ class StateGpcGains:
 
 def state_prediction_matrices(A: np.ndarray, B: np.ndarray, C: np.ndarray, n_y: int,
                               n_u: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(H, Φ, Γ): the n_y-step predictions of eq. 28–35 written for x_{k+1} = A·x_k + B·u_k, y = C·x::
+    """M13: (H, Φ, Γ), the n_y-step predictions of eq. 28–35 written for x_{k+1} = A·x_k + B·u_k, y = C·x::
 
         y→ = H·Δu→ + Φ·x̂_k + Γ·u_{k−1},   Φ_j = C·A^j,   Γ_j = s_j,   H_{j,l} = s_{j−l} (l < j)
 

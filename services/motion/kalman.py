@@ -138,7 +138,7 @@ class WheelKF:
 
 
 def disturbance_model(params, dt: float, discretisation: str = "zoh") -> tuple[np.ndarray, np.ndarray]:
-    """(A, B) of eq. 14 with the load torque as a third state (a random walk): x = [ω, i, T_L], u = v_a.
+    """M11: (A, B) of eq. 14 with the load torque as a third state (a random walk): x = [ω, i, T_L], u = v_a.
 
     A = [[A_d, B_d[:, T_L]], [0, 0, 1]], B = [B_d[:, v_a]; 0]: eq. 12's −T_L/J term carried by the state
     (docs/models.md "Control"), so a load the model of eq. 47 leaves out no longer biases the estimate.
@@ -157,7 +157,7 @@ def disturbance_model(params, dt: float, discretisation: str = "zoh") -> tuple[n
 
 
 def step_mean_measurement(params, dt: float) -> tuple[np.ndarray, float]:
-    """(c, δ) with z_k = c·x_k + δ·u_{k−1}: the encoder's speed is the counts over the last step, i.e. the mean
+    """M12: (c, δ) with z_k = c·x_k + δ·u_{k−1}: the encoder's speed is the counts over the last step, the mean
     of ω over [k−1, k] (services/sim/sensors.py ``Encoder``, io_bridge's counts over Δ), not ω_k. Exact for
     the ZOH model: the mean is M·x_{k−1} + N·u_{k−1} (Van Loan, ``models.motor.zoh_with_mean``) and
     x_{k−1} = A⁻¹(x_k − B·u_{k−1})."""
