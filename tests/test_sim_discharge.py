@@ -90,3 +90,18 @@ def test_cli_json_csv_and_csv_load(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "common.cli", "sim", "discharge", "--load", "csv:/no/such"],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "no such file" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_the_load_gets_the_pack_less_the_plants_schottky_d1():
+    """As on the plant's bus: the pack's energy less D1's forward loss (eq. M3 at the load current) reaches the
+    load; with ideal diodes all of it. The pack's own trace is the same either way."""
+    from models.diode import DiodePair, DiodeParams
+
+    load = parse_load("constant:6.6")
+    sch = discharge(load, soc0=0.3, max_hours=0.02)
+    ideal = discharge(load, soc0=0.3, max_hours=0.02, diodes=DiodeParams(model="ideal"))
+    vf = DiodePair(DiodeParams()).drop(6.6)
+    assert ideal.energy_wh == pytest.approx(ideal.pack_energy_wh, rel=1e-12)
+    assert sch.pack_energy_wh == pytest.approx(ideal.pack_energy_wh, rel=1e-12)
+    assert sch.energy_wh == pytest.approx(sch.pack_energy_wh - vf * sch.pack_ah, rel=1e-9)
+    assert 0.4 < vf < 0.5  # the fit's 0.45 V at 10 A, a little less at 6.6 A (docs/models.md)

@@ -6,6 +6,10 @@ Other configurations (``battery+sc``, ``battery+fc``, ``battery+sc+fc``) connect
 the robot's bus (``models.bus``) and draw the load from the bus; the run ends when the
 pack's terminal voltage reaches its cutoff (the fuel cell and supercapacitor only delay it).
 
+The bus is the plant's (services/sim/plant.py): the packs' Schottky D1 in series (``models.diode``, eq. M3–M4;
+``diodes`` as ``[sim.plant.diodes]``, Schottky by default), so the energy delivered to the load is the
+pack's less the diode's forward loss; the trace is the pack's own terminal (the source side of D1).
+
 Result: runtime, energy delivered to the load, the pack's end voltage, and optionally the trace
 (t, voltage, current, soc) — voltage and current are the pack's — kept in memory or streamed to a
 sink (``hpr sim discharge --csv``: the tools' one trace format, common/traces.py).
@@ -19,6 +23,7 @@ from dataclasses import dataclass, field
 
 from models.battery import LiIonPack, PackParams
 from models.bus import solve_bus
+from models.diode import DiodePair, DiodeParams
 from models.fuel_cell import FuelCell, FuelCellParams
 from models.robot import CONTROL_PERIOD_S
 from models.supercap import Supercap, SupercapParams
@@ -45,11 +50,12 @@ class DischargeResult:
 
 def discharge(profile: LoadProfile, sources: str = "battery", dt: float = CONTROL_PERIOD_S, soc0: float = 1.0,
               params: PackParams | None = None, max_hours: float = 200.0, trace_period_s: float | None = None,
-              on_sample: Sample | None = None) -> DischargeResult:
+              on_sample: Sample | None = None, diodes: DiodeParams | None = None) -> DischargeResult:
     """Run to cutoff; ``trace_period_s`` records (t, V, I, SOC) every that many seconds (None: no trace),
     into ``result.trace`` or, given ``on_sample``, to that callable only (a long trace at 100 Hz streams)."""
     pp = params or PackParams()
     pack = LiIonPack(pp, soc0)
+    d1 = DiodePair(diodes or DiodeParams())  # the plant's D1 (PlantConfig.diodes' default)
     cutoff = pp.cutoff_v
     trace: list[tuple[float, float, float, float]] = []
     record: Sample = on_sample or (lambda *row: trace.append(row))
@@ -78,13 +84,13 @@ def discharge(profile: LoadProfile, sources: str = "battery", dt: float = CONTRO
         for i_load in block:
             if sc is None and fc is None:
                 i_pack = i_load
-                v_term = pack.terminal_voltage(i_load)  # eq. 4 over the step (RC held), = the load's voltage
-                energy_j += v_term * i_load * dt
+                v_term = pack.terminal_voltage(i_load)  # eq. 4 over the step (RC held), the pack side of D1
+                energy_j += (v_term - (d1.drop(i_load) if i_load > 0.0 else 0.0)) * i_load * dt  # less D1's drop
                 v = pack.step(i_load, dt)
             else:
                 sol = solve_bus([pack.emf()], [pack.internal_resistance()], [True],
                                 sc.v_c if sc else 0.0, sc.r_eff(dt) if sc else 1.0, sc is not None,
-                                fc, fc is not None, max(i_load, 0.0), 0.0, bus_v)
+                                fc, fc is not None, max(i_load, 0.0), 0.0, bus_v, d1)
                 if sol.brownout:
                     done = True
                     break
