@@ -25,7 +25,7 @@ from __future__ import annotations
 from pydantic import Field, model_validator
 
 from common.config import StrictModel
-from models.coulomb import H2_G_PER_MOL
+from models.coulomb import H2_G_PER_MOL, hydrogen_grams
 
 MIN_H2_BAR = 0.55  # thesis Table 5: Aerostak minimum hydrogen pressure
 STP_LITRES_PER_MOL = 22.414  # ideal-gas molar volume at 0 °C, 1.01325 bar ("standard litres", docs/models.md)
@@ -116,6 +116,23 @@ class FuelCellSystemParams(StrictModel):
     def aux_w(self) -> float:
         """Parasitic power the stack supplies to its own controller and fan [W]."""
         return self.controller_w + self.fan_w
+
+
+FC_SENSOR_FLOOR_A = 0.25  # 5σ of a 20 A LEM channel's ≈ 0.05 A noise (docs/models.md "Sensors"): below it, no current
+
+
+def system_hydrogen_g(bus_a: float, bus_v: float, dt_s: float, p: FuelCellSystemParams, cells: int,
+                      floor_a: float = FC_SENSOR_FLOOR_A) -> float:
+    """M14: H2 the running system uses while it gives the bus ``bus_a`` at ``bus_v`` for ``dt_s`` [g], from what
+    a bus-side sensor sees: Faraday (M1) on the stack current — the bus's share, the controller and fan
+    ((controller_w + fan_w)/V) and the short circuits' average (short_circuit_a·short_circuit_s/period) — plus
+    the purges' share (M6, purge_loss_fraction of it). Nothing while the stack gives the bus nothing (off,
+    shorted, starting: the start-up's few grams are left out), i.e. below the sensor's noise ``floor_a``."""
+    if bus_a <= floor_a or bus_v <= 0.0:
+        return 0.0
+    i_stack = (bus_a + (p.controller_w + p.fan_w) / bus_v
+               + p.short_circuit_a * p.short_circuit_s / p.short_circuit_period_s)
+    return hydrogen_grams(i_stack, dt_s, cells) * (1.0 + p.purge_loss_fraction)
 
 
 def purge_loss_g(consumed_since_purge_g: float, p: FuelCellSystemParams) -> float:

@@ -149,3 +149,26 @@ def test_pack_current_solves_the_implicit_diode_law(u):
         assert i == pytest.approx(truth, rel=1e-9, abs=1e-12)
         assert di_dv == pytest.approx(-1.0 / (r + a / (truth + i_s)), rel=1e-6)
     assert pack_current(-0.1, r, a, i_s, 0.0)[0] == 0.0
+
+
+def test_the_power_managers_hydrogen_count_matches_the_plants():
+    """Eq. M14 on what a bus-side sensor sees (the stack's bus current and voltage) accounts for the hydrogen
+    the plant's fuel-cell system uses (Faraday on the stack current with the controller and fan, the 100 ms
+    short circuits at 14 A, the purges' 3 %) to within 1.5 %; Faraday on the bus current alone falls short."""
+    from models.coulomb import hydrogen_grams
+    from models.fuel_cell import STACK_CELLS
+    from models.fuel_cell_system import FuelCellSystemParams, system_hydrogen_g
+    from services.sim.plant import Plant, PlantConfig
+
+    plant = Plant(PlantConfig(sources="battery+fc"))
+    plant.fuel_cell.warm()  # a stack already running: the start-up is M14's stated blind spot
+    h0 = plant.fuel_cell.hydrogen_used_g
+    m14 = bare = 0.0
+    for k in range(12_000):  # 120 s: twelve short circuits and purges
+        out = plant.step(14.0 + 4.0 * math.sin(k / 300.0), 14.0 + 4.0 * math.cos(k / 300.0))
+        m14 += system_hydrogen_g(out.fc_i, out.bus_v, plant.dt, FuelCellSystemParams(), STACK_CELLS)
+        bare += hydrogen_grams(out.fc_i, plant.dt, STACK_CELLS)
+    used = plant.fuel_cell.hydrogen_used_g - h0
+    assert plant.fuel_cell.short_circuits >= 10 and plant.fuel_cell.purges >= 10
+    assert m14 == pytest.approx(used, rel=0.015)
+    assert bare < 0.95 * used

@@ -301,7 +301,10 @@ def test_supercap_energy_in_out_and_fuel_cell_hydrogen():
     assert sc.energy_in_wh == pytest.approx(24.0 * 2.0 * 0.99 / 3600, rel=1e-6)
     assert sc.energy_wh == pytest.approx((23.0 * 3.0 * 0.99 - 24.0 * 2.0 * 0.01) / 3600, rel=1e-6)
     assert sc.charge_ah == pytest.approx((-2.0 * 1.00 + 3.0 * 0.99) / 3600, rel=1e-6)
-    assert mgr.hydrogen_g == pytest.approx(coulomb.hydrogen_grams(5.0, 1.99, 35), rel=1e-6)
+    # eq. M14: Faraday on the stack current the 5 A at 25 V implies — plus the controller and fan (3.5 W / 25 V)
+    # and the short circuits' mean (14 A · 0.1 s / 10 s) — and the purges' 3 % (docs/models.md "Fuel-cell system")
+    i_stack = 5.0 + 3.5 / 25.0 + 14.0 * 0.1 / 10.0
+    assert mgr.hydrogen_g == pytest.approx(coulomb.hydrogen_grams(i_stack, 1.99, 35) * 1.03, rel=1e-6)
     st = mgr.state(t * MS)
     assert st.supercap.soc == pytest.approx((23.0 / 24.0) ** 2) and st.supercap.health == "ok"
     assert st.hydrogen_used_g == pytest.approx(mgr.hydrogen_g)

@@ -237,10 +237,11 @@ def test_hydrogen_and_supercap_energy_against_the_plant():
     d_stored_wh = (e_sc0 - plant.supercap.stored_energy_j) / 3600.0
     assert sc.energy_wh - sc.energy_in_wh <= d_stored_wh + 0.03 * (true["in"] + true["out"])
     assert fc.charge_ah == pytest.approx(true["fc_ah"], rel=0.01)
-    # the manager applies Faraday to the stack current it measures (what reaches the bus) … — 2 %: Faraday
-    # counts positive current only, so the sensor noise around the stack's zero-current short circuits rectifies
-    assert mgr.hydrogen_g == pytest.approx(hydrogen_grams(true["fc_ah"] * 3600.0, 1.0, 35), rel=0.02)
-    # … while the system also burns hydrogen for its controller and fan, the short circuits and the
-    # purges (models.fuel_cell_system): the supply's true draw is that much higher
-    assert 1.03 * mgr.hydrogen_g < plant.fuel_cell.hydrogen_used_g - h2_0 < 1.5 * mgr.hydrogen_g
+    # the manager counts what the system burns from its bus-side sensor (eq. M14: Faraday on the stack current
+    # with the controller and fan and the short circuits' mean, plus the purges): the supply's true draw within
+    # 3 % (the 30 s start-up's aux current is M14's stated blind spot, ≈ 1 % here), and ≥ 3 % above Faraday on the
+    # bus current alone
+    used = plant.fuel_cell.hydrogen_used_g - h2_0
+    assert mgr.hydrogen_g == pytest.approx(used, rel=0.03)
+    assert mgr.hydrogen_g > 1.03 * hydrogen_grams(true["fc_ah"] * 3600.0, 1.0, 35)
     assert mgr.state(rig.msgs.stamp(rig.last)).hydrogen_used_g > 0.0

@@ -11,6 +11,7 @@ from common.config import StrictModel
 from common.messages import Configuration, PackName
 from models.battery import PACK_CAPACITY_AH
 from models.fuel_cell import LOW_VOLTAGE_SHUTDOWN_V, STACK_CELLS
+from models.fuel_cell_system import FuelCellSystemParams
 from models.supercap import RATED_V
 from services.power_manager.switchover import SwitchSettings
 
@@ -43,6 +44,9 @@ class PowerManagerConfig(StrictModel):
 
     # Fuel cell (thesis Table 5: Aerostak 200 W, 35 cells, 20 V low-voltage shutdown); supercap Table 6 (24 V).
     fc_cells: int = Field(default=STACK_CELLS, ge=1, le=1000)
+    # the fuel-cell system's controller (the same datasheet figures as the plant's, docs/models.md "Fuel-cell
+    # system"): its hydrogen count adds the controller and fan, the short circuits and the purges (eq. M14)
+    fc_system: FuelCellSystemParams = Field(default_factory=FuelCellSystemParams)
     fc_min_v: float = Field(default=LOW_VOLTAGE_SHUTDOWN_V, ge=0.0, le=60.0)
     sc_rated_v: float = Field(default=RATED_V, gt=0.0, le=100.0)
 

@@ -24,6 +24,7 @@ from typing import Any
 from common.messages import PACKS, SOURCES, CollapseAlarm, PowerSample, PowerState, RelayState, SourceState
 from models import coulomb
 from models.battery import PackParams, soc_from_voltage
+from models.fuel_cell_system import system_hydrogen_g
 from models.lifetime import LifetimeEstimator
 from models.supercap import energy_fraction
 from services.power_manager.config import PowerManagerConfig
@@ -221,7 +222,9 @@ class PowerManager:
             p.account.add(r.voltage, r.current, dt)
         self.supercap.add(s.supercap.voltage, s.supercap.current, dt)
         self.fuel_cell.add(s.fuel_cell.voltage, s.fuel_cell.current, dt)
-        self.hydrogen_g += coulomb.hydrogen_grams(s.fuel_cell.current, dt, self.cfg.fc_cells)
+        # eq. M14: Faraday on the stack current the bus-side sensor implies, plus shorts and purges
+        self.hydrogen_g += system_hydrogen_g(s.fuel_cell.current, s.fuel_cell.voltage, dt, self.cfg.fc_system,
+                                             self.cfg.fc_cells)
 
     def _init_unknown_socs(self, s: PowerSample) -> None:
         for name, p in self.packs.items():
