@@ -33,10 +33,9 @@ class KalmanSection(StrictModel):
     enabled: bool = True  # the thesis's final design: GPC on the filtered speed (eq. 81)
     # per wheel; the driving/turning filters use half of each (controller.wheel_filter). Thesis §5.1 had
     # Q = diag(0.03, 0.03), R = 0.1 by trial and error on the light plant. R = σ² of the encoder speed
-    # (1 rad/s, the kf experiment's noise); Q_ω = 1e-3 (rad/s)²: the unmodelled load (≈ 0.1 N·m of rolling
-    # and scrub, models/body.py) moves ω by T·Δ/J_θ ≈ 0.02–0.03 rad/s a step (the mission's pack current
-    # is the same within 0.01 A for Q_ω from 1e-3 to 3e-2, docs/sim.md);
-    # Q_i = 0.02 A²: ≈ 0.5 V of unmodelled armature voltage moves i by 0.5·Δ/L_a ≈ 0.14 A a step (Table 13).
+    # (1 rad/s, the kf experiment's noise); Q_ω = 1e-3 (rad/s)²: what the model of ω leaves out besides the
+    # load (now a state, q_load below); Q_i = 0.02 A²: ≈ 0.5 V of unmodelled armature voltage moves i by
+    # 0.5·Δ/L_a ≈ 0.14 A a step (Table 13).
     q: tuple[Variance, Variance] = (1e-3, 0.02)  # finite, positive (common/config.py)
     r: Variance = 1.0
     # The load torque as a third state (kalman.DisturbanceKF), a random walk of variance q_load per step and
