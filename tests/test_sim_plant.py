@@ -60,7 +60,7 @@ def test_energy_balance_over_a_mission(sources, diode):
 def test_supercap_absorbs_regeneration_and_packs_never_charge():
     plant = Plant(PlantConfig(sources="battery+sc"))
     for _ in range(300):
-        plant.step(20.0, 20.0)  # accelerate to ≈ 15 rad/s (τ ≈ 1.15 s with the body's inertia)
+        plant.step(20.0, 20.0)  # accelerate to ≈ 16 rad/s (τ ≈ 0.12 s with the body's inertia)
     emf = plant.packs[0].emf()
     regen = []
     for _ in range(100):
