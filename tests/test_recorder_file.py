@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import jsonschema
@@ -296,3 +297,25 @@ def test_restarted_recorder_never_truncates_the_earlier_file(tmp_path):
     (tmp_path / "run-1.mcap").write_bytes(b"x")
     assert resolve_out(str(first), "r1") == tmp_path / "run-2.mcap"
     assert resolve_out("/dev/null", "r1") == Path("/dev/null")  # devices are written as given
+
+
+def test_recording_has_the_live_views_tf_and_scene(tmp_path):
+    """motion/state → foxglove/hpr/r1/tf at the pose it states; motion/mission → foxglove/hpr/r1/scene with the
+    mission's waypoints as the path: what the live view derives (services/viewer/derive.py), in the file."""
+    path = tmp_path / "a.mcap"
+    write_examples(path)
+    state = next(x for x in examples() if isinstance(x, m.MotionState))
+    mission = next(x for x in examples() if isinstance(x, m.MissionPath))
+    derived = {c.topic: (s, c, proto_decode(s, msg.data), msg) for s, c, msg in iter_recording(path)
+               if c.metadata.get("derived") == "true"}
+    schema, ch, tf, rec = derived["foxglove/hpr/r1/tf"]
+    assert schema.name == "foxglove.FrameTransforms" and ch.metadata["source_topic"] == "hpr/r1/motion/state"
+    (t,) = tf.transforms
+    assert (t.parent_frame_id, t.child_frame_id) == ("enu", "base_link")
+    assert (t.translation.x, t.translation.y) == (state.x_m, state.y_m) and rec.log_time == state.stamp
+    assert math.isclose(2 * math.atan2(t.rotation.z, t.rotation.w), state.theta_rad, abs_tol=1e-9)
+    schema, ch, scene, rec = derived["foxglove/hpr/r1/scene"]
+    assert schema.name == "foxglove.SceneUpdate"
+    path_entity = next(e for e in scene.entities if e.frame_id == "enu")
+    assert [(p.x, p.y) for p in path_entity.lines[0].points] == [(w.e_m, w.n_m) for w in mission.waypoints]
+    assert any(e.frame_id == "base_link" and e.cubes for e in scene.entities)  # the robot's body

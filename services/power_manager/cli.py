@@ -71,9 +71,10 @@ def _finish(args: argparse.Namespace, rc: int, reply: dict[str, Any] | None, sho
 
 def _show_status(reply: dict[str, Any]) -> None:
     st, s = reply["state"], reply["status"]
-    life = st.get("lifetime_h")
+    from common.formatting import lifetime
+
     print(f"configuration {st['configuration']}  active {st['active_pack']}  bus {st['bus_v']:.2f} V  "
-          f"phase {s['phase']}  lifetime {'—' if life is None else f'{life:.2f} h'}  "
+          f"phase {s['phase']}  lifetime {lifetime(st.get('lifetime_h'))}  "
           f"H2 {st['hydrogen_used_g']:.2f} g")
     print(f"{'source':<10} {'present':<8} {'relay':<6} {'V':>7} {'A':>7} {'SOC':>7} {'Ah':>8} {'Wh out':>8} "
           f"{'Wh in':>7}  health")

@@ -13,9 +13,12 @@ Layout of a recording (services/recorder/README.md):
   publish_time = the receive time (wall ns) — kept in every record. A payload without a usable
   stamp gets the mission time at its receipt: its receive time minus the (receive − stamp) offset
   of the latest stamped message (its receive time before any).
-- derived channels for Foxglove (channel metadata ``derived = "true"``; replay skips them):
-  ``foxglove.LocationFix`` from every ``gps/fix`` and ``foxglove.Log`` from every ``*/events``, the
-  schemas and protobuf encoding of foxglove-sdk (services/viewer/derive.py, shared with the live view).
+- derived channels for Foxglove (channel metadata ``derived = "true"``; replay skips them), the live
+  view's own (services/viewer/derive.py ``DERIVATIONS``, foxglove-sdk's schemas, protobuf):
+  ``foxglove.LocationFix`` from every ``gps/fix``, ``foxglove.Log`` from every ``*/events``,
+  ``foxglove.FrameTransforms`` (``foxglove/hpr/<robot>/tf``) from ``motion/state`` and
+  ``foxglove.SceneUpdate`` (``foxglove/hpr/<robot>/scene``: the mission path and the robot's body) from
+  ``motion/mission`` — a file opened in Foxglove shows the robot in the 3D panel.
 - zstd chunks; :meth:`BusMcapWriter.flush` closes the chunk in progress and fsyncs, so a file cut
   short by kill -9 is readable sequentially up to the last flush (:func:`read_recording`).
 - metadata records ``hpr`` (robot id, software version, host, start time, key filters) and
@@ -49,7 +52,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from pydantic import ValidationError
 
-from common.messages import MODELS_BY_NAME, Event, GpsFix, json_schema
+from common.messages import MODELS_BY_NAME, json_schema
 
 JSON_PREFIX = "application/json"
 ZENOH_JSON = "application/json;"
@@ -127,14 +130,6 @@ def derived_topic(key: str) -> str:
     return DERIVED_PREFIX + key
 
 
-def is_gps_fix_key(key: str) -> bool:
-    return key.endswith("/gps/fix")
-
-
-def is_events_key(key: str) -> bool:
-    return key.endswith("/events")
-
-
 _HEADER = re.compile(rb'\{"stamp":(\d{1,20}),"seq":(\d{1,20})[,}]')
 
 
@@ -173,6 +168,7 @@ class ChannelInfo:
     channel_id: int
     kind: str  # "model", "json", "raw"
     derived_id: int = 0  # foxglove channel fed from this one (0: none)
+    derive: Any = None  # (model, services.viewer.derive.Derivation) of that channel
 
 
 @dataclass
@@ -256,6 +252,7 @@ class BusMcapWriter:
         self._file: _CountingFile | None = None
         self._buffer: io.BufferedWriter | None = None
         self._channels: dict[tuple[str, str], ChannelInfo] = {}
+        self._derived_ids: dict[str, int] = {}  # derived topic → its channel in this part (tf/scene: one per robot)
         self._schemas: dict[str, int] = {}
         self._n_channels = 0  # ids used in the current part (own, derived, aggregate)
         self._overflow_id = 0
@@ -284,6 +281,7 @@ class BusMcapWriter:
             self._writer.add_metadata(name, data)
         self._channels.clear()
         self._schemas.clear()
+        self._derived_ids.clear()
         self._n_channels = 0
         self._overflow_id = 0
         self._opened_ns = self.clock_ns()
@@ -379,13 +377,17 @@ class BusMcapWriter:
             info = ChannelInfo(self._register(key, "json", 0, meta), "json")
         else:
             info = ChannelInfo(self._register(key, RAW_ENCODING, 0, meta), "raw")
-        if self.foxglove and info.kind != "raw" and (is_gps_fix_key(key) or is_events_key(key)):
+        if self.foxglove and info.kind != "raw":
             from services.viewer import derive
 
-            schema = derive.LOCATION_FIX if is_gps_fix_key(key) else derive.LOG
-            sid = self._sdk_schema_id(schema)
-            info.derived_id = self._register(derived_topic(key), DERIVED_ENCODING, sid,
-                                             {"derived": "true", "source_topic": key})
+            found = derive.for_key(key)  # the live view's derived channels: map, log, tf, scene
+            if found is not None:
+                topic = found[1].topic(key)
+                info.derive = found
+                info.derived_id = self._derived_ids.get(topic) or self._register(
+                    topic, DERIVED_ENCODING, self._sdk_schema_id(found[1].schema),
+                    {"derived": "true", "source_topic": key})
+                self._derived_ids[topic] = info.derived_id
         self._channels[(key, encoding)] = info
         return info
 
@@ -442,7 +444,7 @@ class BusMcapWriter:
         derived = None
         if info.derived_id and obj is not None:
             try:
-                derived = foxglove_location_fix(obj) if is_gps_fix_key(key) else foxglove_log(obj, key)
+                derived = derive_message(info.derive, obj, key)
             except (ValueError, TypeError, OverflowError, RecursionError):
                 derived = None  # a foreign payload the Foxglove view cannot show: the message itself is kept
         writer.add_message(info.channel_id, stamp, payload, received, 0)
@@ -492,26 +494,15 @@ def _looks_like_json(payload: bytes) -> bool:
     return _loads(payload) is not NOT_JSON
 
 
-def foxglove_location_fix(obj: Any) -> bytes | None:
-    """foxglove.LocationFix (protobuf) from a GpsFix payload (None for an invalid fix or a foreign payload)."""
-    from services.viewer import derive
-
+def derive_message(found: Any, obj: Any, key: str) -> bytes | None:
+    """The derived Foxglove message of a decoded payload (None for a foreign payload or nothing to show);
+    ``found``: the (model, Derivation) of services/viewer/derive.py ``for_key``."""
+    model, derivation = found
     try:
-        fix = GpsFix.model_validate(obj)
+        msg = model.model_validate(obj)
     except ValidationError:
         return None
-    return derive.location_fix(fix)
-
-
-def foxglove_log(obj: Any, key: str) -> bytes | None:
-    """foxglove.Log (protobuf) from an Event payload (None for a foreign payload)."""
-    from services.viewer import derive
-
-    try:
-        ev = Event.model_validate(obj)
-    except ValidationError:
-        return None
-    return derive.log(ev, key)
+    return derivation.make(msg, key)
 
 
 def default_metadata(robot: str, version: str, config_json: str, keys: list[str],

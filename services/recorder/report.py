@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from common.formatting import lifetime
 from common.messages import PACKS, SOURCES
 from common.plotting import figure, reference, shade_spans, spans_where, style
 from services.recorder.mcapfile import Recording, iter_recording
@@ -311,7 +312,7 @@ def summary_markdown(s: dict[str, Any], source: str, figures: list[Path]) -> str
         for p, v in s["soc"].items():
             lines.append(f"| {LABEL[p]} | {v['start'] * 100:.1f} % | {v['end'] * 100:.1f} % "
                          f"| {v['change'] * 100:+.1f} % |")
-        lines.append(f"\nlifetime estimate at the end (eq. 83): {_fmt(s.get('lifetime_h'), 'h')}")
+        lines.append(f"\nlifetime estimate at the end (eq. 83): {lifetime(s.get('lifetime_h'))}")
         if s.get("hydrogen_used_g"):
             lines.append(f"\nhydrogen used: {_fmt(s['hydrogen_used_g'], 'g')}")
     lines += ["", "## Alarms and switch-over", ""]

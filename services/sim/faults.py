@@ -21,8 +21,10 @@ Kinds and their parameters:
 ``motor_driver``       ``wheel`` (left|right): the H-bridge output is disabled (armature open)
 =====================  ========================================================================
 
-A fault is active on [start, start + duration); without a duration it stays. Pack capacity fade
-and hydrogen loss are irreversible (they act once at start).
+``start`` defaults to 0 s (the run's first step). A fault is active on [start, start + duration);
+without a duration it lasts until the run ends. Pack capacity fade and hydrogen loss are
+irreversible (they act once at start). :func:`describe` says a fault in words, :func:`blocks_mission`
+which ones leave the mission unable to finish; docs/faults.md has an example of each kind.
 
 Every number is bounded by what the sensor or the mission can physically show (:func:`value_range`):
 ``start`` and ``duration`` within :data:`MAX_TIME_S`; an ADC-channel bias within ±V_ref and its σ
@@ -93,6 +95,11 @@ class Fault:
 
     def active(self, t: float) -> bool:
         return self.start_s <= t < self.end_s
+
+    @property
+    def permanent(self) -> bool:
+        """No duration: active until the run ends."""
+        return math.isinf(self.duration_s)
 
     def __str__(self) -> str:
         extra = "".join(f",{k}={v}" for k, v in self.params.items())
@@ -166,3 +173,41 @@ def _number(spec: str, name: str, raw: str) -> float:
     if math.isinf(value) and name != "duration":
         raise FaultError(f"fault {spec!r}: {name} is infinite")
     return value
+
+
+# What each kind does, in words (the run summary's "what happened", `hpr up`'s warnings).
+WHAT = {
+    "pack_fade": "{pack}'s capacity faded to {factor:g} of its own",
+    "pack_resistance": "{pack}'s internal resistance ×{factor:g}",
+    "sensor_bias": "the {channel} reading offset by {value:g}",
+    "sensor_noise": "noise of σ {sigma:g} on the {channel} reading",
+    "sensor_dropout": "the {channel} reading lost",
+    "gps_outage": "GPS outage (no fix)",
+    "stuck_relay": "the {relay} relay stuck {state}",
+    "encoder_failure": "the {wheel} wheel's encoder counts nothing",
+    "fc_h2_out": "the fuel cell's hydrogen supply ran out (the stack shuts down)",
+    "motor_driver": "the {wheel} H-bridge's output disabled",
+}
+ONCE = ("pack_fade", "fc_h2_out")  # act once at start, for good (the duration does not undo them)
+
+
+def describe(f: Fault) -> str:
+    """``gps_outage from 0 s until the run ends: GPS outage (no fix)``-style words for one fault."""
+    what = WHAT[f.kind].format(**f.params)
+    if f.kind in ("sensor_bias", "sensor_noise"):
+        what += f" {value_range(str(f.params['channel']))[2]}"
+    if f.kind in ONCE:
+        return f"{f.kind} at {f.start_s:g} s: {what}, for good"
+    span = (f"from {f.start_s:g} s until the run ends" if f.permanent
+            else f"from {f.start_s:g} s to {f.end_s:g} s ({f.duration_s:g} s)")
+    return f"{f.kind} {span}: {what}"
+
+
+def blocks_mission(f: Fault) -> str | None:
+    """Why ``f`` keeps the robot from finishing any mission (None when it does not): a GPS fix lost until
+    the run ends. Motion holds the wheels without one (services/motion/supervisor.py, "waiting for
+    gps/enu"); other faults slow or bend the drive, and a run that stops progressing ends on its own
+    (services/stack/summary.py, STALL_S)."""
+    if f.permanent and (f.kind == "gps_outage" or (f.kind == "sensor_dropout" and f.params.get("channel") == "gps")):
+        return "motion drives only with a GPS fix"
+    return None

@@ -30,6 +30,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     if args.view is not None and not 0 <= args.view <= 65535:
         print(f"hpr up: error: --view {args.view}: a TCP port in [0, 65535]", file=sys.stderr)
         return EXIT_CONFIG
+    for warning in mission_warnings(args.fault):
+        print(f"hpr up: warning: {warning}", file=sys.stderr)
     o = UpOptions(sim=args.sim, sources=args.sources, mission=args.mission, controller=args.controller,
                   duration_s=args.duration, speed=args.speed, devices=args.devices, record=args.record, view=args.view,
                   faults=args.fault, initial_soc=args.initial_soc, config=args.config, robot=args.robot,
@@ -43,7 +45,23 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"hpr up: stopped by {result['signal']}", file=sys.stderr)
         return int(result["exit_code"])
     print_summary(result, args.json)
+    if result.get("stopped") == "stalled":
+        return 1  # the mission cannot finish: not a success, even with --duration
     return 0 if result["goal_reached"] or args.duration is not None else 1
+
+
+def mission_warnings(specs: list[str]) -> list[str]:
+    """One line per fault that keeps the mission from finishing (already parsed once: they are valid)."""
+    from services.sim.faults import blocks_mission, describe, parse_fault
+    from services.stack.summary import STALL_S
+
+    out = []
+    for f in map(parse_fault, specs):
+        why = blocks_mission(f)
+        if why is not None:
+            out.append(f"{describe(f)}: {why}, so the mission cannot finish; the run ends after {STALL_S:.0f} s "
+                       f"without progress (give the fault a duration=S to end it)")
+    return out
 
 
 def cmd_deploy_install(args: argparse.Namespace) -> int:
@@ -65,11 +83,13 @@ def cmd_deploy_install(args: argparse.Namespace) -> int:
 
 def register(registry) -> None:
     from services.sim.faults import KINDS
+    from services.stack.summary import STALL_S
     from services.stack.supervisor import MAX_RESTARTS
 
     p = registry.command("up", "run the whole stack (sim or robot), a mission, and print the summary", cmd_up)
-    p.epilog = ("exit status: 0 mission done (or --duration reached), 1 mission not finished or a service "
-                "crash-looped, 2 a configuration error (nothing started, or a service refused its configuration), "
+    p.epilog = ("exit status: 0 mission done (or --duration reached), 1 mission not finished (no progress along "
+                f"it for {STALL_S:.0f} s of mission time ends the run) or a service crash-looped, 2 a configuration "
+                "error (nothing started, or a service refused its configuration), "
                 "130/143 stopped by SIGINT/SIGTERM")
     p.add_argument("--sim", action="store_true",
                    help="run against the simulator on this host (default: the robot, on its devices)")
@@ -97,8 +117,9 @@ def register(registry) -> None:
                    help="also run the Foxglove viewer on ws://127.0.0.1:PORT (default: no viewer; PORT 8765 "
                         "when not given; docs/viewer.md)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:start=S[,duration=D][,k=v]",
-                   help="inject a fault in the simulator (repeatable; default: none); kinds: "
-                        + ", ".join(KINDS) + " (docs/faults.md)")
+                   help="inject a fault in the simulator (repeatable; default: none): start defaults to 0 s, "
+                        "without a duration it lasts until the run ends; kinds: " + ", ".join(KINDS)
+                        + " (each with its parameters and an example: docs/faults.md)")
     p.add_argument("--initial-soc", action="append", default=[], metavar="PACK=SOC",
                    help="initial state of charge of battery1 or battery2, 0…1 (repeatable; default: both full)")
     p.add_argument("--config", metavar="TOML", help="robot TOML (default: $HPR_CONFIG or built-in defaults)")

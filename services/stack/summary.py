@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 from common import messages as m
 from common.clock import seconds
+from common.formatting import LIFETIME_SHOWN_MAX_H, lifetime
 
 BROWNOUT_V = 5.0  # MegaMoto minimum supply voltage (thesis Table 3): below it the motor drivers drop out
 # Around a switch-over: 1 s is ≥ 100 power samples (100 Hz, docs/bus.md) on either side, far longer than
@@ -35,7 +36,11 @@ CARRIER_MIN_A = 0.05  # a block in which no source delivered this much on averag
 CARRIER_MIN_S = 5.0  # a shorter run (a supercapacitor's acceleration burst, a pause) joins the run before it
 NAMES = {"battery1": "battery 1", "battery2": "battery 2", "supercap": "the supercapacitor",
          "fuel_cell": "the fuel cell"}
-FAULT_WORDS = {"fc_h2_out": "the fuel cell's hydrogen supply ran out (the stack shuts down)"}
+# A run whose mission progress (motion/state ``progress``, the reference's arc length) has not grown for this
+# much mission time ends (`hpr up`): the reference waits when the robot falls [motion] max_lead_m = 2 m
+# behind, so a robot that moves at all at the 0.6 m/s of a mission catches up within seconds; the longest
+# standstill of a healthy run, the fuel cell's 30 s start-up, is carried by the battery while driving.
+STALL_S = 60.0
 METHODS = {"ann": "ANN (FFT + neural network, Algorithm 1)", "vt": "VT baseline (terminal voltage < 22 V)",
            "ct": "CT baseline (Coulomb-counted SOC ≤ 10 %)"}
 
@@ -82,6 +87,11 @@ class MissionSummary:
     _block_q: dict[str, float] = field(default_factory=dict)
     _recent: deque = field(default_factory=deque)  # (stamp ns, bus V) of the last 2·SWITCH_WINDOW_S
     _switch: _Switch | None = None
+    progress: float = -1.0  # motion/state progress (0…1 along the mission), the largest seen
+    progress_ns: int | None = None  # stamp of the motion/state that last moved it on
+    motion_mode: str = ""
+    motion_reason: str = ""  # motion's stale_reason while idle or stale
+    _connected: dict[str, bool] = field(default_factory=dict)  # relay closed, per source (power/state)
 
     # --- feeding ----------------------------------------------------------------------
     def _stamp(self, ns: int) -> None:
@@ -97,6 +107,20 @@ class MissionSummary:
             self.cross_track_n += 1
             self.cross_track_max_m = max(self.cross_track_max_m, s.cross_track_m)
         self.goal_reached = self.goal_reached or s.goal_reached
+        if s.progress > self.progress or self.progress_ns is None:
+            self.progress, self.progress_ns = max(self.progress, s.progress), s.stamp
+        self.motion_mode, self.motion_reason = s.mode, s.stale_reason
+
+    def stalled_s(self) -> float:
+        """Mission time since the mission last progressed (0 once the goal is reached or before motion/state)."""
+        if self.goal_reached or self.progress_ns is None:
+            return 0.0
+        return seconds(self.last_stamp_ns - self.progress_ns)
+
+    def stall(self) -> dict:
+        """Where the run stopped progressing and what motion said then (summary key ``stall``)."""
+        return {"since_s": round(self.mission_time(self.progress_ns), 2), "mode": self.motion_mode,
+                "reason": self.motion_reason, "progress": round(max(self.progress, 0.0), 4)}
 
     def on_power_state(self, s: m.PowerState) -> None:
         """SOC, lifetime, bus voltage and energy per source as the power manager accounts them (eq. 82)."""
@@ -104,6 +128,7 @@ class MissionSummary:
         for name in m.SOURCES:
             src: m.SourceState = getattr(s, name)
             self.energy_wh[name] = src.energy_wh - src.energy_in_wh
+            self._connected[name] = src.connected
         measured = s.bus_v > 0.0 or any(getattr(s, name).voltage > 0.0 for name in m.SOURCES)
         if measured or self.min_bus_v is not None:
             self.min_bus_v = s.bus_v if self.min_bus_v is None else min(self.min_bus_v, s.bus_v)
@@ -126,8 +151,9 @@ class MissionSummary:
         if block != self._block:
             self._close_block()
             self._block = block
-        for name in m.SOURCES:
-            self._block_q[name] = self._block_q.get(name, 0.0) + max(getattr(s, name).current, 0.0)
+        for name in m.SOURCES:  # a source behind an open relay carries nothing: its reading is sensor noise
+            amps = max(getattr(s, name).current, 0.0) if self._connected.get(name, True) else 0.0
+            self._block_q[name] = self._block_q.get(name, 0.0) + amps
         self._block_q["_n"] = self._block_q.get("_n", 0.0) + 1.0
         self._recent.append((s.stamp, s.bus_v))
         while self._recent and s.stamp - self._recent[0][0] > 2 * SWITCH_WINDOW_S * 1e9:
@@ -331,14 +357,22 @@ def story(d: dict) -> list[str]:
     timed: list[tuple[float, int, str]] = []  # (mission time, order among equal whole seconds, text)
     start = d.get("soc_start", {})
     alarms = d["alarms"]
-    for spec in d.get("faults", []):
-        kind, _, params = spec.partition(":")
-        at = next((p.split("=", 1)[1] for p in params.split(",") if p.startswith("start=")), "0")
-        try:
-            t = float(at)
-        except ValueError:
-            t = 0.0
-        timed.append((t, 0, f"{t:.0f} s: injected: {FAULT_WORDS.get(kind, 'fault ' + spec)}."))
+    from services.sim.faults import describe, parse_fault
+
+    faults = [parse_fault(spec) for spec in d.get("faults", [])]  # checked before the run started
+    for f in faults:
+        timed.append((f.start_s, 0, f"{f.start_s:.0f} s: injected: {describe(f)}."))
+    if d.get("stopped") == "stalled" and d.get("stall"):
+        st = d["stall"]
+        said = f"; motion {st['mode']}: {st['reason']}" if st.get("reason") else f"; motion {st['mode']}"
+        from services.sim.faults import blocks_mission
+
+        active = [f for f in faults if f.start_s <= st["since_s"] + STALL_S and f.permanent]
+        why = [f"{describe(f)} — {blocks_mission(f)}" for f in active if blocks_mission(f)] or [
+            describe(f) for f in active]
+        timed.append((d["mission_time_s"], 4, f"{d['mission_time_s']:.0f} s: the run ended: no progress along the "
+                      f"mission since {st['since_s']:.0f} s ({100 * st['progress']:.1f} % done{said})."
+                      + (f" Cause: {'; '.join(why)}; the fault was given no duration." if why else "")))
     seen: set[str] = set()
     for c in d.get("carriers", []):
         name = c["source"]
@@ -395,7 +429,7 @@ def story(d: dict) -> list[str]:
     if d["lifetime_h"] is not None:
         lines.append(f"Lifetime estimate {d['lifetime_h']:.2f} h: what is left in the pack in use and in the backup, "
                      "at the rate the pack in use has been losing SOC since it took over (eq. 83)."
-                     if d["lifetime_h"] < 1000 else "Lifetime estimate > 1000 h: the packs were barely used.")
+                     if d["lifetime_h"] < LIFETIME_SHOWN_MAX_H else f"Lifetime estimate {lifetime(d['lifetime_h'])}.")
     return lines
 
 
@@ -405,15 +439,17 @@ def format_text(d: dict) -> str:
     share = d.get("energy_share_pct", {})
     energy = ", ".join(f"{k} {round(v, 2) + 0.0:.2f} Wh" + (f" ({share[k]:.0f} %)" if k in share else "")
                        for k, v in d["energy_wh"].items())
-    life = "–" if d["lifetime_h"] is None else (f"{d['lifetime_h']:.2f} h (active + backup pack, eq. 83)"
-                                                if d["lifetime_h"] < 1000 else "> 1000 h (the packs are barely used)")
+    life = lifetime(d["lifetime_h"]) + (" (active + backup pack, eq. 83)" if d["lifetime_h"] is not None
+                                        and d["lifetime_h"] < LIFETIME_SHOWN_MAX_H else "")
     minv = f"{d['min_bus_v']:.2f} V" if d["min_bus_v"] is not None else "–"
     stopped = {"duration": " (stopped at --duration)", "wall-timeout": " (stopped at --wall-timeout)",
-               "interrupted": " (interrupted)"}.get(d.get("stopped", ""), "")
+               "interrupted": " (interrupted)",
+               "stalled": f" (stopped: no progress for {STALL_S:.0f} s)"}.get(d.get("stopped", ""), "")
     switches = "; ".join(_switch_text(w) for w in d["switchovers"])
     rows = [
         ("goal reached", "yes" if d["goal_reached"] else
-         "not yet (the run ended at --duration)" if d.get("stopped") == "duration" else "NO"),
+         "not yet (the run ended at --duration)" if d.get("stopped") == "duration" else
+         "NO (no progress: see what happened)" if d.get("stopped") == "stalled" else "NO"),
         ("mission time", f"{d['mission_time_s']:.1f} s{stopped}"),
         ("distance", f"{d['distance_m']:.1f} m"),
         ("cross-track error", f"RMS {d['cross_track_rms_m']:.3f} m, max {d['cross_track_max_m']:.3f} m"),
@@ -431,3 +467,10 @@ def format_text(d: dict) -> str:
     table = "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
     told = story(d)
     return table + ("\n\nwhat happened\n" + "\n".join(f"  - {x}" for x in told) if told else "")
+
+
+def progress_text(mission_s: float, soc: dict[str, float | None], distance_m: float, real_time_factor: float) -> str:
+    """`hpr up`'s progress line, each figure named: mission time, SOC per pack, distance, pace."""
+    packs = ", ".join(f"{NAMES.get(k, k)} {v * 100:.1f} %" for k, v in soc.items() if v is not None)
+    return (f"mission time {mission_s:7.1f} s | SOC {packs or '–'} | distance {distance_m:6.1f} m"
+            f" | {real_time_factor:5.1f}× real time")

@@ -44,7 +44,7 @@ from common.clock import seconds
 from common.process import EXIT_CONFIG, EXIT_FAILURE, signal_exit_code
 from common.runner import ServiceError
 from services.stack.laps import extend_for_duration
-from services.stack.summary import MissionSummary, format_text
+from services.stack.summary import STALL_S, MissionSummary, format_text, progress_text
 from services.stack.supervisor import MAX_RESTARTS, ChildSpec, Supervisor
 
 SIM_SERVICES = ("power_manager", "collapse_detector", "motion", "sim")
@@ -277,11 +277,12 @@ class Monitor:
         wall = time.monotonic() - self.first_clock_wall
         return self.sim_time_s() / wall if wall > 0 else 0.0
 
-    def progress_line(self) -> str:
+    def progress_line(self) -> str | None:
+        """The labelled progress line, None until the simulated clock runs (nothing to say while starting)."""
+        if self.first_clock_wall is None:
+            return None
         with self.lock:
-            soc = " ".join(f"{k} {v * 100:5.1f}%" for k, v in self.summary.soc.items() if v is not None)
-            return (f"t {self.sim_time_s():8.1f} s | SOC {soc or '–'} | distance {self.summary.distance_m:7.1f} m"
-                    f" | x{self.real_time_factor():5.1f}")
+            return progress_text(self.sim_time_s(), self.summary.soc, self.summary.distance_m, self.real_time_factor())
 
     def close(self) -> None:
         self.bus.close()
@@ -463,10 +464,13 @@ def _run(o: UpOptions, specs: list[ChildSpec], run_dir: Path, session, signals: 
                 stopped = "wall-timeout"
                 break
             now = time.monotonic()
-            if o.progress and now - last_progress >= 1.0:
+            if monitor.end_ns is None and monitor.summary.stalled_s() >= STALL_S:  # ends with its cause
+                monitor.end_at(monitor.summary.last_stamp_ns)
+                stopped = "stalled"
+            if o.progress and now - last_progress >= 1.0 and (line := monitor.progress_line()) is not None:
                 last_progress = now
                 end = "\r" if sys.stderr.isatty() else "\n"
-                print(monitor.progress_line(), end=end, file=sys.stderr, flush=True)
+                print(line, end=end, file=sys.stderr, flush=True)
             stop.wait(0.1)
         if stop.is_set():
             stopped = "interrupted"
@@ -489,6 +493,8 @@ def _run(o: UpOptions, specs: list[ChildSpec], run_dir: Path, session, signals: 
     with monitor.lock:
         result = monitor.summary.as_dict(real_time_factor=rtf, restarts=dict(sup.restarts))
     result["stopped"] = stopped
+    if stopped == "stalled":
+        result["stall"] = monitor.summary.stall()
     result["faults"] = list(o.faults)
     if signals.signum is not None:
         result["signal"] = signal.Signals(signals.signum).name

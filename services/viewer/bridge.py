@@ -32,17 +32,9 @@ from services.viewer.channels import ChannelSpec, spec_for
 
 log = logging.getLogger("hpr.viewer")
 
-# Derived channels: bus topic → (schema, function(msg, key) → bytes | None, derived topic(key)).
+# Derived channels: bus topic → (schema, function(msg, key) → bytes | None, derived topic(key)), derive.py's
 _Derived = tuple[foxglove.Schema, Callable[[Any, str], bytes | None], Callable[[str], str]]
-_DERIVED: dict[keys.Topic, _Derived] = {
-    keys.GPS_FIX: (derive.LOCATION_FIX, lambda msg, _k: derive.location_fix(msg), derive.derived_topic),
-    keys.EVENTS: (derive.LOG, derive.log, derive.derived_topic),
-    keys.POWER_EVENTS: (derive.LOG, derive.log, derive.derived_topic),
-    keys.MOTION_STATE: (derive.FRAME_TRANSFORMS, lambda msg, _k: derive.pose_transform(msg),
-                        lambda k: derive.tf_topic(k.split("/")[1])),
-    keys.MISSION: (derive.SCENE_UPDATE, lambda msg, _k: derive.mission_scene(msg),
-                   lambda k: derive.scene_topic(k.split("/")[1])),
-}
+_DERIVED: dict[keys.Topic, _Derived] = {t: (d.schema, d.make, d.topic) for t, d in derive.DERIVATIONS.items()}
 DERIVED_TOPICS = tuple(_DERIVED)
 MAX_TRACKED_KEYS = busmod.MAX_TRACKED_KEYS  # seq bookkeeping is bounded like the bus's reject counts
 

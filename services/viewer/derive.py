@@ -11,16 +11,21 @@ Every derived message is one of the Foxglove well-known schemas as ``foxglove-sd
   body as a box in ``base_link`` (the 3D panel).
 
 Each function takes the validated message and returns the encoded bytes (None when there is nothing
-to show: an invalid fix). Timestamps are the bus message's ``stamp`` (mission time).
+to show: an invalid fix). Timestamps are the bus message's ``stamp`` (mission time). :data:`DERIVATIONS`
+says which bus topic derives which channel; the live view (bridge.py) and the recorder (mcapfile.py)
+both read it, so a recording carries the channels the live view shows.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import foxglove.messages as fm
 
+from common import keys
 from common import messages as m
 from models import robot as robot_model
 
@@ -119,3 +124,39 @@ def mission_scene(path: m.MissionPath) -> bytes:
 def from_json(obj: Any, model: type[m.Message]) -> m.Message:
     """A parsed payload validated as ``model`` (raises pydantic's ValidationError)."""
     return model.model_validate(obj)
+
+
+@dataclass(frozen=True)
+class Derivation:
+    """One derived channel: its Foxglove schema, the message from a validated bus message and its key,
+    and the derived topic of a bus key."""
+
+    schema: Any  # foxglove.Schema
+    make: Callable[[Any, str], bytes | None]
+    topic: Callable[[str], str]
+
+
+def _robot(key: str) -> str:
+    return key.split("/")[1]
+
+
+_LOG = Derivation(LOG, log, derived_topic)
+DERIVATIONS: dict[keys.Topic, Derivation] = {
+    keys.GPS_FIX: Derivation(LOCATION_FIX, lambda msg, _k: location_fix(msg), derived_topic),
+    keys.EVENTS: _LOG,
+    keys.POWER_EVENTS: _LOG,
+    keys.MOTION_STATE: Derivation(FRAME_TRANSFORMS, lambda msg, _k: pose_transform(msg),
+                                  lambda k: tf_topic(_robot(k))),
+    keys.MISSION: Derivation(SCENE_UPDATE, lambda msg, _k: mission_scene(msg), lambda k: scene_topic(_robot(k))),
+}
+
+
+def for_key(key: str) -> tuple[type[m.Message], Derivation] | None:
+    """The model and derivation of a bus key (None: nothing derived). Keys outside the layout that end in
+    ``/gps/fix`` or ``/events`` derive as those topics do (a recording of a foreign robot's keys)."""
+    topic = keys.topic_for_key(key)
+    if topic is None:
+        topic = keys.GPS_FIX if key.endswith("/gps/fix") else keys.EVENTS if key.endswith("/events") else None
+    if topic is None or topic not in DERIVATIONS:
+        return None
+    return topic.model, DERIVATIONS[topic]
