@@ -46,12 +46,13 @@ system-deps:
 	  $$sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$sudo apt-get install -y -qq $$missing; \
 	fi
 
-# The Foxglove WebSocket client the viewer tests drive (tests/foxglove_client, @foxglove/ws-protocol):
+# The Foxglove WebSocket client the viewer tests drive (tests/foxglove_client, @foxglove/ws-protocol) and the
+# official MCAP reader the recording tests read files with (@mcap/core):
 # installed from its lock file when node is there; without node those tests skip and say why.
 FOXGLOVE_CLIENT := tests/foxglove_client
 node-deps:
 	@if command -v npm >/dev/null 2>&1; then \
-	  [ -d $(FOXGLOVE_CLIENT)/node_modules/@foxglove/ws-protocol ] || (cd $(FOXGLOVE_CLIENT) && npm ci --no-audit --no-fund); \
+	  [ -d $(FOXGLOVE_CLIENT)/node_modules/@foxglove/ws-protocol ] && [ -d $(FOXGLOVE_CLIENT)/node_modules/@mcap/core ] || (cd $(FOXGLOVE_CLIENT) && npm ci --no-audit --no-fund); \
 	else echo "node-deps: npm not found: the Foxglove client tests will be skipped"; fi
 
 # Lint and type checks first (CI runs `make test`); then the suite. `pytest -m "not slow"` skips the

@@ -18,6 +18,7 @@ import pytest
 
 CLIENT_DIR = Path(__file__).resolve().parent / "foxglove_client"
 _install_lock = threading.Lock()
+NODE_PACKAGES = ("@foxglove/ws-protocol", "@mcap/core", "@foxglove/wasm-zstd")  # package.json's
 
 
 def ensure_client() -> Path:
@@ -26,12 +27,23 @@ def ensure_client() -> Path:
     if node is None or npm is None:
         pytest.skip("node and npm are needed for the Foxglove WebSocket client (@foxglove/ws-protocol)")
     with _install_lock:
-        if not (CLIENT_DIR / "node_modules" / "@foxglove" / "ws-protocol").is_dir():
+        if not all((CLIENT_DIR / "node_modules" / pkg).is_dir() for pkg in NODE_PACKAGES):
             res = subprocess.run([npm, "ci", "--no-audit", "--no-fund"], cwd=CLIENT_DIR, capture_output=True,
                                  text=True, timeout=300)
             if res.returncode != 0:
                 raise RuntimeError(f"npm ci in {CLIENT_DIR} failed: {res.stderr[-2000:]}")
     return CLIENT_DIR / "client.js"
+
+
+def read_mcap(path: Path) -> dict[str, Any]:
+    """``path`` read by the official MCAP reader (@mcap/core, CRCs checked; tests/foxglove_client/mcap_read.js):
+    ``{"channels": {topic: {"schema", "encoding", "messages"}}, "messages": n}``."""
+    script = ensure_client().parent / "mcap_read.js"
+    res = subprocess.run([shutil.which("node") or "node", str(script), str(path)], capture_output=True, text=True,
+                         timeout=120)
+    if res.returncode != 0:
+        raise AssertionError(f"@mcap/core could not read {path}: {res.stderr[-2000:]}")
+    return json.loads(res.stdout)
 
 
 class FoxgloveWsClient:

@@ -1,0 +1,47 @@
+"""A recording of a whole `hpr up` run opens in Foxglove as the live view does: read with the official
+MCAP reader (@mcap/core), it has the derived tf and scene channels beside the bus keys."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import ROOT
+from tests.foxglove_ws import read_mcap
+
+pytestmark = pytest.mark.slow  # a whole stack (deselect with -m "not slow")
+
+MISSION = ROOT / "tests" / "data" / "mission_short.json"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """One short mission, recorded: (summary dict, recording path). Shared by this module's tests."""
+    from tests.conftest import free_port
+
+    d = tmp_path_factory.mktemp("rec")
+    rec = d / "run.mcap"
+    proc = subprocess.run([sys.executable, "-m", "common.cli", "up", "--sim", "--together", "--mission", str(MISSION),
+                           "--record", str(rec), "--rendezvous", f"tcp/127.0.0.1:{free_port()}",
+                           "--robot", f"f{os.getpid()}", "--json", "--quiet", "--wall-timeout", "300"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=360, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout), rec
+
+
+def test_recording_read_by_mcap_core_has_tf_and_scene(run):
+    summary, rec = run
+    robot = f"f{os.getpid()}"
+    got = read_mcap(rec)
+    ch = got["channels"]
+    tf, scene = ch[f"foxglove/hpr/{robot}/tf"], ch[f"foxglove/hpr/{robot}/scene"]
+    assert (tf["schema"], tf["encoding"]) == ("foxglove.FrameTransforms", "protobuf")
+    assert (scene["schema"], scene["encoding"]) == ("foxglove.SceneUpdate", "protobuf")
+    # one pose per motion/state and one scene per mission announcement: derived from each, none skipped
+    assert tf["messages"] == ch[f"hpr/{robot}/motion/state"]["messages"] > 0
+    assert scene["messages"] == ch[f"hpr/{robot}/motion/mission"]["messages"] > 0
+    assert summary["goal_reached"]
