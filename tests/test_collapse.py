@@ -168,11 +168,12 @@ def test_detect_cli_many_files_and_mcap(tmp_path) -> None:
     proc = subprocess.run([sys.executable, "-m", "common.cli", "collapse", "detect", str(good), str(bad), str(rec),
                            str(unfinished), "--pack", "battery2", "--json"], cwd=ROOT, capture_output=True,
                           text=True, timeout=120)
-    assert proc.returncode == 1, proc.stderr
+    assert proc.returncode == 2, proc.stderr  # one exit code for errors across commands
     lines = [json.loads(x) for x in proc.stdout.splitlines()]
     assert [x["file"] for x in lines] == [str(good), str(rec), str(unfinished)]
     err = [x for x in proc.stderr.splitlines() if "bad.csv" in x]
     assert len(err) == 1 and "bad.csv:1: missing column(s) voltage" in err[0]
+    assert err[0].startswith("hpr collapse detect: error: ")
     det = load_model(DEFAULT_MODEL)
     ref = detect_trace(det, t - t[0], v, i)
     assert lines[0]["ann"]["alarm_t"] == pytest.approx(ref.ann_alarm_t)

@@ -177,37 +177,43 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_detect(args: argparse.Namespace) -> int:
-    from services.collapse_detector.detect import detect_trace
+    from services.collapse_detector import explain
+    from services.collapse_detector.detect import coulomb_soc, detect_trace
     from services.collapse_detector.model import ModelError, load_model
-    from services.collapse_detector.traces import TraceError, read_trace
+    from services.collapse_detector.traces import TraceError, read_trace, read_true_soc
+
+    def error(text: str) -> int:
+        print(f"hpr collapse detect: error: {text}", file=sys.stderr)
+        return 2
 
     if not (0.0 < args.capacity_ah <= 1000.0):
-        print(f"hpr collapse detect: --capacity-ah must be in (0, 1000] (got {args.capacity_ah})", file=sys.stderr)
-        return 2
-    if not (0.0 <= args.initial_soc <= 1.0) or not (0.0 <= args.gamma <= 1.0):
-        print("hpr collapse detect: --initial-soc and --gamma must be in [0, 1]", file=sys.stderr)
-        return 2
+        return error(f"--capacity-ah {args.capacity_ah:g}: must be in (0, 1000] Ah")
+    if not (0.0 <= args.initial_soc <= 1.0):
+        return error(f"--initial-soc {args.initial_soc:g}: must be in [0, 1]")
+    if not (0.0 <= args.gamma <= 1.0):
+        return error(f"--gamma {args.gamma:g}: must be in [0, 1]")
     try:
         det = load_model(args.model)
     except ModelError as exc:
-        print(f"hpr collapse detect: {exc}", file=sys.stderr)
-        return 2
+        return error(str(exc))
     failed = 0
     for path in args.files:
         try:
             t, v, i = read_trace(path, args.pack)
         except TraceError as exc:
-            print(f"error: {exc}", file=sys.stderr)
+            error(str(exc))
             failed += 1
             continue
         r = detect_trace(det, t, v, i, args.capacity_ah, args.initial_soc, args.gamma)
-        out = {"file": str(path), **r.as_json()}
+        true_soc = read_true_soc(path, len(t))
+        soc = true_soc if true_soc is not None else coulomb_soc(t, i, args.initial_soc, args.capacity_ah)
         if args.json:
+            out = {"file": str(path), **r.as_json(),
+                   "verdicts": explain.verdicts(r, t, soc, true_soc is not None)}
             print(json.dumps(out), flush=True)
         else:
-            print(f"{path}: ANN alarm t={out['ann']['alarm_t']} (max output {r.output_max:.3f}), "
-                  f"VT t={out['vt']['alarm_t']}, CT t={out['ct']['alarm_t']}, KF t={out['kf']['alarm_t']}", flush=True)
-    return 1 if failed else 0
+            print(explain.text(str(path), r, t, soc, true_soc is not None, args.initial_soc, args.gamma), flush=True)
+    return 2 if failed else 0
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:

@@ -229,6 +229,17 @@ class TraceResult:
                 "kf": {"alarm_t": self.kf_alarm_t}}
 
 
+def sample_dts(t: np.ndarray, ts: float) -> np.ndarray:
+    """Each sample's interval; the first sample's current counts over one nominal step (``ts`` alone)."""
+    return np.diff(t, prepend=t[0] - (t[1] - t[0] if len(t) > 1 else ts))
+
+
+def coulomb_soc(t: np.ndarray, i: np.ndarray, initial_soc: float, capacity_ah: float, ts: float = DT_NOMINAL_S
+                ) -> np.ndarray:
+    """SOC after each sample by Coulomb counting from ``initial_soc`` (thesis eq. 1; the CT baseline's count)."""
+    return initial_soc - np.cumsum(i * sample_dts(t, ts)) / (3600.0 * capacity_ah)
+
+
 def _first(mask: np.ndarray) -> int | None:
     idx = np.flatnonzero(mask)
     return int(idx[0]) if idx.size else None
@@ -242,8 +253,7 @@ def detect_trace(detector: Detector, t: np.ndarray, v: np.ndarray, i: np.ndarray
     wv = trace_windows(v, s)
     wi = trace_windows(i, s)
     ends = window_starts(len(v), s) + s.window - 1
-    # Coulomb counting with the sample spacing: the first sample's current counts over one nominal step
-    dts = np.diff(t, prepend=t[0] - (t[1] - t[0] if len(t) > 1 else s.ts))
+    dts = sample_dts(t, s.ts)  # Coulomb counting with the sample spacing
     out = np.empty((len(wv), 2))
     soc_est = np.empty(len(wv))
     state = detector.new_state(1)
@@ -261,8 +271,7 @@ def detect_trace(detector: Detector, t: np.ndarray, v: np.ndarray, i: np.ndarray
     k_kf = _first(soc_est <= ct_soc) if len(out) else None
     kf_idx = int(ends[k_kf]) if k_kf is not None else None
     vt_idx = _first(v < vt_v)
-    soc_cc = initial_soc - np.cumsum(i * dts) / (3600.0 * capacity_ah)
-    ct_idx = _first(soc_cc <= ct_soc)
+    ct_idx = _first(coulomb_soc(t, i, initial_soc, capacity_ah, s.ts) <= ct_soc)
 
     def at(ix: int | None) -> float | None:
         return None if ix is None else float(t[ix])

@@ -156,3 +156,19 @@ def read_trace(path: Path, pack: str | None = None) -> tuple[np.ndarray, np.ndar
     if path.suffix.lower() == ".mcap":
         return read_mcap(path, pack or "battery1")
     return read_csv(path)
+
+
+def read_true_soc(path: Path, n: int) -> np.ndarray | None:
+    """The true SOC per sample of a CSV trace with a ``soc`` column (`hpr sim discharge --csv` writes it),
+    None when the file has none (a recording, a measured trace) or its length differs from ``n``."""
+    if path.suffix.lower() == ".mcap":
+        return None
+    try:
+        with open_text(path) as fh:
+            names = [h.strip().lower() for h in fh.readline().strip().split(",")]
+            if "soc" not in names:
+                return None
+            soc = np.loadtxt(fh, delimiter=",", usecols=[names.index("soc")], ndmin=1, dtype=np.float64)
+    except (OSError, ValueError, UnicodeDecodeError, EOFError):
+        return None
+    return soc if len(soc) == n and np.isfinite(soc).all() else None

@@ -106,7 +106,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from common import bus
     from common import config as cfgmod
     from common.runner import fail
-    from services.recorder.replay import ReplayOptions, publish_on_zenoh, replay
+    from services.recorder.replay import ReplayOptions, progress_text, publish_on_zenoh, recorded_span_s, replay
 
     if not Path(args.file).is_file():
         return fail("hpr replay", FileNotFoundError(f"{args.file}: no such file"))
@@ -125,7 +125,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     publish, close = publish_on_zenoh(session)
     try:
         time.sleep(max(0.0, args.wait))
-        stats = replay(args.file, opts, publish, should_stop=stop.is_set, sleep=stop.wait)
+        span = recorded_span_s(args.file)
+        pace = "as fast as the bus takes it" if args.max else f"at {args.rate:g}× its pace" + (
+            f" (about {span / args.rate:.0f} s a pass)" if span is not None else "")
+        print(f"hpr replay: {args.file}: " + (f"{span:.1f} s recorded" if span is not None else "no summary (cut "
+              "short?)") + f", replayed {pace}", file=sys.stderr, flush=True)
+        end = "\r" if sys.stderr.isatty() else "\n"
+        stats = replay(args.file, opts, publish, should_stop=stop.is_set, sleep=stop.wait,
+                       progress=lambda st, t: print(progress_text(st, t, span), end=end, file=sys.stderr, flush=True))
+        if end == "\r":
+            print(file=sys.stderr)
     except KeyboardInterrupt:
         return 130
     except ValueError as exc:

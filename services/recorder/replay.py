@@ -212,8 +212,14 @@ class ClockDriver:
 
 def replay(path: str | Path, opts: ReplayOptions, publish: Callable[[str, bytes, str], None],
            should_stop: Callable[[], bool] = lambda: False,
-           sleep: Callable[[float], None] = time.sleep) -> ReplayStats:
-    """Publish ``path`` through ``publish(key, payload, encoding)`` paced as ``opts`` says."""
+           sleep: Callable[[float], None] = time.sleep,
+           progress: Callable[[ReplayStats, float], None] | None = None,
+           progress_period_s: float = 1.0) -> ReplayStats:
+    """Publish ``path`` through ``publish(key, payload, encoding)`` paced as ``opts`` says.
+
+    ``progress(stats, mission_s)``: called at most every ``progress_period_s`` of wall time with the
+    recorded time replayed so far in this pass (from the pass's first message)."""
+    next_progress = time.monotonic() + progress_period_s
     stats = ReplayStats()
     clock = ClockDriver(opts.clock_dt_s) if opts.clock else None
     t_wall0 = time.monotonic()
@@ -248,6 +254,9 @@ def replay(path: str | Path, opts: ReplayOptions, publish: Callable[[str, bytes,
                         stats.clock_ticks += 1
             publish(item.key, item.payload, item.encoding)
             stats.published += 1
+            if progress is not None and (now := time.monotonic()) >= next_progress:
+                next_progress = now + progress_period_s
+                progress(stats, (item.log_time - t_log0) / 1e9)
         stats.complete = stats.complete and rec.complete
         stats.error = stats.error or rec.error
         pass_index += 1
@@ -261,6 +270,27 @@ def replay(path: str | Path, opts: ReplayOptions, publish: Callable[[str, bytes,
         pass_start_wall = time.monotonic()
     stats.wall_s = time.monotonic() - t_wall0
     return stats
+
+
+def recorded_span_s(path: str | Path) -> float | None:
+    """Seconds from a recording's first message to its last, from its summary (None: no summary, a cut file)."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # a file cut short or not MCAP: the replay itself says what is wrong
+        return None
+    st = summary.statistics if summary is not None else None
+    if st is None or st.message_count == 0:
+        return None
+    return (st.message_end_time - st.message_start_time) / 1e9
+
+
+def progress_text(stats: ReplayStats, mission_s: float, span_s: float | None) -> str:
+    """`hpr replay`'s progress line: recorded time replayed (of the whole), messages, pass."""
+    of = f" of {span_s:.1f} s" if span_s is not None else ""
+    return f"replaying: recorded time {mission_s:7.1f} s{of} | {stats.published} messages | pass {stats.loops + 1}"
 
 
 def publish_on_zenoh(session, block: bool = True) -> tuple[Callable[[str, bytes, str], None], Callable[[], None]]:

@@ -175,10 +175,18 @@ def render(inst: Install, services: tuple[str, ...] = ROBOT_SERVICES) -> dict[st
     return files
 
 
-def next_steps(prefix: Path, inst: Install) -> list[str]:
-    """What is left to do after the units are written, as commands to run on the robot (as root)."""
+SYSTEMD_UNIT_DIR = Path("/etc/systemd/system")  # where systemd looks for an administrator's units (systemd.unit(5))
+
+
+def next_steps(prefix: Path, inst: Install, units: list[Path] | None = None) -> list[str]:
+    """Every step from the rendered units to a running robot, as commands to run on it (as root, from the
+    repository checkout). Units written anywhere but /etc/systemd/system are copied there first."""
     sysusers_dir = "/etc/sysusers.d"
-    return [
+    copy = []
+    if prefix.resolve() != SYSTEMD_UNIT_DIR:
+        names = " ".join(str(p) for p in (units or [])) or f"{prefix}/hpr-*.service {prefix}/hpr.target"
+        copy = [f"install -m 0644 {names} {SYSTEMD_UNIT_DIR}/   # systemd loads units from there, not from {prefix}"]
+    return copy + [
         f"install -D -m 0644 {prefix / 'hpr.sysusers.conf'} {sysusers_dir}/hpr.conf && systemd-sysusers"
         f"   # the {inst.user} user, in dialout",
         f"install -D -m 0644 deploy/robot.toml {inst.config}   # then edit it; check: hpr config check {inst.config}",
