@@ -140,12 +140,39 @@ def has_default(action: argparse.Action) -> bool:
 
 
 class HprParser(argparse.ArgumentParser):
-    """Usage errors in one line (``hpr up: error: argument --controller: invalid choice …``), exit 2."""
+    """Usage errors in one line (``hpr up: error: argument --controller: invalid choice …``), exit 2, with the
+    closest option or choice (``did you mean --duration?``) and the help page of the command that failed."""
 
     def error(self, message: str) -> NoReturn:
         from common.process import EXIT_CONFIG
 
-        self.exit(EXIT_CONFIG, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        self.exit(EXIT_CONFIG, f"{self.prog}: error: {message}{did_you_mean(self, message)} (see {self.prog} --help)\n")
+
+
+def did_you_mean(parser: argparse.ArgumentParser, message: str) -> str:
+    """`` (did you mean --duration?)`` for an unrecognized option or an invalid choice of ``parser`` ('' if none)."""
+    import difflib
+    import re
+
+    if message.startswith("unrecognized arguments: "):
+        known = [o for a in parser._actions for o in a.option_strings if o.startswith("--")]
+        words = [w.split("=", 1)[0] for w in message.split(": ", 1)[1].split() if w.startswith("-")]
+        hints = [h[0] for w in words if (h := difflib.get_close_matches(w, known, n=1, cutoff=0.6))]
+    elif (m := re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)) is not None:
+        hints = difflib.get_close_matches(m.group(1), re.findall(r"'([^']*)'", m.group(2)), n=1, cutoff=0.6)
+    else:
+        return ""
+    return f" (did you mean {' '.join(hints)}?)" if hints else ""
+
+
+def chosen_parser(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.ArgumentParser:
+    """The (sub)command parser ``args`` was parsed by: ``hpr up``'s, not ``hpr``'s."""
+    while True:
+        sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+        name = getattr(args, sub.dest, None) if sub is not None else None
+        if sub is None or name not in sub.choices:
+            return parser
+        parser = sub.choices[name]
 
 
 class _RaisingParser(argparse.ArgumentParser):
@@ -293,7 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # said by the command they were given to, with its options to choose from
+        chosen_parser(parser, args).error(f"unrecognized arguments: {' '.join(extra)}")
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

@@ -113,3 +113,21 @@ def test_every_readme_command_runs_as_written(clone, rendezvous):
     assert (clone / "run.mcap").stat().st_size > 0 and (clone / "report" / "summary.md").is_file()
     assert (clone / "units" / "hpr.target").is_file()
     assert list((clone / "tmp").glob("hpr-up-*")) == []  # no run folder left behind
+    made = [p.name for p in clone.iterdir() if p.name not in ("examples", "deploy", "tmp", ".venv")]
+    assert made and not [p for p in made if not ignored(p)], "README outputs git status would show"
+
+
+OUTPUT_FLAGS = ("--out", "--csv", "--prefix", "--record")  # the README commands' flags that name what they write
+
+
+def ignored(name: str) -> bool:
+    """``name`` at the top of the checkout (a file, or a folder: ``name/``) is covered by .gitignore."""
+    return any(subprocess.run(["git", "check-ignore", "-q", "--no-index", n], cwd=ROOT).returncode == 0
+               for n in (name, name + "/"))
+
+
+def test_what_the_readme_commands_write_is_ignored_by_git():
+    outputs = {argv[k + 1].rstrip("/") for argv in RUN for k, a in enumerate(argv[:-1]) if a in OUTPUT_FLAGS}
+    outputs |= {a for argv in RUN for a in argv if a.endswith(".csv.gz") and not a.startswith("examples/")}
+    assert {"report", "units", "trace.csv.gz", "run.mcap"} <= outputs
+    assert [o for o in outputs if not ignored(o)] == []

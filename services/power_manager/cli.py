@@ -29,29 +29,30 @@ def query(args: argparse.Namespace, request: dict[str, Any]) -> tuple[int, dict[
     from common.cli import robot_config_from_args
 
     cfg = robot_config_from_args(args)
+    prog = f"hpr power {getattr(args, 'power_command', None) or ''}".rstrip()
     key = keys.query_key(cfg.robot.id, "power_manager", "cmd")
     # the operator's identity: [bus] zenoh_config of the robot TOML, else $ZENOH_CONFIG (docs/security.md)
     try:
         session = bus.open_session(cfg.bus.zenoh_config, cfg.bus.rendezvous)
     except (FileNotFoundError, ValueError) as exc:
-        print(f"hpr power: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2, None
     try:
         # the service declares its queryable before its liveliness token: once the token is seen, the
         # query is routed to it (a query sent before the routes settle would find nobody)
         if not bus.wait_for_liveliness(session, keys.health_token(cfg.robot.id, "power_manager"), args.timeout):
-            print(f"hpr power: power_manager of robot {cfg.robot.id} is not running "
+            print(f"{prog}: error: power_manager of robot {cfg.robot.id} is not running "
                   f"(no {keys.health_token(cfg.robot.id, 'power_manager')} within {args.timeout:g} s)", file=sys.stderr)
             return 2, None
         replies = session.get(key, payload=json.dumps(request).encode(), timeout=args.timeout)
         for reply in replies:
             if reply.ok is not None:
                 return 0, json.loads(reply.ok.payload.to_bytes())
-            print(f"hpr power: error reply: {reply.err.payload.to_bytes().decode(errors='replace')}", file=sys.stderr)
+            print(f"{prog}: error reply: {reply.err.payload.to_bytes().decode(errors='replace')}", file=sys.stderr)
             return 1, None
     finally:
         session.close()
-    print(f"hpr power: no power_manager answered on {key} within {args.timeout:g} s", file=sys.stderr)
+    print(f"{prog}: error: no power_manager answered on {key} within {args.timeout:g} s", file=sys.stderr)
     return 2, None
 
 
@@ -64,7 +65,8 @@ def _finish(args: argparse.Namespace, rc: int, reply: dict[str, Any] | None, sho
         show(reply)
     if not reply.get("ok"):
         if not args.json:
-            print(f"hpr power: refused: {reply.get('error')}", file=sys.stderr)
+            print(f"hpr power {getattr(args, 'power_command', None) or ''}: refused: {reply.get('error')}".replace(
+                " :", ":"), file=sys.stderr)
         return 1
     return 0
 
