@@ -191,15 +191,17 @@ WHAT = {
 ONCE = ("pack_fade", "fc_h2_out")  # act once at start, for good (the duration does not undo them)
 
 
-def describe(f: Fault) -> str:
-    """``gps_outage from 0 s until the run ends: GPS outage (no fix)``-style words for one fault."""
+def describe(f: Fault, *, start: bool = True) -> str:
+    """``gps_outage from 0 s until the run ends: GPS outage (no fix)``: one fault in words (``start=False``:
+    without its start, for a line that already begins with it)."""
     what = WHAT[f.kind].format(**f.params)
     if f.kind in ("sensor_bias", "sensor_noise"):
         what += f" {value_range(str(f.params['channel']))[2]}"
     if f.kind in ONCE:
-        return f"{f.kind} at {f.start_s:g} s: {what}, for good"
-    span = (f"from {f.start_s:g} s until the run ends" if f.permanent
-            else f"from {f.start_s:g} s to {f.end_s:g} s ({f.duration_s:g} s)")
+        return f"{f.kind}{f' at {f.start_s:g} s' if start else ''}: {what}, for good"
+    begin = f"from {f.start_s:g} s " if start else ""
+    span = (f"{begin}until the run ends" if f.permanent
+            else f"{begin}{'to' if start else 'until'} {f.end_s:g} s ({f.duration_s:g} s)")
     return f"{f.kind} {span}: {what}"
 
 

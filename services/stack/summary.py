@@ -361,7 +361,7 @@ def story(d: dict) -> list[str]:
 
     faults = [parse_fault(spec) for spec in d.get("faults", [])]  # checked before the run started
     for f in faults:
-        timed.append((f.start_s, 0, f"{f.start_s:.0f} s: injected: {describe(f)}."))
+        timed.append((f.start_s, 0, f"{f.start_s:.0f} s: injected {describe(f, start=False)}."))
     if d.get("stopped") == "stalled" and d.get("stall"):
         st = d["stall"]
         said = f"; motion {st['mode']}: {st['reason']}" if st.get("reason") else f"; motion {st['mode']}"
