@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 
 import matplotlib.pyplot as plt
+import numpy as np
 import pytest
 
 from common.bus import encode
@@ -25,6 +26,18 @@ def data(tmp_path_factory):
     for key, msg in mission(truth=Truth(), duration_s=20.0):
         if key.endswith("/gps/enu") and OUTAGE[0] * 1e9 <= msg.stamp <= OUTAGE[1] * 1e9:
             continue
+        w.write(key, encode(msg), "application/json;" + type(msg).__name__, base + msg.stamp)
+    w.close()
+    return report.load(path)
+
+
+@pytest.fixture(scope="module")
+def alarmed(tmp_path_factory):
+    """40 s: long enough for battery 1's ANN alarm and the switch to battery 2 (tests/recorder_mission.py)."""
+    path = tmp_path_factory.mktemp("figs40") / "run.mcap"
+    w = BusMcapWriter(path)
+    base = time.time_ns()
+    for key, msg in mission(truth=Truth(), duration_s=40.0):
         w.write(key, encode(msg), "application/json;" + type(msg).__name__, base + msg.stamp)
     w.close()
     return report.load(path)
@@ -53,7 +66,10 @@ def test_path_figure_has_start_outage_and_cross_track_panel(data, tmp_path, keep
     # the GPS dots lie beneath the odometry path and the reference
     assert lines["GPS ENU"].get_zorder() < lines["reference"].get_zorder() < lines["odometry / KF"].get_zorder()
     assert ct_ax.get_xlabel() == "time (s)" and "cross-track" in ct_ax.get_ylabel()
-    assert _legend(ct_ax) == ["cross-track error", "GPS outage"]
+    ms = data.get("motion/state")  # the panel shows what the table counts: cross-track while driving
+    driving_max = max(r["cross_track_m"] for r in ms.rows if r["mode"] == "driving")
+    assert _legend(ct_ax) == ["cross-track error", f"max {driving_max:.3f} m", "GPS outage"]
+    assert ct_ax.get_ylim()[1] > driving_max  # the max is on the panel
     (span,) = [p for p in ct_ax.patches]
     x0 = span.get_x()
     assert x0 == pytest.approx(OUTAGE[0], abs=0.2) and x0 + span.get_width() == pytest.approx(OUTAGE[1], abs=0.2)
@@ -84,3 +100,39 @@ def test_lla_figure_has_few_readable_longitude_ticks(data, tmp_path, keep_figure
     boxes = [t.get_window_extent() for t in ticks]
     assert all(a.x1 < b.x0 or a.y1 < b.y0 or b.y1 < a.y0 for a, b in zip(boxes, boxes[1:], strict=False))
     assert {"GPS fix", "start", "end"} <= set(_legend(ax))
+
+
+def test_ann_figure_says_which_pack_had_no_alarm_and_names_its_outputs(alarmed, tmp_path, keep_figures):
+    data = alarmed
+    report.plot_ann(data, tmp_path)
+    b1, b2 = plt.gcf().axes
+    texts = [t.get_text() for t in b2.texts]
+    assert texts == ["no ANN alarm, no VT alarm, no CT alarm"]  # battery 2 stayed full
+    assert not b1.texts and any(x.startswith("ANN alarm at ") for x in _legend(b1))
+    assert {"ANN output 1: collapse", "ANN output 2: stable (no collapse)",
+            "γ = 0.2: alarm when output 1 ≥ γ"} <= set(_legend(b1))
+
+
+def test_soc_figure_zooms_on_the_knee_with_the_true_alarm_band(alarmed, tmp_path, keep_figures):
+    data = alarmed
+    report.plot_soc(data, tmp_path)
+    axes = plt.gcf().axes
+    assert len(axes) == 3  # all packs, the knee, the lifetime
+    knee = axes[1]
+    lo, hi = knee.get_ylim()
+    assert hi - lo < 15.0  # a few % of SOC, not 0–100
+    (band,) = [p for p in knee.patches]
+    y0, y1 = band.get_y(), band.get_y() + band.get_height()
+    assert (round(y0, 6), round(y1, 6)) == (7.0, 10.0)
+    alarm = next(x for x in _legend(knee) if x.startswith("ANN alarm"))
+    soc = data.get("power/state").col("battery1", "soc") * 100.0
+    t_alarm = report.first_true(data.get("collapse/battery1"), "alarm")
+    j = min(int(np.searchsorted(data.get("power/state").times, t_alarm)), len(soc) - 1)
+    assert alarm == f"ANN alarm, battery 1 ({soc[j]:.1f} %)"
+
+
+def test_source_figure_draws_the_bus_voltage(data, tmp_path, keep_figures):
+    report.plot_sources(data, tmp_path, "battery+sc+fc")
+    fig = plt.gcf()
+    voltage_axes = [ax for ax in fig.axes if ax.get_ylabel() == "voltage (V)"]
+    assert voltage_axes and all("bus" in _legend(ax) for ax in voltage_axes)

@@ -3,15 +3,19 @@
 Figures (named after the thesis figures they mirror, §5 "Experimental results"):
 
 - ``fig51_lla_path.png``       GPS fix longitude/latitude (Fig. 51, 57, 65, 73, 86);
-- ``fig52_path.png``           reference path, GPS ENU and odometry (Fig. 52, 58, 66, 74, 89);
-- ``fig53_54_wheel_speeds.png`` reference, measured, estimated speed of the right (Fig. 53) and
-  left (Fig. 54) wheel;
-- ``figNN_MM_sources.png``     current and voltage of every source of the configuration used, the
-  numbers following the test: battery only Fig. 55–56, battery+SC Fig. 61–64, battery+FC
-  Fig. 69–72, battery+SC+FC Fig. 77–82;
-- ``fig83_soc.png``            SOC of each pack and the remaining-lifetime estimate (Fig. 83);
-- ``fig87_90_ann.png``         ANN outputs with γ, the VT/CT baselines and the switch-over
-  (Fig. 87, 90).
+- ``fig52_path.png``           reference path, GPS ENU (the receiver's fixes: the nearest to ground truth a
+  recording holds) and odometry, and the cross-track error while driving with its maximum (Fig. 52, 58,
+  66, 74, 89);
+- ``fig53_54_wheel_speeds.png`` reference, measured (drawn over) and KF-estimated speed of the right
+  (Fig. 53) and left (Fig. 54) wheel;
+- ``figNN_MM_sources.png``     current and voltage of every source of the configuration used, with the bus
+  voltage, the numbers following the test: battery only Fig. 55–56, battery+SC Fig. 61–64, battery+FC
+  Fig. 69–72, battery+SC+FC Fig. 77–82; a start-up spike past the traces' range is said, off scale;
+- ``fig83_soc.png``            SOC of each pack, a zoom on the knee of a pack that ends below 15 % with the
+  thesis's 10–7 % true-alarm band, and the remaining-lifetime estimate with where it has none yet and
+  where the fuel cell carries the load (Fig. 83);
+- ``fig87_90_ann.png``         ANN outputs with γ, the VT/CT baselines and the switch-over; a pack without
+  an alarm says so (Fig. 87, 90).
 
 ``summary.md``: duration, distance, cross-track RMS, energy and charge per source (∫V·I dt and
 ∫I dt over io/power, trapezoidal), SOC change per pack, lifetime estimate, alarms and switch-overs.
@@ -192,8 +196,11 @@ def configuration_used(d: ReportData) -> str:
 def switch_overs(d: ReportData) -> list[tuple[float, str]]:
     """Times (s) of primary→backup switch-overs: power/events about a switch, else an active_pack change."""
     ev = d.get("power/events")
-    out = [(t, f"{r.get('kind')}: {r.get('text')}") for t, r in zip(ev.t, ev.rows, strict=True)
-           if "switch" in str(r.get("kind", "")).lower() or "switch" in str(r.get("text", "")).lower()]
+    # one switch-over, one line: the power manager's "switched" event (the relay commands and changes of
+    # the make-before-break sequence are steps of it); a recording without those, every event about a switch
+    done = [(t, str(r.get("text"))) for t, r in zip(ev.t, ev.rows, strict=True) if r.get("kind") == "switched"]
+    out = done or [(t, f"{r.get('kind')}: {r.get('text')}") for t, r in zip(ev.t, ev.rows, strict=True)
+                   if "switch" in str(r.get("kind", "")).lower() or "switch" in str(r.get("text", "")).lower()]
     if out:
         return out
     ps = d.get("power/state")
@@ -397,13 +404,13 @@ def plot_path(d: ReportData, out: Path) -> Path | None:
         a = ax[0]
         if len(mission):
             wp = mission.rows[-1].get("waypoints", [])
-            if wp:
+            if wp and not len(ms):  # with motion/state the reference is drawn along them: it alone
                 a.plot([w["e_m"] for w in wp], [w["n_m"] for w in wp], "k:", lw=1.0, zorder=1.5,
                        label="mission waypoints")
         if len(enu):  # beneath the paths: small, light dots
             valid = np.array([bool(r.get("valid")) for r in enu.rows])
-            a.plot(enu.col("e_m")[valid], enu.col("n_m")[valid], ".", color="C2", ms=1.8, alpha=0.45, zorder=1,
-                   label="GPS ENU")
+            a.plot(enu.col("e_m")[valid], enu.col("n_m")[valid], ".", color="C2", ms=1.8, alpha=0.45, zorder=0.5,
+                   label="GPS ENU")  # the receiver's fixes: the nearest to ground truth a recording holds
         if len(ms):
             x, y = ms.col("x_m"), ms.col("y_m")
             reference(a, ms.col("ref_x_m"), ms.col("ref_y_m"), zorder=2)
@@ -418,10 +425,16 @@ def plot_path(d: ReportData, out: Path) -> Path | None:
         style(a, xlabel="East (m)", ylabel="North (m)", title="Reference and robot path (cf. thesis Fig. 52)",
               legend=True, loc="best")
         b = ax[1]
-        if len(ms):
-            b.plot(ms.times, ms.col("cross_track_m"), color="C0", lw=0.9, label="cross-track error")
+        if len(ms):  # while driving, as the summary's RMS and max (idle, done: no path to track)
+            ct = np.where([r.get("mode") == "driving" for r in ms.rows], ms.col("cross_track_m"), np.nan)
+            b.plot(ms.times, ct, color="C0", lw=0.9, label="cross-track error")
+            if np.isfinite(ct).any():
+                k = int(np.nanargmax(ct))
+                b.plot(ms.times[k], ct[k], "v", color="C3", ms=6, zorder=4, label=f"max {ct[k]:.3f} m")
+                b.set_ylim(0.0, 1.2 * float(ct[k]) + 1e-3)
         shade_spans(b, outages, "GPS outage")
-        style(b, xlabel="time (s)", ylabel="cross-track (m)", legend=bool(len(ms) or outages), loc="upper right")
+        style(b, xlabel="time (s)", ylabel="cross-track (m), driving", legend=bool(len(ms) or outages),
+              loc="upper right")
     return path
 
 
@@ -438,8 +451,9 @@ def plot_wheels(d: ReportData, out: Path) -> Path | None:
                 a = ax[2 * row + col]
                 sel = (t >= lo) & (t <= hi)
                 reference(a, t[sel], ms.col(f"{side}_ref")[sel])
-                a.plot(t[sel], ms.col(f"{side}_meas")[sel], color="C7", lw=0.6, label="measured")
-                a.plot(t[sel], ms.col(f"{side}_est")[sel], color="C0", lw=1.0, label="estimated (KF)")
+                # the measured (encoder) speed over the smoother KF estimate, so neither hides the other
+                a.plot(t[sel], ms.col(f"{side}_meas")[sel], color="C1", lw=0.6, alpha=0.9, zorder=3, label="measured")
+                a.plot(t[sel], ms.col(f"{side}_est")[sel], color="C0", lw=1.3, zorder=2, label="estimated (KF)")
                 a.set_xlim(lo, hi)
                 style(a, ylabel="ω (rad/s)" if col == 0 else None, legend=col == 0, loc="lower right", ncol=3,
                       title=f"{side.capitalize()} wheel speed (cf. thesis Fig. {num})" if col == 0
@@ -458,6 +472,27 @@ def plot_wheels(d: ReportData, out: Path) -> Path | None:
     return path
 
 
+SPIKE_PCT = (0.1, 99.9)  # current axes span these percentiles: a start-up inrush would flatten every trace
+
+
+def _clip_spikes(ax, t: np.ndarray, y: np.ndarray, unit: str) -> None:
+    """Limit ``ax`` to the :data:`SPIKE_PCT` range of ``y`` (traces of ``t`` end to end, with a margin) when a
+    spike would squeeze them, and say what is off scale."""
+    ok = y[np.isfinite(y)]
+    if ok.size < 10:
+        return
+    lo, hi = np.percentile(ok, SPIKE_PCT)
+    pad = 0.15 * max(hi - lo, 0.5)
+    lo, hi = lo - pad, hi + pad
+    span = hi - lo
+    if ok.max() > hi + span or ok.min() < lo - span:  # a spike that would squeeze the traces to half the panel
+        ax.set_ylim(lo, hi)
+        peak = float(ok.max() if ok.max() > hi else ok.min())
+        k = int(np.nanargmax(y) if ok.max() > hi else np.nanargmin(y)) % len(t)  # y: the traces end to end
+        ax.text(0.01, 0.02, f"off scale: {peak:.1f} {unit} at {t[k]:.1f} s", transform=ax.transAxes, ha="left",
+                va="bottom", fontsize=8, color="0.3", bbox={"facecolor": "w", "alpha": 0.8, "edgecolor": "none"})
+
+
 def plot_sources(d: ReportData, out: Path, configuration: str) -> Path | None:
     pw = d.get("io/power")
     if not len(pw):
@@ -468,12 +503,17 @@ def plot_sources(d: ReportData, out: Path, configuration: str) -> Path | None:
     groups = CONFIG_SOURCES[configuration]
     fig, axes = plt.subplots(2, len(groups), figsize=(4.6 * len(groups) + 1, 6.4), sharex=True, squeeze=False)
     events = switch_overs(d)
+    bus = pw.col("bus_v")
     for j, g in enumerate(groups):
         members = [p for p in PACKS if np.nanmax(np.abs(pw.col(p, "voltage"))) > 0.5] or ["battery1"] \
             if g == "battery" else [g]
+        currents = []
         for m in members:
-            axes[0][j].plot(t, pw.col(m, "current"), lw=0.9, label=LABEL[m])
+            currents.append(pw.col(m, "current"))
+            axes[0][j].plot(t, currents[-1], lw=0.9, label=LABEL[m])
             axes[1][j].plot(t, pw.col(m, "voltage"), lw=0.9, label=LABEL[m])
+        axes[1][j].plot(t, bus, color="k", ls="--", lw=0.8, alpha=0.7, zorder=1, label="bus")
+        _clip_spikes(axes[0][j], t, np.concatenate(currents), "A")
         what = "discharging" if g in ("battery", "fuel_cell") else "charging/discharging"
         axes[0][j].set_title(f"{LABEL.get(g, g)} {what} current", fontsize=10)
         axes[1][j].set_title(f"{LABEL.get(g, g)} terminal voltage", fontsize=10)
@@ -490,61 +530,104 @@ def plot_sources(d: ReportData, out: Path, configuration: str) -> Path | None:
     return _finish(fig, out / name)
 
 
+# The thesis's true-alarm band (§4.1; services/collapse_detector/detect.py alarm_class): 10 % down to 7 % SOC.
+TA_BAND_PCT = (7.0, 10.0)
+KNEE_ZOOM_PCT = 15.0  # a pack that ends below this is drawn again on its own axis: the knee is a few % wide
+CARRIER_MIN_SHARE = 0.5  # a source delivering more than half the bus current carries the load (shaded)
+
+
+def carrier_spans(d: ReportData, source: str) -> list[tuple[float, float]]:
+    """Where ``source`` delivered more than half of the sources' current (io/power)."""
+    pw = d.get("io/power")
+    if not len(pw):
+        return []
+    cur = {s: np.clip(np.nan_to_num(pw.col(s, "current")), 0.0, None) for s in SOURCES}
+    total = sum(cur.values())
+    with np.errstate(invalid="ignore", divide="ignore"):
+        share = np.where(total > 0.05, cur[source] / total, 0.0)
+    return spans_where(pw.times, share > CARRIER_MIN_SHARE)
+
+
 def plot_soc(d: ReportData, out: Path) -> Path | None:
     ps = d.get("power/state")
     if not len(ps):
         return None
-    import matplotlib.pyplot as plt
-
     t = ps.times
     life = ps.col("lifetime_h")
     has_life = np.isfinite(life).any()
-    fig, axes = plt.subplots(2 if has_life else 1, 1, figsize=(8, 6.4 if has_life else 4), sharex=True, squeeze=False)
-    ax = axes[0][0]
-    for p in PACKS:
-        soc = ps.col(p, "soc")
-        if np.isfinite(soc).any():
-            ax.plot(t, soc * 100.0, lw=1.2, label=LABEL[p])
-    _mark_events(ax, switch_overs(d))
-    ax.set_ylabel("SOC (%)")
-    ax.set_title("State of charge of each pack (cf. thesis Fig. 83)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best")
-    if has_life:
-        axes[1][0].plot(t, life, "m-", lw=1.2, label="remaining lifetime (eq. 83)")
-        axes[1][0].set_ylabel("lifetime (h)")
-        axes[1][0].grid(True, alpha=0.3)
-        axes[1][0].legend(loc="best")
-    axes[-1][0].set_xlabel("time (s)")
-    return _finish(fig, out / "fig83_soc.png")
+    socs = {p: ps.col(p, "soc") * 100.0 for p in PACKS if np.isfinite(ps.col(p, "soc")).any()}
+    knee = [p for p, v in socs.items() if np.nanmin(v) < KNEE_ZOOM_PCT]
+    events = switch_overs(d)
+    fc = carrier_spans(d, "fuel_cell")
+    alarms = {p: first_true(d.get(f"collapse/{p}"), "alarm") for p in knee}
+    rows = 1 + bool(knee) + bool(has_life)
+    with figure(out / "fig83_soc.png", rows, figsize=(8, 3.0 * rows + 0.4), sharex=True) as axes:
+        ax = axes[0]
+        for p, v in socs.items():
+            ax.plot(t, v, lw=1.2, label=LABEL[p])
+        _mark_events(ax, events)
+        style(ax, ylabel="SOC (%)", title="State of charge of each pack (cf. thesis Fig. 83)", legend=True, loc="best")
+        k = 1
+        if knee:  # the knee on its own scale, with the band the ANN should alarm in
+            z = axes[k]
+            k += 1
+            for p in knee:
+                z.plot(t, socs[p], lw=1.4, label=LABEL[p], color=f"C{PACKS.index(p)}")
+                if alarms[p] is not None:
+                    j = min(int(np.searchsorted(t, alarms[p])), len(t) - 1)
+                    z.plot(t[j], socs[p][j], "v", color="r", ms=8, zorder=5,
+                           label=f"ANN alarm, {LABEL[p]} ({socs[p][j]:.1f} %)")
+            lo = min(float(np.nanmin(socs[p])) for p in knee)
+            hi = max(float(np.nanmax(socs[p])) for p in knee)
+            z.axhspan(*TA_BAND_PCT, color="g", alpha=0.12, label="true-alarm band 10–7 % (thesis §4.1)")
+            z.set_ylim(max(0.0, min(lo, TA_BAND_PCT[0]) - 1.0), max(hi, TA_BAND_PCT[1]) + 1.0)
+            _mark_events(z, events)
+            style(z, ylabel="SOC (%)", title="zoom on the knee", legend=True, loc="best")
+        if has_life:
+            lx = axes[k]
+            lx.plot(t, life, "m-", lw=1.2, label="remaining lifetime (eq. 83)")
+            shade_spans(lx, spans_where(t, ~np.isfinite(life)), "no estimate: the pack in use has discharged "
+                        "< 30 s ([power_manager] lifetime_min_span_s)")
+            for i, (a0, a1) in enumerate(fc):
+                lx.axvspan(a0, a1, color="C2", alpha=0.10, lw=0,
+                           label="fuel cell carries the load: the pack idles, its rate → 0, the estimate grows"
+                           if i == 0 else None)
+            _mark_events(lx, events)
+            style(lx, ylabel="lifetime (h)", legend=True, loc="upper right")
+        axes[rows - 1].set_xlabel("time (s)")
+    return out / "fig83_soc.png"
 
 
 def plot_ann(d: ReportData, out: Path) -> Path | None:
     packs = [p for p in PACKS if len(d.get(f"collapse/{p}"))]
     if not packs:
         return None
-    import matplotlib.pyplot as plt
-
     events = switch_overs(d)
-    fig, axes = plt.subplots(len(packs), 1, figsize=(8, 3.4 * len(packs) + 0.6), sharex=True, squeeze=False)
-    for ax, p in zip(axes[:, 0], packs, strict=True):
-        c = d.get(f"collapse/{p}")
-        t = c.times
-        ax.plot(t, c.col("output1"), "r-", lw=1.2, label="ANN output 1 (collapse)")
-        ax.plot(t, c.col("output2"), "b-", lw=1.2, label="ANN output 2")
-        ax.plot(t, c.col("gamma"), "k:", lw=1.2, label="γ")
-        for name, color, label in (("alarm", "r", "ANN alarm"), ("vt_alarm", "orange", "VT alarm (22 V)"),
-                                   ("ct_alarm", "purple", "CT alarm (10 % SOC)")):
-            ta = first_true(c, name)
-            if ta is not None:
-                ax.axvline(ta, color=color, lw=1.0, ls="-.", label=f"{label} {ta:.0f} s")
-        _mark_events(ax, events)
-        ax.set_ylabel("output")
-        ax.set_title(f"{LABEL[p]}: ANN outputs vs time (cf. thesis Fig. 87, 90)")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
-    axes[-1][0].set_xlabel("time (s)")
-    return _finish(fig, out / "fig87_90_ann.png")
+    with figure(out / "fig87_90_ann.png", len(packs), figsize=(8, 3.4 * len(packs) + 0.6), sharex=True) as axes:
+        for ax, p in zip(axes, packs, strict=True):
+            c = d.get(f"collapse/{p}")
+            t = c.times
+            gamma = float(np.nanmedian(c.col("gamma")))
+            ax.plot(t, c.col("output1"), "r-", lw=1.2, label="ANN output 1: collapse")
+            ax.plot(t, c.col("output2"), "b-", lw=1.2, label="ANN output 2: stable (no collapse)")
+            ax.axhline(gamma, color="k", ls=":", lw=1.2, label=f"γ = {gamma:g}: alarm when output 1 ≥ γ")
+            said = []
+            for name, color, label in (("alarm", "r", "ANN alarm"), ("vt_alarm", "orange", "VT alarm (< 22 V)"),
+                                       ("ct_alarm", "purple", "CT alarm (Coulomb count ≤ 10 %)")):
+                ta = first_true(c, name)
+                if ta is not None:
+                    ax.axvline(ta, color=color, lw=1.0, ls="-.", label=f"{label} at {ta:.0f} s")
+                else:
+                    said.append(label.split(" (")[0])
+            if said:  # a pack no method alarmed on: the figure says so
+                ax.text(0.6, 0.5, "no " + ", no ".join(said), transform=ax.transAxes, fontsize=9, va="center",
+                        ha="center", bbox={"facecolor": "w", "alpha": 0.8, "edgecolor": "0.7"})
+            _mark_events(ax, events)
+            ax.set_ylim(-0.05, 1.05)
+            style(ax, ylabel="output", title=f"{LABEL[p]}: ANN outputs vs time (cf. thesis Fig. 87, 90)", legend=True,
+                  loc="center left")
+        axes[-1].set_xlabel("time (s)")
+    return out / "fig87_90_ann.png"
 
 
 def make_report(path: str | Path, out_dir: str | Path, robot: str | None = None) -> ReportResult:
