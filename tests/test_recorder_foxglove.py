@@ -1,5 +1,6 @@
-"""A recording of a whole `hpr up` run opens in Foxglove as the live view does: read with the official
-MCAP reader (@mcap/core), it has the derived tf and scene channels beside the bus keys."""
+"""A recording of a whole `hpr up` run opens in Foxglove as the live view does (read with the official MCAP
+reader, @mcap/core, it has the derived tf and scene channels beside the bus keys), and `hpr report` on it
+gives the figures `hpr up` printed, to the last digit (one computation: services/stack/fold.py)."""
 
 from __future__ import annotations
 
@@ -45,3 +46,23 @@ def test_recording_read_by_mcap_core_has_tf_and_scene(run):
     assert tf["messages"] == ch[f"hpr/{robot}/motion/state"]["messages"] > 0
     assert scene["messages"] == ch[f"hpr/{robot}/motion/mission"]["messages"] > 0
     assert summary["goal_reached"]
+
+
+LIVE_ONLY = ("real_time_factor", "restarts", "stopped", "faults", "run_dir")  # what a recording cannot hold
+
+
+def test_report_of_the_recording_agrees_with_the_run_summary_to_the_last_digit(run, tmp_path):
+    from services.recorder.report import make_report
+
+    summary, rec = run
+    res = make_report(rec, tmp_path / "report")
+    got = res.summary["run"]
+    assert summary["goal_reached"] and got["stopped"] == "goal"
+    differ = {k: (summary[k], got.get(k)) for k in summary if k not in LIVE_ONLY and summary[k] != got.get(k)}
+    assert differ == {}
+    assert summary["mission_time_s"] > 20.0 and summary["switchovers"] == [] and summary["carriers"]
+    # the report covers the mission: nothing past the goal, whatever the recorder kept after it
+    assert res.summary["mission_end_s"] == pytest.approx(summary["mission_time_s"], abs=0.5)
+    md = res.summary_path.read_text()
+    assert f"| distance | {summary['distance_m']:.1f} m | motion/state distance_m" in md
+    assert "GPS ENU path length" not in md

@@ -102,9 +102,27 @@ def test_carriers_switch_over_dip_and_the_story():
     assert d["alarms"][0]["soc"] == 0.076
     text = format_text(d)
     lines = text.split("what happened\n", 1)[1].splitlines()
+    # the sample's every source reads the bus voltage: the supercapacitor's 28 V is over its 24 V rating
+    over = lines.pop(1)
+    assert over == ("  - 0–6 s: the supercapacitor's terminal voltage rose to 28.0 V, above its 24 V rating "
+                    "(thesis Table 6): over-voltage ages it.")
     assert lines[0].startswith("  - 0–6 s: the fuel cell carried the load (91 % of the current, battery 1 9 %)")
     assert "starting at 11.0 % SOC" in lines[1]
     assert "ANN saw battery 1's terminal voltage start to collapse (21.37 V, SOC 7.6 %)" in lines[2]
     assert "a true alarm, in the 10–7 % band" in lines[2]
     assert "switched from battery 1 to battery 2 make-before-break" in lines[3] and "a 2.40 V dip" in lines[3]
     assert "battery 2 carried the load" in lines[4]
+
+
+def test_operator_commands_are_in_what_happened():
+    ex = {type(x): x for x in examples()}
+    s = MissionSummary()
+    s.on_motion(ex[m.MotionState].model_copy(update={"stamp": 10**9}))
+    s.on_event(ex[m.Event].model_copy(update={
+        "stamp": 17 * 10**9, "kind": "transition", "data": {"kind": "configure"},
+        "text": "configure: set-sources battery+sc+fc → battery+fc: target S1 battery1 + S4 fuel_cell"}))
+    s.on_event(ex[m.Event].model_copy(update={"stamp": 21 * 10**9, "kind": "soc_reset",
+                                              "text": "battery2: SOC reset to 1.0000 by operator (was 0.9000)"}))
+    told = [x for x in format_text(s.as_dict(real_time_factor=1.0, restarts={})).splitlines() if "operator" in x]
+    assert told == ["  - 16 s: the operator commanded set-sources battery+sc+fc → battery+fc.",
+                    "  - 20 s: the operator reset battery2: SOC reset to 1.0000 by operator (was 0.9000)."]

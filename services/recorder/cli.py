@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -48,6 +49,8 @@ def register(registry) -> None:
     rep.add_argument("--out", "-o", required=True, help="output directory")
     rep.add_argument("--robot", help="robot id to report on (default: the one whose keys carry the mission: the "
                      "most motion and power messages)")
+    rep.add_argument("--until", type=float, metavar="S", help="the mission ended at this mission time [s] (the "
+                     "--duration of the `hpr up` that recorded it; default: the goal, else the end of the file)")
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -190,7 +193,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     from services.recorder.report import ReportError, make_report
 
     try:
-        result = make_report(args.file, args.out, robot=args.robot)
+        if args.until is not None and not (math.isfinite(args.until) and args.until > 0):
+            raise ReportError(f"--until {args.until:g}: must be a mission time > 0 s")
+        result = make_report(args.file, args.out, robot=args.robot, until_s=args.until)
     except ReportError as exc:
         return fail("hpr report", exc)
     for p in result.figures:

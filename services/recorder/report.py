@@ -24,6 +24,7 @@ Inputs are the documented messages only (common/messages.py).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from collections import Counter, defaultdict
@@ -34,9 +35,10 @@ from typing import Any
 import numpy as np
 
 from common.formatting import lifetime
-from common.messages import PACKS, SOURCES
+from common.messages import PACKS, SOURCES, Clock
 from common.plotting import figure, reference, shade_spans, spans_where, style
 from services.recorder.mcapfile import Recording, iter_recording
+from services.stack.fold import clock_origin_ns
 
 # Thesis figure numbers of the per-source current/voltage plots by test configuration (§5.2–5.5).
 SOURCE_FIGURES = {
@@ -95,6 +97,8 @@ class ReportData:
     complete: bool
     error: str
     metadata: dict[str, dict[str, str]]
+    in_order: list[tuple[str, bytes]] = field(default_factory=list)  # (key, payload) as recorded, in file order
+    first_clock_ns: int | None = None  # the simulator's step 0 (a simulated run; services/stack/fold.py)
 
     def get(self, suffix: str) -> Series:
         return self.series.get(suffix) or Series()
@@ -126,6 +130,8 @@ def load(path: str | Path, robot: str | None = None) -> ReportData:
     to the first one."""
     rec = Recording(Path(path))
     raw_by: dict[str, dict[str, list[tuple[int, bytes]]]] = defaultdict(lambda: defaultdict(list))
+    order_by: dict[str, list[tuple[str, bytes]]] = defaultdict(list)
+    first_clock: dict[str, int] = {}
     counts_by: dict[str, Counter] = defaultdict(Counter)
     try:
         for _schema, channel, msg in iter_recording(path, rec):  # file order; sorted by stamp below
@@ -135,8 +141,12 @@ def load(path: str | Path, robot: str | None = None) -> ReportData:
             if robot is not None and parts[1] != robot:
                 continue
             counts_by[parts[1]][parts[2]] += 1
+            if parts[2] == "sim/clock" and parts[1] not in first_clock:  # where `hpr up --duration` counts from
+                with contextlib.suppress(ValueError):
+                    first_clock[parts[1]] = clock_origin_ns(Clock.model_validate_json(msg.data))
             if parts[2] in WANTED and channel.message_encoding == "json":
                 raw_by[parts[1]][parts[2]].append((msg.log_time, msg.data))  # log time = the stamp (mission time)
+                order_by[parts[1]].append((channel.topic, msg.data))  # file order: the run's fold reads it
     except ValueError as exc:
         raise ReportError(str(exc)) from None
     except Exception as exc:
@@ -161,7 +171,8 @@ def load(path: str | Path, robot: str | None = None) -> ReportData:
                 s.t.append((stamp - t0) / 1e9)
                 s.rows.append(obj)
         series[suffix] = s
-    return ReportData(chosen, series, counts, t0, (t1 - t0) / 1e9, rec.complete, rec.error, rec.metadata)
+    return ReportData(chosen, series, counts, t0, (t1 - t0) / 1e9, rec.complete, rec.error, rec.metadata,
+                      order_by[chosen], first_clock.get(chosen))
 
 
 # --- headline figures -------------------------------------------------------------------------
@@ -220,10 +231,47 @@ def first_true(s: Series, name: str) -> float | None:
     return None
 
 
-def summarize(d: ReportData) -> dict[str, Any]:
+def run_summary(d: ReportData, until_s: float | None = None) -> tuple[dict[str, Any], float | None]:
+    """The recording folded as `hpr up` folds the live run (services/stack/fold.py): its summary dict, the
+    same figures to the last digit, and where the mission ended (s from the first stamp; None: the end of
+    the file, the goal was not reached)."""
+    from services.stack.fold import fold_recording
+
+    def decoded():
+        for key, data in d.in_order:
+            try:
+                yield key, json.loads(data)
+            except ValueError:
+                continue
+
+    start = d.first_clock_ns if d.first_clock_ns is not None else d.t0_ns  # hpr up counts --duration from there
+    fold = fold_recording(decoded(), d.robot, None if until_s is None else start + round(until_s * 1e9))
+    run = fold.summary.as_dict(real_time_factor=0.0, restarts={})
+    run["stopped"] = ("goal" if run["goal_reached"] and (fold.end_ns is None or until_s is None) else
+                      "duration" if until_s is not None else "end of the recording")
+    end = None if fold.end_ns is None else (fold.end_ns - d.t0_ns) / 1e9
+    return run, end
+
+
+def _until(d: ReportData, end_s: float | None) -> ReportData:
+    """``d`` with every series cut at ``end_s`` (the mission's end: the recorder's tail after it left out)."""
+    if end_s is None:
+        return d
+    cut = {k: Series([t for t in v.t if t <= end_s], [r for t, r in zip(v.t, v.rows, strict=True) if t <= end_s])
+           for k, v in d.series.items()}
+    return ReportData(d.robot, cut, d.counts, d.t0_ns, min(d.span_s, end_s), d.complete, d.error, d.metadata, [],
+                      d.first_clock_ns)
+
+
+def summarize(d: ReportData, until_s: float | None = None) -> dict[str, Any]:
+    """The report's figures: the run's own (``run``, what `hpr up` printed) and what the recording measures
+    besides, over the mission (up to its goal or ``until_s``, mission time from the first stamp)."""
+    run, end_s = run_summary(d, until_s)
+    d = _until(d, end_s)
     ms, pw, ps = d.get("motion/state"), d.get("io/power"), d.get("power/state")
     enu = d.get("gps/enu")
     out: dict[str, Any] = {"robot": d.robot, "duration_s": d.span_s, "messages": sum(d.counts.values()),
+                           "run": run, "mission_end_s": end_s,
                            "complete": d.complete, "configuration": configuration_used(d) if (len(ps) or len(pw))
                            else None}
     if len(ms):
@@ -298,21 +346,34 @@ def summary_markdown(s: dict[str, Any], source: str, figures: list[Path]) -> str
               f"- configuration: {s.get('configuration') or '—'}"]
     if "controller" in s:
         lines.append(f"- controller: {s['controller']}")
-    lines += ["", "## Motion", "", "| quantity | value |", "|---|---|"]
-    lines.append(f"| distance travelled | {_fmt(s.get('distance_m'), 'm')} |")
-    lines.append(f"| odometry path length | {_fmt(s.get('odometry_path_m'), 'm')} |")
-    lines.append(f"| GPS ENU path length | {_fmt(s.get('gps_path_m'), 'm')} |")
+    end = s.get("mission_end_s")
+    lines.append("- covers: " + ("the whole recording (no goal reached, no --until)" if end is None else
+                                 f"the mission, up to {end:.2f} s (the recorder's tail after it left out)"))
+    from services.stack.summary import story, table_rows
+
+    run = s["run"]
+    lines += ["", "## The run", "", "The figures `hpr up` printed for this run, by the same computation "
+              "(services/stack/fold.py: the messages folded in stamp order).", "",
+              "| figure | value | from |", "|---|---|---|"]
+    lines += [f"| {k} | {v} | {src} |" for k, v, src in table_rows(run) if k not in ("real-time factor", "restarts")]
+    told = story(run)
+    if told:
+        lines += ["", "## What happened", ""] + [f"- {x}" for x in told]
+    lines += ["", "## Motion over the mission (motion/state)", "", "| quantity | value |", "|---|---|"]
+    lines.append(f"| distance travelled (motion/state distance_m) | {_fmt(s.get('distance_m'), 'm')} |")
+    lines.append(f"| odometry path length (∑ of motion/state x, y steps) | {_fmt(s.get('odometry_path_m'), 'm')} |")
     lines.append(f"| cross-track RMS (driving) | {_fmt(s.get('cross_track_rms_m'), 'm', 3)} |")
-    lines.append(f"| cross-track max | {_fmt(s.get('cross_track_max_m'), 'm', 3)} |")
+    lines.append(f"| cross-track max (driving) | {_fmt(s.get('cross_track_max_m'), 'm', 3)} |")
     lines.append(f"| goal reached | {_fmt(s.get('goal_reached'))} |")
     if "energy_wh" in s:
-        lines += ["", "## Energy per source (io/power, ∫V·I dt; positive = delivered to the bus)", "",
+        lines += ["", "## Energy and charge per source measured on io/power over the mission (∫V·I dt, ∫I dt; "
+                  "positive = delivered to the bus; the run's table above: the power manager's account)", "",
                   "| source | energy | charge |", "|---|---|---|"]
         for src in SOURCES:
             e, q = _fmt(s["energy_wh"][src], "Wh", 3), _fmt(s["charge_ah"][src], "Ah", 4)
             lines.append(f"| {LABEL[src]} | {e} | {q} |")
-        lines.append(f"| load (bus) | {_fmt(s['load_energy_wh'], 'Wh', 3)} | |")
-        lines.append(f"\nminimum bus voltage: {_fmt(s['bus_v_min'], 'V')}")
+        lines.append(f"| load (bus V × load A) | {_fmt(s['load_energy_wh'], 'Wh', 3)} | |")
+        lines.append(f"\nminimum bus voltage (io/power, 100 Hz): {_fmt(s['bus_v_min'], 'V')}")
     if "soc" in s:
         lines += ["", "## State of charge and lifetime (power/state)", "", "| pack | start | end | change |",
                   "|---|---|---|---|"]
@@ -630,7 +691,8 @@ def plot_ann(d: ReportData, out: Path) -> Path | None:
     return out / "fig87_90_ann.png"
 
 
-def make_report(path: str | Path, out_dir: str | Path, robot: str | None = None) -> ReportResult:
+def make_report(path: str | Path, out_dir: str | Path, robot: str | None = None,
+                until_s: float | None = None) -> ReportResult:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -640,7 +702,8 @@ def make_report(path: str | Path, out_dir: str | Path, robot: str | None = None)
     except OSError as exc:
         raise ReportError(f"{out}: cannot create directory ({exc.strerror or exc})") from None
     d = load(path, robot)
-    s = summarize(d)
+    s = summarize(d, until_s)
+    d = _until(d, s["mission_end_s"])  # the figures cover the mission too, not the recorder's tail
     figures = [p for p in (plot_lla(d, out), plot_path(d, out), plot_wheels(d, out),
                            plot_sources(d, out, s["configuration"]) if s.get("configuration") else None,
                            plot_soc(d, out), plot_ann(d, out)) if p is not None]

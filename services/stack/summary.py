@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from common import messages as m
 from common.clock import seconds
 from common.formatting import LIFETIME_SHOWN_MAX_H, lifetime
+from models.supercap import RATED_V as SUPERCAP_RATED_V  # thesis Table 6: 24 V
 
 BROWNOUT_V = 5.0  # MegaMoto minimum supply voltage (thesis Table 3): below it the motor drivers drop out
 # Around a switch-over: 1 s is ≥ 100 power samples (100 Hz, docs/bus.md) on either side, far longer than
@@ -41,6 +42,7 @@ NAMES = {"battery1": "battery 1", "battery2": "battery 2", "supercap": "the supe
 # behind, so a robot that moves at all at the 0.6 m/s of a mission catches up within seconds; the longest
 # standstill of a healthy run, the fuel cell's 30 s start-up, is carried by the battery while driving.
 STALL_S = 60.0
+OVERVOLTAGE_GAP_S = 1.0  # supercapacitor over-voltage samples this close together are one episode
 METHODS = {"ann": "ANN (FFT + neural network, Algorithm 1)", "vt": "VT baseline (terminal voltage < 22 V)",
            "ct": "CT baseline (Coulomb-counted SOC ≤ 10 %)"}
 
@@ -77,6 +79,7 @@ class MissionSummary:
     alarms: list[dict] = field(default_factory=list)
     switchovers: list[dict] = field(default_factory=list)
     min_bus_v: float | None = None
+    min_bus_ns: int | None = None  # stamp of the power state that holds it
     brownout_s: float = 0.0
     _bus_low_since_ns: int | None = None  # stamp of the power state that last found the bus below BROWNOUT_V
     first_stamp_ns: int | None = None
@@ -92,6 +95,8 @@ class MissionSummary:
     motion_mode: str = ""
     motion_reason: str = ""  # motion's stale_reason while idle or stale
     _connected: dict[str, bool] = field(default_factory=dict)  # relay closed, per source (power/state)
+    operator: list[dict] = field(default_factory=list)  # operator commands the power manager carried out
+    overvoltage: list[dict] = field(default_factory=list)  # supercapacitor above its rating: from, to, max V
 
     # --- feeding ----------------------------------------------------------------------
     def _stamp(self, ns: int) -> None:
@@ -131,7 +136,8 @@ class MissionSummary:
             self._connected[name] = src.connected
         measured = s.bus_v > 0.0 or any(getattr(s, name).voltage > 0.0 for name in m.SOURCES)
         if measured or self.min_bus_v is not None:
-            self.min_bus_v = s.bus_v if self.min_bus_v is None else min(self.min_bus_v, s.bus_v)
+            if self.min_bus_v is None or s.bus_v < self.min_bus_v:
+                self.min_bus_v, self.min_bus_ns = s.bus_v, s.stamp
             if self._bus_low_since_ns is not None and s.stamp > self._bus_low_since_ns:
                 self.brownout_s += seconds(s.stamp - self._bus_low_since_ns)  # low since the previous state
             self._bus_low_since_ns = s.stamp if s.bus_v < BROWNOUT_V else None
@@ -158,6 +164,14 @@ class MissionSummary:
         self._recent.append((s.stamp, s.bus_v))
         while self._recent and s.stamp - self._recent[0][0] > 2 * SWITCH_WINDOW_S * 1e9:
             self._recent.popleft()
+        v_sc = s.supercap.voltage
+        if v_sc > SUPERCAP_RATED_V and self._connected.get("supercap", True):
+            t = self.mission_time(s.stamp)
+            ov = self.overvoltage[-1] if self.overvoltage else None
+            if ov is None or t - ov["to_s"] > OVERVOLTAGE_GAP_S:
+                self.overvoltage.append({"from_s": round(t, 2), "to_s": round(t, 2), "max_v": round(v_sc, 2)})
+            else:
+                ov["to_s"], ov["max_v"] = round(t, 2), max(ov["max_v"], round(v_sc, 2))
         sw = self._switch
         if sw is not None and s.stamp >= sw.start_ns:
             sw.min_v = s.bus_v if sw.min_v is None else min(sw.min_v, s.bus_v)
@@ -193,6 +207,8 @@ class MissionSummary:
                                     "voltage": round(a.voltage, 3)})
 
     def on_event(self, e: m.Event) -> None:
+        if (e.kind == "transition" and e.data.get("kind") == "configure") or e.kind == "soc_reset":
+            self.operator.append({"t_s": round(self.mission_time(e.stamp), 2), "kind": e.kind, "text": e.text})
         if e.kind == "transition" and e.data.get("kind") == "switch":  # make-before-break begins
             self._close_switch()
             before = [v for t, v in self._recent if e.stamp - SWITCH_WINDOW_S * 1e9 <= t < e.stamp]
@@ -301,10 +317,13 @@ class MissionSummary:
             "alarms": self.alarms,
             "switchovers": self.switchovers,
             "min_bus_v": round(self.min_bus_v, 3) if self.min_bus_v is not None else None,
+            "min_bus_t_s": None if self.min_bus_ns is None else round(self.mission_time(self.min_bus_ns), 2),
             "brownout_s": round(self.brownout_s, 2),
             "real_time_factor": round(real_time_factor, 2),
             "restarts": dict(restarts),
             "goal_reached": self.goal_reached,
+            "operator": self.operator,
+            "supercap_overvoltage": self.overvoltage,
         }
 
 
@@ -419,13 +438,22 @@ def story(d: dict) -> list[str]:
             if w["bus_min_v"] >= BROWNOUT_V:
                 line += ", the wheels never lost power"
         timed.append((w["t_s"], 2, line + "."))
+    for op in d.get("operator", []):  # power manager events: "configure: set-sources A → B: target …"
+        what = op["text"].split(": target ")[0].removeprefix("configure: ")
+        said = f"the operator commanded {what}" if op["kind"] != "soc_reset" else f"the operator reset {what}"
+        timed.append((op["t_s"], 2, f"{op['t_s']:.0f} s: {said}."))
+    for ov in d.get("supercap_overvoltage", []):
+        timed.append((ov["from_s"], 3, f"{_span(ov['from_s'], ov['to_s'])}: the supercapacitor's terminal voltage "
+                      f"rose to {ov['max_v']:.1f} V, above its {SUPERCAP_RATED_V:.0f} V rating (thesis Table 6): "
+                      "over-voltage ages it."))
     lines = [text for _, _, text in sorted(timed, key=lambda x: (math.floor(x[0]), x[1]))]
     share = d.get("energy_share_pct", {})
     used = [(k, v) for k, v in d["energy_wh"].items() if abs(v) >= 0.005]
     if used:
         total = sum(max(v, 0.0) for v in d["energy_wh"].values())
         lines.append("Energy delivered to the bus: " + ", ".join(
-            f"{NAMES.get(k, k)} {v:.2f} Wh ({share.get(k, 0.0):.0f} %)" for k, v in used) + f"; {total:.2f} Wh in all.")
+            f"{NAMES.get(k, k)} {v:.2f} Wh " + ("(absorbed)" if v < 0 else f"({share.get(k, 0.0):.0f} %)")
+            for k, v in used) + f"; {total:.2f} Wh in all.")
     if d["lifetime_h"] is not None:
         lines.append(f"Lifetime estimate {d['lifetime_h']:.2f} h: what is left in the pack in use and in the backup, "
                      "at the rate the pack in use has been losing SOC since it took over (eq. 83)."
@@ -433,36 +461,46 @@ def story(d: dict) -> list[str]:
     return lines
 
 
-def format_text(d: dict) -> str:
-    """The human-readable summary `hpr up` prints: a table, then what happened in plain words."""
+def table_rows(d: dict) -> list[tuple[str, str, str]]:
+    """The summary's table: (figure, value, where it comes from), for `hpr up` and `hpr report` alike."""
     soc = ", ".join(f"{k} {v * 100:.1f} %" if v is not None else f"{k} –" for k, v in d["soc"].items())
     share = d.get("energy_share_pct", {})
-    energy = ", ".join(f"{k} {round(v, 2) + 0.0:.2f} Wh" + (f" ({share[k]:.0f} %)" if k in share else "")
+    energy = ", ".join(f"{k} {round(v, 2) + 0.0:.2f} Wh" + (" (absorbed)" if round(v, 2) < 0 else
+                                                           f" ({share[k]:.0f} %)" if k in share else "")
                        for k, v in d["energy_wh"].items())
     life = lifetime(d["lifetime_h"]) + (" (active + backup pack, eq. 83)" if d["lifetime_h"] is not None
                                         and d["lifetime_h"] < LIFETIME_SHOWN_MAX_H else "")
-    minv = f"{d['min_bus_v']:.2f} V" if d["min_bus_v"] is not None else "–"
+    minv = "–" if d["min_bus_v"] is None else f"{d['min_bus_v']:.2f} V" + (
+        f" at {d['min_bus_t_s']:.1f} s" if d.get("min_bus_t_s") is not None else "")
     stopped = {"duration": " (stopped at --duration)", "wall-timeout": " (stopped at --wall-timeout)",
                "interrupted": " (interrupted)",
                "stalled": f" (stopped: no progress for {STALL_S:.0f} s)"}.get(d.get("stopped", ""), "")
     switches = "; ".join(_switch_text(w) for w in d["switchovers"])
-    rows = [
+    return [
         ("goal reached", "yes" if d["goal_reached"] else
          "not yet (the run ended at --duration)" if d.get("stopped") == "duration" else
-         "NO (no progress: see what happened)" if d.get("stopped") == "stalled" else "NO"),
-        ("mission time", f"{d['mission_time_s']:.1f} s{stopped}"),
-        ("distance", f"{d['distance_m']:.1f} m"),
-        ("cross-track error", f"RMS {d['cross_track_rms_m']:.3f} m, max {d['cross_track_max_m']:.3f} m"),
-        ("energy per source", energy),
-        ("state of charge", soc),
-        ("lifetime estimate", life),
-        ("alarms", _alarm_text(d)),
-        ("switch-overs", f"{len(d['switchovers'])}" + (f": {switches}" if switches else "")),
-        ("minimum bus voltage", minv),
-        ("bus below 5 V", f"{d.get('brownout_s', 0.0):.1f} s"),
-        ("real-time factor", f"{d['real_time_factor']:.1f}x"),
-        ("restarts", ", ".join(f"{k} {v}" for k, v in d["restarts"].items() if v) or "none"),
+         "NO (no progress: see what happened)" if d.get("stopped") == "stalled" else "NO", "motion/state goal_reached"),
+        ("mission time", f"{d['mission_time_s']:.1f} s{stopped}",
+         "first to last stamp folded, up to the mission's end"),
+        ("distance", f"{d['distance_m']:.1f} m", "motion/state distance_m (the robot's odometry)"),
+        ("cross-track error", f"RMS {d['cross_track_rms_m']:.3f} m, max {d['cross_track_max_m']:.3f} m",
+         "motion/state cross_track_m while driving"),
+        ("energy per source", energy, "power/state: the power manager's eq. 82 account, delivered − absorbed"),
+        ("state of charge", soc, "power/state: the power manager's Coulomb count (eq. 1), at the end"),
+        ("lifetime estimate", life, "power/state lifetime_h (eq. 83), the last one"),
+        ("alarms", _alarm_text(d), "collapse/<pack>: each method's first alarm, SOC from power/state"),
+        ("switch-overs", f"{len(d['switchovers'])}" + (f": {switches}" if switches else ""),
+         "power/events 'switched'; the bus from io/power around it"),
+        ("minimum bus voltage", minv, "power/state bus_v (10 Hz) over the whole run"),
+        ("bus below 5 V", f"{d.get('brownout_s', 0.0):.1f} s", "power/state bus_v < 5 V (thesis Table 3)"),
+        ("real-time factor", f"{d['real_time_factor']:.1f}x", "simulated s per wall s (sim/clock)"),
+        ("restarts", ", ".join(f"{k} {v}" for k, v in d["restarts"].items() if v) or "none", "hpr up's supervisor"),
     ]
+
+
+def format_text(d: dict) -> str:
+    """The human-readable summary `hpr up` prints: a table, then what happened in plain words."""
+    rows = [(k, v) for k, v, _src in table_rows(d)]
     width = max(len(k) for k, _ in rows)
     table = "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
     told = story(d)

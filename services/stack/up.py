@@ -43,8 +43,10 @@ from common.cli import AND, check_run, service_names, split_members
 from common.clock import seconds
 from common.process import EXIT_CONFIG, EXIT_FAILURE, signal_exit_code
 from common.runner import ServiceError
+from services.stack.fold import TOPICS as FOLDED
+from services.stack.fold import RunFold, clock_origin_ns, gating_keys
 from services.stack.laps import extend_for_duration
-from services.stack.summary import STALL_S, MissionSummary, format_text, progress_text
+from services.stack.summary import STALL_S, format_text, progress_text
 from services.stack.supervisor import MAX_RESTARTS, ChildSpec, Supervisor
 
 SIM_SERVICES = ("power_manager", "collapse_detector", "motion", "sim")
@@ -177,96 +179,61 @@ DRAIN_S = 5.0  # wall time the monitor waits, once the run's end is known, for w
 
 
 class Monitor:
-    """Listens to the stack's outputs and folds them into a :class:`MissionSummary`.
-
-    The summary depends only on what the services published, never on when it arrived, so two
-    lockstep runs with the same seed give the same summary: samples of the power manager and the
-    collapse detector (other processes than motion, hence no order with motion/state) wait until
-    motion/state has reached their stamp, and the run ends at a simulated time (the goal's motion/state,
-    or the duration) — everything stamped after it is left out and everything stamped up to it is
-    waited for (:meth:`drained`, at most :data:`DRAIN_S`).
+    """Listens to the stack's outputs and folds them into a :class:`MissionSummary` through a
+    :class:`~services.stack.fold.RunFold`: in stamp order, whatever the order they arrived in — the
+    computation `hpr report` runs on a recording of the run (services/stack/fold.py). The run ends at a
+    simulated time (the goal's motion/state, or the duration); everything stamped after it is left out and
+    everything stamped up to it is waited for (:meth:`drained`, at most :data:`DRAIN_S`).
     """
 
     def __init__(self, session, robot: str) -> None:
-        self.summary = MissionSummary()
+        self.fold = RunFold(gating_keys(robot))
+        self.summary = self.fold.summary
         self.lock = threading.Lock()
         self.sim_ns = 0
         self.first_clock_wall: float | None = None
         self.first_clock_ns = 0
-        self.end_ns: int | None = None  # the run's last simulated time, once known
         self.end_wall = 0.0
-        self._motion_ns = -1  # newest motion/state stamp folded in
-        self._pending: list[tuple[int, object, object]] = []  # (stamp, fold, msg) waiting for motion/state
-        self._latest: dict[str, int] = {}  # newest stamp per power_manager / collapse key
         self.bus = busmod.Bus(session, robot)
 
-        def guarded(fn):
-            def call(msg, _key):
-                with self.lock:
-                    fn(msg)
-            return call
-
-        def after_motion(fn, latest: str | None = None):
+        def folding(topic):
             def call(msg, key):
                 with self.lock:
-                    if latest is not None:
-                        self._latest[key if latest == "key" else latest] = msg.stamp
-                    if self.end_ns is not None and msg.stamp > self.end_ns:
-                        return
-                    if msg.stamp <= self._motion_ns:
-                        fn(msg)
-                    else:
-                        self._pending.append((msg.stamp, fn, msg))
+                    known = self.fold.end_ns is not None
+                    self.fold.add(topic, key, msg)
+                    if not known and self.fold.end_ns is not None:
+                        self.end_wall = time.monotonic()
             return call
 
-        s = self.summary
-        self.bus.subscribe(keys.MOTION_STATE, guarded(self._on_motion))
-        self.bus.subscribe(keys.POWER_STATE, after_motion(s.on_power_state, "power"))
-        self.bus.subscribe(keys.POWER, after_motion(s.on_power_sample))
-        self.bus.subscribe(keys.COLLAPSE, after_motion(s.on_collapse, "key"))
-        self.bus.subscribe(keys.POWER_EVENTS, after_motion(s.on_event))
-        self.bus.subscribe(keys.SIM_CLOCK, guarded(self._on_clock))
+        for topic in FOLDED:
+            self.bus.subscribe(topic, folding(topic))
+        self.bus.subscribe(keys.SIM_CLOCK, self._on_clock)
 
-    def _on_motion(self, st: m.MotionState) -> None:
-        if self.end_ns is not None and st.stamp > self.end_ns:
-            return
-        self.summary.on_motion(st)
-        self._motion_ns = max(self._motion_ns, st.stamp)
-        ready = [p for p in self._pending if p[0] <= self._motion_ns]
-        if ready:
-            self._pending = [p for p in self._pending if p[0] > self._motion_ns]
-            for _stamp, fold, msg in ready:  # in arrival order: each publisher's own order
-                fold(msg)  # type: ignore[operator]
-        if st.goal_reached:
-            self._end(st.stamp)
-
-    def _end(self, end_ns: int) -> None:
-        if self.end_ns is None:
-            self.end_ns, self.end_wall = end_ns, time.monotonic()
-            self._pending = [p for p in self._pending if p[0] <= end_ns]
+    @property
+    def end_ns(self) -> int | None:
+        """The run's last simulated time, once known."""
+        return self.fold.end_ns
 
     def end_at(self, end_ns: int) -> None:
         """The run ends at simulated time ``end_ns`` (its duration has passed)."""
         with self.lock:
-            self._end(end_ns)
+            if self.fold.end_ns is None:
+                self.fold.end_at(end_ns)
+                self.end_wall = time.monotonic()
 
     def drained(self) -> bool:
-        """True once the end is known and everything stamped up to it has been folded in (or waited for
-        :data:`DRAIN_S`): power/state and each collapse key have reached the end."""
+        """True once the end is known and every stream has passed it (or :data:`DRAIN_S` has gone by)."""
         with self.lock:
-            if self.end_ns is None:
+            if self.fold.end_ns is None:
                 return False
-            if time.monotonic() - self.end_wall > DRAIN_S:
-                return True
-            if self._motion_ns < self.end_ns:
-                return False
-            return all(t >= self.end_ns for t in self._latest.values()) and "power" in self._latest
+            return self.fold.reached_end() or time.monotonic() - self.end_wall > DRAIN_S
 
-    def _on_clock(self, c: m.Clock) -> None:
-        if self.first_clock_wall is None:
-            self.first_clock_wall = time.monotonic()
-            self.first_clock_ns = c.stamp
-        self.sim_ns = c.stamp
+    def _on_clock(self, c: m.Clock, _key: str) -> None:
+        with self.lock:
+            if self.first_clock_wall is None:  # the simulator's step 0 (stamp k·Δ): whichever tick came first
+                self.first_clock_wall = time.monotonic()
+                self.first_clock_ns = clock_origin_ns(c)
+            self.sim_ns = c.stamp
 
     def sim_time_s(self) -> float:
         return seconds(self.sim_ns - self.first_clock_ns) if self.first_clock_wall is not None else 0.0
@@ -286,6 +253,8 @@ class Monitor:
 
     def close(self) -> None:
         self.bus.close()
+        with self.lock:
+            self.fold.finish()  # what was still held up to the end
 
 
 def refuse_second_stack(robot: str, rendezvous: str, timeout_s: float = STACK_CHECK_S) -> None:
