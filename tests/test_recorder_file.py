@@ -319,3 +319,22 @@ def test_recording_has_the_live_views_tf_and_scene(tmp_path):
     path_entity = next(e for e in scene.entities if e.frame_id == "enu")
     assert [(p.x, p.y) for p in path_entity.lines[0].points] == [(w.e_m, w.n_m) for w in mission.waypoints]
     assert any(e.frame_id == "base_link" and e.cubes for e in scene.entities)  # the robot's body
+
+
+def test_scene_once_per_mission_and_none_for_a_path_no_robot_follows(tmp_path):
+    """A re-announced mission (same path, new stamp and seq) is one scene; a new path is another; a path longer
+    than motion accepts (hostile, 100 000 points) none — its message itself is recorded."""
+    path = tmp_path / "s.mcap"
+    mission = next(x for x in examples() if isinstance(x, m.MissionPath))
+    other = mission.model_copy(update={"waypoints": [*mission.waypoints, m.Waypoint(e_m=99.0, n_m=1.0)]})
+    huge = mission.model_copy(update={"waypoints": [m.Waypoint(e_m=float(i), n_m=0.0) for i in range(100_000)]})
+    w = BusMcapWriter(path, fsync=False)
+    for k, msg in enumerate([mission, mission, mission, other, other, huge]):
+        msg = msg.model_copy(update={"stamp": (k + 1) * 10**9, "seq": k})
+        w.write("hpr/r1/motion/mission", encode(msg), enc(msg), 10**18 + k)
+    w.close()
+    topics = [c.topic for _s, c, _msg in iter_recording(path)]
+    assert topics.count("hpr/r1/motion/mission") == 6
+    scenes = [proto_decode(s, msg.data) for s, c, msg in iter_recording(path) if c.topic == "foxglove/hpr/r1/scene"]
+    assert [len(next(e for e in sc.entities if e.frame_id == "enu").lines[0].points) for sc in scenes] == [
+        len(mission.waypoints), len(other.waypoints)]

@@ -253,6 +253,7 @@ class BusMcapWriter:
         self._buffer: io.BufferedWriter | None = None
         self._channels: dict[tuple[str, str], ChannelInfo] = {}
         self._derived_ids: dict[str, int] = {}  # derived topic → its channel in this part (tf/scene: one per robot)
+        self._derived_from: dict[str, int] = {}  # key → hash of the content its last changes-only derivation had
         self._schemas: dict[str, int] = {}
         self._n_channels = 0  # ids used in the current part (own, derived, aggregate)
         self._overflow_id = 0
@@ -282,6 +283,7 @@ class BusMcapWriter:
         self._channels.clear()
         self._schemas.clear()
         self._derived_ids.clear()
+        self._derived_from.clear()  # a new part carries its own scene
         self._n_channels = 0
         self._overflow_id = 0
         self._opened_ns = self.clock_ns()
@@ -442,7 +444,7 @@ class BusMcapWriter:
             if header is not None or (isinstance(obj, dict) and "stamp" in obj):
                 self.stats.bad_stamps += 1
         derived = None
-        if info.derived_id and obj is not None:
+        if info.derived_id and obj is not None and self._derive_again(info, key, payload):
             try:
                 derived = derive_message(info.derive, obj, key)
             except (ValueError, TypeError, OverflowError, RecursionError):
@@ -458,6 +460,20 @@ class BusMcapWriter:
         if derived is not None:
             writer.add_message(info.derived_id, stamp, derived, received, 0)
             self.stats.derived += 1
+
+    def _derive_again(self, info: ChannelInfo, key: str, payload: bytes) -> bool:
+        """False for a payload whose derived message the file already has (``changes_only``: the same
+        content as the key's last one, its stamp and seq aside)."""
+        if not info.derive[1].changes_only:
+            return True
+        head = _HEADER.match(payload)
+        body = hash(payload[head.end():] if head else payload)
+        if self._derived_from.get(key) == body:
+            return False
+        if len(self._derived_from) > 2 * MAX_CHANNELS:  # keys of earlier split parts: bounded memory
+            self._derived_from.clear()
+        self._derived_from[key] = body
+        return True
 
     def _write_overflow(self, key: str, payload: bytes, encoding: str, received: int) -> None:
         """A sample whose key found no channel id left: the aggregate channel, at the mission time of its receipt."""
@@ -498,6 +514,8 @@ def derive_message(found: Any, obj: Any, key: str) -> bytes | None:
     """The derived Foxglove message of a decoded payload (None for a foreign payload or nothing to show);
     ``found``: the (model, Derivation) of services/viewer/derive.py ``for_key``."""
     model, derivation = found
+    if not derivation.admit(obj):
+        return None
     try:
         msg = model.model_validate(obj)
     except ValidationError:

@@ -245,7 +245,8 @@ def run_summary(d: ReportData, until_s: float | None = None) -> tuple[dict[str, 
                 continue
 
     start = d.first_clock_ns if d.first_clock_ns is not None else d.t0_ns  # hpr up counts --duration from there
-    fold = fold_recording(decoded(), d.robot, None if until_s is None else start + round(until_s * 1e9))
+    fold = fold_recording(decoded(), d.robot, None if until_s is None else start + round(until_s * 1e9),
+                          d.first_clock_ns)
     run = fold.summary.as_dict(real_time_factor=0.0, restarts={})
     run["stopped"] = ("goal" if run["goal_reached"] and (fold.end_ns is None or until_s is None) else
                       "duration" if until_s is not None else "end of the recording")

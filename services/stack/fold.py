@@ -114,7 +114,7 @@ class RunFold:
             self._fold[topic](msg)
 
 
-def fold_recording(items, robot: str, end_ns: int | None = None) -> RunFold:
+def fold_recording(items, robot: str, end_ns: int | None = None, origin_ns: int | None = None) -> RunFold:
     """A finished :class:`RunFold` of one robot's messages from ``(key, decoded JSON object)`` pairs in file order
     (the gating streams: those of :func:`gating_keys` the recording holds)."""
     items = list(items)
@@ -122,6 +122,8 @@ def fold_recording(items, robot: str, end_ns: int | None = None) -> RunFold:
     fold = RunFold([k for k in gating_keys(robot) if k in present])
     if end_ns is not None:  # `hpr up --duration`: the run ended there
         fold.end_at(end_ns)
+    if origin_ns is not None:  # a simulated run: mission time from step 0, as the live monitor counts it
+        fold.summary.set_origin(origin_ns)
     for key, obj in items:
         topic = keys.topic_for_key(key)
         if topic not in RANK or key.split("/")[1] != robot:

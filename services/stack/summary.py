@@ -99,6 +99,11 @@ class MissionSummary:
     overvoltage: list[dict] = field(default_factory=list)  # supercapacitor above its rating: from, to, max V
 
     # --- feeding ----------------------------------------------------------------------
+    def set_origin(self, ns: int) -> None:
+        """Mission time counts from ``ns`` (the simulator's step 0), not from the first message folded."""
+        if self.first_stamp_ns is None or ns < self.first_stamp_ns:
+            self.first_stamp_ns = ns
+
     def _stamp(self, ns: int) -> None:
         if self.first_stamp_ns is None:
             self.first_stamp_ns = ns

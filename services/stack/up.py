@@ -233,6 +233,7 @@ class Monitor:
             if self.first_clock_wall is None:  # the simulator's step 0 (stamp k·Δ): whichever tick came first
                 self.first_clock_wall = time.monotonic()
                 self.first_clock_ns = clock_origin_ns(c)
+                self.summary.set_origin(self.first_clock_ns)  # as `hpr report` counts (fold.py)
             self.sim_ns = c.stamp
 
     def sim_time_s(self) -> float:

@@ -42,6 +42,9 @@ PATH_ENTITY = "mission_path"
 BODY_ENTITY = "robot_body"
 # Body box drawn in the 3D panel: the chassis of thesis Table 1 (models/robot.py CHASSIS_SIZE_M).
 BODY_LENGTH_M, BODY_WIDTH_M, BODY_HEIGHT_M = robot_model.CHASSIS_SIZE_M
+# A path drawn as a scene has at most the waypoints motion accepts in a mission (services/motion/mission.py
+# MAX_WAYPOINTS): a longer one is no robot's mission, and its scene (≈ 27 bytes a point) only costs.
+MAX_SCENE_POINTS = 20_000
 
 
 def derived_topic(key: str) -> str:
@@ -134,10 +137,18 @@ class Derivation:
     schema: Any  # foxglove.Schema
     make: Callable[[Any, str], bytes | None]
     topic: Callable[[str], str]
+    admit: Callable[[Any], bool] = lambda _obj: True  # a cheap look at the decoded JSON before validating it
+    changes_only: bool = False  # a file needs it once per change (a re-announced mission: the same scene)
 
 
 def _robot(key: str) -> str:
     return key.split("/")[1]
+
+
+def _drawable_path(obj: Any) -> bool:
+    """A decoded motion/mission payload with at most :data:`MAX_SCENE_POINTS` waypoints."""
+    points = obj.get("waypoints") if isinstance(obj, dict) else None
+    return isinstance(points, list) and len(points) <= MAX_SCENE_POINTS
 
 
 _LOG = Derivation(LOG, log, derived_topic)
@@ -147,7 +158,8 @@ DERIVATIONS: dict[keys.Topic, Derivation] = {
     keys.POWER_EVENTS: _LOG,
     keys.MOTION_STATE: Derivation(FRAME_TRANSFORMS, lambda msg, _k: pose_transform(msg),
                                   lambda k: tf_topic(_robot(k))),
-    keys.MISSION: Derivation(SCENE_UPDATE, lambda msg, _k: mission_scene(msg), lambda k: scene_topic(_robot(k))),
+    keys.MISSION: Derivation(SCENE_UPDATE, lambda msg, _k: mission_scene(msg), lambda k: scene_topic(_robot(k)),
+                             admit=_drawable_path, changes_only=True),
 }
 
 
