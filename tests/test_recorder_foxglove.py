@@ -42,9 +42,9 @@ def test_recording_read_by_mcap_core_has_tf_and_scene(run):
     tf, scene = ch[f"foxglove/hpr/{robot}/tf"], ch[f"foxglove/hpr/{robot}/scene"]
     assert (tf["schema"], tf["encoding"]) == ("foxglove.FrameTransforms", "protobuf")
     assert (scene["schema"], scene["encoding"]) == ("foxglove.SceneUpdate", "protobuf")
-    # one pose per motion/state and one scene per mission announcement: derived from each, none skipped
+    # one pose per motion/state; one scene per mission, not per re-announcement of the same one
     assert tf["messages"] == ch[f"hpr/{robot}/motion/state"]["messages"] > 0
-    assert scene["messages"] == ch[f"hpr/{robot}/motion/mission"]["messages"] > 0
+    assert scene["messages"] == 1 < ch[f"hpr/{robot}/motion/mission"]["messages"]
     assert summary["goal_reached"]
 
 

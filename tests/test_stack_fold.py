@@ -60,3 +60,21 @@ def test_a_recordings_pairs_fold_as_the_live_messages_do():
     live = _fold(items)
     recorded = fold_recording(((key, msg.model_dump(mode="json")) for _t, key, msg in items), "r1")
     assert recorded.summary.as_dict(real_time_factor=0.0, restarts={}) == live
+
+
+def test_the_end_is_reached_once_every_stream_has_passed_it():
+    """The live monitor stops waiting once each gating stream has a message past the end (those are not folded)."""
+    items = sorted(_messages(), key=lambda x: (x[2].stamp, RANK[x[0]]))
+    end = items[len(items) // 2][2].stamp
+    f = RunFold(gating_keys("r1"))
+    f.end_at(end)
+    seen_past: set[str] = set()
+    waited = set(gating_keys("r1")) & {key for _t, key, _m in items}
+    for topic, key, msg in items:
+        f.add(topic, key, msg)
+        if msg.stamp > end:
+            seen_past.add(key)
+        if waited <= seen_past:
+            break
+        assert not f.reached_end()
+    assert f.reached_end() and f.finish().last_stamp_ns <= end

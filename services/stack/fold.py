@@ -68,11 +68,11 @@ class RunFold:
 
     def add(self, topic: keys.Topic, key: str, msg: m.Message) -> None:
         """One message of ``topic`` on bus key ``key``, as it arrived."""
+        self._newest = max(self._newest, msg.stamp)
+        if topic in GATING and key in self._latest:  # past the end too: it tells the stream has passed it
+            self._latest[key] = max(self._latest[key], msg.stamp)
         if self.end_ns is not None and msg.stamp > self.end_ns:
             return
-        self._newest = max(self._newest, msg.stamp)
-        if topic in GATING and key in self._latest:
-            self._latest[key] = max(self._latest[key], msg.stamp)
         if msg.stamp < self.folded_ns:
             self.late += 1
             self._fold[topic](msg)
