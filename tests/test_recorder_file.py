@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import jsonschema
@@ -296,3 +297,44 @@ def test_restarted_recorder_never_truncates_the_earlier_file(tmp_path):
     (tmp_path / "run-1.mcap").write_bytes(b"x")
     assert resolve_out(str(first), "r1") == tmp_path / "run-2.mcap"
     assert resolve_out("/dev/null", "r1") == Path("/dev/null")  # devices are written as given
+
+
+def test_recording_has_the_live_views_tf_and_scene(tmp_path):
+    """motion/state → foxglove/hpr/r1/tf at the pose it states; motion/mission → foxglove/hpr/r1/scene with the
+    mission's waypoints as the path: what the live view derives (services/viewer/derive.py), in the file."""
+    path = tmp_path / "a.mcap"
+    write_examples(path)
+    state = next(x for x in examples() if isinstance(x, m.MotionState))
+    mission = next(x for x in examples() if isinstance(x, m.MissionPath))
+    derived = {c.topic: (s, c, proto_decode(s, msg.data), msg) for s, c, msg in iter_recording(path)
+               if c.metadata.get("derived") == "true"}
+    schema, ch, tf, rec = derived["foxglove/hpr/r1/tf"]
+    assert schema.name == "foxglove.FrameTransforms" and ch.metadata["source_topic"] == "hpr/r1/motion/state"
+    (t,) = tf.transforms
+    assert (t.parent_frame_id, t.child_frame_id) == ("enu", "base_link")
+    assert (t.translation.x, t.translation.y) == (state.x_m, state.y_m) and rec.log_time == state.stamp
+    assert math.isclose(2 * math.atan2(t.rotation.z, t.rotation.w), state.theta_rad, abs_tol=1e-9)
+    schema, ch, scene, rec = derived["foxglove/hpr/r1/scene"]
+    assert schema.name == "foxglove.SceneUpdate"
+    path_entity = next(e for e in scene.entities if e.frame_id == "enu")
+    assert [(p.x, p.y) for p in path_entity.lines[0].points] == [(w.e_m, w.n_m) for w in mission.waypoints]
+    assert any(e.frame_id == "base_link" and e.cubes for e in scene.entities)  # the robot's body
+
+
+def test_scene_once_per_mission_and_none_for_a_path_no_robot_follows(tmp_path):
+    """A re-announced mission (same path, new stamp and seq) is one scene; a new path is another; a path longer
+    than motion accepts (hostile, 100 000 points) none — its message itself is recorded."""
+    path = tmp_path / "s.mcap"
+    mission = next(x for x in examples() if isinstance(x, m.MissionPath))
+    other = mission.model_copy(update={"waypoints": [*mission.waypoints, m.Waypoint(e_m=99.0, n_m=1.0)]})
+    huge = mission.model_copy(update={"waypoints": [m.Waypoint(e_m=float(i), n_m=0.0) for i in range(100_000)]})
+    w = BusMcapWriter(path, fsync=False)
+    for k, msg in enumerate([mission, mission, mission, other, other, huge]):
+        msg = msg.model_copy(update={"stamp": (k + 1) * 10**9, "seq": k})
+        w.write("hpr/r1/motion/mission", encode(msg), enc(msg), 10**18 + k)
+    w.close()
+    topics = [c.topic for _s, c, _msg in iter_recording(path)]
+    assert topics.count("hpr/r1/motion/mission") == 6
+    scenes = [proto_decode(s, msg.data) for s, c, msg in iter_recording(path) if c.topic == "foxglove/hpr/r1/scene"]
+    assert [len(next(e for e in sc.entities if e.frame_id == "enu").lines[0].points) for sc in scenes] == [
+        len(mission.waypoints), len(other.waypoints)]

@@ -40,19 +40,20 @@ def query(args: argparse.Namespace, request: dict[str, Any]) -> tuple[int, dict[
     # the operator's identity: --config's [bus] zenoh_config, $ZENOH_CONFIG, or the `hpr up --sim` run's
     where = resolve_bus(args)
     cfg = where.config
+    prog = f"hpr power {getattr(args, 'power_command', None) or ''}".rstrip()
     robot, rendezvous = cfg.robot.id, cfg.bus.rendezvous
     key = keys.query_key(robot, "power_manager", "cmd")
     try:
         session = bus.open_session(where.zenoh_config, rendezvous, wait_for_peers=False)
     except (FileNotFoundError, ValueError) as exc:
-        print(f"hpr power: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2, None
     try:
         # the service declares its queryable before its liveliness token: once the token is seen, the
         # query is routed to it (a query sent before the routes settle would find nobody)
         token = keys.health_token(robot, "power_manager")
         if not bus.wait_for_liveliness(session, token, min(args.timeout, SEE_TIMEOUT_S)):
-            print(f"hpr power: error: no power_manager of robot {robot} seen at {rendezvous} within "
+            print(f"{prog}: error: no power_manager of robot {robot} seen at {rendezvous} within "
                   f"{min(args.timeout, SEE_TIMEOUT_S):g} s (looked for {token}; {where.describe()})"
                   f"{elsewhere(robot, rendezvous)}", file=sys.stderr)
             return 2, None
@@ -60,14 +61,14 @@ def query(args: argparse.Namespace, request: dict[str, Any]) -> tuple[int, dict[
         for reply in replies:
             if reply.ok is not None:
                 return 0, json.loads(reply.ok.payload.to_bytes())
-            print(f"hpr power: error reply: {reply.err.payload.to_bytes().decode(errors='replace')}", file=sys.stderr)
+            print(f"{prog}: error reply: {reply.err.payload.to_bytes().decode(errors='replace')}", file=sys.stderr)
             return 1, None
     finally:
         session.close()
     why = ("; it is live, so this session is likely not the operator and access control dropped the query "
            "(give the robot's config: -c robot.toml, --zenoh-config or ZENOH_CONFIG, docs/security.md)"
            if where.zenoh_config is None else "")
-    print(f"hpr power: error: power_manager of robot {robot} is live at {rendezvous} but did not answer {key} "
+    print(f"{prog}: error: power_manager of robot {robot} is live at {rendezvous} but did not answer {key} "
           f"within {args.timeout:g} s ({where.describe()}){why}", file=sys.stderr)
     return 2, None
 
@@ -81,16 +82,18 @@ def _finish(args: argparse.Namespace, rc: int, reply: dict[str, Any] | None, sho
         show(reply)
     if not reply.get("ok"):
         if not args.json:
-            print(f"hpr power: refused: {reply.get('error')}", file=sys.stderr)
+            print(f"hpr power {getattr(args, 'power_command', None) or ''}: refused: {reply.get('error')}".replace(
+                " :", ":"), file=sys.stderr)
         return 1
     return 0
 
 
 def _show_status(reply: dict[str, Any]) -> None:
     st, s = reply["state"], reply["status"]
-    life = st.get("lifetime_h")
+    from common.formatting import lifetime
+
     print(f"configuration {st['configuration']}  active {st['active_pack']}  bus {st['bus_v']:.2f} V  "
-          f"phase {s['phase']}  lifetime {'—' if life is None else f'{life:.2f} h'}  "
+          f"phase {s['phase']}  lifetime {lifetime(st.get('lifetime_h'))}  "
           f"H2 {st['hydrogen_used_g']:.2f} g")
     print(f"{'source':<10} {'present':<8} {'relay':<6} {'V':>7} {'A':>7} {'SOC':>7} {'Ah':>8} {'Wh out':>8} "
           f"{'Wh in':>7}  health")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -48,6 +49,8 @@ def register(registry) -> None:
     rep.add_argument("--out", "-o", required=True, help="output directory")
     rep.add_argument("--robot", help="robot id to report on (default: the one whose keys carry the mission: the "
                      "most motion and power messages)")
+    rep.add_argument("--until", type=float, metavar="S", help="the mission ended at this mission time [s] (the "
+                     "--duration of the `hpr up` that recorded it; default: the goal, else the end of the file)")
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -112,7 +115,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from common import config as cfgmod
     from common.cli import resolve_bus
     from common.runner import fail
-    from services.recorder.replay import ReplayOptions, publish_on_zenoh, replay
+    from services.recorder.replay import ReplayOptions, progress_text, publish_on_zenoh, recorded_span_s, replay
 
     if not Path(args.file).is_file():
         return fail("hpr replay", FileNotFoundError(f"{args.file}: no such file"))
@@ -134,7 +137,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     publish, close = publish_on_zenoh(session)
     try:
         time.sleep(max(0.0, args.wait))
-        stats = replay(args.file, opts, publish, should_stop=stop.is_set, sleep=stop.wait)
+        span = recorded_span_s(args.file)
+        pace = "as fast as the bus takes it" if args.max else f"at {args.rate:g}× its pace" + (
+            f" (about {span / args.rate:.0f} s a pass)" if span is not None else "")
+        print(f"hpr replay: {args.file}: " + (f"{span:.1f} s recorded" if span is not None else "no summary (cut "
+              "short?)") + f", replayed {pace}", file=sys.stderr, flush=True)
+        end = "\r" if sys.stderr.isatty() else "\n"
+        stats = replay(args.file, opts, publish, should_stop=stop.is_set, sleep=stop.wait,
+                       progress=lambda st, t: print(progress_text(st, t, span), end=end, file=sys.stderr, flush=True))
+        if end == "\r":
+            print(file=sys.stderr)
     except KeyboardInterrupt:
         return 130
     except ValueError as exc:
@@ -190,7 +202,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     from services.recorder.report import ReportError, make_report
 
     try:
-        result = make_report(args.file, args.out, robot=args.robot)
+        if args.until is not None and not (math.isfinite(args.until) and args.until > 0):
+            raise ReportError(f"--until {args.until:g}: must be a mission time > 0 s")
+        result = make_report(args.file, args.out, robot=args.robot, until_s=args.until)
     except ReportError as exc:
         return fail("hpr report", exc)
     for p in result.figures:

@@ -11,16 +11,21 @@ Every derived message is one of the Foxglove well-known schemas as ``foxglove-sd
   body as a box in ``base_link`` (the 3D panel).
 
 Each function takes the validated message and returns the encoded bytes (None when there is nothing
-to show: an invalid fix). Timestamps are the bus message's ``stamp`` (mission time).
+to show: an invalid fix). Timestamps are the bus message's ``stamp`` (mission time). :data:`DERIVATIONS`
+says which bus topic derives which channel; the live view (bridge.py) and the recorder (mcapfile.py)
+both read it, so a recording carries the channels the live view shows.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import foxglove.messages as fm
 
+from common import keys
 from common import messages as m
 from models import robot as robot_model
 
@@ -37,6 +42,9 @@ PATH_ENTITY = "mission_path"
 BODY_ENTITY = "robot_body"
 # Body box drawn in the 3D panel: the chassis of thesis Table 1 (models/robot.py CHASSIS_SIZE_M).
 BODY_LENGTH_M, BODY_WIDTH_M, BODY_HEIGHT_M = robot_model.CHASSIS_SIZE_M
+# A path drawn as a scene has at most the waypoints motion accepts in a mission (services/motion/mission.py
+# MAX_WAYPOINTS): a longer one is no robot's mission, and its scene (≈ 27 bytes a point) only costs.
+MAX_SCENE_POINTS = 20_000
 
 
 def derived_topic(key: str) -> str:
@@ -119,3 +127,48 @@ def mission_scene(path: m.MissionPath) -> bytes:
 def from_json(obj: Any, model: type[m.Message]) -> m.Message:
     """A parsed payload validated as ``model`` (raises pydantic's ValidationError)."""
     return model.model_validate(obj)
+
+
+@dataclass(frozen=True)
+class Derivation:
+    """One derived channel: its Foxglove schema, the message from a validated bus message and its key,
+    and the derived topic of a bus key."""
+
+    schema: Any  # foxglove.Schema
+    make: Callable[[Any, str], bytes | None]
+    topic: Callable[[str], str]
+    admit: Callable[[Any], bool] = lambda _obj: True  # a cheap look at the decoded JSON before validating it
+    changes_only: bool = False  # a file needs it once per change (a re-announced mission: the same scene)
+
+
+def _robot(key: str) -> str:
+    return key.split("/")[1]
+
+
+def _drawable_path(obj: Any) -> bool:
+    """A decoded motion/mission payload with at most :data:`MAX_SCENE_POINTS` waypoints."""
+    points = obj.get("waypoints") if isinstance(obj, dict) else None
+    return isinstance(points, list) and len(points) <= MAX_SCENE_POINTS
+
+
+_LOG = Derivation(LOG, log, derived_topic)
+DERIVATIONS: dict[keys.Topic, Derivation] = {
+    keys.GPS_FIX: Derivation(LOCATION_FIX, lambda msg, _k: location_fix(msg), derived_topic),
+    keys.EVENTS: _LOG,
+    keys.POWER_EVENTS: _LOG,
+    keys.MOTION_STATE: Derivation(FRAME_TRANSFORMS, lambda msg, _k: pose_transform(msg),
+                                  lambda k: tf_topic(_robot(k))),
+    keys.MISSION: Derivation(SCENE_UPDATE, lambda msg, _k: mission_scene(msg), lambda k: scene_topic(_robot(k)),
+                             admit=_drawable_path, changes_only=True),
+}
+
+
+def for_key(key: str) -> tuple[type[m.Message], Derivation] | None:
+    """The model and derivation of a bus key (None: nothing derived). Keys outside the layout that end in
+    ``/gps/fix`` or ``/events`` derive as those topics do (a recording of a foreign robot's keys)."""
+    topic = keys.topic_for_key(key)
+    if topic is None:
+        topic = keys.GPS_FIX if key.endswith("/gps/fix") else keys.EVENTS if key.endswith("/events") else None
+    if topic is None or topic not in DERIVATIONS:
+        return None
+    return topic.model, DERIVATIONS[topic]
