@@ -5,7 +5,8 @@ Reads   io/power      (PowerSample, 100 Hz: battery1/battery2 voltage and curren
                        manager holds for it; a pack whose SOC the power manager resets — recharged or
                        swapped, SOC up by ≥ RESET_SOC_JUMP — is reset here too)
         liveliness health/power_manager (under the simulator, while it is live, io/power waits for
-                       its states: a repeatable lockstep run whatever the two processes' pace)
+                       its states: a repeatable lockstep run whatever the two processes' pace;
+                       the ordering is services/collapse_detector/lockstep.py)
 Writes  collapse/<pack> (CollapseAlarm, once per window of N = 200 samples, i.e. every 1.99 s: the ANN
                        alarm and outputs, the VT/CT/KF baselines, the estimated SOC, its σ and the
                        time to the 18 V cutoff at the present load)
@@ -26,17 +27,8 @@ from common.messages import PACKS, PowerSample, PowerState
 from common.runner import QueryRefused, Request, ServiceContext, ServiceDef, ServiceError
 from services.collapse_detector.config import CollapseConfig
 from services.collapse_detector.detect import PowerSampleDetector
+from services.collapse_detector.lockstep import Lockstep, Step
 from services.collapse_detector.model import ModelError, check_model_files, load_model
-
-# Under the simulator a power state is applied where the io/power stream passes its stamp + this lag:
-# a fixed place in the stream, whichever process ran ahead (the power manager answers a lockstep step a
-# few steps behind the simulator on a loaded host); its SOC is taken as of its stamp (detect.py), so the
-# lag costs no accuracy.
-APPLY_LAG_NS = 500_000_000
-MAX_HELD = 100  # power states waiting for io/power (10 s at the power manager's 10 Hz): more are taken at once
-# io/power samples kept back while the power manager is more than APPLY_LAG_NS behind (2 s at 100 Hz):
-# past that it is taken as stalled or gone and the samples are handled without its states
-MAX_WAITING = 200
 
 
 def main(ctx: ServiceContext) -> None:
@@ -55,46 +47,28 @@ def main(ctx: ServiceContext) -> None:
         ctx.counters["resets"] += 1
         ctx.event("reset", f"{pack}: collapse detector reset ({why}), SOC {soc:.2f}", pack=pack)
 
-    held: list[PowerState] = []  # power states stamped ahead of the io/power handled so far
-    newest = {"stamp": -1, "state": -1}  # newest io/power handled, newest power state received
-    waiting: list[PowerSample] = []  # io/power the power manager's states have not caught up with yet
-    pm_alive = {"v": False}  # the power manager's health token is live: under the simulator, wait for its states
+    # under the simulator, where each power state falls in the io/power stream (services/collapse_detector/lockstep.py)
+    order: Lockstep[PowerSample, PowerState] = Lockstep(simulated=ctx.clock.simulated)
 
     def on_pm_token(sample: zenoh.Sample) -> None:  # Zenoh's thread: hand over
         up = sample.kind == zenoh.SampleKind.PUT
-        ctx.call_soon(lambda: pm_changed(up))
+        ctx.call_soon(lambda: take(order.peer(up)))
 
-    def pm_changed(up: bool) -> None:
-        pm_alive["v"] = up
-        if not up:  # gone: nothing more to wait for
-            while waiting:
-                handle_power(waiting.pop(0))
+    def take(steps: list[Step[PowerSample, PowerState]]) -> None:
+        for step in steps:
+            if step[0] == "state":
+                apply_power_state(step[1])
+            else:
+                handle_power(step[1])
+        if order.late:
+            ctx.counters["power_state_late"] = order.late
 
     def apply_power_state(msg: PowerState) -> None:
         for pack, soc, why in det_all.on_power_state(msg):
             ctx.counters["resets"] += 1
             ctx.event("reset", f"{pack}: {why}, SOC {soc:.2f}", stamp=msg.stamp, pack=pack)
 
-    def on_power(msg: PowerSample, _key: str) -> None:
-        """Under the simulator, while the power manager is live, a sample waits until its states reach
-        the sample's stamp − APPLY_LAG_NS: then every state due before it has arrived (one publisher, in
-        order), whatever the two processes' pace — a lockstep run stays repeatable on a loaded host."""
-        if ctx.clock.simulated and pm_alive["v"] and (waiting or newest["state"] + APPLY_LAG_NS < msg.stamp):
-            waiting.append(msg)
-            if len(waiting) > MAX_WAITING:
-                ctx.counters["power_state_late"] += 1
-                handle_power(waiting.pop(0))
-            return
-        handle_power(msg)
-
-    def release_waiting() -> None:
-        while waiting and newest["state"] + APPLY_LAG_NS >= waiting[0].stamp:
-            handle_power(waiting.pop(0))
-
     def handle_power(msg: PowerSample) -> None:
-        while held and held[0].stamp + APPLY_LAG_NS < msg.stamp:  # in stamp order, at a fixed place
-            apply_power_state(held.pop(0))
-        newest["stamp"] = max(newest["stamp"], msg.stamp)
         was = {p: m.alarm for p, m in monitors.items()}
         stale = det_all.stale
         alarms = det_all.on_power(msg)
@@ -110,19 +84,6 @@ def main(ctx: ServiceContext) -> None:
                           f"γ {cfg.gamma})", level="warning", pack=a.pack, window=a.window, output1=a.output1)
         ctx.message = " ".join(f"{p}:{'ALARM' if monitors[p].alarm else 'ok'}" for p in PACKS)
 
-    def on_power_state(msg: PowerState, _key: str) -> None:
-        """Under the simulator a power state (another process than io/power) is taken at a fixed place in
-        the io/power stream (before the first sample stamped APPLY_LAG_NS after it), not where it happened
-        to arrive, so a lockstep run is repeatable; one that arrives after that place, or on the robot, is
-        taken at once (its SOC as of its stamp)."""
-        newest["state"] = max(newest["state"], msg.stamp)
-        if ctx.clock.simulated and msg.stamp + APPLY_LAG_NS >= newest["stamp"] and len(held) < MAX_HELD:
-            held.append(msg)
-            held.sort(key=lambda s: s.stamp)
-        else:
-            apply_power_state(msg)
-        release_waiting()
-
     def on_reset_query(query: Request) -> dict[str, list[str]]:
         packs = list(PACKS) if query.text in ("", "all") else [query.text]
         if any(p not in PACKS for p in packs):
@@ -131,8 +92,8 @@ def main(ctx: ServiceContext) -> None:
             reset(p, cfg.initial_soc, "reset query")
         return {"reset": packs}
 
-    ctx.subscribe(keys.POWER, on_power)
-    ctx.subscribe(keys.POWER_STATE, on_power_state)
+    ctx.subscribe(keys.POWER, lambda msg, _key: take(order.sample(msg)))
+    ctx.subscribe(keys.POWER_STATE, lambda msg, _key: take(order.state(msg)))
     if ctx.clock.simulated:
         token = ctx.session.liveliness().declare_subscriber(keys.health_token(ctx.robot, "power_manager"), on_pm_token,
                                                             history=True)
