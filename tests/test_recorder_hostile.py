@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
 
 from common import messages as m
 from common.bus import encode
@@ -143,17 +144,19 @@ def test_the_writer_thread_survives_every_hostile_payload_and_keeps_writing(tmp_
     assert [d for t, d, *_ in read_back(path) if t == "hpr/r1/power/events"] == hostile
 
 
-def _recording(tmp_path: Path) -> tuple[Path, list[tuple[str, bytes]]]:
-    """A mission recording flushed like the recorder does (several chunks), as kill -9 leaves it."""
+def _recording(tmp_path: Path, topics: tuple[str, ...] = (), flush_every: int = 40
+               ) -> tuple[Path, list[tuple[str, bytes]]]:
+    """A mission recording flushed like the recorder does (several chunks), as kill -9 leaves it
+    (``topics``: only the keys ending so)."""
     path = tmp_path / "full.mcap"
-    msgs = list(mission(duration_s=0.2))
+    msgs = [(k, msg) for k, msg in mission(duration_s=0.2) if not topics or k.endswith(topics)]
     w = BusMcapWriter(path, metadata={"hpr": {"robot_id": "r1"}}, chunk_size=4096)
     sent = []
     for i, (key, msg) in enumerate(msgs):
         payload = encode(msg)
         w.write(key, payload, JSON + ";" + type(msg).__name__, 10 + i)
         sent.append((key, payload))
-        if i % 40 == 39:
+        if i % flush_every == flush_every - 1:
             w.flush()
     w.close()
     return path, sent
@@ -167,9 +170,23 @@ def cut_offsets(size: int, every_byte: bool) -> list[int]:
     return sorted(set(range(min(size, 300))) | set(range(300, size, 127)) | set(range(max(0, size - 64), size + 1)))
 
 
-@pytest.mark.parametrize("every_byte", [False, pytest.param(True, marks=pytest.mark.slow)])
+def record_kinds(path: Path) -> set[str]:
+    """The kinds of MCAP record in ``path`` (chunks not opened)."""
+    with open(path, "rb") as f:
+        return {type(r).__name__ for r in StreamReader(f, emit_chunks=True).records}
+
+
+# Every byte costs a read of the prefix per byte (quadratic in the size): for every byte, a recording of
+# three keys (one with a derived channel), six chunks, that holds every kind of record the whole mission's does
+SMALL = {"topics": ("io/wheels", "sim/clock", "gps/fix"), "flush_every": 10}
+
+
+@pytest.mark.parametrize("every_byte", [False, True])
 def test_every_cut_of_a_recording_reads_back_a_prefix_and_recovers(tmp_path, every_byte):
-    path, sent = _recording(tmp_path)
+    path, sent = _recording(tmp_path, **SMALL) if every_byte else _recording(tmp_path)
+    if every_byte:
+        whole, _ = _recording(tmp_path / "whole")
+        assert record_kinds(path) == record_kinds(whole) and sum(1 for _ in _chunks(path)) >= 3
     data = path.read_bytes()
     cut_path = tmp_path / "cut.mcap"
     offsets = cut_offsets(len(data), every_byte)
@@ -190,6 +207,11 @@ def test_every_cut_of_a_recording_reads_back_a_prefix_and_recovers(tmp_path, eve
             assert [(t, d) for t, d, *_ in read_back(tmp_path / "fixed.mcap")
                     if not t.startswith("foxglove/")] == got
     assert previous == len(sent)
+
+
+def _chunks(path: Path) -> list:
+    with open(path, "rb") as f:
+        return make_reader(f).get_summary().chunk_indexes
 
 
 def test_a_recording_whose_writer_failed_mid_file_still_recovers(tmp_path):
