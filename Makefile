@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 # the package's torch range is then already satisfied and pulls nothing more.
 TORCH  := torch==2.13.0
 
-.PHONY: run test install install-dev system-deps node-deps lint bench clean firmware firmware-toolchain
+.PHONY: run test test-long install install-dev system-deps node-deps lint bench clean firmware firmware-toolchain
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -54,13 +54,20 @@ node-deps:
 	  [ -d $(FOXGLOVE_CLIENT)/node_modules/@foxglove/ws-protocol ] || (cd $(FOXGLOVE_CLIENT) && npm ci --no-audit --no-fund); \
 	else echo "node-deps: npm not found: the Foxglove client tests will be skipped"; fi
 
-# Lint and type checks first (CI runs `make test`); then the suite. `pytest -m "not slow"` skips the
-# long integration tests during development.
+# Lint and type checks first; then the suite without the tests marked long (whole-stack scenarios and long
+# experiments, pyproject.toml); `make test-long` runs those. CI (.ci/run) runs both. `pytest -m "not slow"`
+# skips the long integration tests during development.
 # Two pytest workers (pytest-xdist), one test module each at a time: module fixtures run once, and
 # every test already picks its own rendezvous port and run folder. TEST_WORKERS=0 runs them serially.
+# The long tests go to the workers one by one (--dist load): a few of them share a module.
 TEST_WORKERS ?= 2
+PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS)
+NO_TESTS_OK := rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 test: install-dev system-deps firmware-toolchain node-deps lint
-	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadscope; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
+	$(PYTEST) --dist loadscope -m "not long"; $(NO_TESTS_OK)
+
+test-long: install-dev system-deps firmware-toolchain node-deps
+	$(PYTEST) --dist load -m long; $(NO_TESTS_OK)
 
 lint: install-dev
 	$(BIN)/ruff check common models services experiments tests benchmarks

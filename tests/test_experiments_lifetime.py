@@ -70,6 +70,7 @@ def test_full_discharge_switches_to_the_backup_make_before_break():
     assert res.end_soc[1] < 0.13 - 0.02  # the backup did the driving after the switch
 
 
+@pytest.mark.long
 @pytest.mark.slow
 def test_lifetime_cli_json_reports_the_true_soc_at_the_switch_and_the_end(tmp_path, capsys):
     assert cli.main(["experiment", "lifetime", "--duration", "60", "--max-hours", "1", "--initial-soc",

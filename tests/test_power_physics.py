@@ -116,6 +116,7 @@ class Rig:
         return [a.kind for a in self.actions if isinstance(a, Note)]
 
 
+@pytest.mark.long
 @pytest.mark.slow
 def test_coulomb_counting_tracks_true_soc_over_an_hour_of_driving():
     plant = Plant(PlantConfig(sources="battery", soc_battery1=1.0, soc_battery2=1.0, seed=7))

@@ -100,6 +100,7 @@ def clone(tmp_path_factory) -> Path:
     return d
 
 
+@pytest.mark.long
 @pytest.mark.slow  # the whole README: two lockstep missions, a replay, the detector, ≈ 3–5 min on 2 busy cores
 def test_every_readme_command_runs_as_written(clone, rendezvous):
     hpr = Path(sys.executable).with_name("hpr")

@@ -25,7 +25,7 @@ from common import keys
 from services.recorder.mcapfile import iter_recording
 from tests.conftest import ROOT
 
-pytestmark = pytest.mark.slow  # two whole-stack runs
+pytestmark = [pytest.mark.slow, pytest.mark.long]  # two whole-stack runs
 
 MISSION = ROOT / "tests" / "data" / "mission_short.json"
 WALL_CLOCK_FIELDS = ("real_time_factor", "run_dir")

@@ -182,6 +182,7 @@ class KillRun:
 # the goal was sometimes never reached before the wall timeout (the failures put down to the restarts).
 # On failure the message has what a diagnosis needs: every service's thread stacks (SIGUSR1) and log
 # tail, and motion's states.
+@pytest.mark.long
 @pytest.mark.parametrize("victims", [("motion", "power_manager", "collapse_detector", "recorder", "sim")])
 def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     rec = tmp_path / "run.mcap"
@@ -200,6 +201,7 @@ def test_kill_9_each_service_mission_completes(rendezvous, tmp_path, victims):
     assert sum(1 for _ in iter_recording(rec)) > 100  # the recording survived its recorder's kill -9
 
 
+@pytest.mark.long
 def test_kill_9_of_the_together_group_restarts_all_four_and_the_mission_completes(rendezvous, tmp_path):
     """`hpr up --sim --together`: the lockstep group is one process; kill -9 of it restarts all four
     services from their saved state (the simulator's snapshot, the power manager's SOC, motion's

@@ -23,7 +23,7 @@ from services.viewer.channels import known_keys, schema_text
 from tests.conftest import ROOT, free_port, wait_until
 from tests.foxglove_ws import FoxgloveWsClient, ensure_client
 
-pytestmark = pytest.mark.slow  # a whole stack at 1x for ~40 s
+pytestmark = [pytest.mark.slow, pytest.mark.long]  # a whole stack at 1x for ~40 s
 
 MISSION = ROOT / "tests" / "data" / "mission_short.json"
 
