@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -81,6 +82,49 @@ def test_player_paces_on_mission_time_pauses_and_seeks(tmp_path):
         th.join(10)
 
 
+def test_nothing_from_before_a_seek_is_sent_once_the_seek_is_answered(tmp_path):
+    """Seeks while playing flat out (every message due at once): after a seek's answer, every message
+    sent is stamped at or after its target — the time bar never jumps back to the old position."""
+    path = tmp_path / "r.mcap"
+    lockstep_recording(path, 1.0)
+    first, last = time_range(path)
+    player = Player(first, last, speed=1000.0, playing=True)
+    log: list[tuple[str, int]] = []  # ("seek", target) before the request, ("answered", target), ("sent", t)
+    lock = threading.Lock()
+
+    def forward(_k, _p, _e, t):
+        with lock:
+            log.append(("sent", t))
+
+    stop = threading.Event()
+    th = threading.Thread(target=play, args=(path, ReplayOptions(), player, forward, stop.is_set))
+    th.start()
+    rng = random.Random(7)
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # threads switch often: a request can land between a due check and the send
+    try:
+        for _ in range(100):
+            target = rng.randrange(first, last)
+            with lock:
+                log.append(("seek", target))
+            player.request(Req(PlaybackCommand.Play, speed=1000.0, seek=target))
+            with lock:
+                log.append(("answered", target))
+            assert wait_until(lambda: log[-1][0] == "sent", 10)
+    finally:
+        sys.setswitchinterval(interval)
+        stop.set()
+        th.join(10)
+    answered = None
+    for kind, t in log:
+        if kind == "seek":
+            answered = None
+        elif kind == "answered":
+            answered = t
+        elif answered is not None:
+            assert t >= answered, (t, answered)
+
+
 def test_replay_view_with_a_real_foxglove_client(tmp_path):
     ensure_client()
     path = tmp_path / "run.mcap"
@@ -103,21 +147,31 @@ def test_replay_view_with_a_real_foxglove_client(tmp_path):
                                         for e in evs), 10, "playing")
         client.wait_for(lambda _e: len(client.messages(wheels)) >= 30, 20, "wheels")
         client.send(op="playback", command="pause", speed=2.0, id="stop")
-        client.wait_for(lambda evs: any(e["ev"] == "playback" and e["id"] == "stop" and e["status"] == "paused"
-                                        for e in evs), 10, "paused")
+        paused = client.wait_for(lambda evs: next((e for e in evs if e["ev"] == "playback" and e["id"] == "stop"
+                                                   and e["status"] == "paused"), None), 10, "paused")
+        paused_at = int(paused["currentTime"])
         stamps = [s for k, s in written if k == wheels]
         for ev in client.messages(wheels):  # log time = the recorded stamp (mission time)
             assert int(ev["logTime"]) == ev["data"]["stamp"] and ev["data"]["stamp"] in stamps
         pose = FrameTransforms.FromString(base64.b64decode(client.messages(tf)[-1]["base64"])).transforms[0]
         assert pose.parent_frame_id == "enu"
         late = stamps[-50]
+        assert paused_at < late
         n = len(client.messages(wheels))
         client.send(op="playback", command="play", speed=1.0, seek=late, id="jump")
         client.wait_for(lambda evs: any(e["ev"] == "playback" and e["id"] == "jump" and e["didSeek"]
                                         for e in evs), 10, "the seek")
         client.wait_for(lambda evs: any(e["ev"] == "playback" and e["status"] == "ended" for e in evs), 20, "the end")
         after = [int(e["logTime"]) for e in client.messages(wheels)[n:]]
-        assert after and min(after) >= late and after[-1] == stamps[-1]
+        # The SDK sends message data and playback states from two queues, whichever is ready first
+        # (foxglove-sdk connected_client/poller.rs), so a message sent before the pause can arrive after
+        # the pause's answer: such a straggler is stamped at or before the paused time. Nothing stamped
+        # between the paused time and the seek target may come (the old pass stopped at the pause), and
+        # from the target on, the rest of the recording in order.
+        assert max(int(e["logTime"]) for e in client.messages(wheels)[:n]) <= paused_at  # nothing past the pause
+        assert all(t <= paused_at or t >= late for t in after), (paused_at, late, after[:5])
+        resumed = [t for t in after if t > paused_at]
+        assert resumed and min(resumed) >= late and resumed == sorted(resumed) and resumed[-1] == stamps[-1]
     finally:
         if client is not None:
             client.close()

@@ -109,8 +109,11 @@ class Player:
             seek, self._seek = self._seek, None
             return seek
 
-    def wait_due(self, log_time: int, should_stop: Callable[[], bool]) -> bool:
-        """Block until ``log_time`` is due (paused: until played); False when a seek or a stop interrupts."""
+    def send_when_due(self, log_time: int, should_stop: Callable[[], bool], send: Callable[[], None]) -> bool:
+        """Block until ``log_time`` is due (paused: until played), then ``send()``; False when a seek or a
+        stop comes first (nothing sent). ``send`` runs under the lock that :meth:`request` takes, so a
+        pause or seek is applied either before the message is due (it is not sent) or after it was sent:
+        once a seek's answer is out, nothing from before the seek is sent."""
         with self._cv:
             while not should_stop():
                 if self._seek is not None:
@@ -119,15 +122,21 @@ class Player:
                     wait = (log_time - self._anchor.log) / 1e9 / self.speed - (self._clock() - self._anchor.wall)
                     if wait <= 0:
                         self.current = max(self.current, log_time)
+                        send()
                         return True
                     self._cv.wait(min(wait, STATE_PERIOD_S))
                 else:
                     self._cv.wait(STATE_PERIOD_S)
             return False
 
-    def finish(self) -> None:
+    def finish(self) -> bool:
+        """The pass reached the end: ended, paused at the last message. False (nothing changed) when a seek
+        came in as the pass ended: the seek's answer stands and the next pass takes it."""
         with self._cv:
+            if self._seek is not None:
+                return False
             self.ended, self.playing, self.current = True, False, self.end_ns
+            return True
 
     def wait_for_seek(self, should_stop: Callable[[], bool]) -> int | None:
         """After the end: block until a seek (or a play, which seeks to the start) or a stop."""
@@ -148,10 +157,10 @@ def play(path: str | Path, opts: ReplayOptions, player: Player, forward: Callabl
         interrupted = False
         last_progress = time.monotonic()
         for item in iter_items(path, pass_opts):
-            if not player.wait_due(item.log_time, should_stop):
+            if not player.send_when_due(item.log_time, should_stop,
+                                        lambda it=item: forward(it.key, it.payload, it.encoding, it.log_time)):
                 interrupted = True
                 break
-            forward(item.key, item.payload, item.encoding, item.log_time)
             sent += 1
             if time.monotonic() - last_progress >= STATE_PERIOD_S:
                 last_progress = time.monotonic()
@@ -161,8 +170,8 @@ def play(path: str | Path, opts: ReplayOptions, player: Player, forward: Callabl
         if interrupted:
             position = player.take_seek()
             continue
-        player.finish()
-        on_progress()
+        if player.finish():
+            on_progress()
         position = player.wait_for_seek(should_stop)
     return sent
 
