@@ -1,25 +1,37 @@
 # Two commands on a fresh machine with Python 3.11: `make run` and `make test`.
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
-VENV   := .venv
+VENV   ?= .venv
 BIN    := $(VENV)/bin
-# torch first: `pip install torch==2.13.0` takes the CPU build wherever pip is configured to find it (find-links);
-# the package's torch range is then already satisfied and pulls nothing more.
-TORCH  := torch==2.13.0
+# Installs come from the locks (services/stack/lock.py): every distribution pinned with its file's
+# sha256, installed with --no-deps, so nothing is resolved at install time and a robot installed next
+# month runs what CI tested (`make install VENV=/opt/hpr/.venv` on the robot). torch is the lock's first
+# line and so installed first: torch==2.13.0+cpu, the CPU wheel pip finds through its find-links
+# (pip config list). `make lock` resolves both locks again from pyproject.toml: the one upgrade command.
+TORCH    := torch==2.13.0
+RUN_LOCK := requirements/run.lock
+DEV_LOCK := requirements/dev.lock
+LOCKED   := $(BIN)/python -m pip install -q --require-hashes --no-deps
 
-.PHONY: run test test-long install install-dev system-deps node-deps lint bench clean firmware firmware-toolchain
+.PHONY: run test test-long install install-dev lock system-deps node-deps lint bench clean firmware firmware-toolchain
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
 
-$(VENV)/.installed: $(BIN)/python pyproject.toml
-	$(BIN)/pip install -q $(TORCH)
-	$(BIN)/pip install -q -e .
+$(VENV)/.installed: $(BIN)/python pyproject.toml $(RUN_LOCK)
+	$(LOCKED) -r $(RUN_LOCK)
+	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
+	$(BIN)/python -m pip check
 	touch $@
 
-$(VENV)/.installed-dev: $(VENV)/.installed
-	$(BIN)/pip install -q -e '.[dev]'
+$(VENV)/.installed-dev: $(VENV)/.installed $(DEV_LOCK)
+	$(LOCKED) -r $(DEV_LOCK)
+	$(BIN)/python -m pip check
 	touch $@
+
+# The upgrade: resolve pyproject.toml's ranges again (torch pinned to $(TORCH)), write both locks; then
+# `make test` reinstalls from them. Commit the locks with what they were tested with.
+lock: $(BIN)/python
+	$(BIN)/python -m services.stack.lock $(TORCH)
 
 install: $(VENV)/.installed
 install-dev: $(VENV)/.installed-dev

@@ -367,7 +367,15 @@ class ServiceContext:
         """Handle ``msg`` now on this thread if nothing is running or queued, else queue it (any thread).
 
         Non-blocking: a Zenoh thread never waits for a busy handler. Not re-entrant: a handler's own
-        publication that comes back to this service is queued, never handled inside it."""
+        publication that comes back to this service is queued, never handled inside it.
+
+        Invariant (tests/test_runner_order.py): handlers run one at a time; what one thread hands in
+        (``_deliver``, ``call_soon``) is handled in the order it was handed in; each item exactly once
+        unless the service stops first. Why: ``_pending`` counts items queued and not yet handled. It is
+        raised under ``_qlock`` before the item is queued, and lowered under ``_qlock`` only after the
+        item's handler has returned, still inside ``_lock``. A thread handles in place only while it
+        holds ``_lock`` and sees ``_pending == 0``: then nothing it handed in earlier is still waiting,
+        so handling now keeps its order; otherwise it queues behind them (the queue is FIFO)."""
         lock = self._lock
         if lock.acquire(False):
             try:

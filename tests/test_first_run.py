@@ -21,7 +21,8 @@ from services.stack.laps import mission_seconds
 from services.stack.summary import format_text
 from tests.conftest import ROOT
 
-pytestmark = [pytest.mark.slow, pytest.mark.long]  # the whole stack for 420 s of mission time (≈ 1 min at 8x, 2 min on a busy host)
+# the whole stack for 420 s of mission time (≈ 1 min at 8x, 2 min on a busy host)
+pytestmark = [pytest.mark.slow, pytest.mark.long]
 
 
 def first_run_flags() -> list[str]:

@@ -60,11 +60,12 @@ def busy(us: int, sleep: bool) -> None:
         pass
 
 
-@settings(max_examples=60, deadline=None)
-@given(PUBLISHERS, st.booleans(), st.randoms(use_true_random=False))
-def test_items_are_handled_once_one_at_a_time_in_each_publishers_order(publishers, idle_loop_first, rng):
+@settings(max_examples=100, deadline=None)
+@given(PUBLISHERS, st.booleans(), st.integers(0, 2**32 - 1))
+def test_items_are_handled_once_one_at_a_time_in_each_publishers_order(publishers, idle_loop_first, seed):
     ctx = ServiceContext(name="order", robot_config=cfgmod.RobotConfig(), config=None, bus=None,  # type: ignore[arg-type]
                          clock=WallClock(), log=logging.getLogger("test"))
+    rng = random.Random(seed)  # a plain one: hypothesis's own random may not be drawn from other threads
     ctx._lock, ctx._qlock = JitterLock(rng), JitterLock(rng)  # type: ignore[assignment]
     handled: list[tuple[int, int]] = []
     active = [0]
@@ -105,7 +106,7 @@ def test_items_are_handled_once_one_at_a_time_in_each_publishers_order(publisher
         for t in pubs:
             t.join(30)
         total = sum(len(items) for items in publishers)
-        assert wait_until(lambda: len(handled) == total, 30), (len(handled), total)
+        assert wait_until(lambda: len(handled) == total, 10), (len(handled), total)
     finally:
         sys.setswitchinterval(interval)
         ctx.stop()

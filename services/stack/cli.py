@@ -46,6 +46,13 @@ def cmd_up(args: argparse.Namespace) -> int:
     return 0 if result["goal_reached"] or args.duration is not None else 1
 
 
+def lock_departures(venv: Path) -> list[str]:
+    """How the venv departs from requirements/run.lock (services/stack/lock.py); nothing to check without it."""
+    from services.stack import lock
+
+    return lock.check_venv(venv) if lock.RUN_LOCK.exists() else []
+
+
 def cmd_deploy_install(args: argparse.Namespace) -> int:
     from services.stack.deploy import ROBOT_SERVICES, Install, install, next_steps
 
@@ -53,6 +60,11 @@ def cmd_deploy_install(args: argparse.Namespace) -> int:
                    credentials=Path(args.credentials), user=args.user, group=args.group)
     if not inst.hpr.exists():
         print(f"hpr deploy install: error: {inst.hpr}: no hpr entry point in that venv", file=sys.stderr)
+        return 2
+    if not args.no_lock_check and (off := lock_departures(inst.venv)):
+        print(f"hpr deploy install: error: {inst.venv} is not what requirements/run.lock pins ({len(off)}: "
+              f"{', '.join(off[:4])}{', …' if len(off) > 4 else ''}): install it with "
+              f"`make install VENV={inst.venv}` (or pass --no-lock-check)", file=sys.stderr)
         return 2
     services = tuple(args.services) if args.services else ROBOT_SERVICES
     for path in install(Path(args.prefix), inst, services):
@@ -123,6 +135,8 @@ def register(registry) -> None:
     d.add_argument("--user", default="hpr", help="user the services run as (in the dialout group)")
     d.add_argument("--group", default="hpr", help="group the services run as")
     d.add_argument("--services", nargs="*", help="subset of services (default: the robot's)")
+    d.add_argument("--no-lock-check", action="store_true", help="render even if the venv is not what "
+                   "requirements/run.lock pins (default: refuse, exit 2)")
     sp = registry.subcommand("security", "provision", "create the robot's CA, one certificate per service and the "
                              "operator's (docs/security.md)", cmd_security_provision)
     sp.add_argument("--out", default="/etc/hpr/credentials", help="credentials directory (made 0700, keys 0600)")
