@@ -10,7 +10,11 @@ BIN    := $(VENV)/bin
 TORCH    := torch==2.13.0
 RUN_LOCK := requirements/run.lock
 DEV_LOCK := requirements/dev.lock
-LOCKED   := $(BIN)/python -m pip install -q --require-hashes --no-deps
+LOCKED    = $(BIN)/python -m pip install -q $(PIP_COMPILE) --require-hashes --no-deps
+# The test venv skips byte-compiling every installed file (torch's thousands; what the tests import is
+# compiled on first import); `make install` (the robot, whose services cannot write their venv) compiles.
+PIP_COMPILE :=
+test test-long lint: PIP_COMPILE := --no-compile
 
 .PHONY: run test test-long install install-dev lock system-deps node-deps lint bench clean firmware firmware-toolchain
 
@@ -19,7 +23,7 @@ $(BIN)/python:
 
 $(VENV)/.installed: $(BIN)/python pyproject.toml $(RUN_LOCK)
 	$(LOCKED) -r $(RUN_LOCK)
-	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
+	$(BIN)/python -m pip install -q $(PIP_COMPILE) --no-deps --no-build-isolation -e .
 	$(BIN)/python -m pip check
 	touch $@
 
