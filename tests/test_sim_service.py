@@ -278,10 +278,7 @@ def test_in_a_group_at_a_set_speed_steps_run_in_bursts_each_on_the_answer_to_the
     of three steps (one wake-up each), yet every step is taken on motion's answer to the step before
     (no misses) and the run keeps real time."""
     cfg = tmp_path / "robot.toml"
-    # a miss is a step whose answer never came: the simulator waits up to 1 s of wall time for each (its
-    # default 50 ms is a real-time deadline a machine shared with CPU-bound work cannot promise; that
-    # latency is benchmarks/stack.py's)
-    cfg.write_text("[sim]\ngroup_steps_per_wake = 3\nanswer_timeout_s = 1.0\n")
+    cfg.write_text("[sim]\ngroup_steps_per_wake = 3\n")
     s = bus.open_session(None, rendezvous)
     arrivals: list[tuple[float, int]] = []
     bus.Bus(s, ROBOT).subscribe(keys.WHEELS, lambda m, _k: arrivals.append((time.monotonic(), m.step)))
