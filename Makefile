@@ -1,25 +1,41 @@
 # Two commands on a fresh machine with Python 3.11: `make run` and `make test`.
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
-VENV   := .venv
+VENV   ?= .venv
 BIN    := $(VENV)/bin
-# torch first: `pip install torch==2.13.0` takes the CPU build wherever pip is configured to find it (find-links);
-# the package's torch range is then already satisfied and pulls nothing more.
-TORCH  := torch==2.13.0
+# Installs come from the locks (services/stack/lock.py): every distribution pinned with its file's
+# sha256, installed with --no-deps, so nothing is resolved at install time and a robot installed next
+# month runs what CI tested (`make install VENV=/opt/hpr/.venv` on the robot). torch is the lock's first
+# line and so installed first: torch==2.13.0+cpu, the CPU wheel pip finds through its find-links
+# (pip config list). `make lock` resolves both locks again from pyproject.toml: the one upgrade command.
+TORCH    := torch==2.13.0
+RUN_LOCK := requirements/run.lock
+DEV_LOCK := requirements/dev.lock
+LOCKED    = $(BIN)/python -m pip install -q $(PIP_COMPILE) --require-hashes --no-deps
+# The test venv skips byte-compiling every installed file (torch's thousands; what the tests import is
+# compiled on first import); `make install` (the robot, whose services cannot write their venv) compiles.
+PIP_COMPILE :=
+test test-long lint: PIP_COMPILE := --no-compile
 
-.PHONY: run test install install-dev system-deps node-deps lint bench clean firmware firmware-toolchain
+.PHONY: run test test-long install install-dev lock system-deps node-deps lint bench clean firmware firmware-toolchain
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
 
-$(VENV)/.installed: $(BIN)/python pyproject.toml
-	$(BIN)/pip install -q $(TORCH)
-	$(BIN)/pip install -q -e .
+$(VENV)/.installed: $(BIN)/python pyproject.toml $(RUN_LOCK)
+	$(LOCKED) -r $(RUN_LOCK)
+	$(BIN)/python -m pip install -q $(PIP_COMPILE) --no-deps --no-build-isolation -e .
+	$(BIN)/python -m pip check
 	touch $@
 
-$(VENV)/.installed-dev: $(VENV)/.installed
-	$(BIN)/pip install -q -e '.[dev]'
+$(VENV)/.installed-dev: $(VENV)/.installed $(DEV_LOCK)
+	$(LOCKED) -r $(DEV_LOCK)
+	$(BIN)/python -m pip check
 	touch $@
+
+# The upgrade: resolve pyproject.toml's ranges again (torch pinned to $(TORCH)), write both locks; then
+# `make test` reinstalls from them. Commit the locks with what they were tested with.
+lock: $(BIN)/python
+	$(BIN)/python -m services.stack.lock $(TORCH)
 
 install: $(VENV)/.installed
 install-dev: $(VENV)/.installed-dev
@@ -55,13 +71,20 @@ node-deps:
 	  [ -d $(FOXGLOVE_CLIENT)/node_modules/@foxglove/ws-protocol ] && [ -d $(FOXGLOVE_CLIENT)/node_modules/@mcap/core ] || (cd $(FOXGLOVE_CLIENT) && npm ci --no-audit --no-fund); \
 	else echo "node-deps: npm not found: the Foxglove client tests will be skipped"; fi
 
-# Lint and type checks first (CI runs `make test`); then the suite. `pytest -m "not slow"` skips the
-# long integration tests during development.
+# Lint and type checks first; then the suite without the tests marked long (whole-stack scenarios and long
+# experiments, pyproject.toml); `make test-long` runs those. CI (.ci/run) runs both. `pytest -m "not slow"`
+# skips the long integration tests during development.
 # Two pytest workers (pytest-xdist), one test module each at a time: module fixtures run once, and
 # every test already picks its own rendezvous port and run folder. TEST_WORKERS=0 runs them serially.
+# The long tests go to the workers one by one (--dist load): a few of them share a module.
 TEST_WORKERS ?= 2
+PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS)
+NO_TESTS_OK := rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 test: install-dev system-deps firmware-toolchain node-deps lint
-	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadscope; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
+	$(PYTEST) --dist loadscope -m "not long"; $(NO_TESTS_OK)
+
+test-long: install-dev system-deps firmware-toolchain node-deps
+	$(PYTEST) --dist load -m long; $(NO_TESTS_OK)
 
 lint: install-dev
 	$(BIN)/ruff check common models services experiments tests benchmarks
