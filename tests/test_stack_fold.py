@@ -78,3 +78,15 @@ def test_the_end_is_reached_once_every_stream_has_passed_it():
             break
         assert not f.reached_end()
     assert f.reached_end() and f.finish().last_stamp_ns <= end
+
+
+def test_a_cap_known_ahead_keeps_out_what_arrives_past_it_before_the_end_is_declared():
+    """`hpr up --duration`: the monitor learns the end from the clock only after the streams ran past it."""
+    items = sorted(_messages(), key=lambda x: (x[2].stamp, RANK[x[0]]))
+    cap = items[len(items) // 3][2].stamp
+    f = RunFold(gating_keys("r1"))
+    f.cap(cap)
+    for topic, key, msg in items:  # everything, far past the cap, before the end is declared
+        f.add(topic, key, msg)
+    f.end_at(cap)
+    assert f.finish().last_stamp_ns == cap

@@ -64,6 +64,7 @@ class RunFold:
         self._newest = -1  # newest stamp of any message
         self.folded_ns = -1  # stamp of the newest message folded
         self.end_ns: int | None = None
+        self.cap_ns: int | None = None  # known ahead: the run ends here at the latest (`hpr up --duration`)
         self.late = 0
 
     def add(self, topic: keys.Topic, key: str, msg: m.Message) -> None:
@@ -71,7 +72,8 @@ class RunFold:
         self._newest = max(self._newest, msg.stamp)
         if topic in GATING and key in self._latest:  # past the end too: it tells the stream has passed it
             self._latest[key] = max(self._latest[key], msg.stamp)
-        if self.end_ns is not None and msg.stamp > self.end_ns:
+        last = min(t for t in (self.end_ns, self.cap_ns, msg.stamp) if t is not None)
+        if msg.stamp > last:  # after the run's end (or its duration)
             return
         if msg.stamp < self.folded_ns:
             self.late += 1
@@ -93,6 +95,13 @@ class RunFold:
             self.end_ns = end_ns
             self._heap = [e for e in self._heap if e[0] <= end_ns]
             heapq.heapify(self._heap)
+
+    def cap(self, ns: int) -> None:
+        """Nothing stamped after ``ns`` is folded: the run will end there at the latest (its duration), so
+        what arrives past it before the end is declared is held out too."""
+        self.cap_ns = ns if self.cap_ns is None else min(self.cap_ns, ns)
+        self._heap = [e for e in self._heap if e[0] <= ns]
+        heapq.heapify(self._heap)
 
     def reached_end(self) -> bool:
         """The end is known and every gating stream has passed it: nothing folded will change."""

@@ -192,7 +192,7 @@ class MissionSummary:
             return
         total = sum(self._block_q.values())
         name = max(self._block_q, key=lambda k: self._block_q[k]) if total / n >= CARRIER_MIN_A else "none"
-        t0, t1 = self._block * CARRIER_BLOCK_S, (self._block + 1) * CARRIER_BLOCK_S
+        t0, t1 = self._block * CARRIER_BLOCK_S, min((self._block + 1) * CARRIER_BLOCK_S, self.mission_time())
         last = self.carriers[-1] if self.carriers else None
         if last is None or last["source"] != name:
             last = {"source": name, "from_s": t0, "to_s": t1, "_q": dict.fromkeys(m.SOURCES, 0.0)}

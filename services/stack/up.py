@@ -186,8 +186,9 @@ class Monitor:
     everything stamped up to it is waited for (:meth:`drained`, at most :data:`DRAIN_S`).
     """
 
-    def __init__(self, session, robot: str) -> None:
+    def __init__(self, session, robot: str, duration_s: float | None = None) -> None:
         self.fold = RunFold(gating_keys(robot))
+        self.duration_ns = None if duration_s is None else round(duration_s * 1e9)
         self.summary = self.fold.summary
         self.lock = threading.Lock()
         self.sim_ns = 0
@@ -234,6 +235,8 @@ class Monitor:
                 self.first_clock_wall = time.monotonic()
                 self.first_clock_ns = clock_origin_ns(c)
                 self.summary.set_origin(self.first_clock_ns)  # as `hpr report` counts (fold.py)
+                if self.duration_ns is not None:  # nothing past the duration is folded, however fast it comes
+                    self.fold.cap(self.first_clock_ns + self.duration_ns)
             self.sim_ns = c.stamp
 
     def sim_time_s(self) -> float:
@@ -388,7 +391,7 @@ def up(o: UpOptions) -> dict:
 
 
 def _run(o: UpOptions, specs: list[ChildSpec], run_dir: Path, session, signals: _Signals) -> dict:
-    monitor = Monitor(session, o.robot)
+    monitor = Monitor(session, o.robot, o.duration_s if o.sim else None)
     sup = Supervisor(specs, run_dir / "logs", max_restarts=o.max_restarts)
     stop = signals.stop
     signals.raising = False  # from here the loops watch ``stop`` and stop the children in order
