@@ -40,7 +40,7 @@ from common import config as cfgmod
 from common import discovery, keys, security
 from common import messages as m
 from common.cli import AND, check_run, service_names, split_members
-from common.clock import seconds
+from common.clock import NS_PER_S, SimClock, seconds
 from common.process import EXIT_CONFIG, EXIT_FAILURE, signal_exit_code
 from common.runner import ServiceError
 from services.stack.fold import TOPICS as FOLDED
@@ -189,7 +189,7 @@ class Monitor:
     everything stamped up to it is waited for (:meth:`drained`, at most :data:`DRAIN_S`).
     """
 
-    def __init__(self, session, robot: str, duration_s: float | None = None) -> None:
+    def __init__(self, session, robot: str, duration_s: float | None = None, simulated: bool = False) -> None:
         self.fold = RunFold(gating_keys(robot))
         self.duration_ns = None if duration_s is None else round(duration_s * 1e9)
         self.summary = self.fold.summary
@@ -198,7 +198,11 @@ class Monitor:
         self.first_clock_wall: float | None = None
         self.first_clock_ns = 0
         self.end_wall = 0.0
-        self.bus = busmod.Bus(session, robot)
+        # stamps are checked as the services check them: against the simulator's own clock (only sim/clock
+        # moves it), else the wall clock; a forged future stamp must not end the run or skew its summary
+        self.clock = SimClock(max_lead_ns=round(busmod.FUTURE_MARGIN_S * NS_PER_S)) if simulated else None
+        self.bus = (busmod.Bus(session, robot, check_clock_ns=self.clock.horizon_ns) if self.clock is not None
+                    else busmod.Bus(session, robot))
 
         def folding(topic):
             def call(msg, key):
@@ -233,6 +237,9 @@ class Monitor:
             return self.fold.reached_end() or time.monotonic() - self.end_wall > DRAIN_S
 
     def _on_clock(self, c: m.Clock, _key: str) -> None:
+        if self.clock is not None:
+            self.clock.seen(c.stamp)
+            self.clock.tick(c.stamp, c.step)
         with self.lock:
             if self.first_clock_wall is None:  # the simulator's step 0 (stamp k·Δ): whichever tick came first
                 self.first_clock_wall = time.monotonic()
@@ -448,7 +455,7 @@ def up(o: UpOptions) -> dict:
 
 
 def _run(o: UpOptions, specs: list[ChildSpec], run_dir: Path, session, signals: _Signals) -> dict:
-    monitor = Monitor(session, o.robot, o.duration_s if o.sim else None)
+    monitor = Monitor(session, o.robot, o.duration_s if o.sim else None, simulated=o.sim)
     sup = Supervisor(specs, run_dir / "logs", max_restarts=o.max_restarts)
     stop = signals.stop
     signals.raising = False  # from here the loops watch ``stop`` and stop the children in order
