@@ -35,6 +35,7 @@ GROUP_HELP = {
     "config": "configuration files",
     "deploy": "deployment on the robot (systemd units)",
     "experiment": "deterministic experiments (tables, CSV, plots)",
+    "fleet": "a fleet: robots and a ground station over Zenoh routers (docs/fleet.md)",
     "collapse": "battery collapse detector: train, detect offline",
     "gps": "MIDG II captures: decode",
     "motor": "PMDC motor identification",

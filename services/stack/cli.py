@@ -40,7 +40,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                   **({"rendezvous": args.rendezvous} if args.rendezvous else {}), seed=args.seed, json=args.json,
                   wall_timeout_s=args.wall_timeout, run_dir=Path(args.run_dir) if args.run_dir else None,
                   keep=args.keep, max_restarts=args.max_restarts, progress=not args.quiet, together=args.together,
-                  operate=args.operate)
+                  operate=args.operate, fleet=args.fleet)
     result = up(o)
     if "signal" in result:
         if "goal_reached" in result:
@@ -121,6 +121,8 @@ def register(registry) -> None:
     p.add_argument("--max-restarts", type=int, default=MAX_RESTARTS, metavar="N",
                    help="restarts in a row before a crash-looping service stops the stack (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress line (default: one a second)")
+    p.add_argument("--fleet", metavar="LINK.json", help="with --sim: join a fleet with the robot's fleet link "
+                   "settings and credentials (`hpr security provision --fleet`, docs/fleet.md) (default: no fleet)")
 
     d = registry.subcommand("deploy", "install", "render the systemd units for an install", cmd_deploy_install)
     d.add_argument("--prefix", required=True, help="directory to write the units into (e.g. /etc/systemd/system)")
@@ -136,11 +138,50 @@ def register(registry) -> None:
     sp.add_argument("--out", default="/etc/hpr/credentials", help="credentials directory (made 0700, keys 0600)")
     sp.add_argument("--host", action="append", default=[], help="extra name/address peers connect to (repeatable), "
                     "e.g. the robot's Wi-Fi address for the operator's laptop")
+    sp.add_argument("--fleet", metavar="DIR", help="a fleet's credentials instead (docs/fleet.md): DIR holds the "
+                    "fleet CA (made at the first call); with --ground-station and/or --robot ID (default: none)")
+    sp.add_argument("--ground-station", action="store_true", help="with --fleet: the ground station's operator "
+                    "and observer identities (--host: the addresses robots dial)")
+    sp.add_argument("--robot", action="append", default=[], metavar="ID", help="with --fleet: one more robot's "
+                    "identities and its link settings (repeatable)")
+    sp.add_argument("--ground", action="append", default=[], metavar="ENDPOINT", help="with --robot: the ground "
+                    "router the robot dials, e.g. tls/192.168.4.10:7450 (repeatable)")
+
+
+def _provision_fleet(args: argparse.Namespace) -> int:
+    from common import fleet_credentials, security
+
+    fleet_dir = Path(args.fleet)
+    if not args.ground_station and not args.robot:
+        print("hpr security provision: error: --fleet needs --ground-station and/or --robot ID", file=sys.stderr)
+        return 2
+    if args.robot and not args.ground:
+        print("hpr security provision: error: --robot needs --ground ENDPOINT (the ground router it dials)",
+              file=sys.stderr)
+        return 2
+    try:
+        written = []
+        if args.ground_station:
+            written += fleet_credentials.provision_ground(fleet_dir, tuple(args.host))
+        for robot in args.robot:
+            written += fleet_credentials.provision_robot(fleet_dir, robot, args.ground, tuple(args.host))
+    except (security.CredentialError, ValueError) as exc:
+        print(f"hpr security provision: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    for path in written:
+        print(path)
+    return 0
 
 
 def cmd_security_provision(args: argparse.Namespace) -> int:
     from common import security
 
+    if args.fleet:
+        return _provision_fleet(args)
+    if args.robot or args.ground_station or args.ground:
+        print("hpr security provision: error: --robot, --ground-station and --ground go with --fleet DIR",
+              file=sys.stderr)
+        return 2
     out = Path(args.out)
     if (out / security.CA_FILE).exists():
         print(f"hpr security provision: error: {out} already holds credentials; remove it to re-provision "

@@ -1,0 +1,140 @@
+"""Fleet credentials (docs/fleet.md, "Provisioning"): one fleet CA signs every robot's identities and the
+ground station's.
+
+Unlike a lone robot's set (common/security.py, whose CA key is never written), the fleet CA's key is kept,
+owner-only, in the fleet directory: provisioning one more robot is one command (``hpr security provision
+--fleet DIR --robot r4``) without re-issuing the others. Keep that directory on the ground station's
+trusted machine only; a robot gets its own subdirectory, never the CA key.
+
+Layout: ``DIR/ca.pem``, ``DIR/ca-key.pem`` (0600); ``DIR/ground/`` (``operator``, ``observer``);
+``DIR/robots/<id>/`` (each service, each group and the robot's own ``operator``, common names
+``<id>.<identity>``, plus ``link.json``: the robot's fleet link settings, common/fleet.py).
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import shutil
+from pathlib import Path
+from typing import Any
+
+from common import fleet, keys, security
+
+CA_KEY_FILE = "ca-key.pem"
+GROUND = "ground"
+ROBOTS = "robots"
+
+
+
+
+def _load_or_make_ca(fleet_dir: Path) -> tuple[Any, Any]:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    ca_pem, key_pem = fleet_dir / security.CA_FILE, fleet_dir / CA_KEY_FILE
+    if ca_pem.is_file() and key_pem.is_file():
+        cert = x509.load_pem_x509_certificate(ca_pem.read_bytes())
+        key = serialization.load_pem_private_key(key_pem.read_bytes(), password=None)
+        return cert, key
+    if ca_pem.exists() or key_pem.exists():
+        raise security.CredentialError(f"{fleet_dir}: holds {ca_pem.name} or {key_pem.name} but not both")
+    fleet_dir.mkdir(parents=True, exist_ok=True)
+    fleet_dir.chmod(0o700)
+    now = datetime.datetime.now(datetime.UTC)
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "hpr fleet CA")])
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=security.CERT_DAYS_ROBOT))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                         content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                         key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+            .sign(key, hashes.SHA256()))
+    ca_pem.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    security._write_private(key_pem, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                                       serialization.NoEncryption()))
+    return cert, key
+
+
+def _issue(ca: tuple[Any, Any], out: Path, filename: str, common_name: str, hosts: tuple[str, ...]) -> list[Path]:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    ca_cert, ca_key = ca
+    now = datetime.datetime.now(datetime.UTC)
+    sans: list[x509.GeneralName] = []
+    for h in hosts:
+        try:
+            sans.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            sans.append(x509.DNSName(h))
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)]))
+            .issuer_name(ca_cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=security.CERT_DAYS_ROBOT))
+            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    cert_path, key_path = security.identity_files(out, filename)
+    cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    security._write_private(key_path, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                                        serialization.NoEncryption()))
+    return [cert_path, key_path]
+
+
+def _dir(path: Path, fleet_dir: Path) -> Path:
+    if (path / security.CA_FILE).exists():
+        raise security.CredentialError(f"{path} already holds credentials; remove it to re-provision")
+    path.mkdir(parents=True, exist_ok=True)
+    path.chmod(0o700)
+    shutil.copyfile(fleet_dir / security.CA_FILE, path / security.CA_FILE)
+    return path
+
+
+def provision_ground(fleet_dir: Path, hosts: tuple[str, ...] = ()) -> list[Path]:
+    """The ground station's identities: ``operator`` (its router and its operator's tools: may command any
+    robot) and ``observer`` (sees, changes nothing). ``hosts``: the addresses robots dial (TLS names)."""
+    ca = _load_or_make_ca(fleet_dir)
+    out = _dir(fleet_dir / GROUND, fleet_dir)
+    names = ("127.0.0.1", "localhost", *hosts)
+    written = [out / security.CA_FILE]
+    for ident in (security.OPERATOR, fleet.OBSERVER):
+        written += _issue(ca, out, ident, ident, names)
+    written += security.write_operator_token(out)
+    return written
+
+
+def provision_robot(fleet_dir: Path, robot: str, ground: list[str], hosts: tuple[str, ...] = (),
+                    rates_hz: dict[str, float] | None = None) -> list[Path]:
+    """One robot's identities (``<robot>.<identity>`` for every service, group and its own operator) and its
+    fleet link settings (``link.json``: ``ground`` endpoints, ``rates_hz`` or the defaults)."""
+    keys.check_id(robot, "robot id")
+    ca = _load_or_make_ca(fleet_dir)
+    out = _dir(fleet_dir / ROBOTS / robot, fleet_dir)
+    names = ("127.0.0.1", "localhost", *hosts)
+    written = [out / security.CA_FILE]
+    for ident in (*security.IDENTITIES, *security.GROUPS):
+        written += _issue(ca, out, ident, fleet.robot_cn(robot, ident), names)
+    written += security.write_operator_token(out)
+    link = fleet.LinkSettings(robot=robot, credentials=str(out.resolve()), ground=ground)
+    if rates_hz is not None:
+        link.rates_hz = dict(rates_hz)
+    (out / fleet.LINK_FILE).write_text(link.model_dump_json(indent=2) + "\n")
+    written.append(out / fleet.LINK_FILE)
+    return written
+
+
+def robots(fleet_dir: Path) -> list[str]:
+    """The robots provisioned in ``fleet_dir`` (what the ground router's access rules name)."""
+    d = fleet_dir / ROBOTS
+    return sorted(p.name for p in d.iterdir() if (p / fleet.LINK_FILE).is_file()) if d.is_dir() else []

@@ -1,0 +1,185 @@
+"""``hpr fleet sim|ground|status|link|exec`` (docs/fleet.md). Import-light."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def _err(cmd: str, exc: Exception | str) -> int:
+    print(f"hpr fleet {cmd}: error: {exc}", file=sys.stderr)
+    return 2
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from services.fleet import sim
+
+    if args.loopback or not sim.can_namespace():
+        namespaced = False
+        if not args.loopback:
+            print("hpr fleet sim: note: not root (or no `ip`): robots and ground station on loopback ports, "
+                  "in this host's network namespace; links cannot be cut", file=sys.stderr)
+    else:
+        namespaced = True
+    temporary = args.fleet_dir is None
+    fleet_dir = Path(args.fleet_dir or tempfile.mkdtemp(prefix="hpr-fleet-")).resolve()
+    if (fleet_dir / "ca.pem").exists():
+        return _err("sim", f"{fleet_dir} already holds a fleet; give an empty --fleet-dir")
+    up_args = args.up_args[1:] if args.up_args[:1] == ["--"] else args.up_args
+    try:
+        p = sim.plan(fleet_dir, args.robots, namespaced)
+    except ValueError as exc:
+        return _err("sim", exc)
+    fs = sim.FleetSim(p, up_args, record=not args.no_record)
+    code = 0
+    try:
+        fs.start()
+        where = f"network namespaces {p.ground_netns} (ground), " + ", ".join(
+            str(r.netns) for r in p.robots) if namespaced else "loopback ports"
+        print(f"hpr fleet sim: ready: {args.robots} robots and a ground station in {where}; fleet dir {fleet_dir}",
+              flush=True)
+        print(f"hpr fleet sim: hpr fleet status --fleet-dir {fleet_dir}", flush=True)
+        sim.wait_robots(fs)
+    except KeyboardInterrupt:
+        code = 130
+    except (RuntimeError, subprocess.CalledProcessError, OSError, ValueError) as exc:
+        code = _err("sim", exc)
+    finally:
+        fs.stop()
+        if code == 0:
+            for robot, summary in fs.summaries().items():
+                print(json.dumps({"robot": robot, "summary": summary}))
+        if temporary and not args.keep:
+            import shutil
+
+            shutil.rmtree(fleet_dir, ignore_errors=True)
+    return code
+
+
+def cmd_ground(args: argparse.Namespace) -> int:
+    from services.fleet import ground
+
+    fleet_dir = Path(args.fleet_dir)
+    if not (fleet_dir / "ground" / "ca.pem").is_file():
+        return _err("ground", f"{fleet_dir}: no ground station credentials (hpr security provision --fleet "
+                    f"{fleet_dir} --ground-station)")
+    return ground.run(fleet_dir, args.listen or ["tls/0.0.0.0:7450"], Path(args.log) if args.log else None,
+                      args.lost_after)
+
+
+def _enter_ground(p, argv: list[str]) -> None:
+    """Re-run this command inside the ground's namespace (a tool there reaches the ground router on loopback)."""
+    if p.ground_netns and os.environ.get("HPR_FLEET_NETNS") != p.ground_netns:
+        env = {**os.environ, "HPR_FLEET_NETNS": p.ground_netns}
+        os.execvpe("ip", ["ip", "netns", "exec", p.ground_netns, sys.executable, "-m", "common.cli", *argv], env)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from common import fleet
+    from services.fleet import ground, sim
+
+    try:
+        p = sim.load(args.fleet_dir)
+    except ValueError as exc:
+        return _err("status", exc)
+    _enter_ground(p, ["fleet", "status", "--fleet-dir", p.fleet_dir, *(["--json"] if args.json else []),
+                      "--timeout", str(args.timeout)])
+    while True:
+        try:
+            body = ground.query_status(p.ground_client, args.timeout)
+        except ValueError as exc:
+            return _err("status", exc)
+        if args.json:
+            print(json.dumps(body))
+            return 0
+        out = fleet.format_table(body["robots"])
+        if sys.stdout.isatty():
+            print("\033[H\033[J" + out, flush=True)
+        else:
+            print(out + "\n", flush=True)
+        time.sleep(1.0)
+
+
+def cmd_link(args: argparse.Namespace) -> int:
+    from services.fleet import sim
+
+    try:
+        p = sim.load(args.fleet_dir)
+        cmd = sim.link_command(p, args.robot, args.state)
+    except ValueError as exc:
+        return _err("link", exc)
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        return _err("link", done.stderr.strip() or f"{' '.join(cmd)} failed")
+    print(f"hpr fleet link: {args.robot} {args.state} at {time.time():.3f}", flush=True)
+    return 0
+
+
+def cmd_exec(args: argparse.Namespace) -> int:
+    from services.fleet import sim
+
+    argv = args.argv[1:] if args.argv[:1] == ["--"] else args.argv
+    if not argv:
+        return _err("exec", "nothing to run (hpr fleet exec [--robot R] -- COMMAND …)")
+    try:
+        p = sim.load(args.fleet_dir)
+        if args.robot:
+            r = p.robot(args.robot)
+            env = {**os.environ, "HPR_RENDEZVOUS": r.rendezvous}
+            env.pop("ZENOH_CONFIG", None)
+            netns = r.netns
+        else:
+            env = {**os.environ, "ZENOH_CONFIG": str(p.ground_client), "HPR_FLEET_NETNS": p.ground_netns or ""}
+            netns = p.ground_netns
+    except ValueError as exc:
+        return _err("exec", exc)
+    if argv[0] == "hpr":  # this install's hpr, also where PATH does not have it
+        argv = [sys.executable, "-m", "common.cli", *argv[1:]]
+    return subprocess.run(sim.in_ns(netns, argv), env=env).returncode
+
+
+def register(registry) -> None:
+    s = registry.subcommand("fleet", "sim", "N simulated robots and a ground station on this host (as root each in "
+                            "its own network namespace), until the robots' missions end (docs/fleet.md)", cmd_sim)
+    s.add_argument("--robots", type=int, default=3, help="how many robots, r1…rN (default: %(default)s)")
+    s.add_argument("--fleet-dir", help="where credentials, logs, recordings go, kept (default: a temporary folder)")
+    s.add_argument("--keep", action="store_true", help="keep the temporary fleet folder (default: removed at exit)")
+    s.add_argument("--loopback", action="store_true", help="loopback ports even as root (default: namespaces "
+                   "as root)")
+    s.add_argument("--no-record", action="store_true", help="no recording on the robots (default: each robot "
+                   "records itself to <fleet dir>/<robot>.mcap)")
+    s.add_argument("up_args", nargs=argparse.REMAINDER, help="-- then options every robot's `hpr up --sim` gets "
+                   "(e.g. -- --together --speed 2 --duration 60)")
+
+    g = registry.subcommand("fleet", "ground", "the ground station: its Zenoh router, the fleet table and log",
+                            cmd_ground)
+    g.add_argument("--fleet-dir", required=True, help="the fleet's credentials (hpr security provision --fleet)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="TLS endpoint robots and tools link to (repeatable; default tls/0.0.0.0:7450)")
+    g.add_argument("--log", metavar="FILE.jsonl", help="the fleet log: events, link transitions (default: none)")
+    g.add_argument("--lost-after", type=float, default=1.5, metavar="S",
+                   help="a robot is lost after this long without a beat (default: %(default)s, three 2 Hz beats)")
+
+    st = registry.subcommand("fleet", "status", "every robot of the fleet: link, sources, packs, lifetime, mission, "
+                             "alarms (live; --json once)", cmd_status)
+    st.add_argument("--fleet-dir", help="the fleet (default: $HPR_FLEET_DIR, else this user's `hpr fleet sim`)")
+    st.add_argument("--json", action="store_true", help="print the table once as JSON (default: live)")
+    st.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the ground (default 5)")
+
+    lk = registry.subcommand("fleet", "link", "cut or restore a simulated robot's link (namespaced fleet)", cmd_link)
+    lk.add_argument("robot")
+    lk.add_argument("state", choices=["down", "up"])
+    lk.add_argument("--fleet-dir", help="the fleet (default: $HPR_FLEET_DIR, else this user's `hpr fleet sim`)")
+
+    ex = registry.subcommand("fleet", "exec", "run a command at the ground station (ZENOH_CONFIG: its operator "
+                             "client) or, with --robot, on that robot", cmd_exec)
+    ex.add_argument("--robot", help="run it on this robot instead (its namespace and rendezvous)")
+    ex.add_argument("--fleet-dir", help="the fleet (default: $HPR_FLEET_DIR, else this user's `hpr fleet sim`)")
+    ex.add_argument("argv", nargs=argparse.REMAINDER, help="-- COMMAND …, e.g. -- hpr power status --robot r2")
