@@ -39,7 +39,8 @@ DEFAULT_RATES: dict[str, float] = {
     "motion/mission": 0.1,  # 5.8 kB, republished every 5 s for late joiners; it never changes during a run
 }
 BEAT_SUFFIX = "fleet/beat"      # the robot's summary of itself, also the ground station's heartbeat
-EVENTS_SUFFIX = "fleet/events"  # queryable: the robot's recent events, asked for after a gap
+EVENTS_SUFFIX = "fleet/recent_events"  # queryable: the robot's recent events, asked for after a gap
+LINK_EVENTS_SERVICE = "fleet"   # the robot's own events about its link (hpr/<robot>/fleet/events)
 
 
 class LinkSettings(BaseModel):

@@ -21,6 +21,7 @@ import zenoh
 
 from common import bus as busmod
 from common import fleet, keys, security
+from common import messages as m
 from common.runner import ServiceError
 
 CLIENT_ZENOH = "zenoh-client.json5"  # as services/stack/up.py: what the viewer and the operator's tools load
@@ -53,6 +54,9 @@ class FleetAgent:
         conf = zenoh.Config.from_json5(json.dumps(fleet.gateway_config(link, local_endpoint, groups)))
         security.apply_identity(conf, security.OPERATOR, f"fleet link of {robot}")
         self.gateway = zenoh.open(conf)
+        self._events_key = keys.EVENTS.key(robot, service=fleet.LINK_EVENTS_SERVICE)
+        self._local_zid = str(session.info.zid())
+        self.ground_linked: bool | None = None
         self._thread = threading.Thread(target=self._beat_loop, name="fleet-beat", daemon=True)
         self._thread.start()
 
@@ -80,12 +84,30 @@ class FleetAgent:
             return fleet.beat_from(self.link.robot, seq, sim_s, self._last_power, self._last_motion,
                                    sorted(self.alarms), self.ring.total)
 
+    def _link_event(self, seq: int) -> None:
+        """The robot's own event when its gateway loses or regains the ground router (Zenoh closes a link after
+        ``lease_ms`` without traffic): in the robot's log and recording, and in the fleet log after the gap."""
+        linked = any(str(z) != self._local_zid for z in self.gateway.info.routers_zid())
+        if linked == self.ground_linked:
+            return
+        first = self.ground_linked is None
+        self.ground_linked = linked
+        if first and linked:
+            return
+        kind = "fleet_link_up" if linked else "fleet_link_lost"
+        text = (f"{self.link.robot}: linked to the ground station ({', '.join(self.link.ground)})" if linked else
+                f"{self.link.robot}: no link to the ground station; carrying on alone")
+        ev = m.Event(stamp=self._sim_ns, seq=seq, service=fleet.LINK_EVENTS_SERVICE,
+                     level="info" if linked else "warning", kind=kind, text=text)
+        self._session.put(self._events_key, busmod.encode(ev), encoding=busmod.encoding_for(m.Event))
+
     def _beat_loop(self) -> None:
         period = 1.0 / self.link.beat_hz
         seq = 0
         while not self._stop.wait(period):
             try:
                 self._session.put(self._beat_key, self.beat(seq).model_dump_json())
+                self._link_event(seq)
             except Exception as exc:  # the session closing under us at exit
                 log.debug("fleet beat: %s", exc)
                 return
