@@ -90,7 +90,7 @@ def recorded_events(mcap_path: Path) -> list[tuple[str, bytes]]:
     out = []
     with mcap_path.open("rb") as f:
         for _schema, channel, message in make_reader(f).iter_messages():
-            if channel.topic.endswith("/events"):
+            if channel.topic.startswith("hpr/") and channel.topic.endswith("/events"):  # not the foxglove/ mirrors
                 out.append((channel.topic, message.data))
     return out
 
@@ -210,7 +210,7 @@ def main() -> int:
     ap.add_argument("--robots", type=int, default=3)
     ap.add_argument("--window", type=float, default=20.0, help="seconds the link and the ground CPU are measured")
     ap.add_argument("--cut", type=float, default=30.0, help="seconds the last robot's link is down")
-    ap.add_argument("--fault-at", type=float, default=40.0, help="simulated s of the fc_h2_out fault (in the cut)")
+    ap.add_argument("--fault-at", type=float, default=90.0, help="simulated s of the fc_h2_out fault (in the cut)")
     ap.add_argument("--initial-soc", type=float, default=0.11, help="battery1's SOC at start (as `make run`)")
     ap.add_argument("--duration", type=float, default=150.0, help="simulated seconds of each robot's mission")
     ap.add_argument("--attempts", type=int, default=3, help="r1's tries at commanding r2")

@@ -103,12 +103,14 @@ def _dir(path: Path, fleet_dir: Path) -> Path:
 
 def provision_ground(fleet_dir: Path, hosts: tuple[str, ...] = ()) -> list[Path]:
     """The ground station's identities: ``operator`` (its router and its operator's tools: may command any
-    robot) and ``observer`` (sees, changes nothing). ``hosts``: the addresses robots dial (TLS names)."""
+    robot), ``observer`` (sees, changes nothing), and ``recorder`` and ``viewer`` for `hpr record` and `hpr view`
+    there (as the observer, by the ground's rules). ``hosts``: the addresses robots dial (TLS names)."""
     ca = _load_or_make_ca(fleet_dir)
     out = _dir(fleet_dir / GROUND, fleet_dir)
     names = ("127.0.0.1", "localhost", *hosts)
     written = [out / security.CA_FILE]
-    for ident in (security.OPERATOR, fleet.OBSERVER):
+    # the recorder and the viewer at the ground station observe as any identity but the operator does
+    for ident in (security.OPERATOR, fleet.OBSERVER, "recorder", "viewer"):
         written += _issue(ca, out, ident, ident, names)
     written += security.write_operator_token(out)
     return written

@@ -132,7 +132,7 @@ def cmd_exec(args: argparse.Namespace) -> int:
         p = sim.load(args.fleet_dir)
         if args.robot:
             r = p.robot(args.robot)
-            env = {**os.environ, "HPR_RENDEZVOUS": r.rendezvous}
+            env = {**sim.run_env(p), "HPR_RENDEZVOUS": r.rendezvous}
             env.pop("ZENOH_CONFIG", None)
             netns = r.netns
         else:

@@ -153,6 +153,14 @@ def link_bytes(p: Plan, robot: str) -> int:
     return int(stats["rx"]["bytes"]) + int(stats["tx"]["bytes"])
 
 
+def run_env(p: Plan) -> dict[str, str]:
+    """The fleet's robots keep their `hpr up` run records in the fleet's own folder: every robot of every
+    simulated fleet is ``r<k>`` at ``tcp/127.0.0.1:7447`` of its namespace, and must not meet another fleet's."""
+    records = Path(p.fleet_dir) / "run-records"
+    records.mkdir(mode=0o700, exist_ok=True)
+    return {**os.environ, discovery.RUNS_ENV: str(records)}
+
+
 def save(p: Plan) -> Path:
     path = Path(p.fleet_dir) / RECORD
     path.write_text(json.dumps(asdict(p), indent=2) + "\n")
@@ -220,7 +228,7 @@ class FleetSim:
     def _spawn(self, name: str, argv: list[str], stdout: Any = None) -> subprocess.Popen[bytes]:
         out = stdout if stdout is not None else (self.logs / f"{name}.out").open("wb")
         proc = subprocess.Popen(argv, stdout=out, stderr=(self.logs / f"{name}.err").open("wb"),
-                                start_new_session=True)
+                                start_new_session=True, env=run_env(self.plan))
         self.procs[name] = proc
         return proc
 

@@ -441,6 +441,10 @@ def up(o: UpOptions) -> dict:
             print(ext.note, file=sys.stderr)  # --duration longer than the mission: drive it again
             o = replace(o, mission=str(ext.path))
         zconf = (run_dir / "zenoh.json5") if o.sim else cfgmod.load(o.config).bus.zenoh_config
+        if o.fleet is not None and o.record:  # in a fleet the robot records itself: a subscriber of hpr/** on the
+            # robot would have the ground station send it every other robot's traffic over its link (docs/fleet.md)
+            o = replace(o, extra={**o.extra, "recorder": [*o.extra.get("recorder", []), "--keys",
+                                                          keys.everything(o.robot)]})
         specs = child_specs(o, run_dir, zconf)
         preflight(o, specs)
         note = refuse_second_stack(o.robot, o.rendezvous, robot_zenoh=Path(zconf) if zconf and not o.sim else None)

@@ -1,0 +1,182 @@
+"""Issue 29's fleet, end to end: `hpr fleet sim --robots 3` (as root each robot and the ground station in its
+own network namespace, else loopback ports: the cut then skips and says so), one fleet for the module.
+
+The robots run 45 simulated seconds at real time (--speed 1, --together): long enough for every step below to
+happen while they run; r1 and r3 get the same options and seed, so r1 is what r3 would have been without its cut.
+Detection bounds are the benchmark's to measure (benchmarks/fleet.py); here only that each step happens.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from services.fleet import sim
+from tests.conftest import ROOT, wait_until
+
+pytestmark = pytest.mark.slow
+NAMESPACED = sim.can_namespace()
+DURATION_S = 45  # simulated = wall seconds: the steps below take about 25 s on a loaded 2-core host
+TWIN_EXACT = ("goal_reached", "switchovers", "alarms", "stopped")
+
+
+def hpr(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "common.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+class Fleet:
+    def __init__(self, d: Path) -> None:
+        self.dir = d
+        argv = [sys.executable, "-m", "common.cli", "fleet", "sim", "--robots", "3", "--fleet-dir", str(d),
+                *([] if NAMESPACED else ["--loopback"]), "--", "--together", "--speed", "1", "--seed", "1",
+                "--duration", str(DURATION_S)]
+        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.lines: list[str] = []
+
+    def read_until(self, marker: str, timeout: float = 120) -> str:
+        assert self.proc.stdout is not None
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            line = self.proc.stdout.readline()
+            if not line:
+                break
+            self.lines.append(line)
+            if marker in line:
+                return line
+        raise AssertionError(f"no {marker!r} from hpr fleet sim: {''.join(self.lines)[-2000:]}\n"
+                             f"{self.proc.stderr.read() if self.proc.poll() is not None and self.proc.stderr else ''}")
+
+    def log(self) -> list[dict]:
+        path = self.dir / "fleet-log.jsonl"
+        return [json.loads(x) for x in path.read_text().splitlines()] if path.is_file() else []
+
+    def status(self) -> dict[str, dict]:
+        done = hpr("fleet", "status", "--fleet-dir", str(self.dir), "--json", "--timeout", "10")
+        assert done.returncode == 0, done.stderr
+        return {r["robot"]: r for r in json.loads(done.stdout)["robots"]}
+
+    def teardown(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        # whatever hpr fleet sim could not undo: its robots' process groups, its namespaces
+        try:
+            p = sim.load(self.dir)
+        except ValueError:
+            return
+        for ns in [p.ground_netns, *(r.netns for r in p.robots)]:
+            if ns and Path(f"/run/netns/{ns}").exists():
+                pids = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True).stdout.split()
+                for pid in pids:  # only processes inside this run's own namespaces
+                    try:
+                        os.kill(int(pid), signal.SIGKILL)
+                    except ProcessLookupError:
+                        pass
+                subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+@pytest.fixture(scope="module")
+def fleet_run(tmp_path_factory):
+    if not NAMESPACED:
+        print("test_fleet: not root (or no `ip`): the fleet runs on loopback ports; the link cut is skipped")
+    f = Fleet(tmp_path_factory.mktemp("fleet") / "f")
+    try:
+        f.read_until("hpr fleet sim: ready")
+        assert wait_until(lambda: {x["robot"] for x in f.log() if x.get("state") == "seen"} == {"r1", "r2", "r3"},
+                          60, 0.2), f.log()[-5:]
+        # ready for commands once every robot's simulator runs (the power manager refuses while starting up)
+        assert wait_until(lambda: all((r.get("sim_s") or 0) > 2 and r.get("configuration")
+                                      for r in f.status().values()), 90, 0.5)
+        yield f
+    finally:
+        f.teardown()
+
+
+def test_status_lists_every_robot(fleet_run):
+    st = fleet_run.status()
+    assert sorted(st) == ["r1", "r2", "r3"]
+    assert all(r["link"] == "up" for r in st.values())
+    table = hpr("fleet", "status", "--fleet-dir", str(fleet_run.dir), "--json", "--timeout", "10")
+    assert table.returncode == 0
+
+
+def test_an_operator_command_to_r2_changes_r2_alone(fleet_run):
+    done = hpr("fleet", "exec", "--fleet-dir", str(fleet_run.dir), "--", "hpr", "power", "set-sources", "battery",
+               "--robot", "r2")
+    assert done.returncode == 0, done.stderr
+    assert wait_until(lambda: fleet_run.status()["r2"].get("configuration") == "battery", 30, 0.5)
+    st = fleet_run.status()
+    assert st["r1"]["configuration"] == st["r3"]["configuration"] == "battery+sc+fc"
+
+
+def test_r1s_identity_cannot_command_r2(fleet_run):
+    d = fleet_run.dir
+    r1_conf = d / "r1-at-ground.json5"  # the ground's client config with r1's credentials (r1.operator)
+    r1_conf.write_text((d / "ground" / "zenoh-client.json5").read_text().replace(
+        str(d / "ground" / "ca.pem"), str(d / "robots" / "r1" / "ca.pem")))
+    done = hpr("fleet", "exec", "--fleet-dir", str(d), "--", "hpr", "power", "set-sources", "battery+fc",
+               "--robot", "r2", "--zenoh-config", str(r1_conf), "--timeout", "2")
+    assert done.returncode != 0 and "did not answer" in done.stderr, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+    assert fleet_run.status()["r2"]["configuration"] == "battery"
+
+
+@pytest.mark.skipif(not NAMESPACED, reason="not root (or no `ip`): a loopback fleet's links cannot be cut")
+def test_r3s_link_cut_is_seen_and_its_gap_recovered(fleet_run):
+    d = str(fleet_run.dir)
+    t_down = time.time()
+    assert hpr("fleet", "link", "r3", "down", "--fleet-dir", d).returncode == 0
+    try:
+        assert wait_until(lambda: any(x.get("robot") == "r3" and x.get("state") == "lost" and x["at"] > t_down
+                                      for x in fleet_run.log()), 30, 0.1)
+        st = fleet_run.status()
+        assert st["r3"]["link"] == "lost" and st["r1"]["link"] == "up"
+        # the robot's gateway notices too (its 1 s lease) and says so in its own log: an event of the gap,
+        # looked for in the ground's log once the link is back
+    finally:
+        t_up = time.time()
+        assert hpr("fleet", "link", "r3", "up", "--fleet-dir", d).returncode == 0
+    assert wait_until(lambda: any(x.get("robot") == "r3" and x.get("state") == "back" and x["at"] > t_up
+                                  for x in fleet_run.log()), 60, 0.1)
+
+    def gap_events() -> list[dict]:
+        return [x for x in fleet_run.log() if x.get("kind") == "event" and x["robot"] == "r3"
+                and x["via"] == "recovered" and x["event"].get("kind") == "fleet_link_lost"]
+    assert wait_until(lambda: bool(gap_events()), 30, 0.2), [x for x in fleet_run.log() if x["robot"] == "r3"][-5:]
+
+
+def test_each_robot_finishes_on_its_own_and_r3_as_its_uncut_twin(fleet_run):
+    f = fleet_run
+    f.read_until('{"robot": "r3"', timeout=DURATION_S * 4 + 120)  # hpr fleet sim prints each summary at the end
+    f.proc.wait(timeout=60)
+    assert f.proc.returncode == 0
+    summaries = {x["robot"]: x["summary"] for x in map(json.loads, (ln for ln in f.lines if ln.startswith("{")))}
+    twin, cut = summaries["r1"], summaries["r3"]
+    assert [k for k in TWIN_EXACT if twin[k] != cut[k]] == []
+    assert cut["stopped"] == "duration" and abs(cut["distance_m"] - twin["distance_m"]) <= 0.02 * twin["distance_m"]
+    # r3's own recording is whole: to the end of its mission, with its event of the gap
+    from mcap.reader import make_reader
+
+    kinds, last_motion = [], 0
+    with (f.dir / "r3.mcap").open("rb") as fh:
+        for _s, ch, msg in make_reader(fh).iter_messages():
+            if ch.topic == "hpr/r3/motion/state":
+                last_motion = max(last_motion, json.loads(msg.data)["stamp"])
+            elif ch.topic.startswith("hpr/") and ch.topic.endswith("/events"):
+                kinds.append(json.loads(msg.data).get("kind"))
+    assert last_motion >= (DURATION_S - 1) * 1e9
+    if NAMESPACED:
+        assert "fleet_link_lost" in kinds and "fleet_link_up" in kinds
