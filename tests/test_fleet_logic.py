@@ -158,3 +158,12 @@ def test_status_table_formats_missing_values():
                          soc={"battery1": 0.5, "battery2": None}, progress=0.25), 0.0)
     out = fleet.format_table(t.rows(0.0))
     assert "battery+fc" in out and "50%/–" in out and "25%" in out
+
+
+def test_fleet_layout_is_in_step_with_its_generator():
+    from services.fleet import layout
+
+    committed = (Path(__file__).resolve().parents[1] / "deploy" / "foxglove" / "fleet.json").read_text()
+    regenerate = "python -m services.fleet.layout > deploy/foxglove/fleet.json"
+    assert committed == layout.render(["r1", "r2", "r3"]), regenerate
+    assert "foxglove/hpr/r3/gps/fix" in committed and "hpr/r2/power/state.battery1.soc" in committed
