@@ -77,8 +77,9 @@ class Fleet:
             p = sim.load(self.dir)
         except ValueError:
             return
+        listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
         for ns in [p.ground_netns, *(r.netns for r in p.robots)]:
-            if ns and Path(f"/run/netns/{ns}").exists():
+            if ns and ns in listed:
                 pids = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True).stdout.split()
                 for pid in pids:  # only processes inside this run's own namespaces
                     try:

@@ -174,8 +174,8 @@ def register(registry) -> None:
     st.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the ground (default 5)")
 
     lk = registry.subcommand("fleet", "link", "cut or restore a simulated robot's link (namespaced fleet)", cmd_link)
-    lk.add_argument("robot")
-    lk.add_argument("state", choices=["down", "up"])
+    lk.add_argument("robot", help="robot id, e.g. r3")
+    lk.add_argument("state", choices=["down", "up"], help="down cuts the link (ip link set … down), up restores it")
     lk.add_argument("--fleet-dir", help="the fleet (default: $HPR_FLEET_DIR, else this user's `hpr fleet sim`)")
 
     ex = registry.subcommand("fleet", "exec", "run a command at the ground station (ZENOH_CONFIG: its operator "
