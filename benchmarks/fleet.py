@@ -95,6 +95,16 @@ def recorded_events(mcap_path: Path) -> list[tuple[str, bytes]]:
     return out
 
 
+def start_ground_recorder(p: sim.Plan) -> subprocess.Popen[bytes]:
+    """`hpr record` at the ground station (every robot's keys), once it has written its first 100 kB."""
+    fleet_mcap = Path(p.fleet_dir) / "fleet.mcap"
+    rec = subprocess.Popen([sys.executable, "-m", "common.cli", "fleet", "exec", "--fleet-dir", p.fleet_dir,
+                            "--", "hpr", "record", str(fleet_mcap)], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, start_new_session=True)
+    wait_for(lambda: fleet_mcap.is_file() and fleet_mcap.stat().st_size > 100_000, 60, 0.5)
+    return rec
+
+
 def start(n: int, up_args: list[str], namespaced: bool, root: Path) -> tuple[sim.FleetSim, float]:
     p = sim.plan(root / f"fleet-{n}", n, namespaced)
     fs = sim.FleetSim(p, up_args)
@@ -117,6 +127,12 @@ def scenario(a: argparse.Namespace, namespaced: bool, root: Path) -> dict:
     res: dict = {"robots": a.robots, "namespaced": namespaced, "all_listed_s": round(listed, 2)}
     try:
         wait_for(lambda: all((s.get("sim_s") or 0) > 2 for s in status(p).values()), 120, 1.0)
+        # the link carries what the ground subscribes to: first the fleet table alone (beats, events), then
+        # with `hpr record` at the ground (every robot's keys: the downsampled streams too), the headline
+        alone = measure(fs, a.window, namespaced)
+        res["link_bytes_per_s_per_robot_table_only"] = alone["link_bytes_per_s_per_robot"]
+        res["ground_cpu_percent_per_robot_table_only"] = alone["ground_cpu_percent_per_robot"]
+        recorder = start_ground_recorder(p)
         res.update(measure(fs, a.window, namespaced))
         cut = p.robots[-1].robot
         # 3. the operator commands r2; r1's identity tries the same
@@ -159,7 +175,15 @@ def scenario(a: argparse.Namespace, namespaced: bool, root: Path) -> dict:
         while not fs.robots_done() and time.monotonic() < deadline:
             time.sleep(1.0)
     finally:
+        if "recorder" in locals():
+            os.killpg(recorder.pid, 2)  # SIGINT: the recorder closes its file
+            recorder.wait(timeout=60)
         fs.stop()
+    if (Path(p.fleet_dir) / "fleet.mcap").is_file():
+        rep = hpr("report", str(Path(p.fleet_dir) / "fleet.mcap"), "--robot", "r2", "-o",
+                  str(Path(p.fleet_dir) / "r2-report"), timeout=600)
+        res["ground_recording_report_r2_ok"] = rep.returncode == 0
+        res["ground_recording_report_r2_error"] = rep.stderr.strip().splitlines()[-1:] if rep.returncode else []
     summaries = fs.summaries()
     res["summaries_ok"] = {r: bool(s) for r, s in summaries.items()}
     twin, mine = summaries.get("r1") or {}, summaries.get(p.robots[-1].robot) or {}
@@ -192,13 +216,18 @@ def sweep(sizes: list[int], window: float, namespaced: bool, root: Path) -> list
         fs, listed = start(n, ["--together", "--speed", "1", "--duration", "600"], namespaced, root)
         try:
             wait_for(lambda fs=fs: all((s.get("sim_s") or 0) > 2 for s in status(fs.plan).values()), 120, 1.0)
+            rec = start_ground_recorder(fs.plan)
             s0 = {r: v.get("sim_s") or 0 for r, v in status(fs.plan).items()}
             t0 = time.monotonic()
             m = measure(fs, window, namespaced)
             s1 = {r: v.get("sim_s") or 0 for r, v in status(fs.plan).items()}
             wall = time.monotonic() - t0
             m["real_time_factor_min"] = round(min((s1[r] - s0[r]) / wall for r in s0), 2)
+            m["host_load_1min"] = os.getloadavg()[0]
         finally:
+            if "rec" in locals():
+                os.killpg(rec.pid, 2)
+                rec.wait(timeout=60)
             fs.stop()
         out.append({"robots": n, "all_listed_s": round(listed, 2), **m})
         print(json.dumps(out[-1]), flush=True)
