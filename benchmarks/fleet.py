@@ -99,7 +99,7 @@ def start_ground_recorder(p: sim.Plan) -> subprocess.Popen[bytes]:
     """`hpr record` at the ground station (every robot's keys), once it has written its first 100 kB."""
     fleet_mcap = Path(p.fleet_dir) / "fleet.mcap"
     rec = subprocess.Popen([sys.executable, "-m", "common.cli", "fleet", "exec", "--fleet-dir", p.fleet_dir,
-                            "--", "hpr", "record", str(fleet_mcap)], stdout=subprocess.DEVNULL,
+                            "--", "hpr", "record", str(fleet_mcap), "--robot", "ground"], stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL, start_new_session=True)
     wait_for(lambda: fleet_mcap.is_file() and fleet_mcap.stat().st_size > 100_000, 60, 0.5)
     return rec

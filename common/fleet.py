@@ -132,8 +132,17 @@ def downsampling(robot: str, rates_hz: dict[str, float]) -> list[dict[str, Any]]
     return [{"id": "fleet-link", "messages": ["put"], "flows": ["egress"], "rules": rules}] if rules else []
 
 
+# A message Zenoh sends with congestion control "block" (declarations, link state) into the queue of a link that
+# went silent waits up to this long before that link is closed [µs]. Zenoh's default, 5 s, held the ground
+# router's routing for every robot for ~10 s when one robot's link was cut under a ground subscriber of
+# hpr/** (benchmarks/fleet.py: r1 and r2 marked lost with r3); half the lease frees it before a beat is missed.
+BLOCK_WAIT_BEFORE_CLOSE_US = 500_000
+
+
 def _link_transport(credentials: Path | str, lease_ms: int) -> dict[str, Any]:
-    return {"link": {"tls": security.tls_section(credentials), "tx": {"lease": lease_ms, "keep_alive": 4}}}
+    return {"link": {"tls": security.tls_section(credentials),
+                     "tx": {"lease": lease_ms, "keep_alive": 4, "queue": {"congestion_control": {
+                         "block": {"wait_before_close": BLOCK_WAIT_BEFORE_CLOSE_US}}}}}}
 
 
 def gateway_config(link: LinkSettings, local: str, groups: dict[str, tuple[str, ...]] | None = None) -> dict[str, Any]:

@@ -63,7 +63,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return code
 
 
+# The ground router receives every robot's link: two receive workers (common/bus.py gives a service one, for
+# its own few subscriptions), so one link's routing never waits behind another's. Read when Zenoh starts.
+GROUND_RUNTIME = "(rx: (worker_threads: 2))"
+
+
 def cmd_ground(args: argparse.Namespace) -> int:
+    os.environ["ZENOH_RUNTIME"] = GROUND_RUNTIME
     from services.fleet import ground
 
     fleet_dir = Path(args.fleet_dir)
@@ -142,7 +148,15 @@ def cmd_exec(args: argparse.Namespace) -> int:
         return _err("exec", exc)
     if argv[0] == "hpr":  # this install's hpr, also where PATH does not have it
         argv = [sys.executable, "-m", "common.cli", *argv[1:]]
-    return subprocess.run(sim.in_ns(netns, argv), env=env).returncode
+    import signal
+
+    proc = subprocess.Popen(sim.in_ns(netns, argv), env=env)
+    signal.signal(signal.SIGTERM, lambda *_: proc.send_signal(signal.SIGTERM))
+    while True:
+        try:
+            return proc.wait()
+        except KeyboardInterrupt:  # Ctrl-C reached the command too (one process group): let it finish (a recording
+            continue               # closes its file)
 
 
 def register(registry) -> None:
