@@ -1,7 +1,7 @@
 """Issue 29's fleet, end to end: `hpr fleet sim --robots 3` (as root each robot and the ground station in its
 own network namespace, else loopback ports: the cut then skips and says so), one fleet for the module.
 
-The robots run 45 simulated seconds at real time (--speed 1, --together): long enough for every step below to
+The robots run 70 simulated seconds at real time (--speed 1, --together): long enough for every step below to
 happen while they run; r1 and r3 get the same options and seed, so r1 is what r3 would have been without its cut.
 Detection bounds are the benchmark's to measure (benchmarks/fleet.py); here only that each step happens.
 """
@@ -23,7 +23,7 @@ from tests.conftest import ROOT, wait_until
 
 pytestmark = pytest.mark.slow
 NAMESPACED = sim.can_namespace()
-DURATION_S = 45  # simulated = wall seconds: the steps below take about 25 s on a loaded 2-core host
+DURATION_S = 70  # simulated = wall seconds: the steps below take 25–50 s on a loaded 2-core host (two CPU hogs)
 TWIN_EXACT = ("goal_reached", "switchovers", "alarms", "stopped")
 
 
@@ -60,9 +60,19 @@ class Fleet:
         return [json.loads(x) for x in path.read_text().splitlines()] if path.is_file() else []
 
     def status(self) -> dict[str, dict]:
-        done = hpr("fleet", "status", "--fleet-dir", str(self.dir), "--json", "--timeout", "10")
+        """The ground's table, as `hpr fleet status --json` asks for it (its light one-shot, in the ground's
+        namespace: the whole command tree's start-up costs seconds on a loaded host)."""
+        from services.fleet.cli import status_argv
+
+        done = subprocess.run(status_argv(sim.load(self.dir), True, 10.0), capture_output=True, text=True,
+                              timeout=60, cwd=ROOT)
         assert done.returncode == 0, done.stderr
         return {r["robot"]: r for r in json.loads(done.stdout)["robots"]}
+
+    def at_ground(self, *args: str) -> subprocess.CompletedProcess[str]:
+        """`hpr ARGS` in the ground's namespace (what `hpr fleet exec` runs, without its own start-up)."""
+        argv = sim.in_ns(sim.load(self.dir).ground_netns, [sys.executable, "-m", "common.cli", *args])
+        return subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=ROOT)
 
     def teardown(self) -> None:
         if self.proc.poll() is None:
@@ -114,27 +124,6 @@ def test_status_lists_every_robot(fleet_run):
     assert table.returncode == 0
 
 
-def test_an_operator_command_to_r2_changes_r2_alone(fleet_run):
-    done = hpr("fleet", "exec", "--fleet-dir", str(fleet_run.dir), "--", "hpr", "power", "set-sources", "battery",
-               "--robot", "r2")
-    assert done.returncode == 0, done.stderr
-    assert wait_until(lambda: fleet_run.status()["r2"].get("configuration") == "battery", 30, 0.5)
-    st = fleet_run.status()
-    assert st["r1"]["configuration"] == st["r3"]["configuration"] == "battery+sc+fc"
-
-
-def test_r1s_identity_cannot_command_r2(fleet_run):
-    d = fleet_run.dir
-    r1_conf = d / "r1-at-ground.json5"  # the ground's client config with r1's credentials (r1.operator)
-    r1_conf.write_text((d / "ground" / "zenoh-client.json5").read_text().replace(
-        str(d / "ground" / "ca.pem"), str(d / "robots" / "r1" / "ca.pem")))
-    done = hpr("fleet", "exec", "--fleet-dir", str(d), "--", "hpr", "power", "set-sources", "battery+fc",
-               "--robot", "r2", "--zenoh-config", str(r1_conf), "--timeout", "2")
-    assert done.returncode != 0 and "did not answer" in done.stderr, done.stderr
-    assert len(done.stderr.strip().splitlines()) == 1
-    assert fleet_run.status()["r2"]["configuration"] == "battery"
-
-
 @pytest.mark.skipif(not NAMESPACED, reason="not root (or no `ip`): a loopback fleet's links cannot be cut")
 def test_r3s_link_cut_is_seen_and_its_gap_recovered(fleet_run):
     d = str(fleet_run.dir)
@@ -157,6 +146,38 @@ def test_r3s_link_cut_is_seen_and_its_gap_recovered(fleet_run):
         return [x for x in fleet_run.log() if x.get("kind") == "event" and x["robot"] == "r3"
                 and x["via"] == "recovered" and x["event"].get("kind") == "fleet_link_lost"]
     assert wait_until(lambda: bool(gap_events()), 30, 0.2), [x for x in fleet_run.log() if x["robot"] == "r3"][-5:]
+
+
+def test_an_operator_command_to_r2_changes_r2_alone(fleet_run):
+    done = hpr("fleet", "exec", "--fleet-dir", str(fleet_run.dir), "--", "hpr", "power", "set-sources", "battery",
+               "--robot", "r2")
+    assert done.returncode == 0, done.stderr
+    assert wait_until(lambda: fleet_run.status()["r2"].get("configuration") == "battery", 30, 0.5)
+    st = fleet_run.status()
+    assert st["r1"]["configuration"] == st["r3"]["configuration"] == "battery+sc+fc"
+
+
+def test_r1s_identity_cannot_command_r2(fleet_run):
+    d = fleet_run.dir
+    r1_conf = d / "r1-at-ground.json5"  # the ground's client config with r1's credentials (r1.operator)
+    r1_conf.write_text((d / "ground" / "zenoh-client.json5").read_text().replace(
+        str(d / "ground" / "ca.pem"), str(d / "robots" / "r1" / "ca.pem")))
+    done = fleet_run.at_ground("power", "set-sources", "battery+fc", "--robot", "r2", "--zenoh-config", str(r1_conf),
+                               "--timeout", "2")
+    assert done.returncode != 0 and "did not answer" in done.stderr, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+    # the ground's observer identity sees the fleet and changes nothing either
+    g = d / "ground"
+    text = (g / "zenoh-client.json5").read_text()
+    conf = json.loads("\n".join(ln for ln in text.splitlines() if not ln.startswith("//")))
+    conf["transport"]["link"]["tls"].update({f"connect_{k}": str(g / f"observer{s}.pem")
+                                             for k, s in (("certificate", ""), ("private_key", "-key"))})
+    observer_conf = d / "observer-at-ground.json5"
+    observer_conf.write_text(json.dumps(conf))
+    done = fleet_run.at_ground("power", "set-sources", "battery+fc", "--robot", "r2", "--zenoh-config",
+                               str(observer_conf), "--timeout", "2")
+    assert done.returncode != 0 and "did not answer" in done.stderr, done.stderr
+    assert fleet_run.status()["r2"]["configuration"] == "battery"
 
 
 def test_each_robot_finishes_on_its_own_and_r3_as_its_uncut_twin(fleet_run):

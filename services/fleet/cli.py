@@ -80,37 +80,23 @@ def cmd_ground(args: argparse.Namespace) -> int:
                       args.lost_after)
 
 
-def _enter_ground(p, argv: list[str]) -> None:
-    """Re-run this command inside the ground's namespace (a tool there reaches the ground router on loopback)."""
-    if p.ground_netns and os.environ.get("HPR_FLEET_NETNS") != p.ground_netns:
-        env = {**os.environ, "HPR_FLEET_NETNS": p.ground_netns}
-        os.execvpe("ip", ["ip", "netns", "exec", p.ground_netns, sys.executable, "-m", "common.cli", *argv], env)
+def status_argv(p, as_json: bool, timeout: float) -> list[str]:
+    """The light one-shot (services/fleet/status.py) inside the ground's namespace."""
+    from services.fleet import sim
+
+    return sim.in_ns(p.ground_netns, [sys.executable, "-m", "services.fleet.status", "--fleet-dir", p.fleet_dir,
+                                      *(["--json"] if as_json else []), "--timeout", str(timeout)])
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from common import fleet
-    from services.fleet import ground, sim
+    from services.fleet import sim
 
     try:
         p = sim.load(args.fleet_dir)
     except ValueError as exc:
         return _err("status", exc)
-    _enter_ground(p, ["fleet", "status", "--fleet-dir", p.fleet_dir, *(["--json"] if args.json else []),
-                      "--timeout", str(args.timeout)])
-    while True:
-        try:
-            body = ground.query_status(p.ground_client, args.timeout)
-        except ValueError as exc:
-            return _err("status", exc)
-        if args.json:
-            print(json.dumps(body))
-            return 0
-        out = fleet.format_table(body["robots"])
-        if sys.stdout.isatty():
-            print("\033[H\033[J" + out, flush=True)
-        else:
-            print(out + "\n", flush=True)
-        time.sleep(1.0)
+    argv = status_argv(p, args.json, args.timeout)
+    os.execvp(argv[0], argv)  # the ground's router is reached from its own namespace
 
 
 def cmd_link(args: argparse.Namespace) -> int:
