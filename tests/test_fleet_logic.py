@@ -167,3 +167,15 @@ def test_fleet_layout_is_in_step_with_its_generator():
     regenerate = "python -m services.fleet.layout > deploy/foxglove/fleet.json"
     assert committed == layout.render(["r1", "r2", "r3"]), regenerate
     assert "foxglove/hpr/r3/gps/fix" in committed and "hpr/r2/power/state.battery1.soc" in committed
+
+
+def test_bad_fleet_input_is_one_line(tmp_path, capsys):
+    from common.cli import main
+
+    assert main(["fleet", "status", "--fleet-dir", str(tmp_path / "none"), "--json"]) == 2
+    assert main(["security", "provision", "--fleet", str(tmp_path / "f"), "--robot", "r1"]) == 2
+    assert main(["security", "provision", "--robot", "r1"]) == 2
+    assert main(["fleet", "link", "r9", "down", "--fleet-dir", str(tmp_path / "none")]) == 2
+    assert main(["up", "--sim", "--fleet", str(tmp_path / "absent.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 5 and all(line.startswith(("hpr fleet", "hpr security", "hpr up")) for line in err), err

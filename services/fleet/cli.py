@@ -39,6 +39,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
         return _err("sim", exc)
     fs = sim.FleetSim(p, up_args, record=not args.no_record)
     code = 0
+    import signal
+
+    def on_term(_sig: int, _frame: object) -> None:  # SIGTERM as Ctrl-C: stop the robots, remove the namespaces
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
     try:
         fs.start()
         where = f"network namespaces {p.ground_netns} (ground), " + ", ".join(
