@@ -115,6 +115,12 @@ def ground_access_control(robots: list[str]) -> dict[str, Any]:
     policies: list[dict[str, Any]] = [
         {"id": "anyone", "rules": ["observe", "fleet-status", "send"], "subjects": ["anyone"]},
         {"id": security.OPERATOR, "rules": [security.OPERATOR], "subjects": [security.OPERATOR]}]
+    for svc, queries in security.QUERIES.items():  # the live view at the ground, as on a robot (docs/viewer.md:
+        # it forwards a Foxglove user's call only with the operator's token)
+        rules.append({"id": f"{svc}-query", "messages": ["query"], "flows": ["ingress"], "permission": "allow",
+                      "key_exprs": [f"{keys.ROOT}/*/{q.suffix}" for q in queries]})
+        subjects.append({"id": svc, "cert_common_names": [svc]})
+        policies.append({"id": svc, "rules": [f"{svc}-query"], "subjects": [svc]})
     for r in robots:
         rid = f"robot-{keys.check_id(r, 'robot id')}"
         rules.append({"id": rid, "messages": ["put", "delete", "liveliness_token", "declare_queryable", "reply"],

@@ -37,6 +37,8 @@ def test_ground_rules_let_a_robot_write_only_its_keys_and_query_nothing():
     assert [e for r in r1 for e in r["key_exprs"]] == ["hpr/r1/**"]
     assert all("query" not in r["messages"] for r in r1)
     assert _policy_rules(acl, fleet.OBSERVER) == []  # only what anyone may: observe
+    viewer = _policy_rules(acl, "viewer")  # the live view at the ground: the commands, token-checked in the viewer
+    assert [e for r in viewer for e in r["key_exprs"]] == ["hpr/*/power_manager/cmd", "hpr/*/collapse_detector/reset"]
     anyone = [r for r in acl["rules"] if r["id"] in ("observe", "fleet-status")]
     assert {m for r in anyone for m in r["messages"]} <= {*security.READ, "query"}
     assert next(r for r in anyone if r["id"] == "fleet-status")["key_exprs"] == ["hprfleet/**"]
