@@ -27,7 +27,6 @@ from common import discovery, fleet, fleet_credentials
 GROUND_PORT = 7450  # the ground router's TLS port (inside its own namespace: no clash with other runs)
 ROBOT_IF = "fleet0"
 RECORD = "fleet.json"
-READY_TIMEOUT_S = 60.0  # the ground's first line (a Zenoh router opening: well under a second idle)
 
 
 @dataclass
