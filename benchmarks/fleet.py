@@ -155,7 +155,9 @@ def scenario(a: argparse.Namespace, namespaced: bool, root: Path) -> dict:
         res["cross_robot_command_refused"] = refused == a.attempts and after["r2"].get("configuration") == "battery"
         # 4. the cut, timed so the fault falls in it
         if namespaced:
-            wait_for(lambda: (status(p).get(cut, {}).get("sim_s") or 0) >= a.fault_at - a.cut / 3, 600, 0.5)
+            cut_at = a.cut_at if a.cut_at is not None else a.fault_at - a.cut / 3
+            wait_for(lambda: (status(p).get(cut, {}).get("sim_s") or 0) >= cut_at, a.duration * 3, 0.5)
+            res["cut_at_sim_s"] = cut_at
             subprocess.run(sim.link_command(p, cut, "down"), check=True)
             t_down = time.time()
             time.sleep(a.cut)
@@ -191,7 +193,8 @@ def scenario(a: argparse.Namespace, namespaced: bool, root: Path) -> dict:
     diffs += [k for k in TWIN_CLOSE if abs((twin.get(k) or 0) - (mine.get(k) or 0)) > 0.02 * abs(twin.get(k) or 1)]
     res["cut_robot_summary_as_twin"] = bool(twin and mine and not diffs)
     res["cut_robot_summary_diffs"] = diffs
-    res["switchovers"] = {"twin": len(twin.get("switchovers") or []), "cut": len(mine.get("switchovers") or [])}
+    res["switchovers"] = {"twin": [round(x["t_s"], 2) for x in twin.get("switchovers") or []],
+                          "cut": [round(x["t_s"], 2) for x in mine.get("switchovers") or []]}
     if namespaced:
         cut = p.robots[-1].robot
         lines = log_lines(p)
@@ -240,6 +243,9 @@ def main() -> int:
     ap.add_argument("--window", type=float, default=20.0, help="seconds the link and the ground CPU are measured")
     ap.add_argument("--cut", type=float, default=30.0, help="seconds the last robot's link is down")
     ap.add_argument("--fault-at", type=float, default=90.0, help="simulated s of the fc_h2_out fault (in the cut)")
+    ap.add_argument("--cut-at", type=float, help="simulated s at which the cut starts (default: a third of --cut "
+                    "before --fault-at); e.g. 280 with --fault-at 5 --duration 330: the ANN switch-over (≈ 296 s after "
+                    "the fuel cell is out, `make run`'s mission) falls in the cut")
     ap.add_argument("--initial-soc", type=float, default=0.11, help="battery1's SOC at start (as `make run`)")
     ap.add_argument("--duration", type=float, default=150.0, help="simulated seconds of each robot's mission")
     ap.add_argument("--attempts", type=int, default=3, help="r1's tries at commanding r2")
