@@ -34,8 +34,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from common import fleet  # noqa: E402
 from services.fleet import sim  # noqa: E402
 
-TWIN_KEYS = ("goal_reached", "switchovers", "alarms", "stopped")  # what "the same summary" is held to exactly
+TWIN_KEYS = ("goal_reached", "stopped")  # what "the same summary" is held to exactly
 TWIN_CLOSE = ("distance_m", "mission_time_s")  # and these within 2 % (at --speed 1 the pace is the wall clock's)
+# switch-overs and alarms: the same ones (these fields) at the same simulated time within TWIN_DT_S: at --speed 1 a
+# step motion answers late on a loaded host is not waited for (the sim's answer timeout is for --speed max), so two
+# runs of one seed differ by a few steps' worth of noise (measured: the same switch-over at 324.42 s in both, but
+# the voltages in an alarm a few mV apart)
+TWIN_EVENTS = {"switchovers": ("from", "to"), "alarms": ("pack", "method")}
+TWIN_DT_S = 1.0
+
+
+def same_events(a: list[dict], b: list[dict], fields: tuple[str, ...]) -> bool:
+    return len(a) == len(b) and all(all(x.get(f) == y.get(f) for f in fields) and abs(x["t_s"] - y["t_s"]) <= TWIN_DT_S
+                                    for x, y in zip(a, b, strict=True))
 
 
 def hpr(*args: str, env: dict[str, str] | None = None, timeout: float = 60) -> subprocess.CompletedProcess[str]:
@@ -191,6 +202,9 @@ def scenario(a: argparse.Namespace, namespaced: bool, root: Path) -> dict:
     twin, mine = summaries.get("r1") or {}, summaries.get(p.robots[-1].robot) or {}
     diffs = [k for k in TWIN_KEYS if twin.get(k) != mine.get(k)]
     diffs += [k for k in TWIN_CLOSE if abs((twin.get(k) or 0) - (mine.get(k) or 0)) > 0.02 * abs(twin.get(k) or 1)]
+    diffs += [k for k, f in TWIN_EVENTS.items() if not same_events(twin.get(k) or [], mine.get(k) or [], f)]
+    res["alarms"] = {"twin": [(x["pack"], x["method"], x["t_s"]) for x in twin.get("alarms") or []],
+                     "cut": [(x["pack"], x["method"], x["t_s"]) for x in mine.get("alarms") or []]}
     res["cut_robot_summary_as_twin"] = bool(twin and mine and not diffs)
     res["cut_robot_summary_diffs"] = diffs
     res["switchovers"] = {"twin": [round(x["t_s"], 2) for x in twin.get("switchovers") or []],
@@ -244,8 +258,8 @@ def main() -> int:
     ap.add_argument("--cut", type=float, default=30.0, help="seconds the last robot's link is down")
     ap.add_argument("--fault-at", type=float, default=90.0, help="simulated s of the fc_h2_out fault (in the cut)")
     ap.add_argument("--cut-at", type=float, help="simulated s at which the cut starts (default: a third of --cut "
-                    "before --fault-at); e.g. 280 with --fault-at 5 --duration 330: the ANN switch-over (≈ 296 s after "
-                    "the fuel cell is out, `make run`'s mission) falls in the cut")
+                    "before --fault-at); e.g. 310 with --fault-at 5 --duration 350: the ANN switch-over (at 324 s in "
+                    "that run) falls in the cut")
     ap.add_argument("--initial-soc", type=float, default=0.11, help="battery1's SOC at start (as `make run`)")
     ap.add_argument("--duration", type=float, default=150.0, help="simulated seconds of each robot's mission")
     ap.add_argument("--attempts", type=int, default=3, help="r1's tries at commanding r2")

@@ -24,7 +24,15 @@ from tests.conftest import ROOT, wait_until
 pytestmark = pytest.mark.slow
 NAMESPACED = sim.can_namespace()
 DURATION_S = 70  # simulated = wall seconds: the steps below take 25–50 s on a loaded 2-core host (two CPU hogs)
-TWIN_EXACT = ("goal_reached", "switchovers", "alarms", "stopped")
+TWIN_EXACT = ("goal_reached", "stopped")
+# switch-overs and alarms: the same ones within 1 s of simulated time (at --speed 1 a late answer of motion is not
+# waited for, so two runs of one seed may differ by a few steps' noise: benchmarks/fleet.py, TWIN_EVENTS)
+TWIN_EVENTS = {"switchovers": ("from", "to"), "alarms": ("pack", "method")}
+
+
+def same_events(a: list[dict], b: list[dict], fields: tuple[str, ...]) -> bool:
+    return len(a) == len(b) and all(all(x.get(f) == y.get(f) for f in fields) and abs(x["t_s"] - y["t_s"]) <= 1.0
+                                    for x, y in zip(a, b, strict=True))
 
 
 def hpr(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
@@ -188,6 +196,7 @@ def test_each_robot_finishes_on_its_own_and_r3_as_its_uncut_twin(fleet_run):
     summaries = {x["robot"]: x["summary"] for x in map(json.loads, (ln for ln in f.lines if ln.startswith("{")))}
     twin, cut = summaries["r1"], summaries["r3"]
     assert [k for k in TWIN_EXACT if twin[k] != cut[k]] == []
+    assert [k for k, f in TWIN_EVENTS.items() if not same_events(twin[k], cut[k], f)] == [], (twin, cut)
     assert cut["stopped"] == "duration" and abs(cut["distance_m"] - twin["distance_m"]) <= 0.02 * twin["distance_m"]
     # r3's own recording is whole: to the end of its mission, with its event of the gap
     from mcap.reader import make_reader
