@@ -1,4 +1,4 @@
-"""The fleet scenario of issue 29, measured (docs/fleet.md, "Measured").
+"""The fleet scenario (three robots, one ground station, one link cut), measured (docs/fleet.md, "Measured").
 
 N simulated robots (`hpr fleet sim`, as root each in its own network namespace) at real time (--speed 1,
 the link's defaults are per wall second), the lockstep services of each in one process (--together):

@@ -29,7 +29,7 @@ LINK_FILE = "link.json"
 # Measured on this host (hpr up --sim --together --speed 1, a plain client counting hpr/r1/** for 10 s):
 # 388 messages/s, 101 kB/s of payload; io/power, io/wheels, motion/cmd at 100 Hz are 69 kB/s of it,
 # power/state (10 Hz, 1 kB each) 10 kB/s, motion/state (20 Hz) 11.7 kB/s, gps/* (3 × 10 Hz) 5.5 kB/s.
-# Default rates on the fleet link [Hz], chosen so a robot stays under 20 kB/s (issue 29) with the rest in
+# Default rates on the fleet link [Hz], chosen so a robot stays under 20 kB/s (docs/fleet.md) with the rest in
 # full: events, alarms (collapse/*), diagnostics, relay commands, queries and replies are not listed.
 DEFAULT_RATES: dict[str, float] = {
     "io/power": 2.0, "io/wheels": 2.0, "motion/cmd": 2.0,  # 100 Hz streams: a trend, not a control signal
@@ -248,7 +248,7 @@ class FleetTable:
     """Link state per robot from beats: lost after ``lost_after_s`` without one, back at the next.
 
     ``lost_after_s`` 1.5 s: three beats at the default 2 Hz; a loss is therefore marked within 1.5 s plus one
-    :meth:`tick` period of the link's last delivery (issue 29: within 3 s)."""
+    :meth:`tick` period of the link's last delivery (the promise: within 3 s, docs/fleet.md)."""
 
     lost_after_s: float = 1.5
     robots: dict[str, RobotLink] = field(default_factory=dict)

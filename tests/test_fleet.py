@@ -1,4 +1,4 @@
-"""Issue 29's fleet, end to end: `hpr fleet sim --robots 3` (as root each robot and the ground station in its
+"""The fleet, end to end: `hpr fleet sim --robots 3` (as root each robot and the ground station in its
 own network namespace, else loopback ports: the cut then skips and says so), one fleet for the module.
 
 The robots run 70 simulated seconds at real time (--speed 1, --together): long enough for every step below to

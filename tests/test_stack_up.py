@@ -228,7 +228,9 @@ def test_flood_of_garbage_and_stale_messages(rendezvous, tmp_path):
     # promise while a flood is also being decoded; that latency is measured in benchmarks/stack.py).
     config = tmp_path / "robot.toml"
     config.write_text("[sim]\nanswer_timeout_s = 1.0\n")
-    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--config", str(config),
+    # at 2x: the ≈ 27 s mission lasts ≈ 14 s of wall time whatever the machine, long enough for the flood to
+    # link and run (at --speed max a quiet machine ends it in a few seconds, before the flood gets going)
+    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--config", str(config), "--speed", "2.0",
                   "--run-dir", str(tmp_path / "run"))
     s = bus.open_session(None, rendezvous)
     diags: dict[str, m.Diagnostics] = {}
