@@ -13,8 +13,6 @@ Layout: ``DIR/ca.pem``, ``DIR/ca-key.pem`` (0600); ``DIR/ground/`` (``operator``
 
 from __future__ import annotations
 
-import datetime
-import ipaddress
 import shutil
 from pathlib import Path
 from typing import Any
@@ -30,9 +28,7 @@ ROBOTS = "robots"
 
 def _load_or_make_ca(fleet_dir: Path) -> tuple[Any, Any]:
     from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
+    from cryptography.hazmat.primitives import serialization
 
     ca_pem, key_pem = fleet_dir / security.CA_FILE, fleet_dir / CA_KEY_FILE
     if ca_pem.is_file() and key_pem.is_file():
@@ -43,17 +39,7 @@ def _load_or_make_ca(fleet_dir: Path) -> tuple[Any, Any]:
         raise security.CredentialError(f"{fleet_dir}: holds {ca_pem.name} or {key_pem.name} but not both")
     fleet_dir.mkdir(parents=True, exist_ok=True)
     fleet_dir.chmod(0o700)
-    now = datetime.datetime.now(datetime.UTC)
-    key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "hpr fleet CA")])
-    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
-            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
-            .not_valid_after(now + datetime.timedelta(days=security.CERT_DAYS_ROBOT))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                         content_commitment=False, key_encipherment=False, data_encipherment=False,
-                                         key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
-            .sign(key, hashes.SHA256()))
+    cert, key = security.make_ca("hpr fleet CA", security.CERT_DAYS_ROBOT)
     ca_pem.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
     security._write_private(key_pem, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                                                        serialization.NoEncryption()))
@@ -61,35 +47,7 @@ def _load_or_make_ca(fleet_dir: Path) -> tuple[Any, Any]:
 
 
 def _issue(ca: tuple[Any, Any], out: Path, filename: str, common_name: str, hosts: tuple[str, ...]) -> list[Path]:
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
-    ca_cert, ca_key = ca
-    now = datetime.datetime.now(datetime.UTC)
-    sans: list[x509.GeneralName] = []
-    for h in hosts:
-        try:
-            sans.append(x509.IPAddress(ipaddress.ip_address(h)))
-        except ValueError:
-            sans.append(x509.DNSName(h))
-    key = ec.generate_private_key(ec.SECP256R1())
-    cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)]))
-            .issuer_name(ca_cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=5))
-            .not_valid_after(now + datetime.timedelta(days=security.CERT_DAYS_ROBOT))
-            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
-                           critical=False)
-            .sign(ca_key, hashes.SHA256()))
-    cert_path, key_path = security.identity_files(out, filename)
-    cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-    security._write_private(key_path, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                                        serialization.NoEncryption()))
-    return [cert_path, key_path]
+    return security.issue(ca, out, filename, common_name, hosts, security.CERT_DAYS_ROBOT)
 
 
 def _dir(path: Path, fleet_dir: Path) -> Path:
