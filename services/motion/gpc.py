@@ -43,6 +43,16 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def reference_term(pr: np.ndarray, pr_sum: float, r: float, r_future: Sequence[float] | None) -> float:
+    """The reference's share of Δu_k, the first row of (GᵀG + λI)⁻¹Gᵀ applied to r→ (eq. 42): r held over the
+    horizon without ``r_future``, else the reference known in advance, padded with its last value."""
+    if r_future is None:
+        return pr_sum * r
+    rf = np.full(pr.size, float(r_future[-1]) if len(r_future) else r)
+    rf[:min(len(r_future), pr.size)] = r_future[:pr.size]
+    return float(pr @ rf)
+
+
 @dataclass(frozen=True)
 class GpcGains:
     """Precomputed GPC law: Δu_k = pr_sum·r − D·Δu← − N·y← (eq. 44)."""
@@ -203,13 +213,7 @@ class Gpc:
         ys = self._y
         ys.pop()
         ys.insert(0, y)
-        if r_future is None:
-            du = self._pr_sum * r
-        else:
-            pr = self.gains.pr
-            rf = np.full(pr.size, float(r_future[-1]) if len(r_future) else r)
-            rf[:min(len(r_future), pr.size)] = r_future[:pr.size]
-            du = float(pr @ rf)
+        du = reference_term(self.gains.pr, self._pr_sum, r, r_future)
         for g, v in zip(self._N, ys, strict=True):
             du -= g * v
         for g, v in zip(self._D, self._du, strict=True):
@@ -321,13 +325,7 @@ class StateGpc:
         kf = self.kf
         kx = self._kx
         x_dot = kx[0] * kf.w + kx[1] * kf.i + (kx[2] * kf.d if len(kx) > 2 else 0.0)
-        if r_future is None:
-            du = self._pr_sum * r
-        else:
-            pr = self.gains.pr
-            rf = np.full(pr.size, float(r_future[-1]) if len(r_future) else r)
-            rf[:min(len(r_future), pr.size)] = r_future[:pr.size]
-            du = float(pr @ rf)
+        du = reference_term(self.gains.pr, self._pr_sum, r, r_future)
         du -= x_dot + self._ku * self.u
         limit = self.u_max if u_max is None else min(u_max, self.u_max)
         u = self.u + du

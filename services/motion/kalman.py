@@ -50,13 +50,17 @@ class AdaptiveConfig:
 
 def model_matrices(params, dt: float, discretisation: str = "zoh") -> tuple[np.ndarray, np.ndarray]:
     """(A_d, B_d) of eq. 14 for the v_a input only (T_L = 0, thesis §2.2)."""
-    if discretisation == "zoh":
-        a, b = params.zoh_matrices(dt)
-    elif discretisation == "euler":
-        a, b = params.euler_matrices(dt)
-    else:
-        raise ValueError(f"discretisation must be 'zoh' or 'euler', got {discretisation!r}")
+    a, b = discrete_matrices(params, dt, discretisation)
     return a, b[:, :1].copy()
+
+
+def discrete_matrices(params, dt: float, discretisation: str = "zoh") -> tuple[np.ndarray, np.ndarray]:
+    """(A_d, B_d) of eq. 14 for both inputs (v_a, T_L), by ZOH or forward Euler."""
+    if discretisation == "zoh":
+        return params.zoh_matrices(dt)
+    if discretisation == "euler":
+        return params.euler_matrices(dt)
+    raise ValueError(f"discretisation must be 'zoh' or 'euler', got {discretisation!r}")
 
 
 class WheelKF:
@@ -143,12 +147,7 @@ def disturbance_model(params, dt: float, discretisation: str = "zoh") -> tuple[n
     A = [[A_d, B_d[:, T_L]], [0, 0, 1]], B = [B_d[:, v_a]; 0]: eq. 12's −T_L/J term carried by the state
     (docs/models.md "Control"), so a load the model of eq. 47 leaves out no longer biases the estimate.
     """
-    if discretisation == "zoh":
-        a, b = params.zoh_matrices(dt)
-    elif discretisation == "euler":
-        a, b = params.euler_matrices(dt)
-    else:
-        raise ValueError(f"discretisation must be 'zoh' or 'euler', got {discretisation!r}")
+    a, b = discrete_matrices(params, dt, discretisation)
     a3 = np.zeros((3, 3))
     a3[:2, :2] = a
     a3[:2, 2] = b[:, 1]
