@@ -228,10 +228,13 @@ def test_flood_of_garbage_and_stale_messages(rendezvous, tmp_path):
     # promise while a flood is also being decoded; that latency is measured in benchmarks/stack.py).
     config = tmp_path / "robot.toml"
     config.write_text("[sim]\nanswer_timeout_s = 1.0\n")
-    # at 2x: the ≈ 27 s mission lasts ≈ 14 s of wall time whatever the machine, long enough for the flood to
-    # link and run (at --speed max a quiet machine ends it in a few seconds, before the flood gets going)
-    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--config", str(config), "--speed", "2.0",
-                  "--run-dir", str(tmp_path / "run"))
+    # a 60 m straight mission (≈ 100 s at 0.6 m/s): in lockstep a quiet machine runs the short L in about
+    # a second of wall time, over before the flood links; this one leaves it seconds to run on any machine
+    mission = tmp_path / "straight.json"
+    mission.write_text(json.dumps({"name": "straight-60", "frame": "enu", "speed_m_s": 0.6, "goal_tolerance_m": 0.5,
+                                   "waypoints": [[0, 0], [20, 0], [40, 0], [60, 0]], "laps": 1}))
+    proc = hpr_up(rendezvous, robot, "--sources", "battery", "--config", str(config),
+                  "--run-dir", str(tmp_path / "run"), mission=mission)
     s = bus.open_session(None, rendezvous)
     diags: dict[str, m.Diagnostics] = {}
     b = bus.Bus(s, robot)
