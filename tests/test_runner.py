@@ -138,9 +138,16 @@ def test_handlers_run_one_at_a_time_in_arrival_order(probe):
     assert p.overlaps == 0, "two handlers ran at once"
     assert set(p.threads) == {"subscription", "queryable", "reader", "timer"}
     assert p.threads["timer"] == {p.loop_thread}
-    # samples are handled where they arrive when nothing else runs: no hand-over to the loop for most
-    assert p.threads["subscription"] - {p.loop_thread}, "every sample went through the loop's queue"
     assert p.read == [b"abc"]
+    # a sample that arrives when nothing else runs is handled where it arrives, without a hand-over to the
+    # loop: one at a time, each waited for (a burst may find the loop busy with the one before, or the timer)
+    for i in range(301, 331):
+        n = len(p.seqs)
+        wheels.put(WheelSpeeds(stamp=i, seq=i, left_rad_s=0, right_rad_s=0, left_counts=0, right_counts=0, dt_s=0.01))
+        assert wait_until(lambda n=n: len(p.seqs) > n, 10)
+        if p.threads["subscription"] - {p.loop_thread}:
+            break
+    assert p.threads["subscription"] - {p.loop_thread}, "every sample went through the loop's queue"
 
 
 def test_query_errors_are_replies_and_the_loop_carries_on(probe):
