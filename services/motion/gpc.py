@@ -43,6 +43,11 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def clip_voltage(u: float, limit: float) -> float:
+    """u_k held to the H-bridge's ±limit (the supply voltage, thesis §4.3)."""
+    return limit if u > limit else -limit if u < -limit else u
+
+
 def reference_term(pr: np.ndarray, pr_sum: float, r: float, r_future: Sequence[float] | None) -> float:
     """The reference's share of Δu_k, the first row of (GᵀG + λI)⁻¹Gᵀ applied to r→ (eq. 42): r held over the
     horizon without ``r_future``, else the reference known in advance, padded with its last value."""
@@ -218,12 +223,7 @@ class Gpc:
             du -= g * v
         for g, v in zip(self._D, self._du, strict=True):
             du -= g * v
-        limit = self.u_max if u_max is None else min(u_max, self.u_max)
-        u = self.u + du
-        if u > limit:
-            u = limit
-        elif u < -limit:
-            u = -limit
+        u = clip_voltage(self.u + du, self.u_max if u_max is None else min(u_max, self.u_max))
         self.saturated = u != self.u + du
         if self._du:
             self._du.pop()
@@ -327,12 +327,7 @@ class StateGpc:
         x_dot = kx[0] * kf.w + kx[1] * kf.i + (kx[2] * kf.d if len(kx) > 2 else 0.0)
         du = reference_term(self.gains.pr, self._pr_sum, r, r_future)
         du -= x_dot + self._ku * self.u
-        limit = self.u_max if u_max is None else min(u_max, self.u_max)
-        u = self.u + du
-        if u > limit:
-            u = limit
-        elif u < -limit:
-            u = -limit
+        u = clip_voltage(self.u + du, self.u_max if u_max is None else min(u_max, self.u_max))
         self.saturated = u != self.u + du
         self.u = u
         return u
